@@ -1,0 +1,16 @@
+"""Pyro models: ProMP mixture, segmented-trajectory distribution, grammar programs, attribute
+grammars and the concrete task grammars.  Names are imported lazily::
+
+    from models import grammar_program, promp_mixture_model, SegmentedTrajectory
+"""
+
+from pgm._lazy import lazy_exports
+
+_EXPORTS = {
+    "grammar_program": "models.program",
+    "promp_mixture_model": "models.promp_mixture",
+    "SegmentedTrajectory": "models.segmentation",
+}
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+__all__ = sorted(_EXPORTS)

@@ -1,0 +1,42 @@
+"""pgm — parsing motion and composing behaviour.
+
+Core types and exact math: ProMPs, segment graphs, grammars, parsing, parse trees, I/O,
+errors and statistical test helpers.  Names are imported lazily, so ``import pgm`` is cheap::
+
+    from pgm import ProMP, Grammar, SegmentGraph, Tree
+"""
+
+from ._lazy import lazy_exports
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    # errors
+    "PgmError": "pgm.errors",
+    "DataError": "pgm.errors",
+    "FileFormatError": "pgm.errors",
+    "GrammarError": "pgm.errors",
+    "UnknownTerminalError": "pgm.errors",
+    "RecursionLimitError": "pgm.errors",
+    "InfeasibleError": "pgm.errors",
+    "ConfigError": "pgm.errors",
+    # grammars and trees
+    "Grammar": "pgm.grammar",
+    "Production": "pgm.grammar",
+    "Tree": "pgm.tree",
+    # parsing
+    "Forest": "pgm.parse",
+    "earley": "pgm.parse",
+    # movement primitives
+    "ProMP": "pgm.promp",
+    "RBFBasis": "pgm.promp",
+    "VonMisesBasis": "pgm.promp",
+    # segmentation
+    "SegmentGraph": "pgm.segments",
+    # progress
+    "progress": "pgm.progress",
+    "set_progress": "pgm.progress",
+}
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+__all__ = sorted(_EXPORTS)

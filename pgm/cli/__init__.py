@@ -1,0 +1,139 @@
+"""The ``pgm`` command line.
+
+One subcommand per capability; each lives in its own module under ``pgm.cli`` and provides
+
+* ``register(subparsers)`` — add its parser (``parser.set_defaults(run=run)``),
+* ``run(args) -> dict`` — do the work and return the JSON-able result,
+* optionally ``human(result) -> str`` — the text shown without ``--json``,
+* optionally ``demo_stage(ctx)`` — its part of ``pgm demo`` (see :mod:`pgm.cli.demo`).
+
+Contract: with ``--json`` exactly one JSON object is printed on stdout and nothing else goes
+there; progress goes to stderr.  Every expected bad input raises :class:`pgm.errors.PgmError`,
+which becomes one line on stderr and exit code 2 — never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+
+from ..errors import PgmError
+
+# Subcommand modules, in the order ``pgm --help`` lists them.  A module that is not present
+# in this checkout is skipped.
+COMMAND_MODULES = (
+    "pgm.cli.parse",
+    "pgm.cli.sample",
+    "pgm.cli.fit",
+    "pgm.cli.segment",
+    "pgm.cli.induce",
+    "pgm.cli.learn",
+    "pgm.cli.sim",
+    "pgm.cli.demo",
+)
+
+
+class CliError(PgmError):
+    """A usage error found by the argument parser."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit code 2
+        raise CliError(f"{self.prog}: {message}")
+
+
+def add_output_options(parser: argparse.ArgumentParser, *, seed: bool = True, plot: bool = False) -> None:
+    """The options every subcommand shares: ``--json``, ``--progress`` and optionally ``--seed``/``--plot``."""
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    parser.add_argument("--progress", action="store_true", help="show progress bars on stderr even with --json")
+    if seed:
+        parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    if plot:
+        parser.add_argument("--plot", metavar="P.png", default=None, help="write a figure to this PNG file")
+
+
+def _import_optional(name: str):
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name == name:
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = _Parser(prog="pgm", description="Parsing motion and composing behaviour (ProMPs, grammars, RL).")
+    parser.add_argument("--version", action="version", version=f"pgm {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        module = _import_optional(name)
+        if module is not None:
+            module.register(sub)
+    return parser
+
+
+def _jsonable(obj):
+    """Replace non-finite floats by None so the output is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def dumps(obj) -> str:
+    return json.dumps(_jsonable(obj), allow_nan=False)
+
+
+def main(argv=None) -> int:
+    from ..progress import set_progress
+
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if getattr(args, "command", None) is None:
+            parser.print_help(sys.stderr)
+            return 2
+        as_json = getattr(args, "json", False)
+        set_progress(True if getattr(args, "progress", False) else (False if as_json else None))
+        result = args.run(args)
+        if as_json:
+            sys.stdout.write(dumps(result if result is not None else {}) + "\n")
+        else:
+            human = getattr(args, "human", None)
+            if human is not None and result is not None:
+                text = human(result)
+            elif result is not None:
+                text = json.dumps(_jsonable(result), indent=2)
+            else:
+                text = ""
+            if text:
+                sys.stdout.write(text.rstrip("\n") + "\n")
+        sys.stdout.flush()
+        return 0
+    except PgmError as exc:
+        sys.stderr.write(f"pgm: error: {_one_line(str(exc))}\n")
+        return 2
+    except (OSError, json.JSONDecodeError) as exc:
+        sys.stderr.write(f"pgm: error: {_one_line(str(exc))}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write("pgm: interrupted\n")
+        return 130
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

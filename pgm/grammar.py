@@ -1,0 +1,423 @@
+"""Probabilistic context-free grammars.
+
+A :class:`Grammar` is immutable: a start symbol and productions ``A -> β [p]`` grouped by their
+left-hand side.  Symbols that appear on a left-hand side are nonterminals; all others are
+terminals.  The text format (NLTK's PCFG strings are accepted as they are)::
+
+    # comment
+    START -> MOVE [1.0]
+    MOVE -> pick_near TO [0.4] | pick_far TO [0.6]
+    TO -> 'place left' [1.0]
+
+The first rule's left side is the start symbol.  Probabilities may use exponents; omitted ones
+share the remaining mass of their left side uniformly; a left side whose probabilities do not
+sum to one (±1e-6) is an error naming the line.  A line that starts with ``|`` continues the
+previous rule.  Arrows may be written ``->`` or ``→``; probabilities ``[p]`` or ``(p)``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Iterable, Mapping, Sequence
+
+import torch
+
+from .errors import GrammarError, UnknownTerminalError
+
+SUM_TOLERANCE = 1e-6
+
+_TOKEN = re.compile(
+    r"""\s*(?:
+        (?P<arrow>->|→)
+      | (?P<bar>\|)
+      | \[(?P<pb>[^\]]*)\]
+      | \((?P<pp>[^)]*)\)
+      | '(?P<sq>(?:[^'\\]|\\.)*)'
+      | "(?P<dq>(?:[^"\\]|\\.)*)"
+      | (?P<sym>[^\s\[\]()|'"]+)
+    )""",
+    re.VERBOSE,
+)
+_PLAIN_SYMBOL = re.compile(r"^[^\s\[\]()|'\"#]+$")
+
+
+@dataclass(frozen=True)
+class Production:
+    """One production ``lhs -> rhs`` with probability ``prob``."""
+
+    lhs: str
+    rhs: tuple[str, ...]
+    prob: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.rhs, tuple):
+            object.__setattr__(self, "rhs", tuple(self.rhs))
+        object.__setattr__(self, "prob", float(self.prob))
+
+    @property
+    def key(self) -> tuple[str, tuple[str, ...]]:
+        return self.lhs, self.rhs
+
+    def __str__(self) -> str:
+        return f"{self.lhs} -> {' '.join(self.rhs)} [{self.prob!r}]"
+
+
+def _format_symbol(symbol: str, terminal: bool) -> str:
+    if _PLAIN_SYMBOL.match(symbol) and symbol not in ("->", "→"):
+        return symbol
+    if not terminal:
+        raise GrammarError(f"nonterminal {symbol!r} cannot be written in the text format")
+    return "'" + symbol.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+class Grammar:
+    """An immutable PCFG.
+
+    Parameters
+    ----------
+    productions:
+        :class:`Production` objects or ``(lhs, rhs, prob)`` / ``(lhs, rhs)`` tuples; ``rhs`` a
+        sequence of symbols (a string is split on whitespace).
+    start:
+        The start symbol; defaults to the first production's left side.
+    normalize:
+        Rescale each left side's probabilities to sum to one instead of checking them.
+
+    Useful attributes: ``start``, ``nonterminals`` (start first, then in order of first
+    appearance), ``terminals`` (order of first appearance), ``productions`` (grouped by left side
+    in ``nonterminals`` order), ``rules[lhs]`` (that left side's productions), and the index maps
+    ``nonterminal_index``, ``terminal_index``, ``production_index[(lhs, rhs)]``.
+    """
+
+    def __init__(
+        self,
+        productions: Iterable[Production | tuple],
+        start: str | None = None,
+        *,
+        normalize: bool = False,
+        source: str | None = None,
+        lines: Mapping[str, int] | None = None,
+        terminal_hint: Iterable[str] = (),
+    ):
+        prods: list[Production] = []
+        for p in productions:
+            if isinstance(p, Production):
+                prods.append(p)
+            else:
+                lhs, rhs, *rest = p
+                if isinstance(rhs, str):
+                    rhs = tuple(rhs.split())
+                prods.append(Production(lhs, tuple(rhs), rest[0] if rest else 1.0))
+        if not prods:
+            raise GrammarError("a grammar needs at least one production", source=source)
+        lines = dict(lines or {})
+        order: list[str] = []
+        groups: dict[str, list[Production]] = {}
+        for p in prods:
+            if p.lhs not in groups:
+                groups[p.lhs] = []
+                order.append(p.lhs)
+            groups[p.lhs].append(p)
+        start = order[0] if start is None else start
+        if start not in groups:
+            raise GrammarError(f"start symbol {start!r} has no production", source=source)
+        order.remove(start)
+        order.insert(0, start)
+        forced_terminals = set(terminal_hint)
+        clash = forced_terminals & set(groups)
+        if clash:
+            sym = sorted(clash)[0]
+            raise GrammarError(f"quoted terminal {sym!r} also appears on a left-hand side",
+                               line=lines.get(sym), source=source)
+        final: list[Production] = []
+        for lhs in order:
+            group = groups[lhs]
+            seen = set()
+            for p in group:
+                if not p.rhs:
+                    raise GrammarError(
+                        f"empty right-hand side for {lhs!r}: epsilon productions are not supported",
+                        line=lines.get(lhs), source=source)
+                if p.rhs in seen:
+                    raise GrammarError(f"duplicate production {lhs} -> {' '.join(p.rhs)}",
+                                       line=lines.get(lhs), source=source)
+                seen.add(p.rhs)
+                if not (math.isfinite(p.prob) and p.prob >= 0.0):
+                    raise GrammarError(f"invalid probability {p.prob!r} in {lhs} -> {' '.join(p.rhs)}",
+                                       line=lines.get(lhs), source=source)
+            total = math.fsum(p.prob for p in group)
+            if normalize:
+                if total <= 0.0:
+                    raise GrammarError(f"probabilities of {lhs!r} sum to zero", line=lines.get(lhs), source=source)
+                group = [Production(p.lhs, p.rhs, p.prob / total) for p in group]
+            elif abs(total - 1.0) > SUM_TOLERANCE:
+                raise GrammarError(f"probabilities of {lhs!r} sum to {total:.9g}, not 1",
+                                   line=lines.get(lhs), source=source)
+            final.extend(group)
+        self._start = start
+        self._productions = tuple(final)
+        self._nonterminals = tuple(order)
+        nts = set(order)
+        terms: list[str] = []
+        tseen = set()
+        for p in final:
+            for s in p.rhs:
+                if s not in nts and s not in tseen:
+                    tseen.add(s)
+                    terms.append(s)
+        self._terminals = tuple(terms)
+        self._rules = {lhs: tuple(p for p in final if p.lhs == lhs) for lhs in order}
+        self.nonterminal_index = {a: i for i, a in enumerate(self._nonterminals)}
+        self.terminal_index = {a: i for i, a in enumerate(self._terminals)}
+        self.production_index = {p.key: i for i, p in enumerate(final)}
+
+    # -- basic views -----------------------------------------------------------------------
+    @property
+    def start(self) -> str:
+        return self._start
+
+    @property
+    def productions(self) -> tuple[Production, ...]:
+        return self._productions
+
+    @property
+    def nonterminals(self) -> tuple[str, ...]:
+        return self._nonterminals
+
+    @property
+    def terminals(self) -> tuple[str, ...]:
+        return self._terminals
+
+    @property
+    def rules(self) -> Mapping[str, tuple[Production, ...]]:
+        return self._rules
+
+    def is_terminal(self, symbol: str) -> bool:
+        return symbol in self.terminal_index
+
+    def is_nonterminal(self, symbol: str) -> bool:
+        return symbol in self.nonterminal_index
+
+    def prob(self, lhs: str, rhs: Sequence[str]) -> float:
+        """Probability of ``lhs -> rhs`` (0.0 if the grammar has no such production)."""
+        i = self.production_index.get((lhs, tuple(rhs)))
+        return 0.0 if i is None else self._productions[i].prob
+
+    def probs(self, lhs: str, dtype=torch.float64) -> torch.Tensor:
+        """The probabilities of ``lhs``'s productions, in order, as a tensor."""
+        return torch.tensor([p.prob for p in self._rules[lhs]], dtype=dtype)
+
+    def prob_tensor(self, dtype=torch.float64) -> torch.Tensor:
+        """All production probabilities in ``productions`` order."""
+        return torch.tensor([p.prob for p in self._productions], dtype=dtype)
+
+    def lhs_tensor(self) -> torch.Tensor:
+        """For each production, the index of its left side in ``nonterminals``."""
+        return torch.tensor([self.nonterminal_index[p.lhs] for p in self._productions], dtype=torch.long)
+
+    def check_sentence(self, sentence: Sequence[str]) -> tuple[str, ...]:
+        """Return ``sentence`` as a tuple, or raise :class:`UnknownTerminalError` naming the symbol."""
+        sentence = tuple(sentence)
+        for s in sentence:
+            if s not in self.terminal_index:
+                known = ", ".join(self._terminals)
+                raise UnknownTerminalError(f"unknown terminal {s!r} (the grammar's terminals: {known})")
+        return sentence
+
+    # -- derived grammars ------------------------------------------------------------------
+    def with_probs(self, probs: Sequence[float] | torch.Tensor | Mapping, *, normalize: bool = False) -> "Grammar":
+        """A new grammar with the same productions and new probabilities.
+
+        ``probs`` is a sequence in ``productions`` order or a mapping ``(lhs, rhs) -> p``.
+        """
+        if isinstance(probs, Mapping):
+            values = [float(probs.get(p.key, 0.0)) for p in self._productions]
+        else:
+            values = [float(v) for v in (probs.tolist() if torch.is_tensor(probs) else probs)]
+            if len(values) != len(self._productions):
+                raise GrammarError(f"expected {len(self._productions)} probabilities, got {len(values)}")
+        return Grammar([Production(p.lhs, p.rhs, v) for p, v in zip(self._productions, values)],
+                       self._start, normalize=normalize)
+
+    # -- text ------------------------------------------------------------------------------
+    @classmethod
+    def from_text(cls, text: str, *, source: str | None = None) -> "Grammar":
+        """Read the text format (see the module docstring); errors name the line."""
+        entries: list[tuple[str, tuple[str, ...], float | None, int]] = []
+        quoted: set[str] = set()
+        current: str | None = None
+        for lineno, raw in enumerate(text.splitlines(), start=1):
+            line = _strip_comment(raw).strip()
+            if not line:
+                continue
+            tokens = _tokenize(line, lineno, source)
+            if tokens[0][0] == "bar":
+                if current is None:
+                    raise GrammarError("continuation line without a rule", line=lineno, source=source)
+                lhs = current
+                body = tokens
+            elif tokens[0][0] == "arrow":
+                if current is None:
+                    raise GrammarError("arrow without a left-hand side", line=lineno, source=source)
+                lhs = current
+                body = [("bar", "|")] + tokens[1:]
+            else:
+                if len(tokens) < 2 or tokens[0][0] != "sym" or tokens[1][0] != "arrow":
+                    raise GrammarError("expected 'LHS -> RHS [p] | ...'", line=lineno, source=source)
+                lhs = tokens[0][1]
+                body = [("bar", "|")] + tokens[2:]
+            current = lhs
+            alt: list[str] | None = None
+            prob: float | None = None
+            closed = False
+            for kind, value in body + [("bar", "|")]:
+                if kind == "bar":
+                    if alt is not None:
+                        if not alt:
+                            raise GrammarError(
+                                f"empty right-hand side for {lhs!r}: epsilon productions are not supported",
+                                line=lineno, source=source)
+                        entries.append((lhs, tuple(alt), prob, lineno))
+                    alt, prob, closed = [], None, False
+                elif kind == "prob":
+                    if closed:
+                        raise GrammarError("two probabilities for one production", line=lineno, source=source)
+                    try:
+                        prob = float(value)
+                    except ValueError:
+                        raise GrammarError(f"not a probability: {value!r}", line=lineno, source=source) from None
+                    if not (math.isfinite(prob) and 0.0 <= prob <= 1.0 + SUM_TOLERANCE):
+                        raise GrammarError(f"probability out of [0, 1]: {value!r}", line=lineno, source=source)
+                    closed = True
+                elif kind == "arrow":
+                    raise GrammarError("unexpected '->'", line=lineno, source=source)
+                else:
+                    if closed:
+                        raise GrammarError("symbol after a probability; separate productions with '|'",
+                                           line=lineno, source=source)
+                    if kind == "quoted":
+                        quoted.add(value)
+                    alt.append(value)
+        if not entries:
+            raise GrammarError("no productions found", source=source)
+        first_line: dict[str, int] = {}
+        for lhs, _, _, ln in entries:
+            first_line.setdefault(lhs, ln)
+        # Fill omitted probabilities with the remaining mass of their left side.
+        by_lhs: dict[str, list[int]] = {}
+        for i, (lhs, *_rest) in enumerate(entries):
+            by_lhs.setdefault(lhs, []).append(i)
+        probs: list[float] = [0.0] * len(entries)
+        for lhs, idx in by_lhs.items():
+            given = [entries[i][2] for i in idx if entries[i][2] is not None]
+            missing = [i for i in idx if entries[i][2] is None]
+            rest = 1.0 - math.fsum(given)
+            if missing:
+                if rest < -SUM_TOLERANCE or (rest <= SUM_TOLERANCE and given):
+                    raise GrammarError(f"probabilities of {lhs!r} leave no mass for the productions without one",
+                                       line=first_line[lhs], source=source)
+                for i in missing:
+                    probs[i] = max(rest, 0.0) / len(missing)
+            for i in idx:
+                if entries[i][2] is not None:
+                    probs[i] = float(entries[i][2])
+        prods = [Production(lhs, rhs, p) for (lhs, rhs, _, _), p in zip(entries, probs)]
+        return cls(prods, entries[0][0], source=source, lines=first_line, terminal_hint=quoted)
+
+    fromstring = from_text
+
+    def to_text(self) -> str:
+        """The text format; ``Grammar.from_text(g.to_text()) == g`` exactly."""
+        out = []
+        for lhs in self._nonterminals:
+            alts = []
+            for p in self._rules[lhs]:
+                rhs = " ".join(_format_symbol(s, s in self.terminal_index) for s in p.rhs)
+                alts.append(f"{rhs} [{p.prob!r}]")
+            out.append(f"{_format_symbol(lhs, False)} -> " + " | ".join(alts))
+        return "\n".join(out) + "\n"
+
+    def to_nltk_string(self) -> str:
+        """An NLTK PCFG string (terminals quoted)."""
+        out = []
+        for p in self._productions:
+            rhs = " ".join(("'" + s.replace("'", "\\'") + "'") if s in self.terminal_index else s for s in p.rhs)
+            out.append(f"{p.lhs} -> {rhs} [{p.prob!r}]")
+        return "\n".join(out)
+
+    def to_nltk(self):
+        """The equivalent ``nltk.PCFG`` (NLTK is a test dependency, imported lazily)."""
+        import nltk
+
+        return nltk.PCFG.fromstring(self.to_nltk_string())
+
+    @classmethod
+    def from_nltk(cls, pcfg) -> "Grammar":
+        prods = []
+        for p in pcfg.productions():
+            rhs = tuple(str(s) for s in p.rhs())
+            prods.append(Production(str(p.lhs()), rhs, p.prob()))
+        return cls(prods, str(pcfg.start()), normalize=False)
+
+    # -- comparisons -----------------------------------------------------------------------
+    def _canonical(self):
+        return self._start, tuple(sorted((p.lhs, p.rhs, p.prob) for p in self._productions))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Grammar) and self._canonical() == other._canonical()
+
+    def __hash__(self) -> int:
+        return hash(self._canonical())
+
+    def __repr__(self) -> str:
+        return (f"Grammar(start={self._start!r}, {len(self._nonterminals)} nonterminals, "
+                f"{len(self._terminals)} terminals, {len(self._productions)} productions)")
+
+    def __str__(self) -> str:
+        return self.to_text()
+
+
+def _strip_comment(line: str) -> str:
+    # '#' starts a comment unless it is inside quotes.
+    quote = None
+    for i, ch in enumerate(line):
+        if quote:
+            if ch == "\\":
+                continue
+            if ch == quote:
+                quote = None
+        elif ch in "'\"":
+            quote = ch
+        elif ch == "#":
+            return line[:i]
+    return line
+
+
+def _tokenize(line: str, lineno: int, source: str | None) -> list[tuple[str, str]]:
+    tokens: list[tuple[str, str]] = []
+    pos = 0
+    while pos < len(line):
+        if line[pos].isspace():
+            pos += 1
+            continue
+        m = _TOKEN.match(line, pos)
+        if not m or m.end() == pos:
+            raise GrammarError(f"cannot read {line[pos:]!r}", line=lineno, source=source)
+        pos = m.end()
+        if m.group("arrow"):
+            tokens.append(("arrow", "->"))
+        elif m.group("bar"):
+            tokens.append(("bar", "|"))
+        elif m.group("pb") is not None:
+            tokens.append(("prob", m.group("pb").strip()))
+        elif m.group("pp") is not None:
+            tokens.append(("prob", m.group("pp").strip()))
+        elif m.group("sq") is not None:
+            tokens.append(("quoted", m.group("sq").replace("\\'", "'").replace("\\\\", "\\")))
+        elif m.group("dq") is not None:
+            tokens.append(("quoted", m.group("dq").replace('\\"', '"').replace("\\\\", "\\")))
+        else:
+            tokens.append(("sym", m.group("sym")))
+    return tokens
