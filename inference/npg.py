@@ -1,0 +1,445 @@
+"""Natural policy gradient for grammars (thesis chapter 5) and the plain REINFORCE baseline.
+
+A grammar is a policy over parse trees, π_Θ(T) = Π_{α∈T} p_{θ_A}(α) (eq. 5.2, 5.4).  Everything
+the gradient methods need is a function of *production counts*: a tree (or a path of H trees)
+enters only through how often it used each production, so a batch of paths is a count matrix
+``C`` of shape (K trials, n paths, P productions) and every quantity below is vectorised over
+trials and paths.
+
+Parametrisation (§5.1): per nonterminal A with |A| productions, θ_A ∈ R^{|A|−1} holds the
+probabilities of all productions but the last, which takes 1 − Σθ_A.  :class:`Parametrisation`
+maps between the full probability vector (P,) and θ (Q,) and lays θ out in per-nonterminal
+blocks (B blocks of width at most m) for the block-diagonal Fisher matrix.
+
+Closed forms, with c the counts of a tree (or path):
+
+* log-policy gradient (5.9–5.10): ∂ log π/∂θ_{A,i} = c_{A,i}/θ_{A,i} − c_{A,|A|}/(1 − Σθ_A);
+* Hessian (5.12–5.13): block A is −diag(c_{A,i}/θ_{A,i}²) − c_{A,|A|}/(1 − Σθ_A)² · 11ᵀ;
+* Fisher (5.11): minus the sample average of the Hessians — by linearity the Hessian formula
+  evaluated at the *mean* counts.
+
+The same numbers come out of autograd through :func:`log_policy` (a differentiable count-based
+log π) and through the Pyro trace of :func:`models.program.grammar_program`; the tests check all
+three against finite differences.
+
+Safe handling (the thesis' caveats, §5.1.2):
+
+* **singular Fisher** — a nonterminal that always chose the same production (or was never
+  visited) has a singular block.  Each block is solved as (F_A + λ_A I) x = g_A with relative
+  Tikhonov damping λ_A = ``damping`` · max(diag F_A) (λ_A = 1 for an all-zero block, whose
+  gradient is zero too, so its step is exactly zero).  With a tiny ``damping`` this is the
+  pseudo-inverse solution on the well-determined directions and a vanishing step elsewhere.
+* **leaving the simplex** — after every update each nonterminal's probability vector is
+  Euclidean-projected onto the shrunken simplex {p : p ≥ ``min_prob``, Σp = 1}, so the policy
+  stays in the interior (every production keeps probability ≥ ``min_prob``; log π stays finite).
+
+The update (5.6–5.8) is Θ ← Θ + γ ⊙ F⁻¹∇J, with one learning rate γ_i per parameter adapted by
+Rprop (Riedmiller & Braun 1992) from sign changes of the natural-gradient component
+(:class:`Rprop`); ∇J is the likelihood-ratio estimate (5.7) with the average-return baseline.
+:class:`Reinforce` is the same loop with the vanilla gradient and a constant learning rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import torch
+
+from pgm.errors import ConfigError, DataError
+from pgm.grammar import Grammar
+from pgm.progress import progress
+
+__all__ = [
+    "Parametrisation", "log_policy", "log_policy_gradient", "log_policy_hessian", "fisher_information",
+    "natural_gradient", "project_to_simplex", "Rprop", "RpropState", "Rollout", "NPG", "Reinforce",
+    "NPGResult", "discounted_return", "counts_from_derivations",
+]
+
+DTYPE = torch.float64
+
+
+# ---------------------------------------------------------------------------------------------
+# parametrisation
+# ---------------------------------------------------------------------------------------------
+class Parametrisation:
+    """Index structure of the §5.1 parametrisation of a grammar's production probabilities.
+
+    Attributes (all long tensors):
+
+    * ``free (Q,)`` — production index of each free parameter θ_q (every production except the
+      last of its nonterminal);
+    * ``last (N,)`` — production index of each nonterminal's implicit last production;
+    * ``param_nt (Q,)`` — nonterminal index of θ_q; ``param_last (Q,)`` = ``last[param_nt]``;
+    * ``blocks (B, m)`` — θ indices of each nonterminal with ≥ 2 productions, padded with −1;
+      ``block_nt (B,)`` its nonterminal;
+    * ``nt_prods (N, M)`` — production indices of each nonterminal, padded with −1.
+    """
+
+    def __init__(self, grammar: Grammar):
+        self.grammar = grammar
+        nts = grammar.nonterminals
+        P = len(grammar.productions)
+        free, last, param_nt, blocks, block_nt, nt_prods = [], [], [], [], [], []
+        for a, lhs in enumerate(nts):
+            idx = [grammar.production_index[p.key] for p in grammar.rules[lhs]]
+            nt_prods.append(idx)
+            last.append(idx[-1])
+            if len(idx) >= 2:
+                block_nt.append(a)
+                blocks.append(list(range(len(free), len(free) + len(idx) - 1)))
+            for j in idx[:-1]:
+                free.append(j)
+                param_nt.append(a)
+        m = max((len(b) for b in blocks), default=1)
+        M = max(len(x) for x in nt_prods)
+        self.n_productions = P
+        self.n_params = len(free)
+        self.free = torch.tensor(free, dtype=torch.long)
+        self.last = torch.tensor(last, dtype=torch.long)
+        self.param_nt = torch.tensor(param_nt, dtype=torch.long)
+        self.param_last = self.last[self.param_nt] if free else torch.zeros(0, dtype=torch.long)
+        self.blocks = torch.tensor([b + [-1] * (m - len(b)) for b in blocks] or [[-1]], dtype=torch.long)
+        if not blocks:
+            self.blocks = self.blocks[:0]
+        self.block_nt = torch.tensor(block_nt, dtype=torch.long)
+        self.nt_prods = torch.tensor([x + [-1] * (M - len(x)) for x in nt_prods], dtype=torch.long)
+        self.production_nt = grammar.lhs_tensor()
+        # θ index of every production (−1 for implicit ones)
+        pp = torch.full((P,), -1, dtype=torch.long)
+        pp[self.free] = torch.arange(len(free))
+        self.production_param = pp
+
+    # -- maps ----------------------------------------------------------------------------------
+    def theta(self, probs: torch.Tensor) -> torch.Tensor:
+        """θ (..., Q) from full production probabilities (..., P)."""
+        return probs[..., self.free]
+
+    def probs(self, theta: torch.Tensor) -> torch.Tensor:
+        """Full probabilities (..., P) from θ (..., Q): the last production of each nonterminal
+        gets 1 − Σθ_A (§5.1).  Differentiable in θ."""
+        batch = theta.shape[:-1]
+        N = self.last.numel()
+        sums = torch.zeros(*batch, N, dtype=theta.dtype).index_add(-1, self.param_nt, theta)
+        out = torch.zeros(*batch, self.n_productions, dtype=theta.dtype)
+        out = out.index_copy(-1, self.free, theta)
+        return out.index_copy(-1, self.last, 1.0 - sums)
+
+    def block_gather(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., Q) → (..., B, m) with zeros in the padding."""
+        idx = self.blocks.clamp(min=0)
+        out = x[..., idx]
+        return out * (self.blocks >= 0).to(x.dtype)
+
+    def block_scatter(self, xb: torch.Tensor) -> torch.Tensor:
+        """(..., B, m) → (..., Q) (padding dropped)."""
+        mask = self.blocks >= 0
+        out = torch.zeros(*xb.shape[:-2], self.n_params, dtype=xb.dtype)
+        return out.index_copy(-1, self.blocks[mask], xb[..., mask])
+
+    def dense(self, blocks: torch.Tensor) -> torch.Tensor:
+        """Block-diagonal (..., B, m, m) → dense (..., Q, Q) (for tests and small grammars)."""
+        Q = self.n_params
+        out = torch.zeros(*blocks.shape[:-3], Q, Q, dtype=blocks.dtype)
+        for b in range(self.blocks.shape[0]):
+            ix = self.blocks[b][self.blocks[b] >= 0]
+            k = ix.numel()
+            out[..., ix[:, None], ix[None, :]] = blocks[..., b, :k, :k]
+        return out
+
+
+def counts_from_derivations(derivations: torch.Tensor, n_productions: int, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Production counts (..., P) from padded derivations (..., L) (−1 = padding); with
+    ``weights (...)`` each derivation's counts are scaled by its weight."""
+    mask = derivations >= 0
+    w = mask.to(DTYPE)
+    if weights is not None:
+        w = w * weights.to(DTYPE)[..., None]
+    out = torch.zeros(*derivations.shape[:-1], n_productions, dtype=DTYPE)
+    return out.scatter_add_(-1, derivations.clamp(min=0), w)
+
+
+# ---------------------------------------------------------------------------------------------
+# closed forms (5.9–5.13) and the autograd reference
+# ---------------------------------------------------------------------------------------------
+def log_policy(par: Parametrisation, theta: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """log π_Θ(T) = Σ_α c_α log p_α(θ) (eq. 5.2) for counts (..., P); differentiable in θ (..., Q)."""
+    p = par.probs(theta)
+    return torch.xlogy(counts.to(theta.dtype), p).sum(-1)
+
+
+def log_policy_gradient(par: Parametrisation, probs: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """∇_θ log π(T) in closed form (eq. 5.9–5.10): counts (..., P), probs broadcastable → (..., Q)."""
+    probs = probs.to(DTYPE)
+    counts = counts.to(DTYPE)
+    return counts[..., par.free] / probs[..., par.free] - counts[..., par.param_last] / probs[..., par.param_last]
+
+
+def log_policy_hessian(par: Parametrisation, probs: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """Block-diagonal Hessian of log π(T) (eq. 5.12–5.13) → (..., B, m, m); padding is zero.
+
+    Block A: −diag(c_{A,i}/θ_{A,i}²) − c_{A,|A|}/θ_{A,|A|}² · 11ᵀ (the second term of 5.13 applies
+    to every (i, j) of the block)."""
+    probs = probs.to(DTYPE)
+    counts = counts.to(DTYPE)
+    diag = par.block_gather(counts[..., par.free] / probs[..., par.free] ** 2)  # (..., B, m)
+    mask = (par.blocks >= 0).to(DTYPE)
+    last = par.last[par.block_nt]
+    lastw = counts[..., last] / probs[..., last] ** 2  # (..., B)
+    outer = mask[:, :, None] * mask[:, None, :]
+    return -(torch.diag_embed(diag) + lastw[..., None, None] * outer)
+
+
+def fisher_information(par: Parametrisation, probs: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """Fisher matrix (eq. 5.11) as minus the sample average of the Hessians over the path axis.
+
+    ``counts (..., n, P)`` (path counts: Σ_t of the H trees' counts) and ``probs (..., P)`` →
+    blocks (..., B, m, m).  The Hessian is linear in the counts, so this is the Hessian formula at
+    the mean counts."""
+    return -log_policy_hessian(par, probs, counts.to(DTYPE).mean(-2))
+
+
+def natural_gradient(par: Parametrisation, grad: torch.Tensor, fisher: torch.Tensor, damping: float = 1e-8) -> torch.Tensor:
+    """F⁻¹ ∇J (eq. 5.8), block by block, with relative damping for singular blocks.
+
+    ``grad (..., Q)``, ``fisher (..., B, m, m)`` → (..., Q).  Each block solves
+    (F_A + λ_A I) x = g_A, λ_A = damping · max(diag F_A), or 1 when F_A = 0 (never visited)."""
+    if par.n_params == 0:
+        return grad.clone()
+    g = par.block_gather(grad)
+    mask = (par.blocks >= 0).to(DTYPE)
+    d = torch.diagonal(fisher, dim1=-2, dim2=-1)
+    scale = d.amax(-1)
+    lam = torch.where(scale > 0, damping * scale, torch.ones_like(scale))
+    eye = torch.diag_embed(lam[..., None] * mask + (1.0 - mask))  # identity on padding
+    x = torch.linalg.solve(fisher + eye, g[..., None])[..., 0]
+    return par.block_scatter(x * mask)
+
+
+def project_to_simplex(par: Parametrisation, probs: torch.Tensor, min_prob: float = 1e-6) -> torch.Tensor:
+    """Euclidean projection of each nonterminal's probabilities onto {p ≥ min_prob, Σp = 1}.
+
+    ``probs (..., P)`` → (..., P).  Nonterminals with a single production get probability 1.
+    Vectorised over nonterminals (sort-based simplex projection)."""
+    idx = par.nt_prods
+    mask = idx >= 0
+    n = mask.sum(-1).to(DTYPE)  # (N,)
+    eps = torch.as_tensor(min_prob, dtype=DTYPE)
+    if bool((n * eps >= 1).any()):
+        raise ConfigError(f"min_prob={min_prob} is too large for a nonterminal with {int(n.max())} productions")
+    y = probs.to(DTYPE)[..., idx.clamp(min=0)] - eps
+    y = torch.where(mask, y, torch.full_like(y, -1e300))
+    s = 1.0 - n * eps  # target sum of y
+    ys, _ = torch.sort(y, dim=-1, descending=True)
+    cs = torch.cumsum(torch.where(ys > -1e299, ys, torch.zeros_like(ys)), -1)
+    j = torch.arange(1, idx.shape[1] + 1, dtype=DTYPE)
+    cond = (ys - (cs - s[:, None]) / j > 0) & (ys > -1e299)
+    rho = (cond.to(DTYPE) * j).amax(-1).clamp(min=1)  # number of positive entries
+    csr = torch.gather(cs, -1, (rho.long() - 1)[..., None])[..., 0]
+    tau = (csr - s) / rho
+    q = torch.clamp(y - tau[..., None], min=0.0) + eps
+    out = probs.to(DTYPE).clone()
+    out[..., idx[mask]] = q[..., mask]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Rprop step sizes
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RpropState:
+    """Per-parameter learning rates ``rates (..., Q)`` and the previous gradient signs ``sign``."""
+
+    rates: torch.Tensor
+    sign: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Rprop:
+    """Rprop adaptation of one learning rate per parameter (Riedmiller & Braun 1992).
+
+    If the (natural-)gradient component keeps its sign, its rate grows by ``eta_plus``; if the
+    sign flips, the rate shrinks by ``eta_minus`` and that component is not moved this iteration
+    (the Rprop⁻ rule), bounded to [``rate_min``, ``rate_max``].  ``mode="scaled"`` (default, the
+    thesis' eq. 5.6) moves θ_i by γ_i·g_i; ``mode="sign"`` is classic Rprop, moving by γ_i·sign(g_i).
+    """
+
+    rate_init: float = 0.1
+    eta_plus: float = 1.2
+    eta_minus: float = 0.5
+    rate_min: float = 1e-6
+    rate_max: float = 10.0
+    mode: str = "scaled"
+
+    def init(self, like: torch.Tensor) -> RpropState:
+        return RpropState(torch.full_like(like, self.rate_init, dtype=DTYPE), torch.zeros_like(like, dtype=DTYPE))
+
+    def step(self, state: RpropState, grad: torch.Tensor) -> tuple[torch.Tensor, RpropState]:
+        """(Δθ, new state) for the gradient ``grad`` (same shape as the state)."""
+        s = torch.sign(grad)
+        prod = s * state.sign
+        rates = torch.where(prod > 0, state.rates * self.eta_plus,
+                            torch.where(prod < 0, state.rates * self.eta_minus, state.rates))
+        rates = rates.clamp(self.rate_min, self.rate_max)
+        move = torch.where(prod < 0, torch.zeros_like(grad), grad if self.mode == "scaled" else s)
+        new_sign = torch.where(prod < 0, torch.zeros_like(s), s)
+        return rates * move, RpropState(rates, new_sign)
+
+
+# ---------------------------------------------------------------------------------------------
+# rollouts and the learning loop
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Rollout:
+    """A batch of sampled paths for K trials × n paths.
+
+    ``derivations (K, n, L)`` — production indices used by each path (all its trees; order does
+    not matter; −1 pads), ``returns (K, n)`` — Σ_t β_t r(T_t) (eq. 5.5), ``stats`` — extra
+    per-path figures (K, n) averaged into the history, ``groups (K, n)`` — optional start-state
+    ids: the baseline is then the average return within each group (a per-start-state
+    average-reward baseline)."""
+
+    derivations: torch.Tensor
+    returns: torch.Tensor
+    stats: dict = field(default_factory=dict)
+    groups: torch.Tensor | None = None
+
+    def counts(self, n_productions: int) -> torch.Tensor:
+        """Dense path counts (K, n, P)."""
+        return counts_from_derivations(self.derivations, n_productions)
+
+
+class Task(Protocol):
+    """What :meth:`NPG.fit` learns on: a grammar and a sampler of paths with their returns."""
+
+    grammar: Grammar
+
+    def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator) -> Rollout: ...
+
+
+def discounted_return(rewards: torch.Tensor, discount: float = 1.0) -> torch.Tensor:
+    """Σ_t β_t r_t with β_t = discount^t over the last axis (H) of ``rewards`` (eq. 5.5)."""
+    H = rewards.shape[-1]
+    beta = torch.as_tensor(discount, dtype=DTYPE) ** torch.arange(H, dtype=DTYPE)
+    return (rewards.to(DTYPE) * beta).sum(-1)
+
+
+def _baseline(returns: torch.Tensor, groups: torch.Tensor | None) -> torch.Tensor:
+    if groups is None:
+        return returns.mean(-1, keepdim=True).expand_as(returns)
+    G = int(groups.max()) + 1
+    K = returns.shape[0]
+    s = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, groups, returns)
+    c = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, groups, torch.ones_like(returns))
+    return torch.gather(s / c.clamp(min=1), 1, groups)
+
+
+def policy_gradient(par: Parametrisation, probs: torch.Tensor, rollout: Rollout, baseline: bool = True) -> torch.Tensor:
+    """Likelihood-ratio gradient (eq. 5.7) ⟨∇ log π(τ) (R(τ) − b)⟩ → (K, Q), from the derivations
+    without forming per-path gradients."""
+    R = rollout.returns.to(DTYPE)
+    adv = R - _baseline(R, rollout.groups) if baseline else R
+    n = R.shape[-1]
+    w = counts_from_derivations(rollout.derivations, par.n_productions, adv) .sum(-2) / n  # (K, P)
+    return log_policy_gradient(par, probs, w)
+
+
+@dataclass(frozen=True)
+class NPGResult:
+    """Learned probabilities ``probs (K, P)`` (one row per trial) and the per-iteration history:
+    ``history[key]`` is a list (iterations) of lists (trials); keys ``return`` (mean return),
+    ``return_std`` and every rollout stat; ``params`` (iterations × K × P) when recorded."""
+
+    grammar: Grammar
+    probs: torch.Tensor
+    history: dict
+
+    def grammars(self) -> list[Grammar]:
+        """One learned grammar per trial."""
+        return [self.grammar.with_probs(p, normalize=True) for p in self.probs]
+
+
+@dataclass(frozen=True)
+class NPG:
+    """Natural policy gradient for grammars (eq. 5.6–5.8) with Rprop learning rates.
+
+    ``fit(task)`` runs ``iterations`` updates, each from ``samples`` paths per trial; ``trials``
+    independent learners run as one batch.  ``damping``: relative Fisher damping; ``min_prob``:
+    the simplex interior kept after each step; ``record_params``: store the probabilities of
+    every iteration in ``history["params"]`` (for small grammars)."""
+
+    iterations: int = 100
+    samples: int = 500
+    trials: int = 1
+    rprop: Rprop = Rprop()
+    damping: float = 1e-8
+    min_prob: float = 1e-6
+    baseline: bool = True
+    record_params: bool = False
+    natural: bool = True
+    learning_rate: float | None = None  # constant rate instead of Rprop (REINFORCE)
+
+    def _check(self):
+        for name in ("iterations", "samples", "trials"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {v!r}")
+
+    def direction(self, par: Parametrisation, probs: torch.Tensor, rollout: Rollout) -> torch.Tensor:
+        """The ascent direction (K, Q): F⁻¹∇J (NPG) or ∇J (REINFORCE)."""
+        grad = policy_gradient(par, probs, rollout, self.baseline)
+        if not self.natural:
+            return grad
+        K, n = rollout.returns.shape
+        mean_counts = counts_from_derivations(rollout.derivations, par.n_productions).sum(-2) / n
+        F = -log_policy_hessian(par, probs, mean_counts)
+        return natural_gradient(par, grad, F, self.damping)
+
+    def fit(self, task: Task, *, probs: torch.Tensor | None = None, seed: int | None = 0,
+            generator: torch.Generator | None = None, desc: str | None = None) -> NPGResult:
+        """Learn the production probabilities of ``task.grammar`` for ``task``'s return.
+
+        ``probs``: start (P,) or (K, P); default the grammar's own probabilities."""
+        self._check()
+        grammar = task.grammar
+        par = Parametrisation(grammar)
+        if generator is None:
+            generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        K = self.trials
+        p0 = grammar.prob_tensor() if probs is None else torch.as_tensor(probs, dtype=DTYPE)
+        if p0.shape[-1] != par.n_productions:
+            raise DataError(f"probs has {p0.shape[-1]} entries, the grammar has {par.n_productions} productions")
+        p = project_to_simplex(par, p0.expand(K, -1).clone(), self.min_prob)
+        state = self.rprop.init(par.theta(p))
+        history: dict = {"return": [], "return_std": []}
+        if self.record_params:
+            history["params"] = []
+        for _ in progress(range(self.iterations), total=self.iterations, desc=desc or type(self).__name__):
+            ro = task.rollout(p, self.samples, generator)
+            R = ro.returns.to(DTYPE)
+            history["return"].append(R.mean(-1).tolist())
+            history["return_std"].append(R.std(-1).tolist() if R.shape[-1] > 1 else [0.0] * K)
+            for key, v in ro.stats.items():
+                history.setdefault(key, []).append(v.to(DTYPE).mean(-1).tolist())
+            if self.record_params:
+                history["params"].append(p.tolist())
+            d = self.direction(par, p, ro)
+            if self.learning_rate is not None:
+                delta = self.learning_rate * d
+            else:
+                delta, state = self.rprop.step(state, d)
+            theta = par.theta(p) + delta
+            p = project_to_simplex(par, par.probs(theta), self.min_prob)
+        if self.record_params:
+            history["params"].append(p.tolist())
+        return NPGResult(grammar, p, history)
+
+
+@dataclass(frozen=True)
+class Reinforce(NPG):
+    """Plain REINFORCE (Williams 1992): the vanilla likelihood-ratio gradient (eq. 5.7, average
+    return baseline) with a constant ``learning_rate``, projected back into the simplex."""
+
+    natural: bool = False
+    learning_rate: float | None = 1e-3
