@@ -23,6 +23,9 @@ _EXPORTS = {
     # grammars and trees
     "Grammar": "pgm.grammar",
     "Production": "pgm.grammar",
+    "least_general_grammar": "pgm.grammar",
+    "tree_from_derivation": "pgm.grammar",
+    "derivation_from_tree": "pgm.grammar",
     "Tree": "pgm.tree",
     # parsing
     "Forest": "pgm.parse",

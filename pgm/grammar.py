@@ -65,7 +65,7 @@ class Production:
 
 
 def _format_symbol(symbol: str, terminal: bool) -> str:
-    if _PLAIN_SYMBOL.match(symbol) and symbol not in ("->", "→"):
+    if _PLAIN_SYMBOL.match(symbol) and not symbol.startswith(("->", "→")):
         return symbol
     if not terminal:
         raise GrammarError(f"nonterminal {symbol!r} cannot be written in the text format")
@@ -303,8 +303,13 @@ class Grammar:
         if not entries:
             raise GrammarError("no productions found", source=source)
         first_line: dict[str, int] = {}
-        for lhs, _, _, ln in entries:
+        seen_rules: dict[tuple[str, tuple[str, ...]], int] = {}
+        for lhs, rhs, _, ln in entries:
             first_line.setdefault(lhs, ln)
+            if (lhs, rhs) in seen_rules:
+                raise GrammarError(f"duplicate production {lhs} -> {' '.join(rhs)} "
+                                   f"(first given on line {seen_rules[(lhs, rhs)]})", line=ln, source=source)
+            seen_rules[(lhs, rhs)] = ln
         # Fill omitted probabilities with the remaining mass of their left side.
         by_lhs: dict[str, list[int]] = {}
         for i, (lhs, *_rest) in enumerate(entries):
@@ -362,6 +367,33 @@ class Grammar:
         return cls(prods, str(pcfg.start()), normalize=False)
 
     # -- comparisons -----------------------------------------------------------------------
+    def isomorphic(self, other: "Grammar", tol: float = 1e-9) -> bool:
+        """True if ``other`` equals this grammar up to renaming nonterminals.
+
+        The start symbols must correspond, the terminals must be identical, every production
+        must have a counterpart under the renaming, and corresponding probabilities may differ
+        by at most ``tol``.  (``==`` is the stricter test: same names, same probabilities.)
+        """
+        return _isomorphism(self, other, tol) is not None
+
+    def isomorphism(self, other: "Grammar", tol: float = 1e-9) -> "dict[str, str] | None":
+        """The renaming ``{our nonterminal: other's nonterminal}`` behind :meth:`isomorphic`,
+        or ``None`` if there is none."""
+        return _isomorphism(self, other, tol)
+
+    def pretty(self, digits: int = 2) -> str:
+        """The grammar in the thesis' notation (as GR 4.7)::
+
+            START → MOVE           (1.00)
+            MOVE  → pick_near TO   (0.40)
+                  → pick_far TO    (0.60)
+
+        One line per production, aligned columns, alternatives on continuation lines,
+        probabilities rounded to ``digits`` decimals in parentheses.  ``Grammar.from_text`` reads
+        it back (it accepts ``→``, ``(p)`` and continuation lines) up to that rounding.
+        """
+        return _pretty(self, digits)
+
     def _canonical(self):
         return self._start, tuple(sorted((p.lhs, p.rhs, p.prob) for p in self._productions))
 
@@ -421,3 +453,227 @@ def _tokenize(line: str, lineno: int, source: str | None) -> list[tuple[str, str
         else:
             tokens.append(("sym", m.group("sym")))
     return tokens
+
+
+# ---------------------------------------------------------------------------------------------
+# Thesis-style printing, isomorphism, the least-general grammar, derivations
+# ---------------------------------------------------------------------------------------------
+
+def _pretty(grammar: "Grammar", digits: int = 2) -> str:
+    rows: list[tuple[str, str, str]] = []
+    for lhs in grammar.nonterminals:
+        for j, p in enumerate(grammar.rules[lhs]):
+            rhs = " ".join(_format_symbol(s, grammar.is_terminal(s)) for s in p.rhs)
+            rows.append((lhs if j == 0 else "", rhs, f"({p.prob:.{digits}f})"))
+    wl = max(len(r[0]) for r in rows)
+    wr = max(len(r[1]) for r in rows)
+    return "\n".join(f"{a:<{wl}} → {b:<{wr}}  {c}" for a, b, c in rows) + "\n"
+
+
+def _isomorphism(g: "Grammar", h: "Grammar", tol: float) -> dict[str, str] | None:
+    """A renaming of ``g``'s nonterminals onto ``h``'s (start onto start) under which the two
+    grammars have the same productions with probabilities within ``tol``; ``None`` if none."""
+    if (len(g.nonterminals) != len(h.nonterminals) or len(g.productions) != len(h.productions)
+            or set(g.terminals) != set(h.terminals)):
+        return None
+    # Colour refinement on the structure (probabilities are compared exactly later, with tol).
+    colour: dict[tuple[int, str], object] = {}
+    for which, gram in ((0, g), (1, h)):
+        for a in gram.nonterminals:
+            colour[(which, a)] = ("start" if a == gram.start else "nt", len(gram.rules[a]))
+    grams = (g, h)
+    n_classes = len(set(colour.values()))
+    while True:
+        new = {}
+        for (which, a), c in colour.items():
+            gram = grams[which]
+            sig = sorted(
+                tuple(("t", s) if gram.is_terminal(s) else ("n", repr(colour[(which, s)])) for s in p.rhs)
+                for p in gram.rules[a])
+            new[(which, a)] = repr((c, sig))
+        # Re-number colours compactly so signatures do not grow without bound.
+        ids: dict[object, int] = {}
+        colour = {k: ids.setdefault(v, len(ids)) for k, v in sorted(new.items(), key=lambda kv: kv[1])}
+        if len(ids) == n_classes:
+            break
+        n_classes = len(ids)
+    from collections import Counter
+
+    if Counter(c for (w, _), c in colour.items() if w == 0) != Counter(c for (w, _), c in colour.items() if w == 1):
+        return None
+    # Backtracking over the remaining choices, in breadth-first order from the start symbol.
+    order: list[str] = []
+    seen: set[str] = set()
+    queue = [g.start]
+    while queue:
+        a = queue.pop(0)
+        if a in seen:
+            continue
+        seen.add(a)
+        order.append(a)
+        for p in g.rules[a]:
+            queue.extend(s for s in p.rhs if g.is_nonterminal(s) and s not in seen)
+    order += [a for a in g.nonterminals if a not in seen]
+    candidates = {a: [b for b in h.nonterminals if colour[(1, b)] == colour[(0, a)]] for a in order}
+    # A rule of g can be checked once its left side and all nonterminals of its right sides are mapped.
+    needs = {a: {a} | {s for p in g.rules[a] for s in p.rhs if g.is_nonterminal(s)} for a in g.nonterminals}
+    position = {a: i for i, a in enumerate(order)}
+    check_at: dict[str, list[str]] = {a: [] for a in order}
+    for a, need in needs.items():
+        check_at[max(need, key=position.__getitem__)].append(a)
+    h_rules = {b: {p.rhs: p.prob for p in h.rules[b]} for b in h.nonterminals}
+
+    def rule_ok(a: str, mapping: dict[str, str]) -> bool:
+        target = h_rules[mapping[a]]
+        for p in g.rules[a]:
+            rhs = tuple(mapping.get(s, s) if g.is_nonterminal(s) else s for s in p.rhs)
+            q = target.get(rhs)
+            if q is None or abs(q - p.prob) > tol:
+                return False
+        return True
+
+    mapping: dict[str, str] = {}
+    used: set[str] = set()
+
+    def extend(i: int) -> bool:
+        if i == len(order):
+            return True
+        a = order[i]
+        for b in candidates[a]:
+            if b in used or ((a == g.start) != (b == h.start)):
+                continue
+            mapping[a] = b
+            used.add(b)
+            if all(rule_ok(r, mapping) for r in check_at[a]) and extend(i + 1):
+                return True
+            del mapping[a]
+            used.discard(b)
+        return False
+
+    return dict(mapping) if extend(0) else None
+
+
+
+
+def least_general_grammar(sequences: Iterable[Sequence[str]], start: str = "START",
+                          prefix: str = "DEMO") -> Grammar:
+    """The least-general conforming grammar of a set of sequences (GR 4.6, §4.5.1).
+
+    ``START → DEMO1 | DEMO2 | ...`` with one nonterminal per *unique* sequence (numbered in order of
+    first appearance), each producing its sequence with probability one; the probability of
+    ``START → DEMOi`` is the relative frequency of that sequence among ``sequences``.  Nonterminal
+    names that would clash with a terminal get a trailing ``_``.
+    """
+    seqs = [tuple(s) for s in sequences]
+    if not seqs:
+        raise GrammarError("least_general_grammar needs at least one sequence")
+    for i, s in enumerate(seqs):
+        if not s:
+            raise GrammarError(f"sequence {i} is empty: epsilon productions are not supported")
+        for sym in s:
+            if not isinstance(sym, str) or not sym:
+                raise GrammarError(f"sequence {i} contains {sym!r}, not a terminal name")
+    counts: dict[tuple[str, ...], int] = {}
+    for s in seqs:
+        counts[s] = counts.get(s, 0) + 1
+    terminals = {sym for s in counts for sym in s}
+
+    def fresh(name: str) -> str:
+        while name in terminals:
+            name += "_"
+        return name
+
+    start = fresh(start)
+    names = [fresh(f"{prefix}{i}") for i in range(1, len(counts) + 1)]
+    total = len(seqs)
+    prods = [Production(start, (name,), c / total) for name, c in zip(names, counts.values())]
+    prods += [Production(name, s, 1.0) for name, s in zip(names, counts)]
+    return Grammar(prods, start, normalize=True)
+
+
+def derivation_from_tree(grammar: Grammar, tree) -> list[int]:
+    """The derivation of ``tree``: its productions in pre-order, as indices into
+    ``grammar.productions``.  Raises :class:`~pgm.errors.DataError` if the tree uses a production
+    the grammar lacks, or :class:`~pgm.errors.UnknownTerminalError` for an unknown leaf."""
+    from .errors import DataError
+    from .tree import Tree
+
+    out: list[int] = []
+    stack = [tree]
+    while stack:
+        node = stack.pop()
+        if not isinstance(node, Tree):
+            raise DataError(f"not a tree node: {node!r}")
+        if not grammar.is_nonterminal(node.label):
+            raise DataError(f"tree node {node.label!r} is not a nonterminal of the grammar")
+        for c in node.children:
+            if not isinstance(c, Tree) and not grammar.is_terminal(c):
+                if grammar.is_nonterminal(c):
+                    raise DataError(f"tree leaf {c!r} is a nonterminal: the tree is not complete")
+                raise UnknownTerminalError(f"unknown terminal {c!r} in tree")
+        i = grammar.production_index.get(node.production)
+        if i is None:
+            raise DataError(f"production {node.label} -> {' '.join(node.rhs)} is not in the grammar")
+        out.append(i)
+        stack.extend(c for c in reversed(node.children) if isinstance(c, Tree))
+    return out
+
+
+def tree_from_derivation(grammar: Grammar, derivation, *, partial: bool = False):
+    """The parse tree of a derivation (pre-order production indices into ``grammar.productions``).
+
+    ``derivation`` may be a list or a 1-d integer tensor; trailing negative entries are padding
+    and ignored.  The first production must expand the start symbol and each next one the
+    leftmost unexpanded nonterminal.  With ``partial=True`` a derivation that stops early is
+    allowed: unexpanded nonterminals stay as leaves (the shape of a truncated sample); otherwise
+    it is a :class:`~pgm.errors.DataError`.
+    """
+    from .errors import DataError
+    from .tree import Tree
+
+    steps = derivation.tolist() if torch.is_tensor(derivation) else list(derivation)
+    while steps and steps[-1] < 0:
+        steps.pop()
+    prods = grammar.productions
+    if not steps:
+        raise DataError("empty derivation")
+    # Each frame: [label, children list, index of the next child to fill].
+    root_children: list = [None]
+    stack: list[tuple[list, int, str]] = [(root_children, 0, grammar.start)]  # (slot list, slot, expected)
+    for k, i in enumerate(steps):
+        if not stack:
+            raise DataError(f"derivation has {len(steps) - k} production(s) after the tree is complete")
+        if not (0 <= int(i) < len(prods)):
+            raise DataError(f"derivation step {k}: {i} is not a production index")
+        slot_list, slot, expected = stack.pop()
+        p = prods[int(i)]
+        if p.lhs != expected:
+            raise DataError(f"derivation step {k}: production {p.lhs} -> {' '.join(p.rhs)} "
+                            f"cannot expand {expected!r}")
+        children = list(p.rhs)
+        slot_list[slot] = (p.lhs, children)
+        for j in reversed(range(len(children))):
+            if grammar.is_nonterminal(children[j]):
+                stack.append((children, j, children[j]))
+    if stack and not partial:
+        raise DataError(f"derivation is incomplete: {len(stack)} nonterminal(s) left unexpanded")
+
+    # Iterative build (derivations can be deep).
+    def build_iter(root):
+        out_stack = []
+        work = [(root, False)]
+        while work:
+            node, done = work.pop()
+            if not isinstance(node, tuple):
+                out_stack.append(node)
+            elif done:
+                label, children = node
+                kids = out_stack[len(out_stack) - len(children):]
+                del out_stack[len(out_stack) - len(children):]
+                out_stack.append(Tree(label, tuple(kids)))
+            else:
+                work.append((node, True))
+                work.extend((c, False) for c in reversed(node[1]))
+        return out_stack[0]
+
+    return build_iter(root_children[0])
