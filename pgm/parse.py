@@ -1,0 +1,749 @@
+"""Earley parsing into a packed forest, and the semiring passes over it.
+
+Grammars may be in any form: long right-hand sides, terminals mixed with nonterminals, unit
+productions and cycles of unit productions (ε-productions are rejected by
+:class:`~pgm.grammar.Grammar`).  :func:`earley` recognises a sentence with Earley's algorithm
+and packs every parse into a :class:`Forest` whose size is polynomial in the sentence length even
+when the number of trees is exponential: a node is a nonterminal over a span ``(A, i, j)`` or a
+partly matched production, and each way of building it is one binary edge.  Passes over the
+forest (compiled once by :class:`pgm.semiring.Hypergraph`) give
+
+* the sentence probability (eq. 4.5 for one demonstration, summed over all its parse trees),
+* the Viterbi tree, the k best trees in order, a tree sampled from the posterior given the
+  sentence,
+* outside values and expected production counts (the E-step of inside-outside),
+* the exact number of trees (a Python int; ``math.inf`` when unit cycles allow infinitely many).
+
+:func:`log_probability` scores many sentences at once (each distinct sentence parsed once) and
+:func:`prefix_log_probability` answers "can this sequence still be completed, and how likely":
+the total probability of all sentences that start with the prefix.
+
+Example::
+
+    >>> from pgm import Grammar
+    >>> from pgm.parse import earley
+    >>> g = Grammar.from_text("S -> S S [0.4] | a [0.6]")
+    >>> f = earley(g, "a a a".split())
+    >>> f.n_trees()
+    2
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import weakref
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from .errors import GrammarError
+from .grammar import Grammar
+from .semiring import NEG_INF, Hypergraph
+from .tree import Tree
+
+__all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Grammar compilation (cached per Grammar object)
+# ----------------------------------------------------------------------------------------------
+class _Compiled:
+    """Integer-coded view of a grammar for the parser.
+
+    Nonterminals are ``0..V-1`` (``grammar.nonterminals`` order), terminals ``V + t``.  Only
+    productions with positive probability take part unless ``keep_zero``.
+    """
+
+    def __init__(self, grammar: Grammar, keep_zero: bool):
+        self.grammar = grammar
+        nt = grammar.nonterminal_index
+        V = len(grammar.nonterminals)
+        self.V = V
+        self.start = nt[grammar.start]
+        code = {a: i for a, i in nt.items()}
+        code.update({t: V + i for t, i in grammar.terminal_index.items()})
+        self.rhs = [tuple(code[s] for s in p.rhs) for p in grammar.productions]
+        self.lhs = [nt[p.lhs] for p in grammar.productions]
+        probs = np.array([p.prob for p in grammar.productions], dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            self.log_probs = np.log(probs)
+        active = [i for i, p in enumerate(probs) if keep_zero or p > 0.0]
+        self.by_lhs: list[list[int]] = [[] for _ in range(V)]
+        for i in active:
+            self.by_lhs[self.lhs[i]].append(i)
+        # Left-corner closure: the nonterminals (and their productions) predicted from each one.
+        left = [set() for _ in range(V)]
+        for i in active:
+            first = self.rhs[i][0]
+            if first < V:
+                left[self.lhs[i]].add(first)
+        self.closure_nts: list[frozenset] = []
+        self.closure_prods: list[tuple[int, ...]] = []
+        for a in range(V):
+            seen = {a}
+            todo = [a]
+            while todo:
+                b = todo.pop()
+                for c in left[b]:
+                    if c not in seen:
+                        seen.add(c)
+                        todo.append(c)
+            self.closure_nts.append(frozenset(seen))
+            self.closure_prods.append(tuple(p for b in sorted(seen) for p in self.by_lhs[b]))
+        self.n_prods = len(grammar.productions)
+        self._log_z = None
+
+    def codes(self, sentence: Sequence[str]) -> list[int]:
+        sentence = self.grammar.check_sentence(sentence)
+        ti = self.grammar.terminal_index
+        return [self.V + ti[s] for s in sentence]
+
+    def log_partition(self) -> np.ndarray:
+        """(V,) log Z_A: the probability that A derives a finite string (1 for tight grammars)."""
+        if self._log_z is None:
+            self._log_z = np.log(np.maximum(_partition(self), 0.0)) if self.V else np.zeros(0)
+        return self._log_z
+
+
+_CACHE: dict[tuple[int, bool], _Compiled] = {}
+
+
+def _compiled(grammar: Grammar, keep_zero: bool = False) -> _Compiled:
+    key = (id(grammar), keep_zero)
+    c = _CACHE.get(key)
+    if c is None or c.grammar is not grammar:
+        c = _Compiled(grammar, keep_zero)
+        _CACHE[key] = c
+        weakref.finalize(grammar, _CACHE.pop, key, None)
+    return c
+
+
+def _partition(cg: _Compiled) -> np.ndarray:
+    """Termination probabilities: the least fixed point of Z_A = Σ_p P(p) Π_{B in rhs} Z_B.
+
+    Subcritical grammars (spectral radius of the expected-children matrix < 1) have Z = 1
+    exactly; otherwise Newton's method from 0 (monotone, Etessami & Yannakakis 2009).
+    """
+    V = cg.V
+    P = np.exp(cg.log_probs)
+    J1 = np.zeros((V, V))
+    for p in range(cg.n_prods):
+        for s in cg.rhs[p]:
+            if s < V:
+                J1[cg.lhs[p], s] += P[p]
+    if V == 0 or np.max(np.abs(np.linalg.eigvals(J1))) < 1.0 - 1e-12:
+        return np.ones(V)
+
+    def F(z):
+        out = np.zeros(V)
+        for p in range(cg.n_prods):
+            t = P[p]
+            for s in cg.rhs[p]:
+                if s < V:
+                    t *= z[s]
+            out[cg.lhs[p]] += t
+        return out
+
+    def J(z):
+        out = np.zeros((V, V))
+        for p in range(cg.n_prods):
+            r = [s for s in cg.rhs[p] if s < V]
+            for k, s in enumerate(r):
+                t = P[p]
+                for m, u in enumerate(r):
+                    if m != k:
+                        t *= z[u]
+                out[cg.lhs[p], s] += t
+        return out
+
+    z = np.zeros(V)
+    for _ in range(200):
+        step, *_ = np.linalg.lstsq(np.eye(V) - J(z), F(z) - z, rcond=None)
+        z_new = np.clip(z + step, 0.0, 1.0)
+        if np.max(np.abs(z_new - z)) < 1e-15:
+            z = z_new
+            break
+        z = z_new
+    return z
+
+
+# ----------------------------------------------------------------------------------------------
+# Earley recognition
+# ----------------------------------------------------------------------------------------------
+class _Chart:
+    """Earley sets with back-pointers.
+
+    ``items[j][(p, d, i)]`` lists the split points ``k`` of item ``p`` with ``d`` symbols matched
+    over ``[i, j)``: the first ``d-1`` symbols over ``[i, k)`` and symbol ``d`` over ``[k, j)``.
+    ``done[j][(A, i)]`` lists the productions of ``A`` complete over ``[i, j)``;
+    ``predicted[j]`` is the set of nonterminals predicted at ``j``.
+    """
+
+    __slots__ = ("cg", "tokens", "items", "done", "predicted")
+
+    def __init__(self, cg: _Compiled, tokens: list[int]):
+        self.cg = cg
+        self.tokens = tokens
+        n = len(tokens)
+        V = cg.V
+        rhs, lhs = cg.rhs, cg.lhs
+        items: list[dict] = [dict() for _ in range(n + 1)]
+        done: list[dict] = [dict() for _ in range(n + 1)]
+        waiting: list[dict] = [dict() for _ in range(n + 1)]
+        predicted: list[set] = [set() for _ in range(n + 1)]
+        for j in range(n + 1):
+            S = items[j]
+            agenda: list = []
+            if j == 0:
+                predicted[0].update(cg.closure_nts[cg.start])
+                for r in cg.closure_prods[cg.start]:
+                    S[(r, 0, 0)] = []
+                    agenda.append((r, 0, 0))
+            else:
+                agenda.extend(S.keys())
+            tok = tokens[j] if j < n else -1
+            nxt = items[j + 1] if j < n else None
+            wait_j = waiting[j]
+            pred_j = predicted[j]
+            while agenda:
+                key = agenda.pop()
+                p, d, i = key
+                r = rhs[p]
+                if d == len(r):
+                    a = lhs[p]
+                    comp = done[j]
+                    lst = comp.get((a, i))
+                    if lst is not None:
+                        lst.append(p)
+                        continue
+                    comp[(a, i)] = [p]
+                    for (q, e, h) in waiting[i].get(a, ()):
+                        k2 = (q, e + 1, h)
+                        bp = S.get(k2)
+                        if bp is None:
+                            S[k2] = [i]
+                            agenda.append(k2)
+                        else:
+                            bp.append(i)
+                    continue
+                x = r[d]
+                if x < V:
+                    wl = wait_j.get(x)
+                    if wl is None:
+                        wait_j[x] = [key]
+                    else:
+                        wl.append(key)
+                    if x not in pred_j:
+                        new = cg.closure_nts[x] - pred_j
+                        pred_j.update(new)
+                        for r2 in cg.closure_prods[x]:
+                            if lhs[r2] in new:
+                                k2 = (r2, 0, j)
+                                if k2 not in S:
+                                    S[k2] = []
+                                    agenda.append(k2)
+                elif x == tok:
+                    k2 = (p, d + 1, i)
+                    bp = nxt.get(k2)
+                    if bp is None:
+                        nxt[k2] = [j]
+                    else:
+                        bp.append(j)
+        self.items = items
+        self.done = done
+        self.predicted = predicted
+
+
+class _Builder:
+    """Turn chart items into hypergraph nodes and edges (node 0 is the unit node)."""
+
+    def __init__(self, chart: _Chart):
+        self.chart = chart
+        self.ids: dict[tuple, int] = {}
+        self.keys: list[tuple | None] = [None]
+        self.head: list[int] = []
+        self.c1: list[int] = []
+        self.c2: list[int] = []
+        self.prod: list[int] = []
+        self.todo: list[tuple] = []
+
+    def node(self, key: tuple) -> int:
+        v = self.ids.get(key)
+        if v is None:
+            v = len(self.keys)
+            self.ids[key] = v
+            self.keys.append(key)
+            self.todo.append(key)
+        return v
+
+    def child(self, x: int, k: int, j: int) -> int:
+        """Symbol ``x`` over ``[k, j)``: a terminal (coded ``-(1 + k)``) or a nonterminal node."""
+        if x >= self.chart.cg.V:
+            return -(1 + k)
+        return self.node(("N", x, k, j))
+
+    def item(self, p: int, d: int, i: int, k: int) -> int:
+        """The item ``p`` with ``d`` symbols matched over ``[i, k)`` as a child reference."""
+        if d == 0:
+            return 0
+        if d == 1:
+            return self.child(self.chart.cg.rhs[p][0], i, k)
+        return self.node(("I", p, d, i, k))
+
+    def run(self) -> None:
+        cg = self.chart.cg
+        items, done = self.chart.items, self.chart.done
+        while self.todo:
+            key = self.todo.pop()
+            v = self.ids[key]
+            if key[0] == "N":
+                _, a, i, j = key
+                for p in done[j][(a, i)]:
+                    r = cg.rhs[p]
+                    n = len(r)
+                    for k in items[j][(p, n, i)]:
+                        self._edge(v, self.item(p, n - 1, i, k), self.child(r[n - 1], k, j), p)
+            else:
+                _, p, d, i, j = key
+                r = cg.rhs[p]
+                for k in items[j][(p, d, i)]:
+                    self._edge(v, self.item(p, d - 1, i, k), self.child(r[d - 1], k, j), -1)
+
+    def _edge(self, h, a, b, p):
+        self.head.append(h)
+        self.c1.append(a)
+        self.c2.append(b)
+        self.prod.append(p)
+
+
+# ----------------------------------------------------------------------------------------------
+# The forest
+# ----------------------------------------------------------------------------------------------
+class Forest:
+    """All parse trees of one sentence under one grammar, packed (see the module docstring).
+
+    Build with :func:`earley`.  Attributes: ``grammar``, ``sentence`` (tuple of terminals),
+    ``n_nodes`` and ``n_edges`` (the forest's size), ``recognized`` (the sentence has a tree).
+    Every method is a pass over the compiled forest; results are cached.
+    """
+
+    def __init__(self, grammar: Grammar, sentence: tuple[str, ...], cg: _Compiled, chart: _Chart):
+        self.grammar = grammar
+        self.sentence = sentence
+        self._cg = cg
+        n = len(sentence)
+        root_key = ("N", cg.start, 0, n)
+        self.recognized = n > 0 and (cg.start, 0) in chart.done[n]
+        b = _Builder(chart)
+        if self.recognized:
+            b.node(root_key)
+            b.run()
+        self._keys = b.keys
+        raw1 = np.array(b.c1, dtype=np.int64)
+        raw2 = np.array(b.c2, dtype=np.int64)
+        self._hg = Hypergraph(len(b.keys), b.head, np.maximum(raw1, 0), np.maximum(raw2, 0), b.prod,
+                              [1] if self.recognized else [], np.zeros(len(b.keys), dtype=np.int64))
+        # Raw children (terminal codes kept) in the hypergraph's edge order, for building trees.
+        perm = self._hg.permutation
+        self._raw1, self._raw2 = raw1[perm], raw2[perm]
+        self._w = self._hg.edge_weights(cg.log_probs)
+        self._cache: dict = {}
+
+    # -- sizes ---------------------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        """Number of forest nodes (excluding the unit node)."""
+        return self._hg.n_nodes - 1
+
+    @property
+    def n_edges(self) -> int:
+        """Number of packed edges (ways of building a node from its children)."""
+        return self._hg.n_edges
+
+    def __repr__(self) -> str:
+        return f"Forest({len(self.sentence)} terminals, {self.n_nodes} nodes, {self.n_edges} edges)"
+
+    # -- inside / outside ----------------------------------------------------------------------
+    def _inside(self) -> np.ndarray:
+        if "inside" not in self._cache:
+            self._cache["inside"] = self._hg.inside(self._w)
+        return self._cache["inside"]
+
+    def _outside(self) -> np.ndarray:
+        if "outside" not in self._cache:
+            self._cache["outside"] = self._hg.outside(self._w, self._inside())
+        return self._cache["outside"]
+
+    def log_inside(self) -> float:
+        """log P(sentence | grammar): the sum over all parse trees (eq. 4.5); ``-inf`` if none."""
+        if not self.recognized:
+            return NEG_INF
+        return float(self._inside()[1])
+
+    def inside(self) -> dict[tuple[str, int, int], float]:
+        """Log inside value of every nonterminal span ``(A, i, j)`` in the forest."""
+        ins = self._inside()
+        nts = self.grammar.nonterminals
+        return {(nts[k[1]], k[2], k[3]): float(ins[v]) for v, k in enumerate(self._keys) if k and k[0] == "N"}
+
+    def outside(self) -> dict[tuple[str, int, int], float]:
+        """Log outside value of every nonterminal span ``(A, i, j)``: log of the total probability
+        of derivations of the sentence with ``A`` over ``[i, j)`` cut out (the root has log 1).
+        ``inside + outside - log_inside()`` is the log posterior that the span is used."""
+        out = self._outside()
+        nts = self.grammar.nonterminals
+        return {(nts[k[1]], k[2], k[3]): float(out[v]) for v, k in enumerate(self._keys) if k and k[0] == "N"}
+
+    def expected_counts(self) -> torch.Tensor:
+        """(P,) float64 expected number of uses of each production (``grammar.productions``
+        order) in a tree drawn from the posterior given the sentence; zeros if unparsable."""
+        P = self._cg.n_prods
+        if not self.recognized or not math.isfinite(self.log_inside()):
+            return torch.zeros(P, dtype=torch.float64)
+        c = self._hg.expected_counts(self._w, self._inside(), self._outside(), P)
+        return torch.as_tensor(c, dtype=torch.float64)
+
+    # -- trees ---------------------------------------------------------------------------------
+    def _tree(self, choose) -> Tree:
+        """Build a tree top-down, ``choose(node) -> edge`` picking each node occurrence's edge."""
+        nts = self.grammar.nonterminals
+        sent = self.sentence
+        keys = self._keys
+        raw1, raw2 = self._raw1, self._raw2
+
+        def expand(e, out):
+            for c in (raw1[e], raw2[e]):
+                c = int(c)
+                if c < 0:
+                    out.append(sent[-c - 1])
+                elif c > 0:
+                    if keys[c][0] == "I":
+                        expand(choose(c), out)
+                    else:
+                        out.append(build(c))
+
+        def build(v):
+            e = choose(v)
+            kids: list = []
+            expand(e, kids)
+            return Tree(nts[keys[v][1]], tuple(kids))
+
+        return build(1)
+
+    def _viterbi(self):
+        if "viterbi" not in self._cache:
+            self._cache["viterbi"] = self._hg.viterbi(self._w)
+        return self._cache["viterbi"]
+
+    def viterbi(self) -> tuple[Tree, float] | None:
+        """The most probable parse tree and its log-probability, or ``None`` if there is none."""
+        if not self.recognized:
+            return None
+        best, arg = self._viterbi()
+        if not math.isfinite(best[1]):
+            return None
+        return self._tree(lambda v: int(arg[v])), float(best[1])
+
+    def kbest(self, k: int) -> list[tuple[Tree, float]]:
+        """The ``k`` most probable trees (fewer if the forest has fewer), most probable first.
+
+        Best-first search over partial derivations (expanding the leftmost open node); the
+        Viterbi score of the open nodes is an exact heuristic, so trees come out in order of
+        probability (ties in an unspecified order).  Works with unit cycles too.
+        """
+        if k <= 0 or not self.recognized:
+            return []
+        best, _ = self._viterbi()
+        if not math.isfinite(best[1]):
+            return []
+        inc = self._incoming()
+        w = self._w
+        c1, c2 = self._hg.c1, self._hg.c2
+        tie = itertools.count()
+        # Entry: (-f, tiebreak, g, open stack (tuple, top last), choices (linked list)).
+        heap = [(-float(best[1]), next(tie), 0.0, (1,), None)]
+        out: list[tuple[Tree, float]] = []
+        while heap and len(out) < k:
+            negf, _, g, stack, choices = heapq.heappop(heap)
+            if not stack:
+                seq = []
+                while choices is not None:
+                    seq.append(choices[0])
+                    choices = choices[1]
+                seq.reverse()
+                it = iter(seq)
+                out.append((self._tree(lambda v: next(it)), float(g)))
+                continue
+            v = stack[-1]
+            rest = stack[:-1]
+            h_rest = -negf - g - best[v]
+            for e in inc[v]:
+                we = w[e]
+                if not math.isfinite(we):
+                    continue
+                a, b = int(c1[e]), int(c2[e])
+                new = rest + tuple(x for x in (b, a) if x > 0)
+                g2 = g + we
+                f2 = g2 + h_rest + best[a] + best[b]
+                if math.isfinite(f2):
+                    heapq.heappush(heap, (-f2, next(tie), g2, new, (e, choices)))
+        return out
+
+    def _incoming(self) -> list[list[int]]:
+        if "incoming" not in self._cache:
+            self._cache["incoming"] = self._hg.incoming()
+        return self._cache["incoming"]
+
+    def n_trees(self) -> int | float:
+        """Exact number of parse trees (a Python int, possibly huge); ``math.inf`` when a cycle
+        of unit productions lets the forest produce infinitely many; 0 if unparsable."""
+        if not self.recognized:
+            return 0
+        if self._hg.has_cycles:
+            return math.inf
+        if "n_trees" not in self._cache:
+            hg = self._hg
+            count = [0] * hg.n_nodes
+            count[0] = 1
+            heads, a, b = hg.head.tolist(), hg.c1.tolist(), hg.c2.tolist()
+            for L in hg.levels:
+                for e in range(L.edges.start, L.edges.stop):
+                    count[heads[e]] += count[a[e]] * count[b[e]]
+            self._cache["n_trees"] = count[1]
+        return self._cache["n_trees"]
+
+    def sample(self, generator: torch.Generator | None = None) -> Tree:
+        """One tree drawn from the posterior p(T | sentence) ∝ p(T) (top-down, by inside values).
+
+        ``generator`` is a ``torch.Generator`` (the global RNG when ``None``)."""
+        if not self.recognized or not math.isfinite(self.log_inside()):
+            from .errors import InfeasibleError
+
+            raise InfeasibleError(f"the sentence {' '.join(self.sentence)!r} has no parse tree")
+        return self.samples(1, generator=generator)[0]
+
+    def samples(self, n: int, generator: torch.Generator | None = None) -> list[Tree]:
+        """``n`` independent posterior samples (see :meth:`sample`)."""
+        ins = self._inside()
+        inc = self._incoming()
+        w = self._w
+        c1, c2 = self._hg.c1, self._hg.c2
+        probs = {}
+        for v in range(1, self._hg.n_nodes):
+            es = inc[v]
+            lw = w[es] + ins[c1[es]] + ins[c2[es]] - ins[v]
+            cum = np.cumsum(np.exp(lw))
+            probs[v] = (np.asarray(es), cum / cum[-1])
+        out = []
+        for _ in range(n):
+            def choose(v):
+                es, cum = probs[v]
+                if len(es) == 1:
+                    return int(es[0])
+                u = float(torch.rand((), generator=generator, dtype=torch.float64))
+                return int(es[min(int(np.searchsorted(cum, u, side="right")), len(es) - 1)])
+            out.append(self._tree(choose))
+        return out
+
+
+def earley(grammar: Grammar, sentence: Sequence[str]) -> Forest:
+    """Parse ``sentence`` (a sequence of terminals) with Earley's algorithm into a :class:`Forest`.
+
+    Raises :class:`~pgm.errors.UnknownTerminalError` naming a symbol that is not a terminal of
+    the grammar.  An unparsable sentence gives a forest with ``recognized == False``
+    (``log_inside() == -inf``, ``n_trees() == 0``).
+    """
+    cg = _compiled(grammar)
+    tokens = cg.codes(sentence)
+    return Forest(grammar, tuple(sentence), cg, _Chart(cg, tokens))
+
+
+# ----------------------------------------------------------------------------------------------
+# Many sentences at once
+# ----------------------------------------------------------------------------------------------
+class CompiledCorpus:
+    """The forests of a corpus' distinct sentences compiled into one :class:`Hypergraph`.
+
+    ``counts[s]`` is how often distinct sentence ``s`` occurs; ``parsable[s]`` whether it has a
+    tree.  :meth:`log_likelihoods` and :meth:`expected_counts` are single vectorised passes for
+    any production probabilities (the structure does not depend on them), which is what makes
+    each inside-outside iteration cheap.
+    """
+
+    def __init__(self, grammar: Grammar, sentences: Iterable[Sequence[str]], *, keep_zero: bool = False):
+        cg = _compiled(grammar, keep_zero)
+        self.grammar = grammar
+        self.n_prods = cg.n_prods
+        index: dict[tuple, int] = {}
+        self.inverse: list[int] = []
+        for s in sentences:
+            s = tuple(s)
+            if s not in index:
+                index[s] = len(index)
+            self.inverse.append(index[s])
+        self.sentences = list(index)
+        self.counts = np.bincount(np.asarray(self.inverse, dtype=np.int64), minlength=len(index)).astype(np.float64)
+        heads, c1, c2, prod, roots, owner = [], [], [], [], [], [-1]
+        n_nodes = 1
+        parsable = []
+        for si, s in enumerate(self.sentences):
+            tokens = cg.codes(s)
+            chart = _Chart(cg, tokens)
+            ok = len(s) > 0 and (cg.start, 0) in chart.done[len(s)]
+            parsable.append(ok)
+            if not ok:
+                continue
+            b = _Builder(chart)
+            b.node(("N", cg.start, 0, len(s)))
+            b.run()
+            off = n_nodes - 1
+            heads.extend(h + off for h in b.head)
+            c1.extend(x + off if x > 0 else 0 for x in b.c1)
+            c2.extend(x + off if x > 0 else 0 for x in b.c2)
+            prod.extend(b.prod)
+            roots.append(1 + off)
+            owner.extend([len(roots) - 1] * (len(b.keys) - 1))
+            n_nodes += len(b.keys) - 1
+        self.parsable = np.array(parsable, dtype=bool)
+        self._rows = np.flatnonzero(self.parsable)
+        self.hypergraph = Hypergraph(n_nodes, heads, c1, c2, prod, roots, owner)
+
+    def log_likelihoods(self, log_probs: np.ndarray) -> np.ndarray:
+        """(S,) log P(s) of each distinct sentence (``-inf`` where unparsable)."""
+        hg = self.hypergraph
+        w = hg.edge_weights(log_probs)
+        out = np.full(len(self.sentences), NEG_INF)
+        out[self._rows] = hg.inside(w)[hg.roots]
+        return out
+
+    def e_step(self, log_probs: np.ndarray) -> tuple[float, np.ndarray]:
+        """(corpus log-likelihood Σ_s count_s log P(s), (P,) expected production counts)."""
+        hg = self.hypergraph
+        w = hg.edge_weights(log_probs)
+        ins = hg.inside(w)
+        if not self.parsable.all():
+            return NEG_INF, np.zeros(self.n_prods)
+        ll_s = ins[hg.roots]
+        if not np.all(np.isfinite(ll_s)):
+            return NEG_INF, np.zeros(self.n_prods)
+        ll = float(np.dot(self.counts, ll_s))
+        out = hg.outside(w, ins)
+        return ll, hg.expected_counts(w, ins, out, self.n_prods, self.counts)
+
+
+def compile_forests(grammar: Grammar, sentences: Iterable[Sequence[str]], *, keep_zero: bool = False) -> CompiledCorpus:
+    """Parse every distinct sentence once and compile the forests together (see
+    :class:`CompiledCorpus`).  ``keep_zero`` keeps zero-probability productions in the forests
+    (needed when their probabilities may later become positive, e.g. with a pseudocount)."""
+    return CompiledCorpus(grammar, sentences, keep_zero=keep_zero)
+
+
+def log_probability(grammar: Grammar, sentences: Iterable[Sequence[str]]) -> torch.Tensor:
+    """(N,) float64 log P(sentence | grammar) of each sentence (``-inf`` if it has no tree).
+
+    Each distinct sentence is parsed once; all forests are scored in one vectorised pass.
+    Raises :class:`~pgm.errors.UnknownTerminalError` for a symbol that is not a terminal.
+    """
+    sentences = [tuple(s) for s in sentences]
+    if not sentences:
+        return torch.zeros(0, dtype=torch.float64)
+    corpus = CompiledCorpus(grammar, sentences)
+    ll = corpus.log_likelihoods(_compiled(grammar).log_probs)
+    return torch.as_tensor(ll[np.asarray(corpus.inverse)], dtype=torch.float64)
+
+
+# ----------------------------------------------------------------------------------------------
+# Prefix probabilities
+# ----------------------------------------------------------------------------------------------
+def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
+    """log Σ_{w : prefix ⊑ w} P(w): the probability that a sentence starts with ``prefix``.
+
+    ``-inf`` means the sequence cannot be completed to a sentence of the grammar.  Exact: over
+    the Earley chart of the prefix, with ``pre(A, i)`` the probability that ``A`` derives
+    ``prefix[i:]`` followed by anything,
+
+        pre(A, i) = Σ_{A → X_1..X_m} P · Σ_k inside(X_1..X_{k-1} over [i, j)) · pre(X_k, j) · Π_{l>k} Z(X_l),
+
+    where ``k`` is the child holding the prefix's last symbol and ``Z(X)`` is the probability
+    that ``X`` derives a finite string (1 for tight grammars).  The ``k = 1`` terms couple the
+    nonterminals predicted at the same position (left recursion); they are solved exactly as a
+    linear system with the left-corner matrix, as in Stolcke (1995).  The empty prefix has
+    probability Z(start) (1 for tight grammars).
+    """
+    cg = _compiled(grammar)
+    tokens = cg.codes(prefix)
+    log_z = cg.log_partition()
+    n = len(tokens)
+    if n == 0:
+        return float(log_z[cg.start])
+    V = cg.V
+    chart = _Chart(cg, tokens)
+    # Inside values of every chart item.
+    b = _Builder(chart)
+    for j in range(n + 1):
+        for (a, i) in chart.done[j]:
+            b.node(("N", a, i, j))
+        for (p, d, i) in chart.items[j]:
+            if 2 <= d < len(cg.rhs[p]):
+                b.node(("I", p, d, i, j))
+    b.run()
+    hg = Hypergraph(len(b.keys), b.head, np.maximum(b.c1, 0), np.maximum(b.c2, 0), b.prod, [],
+                    np.zeros(len(b.keys), dtype=np.int64))
+    ins = hg.inside(hg.edge_weights(cg.log_probs))
+    lp = cg.log_probs
+
+    # log Π_{l > k} Z(X_l) for each production and position k (0-based: symbols after index k).
+    def tail(p, k):
+        return sum(float(log_z[s]) for s in cg.rhs[p][k + 1:] if s < V)
+
+    last = tokens[-1]
+    # Incomplete items (p, d >= 1, i) in set j < n, grouped by origin i.
+    by_origin: list[list[tuple[int, int, int]]] = [[] for _ in range(n)]
+    for j in range(1, n):
+        for (p, d, i) in chart.items[j]:
+            if 1 <= d < len(cg.rhs[p]):
+                by_origin[i].append((p, d, j))
+    pre = [dict() for _ in range(n + 1)]  # pre[i][A] = log value
+    for i in range(n - 1, -1, -1):
+        nts = sorted(chart.predicted[i])
+        loc = {a: k for k, a in enumerate(nts)}
+        bvec = np.full(len(nts), NEG_INF)
+        L = np.zeros((len(nts), len(nts)))
+        for a in nts:
+            for p in cg.by_lhs[a]:
+                x = cg.rhs[p][0]
+                if x < V:
+                    L[loc[a], loc[x]] += math.exp(lp[p] + tail(p, 0))
+                elif i == n - 1 and x == last:
+                    bvec[loc[a]] = np.logaddexp(bvec[loc[a]], lp[p] + tail(p, 0))
+        for (p, d, j) in by_origin[i]:
+            a = cg.lhs[p]
+            if a not in loc:
+                continue
+            ref = b.ids.get(("I", p, d, i, j)) if d >= 2 else (
+                b.ids.get(("N", cg.rhs[p][0], i, j)) if cg.rhs[p][0] < V else 0)
+            if ref is None:
+                continue
+            x = cg.rhs[p][d]
+            if x < V:
+                tail_pre = pre[j].get(x, NEG_INF)
+            else:
+                tail_pre = 0.0 if (j == n - 1 and x == last) else NEG_INF
+            val = lp[p] + ins[ref] + tail_pre + tail(p, d)
+            if math.isfinite(val):
+                bvec[loc[a]] = np.logaddexp(bvec[loc[a]], val)
+        top = np.max(bvec) if len(nts) else NEG_INF
+        if not math.isfinite(top):
+            pre[i] = {a: NEG_INF for a in nts}
+            continue
+        try:
+            x = np.linalg.solve(np.eye(len(nts)) - L, np.exp(bvec - top))
+        except np.linalg.LinAlgError:
+            raise GrammarError("left recursion with probability one: prefix probabilities are undefined") from None
+        with np.errstate(divide="ignore"):
+            vals = np.log(np.maximum(x, 0.0)) + top
+        pre[i] = {a: float(vals[loc[a]]) for a in nts}
+    return pre[0].get(cg.start, NEG_INF)
