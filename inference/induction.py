@@ -1,0 +1,434 @@
+"""Grammar induction by Metropolis-Hastings over grammar space (thesis §4.5), and a beam-search
+baseline (Stolcke 1994; Lee et al. 2013) with the same score.
+
+::
+
+    from pgm.grammar import least_general_grammar
+    from models.grammar_prior import GrammarPoissonPrior
+    from inference import GrammarMH
+
+    seqs = [("pick_far", "close", "place_right", "open", "home"), ...]
+    result = GrammarMH(GrammarPoissonPrior(5, 2, 3), steps=400).fit(seqs, seed=0)
+    print(result.grammar.pretty())
+
+The score of a grammar is log p(D | G) + log p(G) (eq. 4.4–4.5) with its parameters re-estimated
+by inside-outside from uniform starting values (so the score is a function of the rule structure
+alone); scores are cached per structure up to renaming of nonterminals.  Proposals are the
+traced Pyro programs of :mod:`inference.operators`; acceptance is eq. 4.16 with a decaying
+temperature.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import torch
+
+from pgm.errors import ConfigError, DataError
+from pgm.grammar import Grammar, Production, least_general_grammar
+from pgm.progress import progress
+
+from .operators import (OPERATORS, UNRESTRICTED, Connectivity, ProposalSpace, canonical_form, chunk,
+                        domains, merge, propose, reverse_log_prob)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scoring
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Score:
+    """A grammar with estimated parameters and its log likelihood, log prior and log posterior."""
+
+    grammar: Grammar
+    log_likelihood: float
+    log_prior: float
+
+    @property
+    def log_posterior(self) -> float:
+        return self.log_likelihood + self.log_prior
+
+
+class GrammarScorer:
+    """log p(D | G) + log p(G) with inside-outside parameters, cached per structure.
+
+    ``corpus``: the observed sequences (duplicates count).  ``parameters``: ``"inside-outside"``
+    (re-estimate, eq. 4.5 likelihood) or ``"uniform"`` (uniform parameters; no data needed).
+    ``likelihood=False`` drops the likelihood term (the chain then targets the prior).
+    """
+
+    def __init__(self, corpus: Sequence[Sequence[str]], prior, *, likelihood: bool = True,
+                 parameters: str = "inside-outside", io_iterations: int = 60, io_tol: float = 1e-8):
+        if parameters not in ("inside-outside", "uniform"):
+            raise ConfigError(f"unknown parameter estimate {parameters!r}")
+        self.corpus = [tuple(s) for s in corpus]
+        self.prior = prior
+        self.likelihood = likelihood
+        self.parameters = parameters
+        self.io_iterations, self.io_tol = io_iterations, io_tol
+        self._cache: dict = {}
+        self.evaluations = 0
+
+    def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:
+        uniform = Grammar([Production(p.lhs, p.rhs, 1.0) for p in grammar.productions], grammar.start,
+                          normalize=True)
+        if self.parameters == "uniform":
+            if not self.likelihood:
+                return uniform, 0.0
+            from pgm.parse import log_probability
+
+            return uniform, float(log_probability(uniform, self.corpus).sum())
+        from inference.inside_outside import InsideOutside
+
+        res = InsideOutside(max_iterations=self.io_iterations, tol=self.io_tol).fit(uniform, self.corpus)
+        return res.grammar, float(res.log_likelihood)
+
+    def fitted(self, grammar: Grammar) -> tuple[Grammar, float]:
+        """``(grammar with estimated parameters, log p(D | G))``, cached up to renaming."""
+        key, colour = canonical_form(grammar)
+        hit = self._cache.get(key)
+        if hit is None:
+            self.evaluations += 1
+            g, ll = self._fit(grammar)
+            _, c2 = canonical_form(g)
+            probs = {_canon_prod(c2, p): p.prob for p in g.productions}
+            hit = self._cache[key] = (probs, ll)
+        probs, ll = hit
+        g = Grammar([Production(p.lhs, p.rhs, probs.get(_canon_prod(colour, p), 0.0)) for p in grammar.productions],
+                    grammar.start, normalize=True)
+        return g, ll
+
+    def score(self, grammar: Grammar, prior=None) -> Score:
+        g, ll = self.fitted(grammar)
+        prior = self.prior if prior is None else prior
+        return Score(g, ll if self.likelihood else 0.0, float(prior.log_prob(g)))
+
+
+def _canon_prod(colour, p: Production):
+    return (colour[p.lhs], tuple(("N", colour[s]) if s in colour else ("T", s) for s in p.rhs))
+
+
+# ---------------------------------------------------------------------------------------------
+# Temperature schedules
+# ---------------------------------------------------------------------------------------------
+def geometric_schedule(t0: float = 1.0, t_end: float = 0.1, steps: int = 400) -> Callable[[int], float]:
+    """T_i = t0 · (t_end / t0)^(i / (steps - 1)): decays from ``t0`` to ``t_end`` over ``steps``."""
+    if t0 <= 0 or t_end <= 0:
+        raise ConfigError("temperatures must be positive")
+    rate = (t_end / t0) ** (1.0 / max(steps - 1, 1))
+    return lambda i: t0 * rate ** i
+
+
+def _schedule(temperature, steps):
+    if temperature is None:
+        return geometric_schedule(1.0, 0.1, steps)
+    if callable(temperature):
+        return temperature
+    t = float(temperature)
+    if not t > 0:
+        raise ConfigError("the temperature must be positive")
+    return lambda i: t
+
+
+# ---------------------------------------------------------------------------------------------
+# Results
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StepRecord:
+    """One MH step: the proposed grammar's scores, the operator, whether it was accepted."""
+
+    step: int
+    op: str | None
+    accepted: bool
+    log_posterior: float
+    log_likelihood: float
+    log_prior: float
+    log_q_forward: float
+    log_q_reverse: float
+    temperature: float
+    grammar: Grammar | None           # the proposed grammar (estimated parameters)
+    current_log_posterior: float      # the chain's state after the step
+
+
+@dataclass(frozen=True)
+class InductionResult:
+    """Best grammar found (readable nonterminal names), its scores and the search history."""
+
+    grammar: Grammar
+    log_posterior: float
+    log_likelihood: float
+    log_prior: float
+    best_step: int
+    accepted: int
+    steps: int
+    history: list = field(default_factory=list)
+    initial: Score | None = None
+    method: str = "mh"
+
+
+def _prepare(sequences) -> list[tuple[str, ...]]:
+    seqs = []
+    for i, s in enumerate(sequences):
+        s = tuple(s)
+        if not s:
+            raise DataError(f"sequence {i} is empty")
+        for sym in s:
+            if not isinstance(sym, str) or not sym.strip() or any(c.isspace() for c in sym):
+                raise DataError(f"sequence {i} contains {sym!r}, not a terminal name")
+        seqs.append(s)
+    if not seqs:
+        raise DataError("grammar induction needs at least one sequence")
+    return seqs
+
+
+# ---------------------------------------------------------------------------------------------
+# Metropolis-Hastings
+# ---------------------------------------------------------------------------------------------
+class GrammarMH:
+    """Metropolis-Hastings over grammar space (§4.5.3, eq. 4.11–4.16).
+
+    Parameters
+    ----------
+    prior:
+        An object with ``log_prob(grammar)`` (see :mod:`models.grammar_prior`).
+    steps:
+        Number of MH iterations.
+    weights:
+        Operator weights η_op (mapping op -> weight; default all 1).
+    connectivity:
+        A :class:`inference.operators.Connectivity` (default unrestricted).
+    temperature:
+        A float, a callable ``step -> T`` or ``None`` (geometric decay from 1 to 0.1 over ``steps``).
+    likelihood, parameters:
+        Passed to :class:`GrammarScorer` (``likelihood=False`` samples the prior).
+    exact:
+        Reject moves without an exact inverse (exact detailed balance; see
+        :func:`inference.operators.reverse_log_prob`).  Default ``False`` (the thesis' scoring).
+    keep_grammars:
+        Store each proposed grammar in the history (needed for plots under other priors).
+    """
+
+    def __init__(self, prior, *, steps: int = 400, weights: Mapping[str, float] | None = None,
+                 connectivity: Connectivity = UNRESTRICTED, temperature=None, likelihood: bool = True,
+                 parameters: str = "inside-outside", exact: bool = False, keep_grammars: bool = True,
+                 progress_bar: bool = True):
+        if int(steps) < 0:
+            raise ConfigError("steps must be >= 0")
+        self.prior = prior
+        self.steps = int(steps)
+        self.weights = dict(weights) if weights is not None else {op: 1.0 for op in OPERATORS}
+        self.connectivity = connectivity
+        self.temperature = _schedule(temperature, self.steps)
+        self.likelihood = likelihood
+        self.parameters = parameters
+        self.exact = exact
+        self.keep_grammars = keep_grammars
+        self.progress_bar = progress_bar
+
+    def scorer(self, sequences) -> GrammarScorer:
+        return GrammarScorer(sequences, self.prior, likelihood=self.likelihood, parameters=self.parameters)
+
+    def fit(self, sequences: Sequence[Sequence[str]], init: Grammar | None = None, *, seed: int | None = None,
+            scorer: GrammarScorer | None = None) -> InductionResult:
+        """Run the chain from ``init`` (default: the least-general grammar, GR 4.6)."""
+        import pyro
+
+        seqs = _prepare(sequences)
+        if seed is not None:
+            pyro.set_rng_seed(int(seed))
+        scorer = scorer or self.scorer(seqs)
+        space = ProposalSpace(self.weights, self.connectivity)
+        current = init if init is not None else least_general_grammar(seqs)
+        cur = scorer.score(current)
+        initial = cur
+        best, best_step = cur, 0
+        history: list[StepRecord] = []
+        n_acc = 0
+        for i in progress(range(self.steps), total=self.steps, desc="grammar MH"):
+            t = float(self.temperature(i))
+            move, lq_f = propose(cur.grammar, space)
+            if move is None:
+                history.append(StepRecord(i + 1, None, False, cur.log_posterior, cur.log_likelihood, cur.log_prior,
+                                          -math.inf, -math.inf, t, None, cur.log_posterior))
+                continue
+            new = scorer.score(move.grammar)
+            lq_r = reverse_log_prob(cur.grammar, move, space, exact=self.exact)
+            log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
+            accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
+                log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
+            if accepted:
+                cur = new
+                n_acc += 1
+                if new.log_posterior > best.log_posterior:
+                    best, best_step = new, i + 1
+            history.append(StepRecord(i + 1, move.op, accepted, new.log_posterior, new.log_likelihood,
+                                      new.log_prior, lq_f, lq_r, t,
+                                      new.grammar if self.keep_grammars else None, cur.log_posterior))
+        named = readable_names(best.grammar)
+        return InductionResult(named, best.log_posterior, best.log_likelihood, best.log_prior, best_step, n_acc,
+                               self.steps, history, initial, "mh")
+
+
+# ---------------------------------------------------------------------------------------------
+# Beam search baseline
+# ---------------------------------------------------------------------------------------------
+class BeamSearch:
+    """Beam search over merge and chunk moves with the MH score (Stolcke 1994; Lee et al. 2013).
+
+    Every grammar in the beam is expanded by all its merges (same compatibility restriction) and
+    all chunks of subsequences that occur at least twice; the ``width`` best distinct grammars
+    form the next beam.  Stops after ``patience`` iterations without improvement, after
+    ``max_iterations`` or after ``max_evaluations`` new score evaluations.
+    """
+
+    def __init__(self, prior, *, width: int = 3, max_iterations: int = 50, patience: int = 2,
+                 max_evaluations: int = 2000, connectivity: Connectivity = UNRESTRICTED,
+                 parameters: str = "inside-outside"):
+        if width < 1:
+            raise ConfigError("beam width must be >= 1")
+        self.prior = prior
+        self.width, self.max_iterations, self.patience = int(width), int(max_iterations), int(patience)
+        self.max_evaluations = int(max_evaluations)
+        self.connectivity = connectivity
+        self.parameters = parameters
+
+    def fit(self, sequences, init: Grammar | None = None, *, seed: int | None = None,
+            scorer: GrammarScorer | None = None) -> InductionResult:
+        seqs = _prepare(sequences)
+        scorer = scorer or GrammarScorer(seqs, self.prior, parameters=self.parameters)
+        start = init if init is not None else least_general_grammar(seqs)
+        s0 = scorer.score(start)
+        beam = [s0]
+        best, best_it = s0, 0
+        seen = {canonical_form(start)[0]}
+        history = []
+        stale = 0
+        it = 0
+        for it in progress(range(1, self.max_iterations + 1), total=self.max_iterations, desc="beam search"):
+            candidates = []
+            for sc in beam:
+                for g in _beam_neighbours(sc.grammar, self.connectivity):
+                    key = canonical_form(g)[0]
+                    if key in seen:
+                        continue
+                    seen.add(key)
+                    candidates.append(scorer.score(g))
+                    if scorer.evaluations >= self.max_evaluations:
+                        break
+                if scorer.evaluations >= self.max_evaluations:
+                    break
+            if not candidates:
+                break
+            candidates.sort(key=lambda s: -s.log_posterior)
+            beam = candidates[:self.width]
+            history.append(StepRecord(it, "beam", True, beam[0].log_posterior, beam[0].log_likelihood,
+                                      beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
+            if beam[0].log_posterior > best.log_posterior:
+                best, best_it, stale = beam[0], it, 0
+            else:
+                stale += 1
+                if stale >= self.patience:
+                    break
+            if scorer.evaluations >= self.max_evaluations:
+                break
+        return InductionResult(readable_names(best.grammar), best.log_posterior, best.log_likelihood,
+                               best.log_prior, best_it, len(history), it, history, s0, "beam")
+
+
+def _beam_neighbours(grammar: Grammar, connectivity: Connectivity):
+    d = domains(grammar, connectivity)
+    for a, b in d.merge:
+        yield merge(grammar, a, b)[0]
+    counts: dict[tuple, int] = {}
+    for p in grammar.productions:
+        r = p.rhs
+        for n in range(2, len(r) + 1):
+            for i in range(len(r) - n + 1):
+                counts[r[i:i + n]] = counts.get(r[i:i + n], 0) + 1
+    for seq in d.chunk:
+        if counts.get(seq, 0) >= 2:
+            yield chunk(grammar, seq)
+
+
+# ---------------------------------------------------------------------------------------------
+# Readable nonterminal names
+# ---------------------------------------------------------------------------------------------
+_BAD = re.compile(r"[^A-Za-z0-9_]+")
+
+
+def _word(t: str) -> str:
+    return _BAD.sub("_", t).strip("_").upper() or "T"
+
+
+def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
+    """Rename nonterminals after the terminals they produce (the start symbol keeps its name).
+
+    A nonterminal producing exactly one sentence is named after it (``CLOSE_PLACE_LEFT_OPEN``;
+    long ones as ``TAKE_BOARD__HOME``, first and last terminal); one with alternatives after the
+    symbols in which its productions differ (``PICK_NEAR_OR_PICK_FAR``); anything longer than
+    ``max_len`` characters or ambiguous falls back to ``N1``, ``N2``, ….  Names are unique and
+    never clash with terminals.
+    """
+    start = grammar.start
+    yields: dict[str, tuple | None] = {}
+
+    def single_yield(a, stack=()):
+        if a in yields:
+            return yields[a]
+        if a in stack or len(grammar.rules[a]) != 1:
+            return None
+        out = []
+        for s in grammar.rules[a][0].rhs:
+            if s in grammar.nonterminal_index:
+                y = single_yield(s, stack + (a,))
+                if y is None:
+                    yields[a] = None
+                    return None
+                out.extend(y)
+            else:
+                out.append(s)
+        yields[a] = tuple(out)
+        return yields[a]
+
+    taken = set(grammar.terminals) | {start}
+    names: dict[str, str] = {start: start}
+
+    def expanded(rhs):
+        out = []
+        for s in rhs:
+            y = single_yield(s) if s in grammar.nonterminal_index and s != start else None
+            out.extend(y if y is not None else (s,))
+        return out
+
+    fallback = 1
+    for a in grammar.nonterminals:
+        if a == start:
+            continue
+        y = single_yield(a)
+        cand = None
+        if y is not None:
+            words = [_word(t) for t in y]
+            cand = "_".join(words) if len(words) <= 3 else f"{words[0]}__{words[-1]}"
+        else:
+            rows = [expanded(p.rhs) for p in grammar.rules[a]]
+            if len({len(r) for r in rows}) == 1:
+                diff = [j for j in range(len(rows[0])) if len({r[j] for r in rows}) > 1]
+                if len(diff) == 1 and all(r[diff[0]] in grammar.terminal_index for r in rows):
+                    cand = "_OR_".join(_word(r[diff[0]]) for r in rows)
+        if cand and len(cand) <= max_len:
+            if cand in taken:
+                k = 2
+                while f"{cand}_{k}" in taken:
+                    k += 1
+                cand = f"{cand}_{k}"
+        else:
+            while f"N{fallback}" in taken or f"N{fallback}" in grammar.nonterminal_index:
+                fallback += 1
+            cand = f"N{fallback}"
+        taken.add(cand)
+        names[a] = cand
+    ren = lambda s: names.get(s, s)  # noqa: E731
+    return Grammar([Production(ren(p.lhs), tuple(ren(s) for s in p.rhs), p.prob) for p in grammar.productions],
+                   start, normalize=True)

@@ -1,0 +1,680 @@
+"""Operators over grammar space and their proposal programs (thesis §4.5.2–4.5.3).
+
+The four operators — merge, split, chunk, insert — act on the rule set of a
+:class:`pgm.grammar.Grammar` and return a new grammar; the input is never changed.  Their
+domains Ω_op (what each operator may act on) follow §4.5.2 and THESIS-NOTES:
+
+* the start symbol is never merged, split or inserted;
+* ``chunk`` takes any distinct contiguous subsequence of length ≥ 2 of any production and
+  replaces every (non-overlapping, left-to-right) occurrence by a new nonterminal;
+* ``insert`` takes nonterminals other than START with exactly one production and replaces every
+  occurrence by that production;
+* ``split`` takes nonterminals with ≥ 2 productions occurring ≥ 2 times across all productions;
+* ``merge`` takes unordered pairs of nonterminals other than START that are *compatible* under
+  the primitives' connectivity (first/last sets, §4.5.2).  After a merge, identical productions
+  of one nonterminal become one and their probabilities add.
+
+Three restrictions keep the space finite and parseable, each applied symmetrically to an
+operator and its inverse so that the chain stays reversible: chunk does not take the whole
+right-hand side of a nonterminal that has only one production (that would only add a unit
+production ``B -> N``), and insert correspondingly does not take a nonterminal that is the sole
+production of another; merge does not take pairs whose union would derive itself through unit
+productions only (a unit cycle, infinitely many parse trees); insert does not take a
+nonterminal whose production contains itself.
+
+Compatibility.  The thesis compares unions of Con← over first(A) (and Con→ over last(A)).
+pgm compares *intersections*: with I←(A) = ∩_{θ ∈ first(A)} Con←(θ) and I→(A) = ∩_{θ ∈ last(A)}
+Con→(θ), A and B are compatible iff I←(A) = I←(B) and I→(A) = I→(B).  Every primitive that may
+precede A in a connected grammar lies in I←(A), so equal intersections guarantee that the merged
+nonterminal can start (and end) with any primitive of either part wherever either part was used
+— the merge provably keeps the grammar connected, which equal unions do not (a test shows it).
+
+Proposal programs (DESIGN.md "Inference is swappable").  :func:`proposal_program` returns a
+Pyro callable whose sample sites are the operator (``"op"``, eq. 4.11) and that operator's random
+choices; it returns a :class:`Move`.  The log-probability of its trace is q(G', op | G):
+1/|Ω_merge| (4.13), 1/|Ω_chunk| (4.14), 1/|Ω_insert| (4.15), and for split
+1/|Ω_split| · 2 / ((2^|R_A| - 2)(2^N_A - 2)) (4.12) — the program keeps the first production of A
+in the first part, which removes the two-fold redundancy of the thesis' count exactly.
+:func:`reverse_log_prob` scores the way back by conditioning the inverse operator's program on G'.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro import poutine
+from torch.distributions import constraints
+
+from pgm.errors import ConfigError
+from pgm.grammar import Grammar, Production
+
+OPERATORS = ("merge", "split", "chunk", "insert")
+INVERSE = {"merge": "split", "split": "merge", "chunk": "insert", "insert": "chunk"}
+Rhs = tuple[str, ...]
+
+
+# ---------------------------------------------------------------------------------------------
+# Connectivity of terminals
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Connectivity:
+    """Which primitive may follow which: ``successors[a]`` = Con→(a) (§4.4).
+
+    ``successors=None`` means unrestricted (every pair connectible).  Terminals that do not
+    appear as keys are unrestricted too (e.g. symbols that are not primitives of the library).
+    Build one from ProMPs with :func:`pgm.connectivity.connectivity`.
+    """
+
+    successors: Mapping[str, frozenset] | None = None
+
+    def connectible(self, a: str, b: str) -> bool:
+        if self.successors is None or a not in self.successors or b not in self.successors:
+            return True
+        return b in self.successors[a]
+
+    def con_next(self, a: str, universe: Sequence[str]) -> frozenset:
+        """Con→(a) within ``universe``."""
+        return frozenset(b for b in universe if self.connectible(a, b))
+
+    def con_prev(self, b: str, universe: Sequence[str]) -> frozenset:
+        """Con←(b) within ``universe``."""
+        return frozenset(a for a in universe if self.connectible(a, b))
+
+
+UNRESTRICTED = Connectivity(None)
+
+
+def first_last_sets(grammar: Grammar) -> tuple[dict[str, frozenset], dict[str, frozenset]]:
+    """first(A) and last(A): the terminals that can begin / end a sentence derived from A."""
+    first = {a: set() for a in grammar.nonterminals}
+    last = {a: set() for a in grammar.nonterminals}
+
+    def sym_set(table, s):
+        return table[s] if s in table else {s}
+
+    changed = True
+    while changed:
+        changed = False
+        for p in grammar.productions:
+            f = sym_set(first, p.rhs[0])
+            l_ = sym_set(last, p.rhs[-1])
+            if not f <= first[p.lhs]:
+                first[p.lhs] |= f
+                changed = True
+            if not l_ <= last[p.lhs]:
+                last[p.lhs] |= l_
+                changed = True
+    return ({a: frozenset(s) for a, s in first.items()}, {a: frozenset(s) for a, s in last.items()})
+
+
+def is_connected(grammar: Grammar, connectivity: Connectivity) -> bool:
+    """True iff every sentence of ``grammar`` joins only connectible primitives.
+
+    For every production and every pair of adjacent symbols X Y, each terminal in last(X) must
+    be connectible to each terminal in first(Y) (exact for grammars without useless symbols).
+    """
+    if connectivity.successors is None:
+        return True
+    first, last = first_last_sets(grammar)
+    for p in grammar.productions:
+        for x, y in zip(p.rhs, p.rhs[1:]):
+            lx = last.get(x, {x})
+            fy = first.get(y, {y})
+            if not all(connectivity.connectible(a, b) for a in lx for b in fy):
+                return False
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# Rule-set helpers
+# ---------------------------------------------------------------------------------------------
+def _rules(grammar: Grammar) -> dict[str, list[tuple[Rhs, float]]]:
+    return {a: [(p.rhs, p.prob) for p in grammar.rules[a]] for a in grammar.nonterminals}
+
+
+def _build(rules: Mapping[str, Sequence[tuple[Rhs, float]]], start: str) -> tuple[Grammar, bool]:
+    """A grammar from ``rules`` (identical productions of one left side merged, probabilities
+    added, each left side renormalised).  Returns ``(grammar, deduplicated)``."""
+    prods: list[Production] = []
+    dedup = False
+    for lhs, alts in rules.items():
+        acc: dict[Rhs, float] = {}
+        for rhs, p in alts:
+            if rhs in acc:
+                dedup = True
+                acc[rhs] += p
+            else:
+                acc[rhs] = p
+        total = math.fsum(acc.values())
+        for rhs, p in acc.items():
+            prods.append(Production(lhs, rhs, p / total if total > 0 else 1.0 / len(acc)))
+    return Grammar(prods, start, normalize=True), dedup
+
+
+def occurrences(grammar: Grammar, symbol: str) -> list[tuple[int, int]]:
+    """Every ``(production index, position)`` where ``symbol`` occurs on a right-hand side."""
+    return [(i, j) for i, p in enumerate(grammar.productions) for j, s in enumerate(p.rhs) if s == symbol]
+
+
+def fresh_name(grammar: Grammar, taken: Sequence[str] = (), prefix: str = "N") -> str:
+    """The first ``N1``, ``N2``, … that is neither a symbol of ``grammar`` nor in ``taken``."""
+    used = set(grammar.nonterminals) | set(grammar.terminals) | set(taken)
+    k = 1
+    while f"{prefix}{k}" in used:
+        k += 1
+    return f"{prefix}{k}"
+
+
+def _replace_seq(rhs: Rhs, seq: Rhs, name: str) -> Rhs:
+    out: list[str] = []
+    i, n = 0, len(seq)
+    while i < len(rhs):
+        if rhs[i:i + n] == seq:
+            out.append(name)
+            i += n
+        else:
+            out.append(rhs[i])
+            i += 1
+    return tuple(out)
+
+
+def _unit_graph(grammar: Grammar) -> dict[str, set[str]]:
+    g = {a: set() for a in grammar.nonterminals}
+    for p in grammar.productions:
+        if len(p.rhs) == 1 and p.rhs[0] in g:
+            g[p.lhs].add(p.rhs[0])
+    return g
+
+
+def _unit_reaches(graph: dict[str, set[str]], a: str, b: str) -> bool:
+    stack, seen = [a], {a}
+    while stack:
+        x = stack.pop()
+        if x == b:
+            return True
+        for y in graph.get(x, ()):
+            if y not in seen:
+                seen.add(y)
+                stack.append(y)
+    return False
+
+
+# ---------------------------------------------------------------------------------------------
+# Domains
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Domains:
+    """Ω_op for one grammar (ordered, so that an index names an element)."""
+
+    merge: tuple[tuple[str, str], ...]
+    split: tuple[str, ...]
+    chunk: tuple[Rhs, ...]
+    insert: tuple[str, ...]
+
+    def size(self, op: str) -> int:
+        return len(getattr(self, op))
+
+
+def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity,
+               sets=None) -> bool:
+    """Whether ``a`` and ``b`` may be merged without breaking connectivity (intersection form, see module doc)."""
+    if connectivity.successors is None:
+        return True
+    first, last = sets if sets is not None else first_last_sets(grammar)
+    universe = grammar.terminals
+
+    def inter(terms, fn):
+        out = None
+        for t in terms:
+            s = fn(t, universe)
+            out = s if out is None else out & s
+        return out if out is not None else frozenset(universe)
+
+    return (inter(first[a], connectivity.con_prev) == inter(first[b], connectivity.con_prev)
+            and inter(last[a], connectivity.con_next) == inter(last[b], connectivity.con_next))
+
+
+def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Domains:
+    """Ω_merge, Ω_split, Ω_chunk and Ω_insert of ``grammar`` (module doc for the exact rules)."""
+    start = grammar.start
+    nts = [a for a in grammar.nonterminals if a != start]
+    counts = {a: 0 for a in grammar.nonterminals}
+    for p in grammar.productions:
+        for s in p.rhs:
+            if s in counts:
+                counts[s] += 1
+    split = tuple(a for a in nts if len(grammar.rules[a]) >= 2 and counts[a] >= 2)
+    sole = {p.rhs[0] for a in grammar.nonterminals for p in grammar.rules[a]
+            if len(grammar.rules[a]) == 1 and len(p.rhs) == 1}
+    insert = tuple(a for a in nts if len(grammar.rules[a]) == 1
+                   and a not in grammar.rules[a][0].rhs and a not in sole)
+    seen: dict[Rhs, None] = {}
+    for a in grammar.nonterminals:
+        single = len(grammar.rules[a]) == 1
+        for p in grammar.rules[a]:
+            r = p.rhs
+            for i in range(len(r) - 1):
+                for j in range(i + 2, len(r) + 1):
+                    if single and i == 0 and j == len(r):
+                        continue
+                    seen.setdefault(r[i:j], None)
+    chunk = tuple(seen)
+    sets = first_last_sets(grammar) if connectivity.successors is not None else None
+    units = _unit_graph(grammar)
+    merge = []
+    for i, a in enumerate(nts):
+        for b in nts[i + 1:]:
+            if _unit_reaches(units, a, b) or _unit_reaches(units, b, a):
+                continue
+            if compatible(grammar, a, b, connectivity, sets):
+                merge.append((a, b))
+    return Domains(tuple(merge), split, chunk, insert)
+
+
+# ---------------------------------------------------------------------------------------------
+# The operators (deterministic given their choices)
+# ---------------------------------------------------------------------------------------------
+def merge(grammar: Grammar, a: str, b: str, name: str | None = None) -> tuple[Grammar, bool]:
+    """Merge nonterminals ``a`` and ``b`` into ``name`` (R = R_a ∪ R_b, every occurrence renamed).
+
+    Returns ``(grammar, deduplicated)``; ``deduplicated`` tells whether identical productions were
+    joined (then no split can give the input back exactly).  The merged rule's parameters are
+    the average of the two parts' (they are re-estimated by the search anyway).
+    """
+    if a == b or grammar.start in (a, b):
+        raise ConfigError(f"cannot merge {a!r} and {b!r}")
+    name = name or fresh_name(grammar)
+    ren = {a: name, b: name}
+    rules: dict[str, list[tuple[Rhs, float]]] = {}
+    for lhs, alts in _rules(grammar).items():
+        new_lhs = ren.get(lhs, lhs)
+        bucket = rules.setdefault(new_lhs, [])
+        bucket.extend((tuple(ren.get(s, s) for s in rhs), p) for rhs, p in alts)
+    return _build(rules, grammar.start)
+
+
+def split(grammar: Grammar, a: str, production_mask: Sequence[bool], occurrence_mask: Sequence[bool],
+          names: tuple[str, str] | None = None) -> Grammar:
+    """Split ``a`` into two nonterminals.
+
+    ``production_mask[i]`` (one per production of ``a``) sends production i to the second part;
+    ``occurrence_mask[k]`` (one per entry of :func:`occurrences`) replaces occurrence k by the
+    second part.  Both parts must receive at least one production and one occurrence.
+    """
+    prods = grammar.rules[a]
+    occ = occurrences(grammar, a)
+    pm, om = [bool(x) for x in production_mask], [bool(x) for x in occurrence_mask]
+    if len(pm) != len(prods) or len(om) != len(occ):
+        raise ConfigError("split masks do not match the productions/occurrences of " + repr(a))
+    if all(pm) or not any(pm) or all(om) or not any(om):
+        raise ConfigError("a split must give both parts a production and an occurrence")
+    if names is None:
+        n1 = fresh_name(grammar)
+        names = (n1, fresh_name(grammar, (n1,)))
+    occ_set = {pos: second for pos, second in zip(occ, om)}
+    rules: dict[str, list[tuple[Rhs, float]]] = {}
+    for i, p in enumerate(grammar.productions):
+        rhs = tuple((names[1] if occ_set[(i, j)] else names[0]) if s == a else s for j, s in enumerate(p.rhs))
+        if p.lhs == a:
+            k = [q.rhs for q in prods].index(p.rhs)
+            lhs = names[1] if pm[k] else names[0]
+        else:
+            lhs = p.lhs
+        rules.setdefault(lhs, []).append((rhs, p.prob))
+    return _build(rules, grammar.start)[0]
+
+
+def chunk(grammar: Grammar, seq: Sequence[str], name: str | None = None) -> Grammar:
+    """Create ``name -> seq`` and replace every occurrence of ``seq`` (left to right, non-overlapping)."""
+    seq = tuple(seq)
+    if len(seq) < 2:
+        raise ConfigError("chunk needs a subsequence of length >= 2")
+    name = name or fresh_name(grammar)
+    rules = {lhs: [(_replace_seq(rhs, seq, name), p) for rhs, p in alts] for lhs, alts in _rules(grammar).items()}
+    rules[name] = [(seq, 1.0)]
+    return _build(rules, grammar.start)[0]
+
+
+def insert(grammar: Grammar, a: str) -> tuple[Grammar, bool]:
+    """Replace every occurrence of ``a`` (which has one production) by its right-hand side; drop ``a``.
+
+    Returns ``(grammar, deduplicated)``.
+    """
+    if a == grammar.start or len(grammar.rules[a]) != 1:
+        raise ConfigError(f"cannot insert {a!r}")
+    body = grammar.rules[a][0].rhs
+    rules: dict[str, list[tuple[Rhs, float]]] = {}
+    for lhs, alts in _rules(grammar).items():
+        if lhs == a:
+            continue
+        rules[lhs] = [(tuple(x for s in rhs for x in (body if s == a else (s,))), p) for rhs, p in alts]
+    return _build(rules, grammar.start)
+
+
+# ---------------------------------------------------------------------------------------------
+# Canonical form (grammars up to renaming of nonterminals)
+# ---------------------------------------------------------------------------------------------
+def canonical_form(grammar: Grammar, *, with_probs: bool = False):
+    """A hashable key equal for grammars that differ only in nonterminal names.
+
+    Colour refinement over nonterminals (terminals and the start symbol keep their identity),
+    ties broken by trying each member of the first tied class (exact canonical labelling for
+    the small grammars of an induction run).  Returns ``(key, labels)`` where ``labels`` maps
+    each nonterminal to its canonical label.
+    """
+    start = grammar.start
+    nts = [a for a in grammar.nonterminals if a != start]
+    rules = {a: [(p.rhs, round(p.prob, 9)) for p in grammar.rules[a]] for a in grammar.nonterminals}
+
+    def lab(colour, s):
+        return ("N", colour[s]) if s in colour else ("T", s)
+
+    def refine(colour):
+        while True:
+            sigs = {}
+            for a in nts:
+                alts = sorted((tuple(lab(colour, s) for s in rhs), p if with_probs else 0.0) for rhs, p in rules[a])
+                sigs[a] = (colour[a], tuple(alts))
+            order = sorted(set(sigs.values()))
+            new = {a: order.index(sigs[a]) + 1 for a in nts}
+            new[start] = 0
+            if len(set(new.values())) == len(set(colour.values())):
+                return new
+            colour = new
+
+    def key_of(colour):
+        return tuple(sorted((colour[a], tuple(sorted((tuple(lab(colour, s) for s in rhs), p if with_probs else 0.0)
+                                                     for rhs, p in rules[a])))
+                            for a in grammar.nonterminals))
+
+    def search(colour, depth=0):
+        colour = refine(colour)
+        classes: dict[int, list[str]] = {}
+        for a in nts:
+            classes.setdefault(colour[a], []).append(a)
+        tied = [members for _, members in sorted(classes.items()) if len(members) > 1]
+        if not tied or depth > 6:
+            return key_of(colour), colour
+        best = None
+        for a in tied[0]:
+            c2 = {x: 2 * v for x, v in colour.items()}
+            c2[a] = 2 * colour[a] - 1
+            cand = search(c2, depth + 1)
+            if best is None or cand[0] < best[0]:
+                best = cand
+        return best
+
+    init = {a: 1 for a in nts}
+    init[start] = 0
+    key, colour = search(init)
+    return (start, key), colour
+
+
+def isomorphic_structure(g1: Grammar, g2: Grammar) -> bool:
+    """Same rule structure up to renaming nonterminals (parameters ignored)."""
+    return canonical_form(g1)[0] == canonical_form(g2)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# A uniform distribution over subsets, for the split program's choices
+# ---------------------------------------------------------------------------------------------
+class UniformSubset(dist.TorchDistribution):
+    """Uniform over bool vectors of length ``n`` with between ``min_size`` and ``max_size`` True entries."""
+
+    arg_constraints = {}
+    support = constraints.boolean
+    has_enumerate_support = False
+
+    def __init__(self, n: int, min_size: int, max_size: int, validate_args=None):
+        self.n, self.min_size, self.max_size = int(n), int(min_size), int(max_size)
+        if not 0 <= self.min_size <= self.max_size <= self.n:
+            raise ConfigError(f"empty subset range [{min_size}, {max_size}] of {n}")
+        self._log_count = math.log(sum(math.comb(self.n, k) for k in range(self.min_size, self.max_size + 1)))
+        super().__init__(torch.Size(), torch.Size([self.n]), validate_args=validate_args)
+
+    def sample(self, sample_shape=torch.Size()):
+        if sample_shape != torch.Size():
+            raise NotImplementedError("UniformSubset draws one subset at a time")
+        while True:
+            x = torch.rand(self.n) < 0.5
+            k = int(x.sum())
+            if self.min_size <= k <= self.max_size:
+                return x
+
+    def log_prob(self, value):
+        k = int(torch.as_tensor(value).sum())
+        ok = value.shape[-1] == self.n and self.min_size <= k <= self.max_size
+        return torch.tensor(-self._log_count if ok else -math.inf, dtype=torch.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# Proposal programs
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Move:
+    """One proposal: the operator, its choice, the new grammar and what the reverse needs."""
+
+    op: str
+    choice: object
+    grammar: Grammar
+    created: tuple[str, ...] = ()   # new nonterminal names in ``grammar``
+    removed: tuple[str, ...] = ()   # nonterminals of the old grammar that are gone
+    exact_inverse: bool = True      # False when identical productions were joined
+    raw: dict = field(default_factory=dict, compare=False)
+
+
+@dataclass
+class ProposalSpace:
+    """Operator weights η_op, connectivity and a domain cache shared by the programs."""
+
+    weights: Mapping[str, float] = field(default_factory=lambda: {op: 1.0 for op in OPERATORS})
+    connectivity: Connectivity = UNRESTRICTED
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        unknown = set(self.weights) - set(OPERATORS)
+        if unknown:
+            raise ConfigError(f"unknown operator(s) {sorted(unknown)}; operators are {', '.join(OPERATORS)}")
+        self.weights = {op: float(self.weights.get(op, 0.0)) for op in OPERATORS}
+        if any(w < 0 or not math.isfinite(w) for w in self.weights.values()):
+            raise ConfigError("operator weights must be finite and non-negative")
+
+    def domains(self, grammar: Grammar) -> Domains:
+        d = self._cache.get(grammar)
+        if d is None:
+            if len(self._cache) > 4096:
+                self._cache.clear()
+            d = self._cache[grammar] = domains(grammar, self.connectivity)
+        return d
+
+    def op_probs(self, grammar: Grammar) -> torch.Tensor:
+        """p(op | G, η) (eq. 4.11): η_op (1 - δ_|Ω_op|) normalised; all zero if no operator applies."""
+        d = self.domains(grammar)
+        w = torch.tensor([self.weights[op] * (d.size(op) > 0) for op in OPERATORS], dtype=torch.float64)
+        return w
+
+
+def proposal_program(grammar: Grammar, space: ProposalSpace):
+    """The Pyro program of q(G', op | G); returns a :class:`Move` (or ``None`` if no operator applies).
+
+    Sites: ``op`` (eq. 4.11) and then ``merge.pair`` | ``split.nonterminal``,
+    ``split.productions``, ``split.occurrences`` | ``chunk.sequence`` | ``insert.nonterminal``.
+    """
+
+    def program():
+        d = space.domains(grammar)
+        w = space.op_probs(grammar)
+        if float(w.sum()) <= 0:
+            return None
+        k = int(pyro.sample("op", dist.Categorical(probs=w / w.sum())))
+        op = OPERATORS[k]
+        if op == "merge":
+            i = int(pyro.sample("merge.pair", _uniform(d.size("merge"))))
+            a, b = d.merge[i]
+            name = fresh_name(grammar)
+            g2, dedup = merge(grammar, a, b, name)
+            raw = {"n_productions": len(grammar.rules[a]) + len(grammar.rules[b]),
+                   "n_occurrences": len(occurrences(grammar, a)) + len(occurrences(grammar, b))}
+            return Move("merge", (a, b), g2, (name,), (a, b), not dedup, raw)
+        if op == "split":
+            i = int(pyro.sample("split.nonterminal", _uniform(d.size("split"))))
+            a = d.split[i]
+            n_prod = len(grammar.rules[a])
+            n_occ = len(occurrences(grammar, a))
+            rest = pyro.sample("split.productions", UniformSubset(n_prod - 1, 1, n_prod - 1))
+            occ = pyro.sample("split.occurrences", UniformSubset(n_occ, 1, n_occ - 1))
+            pm = [False] + [bool(x) for x in rest.tolist()]
+            n1 = fresh_name(grammar)
+            names = (n1, fresh_name(grammar, (n1,)))
+            g2 = split(grammar, a, pm, [bool(x) for x in occ.tolist()], names)
+            return Move("split", (a, tuple(pm), tuple(bool(x) for x in occ.tolist())), g2, names, (a,))
+        if op == "chunk":
+            i = int(pyro.sample("chunk.sequence", _uniform(d.size("chunk"))))
+            seq = d.chunk[i]
+            name = fresh_name(grammar)
+            return Move("chunk", seq, chunk(grammar, seq, name), (name,))
+        i = int(pyro.sample("insert.nonterminal", _uniform(d.size("insert"))))
+        a = d.insert[i]
+        g2, dedup = insert(grammar, a)
+        return Move("insert", a, g2, (), (a,), not dedup, {"body": grammar.rules[a][0].rhs})
+
+    return program
+
+
+def _uniform(n: int) -> dist.Categorical:
+    return dist.Categorical(logits=torch.zeros(n, dtype=torch.float64))
+
+
+def propose(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None, float]:
+    """Run the proposal program once: ``(move, log q(G', op | G))`` from its trace."""
+    tr = poutine.trace(proposal_program(grammar, space)).get_trace()
+    move = tr.nodes["_RETURN"]["value"]
+    if move is None:
+        return None, -math.inf
+    return move, float(tr.log_prob_sum())
+
+
+def log_prob_of_choice(grammar: Grammar, space: ProposalSpace, data: Mapping[str, torch.Tensor]) -> tuple[float, Move | None]:
+    """Condition the proposal program of ``grammar`` on ``data`` (site values) and return the
+    trace's log-probability and the move it makes."""
+    w = space.op_probs(grammar)
+    if float(w.sum()) <= 0:
+        return -math.inf, None
+    k = OPERATORS.index(_op_of(data))
+    if float(w[k]) <= 0:
+        return -math.inf, None
+    tr = poutine.trace(poutine.condition(proposal_program(grammar, space), data=dict(data))).get_trace()
+    return float(tr.log_prob_sum()), tr.nodes["_RETURN"]["value"]
+
+
+def _op_of(data):
+    return OPERATORS[int(data["op"])]
+
+
+def inverse_choice(old: Grammar, move: Move, space: ProposalSpace) -> dict | None:
+    """The site values under which the inverse operator's program, run on ``move.grammar``,
+    undoes ``move`` — or ``None`` if the inverse operator's domain at G' does not contain it."""
+    new = move.grammar
+    d = space.domains(new)
+    op_site = torch.tensor(OPERATORS.index(INVERSE[move.op]))
+    if move.op == "chunk":
+        (name,) = move.created
+        if name not in d.insert:
+            return None
+        return {"op": op_site, "insert.nonterminal": torch.tensor(d.insert.index(name))}
+    if move.op == "insert":
+        body = move.raw["body"]
+        if body not in d.chunk:
+            return None
+        return {"op": op_site, "chunk.sequence": torch.tensor(d.chunk.index(body))}
+    if move.op == "split":
+        pair = tuple(move.created)
+        pair = pair if pair in d.merge else pair[::-1]
+        if pair not in d.merge:
+            return None
+        return {"op": op_site, "merge.pair": torch.tensor(d.merge.index(pair))}
+    # merge -> split of the merged nonterminal, assigning productions/occurrences to the parts
+    (name,) = move.created
+    if not move.exact_inverse or name not in d.split:
+        return None
+    a, b = move.choice
+    rhs_b = set()
+    for p in old.rules[b]:
+        rhs_b.add(tuple(name if s in (a, b) else s for s in p.rhs))
+    prods = new.rules[name]
+    pm = [p.rhs in rhs_b for p in prods]
+    # occurrences of `name` in G', in order; recover which part each came from
+    old_occ_b = _renamed_occurrence_labels(old, a, b, name)
+    new_occ = occurrences(new, name)
+    om = [old_occ_b[(new.productions[i].lhs, new.productions[i].rhs, j)] for i, j in new_occ]
+    if pm[0]:
+        pm = [not x for x in pm]
+        om = [not x for x in om]
+    return {"op": op_site,
+            "split.nonterminal": torch.tensor(d.split.index(name)),
+            "split.productions": torch.tensor(pm[1:], dtype=torch.bool),
+            "split.occurrences": torch.tensor(om, dtype=torch.bool)}
+
+
+def _renamed_occurrence_labels(old: Grammar, a: str, b: str, name: str) -> dict:
+    """For each occurrence of a or b in ``old``, keyed by its production *after* renaming
+    (lhs', rhs', position), whether it was ``b``."""
+    out = {}
+    for p in old.productions:
+        lhs = name if p.lhs in (a, b) else p.lhs
+        rhs = tuple(name if s in (a, b) else s for s in p.rhs)
+        for j, s in enumerate(p.rhs):
+            if s in (a, b):
+                out[(lhs, rhs, j)] = s == b
+    return out
+
+
+def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: bool = True) -> float:
+    """log q(G, op̄ | G'): the inverse operator's program on G' conditioned to undo ``move``.
+
+    With ``exact=True`` a move that has no exact inverse (a merge or insert that joined identical
+    productions, or whose inverse choice is not in the inverse domain at G') gets -inf, i.e. it is
+    never accepted and the chain is exactly reversible.  With ``exact=False`` such moves are scored
+    the way the thesis evaluates the reverse operator at G': a merge that joined productions is
+    charged the closed form (4.12) with the counts of the un-joined union, and an insert whose
+    production also occurs elsewhere is charged the chunk program's probability of that production.
+    """
+    data = inverse_choice(old, move, space)
+    if data is not None:
+        lp, back = log_prob_of_choice(move.grammar, space, data)
+        if back is not None and canonical_form(back.grammar)[0] == canonical_form(old)[0]:
+            return lp
+        if exact:
+            return -math.inf
+        return lp
+    if exact:
+        return -math.inf
+    if move.op == "merge":
+        new = move.grammar
+        d = space.domains(new)
+        (name,) = move.created
+        w = space.op_probs(new)
+        k = OPERATORS.index("split")
+        n_split = d.size("split") + (0 if name in d.split else 1)
+        wk = space.weights["split"]
+        total = float(w.sum()) + (wk if float(w[k]) == 0 else 0.0)
+        if wk <= 0 or total <= 0:
+            return -math.inf
+        r, n = move.raw["n_productions"], move.raw["n_occurrences"]
+        return (math.log(wk / total) - math.log(n_split) + math.log(2.0)
+                - math.log(2.0 ** r - 2.0) - math.log(2.0 ** n - 2.0))
+    return -math.inf
+
+
+def split_log_q(grammar: Grammar, space: ProposalSpace, a: str) -> float:
+    """Closed form of one split proposal (eq. 4.11 × 4.12) — a reference for tests and docs."""
+    d = space.domains(grammar)
+    w = space.op_probs(grammar)
+    r, n = len(grammar.rules[a]), len(occurrences(grammar, a))
+    return (math.log(float(w[OPERATORS.index("split")]) / float(w.sum())) - math.log(d.size("split"))
+            + math.log(2.0 / ((2.0 ** r - 2.0) * (2.0 ** n - 2.0))))

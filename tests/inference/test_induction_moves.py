@@ -1,0 +1,348 @@
+"""Operators, domains and proposal programs of the grammar MH (thesis §4.5.2–4.5.3)."""
+
+import itertools
+import math
+from collections import Counter
+
+import pyro
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+from pyro.distributions.testing.gof import multinomial_goodness_of_fit
+
+from inference.induction import GrammarMH
+from inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonical_form, domains,
+                                 first_last_sets, is_connected, log_prob_of_choice, merge, occurrences,
+                                 propose, reverse_log_prob, inverse_choice)
+from models.grammar_prior import GrammarPoissonPrior
+from pgm.grammar import Grammar, Production, least_general_grammar
+
+TTT = ([("pick_far", "close", "place_right", "open", "home")] * 5
+       + [("pick_near", "close", "place_right", "open", "home")] * 3
+       + [("pick_far", "close", "place_left", "open", "home")] * 4
+       + [("pick_near", "close", "place_left", "open", "home")] * 3)
+
+G47 = Grammar.from_text("""
+START -> MOVE [1.0]
+MOVE -> pick_near TO [0.4] | pick_far TO [0.6]
+TO -> LEFT home [0.47] | RIGHT home [0.53]
+LEFT -> close place_left open [1.0]
+RIGHT -> close place_right open [1.0]
+""")
+
+# A grammar with every operator applicable, recursion and shared symbols.
+RICH = Grammar.from_text("""
+S -> A B | B A c | A
+A -> a b | a A
+B -> b c | c A b d
+""")
+
+
+def structure(g):
+    return Grammar([Production(p.lhs, p.rhs, 1.0) for p in g.productions], g.start, normalize=True)
+
+
+def some_grammars():
+    g46 = least_general_grammar(TTT)
+    return [g46, G47, RICH, merge(RICH, "A", "B")[0]]
+
+
+# --- independent closed forms ---------------------------------------------------------------
+def brute_chunk_domain(g):
+    out = set()
+    for a in g.nonterminals:
+        for p in g.rules[a]:
+            r = p.rhs
+            for i in range(len(r)):
+                for j in range(i + 2, len(r) + 1):
+                    if len(g.rules[a]) == 1 and (i, j) == (0, len(r)):
+                        continue
+                    out.add(r[i:j])
+    return out
+
+
+def brute_sizes(g):
+    non_start = [a for a in g.nonterminals if a != g.start]
+    n_occ = {a: sum(s == a for p in g.productions for s in p.rhs) for a in g.nonterminals}
+    split = [a for a in non_start if len(g.rules[a]) >= 2 and n_occ[a] >= 2]
+    sole = {g.rules[b][0].rhs[0] for b in g.nonterminals if len(g.rules[b]) == 1 and len(g.rules[b][0].rhs) == 1}
+    insert = [a for a in non_start if len(g.rules[a]) == 1 and a not in g.rules[a][0].rhs and a not in sole]
+
+    def unit_path(x, y):
+        seen, stack = {x}, [x]
+        while stack:
+            u = stack.pop()
+            if u == y:
+                return True
+            for p in g.rules.get(u, ()):
+                if len(p.rhs) == 1 and p.rhs[0] in g.rules and p.rhs[0] not in seen:
+                    seen.add(p.rhs[0])
+                    stack.append(p.rhs[0])
+        return False
+
+    merge_ = [(a, b) for a, b in itertools.combinations(non_start, 2) if not unit_path(a, b) and not unit_path(b, a)]
+    return {"merge": len(merge_), "split": len(split), "chunk": len(brute_chunk_domain(g)), "insert": len(insert)}, n_occ
+
+
+def closed_form(g, move, weights):
+    sizes, n_occ = brute_sizes(g)
+    w = {op: weights[op] * (sizes[op] > 0) for op in OPERATORS}
+    p_op = w[move.op] / sum(w.values())
+    if move.op == "split":
+        a = move.choice[0]
+        r, n = len(g.rules[a]), n_occ[a]
+        return math.log(p_op) - math.log(sizes["split"]) + math.log(2 / ((2 ** r - 2) * (2 ** n - 2)))  # (4.12)
+    return math.log(p_op) - math.log(sizes[move.op])  # (4.13)-(4.15)
+
+
+@pytest.mark.parametrize("weights", [{op: 1.0 for op in OPERATORS},
+                                     {"merge": 1.0, "split": 1.0, "chunk": 2.0, "insert": 2.0}])
+def test_proposal_trace_log_prob_equals_closed_forms(weights):
+    pyro.set_rng_seed(3)
+    space = ProposalSpace(weights)
+    seen_ops = set()
+    for g in some_grammars():
+        for _ in range(60):
+            move, lq = propose(g, space)
+            seen_ops.add(move.op)
+            assert lq == pytest.approx(closed_form(g, move, weights), abs=1e-10)
+    assert seen_ops == set(OPERATORS)
+
+
+def test_proposal_samples_follow_their_trace_probabilities():
+    pyro.set_rng_seed(0)
+    g = RICH
+    space = ProposalSpace()
+    n = 4000
+    counts, probs = Counter(), {}
+    for _ in range(n):
+        move, lq = propose(g, space)
+        key = canonical_form(move.grammar)[0]
+        counts[key] += 1
+        probs[key] = lq
+    # the distinct outcomes of split (first production kept in part one) are distinct grammars
+    total = sum(math.exp(v) for v in probs.values())
+    assert total <= 1 + 1e-9
+    keys = sorted(counts, key=lambda k: -probs[k])
+    p = torch.tensor([math.exp(probs[k]) for k in keys], dtype=torch.float64)
+    c = torch.tensor([counts[k] for k in keys], dtype=torch.float64)
+    assert multinomial_goodness_of_fit(p, c, total_count=n) > 1e-3
+
+
+def test_every_move_followed_by_its_inverse_gives_back_the_grammar():
+    pyro.set_rng_seed(7)
+    space = ProposalSpace()
+    n_checked = Counter()
+    for g in some_grammars():
+        for _ in range(80):
+            move, _ = propose(g, space)
+            data = inverse_choice(g, move, space)
+            if data is None:
+                # only merges/inserts that joined identical productions, or splits whose parts are
+                # not a merge pair, lack an exact inverse
+                assert (not move.exact_inverse) or move.op == "split" or move.op == "merge"
+                continue
+            lp, back = log_prob_of_choice(move.grammar, space, data)
+            assert lp > -math.inf
+            if not move.exact_inverse:
+                continue
+            assert structure(back.grammar).isomorphic(structure(g)), (move.op, move.choice)
+            n_checked[move.op] += 1
+    assert all(n_checked[op] >= 5 for op in OPERATORS), n_checked
+
+
+def test_merge_joins_identical_productions_and_adds_probabilities():
+    g = Grammar.from_text("S -> X c [0.3] | Y c [0.7]\nX -> a [1.0]\nY -> a [0.5] | b [0.5]")
+    g2, dedup = merge(g, "X", "Y", "Z")
+    assert dedup
+    assert g2.prob("S", ("Z", "c")) == pytest.approx(1.0)
+    assert set(p.rhs for p in g2.rules["Z"]) == {("a",), ("b",)}
+    assert g2.prob("Z", ("a",)) == pytest.approx(0.75)
+
+
+def test_start_symbol_is_never_touched():
+    for g in some_grammars():
+        d = domains(g)
+        assert g.start not in d.split and g.start not in d.insert
+        assert all(g.start not in pair for pair in d.merge)
+
+
+# --- the chain targets the prior when the likelihood is off --------------------------------
+TINY = least_general_grammar([("a", "b", "c"), ("a", "b")])
+
+
+class TruncatedPrior:
+    """Grammar Poisson prior restricted to grammars with at most ``k`` nonterminals (a finite space)."""
+
+    def __init__(self, k=3):
+        self.base, self.k = GrammarPoissonPrior(3, 2, 2), k
+
+    def log_prob(self, g):
+        return self.base.log_prob(g) if len(g.nonterminals) <= self.k else -math.inf
+
+
+def _all_moves(g, space):
+    """Every proposal from g with its probability, by conditioning the program on each choice."""
+    d = space.domains(g)
+    out = []
+    for op in OPERATORS:
+        k = torch.tensor(OPERATORS.index(op))
+        if op == "merge":
+            choices = [{"merge.pair": torch.tensor(i)} for i in range(len(d.merge))]
+        elif op == "chunk":
+            choices = [{"chunk.sequence": torch.tensor(i)} for i in range(len(d.chunk))]
+        elif op == "insert":
+            choices = [{"insert.nonterminal": torch.tensor(i)} for i in range(len(d.insert))]
+        else:
+            choices = []
+            for i, a in enumerate(d.split):
+                r, n = len(g.rules[a]), len(occurrences(g, a))
+                for pm in itertools.product([False, True], repeat=r - 1):
+                    if not any(pm):
+                        continue
+                    for om in itertools.product([False, True], repeat=n):
+                        if all(om) or not any(om):
+                            continue
+                        choices.append({"split.nonterminal": torch.tensor(i),
+                                        "split.productions": torch.tensor(pm, dtype=torch.bool),
+                                        "split.occurrences": torch.tensor(om, dtype=torch.bool)})
+        for c in choices:
+            data = dict(c, op=k)
+            lp, move = log_prob_of_choice(g, space, data)
+            if lp > -math.inf:
+                out.append((move, lp))
+    return out
+
+
+def _enumerate_space(g0, space, prior):
+    key0 = canonical_form(g0)[0]
+    states = {key0: g0}
+    edges = {}
+    frontier = [g0]
+    while frontier:
+        g = frontier.pop()
+        kg = canonical_form(g)[0]
+        edges[kg] = []
+        for move, lq in _all_moves(g, space):
+            lr = reverse_log_prob(g, move, space, exact=True)
+            if lr == -math.inf:
+                continue
+            if prior.log_prob(structure(move.grammar)) == -math.inf:
+                continue
+            k2 = canonical_form(move.grammar)[0]
+            edges[kg].append((k2, lq, lr))
+            if k2 not in states:
+                states[k2] = move.grammar
+                frontier.append(move.grammar)
+        assert len(states) < 400
+    return states, edges
+
+
+def test_kernel_satisfies_detailed_balance_for_the_prior():
+    space = ProposalSpace()
+    prior = TruncatedPrior(3)
+    states, edges = _enumerate_space(TINY, space, prior)
+    assert len(states) >= 6
+    uniform = {k: structure(g) for k, g in states.items()}
+    logp = {k: prior.log_prob(g) for k, g in uniform.items()}
+    # transition mass i -> j (summed over moves), min(1, ratio) acceptance
+    flow = Counter()
+    for i, out in edges.items():
+        for j, lq, lr in out:
+            log_a = min(0.0, logp[j] - logp[i] + lr - lq)
+            flow[(i, j)] += math.exp(logp[i] + lq + log_a)
+    for (i, j), f in flow.items():
+        assert f == pytest.approx(flow[(j, i)], rel=1e-9), (i, j)
+
+
+@pytest.mark.slow
+def test_chain_with_likelihood_off_reproduces_the_prior():
+    space = ProposalSpace()
+    prior = TruncatedPrior(3)
+    states, _ = _enumerate_space(TINY, space, prior)
+    keys = sorted(states, key=str)
+    logp = torch.tensor([prior.log_prob(structure(states[k])) for k in keys], dtype=torch.float64)
+    probs = torch.softmax(logp, 0)
+    mh = GrammarMH(prior, steps=6000, temperature=1.0, likelihood=False, parameters="uniform", exact=True,
+                   keep_grammars=True, progress_bar=False)
+    res = mh.fit([("a", "b", "c"), ("a", "b")], seed=11)
+    # the chain's state after each step, thinned against autocorrelation
+    visits = Counter()
+    cur = canonical_form(TINY)[0]
+    for k, rec in enumerate(res.history):
+        if rec.accepted:
+            cur = canonical_form(rec.grammar)[0]
+        if k % 6 == 0:
+            visits[cur] += 1
+    assert set(visits) <= set(keys)
+    n = sum(visits.values())
+    # pool the states with fewer than 5 expected visits into one bin
+    big = [i for i, k in enumerate(keys) if n * float(probs[i]) >= 5]
+    small = [i for i in range(len(keys)) if i not in big]
+    p = torch.stack([probs[i] for i in big] + [probs[small].sum()])
+    c = torch.tensor([visits[keys[i]] for i in big] + [sum(visits[keys[i]] for i in small)], dtype=torch.float64)
+    assert len(big) >= 8
+    assert multinomial_goodness_of_fit(p, c) > 1e-3
+
+
+# --- connectivity is never broken -----------------------------------------------------------
+TERMS = ("a", "b", "c", "d")
+
+
+@st.composite
+def connected_problem(draw):
+    succ = {t: frozenset(u for u in TERMS if draw(st.booleans())) | {t} for t in TERMS}
+    seqs = []
+    for _ in range(draw(st.integers(1, 4))):
+        s = [draw(st.sampled_from(TERMS))]
+        for _ in range(draw(st.integers(1, 5))):
+            nxt = sorted(succ[s[-1]])
+            s.append(draw(st.sampled_from(nxt)))
+        seqs.append(tuple(s))
+    return Connectivity(succ), seqs, draw(st.integers(0, 2 ** 31 - 1))
+
+
+@settings(max_examples=40, deadline=None)
+@given(connected_problem())
+def test_no_move_ever_breaks_connectivity(problem):
+    conn, seqs, seed = problem
+    g = least_general_grammar(seqs)
+    assert is_connected(g, conn)
+    space = ProposalSpace(connectivity=conn)
+    pyro.set_rng_seed(seed)
+    for _ in range(25):
+        move, _ = propose(g, space)
+        if move is None:
+            break
+        assert is_connected(move.grammar, conn), (move.op, move.choice)
+        g = move.grammar
+
+
+def test_union_compatibility_would_break_connectivity():
+    # The thesis' union form accepts this merge; the intersection form refuses it.
+    conn = Connectivity({"x": frozenset({"a", "x"}), "a": frozenset({"a", "b", "x"}), "b": frozenset({"a", "b", "x"})})
+    g = Grammar.from_text("S -> x A | B\nA -> a\nB -> a b | b a")
+    first, _ = first_last_sets(g)
+    union = lambda nt: set().union(*(conn.con_prev(t, g.terminals) for t in first[nt]))  # noqa: E731
+    assert union("A") == union("B")
+    assert ("A", "B") not in domains(g, conn).merge
+    assert not is_connected(merge(g, "A", "B")[0], conn)
+
+
+def test_is_connected_matches_brute_force_over_the_language():
+    conn = Connectivity({"a": frozenset({"b"}), "b": frozenset({"c", "a"}), "c": frozenset({"a"})})
+    g = Grammar.from_text("S -> A B | a\nA -> a b | c\nB -> c | a b")
+
+    def language(sym):
+        if sym not in g.rules:
+            return {(sym,)}
+        out = set()
+        for p in g.rules[sym]:
+            parts = [language(s) for s in p.rhs]
+            for combo in itertools.product(*parts):
+                out.add(tuple(x for c in combo for x in c))
+        return out
+
+    ok = all(conn.connectible(x, y) for s in language("S") for x, y in zip(s, s[1:]))
+    assert is_connected(g, conn) == ok
+    assert not ok  # c -> c occurs (A -> c, B -> c)
