@@ -34,6 +34,9 @@ _EXPORTS = {
     "ProMP": "pgm.promp",
     "RBFBasis": "pgm.promp",
     "VonMisesBasis": "pgm.promp",
+    "Library": "pgm.promp",
+    "project": "pgm.promp",
+    "project_segments": "pgm.promp",
     # segmentation
     "SegmentGraph": "pgm.segments",
     # progress
