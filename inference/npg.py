@@ -105,6 +105,12 @@ class Parametrisation:
             self.blocks = self.blocks[:0]
         self.block_nt = torch.tensor(block_nt, dtype=torch.long)
         self.nt_prods = torch.tensor([x + [-1] * (M - len(x)) for x in nt_prods], dtype=torch.long)
+        multi = [x for x in nt_prods if len(x) >= 2]
+        Mm = max((len(x) for x in multi), default=1)
+        # production indices of the nonterminals with a choice (the only ones projected)
+        self.choice_prods = torch.tensor([x + [-1] * (Mm - len(x)) for x in multi] or [[-1]], dtype=torch.long)
+        if not multi:
+            self.choice_prods = self.choice_prods[:0]
         self.production_nt = grammar.lhs_tensor()
         # θ index of every production (−1 for implicit ones)
         pp = torch.full((P,), -1, dtype=torch.long)
@@ -222,7 +228,11 @@ def project_to_simplex(par: Parametrisation, probs: torch.Tensor, min_prob: floa
 
     ``probs (..., P)`` → (..., P).  Nonterminals with a single production get probability 1.
     Vectorised over nonterminals (sort-based simplex projection)."""
-    idx = par.nt_prods
+    out = probs.to(DTYPE).clone()
+    out[..., par.last[(par.nt_prods >= 0).sum(-1) == 1]] = 1.0  # single-production nonterminals
+    idx = par.choice_prods
+    if idx.numel() == 0:
+        return out
     mask = idx >= 0
     n = mask.sum(-1).to(DTYPE)  # (N,)
     eps = torch.as_tensor(min_prob, dtype=DTYPE)
@@ -239,7 +249,6 @@ def project_to_simplex(par: Parametrisation, probs: torch.Tensor, min_prob: floa
     csr = torch.gather(cs, -1, (rho.long() - 1)[..., None])[..., 0]
     tau = (csr - s) / rho
     q = torch.clamp(y - tau[..., None], min=0.0) + eps
-    out = probs.to(DTYPE).clone()
     out[..., idx[mask]] = q[..., mask]
     return out
 
@@ -296,18 +305,53 @@ class Rollout:
 
     ``derivations (K, n, L)`` — production indices used by each path (all its trees; order does
     not matter; −1 pads), ``returns (K, n)`` — Σ_t β_t r(T_t) (eq. 5.5), ``stats`` — extra
-    per-path figures (K, n) averaged into the history, ``groups (K, n)`` — optional start-state
-    ids: the baseline is then the average return within each group (a per-start-state
-    average-reward baseline)."""
+    per-path figures (K, n) averaged into the history.
+
+    Optional variance reduction (both keep the estimator unbiased):
+
+    * ``credit (K, n, L)`` — the return credited to each derivation entry instead of the path
+      return, e.g. the reward-to-go from that node (causality: choices cannot affect earlier
+      rewards);
+    * ``groups`` (K, n) or (K, n, L) — integer ids; the baseline of an entry is the average
+      credit of the entries (of the same trial) in its group, e.g. the start board or the
+      state in which the choice was made (a state-dependent average-reward baseline).  Without
+      groups the baseline is the trial's average return (the thesis' choice)."""
 
     derivations: torch.Tensor
     returns: torch.Tensor
     stats: dict = field(default_factory=dict)
     groups: torch.Tensor | None = None
+    credit: torch.Tensor | None = None
 
     def counts(self, n_productions: int) -> torch.Tensor:
         """Dense path counts (K, n, P)."""
         return counts_from_derivations(self.derivations, n_productions)
+
+    def advantages(self, baseline: bool = True) -> torch.Tensor:
+        """Per-entry advantages (K, n, L): credit minus its baseline (zero on padding)."""
+        der = self.derivations
+        mask = der >= 0
+        R = self.returns.to(DTYPE)
+        credit = R[..., None].expand(der.shape) if self.credit is None else self.credit.to(DTYPE)
+        if not baseline:
+            return torch.where(mask, credit, torch.zeros_like(credit))
+        if self.groups is None:
+            b = R.mean(-1)[:, None, None]
+            if self.credit is not None:
+                m = mask.to(DTYPE)
+                b = ((credit * m).sum((1, 2)) / m.sum((1, 2)).clamp(min=1))[:, None, None]
+            adv = credit - b
+        else:
+            grp = self.groups if self.groups.dim() == 3 else self.groups[..., None].expand(der.shape)
+            K = der.shape[0]
+            G = int(grp.max()) + 1
+            m = mask.to(DTYPE)
+            flat_g = grp.reshape(K, -1).clamp(min=0)
+            s = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, flat_g, (credit * m).reshape(K, -1))
+            c = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, flat_g, m.reshape(K, -1))
+            b = torch.gather(s / c.clamp(min=1), 1, flat_g).reshape(der.shape)
+            adv = credit - b
+        return torch.where(mask, adv, torch.zeros_like(adv))
 
 
 class Task(Protocol):
@@ -325,24 +369,16 @@ def discounted_return(rewards: torch.Tensor, discount: float = 1.0) -> torch.Ten
     return (rewards.to(DTYPE) * beta).sum(-1)
 
 
-def _baseline(returns: torch.Tensor, groups: torch.Tensor | None) -> torch.Tensor:
-    if groups is None:
-        return returns.mean(-1, keepdim=True).expand_as(returns)
-    G = int(groups.max()) + 1
-    K = returns.shape[0]
-    s = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, groups, returns)
-    c = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, groups, torch.ones_like(returns))
-    return torch.gather(s / c.clamp(min=1), 1, groups)
-
-
 def policy_gradient(par: Parametrisation, probs: torch.Tensor, rollout: Rollout, baseline: bool = True) -> torch.Tensor:
-    """Likelihood-ratio gradient (eq. 5.7) ⟨∇ log π(τ) (R(τ) − b)⟩ → (K, Q), from the derivations
-    without forming per-path gradients."""
-    R = rollout.returns.to(DTYPE)
-    adv = R - _baseline(R, rollout.groups) if baseline else R
-    n = R.shape[-1]
-    w = counts_from_derivations(rollout.derivations, par.n_productions, adv) .sum(-2) / n  # (K, P)
-    return log_policy_gradient(par, probs, w)
+    """Likelihood-ratio gradient (eq. 5.7) ⟨Σ_entries ∇ log p(α) (G − b)⟩ → (K, Q), accumulated
+    from the derivations without forming per-path gradients (with the default credit and
+    baseline this is exactly ⟨∇ log π(τ) (R(τ) − b)⟩)."""
+    adv = rollout.advantages(baseline)
+    der = rollout.derivations
+    n = der.shape[1]
+    w = torch.zeros(der.shape[0], par.n_productions, dtype=DTYPE)
+    w.scatter_add_(1, der.reshape(der.shape[0], -1).clamp(min=0), adv.reshape(der.shape[0], -1))
+    return log_policy_gradient(par, probs, w / n)
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ previous rule.  Arrows may be written ``->`` or ``→``; probabilities ``[p]`` o
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from dataclasses import dataclass
@@ -168,7 +169,7 @@ class Grammar:
                     tseen.add(s)
                     terms.append(s)
         self._terminals = tuple(terms)
-        self._rules = {lhs: tuple(p for p in final if p.lhs == lhs) for lhs in order}
+        self._rules = {lhs: tuple(grp) for lhs, grp in itertools.groupby(final, key=lambda p: p.lhs)}
         self.nonterminal_index = {a: i for i, a in enumerate(self._nonterminals)}
         self.terminal_index = {a: i for i, a in enumerate(self._terminals)}
         self.production_index = {p.key: i for i, p in enumerate(final)}
