@@ -511,7 +511,7 @@ def proposal_program(grammar: Grammar, space: ProposalSpace):
         w = space.op_probs(grammar)
         if float(w.sum()) <= 0:
             return None
-        k = int(pyro.sample("op", dist.Categorical(probs=w / w.sum())))
+        k = int(pyro.sample("op", dist.Categorical(probs=w / w.sum(), validate_args=False)))
         op = OPERATORS[k]
         if op == "merge":
             i = int(pyro.sample("merge.pair", _uniform(d.size("merge"))))
@@ -546,8 +546,31 @@ def proposal_program(grammar: Grammar, space: ProposalSpace):
     return program
 
 
-def _uniform(n: int) -> dist.Categorical:
-    return dist.Categorical(logits=torch.zeros(n, dtype=torch.float64))
+class UniformChoice(dist.TorchDistribution):
+    """Uniform over the indices 0..n-1 (a light Categorical with equal probabilities)."""
+
+    arg_constraints = {}
+    has_enumerate_support = False
+
+    def __init__(self, n: int, validate_args=None):
+        self.n = int(n)
+        self._lp = -math.log(self.n)
+        super().__init__(torch.Size(), torch.Size(), validate_args=False)
+
+    @property
+    def support(self):
+        return constraints.integer_interval(0, self.n - 1)
+
+    def sample(self, sample_shape=torch.Size()):
+        return torch.randint(self.n, tuple(sample_shape))
+
+    def log_prob(self, value):
+        v = int(value)
+        return torch.tensor(self._lp if 0 <= v < self.n else -math.inf, dtype=torch.float64)
+
+
+def _uniform(n: int) -> UniformChoice:
+    return UniformChoice(n)
 
 
 def propose(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None, float]:

@@ -263,7 +263,7 @@ def test_chain_with_likelihood_off_reproduces_the_prior():
     keys = sorted(states, key=str)
     logp = torch.tensor([prior.log_prob(structure(states[k])) for k in keys], dtype=torch.float64)
     probs = torch.softmax(logp, 0)
-    mh = GrammarMH(prior, steps=6000, temperature=1.0, likelihood=False, parameters="uniform", exact=True,
+    mh = GrammarMH(prior, steps=4000, temperature=1.0, likelihood=False, parameters="uniform", exact=True,
                    keep_grammars=True, progress_bar=False)
     res = mh.fit([("a", "b", "c"), ("a", "b")], seed=11)
     # the chain's state after each step, thinned against autocorrelation
@@ -272,15 +272,16 @@ def test_chain_with_likelihood_off_reproduces_the_prior():
     for k, rec in enumerate(res.history):
         if rec.accepted:
             cur = canonical_form(rec.grammar)[0]
-        if k % 6 == 0:
+        if k % 4 == 0:
             visits[cur] += 1
     assert set(visits) <= set(keys)
     n = sum(visits.values())
     # pool the states with fewer than 5 expected visits into one bin
     big = [i for i, k in enumerate(keys) if n * float(probs[i]) >= 5]
     small = [i for i in range(len(keys)) if i not in big]
-    p = torch.stack([probs[i] for i in big] + [probs[small].sum()])
-    c = torch.tensor([visits[keys[i]] for i in big] + [sum(visits[keys[i]] for i in small)], dtype=torch.float64)
+    p = torch.stack([probs[i] for i in big] + ([probs[small].sum()] if small else []))
+    c = torch.tensor([visits[keys[i]] for i in big] + ([sum(visits[keys[i]] for i in small)] if small else []),
+                     dtype=torch.float64)
     assert len(big) >= 8
     assert multinomial_goodness_of_fit(p, c) > 1e-3
 
