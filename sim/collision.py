@@ -1,0 +1,415 @@
+"""Collision map of the bimanual cleaning cell (thesis §5.3.3, Figure 5.8).
+
+For every pair (left arm reaching field ``l``, right arm reaching field ``r``) both arms move at
+the same time from their home configurations over an approach point down to the field.  The
+pair *collides* when, at some time step of the simultaneous motion, a link of the left arm comes
+closer than ``margin`` to a link of the right arm.  Two checks compute that distance:
+
+* ``method="capsules"`` (default): an FK capsule model — every link of the Panda is enclosed in
+  capsules fitted to its collision mesh (:func:`panda_capsules`), placed by one batched forward
+  kinematics pass over all 81 pairs × time steps, and all left/right capsule pairs are compared
+  with a vectorised segment–segment distance (:func:`segment_distance`).
+* ``method="pybullet"``: pybullet's ``getClosestPoints`` between the two arm bodies (their convex
+  collision meshes) after resetting both arms' joints at each time step.
+
+The map ``[l, r]`` is a ``(9, 9)`` bool tensor, cached on disk as JSON under ``$PGM_CACHE_DIR``
+(default ``~/.cache/pgm``), keyed by all parameters and the cell geometry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+from pgm.errors import ConfigError
+
+from . import robots as _robots
+from . import scenes as _scenes
+
+DTYPE = torch.float64
+DEFAULT_MARGIN = 0.01  # metres
+DEFAULT_STEPS = 24
+GRIPPER_YAW = math.pi / 2  # tool x along world y: the hand's long side points away from the robot
+_GEOMETRY_VERSION = 3  # bump when the cell, the motions or the capsule model change
+
+__all__ = ["segment_distance", "panda_capsules", "capsule_points", "arm_distance", "reach_paths",
+           "pair_distances", "collision_map", "plot_collision_map", "cache_dir", "min_jerk"]
+
+
+# ---------------------------------------------------------------------------- geometry
+def segment_distance(p0: torch.Tensor, p1: torch.Tensor, q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
+    """Distance between segments ``[p0, p1]`` and ``[q0, q1]`` (all ``(..., 3)``, broadcast), ``(...)``.
+
+    Closest points of two segments with the parameters clamped to [0, 1] (Ericson, *Real-Time
+    Collision Detection*, §5.1.9), vectorised; degenerate segments (points) are handled.
+    """
+    eps = 1e-12
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = (d1 * d1).sum(-1)
+    e = (d2 * d2).sum(-1)
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    a_ok = a > eps
+    e_ok = e > eps
+    denom = a * e - b * b
+    safe_a = torch.where(a_ok, a, torch.ones_like(a))
+    safe_e = torch.where(e_ok, e, torch.ones_like(e))
+    # general case: s from the infinite-line solution (0 when parallel), clamped
+    s = torch.where(denom > eps * torch.clamp(a * e, min=1.0), (b * f - c * e) / torch.where(denom > 0, denom, torch.ones_like(denom)), torch.zeros_like(a))
+    s = s.clamp(0.0, 1.0)
+    t = (b * s + f) / safe_e
+    # t outside [0, 1]: clamp t and recompute s
+    s = torch.where(t < 0, (-c / safe_a).clamp(0.0, 1.0), torch.where(t > 1, ((b - c) / safe_a).clamp(0.0, 1.0), s))
+    t = t.clamp(0.0, 1.0)
+    # degenerate segments
+    s = torch.where(a_ok, s, torch.zeros_like(s))
+    t = torch.where(a_ok, t, (f / safe_e).clamp(0.0, 1.0))
+    t = torch.where(e_ok, t, torch.zeros_like(t))
+    s = torch.where(e_ok | ~a_ok, s, (-c / safe_a).clamp(0.0, 1.0))
+    c1 = p0 + s.unsqueeze(-1) * d1
+    c2 = q0 + t.unsqueeze(-1) * d2
+    return (c1 - c2).norm(dim=-1)
+
+
+def _read_obj_vertices(path: Path) -> torch.Tensor:
+    verts = [list(map(float, line.split()[1:4])) for line in path.read_text().splitlines() if line.startswith("v ")]
+    return torch.tensor(verts, dtype=DTYPE)
+
+
+def _rpy_matrix(r, p, y) -> torch.Tensor:
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return torch.tensor([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                         [-sp, cp * sr, cp * cr]], dtype=DTYPE)
+
+
+def _fit_capsule_axis(v: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """A capsule along ``axis`` enclosing the points ``v (M, 3)``: the axis passes through the
+    centre of the points' bounding box in the perpendicular plane, the radius is the largest
+    distance from it, and the end points are pulled in as far as the caps still enclose every
+    point (a point at axial coordinate t and distance d needs t ∈ [a − √(r²−d²), b + √(r²−d²)])."""
+    # orthonormal frame (axis, u, w)
+    helper = torch.tensor([1.0, 0.0, 0.0], dtype=DTYPE)
+    if abs(float(axis @ helper)) > 0.9:
+        helper = torch.tensor([0.0, 1.0, 0.0], dtype=DTYPE)
+    u = torch.linalg.cross(axis, helper)
+    u = u / u.norm()
+    w = torch.linalg.cross(axis, u)
+    pu, pw, t = v @ u, v @ w, v @ axis
+    cu, cw = 0.5 * (pu.max() + pu.min()), 0.5 * (pw.max() + pw.min())
+    perp = torch.sqrt((pu - cu) ** 2 + (pw - cw) ** 2)
+    r = float(perp.max()) + 1e-4
+    s = torch.sqrt((r**2 - perp**2).clamp_min(0.0))
+    lo, hi = float((t + s).min()), float((t - s).max())
+    if lo > hi:
+        lo = hi = 0.5 * (lo + hi)
+    centre = cu * u + cw * w
+    return centre + lo * axis, centre + hi * axis, r
+
+
+def _fit_capsules(v: torch.Tensor, parts: int) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
+    """Cover the points ``v`` by ``parts`` capsules: try each principal direction, cut the points
+    into equal-length slabs along it, fit one capsule per slab; keep the direction whose capsules
+    have the least total volume."""
+    _, _, vh = torch.linalg.svd(v - v.mean(0), full_matrices=False)
+    best, best_volume = None, math.inf
+    for axis in vh:
+        t = v @ axis
+        edges = torch.linspace(float(t.min()), float(t.max()), parts + 1, dtype=DTYPE)
+        caps = []
+        for k in range(parts):
+            sel = (t >= edges[k] - 1e-9) & (t <= edges[k + 1] + 1e-9)
+            if int(sel.sum()) == 0:
+                continue
+            caps.append(_fit_capsule_axis(v[sel], axis))
+        volume = sum(math.pi * r**2 * float((b - a).norm()) + 4 / 3 * math.pi * r**3 for a, b, r in caps)
+        if volume < best_volume:
+            best, best_volume = caps, volume
+    return best
+
+
+# how many capsules cover each link's mesh (bent links need several)
+_SPLIT = {"panda_link0": 2, "panda_link1": 2, "panda_link2": 2, "panda_link3": 2, "panda_link4": 2,
+          "panda_link5": 3, "panda_link6": 2, "panda_link7": 2, "panda_hand": 3}
+
+
+@lru_cache(maxsize=None)
+def panda_capsules() -> tuple[tuple[str, tuple, tuple, float], ...]:
+    """Capsules around the Panda's links fitted to its collision meshes.
+
+    Returns tuples ``(link_name, end_a (3,), end_b (3,), radius)`` with the end points in the
+    link's frame (metres).  Each capsule encloses every vertex of its part of the mesh.
+    """
+    urdf = Path(_robots.panda().urdf)
+    root = ET.parse(urdf).getroot()
+    out = []
+    for link in root.findall("link"):
+        name = link.get("name")
+        for col in link.findall("collision"):
+            mesh = col.find("geometry/mesh")
+            if mesh is None:
+                continue
+            fname = mesh.get("filename").replace("package://", "")
+            v = _read_obj_vertices(urdf.parent / fname)
+            origin = col.find("origin")
+            if origin is not None:
+                xyz = [float(x) for x in origin.get("xyz", "0 0 0").split()]
+                rpy = [float(x) for x in origin.get("rpy", "0 0 0").split()]
+                v = v @ _rpy_matrix(*rpy).T + torch.tensor(xyz, dtype=DTYPE)
+            for a, b, r in _fit_capsules(v, _SPLIT.get(name, 1)):
+                out.append((name, tuple(a.tolist()), tuple(b.tolist()), r))
+    return tuple(out)
+
+
+def capsule_points(robot: _robots.Robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """World end points of the robot's capsules for ``q (..., n)``: ``(a (..., C, 3), b (..., C, 3),
+    radius (C,))`` — one batched forward-kinematics pass."""
+    caps = panda_capsules()
+    links = tuple(dict.fromkeys(c[0] for c in caps))
+    index = {name: i for i, name in enumerate(links)}
+    poses = robot.link_poses(q, links)  # (..., L, 4, 4)
+    sel = torch.tensor([index[c[0]] for c in caps])
+    R = poses[..., sel, :3, :3]
+    t = poses[..., sel, :3, 3]
+    a = torch.tensor([c[1] for c in caps], dtype=DTYPE)
+    b = torch.tensor([c[2] for c in caps], dtype=DTYPE)
+    pa = (R @ a.unsqueeze(-1)).squeeze(-1) + t
+    pb = (R @ b.unsqueeze(-1)).squeeze(-1) + t
+    return pa, pb, torch.tensor([c[3] for c in caps], dtype=DTYPE)
+
+
+def arm_distance(robot_a: _robots.Robot, qa: torch.Tensor, robot_b: _robots.Robot, qb: torch.Tensor) -> torch.Tensor:
+    """Smallest surface distance between two arms' capsule models, ``(...)`` for ``qa, qb (..., n)``
+    (negative when capsules overlap)."""
+    a0, a1, ra = capsule_points(robot_a, qa)
+    b0, b1, rb = capsule_points(robot_b, qb)
+    d = segment_distance(a0.unsqueeze(-2), a1.unsqueeze(-2), b0.unsqueeze(-3), b1.unsqueeze(-3))  # (..., Ca, Cb)
+    d = d - ra.unsqueeze(-1) - rb
+    return d.flatten(-2).amin(-1)
+
+
+# ---------------------------------------------------------------------------- motions
+def min_jerk(s: torch.Tensor) -> torch.Tensor:
+    """Minimum-jerk time scaling ``10 s³ − 15 s⁴ + 6 s⁵`` of a phase ``s`` in [0, 1]."""
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def reach_keyframes(robot: _robots.Robot, targets: torch.Tensor, approach: float = _scenes.APPROACH_HEIGHT) -> tuple[torch.Tensor, torch.Tensor]:
+    """IK key configurations for reaching ``targets (F, 3)`` from above with the gripper pointing
+    down: ``(approach_q (F, n), grasp_q (F, n))``."""
+    down = _robots.rotation_down(GRIPPER_YAW)
+    above = targets + torch.tensor([0.0, 0.0, approach], dtype=DTYPE)
+    q_above = robot.ik(above, down).q
+    q_grasp = robot.ik(targets, down, q0=q_above).q
+    return q_above, q_grasp
+
+
+def reach_paths(robot: _robots.Robot, targets: torch.Tensor, n_steps: int = DEFAULT_STEPS, home: torch.Tensor | None = None) -> torch.Tensor:
+    """Joint-space reaching motions ``(F, n_steps, n)``: home → approach point (first half) →
+    grasp (second half), each leg a minimum-jerk interpolation."""
+    if n_steps < 2:
+        raise ConfigError(f"n_steps must be at least 2, got {n_steps}")
+    home = robot.rest if home is None else home
+    q_above, q_grasp = reach_keyframes(robot, targets)
+    s = torch.linspace(0, 2, n_steps, dtype=DTYPE)
+    first = min_jerk(s.clamp(max=1.0)).view(1, -1, 1)
+    second = min_jerk((s - 1).clamp(min=0.0)).view(1, -1, 1)
+    return home + first * (q_above - home).unsqueeze(1) + second * (q_grasp - q_above).unsqueeze(1)
+
+
+@lru_cache(maxsize=8)
+def _cell_paths(n_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    arms = _scenes.cleaning_robots()
+    fields = _scenes.field_positions()
+    homes = _scenes.cleaning_homes()
+    return (reach_paths(arms["left"], fields, n_steps, homes["left"]),
+            reach_paths(arms["right"], fields, n_steps, homes["right"]))
+
+
+def pair_distances(method: str = "capsules", n_steps: int = DEFAULT_STEPS, pairs=None) -> torch.Tensor:
+    """Smallest distance (m) between the arms along each simultaneous reach.
+
+    Returns ``(9, 9)`` float64 ``[l, r]`` (or ``(P,)`` for ``pairs``, a list of ``(l, r)``).
+    ``method``: ``"capsules"`` (FK capsule model, all pairs and steps in one batch) or
+    ``"pybullet"`` (``getClosestPoints`` per pair and step; distances beyond 0.3 m are reported
+    as 0.3).
+    """
+    left_paths, right_paths = _cell_paths(n_steps)
+    if pairs is None:
+        ls, rs = torch.meshgrid(torch.arange(9), torch.arange(9), indexing="ij")
+        ls, rs = ls.reshape(-1), rs.reshape(-1)
+    else:
+        ls = torch.tensor([p[0] for p in pairs], dtype=torch.long)
+        rs = torch.tensor([p[1] for p in pairs], dtype=torch.long)
+    if method == "capsules":
+        arms = _scenes.cleaning_robots()
+        d = arm_distance(arms["left"], left_paths[ls], arms["right"], right_paths[rs]).amin(-1)
+    elif method == "pybullet":
+        d = _pybullet_distances(left_paths, right_paths, ls, rs)
+    else:
+        raise ConfigError(f"unknown collision method {method!r} (known: capsules, pybullet)")
+    return d.reshape(9, 9) if pairs is None else d
+
+
+def _pybullet_distances(left_paths, right_paths, ls, rs, horizon: float = 0.3) -> torch.Tensor:
+    import pybullet as p
+
+    from pgm.progress import progress
+
+    out = torch.full((len(ls),), horizon, dtype=DTYPE)
+    with _scenes.cleaning_scene(objects=False) as scene:
+        left, right = scene.arms["left"], scene.arms["right"]
+        for k in progress(range(len(ls)), total=len(ls), desc="pybullet collision checks"):
+            best = horizon
+            for t in range(left_paths.shape[1]):
+                scene.set_q("left", left_paths[ls[k], t])
+                scene.set_q("right", right_paths[rs[k], t])
+                pts = p.getClosestPoints(left.body, right.body, distance=horizon, physicsClientId=scene.client)
+                if pts:
+                    best = min(best, min(pt[8] for pt in pts))
+            out[k] = best
+    return out
+
+
+# ---------------------------------------------------------------------------- the map + cache
+def cache_dir() -> Path:
+    """The on-disk cache folder: ``$PGM_CACHE_DIR`` or ``~/.cache/pgm``."""
+    return Path(os.environ.get("PGM_CACHE_DIR") or Path.home() / ".cache" / "pgm")
+
+
+def _cache_key(params: dict) -> str:
+    text = json.dumps(params, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _atomic_write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(obj, fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def collision_data(margin: float = DEFAULT_MARGIN, cache: bool = True, method: str = "exact",
+                   n_steps: int = DEFAULT_STEPS) -> dict:
+    """Compute (or load from the disk cache) the collision map and its distances.
+
+    ``method``:
+
+    * ``"exact"`` (default): the capsule model first — it encloses every link, so a pair whose
+      capsules stay ``margin`` apart is certainly free — then pybullet's ``getClosestPoints`` for
+      the remaining pairs only.  Gives exactly the pybullet map with fewer pybullet queries.
+    * ``"pybullet"``: pybullet for all 81 pairs.
+    * ``"capsules"``: the capsule model alone (conservative: it may report extra collisions).
+
+    Returns a JSON-able dict: ``collision_map`` (9×9 bools ``[l][r]``), ``distances`` (9×9 m;
+    for pairs cleared by the capsule model the capsule distance, a lower bound), ``n_collisions``,
+    ``margin``, ``method``, ``n_steps``, ``pybullet_checks`` (pairs sent to pybullet), ``cached``.
+    """
+    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
+        raise ConfigError(f"margin must be a non-negative number of metres, got {margin}")
+    if method not in ("exact", "pybullet", "capsules"):
+        raise ConfigError(f"unknown collision method {method!r} (known: exact, pybullet, capsules)")
+    if int(n_steps) < 2:
+        raise ConfigError(f"n_steps must be at least 2, got {n_steps}")
+    params = {"what": "cleaning-collision-map", "method": method, "n_steps": int(n_steps), "margin": float(margin),
+              "version": _GEOMETRY_VERSION, "bases": _scenes.CLEANING_BASES, "homes": _scenes.CLEANING_HOMES,
+              "board": [_scenes.BOARD_CENTER, _scenes.FIELD_SPACING, _scenes.GRASP_HEIGHT, _scenes.APPROACH_HEIGHT],
+              "gripper_yaw": GRIPPER_YAW}
+    params = json.loads(json.dumps(params))
+    path = cache_dir() / f"collision-{_cache_key(params)}.json"
+    if cache and path.exists():
+        try:
+            data = json.loads(path.read_text())
+            if data.get("params") == params:
+                out = {k: v for k, v in data.items() if k != "params"}
+                out["cached"] = True
+                return out
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable cache entry: recompute and overwrite
+    if method == "pybullet":
+        d = pair_distances("pybullet", n_steps)
+        checks = 81
+    else:
+        d = pair_distances("capsules", n_steps)
+        checks = 0
+        if method == "exact":
+            suspects = [(l, r) for l in range(9) for r in range(9) if bool(d[l, r] < margin)]
+            if suspects:
+                exact = pair_distances("pybullet", n_steps, pairs=suspects)
+                for (l, r), v in zip(suspects, exact.tolist()):
+                    d[l, r] = v
+            checks = len(suspects)
+    cmap = d < margin
+    out = {"collision_map": cmap.tolist(), "distances": d.tolist(), "n_collisions": int(cmap.sum()),
+           "margin": float(margin), "method": method, "n_steps": int(n_steps), "pybullet_checks": checks}
+    if cache:
+        try:
+            _atomic_write_json(path, {"params": params, **out})
+        except OSError:
+            pass  # a read-only cache folder must not break the computation
+    out["cached"] = False
+    return out
+
+
+def collision_map(margin: float = DEFAULT_MARGIN, cache: bool = True, method: str = "exact",
+                  n_steps: int = DEFAULT_STEPS) -> torch.Tensor:
+    """The cleaning cell's collision map: ``(9, 9)`` bool, ``[l, r]`` True when the left arm
+    reaching field ``l`` and the right arm reaching field ``r`` at the same time come closer than
+    ``margin`` metres at one of ``n_steps`` time steps (Figure 5.8; fields indexed ``3·row + col``).
+    Cached on disk (see :func:`collision_data`, which also explains ``method``)."""
+    return torch.tensor(collision_data(margin, cache, method, n_steps)["collision_map"], dtype=torch.bool)
+
+
+def plot_collision_map(cmap: torch.Tensor, path, title: str | None = None) -> None:
+    """Draw a map like Figure 5.8: a white 3×3 outer grid for the left arm's field, inside each
+    outer cell a black 3×3 inner grid for the right arm's field; red = collision, green = free."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cmap = torch.as_tensor(cmap, dtype=torch.bool)
+    img = torch.zeros(9, 9, 3)
+    for l in range(9):
+        for r in range(9):
+            y, x = 3 * (l // 3) + r // 3, 3 * (l % 3) + r % 3
+            img[y, x] = torch.tensor([0.85, 0.15, 0.15]) if cmap[l, r] else torch.tensor([0.2, 0.7, 0.3])
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ax.imshow(img.numpy(), extent=(0, 9, 9, 0))
+    for k in range(10):
+        ax.plot([0, 9], [k, k], color="black", lw=0.8)
+        ax.plot([k, k], [0, 9], color="black", lw=0.8)
+    for k in (0, 3, 6, 9):
+        ax.plot([0, 9], [k, k], color="white", lw=4)
+        ax.plot([k, k], [0, 9], color="white", lw=4)
+    ax.set_xticks([1.5, 4.5, 7.5], ["col 1", "col 2", "col 3"])
+    ax.set_yticks([1.5, 4.5, 7.5], ["row 1", "row 2", "row 3"])
+    ax.set_title(title or f"collision map: left field (outer) × right field (inner), {int(cmap.sum())}/81 collide", fontsize=8)
+    fig.tight_layout()
+    _save_fig(fig, path)
+    plt.close(fig)
+
+
+def _save_fig(fig, path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    os.replace(tmp, path)
