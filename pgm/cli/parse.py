@@ -1,0 +1,168 @@
+"""``pgm parse GRAMMAR WORD...``: the probability of a sentence, its trees and its Viterbi parse.
+
+JSON (``--json``)::
+
+    {"sentence": [...], "probability": P, "log_probability": log P or null,
+     "n_trees": N or null (infinite, see "infinite_trees"), "infinite_trees": bool,
+     "viterbi": {"tree": "(START ...)", "probability": p} or null,
+     "prefix_probability": P(a sentence starts with WORD...),
+     "kbest": [{"tree", "probability"}, ...]   (only with --kbest K)}
+
+``--plot P.png`` draws the Viterbi tree like thesis Figure 4.7.  This module also provides the
+grammar stage of ``pgm demo`` (sample from a thesis grammar, parse, re-estimate).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from . import add_output_options
+
+
+def load_grammar_file(path: str):
+    """Read a grammar file (text format or an NLTK PCFG string); errors name the file and line."""
+    from ..errors import FileFormatError
+    from ..grammar import Grammar
+
+    try:
+        from ..io import load_grammar  # engineer F's loader, when present
+    except ImportError:
+        load_grammar = None
+    if load_grammar is not None:
+        return load_grammar(path)
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(path, "no such grammar file")
+    try:
+        text = p.read_text()
+    except UnicodeDecodeError:
+        raise FileFormatError(path, "not a text file") from None
+    return Grammar.from_text(text, source=str(path))
+
+
+def register(sub):
+    p = sub.add_parser("parse", help="parse a sentence: probability, number of trees, Viterbi tree")
+    p.add_argument("grammar", metavar="GRAMMAR", help="grammar file (pgm text format or NLTK PCFG string)")
+    p.add_argument("words", metavar="WORD", nargs="*", help="the sentence, one terminal per argument")
+    p.add_argument("--kbest", type=int, default=0, metavar="K", help="also list the K most probable trees")
+    add_output_options(p, seed=False, plot=True)
+    p.set_defaults(run=run, human=human)
+    return p
+
+
+def run(args) -> dict:
+    from ..errors import ConfigError
+    from ..parse import earley, prefix_log_probability
+
+    if args.kbest < 0:
+        raise ConfigError(f"--kbest must be >= 0, got {args.kbest}")
+    grammar = load_grammar_file(args.grammar)
+    words = list(args.words)
+    forest = earley(grammar, words)
+    lp = forest.log_inside()
+    n = forest.n_trees()
+    vit = forest.viterbi()
+    out = {
+        "sentence": words,
+        "probability": math.exp(lp) if math.isfinite(lp) else 0.0,
+        "log_probability": lp if math.isfinite(lp) else None,
+        "n_trees": None if n == math.inf else n,
+        "infinite_trees": n == math.inf,
+        "viterbi": None if vit is None else {"tree": str(vit[0]), "probability": math.exp(vit[1])},
+        "prefix_probability": math.exp(prefix_log_probability(grammar, words)),
+    }
+    if args.kbest:
+        out["kbest"] = [{"tree": str(t), "probability": math.exp(v)} for t, v in forest.kbest(args.kbest)]
+    if args.plot:
+        if vit is None:
+            from ..errors import InfeasibleError
+
+            raise InfeasibleError(f"nothing to plot: {' '.join(words)!r} has no parse tree")
+        from ..treeplot import plot_tree
+
+        plot_tree(vit[0], grammar, path=args.plot, title=f"P = {out['probability']:.4g}")
+        out["plot"] = args.plot
+    return out
+
+
+def human(result: dict) -> str:
+    n = "infinitely many" if result["infinite_trees"] else str(result["n_trees"])
+    lines = [f"sentence:    {' '.join(result['sentence'])}",
+             f"probability: {result['probability']:.6g}",
+             f"trees:       {n}",
+             f"prefix:      {result['prefix_probability']:.6g} (probability that a sentence starts like this)"]
+    if result["viterbi"] is None:
+        lines.append("viterbi:     (no parse)")
+    else:
+        lines.append(f"viterbi:     {result['viterbi']['tree']}  [{result['viterbi']['probability']:.6g}]")
+    for k, item in enumerate(result.get("kbest", []), 1):
+        lines.append(f"  {k:2d}. {item['tree']}  [{item['probability']:.6g}]")
+    if result.get("plot"):
+        lines.append(f"plot:        {result['plot']}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# pgm demo stage
+# ----------------------------------------------------------------------------------------------
+GR47_TEXT = """\
+START -> MOVE (1.00)
+MOVE -> pick_near TO (0.40) | pick_far TO (0.60)
+TO -> LEFT home (0.47) | RIGHT home (0.53)
+LEFT -> close place_left open (1.00)
+RIGHT -> close place_right open (1.00)
+"""
+
+# GR 5.1 with an extra ambiguity-free start; its c-productions read as in THESIS-NOTES.md.
+GR51_TEXT = """\
+START -> A (1.00)
+A -> a A b (0.25) | c A b (0.25) | a A c (0.25) | a b (0.25)
+"""
+
+# An ambiguous grammar (several trees per sentence), so that EM has real work to do.
+AMBIGUOUS_TEXT = """\
+S -> S S (0.3) | a S b (0.2) | a (0.3) | b (0.2)
+"""
+
+
+def demo_stage(ctx) -> dict:
+    """Sample from thesis grammars, parse, and re-estimate with inside-outside.
+
+    Figures: ``parsing-tree.png`` (the Viterbi tree of a GR 4.7 sentence, like Figure 4.7) and
+    ``parsing-em.png`` (log-likelihood per EM iteration from a uniform start).
+    """
+    import torch
+
+    from inference.inside_outside import InsideOutside
+
+    from ..compiled import sample
+    from ..grammar import Grammar
+    from ..parse import earley, log_probability
+    from ..treeplot import plot_em_history, plot_tree
+
+    results = {}
+    n = 300 if ctx.quick else 3000
+    gen = torch.Generator().manual_seed(ctx.seed)
+    fits = {}
+    for name, text in (("GR 4.7", GR47_TEXT), ("GR 5.1", GR51_TEXT), ("ambiguous", AMBIGUOUS_TEXT)):
+        truth = Grammar.from_text(text)
+        batch = sample(truth, n, generator=gen, max_length=30)
+        sents = [batch.sentence(i) for i in range(n) if not bool(batch.truncated[i])]
+        start = truth.with_probs([1.0] * len(truth.productions), normalize=True)
+        res = InsideOutside(max_iterations=50 if ctx.quick else 200).fit(start, sents)
+        err = max(abs(a.prob - b.prob) for a, b in zip(res.grammar.productions, truth.productions))
+        ll_true = float(log_probability(truth, sents).sum())
+        fits[name] = res
+        results[f"{name}: max |p_fit - p_true| ({len(sents)} samples)"] = round(err, 4)
+        results[f"{name}: log-likelihood fit vs true"] = [round(res.log_likelihood, 3), round(ll_true, 3)]
+        results[f"{name}: EM iterations"] = res.iterations
+    g47 = Grammar.from_text(GR47_TEXT)
+    words = "pick_far close place_left open home".split()
+    forest = earley(g47, words)
+    tree, lp = forest.viterbi()
+    results["P(pick_far close place_left open home | GR 4.7) (thesis 0.282)"] = round(math.exp(forest.log_inside()), 6)
+    plot_tree(tree, g47, path=ctx.path("parsing-tree.png"), title="GR 4.7: Viterbi parse")
+    plot_em_history({k: r.history for k, r in fits.items()}, path=ctx.path("parsing-em.png"))
+    ctx.shared["gr47"] = g47
+    return results
