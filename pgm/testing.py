@@ -4,10 +4,16 @@ Two questions come up again and again when testing probabilistic code:
 
 * *Do sampled discrete outcomes follow the exact probabilities?* -- sentences of a grammar,
   segment labels, parse trees.  :func:`discrete_gof` returns Pearson's chi-square p-value
-  (via :func:`pyro.distributions.testing.gof.multinomial_goodness_of_fit`) after lumping rare
-  outcomes so that the chi-square approximation holds; :func:`assert_discrete_gof` raises an
-  ``AssertionError`` with a readable table when the fit is bad.  A sampled outcome whose exact
-  probability is zero fails at once (Pyro's helper would return ``inf`` for it, i.e. *pass*).
+  after lumping rare outcomes so that the chi-square approximation holds;
+  :func:`assert_discrete_gof` raises an ``AssertionError`` with a readable table when the fit
+  is bad.  It follows :func:`pyro.distributions.testing.gof.multinomial_goodness_of_fit` (same
+  use: a p-value compared with a failure rate) but fixes three traps of that helper, which is
+  why the statistic is computed here: (1) a sampled outcome of probability zero makes Pyro's
+  helper return ``inf``, i.e. *pass* -- here it fails at once; (2) Pyro's ``chi2sf`` sums a
+  truncated series and returns p ~ 1 for large statistics (chi^2 = 500 on 11 degrees of
+  freedom gives 1.0 instead of 3e-100), so a grossly wrong sampler passes -- here the survival
+  function is scipy's; (3) Pyro divides by the binomial variance n p (1 - p) but uses the
+  chi^2_{k-1} reference of Pearson's n p form -- here it is Pearson's statistic throughout.
 * *Do ProMP samples have the analytic moments?* -- :func:`assert_promp_moments` compares the
   per-step sample mean and standard deviation with :meth:`pgm.promp.ProMP.mean` and
   :meth:`~pgm.promp.ProMP.std`; the tolerances follow from the sample size (z-scores with a
@@ -101,20 +107,16 @@ def discrete_gof(samples: Iterable[Hashable], probs: Mapping[Hashable, float], *
     [0, 1] when the samples follow ``probs``, close to 0 otherwise.  A sampled outcome with
     probability zero gives 0.0.
     """
-    from pyro.distributions.testing.gof import InvalidTest, multinomial_goodness_of_fit
+    from scipy.stats import chi2
 
     keys, ps, cs, n, impossible = _bins(samples, probs, min_expected)
     if impossible:
         return 0.0
     if len(keys) < 2:
         return 1.0  # one bin holds all the mass (and, with no impossible outcome, all samples)
-    probs_t = torch.tensor(ps, dtype=torch.float64)
-    probs_t = probs_t / probs_t.sum()
-    counts_t = torch.tensor(cs, dtype=torch.float64)
-    try:
-        return float(multinomial_goodness_of_fit(probs_t, counts_t))
-    except InvalidTest as exc:
-        raise ValueError(f"too few samples for a chi-square test ({n} samples): {exc}") from None
+    total = sum(ps)
+    stat = sum((c - n * p / total) ** 2 / (n * p / total) for p, c in zip(ps, cs))
+    return float(chi2.sf(stat, len(keys) - 1))
 
 
 def assert_discrete_gof(samples: Iterable[Hashable], probs: Mapping[Hashable, float], threshold: float = 1e-3,
