@@ -243,16 +243,45 @@ def _check_x(x, graph: SegmentGraph, n_dof: int) -> torch.Tensor:
     return x.to(DTYPE)
 
 
+def _phase_stats(promps, z: torch.Tensor):
+    """Means ``(K, P, D)``, inverse Cholesky factors ``U = L^{-1}`` ``(K, P, D, D)`` and
+    ``log det(L)`` ``(K, P)`` of the per-step marginals at phases ``z`` (eq. 3.2).
+
+    Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``);
+    the basis is evaluated once per distinct basis of the library.
+    """
+    D = promps[0].n_dof
+    feats: dict = {}
+    means, covs = [], []
+    for p in promps:
+        key = p.basis
+        if key not in feats:
+            feats[key] = p.basis.basis(z)                           # (P, B)
+        phi = feats[key]
+        B = phi.shape[-1]
+        means.append(phi @ p.mean_w.reshape(D, B).T)
+        blocks = p.cov_w.reshape(D, B, D, B)
+        tmp = torch.einsum("pb,dbec->pdec", phi, blocks)            # (P, D, D, B)
+        covs.append((tmp * phi[:, None, None, :]).sum(-1) + p.obs_cov)
+    mean, cov = torch.stack(means), torch.stack(covs)
+    L = _chol(cov)
+    eye = torch.eye(D, dtype=DTYPE).expand_as(L)
+    U = torch.linalg.solve_triangular(L, eye, upper=False)
+    return mean, U, torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+
+
 def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                            translation_invariant=False, offset_scale=None,
-                           chunk_elements: int = 1 << 22) -> torch.Tensor:
+                           chunk_elements: int = 1 << 21) -> torch.Tensor:
     """``log p(s | theta_k)`` for every segment of ``graph`` and every primitive (eq. 3.1-3.2).
 
     Sample ``t`` of segment ``s_ij`` has phase ``z = (t - b_i) / (b_j - b_i)`` and density
-    ``N(x_t | mu_k(z), C_k(z))`` with ``C_k(z) = Phi_z Sigma_k Phi_z^T + Sigma_obs``.  The
-    means and Cholesky factors are computed once per distinct phase ``(m, b_j - b_i)``; then
-    every (segment, sample) pair is scored in chunks of about ``chunk_elements`` numbers by
-    gathering, and summed into its segment — no Python loop over segments or time steps.
+    ``N(x_t | mu_k(z), C_k(z))`` with ``C_k(z) = Phi_z Sigma_k Phi_z^T + Sigma_obs``.
+    Segments are sorted by their phase denominator ``d = b_j - b_i`` and processed in chunks of
+    about ``chunk_elements`` numbers: per chunk, the means and inverse Cholesky factors are
+    computed once per distinct phase ``m / d`` of its denominators, every (segment, sample) pair
+    is scored by gathering, and the pairs are summed into their segments — no Python loop over
+    segments or time steps, and memory bounded by the chunk size.
 
     ``translation_invariant="offset"`` (or ``True``): ``x_t = mu_k(z_t) + o + eps_t`` with one
     offset ``o`` per segment and prior ``N(0, S)``, ``S = diag(offset_scale^2)``, integrated out
@@ -277,80 +306,63 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     x = _check_x(x, graph, D)
     mode = _translation_mode(translation_invariant)
     K, A = len(promps), graph.n_segments
-    starts, lengths = graph.starts, graph.lengths
-    den = graph.ends - graph.starts  # >= 1
-    # --- distinct phases m / d (m = 0..d) for each distinct denominator d
-    uden, inv = torch.unique(den, return_inverse=True)
-    per = uden + 1
-    phase_off = torch.cumsum(per, 0) - per
-    P = int(per.sum())
-    rep = torch.repeat_interleave(uden, per)
-    m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
-    z = m.to(DTYPE) / rep.to(DTYPE)
-    mean = torch.stack([p.mean_at(z) for p in promps])            # (K, P, D)
-    cov = torch.stack([p.cov_at(z) for p in promps])              # (K, P, D, D)
-    L = _chol(cov)
-    eye = torch.eye(D, dtype=DTYPE).expand_as(L)
-    U = torch.linalg.solve_triangular(L, eye, upper=False)        # L^{-1}: C^{-1} = U^T U
-    half_logdet = torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (K, P)
+    den_all = graph.ends - graph.starts  # >= 1
+    order = torch.argsort(den_all, stable=True)
+    starts, lengths, den = graph.starts[order], graph.lengths[order], den_all[order]
+    # chunk boundaries: cost of a segment = its pairs + the phase table of a new denominator
+    new_den = torch.cat([torch.ones(1, dtype=torch.bool), den[1:] != den[:-1]])
+    cost = (lengths + torch.where(new_den, den + 1, torch.zeros_like(den))) * (K * D * (D + 2))
+    cum = torch.cumsum(cost, 0)
+    cut_at = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_elements + 1) * chunk_elements)
+    cuts = sorted(set([0, A] + [int(c) + 1 for c in cut_at.tolist() if 0 <= int(c) + 1 < A]))
     const = 0.5 * D * _LOG_2PI
-    seg_phase0 = phase_off[inv]                                    # (A,) first phase of each segment
-    if mode == "first-sample":
-        ref = x[starts]                                            # (A, D)
-    elif mode == "offset":
-        ref = x[starts]  # any per-segment constant: reduces cancellation, result is invariant
-    else:
-        ref = None
-
-    # --- chunk the segments so that each chunk scores about chunk_elements numbers
-    per_pair = K * D * (D + 2)
-    cum = torch.cumsum(lengths, 0)
-    budget = max(1, chunk_elements // per_pair)
-    cuts = [0]
-    total = int(cum[-1])
-    while cuts[-1] < A:
-        base = int(cum[cuts[-1] - 1]) if cuts[-1] > 0 else 0
-        nxt = int(torch.searchsorted(cum, torch.tensor(base + budget), side="right"))
-        cuts.append(min(A, max(nxt, cuts[-1] + 1)))
-    del total
-    quad_parts, h_parts = [], []
+    hs = []
     for a0, a1 in zip(cuts[:-1], cuts[1:]):
-        lens = lengths[a0:a1]
-        n = int(lens.sum())
-        sid = torch.repeat_interleave(torch.arange(a1 - a0), lens)
-        offs = torch.cumsum(lens, 0) - lens
-        within = torch.arange(n) - offs[sid]
-        t = starts[a0:a1][sid] + within
-        ph = seg_phase0[a0:a1][sid] + within
-        xt = x[t]
-        if ref is not None:
-            xt = xt - ref[a0:a1][sid]
-        r = xt[None] - mean[:, ph]                                 # (K, n, D)
-        Ug = U[:, ph]                                              # (K, n, D, D)
-        y = torch.einsum("knde,kne->knd", Ug, r)
-        q = -0.5 * (y * y).sum(-1) - half_logdet[:, ph] - const    # (K, n)
-        quad_parts.append(torch.zeros(K, a1 - a0, dtype=DTYPE).index_add(1, sid, q))
+        c_den, c_len, c_start = den[a0:a1], lengths[a0:a1], starts[a0:a1]
+        # phase table of this chunk: m / d for m = 0..d for its distinct denominators
+        uden, inv = torch.unique(c_den, return_inverse=True)
+        per = uden + 1
+        phase_off = torch.cumsum(per, 0) - per
+        P = int(per.sum())
+        m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
+        z = m.to(DTYPE) / torch.repeat_interleave(uden, per).to(DTYPE)
+        mean, U, half_logdet = _phase_stats(promps, z)
+        phase0 = phase_off[inv]
+        # (segment, sample) pairs of this chunk
+        n = int(c_len.sum())
+        sid = torch.repeat_interleave(torch.arange(a1 - a0), c_len)
+        within = torch.arange(n) - (torch.cumsum(c_len, 0) - c_len)[sid]
+        ph = phase0[sid] + within
+        xt = x[c_start[sid] + within]
+        if mode is not None:  # a per-segment reference: the naive method, or (offset) less cancellation
+            xt = xt - x[c_start][sid]
+        r = xt[None] - mean.index_select(1, ph)                     # (K, n, D)
+        Ug = U.index_select(1, ph)                                  # (K, n, D, D)
+        y = torch.einsum("knde,kne->knd", Ug, r)                    # L^{-1} r
+        q = -0.5 * (y * y).sum(-1) - half_logdet.index_select(1, ph) - const  # (K, n)
+        seg_q = torch.zeros(K, a1 - a0, dtype=DTYPE).index_add(1, sid, q)
         if mode == "offset":
-            pr = torch.einsum("knde,knd->kne", Ug, y)              # C^{-1} r
-            h_parts.append(torch.zeros(K, a1 - a0, D, dtype=DTYPE).index_add(1, sid, pr))
-    ll = torch.cat(quad_parts, 1)                                   # (K, A)
+            pr = torch.einsum("knde,knd->kne", Ug, y)               # C^{-1} r
+            h = torch.zeros(K, a1 - a0, D, dtype=DTYPE).index_add(1, sid, pr)
+            prec = U.transpose(-1, -2) @ U                          # (K, P, D, D)
+            cprec = torch.cat([torch.zeros(K, 1, D, D, dtype=DTYPE), torch.cumsum(prec, 1)], 1)
+            H = cprec[:, phase0 + c_len] - cprec[:, phase0]         # prefix sums over phases
+            LH = _chol(H)
+            v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
+            seg_q = seg_q + 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1)
+        hs.append(seg_q)
+    ll = torch.cat(hs, 1)                                            # in den order
     if mode == "offset":
-        h = torch.cat(h_parts, 1)                                   # (K, A, D)
-        # H_s = sum of precisions over the segment's phases: prefix sums over the phase table
-        prec = U.transpose(-1, -2) @ U                              # (K, P, D, D)
-        cprec = torch.cat([torch.zeros(K, 1, D, D, dtype=DTYPE), torch.cumsum(prec, 1)], 1)
-        H = cprec[:, seg_phase0 + lengths] - cprec[:, seg_phase0]   # (K, A, D, D)
-        LH = _chol(H)
-        v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
         if offset_scale is None:
             scale = (x.max(0).values - x.min(0).values).clamp(min=1e-12)
         else:
             scale = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
             if not bool((scale > 0).all()):
                 raise ConfigError("offset_scale must be positive")
-        log_det_s = 2.0 * torch.log(scale).sum()
-        ll = ll + 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - 0.5 * log_det_s
-    return ll.T.contiguous()
+        ll = ll - torch.log(scale).sum()
+    inv_order = torch.empty_like(order)
+    inv_order[order] = torch.arange(A)
+    return ll.T[inv_order]
 
 
 def segment_log_factors(graph: SegmentGraph, seg_ll: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:
