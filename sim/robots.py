@@ -87,6 +87,21 @@ class IKResult:
     iterations: int
 
 
+@contextlib.contextmanager
+def _few_threads(batch: int):
+    """Run small batched kinematics on one thread: for a few dozen configurations the intra-op
+    thread pool costs more than it saves (a lot more on a loaded machine).  Restores the setting."""
+    old = torch.get_num_threads()
+    if batch > 256 or old == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 def _build_chain(path: str):
     import pytorch_kinematics as pk
 
@@ -230,10 +245,15 @@ class Robot:
 
         Returns an :class:`IKResult`; joint limits always hold (every step is clamped).
         """
-        link = link or self.ee_link
         target_pos = torch.as_tensor(target_pos, dtype=DTYPE)
         if target_pos.shape[-1:] != (3,) or not torch.isfinite(target_pos).all():
             raise DataError(f"ik: target positions must be finite (..., 3), got shape {tuple(target_pos.shape)}")
+        with _few_threads(target_pos[..., 0].numel()):
+            return self._ik(target_pos, target_rot, q0, dofs, link or self.ee_link, max_iter, damping, tol,
+                            rot_tol, max_step, nullspace_gain, check)
+
+    def _ik(self, target_pos, target_rot, q0, dofs, link, max_iter, damping, tol, rot_tol, max_step,
+            nullspace_gain, check) -> IKResult:
         batch = target_pos.shape[:-1]
         if target_rot is not None:
             target_rot = torch.as_tensor(target_rot, dtype=DTYPE).expand(*batch, 3, 3)

@@ -1,0 +1,296 @@
+"""Simulated demonstrations with ground truth: tic-tac-toe turns and toolbox handovers (Panda).
+
+Each demonstration is a joint-space trajectory ``(T, 9)`` (7 arm joints + 2 finger joints)
+sampled every ``dt`` seconds, built from primitives:
+
+* an *arm* primitive is a smooth motion through key configurations found by inverse kinematics
+  (gripper pointing down): lift/approach points above the grasp, the grasp itself, the home pose;
+  the legs between key configurations are minimum-jerk profiles that overlap in time, so the
+  motion passes close to the approach points without stopping there (:func:`blend`);
+* a *hand* primitive opens or closes the fingers while the arm holds still.
+
+Consecutive primitives meet (the last sample of one is the first of the next), so the
+trajectories are continuous.  Variation: target positions jitter, the placed field is drawn, every
+primitive's duration is scaled at random, and Gaussian sensor noise is added.  The ground truth
+(true boundaries, the primitive names) is returned in a :class:`sim.tasks.SegmentationTask`.
+
+Tic-tac-toe (thesis §4.7.1, GR 4.6): the 4 unique turns ``pick_far close place_right open home``
+(5 observations), ``pick_near close place_right open home`` (3), ``pick_far close place_left open
+home`` (4) and ``pick_near close place_left open home`` (3).  Toolbox (§4.7.2, GR 4.8): the three
+orders of handing over 4 boards and 4 screws, each handover ``take_X close_X give_X open_X home``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from pgm.errors import ConfigError
+
+from . import robots as _robots
+from . import scenes as _scenes
+from .tasks import SegmentationTask
+
+DTYPE = torch.float64
+DT = 0.02  # 50 Hz
+
+#: the tic-tac-toe turns of GR 4.6 and how often each was observed
+TICTACTOE_TURNS = (
+    (("pick_far", "close", "place_right", "open", "home"), 5),
+    (("pick_near", "close", "place_right", "open", "home"), 3),
+    (("pick_far", "close", "place_left", "open", "home"), 4),
+    (("pick_near", "close", "place_left", "open", "home"), 3),
+)
+#: the three toolbox orders of §4.7.2 (S = screw, B = board)
+TOOLBOX_ORDERS = ("SBSBSBSB", "BSBSBSBS", "BBSBSBSS")
+
+CATEGORIES = {"arm": list(range(7)), "hand": [7, 8]}
+PRIMITIVE_CATEGORY = {
+    "pick_near": "arm", "pick_far": "arm", "place_left": "arm", "place_right": "arm", "home": "arm",
+    "close": "hand", "open": "hand",
+    "take_board": "arm", "take_screw": "arm", "give_board": "arm", "give_screw": "arm",
+    "close_board": "hand", "close_screw": "hand", "open_board": "hand", "open_screw": "hand",
+}
+# nominal durations in seconds
+DURATION = {"pick": 1.4, "place": 1.8, "home": 1.4, "hand": 0.6, "take": 1.4, "give": 1.6}
+FINGER_OPEN = 0.04
+FINGER_CLOSED = {"stone": _scenes.STONE_RADIUS - 0.002, "board": 0.008, "screw": 0.004}
+NOISE_STD = 5e-4  # rad / m of additive sensor noise
+TASKS = ("tictactoe", "toolbox")
+
+__all__ = ["make_demos", "blend", "min_jerk", "assemble", "TICTACTOE_TURNS", "TOOLBOX_ORDERS", "CATEGORIES"]
+
+
+def min_jerk(s: torch.Tensor) -> torch.Tensor:
+    """Minimum-jerk time scaling ``10 s³ − 15 s⁴ + 6 s⁵`` of ``s`` clamped to [0, 1]."""
+    s = s.clamp(0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def blend(waypoints: torch.Tensor, n_samples: int, overlap: float = 0.35) -> torch.Tensor:
+    """A smooth path ``(n_samples, D)`` from ``waypoints[0]`` to ``waypoints[-1]``.
+
+    Leg ``k`` (``waypoints[k] → waypoints[k+1]``) is a minimum-jerk displacement over a window;
+    consecutive windows overlap by the fraction ``overlap``, so the path rounds the intermediate
+    waypoints instead of stopping at them.  Starts and ends at rest, exactly at the end points.
+    """
+    W = waypoints.shape[0]
+    if W < 2:
+        raise ConfigError("blend needs at least two waypoints")
+    legs = W - 1
+    # windows [a_k, a_k + L] with a_k = k (1 - overlap) L, the last ending at 1
+    L = 1.0 / (1 + (legs - 1) * (1 - overlap))
+    t = torch.linspace(0, 1, n_samples, dtype=DTYPE)
+    out = waypoints[0].expand(n_samples, -1).clone()
+    for k in range(legs):
+        a = k * (1 - overlap) * L
+        out = out + min_jerk((t - a) / L).unsqueeze(-1) * (waypoints[k + 1] - waypoints[k])
+    out[-1] = waypoints[-1]
+    return out
+
+
+def assemble(pieces: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Concatenate primitive trajectories that meet end to start.
+
+    ``pieces[k]`` has ``n_k + 1`` samples whose first equals the last of ``pieces[k-1]``.  Returns
+    ``(x (T, D), boundaries (K-1,))``: primitive ``k`` covers the half-open ``[b_k, b_{k+1})``
+    (the last includes the final sample), the shared sample starting the next primitive.
+    """
+    parts = [pieces[0]] + [p[1:] for p in pieces[1:]]
+    lengths = torch.tensor([p.shape[0] - 1 for p in pieces])
+    boundaries = torch.cumsum(lengths, 0)[:-1]
+    return torch.cat(parts, 0), boundaries.long()
+
+
+class _Generator:
+    """Shared machinery: the arm, IK with the gripper pointing down, random variation."""
+
+    def __init__(self, seed: int, dt: float, noise: float):
+        self.robot = _robots.panda()
+        self.g = torch.Generator().manual_seed(int(seed))
+        self.dt = dt
+        self.noise = noise
+        self.down = _robots.rotation_down()
+        self.lift = torch.tensor([0.0, 0.0, _scenes.APPROACH_HEIGHT], dtype=DTYPE)
+
+    def uniform(self, lo, hi, shape=()):
+        return lo + (hi - lo) * torch.rand(shape, generator=self.g, dtype=DTYPE)
+
+    def n_samples(self, kind: str) -> int:
+        return max(8, int(round(DURATION[kind] * float(self.uniform(0.8, 1.25)) / self.dt)))
+
+    def ik(self, targets: torch.Tensor, q0=None) -> torch.Tensor:
+        """Arm configurations for positions ``(M, 3)`` (fingers open), gripper down."""
+        return self.robot.ik(targets, self.down, q0=q0).q
+
+    def grasp_and_above(self, targets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        above = self.ik(targets + self.lift)
+        return self.ik(targets, q0=above), above
+
+    def arm_motion(self, waypoints: list[torch.Tensor], kind: str, fingers: float) -> torch.Tensor:
+        w = torch.stack(waypoints).clone()
+        w[:, 7:] = fingers
+        return blend(w, self.n_samples(kind) + 1)
+
+    def hand_motion(self, q: torch.Tensor, start: float, end: float) -> torch.Tensor:
+        n = self.n_samples("hand") + 1
+        x = q.expand(n, -1).clone()
+        s = min_jerk(torch.linspace(0, 1, n, dtype=DTYPE)).unsqueeze(-1)
+        x[:, 7:] = start + s * (end - start)
+        return x
+
+    def finish(self, pieces: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        x, b = assemble(pieces)
+        x = x + self.noise * torch.randn(x.shape, generator=self.g, dtype=DTYPE)
+        x = self.robot.clamp(x)
+        return x, b
+
+
+def _jitter(g: _Generator, site: torch.Tensor, radius: float = 0.02) -> torch.Tensor:
+    d = g.uniform(-radius, radius, (2,))
+    return site + torch.cat([d, torch.zeros(1, dtype=DTYPE)])
+
+
+def _home() -> torch.Tensor:
+    home = _robots.panda().rest.clone()
+    home[7:] = FINGER_OPEN
+    return home
+
+
+def _tictactoe_turn(g: _Generator, labels, grasp, above) -> tuple[torch.Tensor, torch.Tensor]:
+    """One turn ``pick_* close place_* open home`` from the key configurations of its stone
+    (index 0) and its field (index 1)."""
+    home = _home()
+    closed = FINGER_CLOSED["stone"]
+    pieces = [g.arm_motion([home, above[0], grasp[0]], "pick", FINGER_OPEN)]
+    pieces.append(g.hand_motion(pieces[-1][-1], FINGER_OPEN, closed))
+    pieces.append(g.arm_motion([pieces[-1][-1], above[0], above[1], grasp[1]], "place", closed))
+    pieces.append(g.hand_motion(pieces[-1][-1], closed, FINGER_OPEN))
+    pieces.append(g.arm_motion([pieces[-1][-1], above[1], home], "home", FINGER_OPEN))
+    return g.finish(pieces)
+
+
+def _toolbox_demo(g: _Generator, order: str, grasp, above) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+    """One toolbox demonstration: a handover per letter of ``order`` (B board, S screw); key
+    configurations ``grasp/above[2k]`` for the part, ``[2k+1]`` for the handover point."""
+    home = _home()
+    pieces, labels = [], []
+    for k, part in enumerate(order):
+        name = "board" if part == "B" else "screw"
+        closed = FINGER_CLOSED[name]
+        start = pieces[-1][-1] if pieces else home
+        pieces.append(g.arm_motion([start, above[2 * k], grasp[2 * k]], "take", FINGER_OPEN))
+        pieces.append(g.hand_motion(pieces[-1][-1], FINGER_OPEN, closed))
+        pieces.append(g.arm_motion([pieces[-1][-1], above[2 * k], grasp[2 * k + 1]], "give", closed))
+        pieces.append(g.hand_motion(pieces[-1][-1], closed, FINGER_OPEN))
+        pieces.append(g.arm_motion([pieces[-1][-1], above[2 * k + 1], home], "home", FINGER_OPEN))
+        labels += [f"take_{name}", f"close_{name}", f"give_{name}", f"open_{name}", "home"]
+    x, b = g.finish(pieces)
+    return x, b, labels
+
+
+def _tictactoe(seed: int, n: int | None, dt: float, noise: float) -> SegmentationTask:
+    g = _Generator(seed, dt, noise)
+    plan = [k for k, (_, count) in enumerate(TICTACTOE_TURNS) for _ in range(count)]
+    if n is not None:
+        if n < 1:
+            raise ConfigError(f"n must be positive, got {n}")
+        # n observations in the thesis' proportions 5:3:4:3 (cycled)
+        plan = [plan[i % len(plan)] for i in range(n)]
+    order = torch.randperm(len(plan), generator=g.g).tolist()
+    plan = [plan[i] for i in order]
+    fields = _scenes.field_positions()
+    info, targets = [], []
+    for k in plan:
+        seq = TICTACTOE_TURNS[k][0]
+        supply = "near" if seq[0] == "pick_near" else "far"
+        stone = _jitter(g, _scenes.site_position(supply))
+        column = 0 if seq[2] == "place_left" else 2
+        field = 3 * int(torch.randint(0, 3, (), generator=g.g)) + column
+        targets += [stone, fields[field]]
+        info.append({"sequence": k, "supply": supply, "field": field, "stone": stone.tolist()})
+    grasp, above = g.grasp_and_above(torch.stack(targets))  # one batched IK for all turns
+    demos, bounds, labels = [], [], []
+    for i, k in enumerate(plan):
+        x, b = _tictactoe_turn(g, TICTACTOE_TURNS[k][0], grasp[2 * i: 2 * i + 2], above[2 * i: 2 * i + 2])
+        demos.append(x)
+        bounds.append(b)
+        labels.append(list(TICTACTOE_TURNS[k][0]))
+    return SegmentationTask(
+        name="tictactoe", demos=demos, true_boundaries=bounds, true_labels=labels, dt=dt,
+        dof_names=_robots.panda().joint_names,
+        meta={"categories": {k: list(v) for k, v in CATEGORIES.items()}, "primitive_category": dict(PRIMITIVE_CATEGORY),
+              "turns": info, "sequence_ids": plan, "seed": seed, "robot": "panda"},
+    )
+
+
+def _toolbox(seed: int, n: int | None, dt: float, noise: float) -> SegmentationTask:
+    g = _Generator(seed, dt, noise)
+    n = len(TOOLBOX_ORDERS) if n is None else n
+    if n < 1:
+        raise ConfigError(f"n must be positive, got {n}")
+    orders = [TOOLBOX_ORDERS[i % len(TOOLBOX_ORDERS)] for i in range(n)]
+    handover = _scenes.site_position("handover")
+    targets = []
+    for order in orders:
+        for part in order:
+            targets.append(_jitter(g, _scenes.site_position("far" if part == "B" else "near")))
+            targets.append(_jitter(g, handover, 0.03))
+    grasp, above = g.grasp_and_above(torch.stack(targets))  # one batched IK for everything
+    demos, bounds, labels = [], [], []
+    offset = 0
+    for order in orders:
+        m = 2 * len(order)
+        x, b, lab = _toolbox_demo(g, order, grasp[offset: offset + m], above[offset: offset + m])
+        offset += m
+        demos.append(x)
+        bounds.append(b)
+        labels.append(lab)
+    return SegmentationTask(
+        name="toolbox", demos=demos, true_boundaries=bounds, true_labels=labels, dt=dt,
+        dof_names=_robots.panda().joint_names,
+        meta={"categories": {k: list(v) for k, v in CATEGORIES.items()}, "primitive_category": dict(PRIMITIVE_CATEGORY),
+              "orders": orders, "seed": seed, "robot": "panda"},
+    )
+
+
+def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT, noise: float = NOISE_STD) -> SegmentationTask:
+    """Simulated Panda demonstrations with ground truth.
+
+    Parameters
+    ----------
+    task: ``"tictactoe"`` (15 turns: the 4 sequences of GR 4.6 observed 5, 3, 4 and 3 times, in
+        random order) or ``"toolbox"`` (the 3 handover orders of §4.7.2, 40 primitives each).
+    seed: random seed (targets, durations, order, noise).
+    n: number of demonstrations (default 15 / 3); tic-tac-toe keeps the 5:3:4:3 proportions
+        cyclically, toolbox cycles through the orders.
+    dt: sampling interval (s); noise: standard deviation of the additive sensor noise.
+
+    Returns a :class:`~sim.tasks.SegmentationTask` whose ``demos`` are ``(T_i, 9)`` float64,
+    ``true_boundaries`` the interior primitive boundaries, ``true_labels`` the primitive names,
+    and ``meta["categories"] == {"arm": [0..6], "hand": [7, 8]}``.
+    """
+    if task == "tictactoe":
+        return _tictactoe(seed, n, dt, noise)
+    if task == "toolbox":
+        return _toolbox(seed, n, dt, noise)
+    raise ConfigError(f"unknown demonstration task {task!r} (known: {', '.join(TASKS)})")
+
+
+def sequences(task: SegmentationTask) -> list[tuple[str, ...]]:
+    """The true primitive sequences of a task's demonstrations (input to grammar induction)."""
+    return [tuple(lab) for lab in task.true_labels]
+
+
+def segments_by_label(task: SegmentationTask) -> dict[str, list[torch.Tensor]]:
+    """Cut every demonstration at its true boundaries: ``{label: [(T_s, D) tensors]}``.
+
+    Each segment includes the shared sample that starts the next primitive, so the pieces can be
+    fed directly to :meth:`pgm.promp.ProMP.fit`.
+    """
+    out: dict[str, list[torch.Tensor]] = {}
+    for x, b, labels in zip(task.demos, task.true_boundaries, task.true_labels):
+        edges = [0] + b.tolist() + [x.shape[0] - 1]
+        for k, label in enumerate(labels):
+            out.setdefault(label, []).append(x[edges[k]: edges[k + 1] + 1])
+    return out
+

@@ -1,0 +1,134 @@
+"""Simulated demonstrations: counts, continuity, and labels that line up with boundaries."""
+
+from collections import Counter
+
+import pytest
+import torch
+
+from pgm.errors import ConfigError
+from sim import demos, robots, scenes
+
+F64 = torch.float64
+
+GR46 = {
+    ("pick_far", "close", "place_right", "open", "home"): 5,
+    ("pick_near", "close", "place_right", "open", "home"): 3,
+    ("pick_far", "close", "place_left", "open", "home"): 4,
+    ("pick_near", "close", "place_left", "open", "home"): 3,
+}
+
+
+@pytest.fixture(scope="module")
+def ttt():
+    return demos.make_demos("tictactoe", seed=3)
+
+
+@pytest.fixture(scope="module")
+def ttt_clean():
+    return demos.make_demos("tictactoe", seed=4, noise=0.0)
+
+
+@pytest.fixture(scope="module")
+def toolbox():
+    return demos.make_demos("toolbox", seed=5, noise=0.0)
+
+
+def test_tictactoe_counts_are_the_thesis_observations(ttt):
+    assert len(ttt.demos) == 15
+    assert Counter(tuple(l) for l in ttt.true_labels) == GR46
+    assert ttt.meta["categories"] == {"arm": list(range(7)), "hand": [7, 8]}
+    for x, b, lab in zip(ttt.demos, ttt.true_boundaries, ttt.true_labels):
+        assert x.dtype == F64 and x.shape[1] == 9
+        assert b.dtype == torch.long and len(b) == len(lab) - 1
+        assert (b[1:] > b[:-1]).all() and b[0] > 0 and b[-1] < x.shape[0] - 1
+
+
+def test_toolbox_orders(toolbox):
+    assert len(toolbox.demos) == 3
+    for lab, order in zip(toolbox.true_labels, demos.TOOLBOX_ORDERS):
+        assert len(lab) == 40
+        parts = "".join("B" if l == "take_board" else "S" for l in lab if l.startswith("take_"))
+        assert parts == order
+        for k in range(8):
+            name = "board" if order[k] == "B" else "screw"
+            assert lab[5 * k: 5 * k + 5] == [f"take_{name}", f"close_{name}", f"give_{name}", f"open_{name}", "home"]
+    assert sorted(set(demos.TOOLBOX_ORDERS)) == ["BBSBSBSS", "BSBSBSBS", "SBSBSBSB"]
+
+
+@pytest.mark.parametrize("which, noise", [("ttt", demos.NOISE_STD), ("ttt_clean", 0.0), ("toolbox", 0.0)])
+def test_demonstrations_are_continuous(which, noise, request):
+    task = request.getfixturevalue(which)
+    for x, b in zip(task.demos, task.true_boundaries):
+        step = (x[1:] - x[:-1]).abs().amax(-1)  # (T-1,)
+        assert step.max() < 0.1  # no jumps anywhere: < 5 rad/s at 50 Hz
+        # at the boundaries the motion is at rest (primitives start and end with zero velocity),
+        # up to the sensor noise (differences of two samples: std sqrt(2) noise, 9 DoFs)
+        assert step[b - 1].max() < 1e-3 + 8 * noise and step[b].max() < 1e-3 + 8 * noise
+
+
+def _segments(task, i):
+    x, b = task.demos[i], task.true_boundaries[i]
+    edges = [0] + b.tolist() + [x.shape[0] - 1]
+    return [(task.true_labels[i][k], x[edges[k]: edges[k + 1] + 1]) for k in range(len(edges) - 1)]
+
+
+def test_labels_line_up_with_boundaries(ttt_clean, toolbox):
+    """Arm segments move the arm and not the fingers, hand segments the reverse, and every arm
+    segment ends where its label says (forward kinematics of its last sample)."""
+    arm = robots.panda()
+    fields = scenes.field_positions()
+    home_pos = arm.fk(arm.rest)[0]
+    for task in (ttt_clean, toolbox):
+        for i in range(len(task.demos)):
+            for label, seg in _segments(task, i):
+                moved_arm = (seg[:, :7] - seg[0, :7]).abs().max()
+                moved_hand = (seg[:, 7:] - seg[0, 7:]).abs().max()
+                if task.meta["primitive_category"][label] == "arm":
+                    assert moved_arm > 0.05 and moved_hand < 1e-9, label
+                else:
+                    assert moved_arm < 1e-9 and moved_hand > 0.005, label
+                end = arm.fk(seg[-1])[0]
+                if label in ("pick_near", "pick_far", "take_screw", "take_board"):
+                    site = scenes.site_position("near" if label in ("pick_near", "take_screw") else "far")
+                    assert (end - site)[:2].norm() < 0.03 and abs(end[2] - site[2]) < 1e-3, label
+                elif label in ("place_left", "place_right"):
+                    col = 0 if label == "place_left" else 2
+                    d = (fields - end).norm(dim=-1)
+                    assert int(d.argmin()) % 3 == col and d.min() < 1e-3, label
+                elif label in ("give_board", "give_screw"):
+                    assert (end - scenes.site_position("handover")).norm() < 0.06
+                elif label == "home":
+                    assert (end - home_pos).norm() < 1e-6
+                elif label.startswith("close"):
+                    assert seg[-1, 7] < demos.FINGER_OPEN - 0.01
+
+
+def test_seeds_and_sizes():
+    a = demos.make_demos("tictactoe", seed=1, n=4)
+    b = demos.make_demos("tictactoe", seed=1, n=4)
+    c = demos.make_demos("tictactoe", seed=2, n=4)
+    assert len(a.demos) == 4
+    assert all(torch.equal(x, y) for x, y in zip(a.demos, b.demos))
+    assert not all(x.shape == y.shape and torch.equal(x, y) for x, y in zip(a.demos, c.demos))
+    assert len(demos.make_demos("toolbox", seed=0, n=1).demos) == 1
+
+
+def test_unknown_task_and_bad_n():
+    with pytest.raises(ConfigError, match="unknown demonstration task"):
+        demos.make_demos("chess")
+    with pytest.raises(ConfigError):
+        demos.make_demos("tictactoe", n=0)
+
+
+def test_segments_by_label_feed_promp_fit(ttt_clean):
+    from pgm.promp import ProMP
+
+    segs = demos.segments_by_label(ttt_clean)
+    assert set(segs) == {"pick_near", "pick_far", "close", "place_left", "place_right", "open", "home"}
+    assert len(segs["home"]) == 15 and len(segs["pick_far"]) == 9
+    promp = ProMP.fit(segs["pick_far"], n_basis=8)
+    mean = promp.mean(50)
+    # the mean pick motion starts at home and ends above the table at the far supply
+    arm = robots.panda()
+    assert (arm.fk(mean[0])[0] - arm.fk(arm.rest)[0]).norm() < 0.02
+    assert (arm.fk(mean[-1])[0] - scenes.site_position("far")).norm() < 0.03
