@@ -106,6 +106,38 @@ class GrammarScorer:
         return Score(g, ll if self.likelihood else 0.0, float(prior.log_prob(g)))
 
 
+def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
+    """Drop productions whose (re-estimated) probability is at most ``tol``, then the
+    nonterminals left without productions or unreachable from the start symbol.
+
+    After inside-outside, a production with probability 0 is used by no parse of the data; the
+    pruned grammar has the same likelihood and produces only what the data supports.
+    """
+    keep = {p.key for p in grammar.productions if p.prob > tol}
+    while True:
+        alive = {lhs for lhs, _ in keep}
+        new = {(lhs, rhs) for lhs, rhs in keep
+               if all(s in alive or s in grammar.terminal_index for s in rhs)}
+        reach, stack = {grammar.start}, [grammar.start]
+        while stack:
+            a = stack.pop()
+            for lhs, rhs in new:
+                if lhs == a:
+                    for s in rhs:
+                        if s in alive and s not in reach:
+                            reach.add(s)
+                            stack.append(s)
+        new = {(lhs, rhs) for lhs, rhs in new if lhs in reach}
+        if new == keep:
+            break
+        keep = new
+    if not any(lhs == grammar.start for lhs, _ in keep):
+        return grammar
+    if len(keep) == len(grammar.productions):
+        return grammar
+    return Grammar([p for p in grammar.productions if p.key in keep], grammar.start, normalize=True)
+
+
 def _canon_prod(colour, p: Production):
     return (colour[p.lhs], tuple(("N", colour[s]) if s in colour else ("T", s) for s in p.rhs))
 
@@ -230,6 +262,11 @@ class GrammarMH:
     def scorer(self, sequences) -> GrammarScorer:
         return GrammarScorer(sequences, self.prior, likelihood=self.likelihood, parameters=self.parameters)
 
+    @staticmethod
+    def _pruned(scorer: GrammarScorer, sc: Score) -> Score:
+        g = prune_unused(sc.grammar)
+        return sc if g is sc.grammar else scorer.score(g)
+
     def fit(self, sequences: Sequence[Sequence[str]], init: Grammar | None = None, *, seed: int | None = None,
             scorer: GrammarScorer | None = None) -> InductionResult:
         """Run the chain from ``init`` (default: the least-general grammar, GR 4.6)."""
@@ -243,7 +280,7 @@ class GrammarMH:
         current = init if init is not None else least_general_grammar(seqs)
         cur = scorer.score(current)
         initial = cur
-        best, best_step = cur, 0
+        best, best_step = self._pruned(scorer, cur), 0
         history: list[StepRecord] = []
         n_acc = 0
         for i in progress(range(self.steps), total=self.steps, desc="grammar MH"):
@@ -258,11 +295,12 @@ class GrammarMH:
             log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
             accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
                 log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
+            cand = self._pruned(scorer, new)
+            if cand.log_posterior > best.log_posterior:
+                best, best_step = cand, i + 1
             if accepted:
                 cur = new
                 n_acc += 1
-                if new.log_posterior > best.log_posterior:
-                    best, best_step = new, i + 1
             history.append(StepRecord(i + 1, move.op, accepted, new.log_posterior, new.log_likelihood,
                                       new.log_prior, lq_f, lq_r, t,
                                       new.grammar if self.keep_grammars else None, cur.log_posterior))
@@ -301,7 +339,7 @@ class BeamSearch:
         start = init if init is not None else least_general_grammar(seqs)
         s0 = scorer.score(start)
         beam = [s0]
-        best, best_it = s0, 0
+        best, best_it = GrammarMH._pruned(scorer, s0), 0
         seen = {canonical_form(start)[0]}
         history = []
         stale = 0
@@ -325,8 +363,9 @@ class BeamSearch:
             beam = candidates[:self.width]
             history.append(StepRecord(it, "beam", True, beam[0].log_posterior, beam[0].log_likelihood,
                                       beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
-            if beam[0].log_posterior > best.log_posterior:
-                best, best_it, stale = beam[0], it, 0
+            top = GrammarMH._pruned(scorer, beam[0])
+            if top.log_posterior > best.log_posterior:
+                best, best_it, stale = top, it, 0
             else:
                 stale += 1
                 if stale >= self.patience:

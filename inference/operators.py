@@ -50,6 +50,7 @@ import torch
 from pyro import poutine
 from torch.distributions import constraints
 
+from pgm.connectivity import UNRESTRICTED, Connectivity
 from pgm.errors import ConfigError
 from pgm.grammar import Grammar, Production
 
@@ -59,34 +60,8 @@ Rhs = tuple[str, ...]
 
 
 # ---------------------------------------------------------------------------------------------
-# Connectivity of terminals
+# Connectivity of grammars (Connectivity itself lives in pgm.connectivity)
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Connectivity:
-    """Which primitive may follow which: ``successors[a]`` = Con→(a) (§4.4).
-
-    ``successors=None`` means unrestricted (every pair connectible).  Terminals that do not
-    appear as keys are unrestricted too (e.g. symbols that are not primitives of the library).
-    Build one from ProMPs with :func:`pgm.connectivity.connectivity`.
-    """
-
-    successors: Mapping[str, frozenset] | None = None
-
-    def connectible(self, a: str, b: str) -> bool:
-        if self.successors is None or a not in self.successors or b not in self.successors:
-            return True
-        return b in self.successors[a]
-
-    def con_next(self, a: str, universe: Sequence[str]) -> frozenset:
-        """Con→(a) within ``universe``."""
-        return frozenset(b for b in universe if self.connectible(a, b))
-
-    def con_prev(self, b: str, universe: Sequence[str]) -> frozenset:
-        """Con←(b) within ``universe``."""
-        return frozenset(a for a in universe if self.connectible(a, b))
-
-
-UNRESTRICTED = Connectivity(None)
 
 
 def first_last_sets(grammar: Grammar) -> tuple[dict[str, frozenset], dict[str, frozenset]]:
