@@ -278,3 +278,82 @@ def test_bad_inputs():
         dist.log_prob(x)
     with pytest.raises(ConfigError):
         SegmentedTrajectory(graph, random_library(K=2), translation_invariant="rotation")
+
+
+# ---- translation invariance ------------------------------------------------------------------
+
+STROKES = [
+    lambda u: torch.stack([u, -0.5 * u], -1),
+    lambda u: 0.5 * torch.stack([torch.sin(math.pi * u), 1 - torch.cos(math.pi * u)], -1),
+    lambda u: torch.stack([0.3 * torch.sin(2 * math.pi * u), u], -1),
+]
+
+
+def _stroke(k, n, g):
+    u = torch.arange(n + 1, dtype=F64) / n
+    c = STROKES[k](u) * (1 + 0.08 * torch.randn(2, dtype=F64, generator=g))
+    return c - c[0]
+
+
+def _stroke_library(g, centre, noise=0.005):
+    promps = []
+    for k in range(len(STROKES)):
+        trajs = []
+        for _ in range(25):
+            c = _stroke(k, int(torch.randint(40, 71, (1,), generator=g)), g)
+            c = c + noise * torch.randn(c.shape, dtype=F64, generator=g)
+            trajs.append(c - (c.mean(0) if centre == "mean" else c[0]))
+        promps.append(ProMP.fit(trajs, n_basis=8, cov_reg=1e-6))
+    return Library(tuple(promps))
+
+
+def _word(g, n_seg=4, noise=0.005):
+    """Continuous pen path of n_seg strokes at a random place, with 2 false candidates per stroke."""
+    pos = 10 * torch.rand(2, dtype=F64, generator=g) - 5
+    parts, bounds, cands, t = [], [], set(), 0
+    for i in range(n_seg):
+        n = int(torch.randint(40, 71, (1,), generator=g))
+        c = _stroke(int(torch.randint(0, 3, (1,), generator=g)), n, g)
+        parts.append((c if i == n_seg - 1 else c[:-1]) + pos)
+        pos = pos + c[-1]
+        if i:
+            bounds.append(t)
+            cands.add(t)
+        for _ in range(2):
+            cands.add(t + int(torch.randint(8, n - 8, (1,), generator=g)))
+        t += n
+    x = torch.cat(parts)
+    return x + noise * torch.randn(x.shape, dtype=F64, generator=g), bounds, sorted(cands)
+
+
+def test_offset_mode_is_invariant_to_shifting_a_segment():
+    g = torch.Generator().manual_seed(12)
+    lib = _stroke_library(g, "mean")
+    x, bounds, cands = _word(g)
+    graph = SegmentGraph(x.shape[0], cands)
+    ll = segment_log_likelihood(x, graph, lib, translation_invariant="offset", offset_scale=3.0)
+    s = graph.segment_index(1, 3)
+    a, b = int(graph.starts[s]), int(graph.stops[s])
+    shifted = x.clone()
+    shifted[a:b] += torch.tensor([40.0, -25.0], dtype=F64)
+    ll2 = segment_log_likelihood(shifted, graph, lib, translation_invariant="offset", offset_scale=3.0)
+    torch.testing.assert_close(ll2[s], ll[s], rtol=1e-9, atol=1e-9)
+    # shifting the whole demonstration changes nothing at all
+    d = SegmentedTrajectory(graph, lib, translation_invariant=True, offset_scale=3.0)
+    moved = x + torch.tensor([123.0, -77.0], dtype=F64)
+    assert abs(float(d.log_prob(moved) - d.log_prob(x))) < 1e-8
+    # ... while the absolute model does care
+    d_abs = SegmentedTrajectory(graph, lib)
+    assert abs(float(d_abs.log_prob(moved) - d_abs.log_prob(x))) > 1.0
+
+
+def test_offset_mode_recovers_boundaries_without_over_segmentation():
+    g = torch.Generator().manual_seed(13)
+    lib = _stroke_library(g, "mean")
+    for _ in range(4):
+        x, bounds, cands = _word(g)
+        d = SegmentedTrajectory(SegmentGraph(x.shape[0], cands), lib, translation_invariant="offset", offset_scale=5.0)
+        post = d.posterior(x)
+        assert [s[0] for s in post.map()[1:]] == bounds
+        # the posterior expects as many transitions as there are, not more
+        assert abs(float(post.alpha.sum()) - 1 - len(bounds)) < 0.05
