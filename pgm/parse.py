@@ -39,9 +39,9 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from .errors import GrammarError
+from .errors import GrammarError, InfeasibleError
 from .grammar import Grammar
-from .semiring import NEG_INF, Hypergraph
+from .semiring import NEG_INF, Hypergraph, _solve_log, _tarjan
 from .tree import Tree
 
 __all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests"]
@@ -327,54 +327,123 @@ class Forest:
 
     Build with :func:`earley`.  Attributes: ``grammar``, ``sentence`` (tuple of terminals),
     ``n_nodes`` and ``n_edges`` (the forest's size), ``recognized`` (the sentence has a tree).
-    Every method is a pass over the compiled forest; results are cached.
+    Inside and Viterbi run as scalar passes in topological order for small forests and as the
+    vectorised :class:`~pgm.semiring.Hypergraph` passes for large ones (outside and expected
+    counts always vectorised); results are cached.
     """
+
+    #: forests with more edges than this use the vectorised passes for inside and Viterbi
+    VECTORISE_ABOVE = 3000
 
     def __init__(self, grammar: Grammar, sentence: tuple[str, ...], cg: _Compiled, chart: _Chart):
         self.grammar = grammar
         self.sentence = sentence
         self._cg = cg
         n = len(sentence)
-        root_key = ("N", cg.start, 0, n)
         self.recognized = n > 0 and (cg.start, 0) in chart.done[n]
         b = _Builder(chart)
         if self.recognized:
-            b.node(root_key)
+            b.node(("N", cg.start, 0, n))
             b.run()
         self._keys = b.keys
-        raw1 = np.array(b.c1, dtype=np.int64)
-        raw2 = np.array(b.c2, dtype=np.int64)
-        self._hg = Hypergraph(len(b.keys), b.head, np.maximum(raw1, 0), np.maximum(raw2, 0), b.prod,
-                              [1] if self.recognized else [], np.zeros(len(b.keys), dtype=np.int64))
-        # Raw children (terminal codes kept) in the hypergraph's edge order, for building trees.
-        perm = self._hg.permutation
-        self._raw1, self._raw2 = raw1[perm], raw2[perm]
-        self._w = self._hg.edge_weights(cg.log_probs)
+        self._raw1, self._raw2, self._prod = b.c1, b.c2, b.prod
+        self._c1 = [x if x > 0 else 0 for x in b.c1]
+        self._c2 = [x if x > 0 else 0 for x in b.c2]
+        self._head = b.head
+        lp = cg.log_probs
+        self._w = [float(lp[p]) if p >= 0 else 0.0 for p in b.prod]
+        inc: list[list[int]] = [[] for _ in self._keys]
+        for e, h in enumerate(b.head):
+            inc[h].append(e)
+        self._inc = inc
+        kids: list[list[int]] = [[] for _ in self._keys]
+        for h, a, c in zip(b.head, self._c1, self._c2):
+            if a:
+                kids[h].append(a)
+            if c:
+                kids[h].append(c)
+        self._comps = _tarjan(len(self._keys), kids)  # children before parents
+        self._cyclic = [len(c) > 1 or c[0] in kids[c[0]] for c in self._comps]
         self._cache: dict = {}
 
     # -- sizes ---------------------------------------------------------------------------------
     @property
     def n_nodes(self) -> int:
         """Number of forest nodes (excluding the unit node)."""
-        return self._hg.n_nodes - 1
+        return len(self._keys) - 1
 
     @property
     def n_edges(self) -> int:
         """Number of packed edges (ways of building a node from its children)."""
-        return self._hg.n_edges
+        return len(self._head)
 
     def __repr__(self) -> str:
         return f"Forest({len(self.sentence)} terminals, {self.n_nodes} nodes, {self.n_edges} edges)"
 
+    # -- compiled (vectorised) view -------------------------------------------------------------
+    def _hypergraph(self) -> Hypergraph:
+        if "hg" not in self._cache:
+            hg = Hypergraph(len(self._keys), self._head, self._c1, self._c2, self._prod,
+                            [1] if self.recognized else [], np.zeros(len(self._keys), dtype=np.int64))
+            self._cache["hg"] = (hg, hg.edge_weights(self._cg.log_probs))
+        return self._cache["hg"]
+
+    def _cycle_parts(self, comp):
+        members = np.array(sorted(comp), dtype=np.int64)
+        local = {v: k for k, v in enumerate(members.tolist())}
+        ext_b, hl, cl, es = [], [], [], []
+        for v in members.tolist():
+            for e in self._inc[v]:
+                a, c = self._c1[e], self._c2[e]
+                inner = a if a in local else (c if c in local else None)
+                if inner is not None:
+                    hl.append(local[v])
+                    cl.append(local[inner])
+                    es.append(e)
+                else:
+                    ext_b.append((local[v], e))
+        return members, local, ext_b, np.array(hl, dtype=np.int64), np.array(cl, dtype=np.int64), es
+
     # -- inside / outside ----------------------------------------------------------------------
-    def _inside(self) -> np.ndarray:
-        if "inside" not in self._cache:
-            self._cache["inside"] = self._hg.inside(self._w)
-        return self._cache["inside"]
+    def _inside(self) -> list[float]:
+        if "inside" in self._cache:
+            return self._cache["inside"]
+        if self.n_edges > self.VECTORISE_ABOVE:
+            hg, w = self._hypergraph()
+            ins = hg.inside(w).tolist()
+        else:
+            ins = [NEG_INF] * len(self._keys)
+            ins[0] = 0.0
+            w, c1, c2, inc = self._w, self._c1, self._c2, self._inc
+            exp, log = math.exp, math.log
+            for comp, cyc in zip(self._comps, self._cyclic):
+                if not cyc:
+                    v = comp[0]
+                    es = inc[v]
+                    if not es:
+                        continue
+                    if len(es) == 1:
+                        e = es[0]
+                        ins[v] = w[e] + ins[c1[e]] + ins[c2[e]]
+                        continue
+                    vals = [w[e] + ins[c1[e]] + ins[c2[e]] for e in es]
+                    m = max(vals)
+                    ins[v] = m + log(sum(exp(x - m) for x in vals)) if m > NEG_INF else NEG_INF
+                    continue
+                members, local, ext_b, hl, cl, es = self._cycle_parts(comp)
+                b = np.full(len(members), NEG_INF)
+                for k, e in ext_b:
+                    b[k] = np.logaddexp(b[k], w[e] + ins[c1[e]] + ins[c2[e]])
+                x = _solve_log(b, hl, cl, np.array([w[e] for e in es]), transpose=False)
+                for v, val in zip(members.tolist(), x.tolist()):
+                    ins[v] = val
+        self._cache["inside"] = ins
+        return ins
 
     def _outside(self) -> np.ndarray:
         if "outside" not in self._cache:
-            self._cache["outside"] = self._hg.outside(self._w, self._inside())
+            hg, w = self._hypergraph()
+            self._cache["outside"] = hg.outside(w, np.asarray(self._inside()))
         return self._cache["outside"]
 
     def log_inside(self) -> float:
@@ -393,6 +462,8 @@ class Forest:
         """Log outside value of every nonterminal span ``(A, i, j)``: log of the total probability
         of derivations of the sentence with ``A`` over ``[i, j)`` cut out (the root has log 1).
         ``inside + outside - log_inside()`` is the log posterior that the span is used."""
+        if not self.recognized:
+            return {}
         out = self._outside()
         nts = self.grammar.nonterminals
         return {(nts[k[1]], k[2], k[3]): float(out[v]) for v, k in enumerate(self._keys) if k and k[0] == "N"}
@@ -403,7 +474,8 @@ class Forest:
         P = self._cg.n_prods
         if not self.recognized or not math.isfinite(self.log_inside()):
             return torch.zeros(P, dtype=torch.float64)
-        c = self._hg.expected_counts(self._w, self._inside(), self._outside(), P)
+        hg, w = self._hypergraph()
+        c = hg.expected_counts(w, np.asarray(self._inside()), self._outside(), P)
         return torch.as_tensor(c, dtype=torch.float64)
 
     # -- trees ---------------------------------------------------------------------------------
@@ -416,7 +488,6 @@ class Forest:
 
         def expand(e, out):
             for c in (raw1[e], raw2[e]):
-                c = int(c)
                 if c < 0:
                     out.append(sent[-c - 1])
                 elif c > 0:
@@ -433,10 +504,39 @@ class Forest:
 
         return build(1)
 
-    def _viterbi(self):
-        if "viterbi" not in self._cache:
-            self._cache["viterbi"] = self._hg.viterbi(self._w)
-        return self._cache["viterbi"]
+    def _viterbi(self) -> tuple[list[float], list[int]]:
+        if "viterbi" in self._cache:
+            return self._cache["viterbi"]
+        if self.n_edges > self.VECTORISE_ABOVE:
+            hg, w = self._hypergraph()
+            best, arg = hg.viterbi(w)
+            perm = hg.permutation
+            out = (best.tolist(), [int(perm[a]) if a >= 0 else -1 for a in arg.tolist()])
+        else:
+            n = len(self._keys)
+            best = [NEG_INF] * n
+            best[0] = 0.0
+            arg = [-1] * n
+            w, c1, c2, inc = self._w, self._c1, self._c2, self._inc
+            for comp, cyc in zip(self._comps, self._cyclic):
+                for v in comp:
+                    for e in inc[v]:
+                        s = w[e] + best[c1[e]] + best[c2[e]]
+                        if s > best[v]:
+                            best[v], arg[v] = s, e
+                if cyc:  # Bellman-Ford: going round a unit cycle never helps (weight < 0)
+                    for _ in range(len(comp)):
+                        changed = False
+                        for v in comp:
+                            for e in inc[v]:
+                                s = w[e] + best[c1[e]] + best[c2[e]]
+                                if s > best[v]:
+                                    best[v], arg[v], changed = s, e, True
+                        if not changed:
+                            break
+            out = (best, arg)
+        self._cache["viterbi"] = out
+        return out
 
     def viterbi(self) -> tuple[Tree, float] | None:
         """The most probable parse tree and its log-probability, or ``None`` if there is none."""
@@ -445,7 +545,7 @@ class Forest:
         best, arg = self._viterbi()
         if not math.isfinite(best[1]):
             return None
-        return self._tree(lambda v: int(arg[v])), float(best[1])
+        return self._tree(arg.__getitem__), float(best[1])
 
     def kbest(self, k: int) -> list[tuple[Tree, float]]:
         """The ``k`` most probable trees (fewer if the forest has fewer), most probable first.
@@ -459,12 +559,10 @@ class Forest:
         best, _ = self._viterbi()
         if not math.isfinite(best[1]):
             return []
-        inc = self._incoming()
-        w = self._w
-        c1, c2 = self._hg.c1, self._hg.c2
+        inc, w, c1, c2 = self._inc, self._w, self._c1, self._c2
         tie = itertools.count()
         # Entry: (-f, tiebreak, g, open stack (tuple, top last), choices (linked list)).
-        heap = [(-float(best[1]), next(tie), 0.0, (1,), None)]
+        heap = [(-best[1], next(tie), 0.0, (1,), None)]
         out: list[tuple[Tree, float]] = []
         while heap and len(out) < k:
             negf, _, g, stack, choices = heapq.heappop(heap)
@@ -481,37 +579,30 @@ class Forest:
             rest = stack[:-1]
             h_rest = -negf - g - best[v]
             for e in inc[v]:
-                we = w[e]
-                if not math.isfinite(we):
-                    continue
-                a, b = int(c1[e]), int(c2[e])
-                new = rest + tuple(x for x in (b, a) if x > 0)
-                g2 = g + we
+                a, b = c1[e], c2[e]
+                g2 = g + w[e]
                 f2 = g2 + h_rest + best[a] + best[b]
-                if math.isfinite(f2):
+                if f2 > NEG_INF:
+                    new = rest + tuple(x for x in (b, a) if x > 0)
                     heapq.heappush(heap, (-f2, next(tie), g2, new, (e, choices)))
         return out
-
-    def _incoming(self) -> list[list[int]]:
-        if "incoming" not in self._cache:
-            self._cache["incoming"] = self._hg.incoming()
-        return self._cache["incoming"]
 
     def n_trees(self) -> int | float:
         """Exact number of parse trees (a Python int, possibly huge); ``math.inf`` when a cycle
         of unit productions lets the forest produce infinitely many; 0 if unparsable."""
         if not self.recognized:
             return 0
-        if self._hg.has_cycles:
+        if any(self._cyclic):
             return math.inf
         if "n_trees" not in self._cache:
-            hg = self._hg
-            count = [0] * hg.n_nodes
+            count = [0] * len(self._keys)
             count[0] = 1
-            heads, a, b = hg.head.tolist(), hg.c1.tolist(), hg.c2.tolist()
-            for L in hg.levels:
-                for e in range(L.edges.start, L.edges.stop):
-                    count[heads[e]] += count[a[e]] * count[b[e]]
+            c1, c2, inc = self._c1, self._c2, self._inc
+            for comp in self._comps:
+                v = comp[0]
+                if v == 0:
+                    continue
+                count[v] = sum(count[c1[e]] * count[c2[e]] for e in inc[v])
             self._cache["n_trees"] = count[1]
         return self._cache["n_trees"]
 
@@ -519,34 +610,35 @@ class Forest:
         """One tree drawn from the posterior p(T | sentence) ∝ p(T) (top-down, by inside values).
 
         ``generator`` is a ``torch.Generator`` (the global RNG when ``None``)."""
-        if not self.recognized or not math.isfinite(self.log_inside()):
-            from .errors import InfeasibleError
-
-            raise InfeasibleError(f"the sentence {' '.join(self.sentence)!r} has no parse tree")
         return self.samples(1, generator=generator)[0]
 
     def samples(self, n: int, generator: torch.Generator | None = None) -> list[Tree]:
         """``n`` independent posterior samples (see :meth:`sample`)."""
+        if not self.recognized or not math.isfinite(self.log_inside()):
+            raise InfeasibleError(f"the sentence {' '.join(self.sentence)!r} has no parse tree")
         ins = self._inside()
-        inc = self._incoming()
-        w = self._w
-        c1, c2 = self._hg.c1, self._hg.c2
-        probs = {}
-        for v in range(1, self._hg.n_nodes):
-            es = inc[v]
-            lw = w[es] + ins[c1[es]] + ins[c2[es]] - ins[v]
-            cum = np.cumsum(np.exp(lw))
-            probs[v] = (np.asarray(es), cum / cum[-1])
-        out = []
-        for _ in range(n):
-            def choose(v):
-                es, cum = probs[v]
-                if len(es) == 1:
-                    return int(es[0])
-                u = float(torch.rand((), generator=generator, dtype=torch.float64))
-                return int(es[min(int(np.searchsorted(cum, u, side="right")), len(es) - 1)])
-            out.append(self._tree(choose))
-        return out
+        w, c1, c2 = self._w, self._c1, self._c2
+        table = {}
+        for v in range(1, len(self._keys)):
+            es = self._inc[v]
+            cum = np.cumsum([math.exp(w[e] + ins[c1[e]] + ins[c2[e]] - ins[v]) for e in es])
+            table[v] = (es, cum / cum[-1])
+        u_all = torch.rand(n * max(1, 4 * len(self._keys)), generator=generator, dtype=torch.float64).tolist()
+        pos = [0]
+
+        def uniform():
+            if pos[0] >= len(u_all):
+                u_all.extend(torch.rand(len(u_all), generator=generator, dtype=torch.float64).tolist())
+            pos[0] += 1
+            return u_all[pos[0] - 1]
+
+        def choose(v):
+            es, cum = table[v]
+            if len(es) == 1:
+                return es[0]
+            return es[min(int(np.searchsorted(cum, uniform(), side="right")), len(es) - 1)]
+
+        return [self._tree(choose) for _ in range(n)]
 
 
 def earley(grammar: Grammar, sentence: Sequence[str]) -> Forest:

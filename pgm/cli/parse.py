@@ -15,30 +15,7 @@ grammar stage of ``pgm demo`` (sample from a thesis grammar, parse, re-estimate)
 from __future__ import annotations
 
 import math
-from pathlib import Path
-
 from . import add_output_options
-
-
-def load_grammar_file(path: str):
-    """Read a grammar file (text format or an NLTK PCFG string); errors name the file and line."""
-    from ..errors import FileFormatError
-    from ..grammar import Grammar
-
-    try:
-        from ..io import load_grammar  # engineer F's loader, when present
-    except ImportError:
-        load_grammar = None
-    if load_grammar is not None:
-        return load_grammar(path)
-    p = Path(path)
-    if not p.is_file():
-        raise FileFormatError(path, "no such grammar file")
-    try:
-        text = p.read_text()
-    except UnicodeDecodeError:
-        raise FileFormatError(path, "not a text file") from None
-    return Grammar.from_text(text, source=str(path))
 
 
 def register(sub):
@@ -53,11 +30,12 @@ def register(sub):
 
 def run(args) -> dict:
     from ..errors import ConfigError
+    from ..io import load_grammar
     from ..parse import earley, prefix_log_probability
 
     if args.kbest < 0:
         raise ConfigError(f"--kbest must be >= 0, got {args.kbest}")
-    grammar = load_grammar_file(args.grammar)
+    grammar = load_grammar(args.grammar)
     words = list(args.words)
     forest = earley(grammar, words)
     lp = forest.log_inside()

@@ -1,0 +1,74 @@
+"""``pgm fit GRAMMAR SEQUENCES``: re-estimate production probabilities with inside-outside.
+
+SEQUENCES is a text file, one demonstration per line, terminals separated by spaces, ``#``
+comments.  JSON (``--json``)::
+
+    {"grammar": "<re-estimated grammar, text format>", "log_likelihood": LL,
+     "history": [LL_0, LL_1, ...], "iterations": N, "converged": bool, "n_sequences": S}
+
+Without ``--json`` the re-estimated grammar is printed in the thesis' style.  ``--plot P.png``
+draws the log-likelihood per EM iteration.  A sequence the grammar cannot produce is an error
+(exit 2) naming it.
+"""
+
+from __future__ import annotations
+
+import math
+
+from . import add_output_options
+
+
+def register(sub):
+    p = sub.add_parser("fit", help="re-estimate a grammar's probabilities from sequences (inside-outside)")
+    p.add_argument("grammar", metavar="GRAMMAR", help="grammar file (pgm text format or NLTK PCFG string)")
+    p.add_argument("sequences", metavar="SEQUENCES", help="sequences file: one per line, terminals separated by spaces")
+    p.add_argument("--iterations", type=int, default=100, metavar="N", help="most EM iterations (default 100)")
+    p.add_argument("--tol", type=float, default=1e-9, help="relative log-likelihood tolerance (default 1e-9)")
+    p.add_argument("--pseudocount", type=float, default=0.0, help="added to every expected count (default 0)")
+    add_output_options(p, seed=False, plot=True)
+    p.set_defaults(run=run, human=human)
+    return p
+
+
+def run(args) -> dict:
+    from inference.inside_outside import InsideOutside
+
+    from ..errors import ConfigError, InfeasibleError
+    from ..io import load_grammar, load_sequences
+    from ..parse import compile_forests
+
+    if args.iterations < 0:
+        raise ConfigError(f"--iterations must be >= 0, got {args.iterations}")
+    grammar = load_grammar(args.grammar)
+    seqs = load_sequences(args.sequences)
+    for s in seqs:
+        grammar.check_sentence(s)
+    res = InsideOutside(max_iterations=args.iterations, tol=args.tol, pseudocount=args.pseudocount,
+                        show_progress=True).fit(grammar, seqs)
+    if not math.isfinite(res.log_likelihood):
+        corpus = compile_forests(grammar, seqs)
+        bad = [" ".join(s) for s, ok in zip(corpus.sentences, corpus.parsable) if not ok]
+        if bad:
+            raise InfeasibleError(f"the grammar cannot produce {len(bad)} sequence(s), e.g. {bad[0]!r}")
+        raise InfeasibleError("the sequences have probability zero under the grammar")
+    out = {"grammar": res.grammar.to_text(), "log_likelihood": res.log_likelihood,
+           "history": res.history, "iterations": res.iterations, "converged": res.converged,
+           "n_sequences": len(seqs)}
+    if hasattr(res.grammar, "pretty"):
+        out["pretty"] = res.grammar.pretty()
+    if args.plot:
+        from ..treeplot import plot_em_history
+
+        plot_em_history({"inside-outside": res.history}, path=args.plot)
+        out["plot"] = args.plot
+    return out
+
+
+def human(result: dict) -> str:
+    lines = [result.get("pretty") or result["grammar"],
+             "",
+             f"log-likelihood: {result['log_likelihood']:.6f} after {result['iterations']} EM iteration(s)"
+             f" ({'converged' if result['converged'] else 'not converged'}) on {result['n_sequences']} sequence(s)"]
+    if result.get("plot"):
+        lines.append(f"plot: {result['plot']}")
+    return "\n".join(lines)
