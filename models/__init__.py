@@ -8,6 +8,10 @@ from pgm._lazy import lazy_exports
 
 _EXPORTS = {
     "grammar_program": "models.program",
+    "GrammarProgram": "models.program",
+    "trace_to_tree": "models.program",
+    "tree_to_trace_data": "models.program",
+    "tree_log_prob": "models.program",
     "promp_mixture_model": "models.promp_mixture",
     "SegmentedTrajectory": "models.segmentation",
 }

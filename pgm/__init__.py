@@ -26,6 +26,9 @@ _EXPORTS = {
     "least_general_grammar": "pgm.grammar",
     "tree_from_derivation": "pgm.grammar",
     "derivation_from_tree": "pgm.grammar",
+    "enumerate_trees": "pgm.grammar",
+    "SampleBatch": "pgm.compiled",
+    "log_prob_counts": "pgm.compiled",
     "Tree": "pgm.tree",
     # parsing
     "Forest": "pgm.parse",

@@ -678,3 +678,31 @@ def tree_from_derivation(grammar: Grammar, derivation, *, partial: bool = False)
         return out_stack[0]
 
     return build_iter(root_children[0])
+
+
+def enumerate_trees(grammar: Grammar, max_productions: int):
+    """Every complete parse tree with at most ``max_productions`` nonterminal nodes, as
+    ``(Tree, log π(T))`` pairs (a brute-force oracle for tests of samplers and parsers).
+
+    Leftmost derivations are expanded depth-first; a partial derivation is cut as soon as it
+    plus one production per pending nonterminal exceeds the budget.  The mass missing from the
+    enumeration, ``1 - Σ π(T)``, is that of the larger trees (for a consistent grammar).
+    """
+    prods = grammar.productions
+    logs = [math.log(p.prob) if p.prob > 0 else -math.inf for p in prods]
+    idx = {a: [grammar.production_index[p.key] for p in rules] for a, rules in grammar.rules.items()}
+    nts = [[s for s in p.rhs if grammar.is_nonterminal(s)] for p in prods]
+    work: list[tuple[tuple[str, ...], tuple[int, ...], float]] = [((grammar.start,), (), 0.0)]
+    while work:
+        pending, derivation, lp = work.pop()
+        if not pending:
+            yield tree_from_derivation(grammar, derivation), lp
+            continue
+        head, rest = pending[-1], pending[:-1]
+        for i in reversed(idx[head]):
+            if logs[i] == -math.inf:
+                continue
+            new_pending = rest + tuple(reversed(nts[i]))
+            if len(derivation) + 1 + len(new_pending) > max_productions:
+                continue
+            work.append((new_pending, derivation + (i,), lp + logs[i]))

@@ -1,0 +1,403 @@
+"""The compiled path: many parse trees at once.
+
+:func:`sample` draws ``n`` trees from a grammar with a *batched stack machine* in torch: every
+sample holds a stack of pending symbols, and at each step every unfinished sample expands its
+leftmost nonterminal — one categorical draw per sample, no Python loop over samples.  It is the
+vectorised twin of the Pyro program :func:`models.grammar_program` (which stays the definition):
+the same distribution over trees (eq. 5.2), the same depth guard, the same truncation rule.
+:func:`log_prob_counts` scores trees from their production counts, log π(T) = Σ_r c_r log p_r.
+
+How a step works (shapes for the ``m`` samples still running):
+
+* ``sym (m, S)`` is the symbol stack (terminals ``0..T-1``, nonterminal ``A`` as ``T + A``),
+  ``H (m,)`` its height; ``ntpos (m, S2)`` lists the stack positions of the nonterminals on it,
+  so the leftmost pending nonterminal is ``sym[ntpos[top2 - 1]]``.
+* The terminals above that nonterminal are the next words of the sentence: they are released in
+  one gather, then the nonterminal is popped, a production drawn by inverse-CDF from its row of
+  cumulative probabilities, and the production's right-hand side pushed in reverse.
+* A sample whose stack holds no nonterminal releases its remaining terminals and finishes.
+
+The number of steps is the largest number of nonterminal nodes in the batch; finished samples
+are dropped from the working set, so the cost follows the total number of nodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from .errors import DataError, RecursionLimitError
+from .grammar import Grammar, tree_from_derivation
+
+DEFAULT_MAX_DEPTH = 200
+DEFAULT_MAX_LENGTH = 10_000
+
+__all__ = ["SampleBatch", "sample", "log_prob_counts", "DEFAULT_MAX_DEPTH", "DEFAULT_MAX_LENGTH"]
+
+
+@dataclass(frozen=True)
+class SampleBatch:
+    """``n`` sampled parse trees (all tensors have first dimension ``n``).
+
+    Fields: ``counts (n, P) long`` production counts; ``sentences (n, Lmax) long`` terminal
+    indices into ``grammar.terminals``, padded with -1; ``lengths (n,) long``; ``log_prob (n,)
+    float64`` = log π(T) under the sampling probabilities (eq. 5.2); ``derivations (n, Dmax)
+    long`` production indices in pre-order (leftmost derivation), padded with -1; ``truncated
+    (n,) bool`` samples stopped by the depth/length guard (their derivation is the prefix that
+    was drawn, their sentence the terminals produced so far and their log_prob that of the
+    prefix); ``depths (n,) long`` tree heights (nonterminal levels).
+    """
+
+    grammar: Grammar
+    counts: torch.Tensor
+    sentences: torch.Tensor
+    lengths: torch.Tensor
+    log_prob: torch.Tensor
+    derivations: torch.Tensor
+    truncated: torch.Tensor
+    depths: torch.Tensor = field(repr=False)
+
+    def __len__(self) -> int:
+        return int(self.lengths.shape[0])
+
+    def sentence(self, i: int) -> tuple[str, ...]:
+        """Sample ``i``'s sentence as a tuple of terminal names."""
+        terms = self.grammar.terminals
+        return tuple(terms[j] for j in self.sentences[i, : int(self.lengths[i])].tolist())
+
+    def tree(self, i: int):
+        """Sample ``i`` as a :class:`~pgm.tree.Tree` (a truncated sample keeps its unexpanded
+        nonterminals as leaves)."""
+        return tree_from_derivation(self.grammar, self.derivations[i], partial=bool(self.truncated[i]))
+
+    def sentences_as_tuples(self) -> list[tuple[str, ...]]:
+        """All sentences as tuples of terminal names."""
+        terms = self.grammar.terminals
+        rows = self.sentences.tolist()
+        return [tuple(terms[j] for j in row[:k]) for row, k in zip(rows, self.lengths.tolist())]
+
+
+class _Tables:
+    """Index tables of a grammar for the stack machine (built once per grammar).
+
+    A production ``A -> t1 .. tj X ...`` is split into its *lead* (the terminals before the
+    first nonterminal, emitted as soon as the production is drawn) and its *rest* (pushed on
+    the stack in reverse, so its first symbol ends on top).
+    """
+
+    def __init__(self, grammar: Grammar):
+        T = len(grammar.terminals)
+        V = len(grammar.nonterminals)
+        P = len(grammar.productions)
+        code = {t: i for i, t in enumerate(grammar.terminals)}
+        code.update({a: T + i for i, a in enumerate(grammar.nonterminals)})
+        leads, rests = [], []
+        for p in grammar.productions:
+            codes = [code[s] for s in p.rhs]
+            first_nt = next((j for j, c in enumerate(codes) if c >= T), len(codes))
+            leads.append(codes[:first_nt])
+            rests.append(codes[first_nt:][::-1])
+        self.lead_max = max(1, max(len(x) for x in leads))
+        self.rest_max = max(1, max(len(x) for x in rests))
+        kmax_nt = max(1, max(sum(c >= T for c in x) for x in rests))
+        lead = torch.zeros(P, self.lead_max, dtype=torch.long)
+        rest = torch.zeros(P, self.rest_max, dtype=torch.long)
+        nt_rel = torch.zeros(P, kmax_nt, dtype=torch.long)
+        for i, (ld, rs) in enumerate(zip(leads, rests)):
+            if ld:
+                lead[i, : len(ld)] = torch.tensor(ld)
+            if rs:
+                rest[i, : len(rs)] = torch.tensor(rs)
+            rel = [j for j, c in enumerate(rs) if c >= T]
+            if rel:
+                nt_rel[i, : len(rel)] = torch.tensor(rel)
+        self.T, self.V, self.P = T, V, P
+        self.kmax_nt = kmax_nt
+        self.lead, self.rest, self.nt_rel = lead, rest, nt_rel
+        self.lead_len = torch.tensor([len(x) for x in leads], dtype=torch.long)
+        self.rest_len = torch.tensor([len(x) for x in rests], dtype=torch.long)
+        self.nt_cnt = torch.tensor([sum(c >= T for c in x) for x in rests], dtype=torch.long)
+        self.term_cnt = torch.tensor([sum(not grammar.is_nonterminal(s) for s in p.rhs)
+                                      for p in grammar.productions], dtype=torch.long)
+        kmax = max(len(r) for r in grammar.rules.values())
+        prod_of = torch.full((V, kmax), -1, dtype=torch.long)
+        for a, rules in grammar.rules.items():
+            idx = [grammar.production_index[p.key] for p in rules]
+            prod_of[grammar.nonterminal_index[a], : len(idx)] = torch.tensor(idx)
+        self.prod_of = prod_of
+        self.lhs = grammar.lhs_tensor()
+        # One row per production (plus a do-nothing row P for finished samples), so a step
+        # needs a single lookup: [lead_len, rest_len, nt_cnt, term_cnt, lead..., rest..., nt_rel...].
+        self.packed = torch.cat([
+            torch.stack([self.lead_len, self.rest_len, self.nt_cnt, self.term_cnt], 1), lead, rest, nt_rel,
+        ], 1)
+        self.packed = torch.cat([self.packed, torch.zeros(1, self.packed.shape[1], dtype=torch.long)])
+        self.prod_of_ext = torch.cat([prod_of, torch.full((1, kmax), -1, dtype=torch.long)])
+        self.prod_of_ext[V, 0] = P
+
+
+def _tables(grammar: Grammar) -> _Tables:
+    cached = grammar.__dict__.get("_compiled_tables")
+    if cached is None:
+        cached = _Tables(grammar)
+        grammar.__dict__["_compiled_tables"] = cached
+    return cached
+
+
+def _normalized_probs(grammar: Grammar, tab: _Tables, probs, n: int | None) -> torch.Tensor:
+    """Production probabilities as float64 (P,) or (n, P), normalised per left-hand side."""
+    if probs is None:
+        return grammar.prob_tensor(torch.float64)
+    probs = torch.as_tensor(probs).detach().to(torch.float64)
+    if probs.shape[-1] != tab.P or probs.dim() not in (1, 2) or (probs.dim() == 2 and n is not None
+                                                                 and probs.shape[0] != n):
+        want = f"({tab.P},)" + (f" or ({n}, {tab.P})" if n is not None else " or (n, P)")
+        raise DataError(f"probs has shape {tuple(probs.shape)}, expected {want}")
+    if not bool(torch.isfinite(probs).all()) or bool((probs < 0).any()):
+        raise DataError("probs must be finite and non-negative")
+    lhs = tab.lhs
+    totals = torch.zeros(probs.shape[:-1] + (tab.V,), dtype=torch.float64).index_add_(-1, lhs, probs)
+    if bool((totals <= 0).any()):
+        raise DataError("every nonterminal needs a production with positive probability")
+    return probs / totals[..., lhs]
+
+
+def _limit_error(what: str) -> RecursionLimitError:
+    return RecursionLimitError(
+        f"sampling exceeded {what} (the grammar may recurse forever or its trees are very large); "
+        f"raise the limit or pass on_limit='truncate' to flag such samples instead")
+
+
+def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator | None = None,
+           max_depth: int = DEFAULT_MAX_DEPTH, max_length: int = DEFAULT_MAX_LENGTH,
+           on_limit: str = "raise") -> SampleBatch:
+    """Draw ``n`` parse trees from ``grammar`` at once (the vectorised twin of
+    :func:`models.grammar_program`).
+
+    Parameters
+    ----------
+    probs:
+        Production probabilities in ``grammar.productions`` order instead of the grammar's own:
+        shape ``(P,)`` for all samples, or ``(n, P)`` one row per sample (e.g. several policy
+        parameter vectors in one batch).  Each left-hand side's entries are normalised to sum
+        to one (as ``pyro.distributions.Categorical`` does).  No gradient flows through sampling;
+        use :func:`log_prob_counts` on ``counts`` for differentiable scores.
+    generator:
+        A ``torch.Generator`` for reproducible draws (default: torch's global generator, which
+        ``pyro.set_rng_seed`` seeds).
+    max_depth, max_length:
+        The guard: a tree higher than ``max_depth`` nonterminal levels, or a sentence longer than
+        ``max_length`` terminals, hits the limit.  The depth check happens before a node is
+        expanded, the length check after the production that overflows was drawn.
+    on_limit:
+        ``"raise"`` (default) raises :class:`~pgm.errors.RecursionLimitError`; ``"truncate"``
+        stops that sample and flags it in ``truncated``.
+
+    Returns a :class:`SampleBatch`.
+    """
+    if on_limit not in ("raise", "truncate"):
+        raise DataError(f"on_limit must be 'raise' or 'truncate', not {on_limit!r}")
+    n = int(n)
+    if n < 0:
+        raise DataError(f"n must be non-negative, got {n}")
+    if max_depth < 1 or max_length < 1:
+        raise DataError("max_depth and max_length must be at least 1")
+    tab = _tables(grammar)
+    pr = _normalized_probs(grammar, tab, probs, n)
+    per_sample = pr.dim() == 2
+    T, V, P = tab.T, tab.V, tab.P
+    # Cumulative probabilities per nonterminal row, (V+1, K) or (n, V+1, K); padding repeats the
+    # row total, and the extra row V (finished samples) always picks the do-nothing row P.
+    pad = tab.prod_of < 0
+    cum = pr[..., tab.prod_of.clamp(min=0)].masked_fill(pad, 0.0).cumsum(-1)
+    cum = torch.cat([cum, torch.ones(cum.shape[:-2] + (1, cum.shape[-1]), dtype=torch.float64)], -2)
+    K = cum.shape[-1]
+    V1 = V + 1
+    cum_flat = cum.reshape(-1, K)
+    prod_flat = tab.prod_of_ext.reshape(-1)
+    packed = tab.packed
+    kmax_nt, lead_max, rest_max = tab.kmax_nt, tab.lead_max, tab.rest_max
+    c_lead, c_rest = 4, 4 + lead_max
+    c_rel = c_rest + rest_max
+    ar_lead = torch.arange(lead_max)
+    ar_rest = torch.arange(rest_max)
+    ar_k = torch.arange(kmax_nt)
+    SHIFT = 32
+    LOW = (1 << SHIFT) - 1
+
+    # Working state of the rows still in the batch; finished rows stay inert until compaction.
+    ids = torch.arange(n)
+    sym = torch.zeros(n, 8 + rest_max, dtype=torch.long)     # symbol stacks (top at H - 1)
+    sym[:, 0] = T + grammar.nonterminal_index[grammar.start]
+    H = torch.ones(n, dtype=torch.long)
+    # Pending nonterminals, innermost last: stack position | depth << 32 (the root has depth 1).
+    nts = torch.full((n, 8 + kmax_nt), 1 << SHIFT, dtype=torch.long)
+    top2 = torch.ones(n, dtype=torch.long)
+    emitted = torch.zeros(n, dtype=torch.long)
+    n_terms = torch.zeros(n, dtype=torch.long)
+    height = torch.zeros(n, dtype=torch.long)
+    live = torch.ones(n, dtype=torch.bool)
+    trunc = torch.zeros(n, dtype=torch.bool)
+    sent = torch.full((n, 16), -1, dtype=torch.long)   # the last column is a write-off slot
+    der = torch.full((n, 16), -1, dtype=torch.long)
+    done_chunks: list[tuple] = []
+
+    def grow(t: torch.Tensor, width: int, fill: int) -> torch.Tensor:
+        new = torch.full((t.shape[0], width), fill, dtype=t.dtype)
+        new[:, : t.shape[1]] = t
+        return new
+
+    def ensure_sent(width: int) -> None:
+        nonlocal sent
+        if width + 1 > sent.shape[1]:
+            old = sent.shape[1]
+            sent = grow(sent, max(width + 1, 2 * old), -1)
+            sent[:, old - 1] = -1  # the old write-off slot becomes a real column
+
+    def release(rows: torch.Tensor, count: torch.Tensor, skip_nonterminals: bool) -> None:
+        """Move the top ``count`` stack entries of ``rows`` (long indices) to their sentences."""
+        width = int(count.max())
+        if width == 0:
+            return
+        j = torch.arange(width)
+        h = H[rows]
+        vals = sym[rows].gather(1, (h[:, None] - 1 - j).clamp(min=0))
+        keep = j < count[:, None]
+        if skip_nonterminals:
+            keep &= vals < T
+        e = emitted[rows]
+        add = keep.sum(1)
+        ensure_sent(int((e + add).max()))
+        pos = torch.where(keep, e[:, None] + keep.long().cumsum(1) - 1, sent.shape[1] - 1)
+        srow = sent[rows]
+        srow.scatter_(1, pos, vals)
+        sent[rows] = srow
+        emitted[rows] = e + add
+
+    def truncate(over: torch.Tensor) -> None:
+        nonlocal live, trunc
+        rows = over.nonzero().squeeze(1)
+        release(rows, H[rows], True)
+        trunc = trunc | over
+        live = live & ~over
+
+    step = 0
+    while True:
+        # Compact: move finished rows out once they are half of the working set.
+        n_live = int(live.sum())
+        if n_live == 0 or n_live <= live.numel() // 2:
+            fin = (~live).nonzero().squeeze(1)
+            if fin.numel():
+                done_chunks.append((ids[fin], sent[fin, :-1], der[fin], emitted[fin], trunc[fin], height[fin]))
+            if n_live == 0:
+                break
+            keep = live.nonzero().squeeze(1)
+            ids, sym, H, nts, top2, emitted, n_terms, height, live, trunc, sent, der = (
+                x.index_select(0, keep) for x in
+                (ids, sym, H, nts, top2, emitted, n_terms, height, live, trunc, sent, der))
+        has_nt = top2 > 0
+        slot = (top2 - 1).clamp(min=0)[:, None]
+        info = nts.gather(1, slot).squeeze(1)
+        q = torch.where(has_nt, info & LOW, -1)
+        depth = info >> SHIFT
+        # Release the terminals above the leftmost pending nonterminal (all of them if none).
+        r = H - 1 - q
+        if bool((r > 0).any()):
+            rows = (r > 0).nonzero().squeeze(1)
+            release(rows, r[rows], False)
+            H = q + 1
+        if not bool(has_nt.all()):
+            live = live & has_nt
+        over = live & (depth > max_depth)
+        if bool(over.any()):
+            if on_limit == "raise":
+                raise _limit_error(f"max_depth={max_depth}")
+            truncate(over)
+        height = torch.where(live, torch.maximum(height, depth), height)
+        # Pop the nonterminal and draw its production by inverse CDF (finished rows: row V).
+        qc = q.clamp(min=0)
+        A = torch.where(live, sym.gather(1, qc[:, None]).squeeze(1) - T, V)
+        c = cum_flat[ids * V1 + A] if per_sample else cum_flat[A]
+        u = torch.rand(c.shape[0], dtype=torch.float64, generator=generator)
+        k = (c < ((1.0 - u) * c[:, -1])[:, None]).sum(1)
+        p = prod_flat[A * K + k]
+        if step + 1 > der.shape[1]:
+            der = grow(der, 2 * der.shape[1], -1)
+        der[:, step] = p
+        step += 1
+        row = packed[p]
+        # Emit the production's leading terminals at once.
+        ll = row[:, 0]
+        ensure_sent(int((emitted + ll).max()))
+        pos = torch.where(ar_lead < ll[:, None], emitted[:, None] + ar_lead, sent.shape[1] - 1)
+        sent.scatter_(1, pos, row[:, c_lead:c_rest])
+        emitted = emitted + ll
+        # Push the rest (reversed) where the nonterminal was.
+        if int(q.max()) + rest_max + 1 > sym.shape[1]:
+            sym = grow(sym, 2 * sym.shape[1] + rest_max, 0)
+        sym.scatter_(1, qc[:, None] + ar_rest, row[:, c_rest:c_rel])
+        H = qc + row[:, 1]
+        base = slot.squeeze(1)
+        if int(base.max()) + kmax_nt + 1 > nts.shape[1]:
+            nts = grow(nts, 2 * nts.shape[1] + kmax_nt, 1 << SHIFT)
+        nts.scatter_(1, base[:, None] + ar_k, (qc + ((depth + 1) << SHIFT))[:, None] + row[:, c_rel:])
+        top2 = base + row[:, 2]
+        # Length guard (after the production that overflows).
+        n_terms = n_terms + row[:, 3]
+        over = live & (n_terms > max_length)
+        if bool(over.any()):
+            if on_limit == "raise":
+                raise _limit_error(f"max_length={max_length}")
+            truncate(over)
+
+    # Assemble the outputs in sample order.
+    d_width = max((c[2].shape[1] for c in done_chunks), default=1)
+    l_width = max((int(c[3].max()) for c in done_chunks if c[3].numel()), default=0)
+    out_der = torch.full((n, d_width), -1, dtype=torch.long)
+    out_sent = torch.full((n, l_width), -1, dtype=torch.long)
+    out_len = torch.zeros(n, dtype=torch.long)
+    out_trunc = torch.zeros(n, dtype=torch.bool)
+    out_height = torch.zeros(n, dtype=torch.long)
+    for cid, csent, cder, clen, ctr, cht in done_chunks:
+        out_der[cid, : cder.shape[1]] = cder
+        w = min(l_width, csent.shape[1])
+        out_sent[cid, :w] = csent[:, :w]
+        out_len[cid] = clen
+        out_trunc[cid] = ctr
+        out_height[cid] = cht
+    out_der = out_der[:, : max(step, 1)]
+    out_der = torch.where(out_der == P, -1, out_der)
+    valid = out_der >= 0
+    dclamp = out_der.clamp(min=0)
+    counts = torch.zeros(n, P, dtype=torch.long).scatter_add_(1, dclamp, valid.long())
+    logp_table = pr.log()
+    lp = logp_table.gather(1, dclamp) if per_sample else logp_table[dclamp]
+    log_prob = torch.where(valid, lp, torch.zeros((), dtype=torch.float64)).sum(1)
+    return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent, lengths=out_len,
+                       log_prob=log_prob, derivations=out_der, truncated=out_trunc, depths=out_height)
+
+
+def log_prob_counts(grammar_or_probs, counts: torch.Tensor) -> torch.Tensor:
+    """log π(T) = Σ_r c_r log p_r for trees given by their production counts (eq. 5.2).
+
+    ``grammar_or_probs`` is a :class:`~pgm.grammar.Grammar` or a probability tensor ``(P,)`` or
+    ``(n, P)`` (in ``productions`` order; gradients flow through it, which gives the policy
+    gradient of eq. 5.9).  ``counts`` is ``(n, P)`` or ``(P,)``.  A production used with
+    probability zero gives ``-inf``; unused zero-probability productions contribute nothing.
+    Returns float64 of shape ``counts.shape[:-1]``.
+    """
+    if isinstance(grammar_or_probs, Grammar):
+        probs = grammar_or_probs.prob_tensor(torch.float64)
+    else:
+        probs = torch.as_tensor(grammar_or_probs)
+        if not probs.is_floating_point():
+            raise DataError("probs must be a floating-point tensor")
+        probs = probs.to(torch.float64)
+    counts = torch.as_tensor(counts)
+    if counts.shape[-1] != probs.shape[-1]:
+        raise DataError(f"counts have {counts.shape[-1]} columns but there are {probs.shape[-1]} productions")
+    c = counts.to(torch.float64)
+    terms = torch.where(counts > 0, c * probs.log(), torch.zeros((), dtype=torch.float64))
+    return terms.sum(-1)
+

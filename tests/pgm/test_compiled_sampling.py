@@ -1,0 +1,202 @@
+"""The compiled (vectorised) sampler against brute-force tree enumeration.
+
+Exact sentence probabilities come from enumerating every tree with at most ``BUDGET``
+productions and summing per sentence.  Only sentences all of whose trees fit in the budget are
+listed (for the grammars below the sentence length fixes the number of productions); the
+remaining mass, known exactly as one minus the listed mass, forms the lumped "other" bin.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import pytest
+import torch
+
+from pgm.compiled import log_prob_counts, sample
+from pgm.errors import DataError, RecursionLimitError
+from pgm.grammar import Grammar, derivation_from_tree, enumerate_trees
+from pgm.testing import assert_discrete_gof
+
+FAILURE = 1e-3  # per-test false-alarm rate of the chi-square tests
+
+GR_2_1 = Grammar.from_text("START -> A [1.0]\nA -> a b [0.7] | a A b [0.3]")
+# GR 5.1 with the c-productions of THESIS-NOTES: cAb and aAc.
+GR_5_1 = Grammar.from_text("START -> A [1.0]\nA -> a A b [0.25] | c A b [0.25] | a A c [0.25] | a b [0.25]")
+# Ambiguous: a sentence of length L has Catalan(L-1) trees, each with 2L-1 productions.
+AMBIGUOUS = Grammar.from_text("S -> S S [0.3] | a [0.5] | b [0.2]")
+# Terminals between and after nonterminals, a unit production, two levels.
+MIXED = Grammar.from_text("""
+    START -> x B y C z [0.5] | C [0.3] | B B w [0.2]
+    B -> b [0.6] | u C v [0.4]
+    C -> c [0.7] | c c [0.3]
+""")
+
+
+def exact_sentence_probs(grammar: Grammar, budget: int, complete_if) -> dict[tuple, float]:
+    """Sum π(T) over enumerated trees per sentence; keep sentences for which ``complete_if``."""
+    probs: dict[tuple, float] = defaultdict(float)
+    for tree, lp in enumerate_trees(grammar, budget):
+        probs[tree.leaves()] += math.exp(lp)
+    return {s: p for s, p in probs.items() if complete_if(s)}
+
+
+def test_enumeration_oracle_matches_closed_form_of_gr_2_1():
+    # P(a^n b^n) = 0.7 * 0.3^(n-1): checks the oracle itself.
+    exact = exact_sentence_probs(GR_2_1, 12, lambda s: True)
+    assert len(exact) == 11
+    for n in range(1, 12):
+        assert exact[("a",) * n + ("b",) * n] == pytest.approx(0.7 * 0.3 ** (n - 1), rel=1e-12)
+
+
+@pytest.mark.parametrize("grammar, budget, complete_if", [
+    (GR_2_1, 12, lambda s: True),
+    (GR_5_1, 9, lambda s: True),
+    (AMBIGUOUS, 11, lambda s: 2 * len(s) - 1 <= 11),
+    (MIXED, 6, lambda s: True),
+])
+def test_sentence_frequencies_match_exact_probabilities(grammar, budget, complete_if):
+    exact = exact_sentence_probs(grammar, budget, complete_if)
+    batch = sample(grammar, 8000, generator=torch.Generator().manual_seed(1))
+    assert not batch.truncated.any()
+    assert_discrete_gof(batch.sentences_as_tuples(), exact, FAILURE)
+
+
+def test_gr_5_1_has_average_length_8():
+    batch = sample(GR_5_1, 20000, generator=torch.Generator().manual_seed(2))
+    lengths = batch.lengths.to(torch.float64)
+    # Length 2K with K ~ Geometric(1/4) on {1, 2, ...}: mean 8, variance 4 * 12 = 48.
+    se = math.sqrt(48 / 20000)
+    assert abs(lengths.mean().item() - 8.0) < 4 * se
+
+
+@pytest.mark.parametrize("grammar", [GR_5_1, AMBIGUOUS, MIXED])
+def test_batch_fields_agree_with_the_trees(grammar):
+    batch = sample(grammar, 1000, generator=torch.Generator().manual_seed(3))
+    assert batch.counts.dtype == torch.long and batch.log_prob.dtype == torch.float64
+    lp_counts = log_prob_counts(grammar, batch.counts)
+    for i in range(len(batch)):
+        tree = batch.tree(i)
+        assert tree.leaves() == batch.sentence(i)
+        assert int(batch.lengths[i]) == len(tree.leaves())
+        d = batch.derivations[i]
+        assert derivation_from_tree(grammar, tree) == d[d >= 0].tolist()
+        assert int(batch.depths[i]) == tree.height
+        assert batch.log_prob[i].item() == pytest.approx(tree.log_prob(grammar), abs=1e-12)
+        assert lp_counts[i].item() == pytest.approx(tree.log_prob(grammar), abs=1e-12)
+    # Padding is -1 beyond each sentence / derivation.
+    mask = torch.arange(batch.sentences.shape[1]) >= batch.lengths[:, None]
+    assert (batch.sentences[mask] == -1).all() and (batch.sentences[~mask] >= 0).all()
+    assert batch.counts.sum(1).tolist() == (batch.derivations >= 0).sum(1).tolist()
+
+
+def test_every_tree_of_the_enumeration_can_be_scored_and_is_sampled_at_its_rate():
+    # Tree-level (not only sentence-level) agreement on the ambiguous grammar.
+    trees = {str(t): math.exp(lp) for t, lp in enumerate_trees(AMBIGUOUS, 7)}
+    batch = sample(AMBIGUOUS, 8000, generator=torch.Generator().manual_seed(4))
+    assert_discrete_gof([str(batch.tree(i)) for i in range(len(batch))], trees, FAILURE)
+
+
+def test_per_sample_probabilities():
+    # Two policies in one batch: rows alternate between them.
+    p1 = GR_2_1.prob_tensor()
+    p2 = torch.tensor([1.0, 0.2, 0.8], dtype=torch.float64)
+    n = 10000
+    probs = torch.stack([p1, p2]).repeat(n // 2, 1)
+    batch = sample(GR_2_1, n, probs=probs, generator=torch.Generator().manual_seed(5))
+    sents = batch.sentences_as_tuples()
+    g2 = GR_2_1.with_probs(p2)
+    for grammar, rows in ((GR_2_1, range(0, n, 2)), (g2, range(1, n, 2))):
+        exact = exact_sentence_probs(grammar, 30, lambda s: True)
+        assert_discrete_gof([sents[i] for i in rows], exact, FAILURE)
+    expected = log_prob_counts(probs, batch.counts)
+    assert torch.allclose(batch.log_prob, expected, atol=1e-12)
+    # Unnormalised rows are normalised per left-hand side.
+    b2 = sample(GR_2_1, 10, probs=p2 * 3, generator=torch.Generator().manual_seed(6))
+    b3 = sample(GR_2_1, 10, probs=p2, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(b2.derivations, b3.derivations)
+    assert torch.allclose(b2.log_prob, b3.log_prob, atol=1e-12)
+
+
+def test_zero_probability_productions_are_never_drawn():
+    g = Grammar.from_text("START -> A [1.0]\nA -> a A b [0.0] | c A b [0.5] | a A c [0.0] | a b [0.5]")
+    batch = sample(g, 5000, generator=torch.Generator().manual_seed(7))
+    assert (batch.counts[:, 1] == 0).all() and (batch.counts[:, 3] == 0).all()
+    assert torch.isfinite(batch.log_prob).all()
+
+
+def test_log_prob_counts_gradient_is_the_score_function():
+    probs = GR_5_1.prob_tensor().clone().requires_grad_(True)
+    batch = sample(GR_5_1, 50, generator=torch.Generator().manual_seed(8))
+    lp = log_prob_counts(probs, batch.counts)
+    lp.sum().backward()
+    # d/dp_r Σ_i c_ir log p_r = Σ_i c_ir / p_r (eq. 5.9 before the simplex parametrisation).
+    expected = batch.counts.sum(0).to(torch.float64) / probs.detach()
+    assert torch.allclose(probs.grad, expected)
+    # A used production of probability zero gives -inf, an unused one contributes nothing.
+    assert log_prob_counts(torch.tensor([1.0, 0.0]), torch.tensor([[1, 1], [2, 0]])).tolist() == [-math.inf, 0.0]
+
+
+def test_reproducible_with_a_generator():
+    a = sample(GR_5_1, 500, generator=torch.Generator().manual_seed(9))
+    b = sample(GR_5_1, 500, generator=torch.Generator().manual_seed(9))
+    assert torch.equal(a.derivations, b.derivations) and torch.equal(a.sentences, b.sentences)
+
+
+# -- the depth guard ---------------------------------------------------------------------------------
+
+SUPERCRITICAL = Grammar.from_text("S -> S S [0.6] | a [0.4]")  # P(finite tree) = 2/3
+
+
+def prob_height_at_most(d: int) -> float:
+    q = 0.0
+    for _ in range(d):
+        q = 0.4 + 0.6 * q * q
+    return q
+
+
+def test_depth_guard_raises():
+    with pytest.raises(RecursionLimitError, match="max_depth=12"):
+        sample(SUPERCRITICAL, 2000, max_depth=12, generator=torch.Generator().manual_seed(10))
+
+
+def test_depth_guard_truncates_at_the_exact_rate():
+    d = 6
+    batch = sample(SUPERCRITICAL, 8000, max_depth=d, on_limit="truncate",
+                   generator=torch.Generator().manual_seed(11))
+    p_trunc = 1.0 - prob_height_at_most(d)
+    assert_discrete_gof(batch.truncated.tolist(), {True: p_trunc, False: 1.0 - p_trunc}, FAILURE)
+    ok = ~batch.truncated
+    assert (batch.depths[ok] <= d).all()
+    for i in torch.nonzero(batch.truncated).squeeze(1)[:200].tolist():
+        tree = batch.tree(i)  # partial: unexpanded nonterminals stay as leaves
+        assert "S" in tree.leaves()
+        assert tuple(x for x in tree.leaves() if x != "S") == batch.sentence(i)
+        assert batch.log_prob[i].item() == pytest.approx(
+            sum(math.log(SUPERCRITICAL.productions[j].prob) for j in batch.derivations[i] if j >= 0))
+    for i in torch.nonzero(ok).squeeze(1)[:200].tolist():
+        assert batch.tree(i).height <= d and "S" not in batch.tree(i).leaves()
+
+
+def test_length_guard():
+    with pytest.raises(RecursionLimitError, match="max_length=3"):
+        sample(GR_2_1, 2000, max_length=3, generator=torch.Generator().manual_seed(12))
+    batch = sample(GR_2_1, 8000, max_length=3, on_limit="truncate", generator=torch.Generator().manual_seed(12))
+    # Only a b (length 2) fits; a a b b overflows when its second A-production is drawn.
+    assert_discrete_gof(batch.truncated.tolist(), {False: 0.7, True: 0.3}, FAILURE)
+    assert (batch.lengths[~batch.truncated] == 2).all()
+
+
+def test_bad_arguments():
+    with pytest.raises(DataError, match="shape"):
+        sample(GR_2_1, 4, probs=torch.ones(2, dtype=torch.float64))
+    with pytest.raises(DataError, match="shape"):
+        sample(GR_2_1, 4, probs=torch.ones(5, 3, dtype=torch.float64))
+    with pytest.raises(DataError, match="non-negative"):
+        sample(GR_2_1, 4, probs=torch.tensor([1.0, -0.1, 1.1], dtype=torch.float64))
+    with pytest.raises(DataError, match="positive"):
+        sample(GR_2_1, 4, probs=torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    with pytest.raises(DataError, match="on_limit"):
+        sample(GR_2_1, 4, on_limit="ignore")
+    assert len(sample(GR_2_1, 0)) == 0
