@@ -415,11 +415,14 @@ class Grammar:
 def _strip_comment(line: str) -> str:
     # '#' starts a comment unless it is inside quotes.
     quote = None
+    escaped = False
     for i, ch in enumerate(line):
         if quote:
-            if ch == "\\":
-                continue
-            if ch == quote:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == quote:
                 quote = None
         elif ch in "'\"":
             quote = ch
