@@ -13,6 +13,7 @@ _EXPORTS = {
     "tree_to_trace_data": "models.program",
     "tree_log_prob": "models.program",
     "promp_mixture_model": "models.promp_mixture",
+    "mixture_params": "models.promp_mixture",
     "SegmentedTrajectory": "models.segmentation",
 }
 
