@@ -53,7 +53,7 @@ from pgm.progress import progress
 
 __all__ = [
     "Parametrisation", "log_policy", "log_policy_gradient", "log_policy_hessian", "fisher_information",
-    "natural_gradient", "project_to_simplex", "Rprop", "RpropState", "Rollout", "NPG", "Reinforce",
+    "natural_gradient", "natural_gradient_counts", "project_to_simplex", "curriculum", "policy_gradient", "Rprop", "RpropState", "Rollout", "NPG", "Reinforce",
     "NPGResult", "discounted_return", "counts_from_derivations",
 ]
 
@@ -221,6 +221,34 @@ def natural_gradient(par: Parametrisation, grad: torch.Tensor, fisher: torch.Ten
     eye = torch.diag_embed(lam[..., None] * mask + (1.0 - mask))  # identity on padding
     x = torch.linalg.solve(fisher + eye, g[..., None])[..., 0]
     return par.block_scatter(x * mask)
+
+
+def natural_gradient_counts(par: Parametrisation, probs: torch.Tensor, mean_counts: torch.Tensor,
+                            grad: torch.Tensor, damping: float = 1e-8) -> torch.Tensor:
+    """F⁻¹ ∇J for the Fisher of eq. 5.11 given by the mean counts, without forming the blocks.
+
+    Each block is F_A = D + u 11ᵀ with D = diag(c̄_{A,i}/θ_{A,i}²), u = c̄_{A,|A|}/θ_{A,|A|}²,
+    so (with the same damping as :func:`natural_gradient`, D' = D + λ_A) Sherman–Morrison gives
+    x = D'⁻¹g − D'⁻¹1 · u 1ᵀD'⁻¹g / (1 + u 1ᵀD'⁻¹1): O(Q) time and memory for any grammar size.
+    ``probs (K, P)``, ``mean_counts (K, P)``, ``grad (K, Q)`` → (K, Q)."""
+    if par.n_params == 0:
+        return grad.clone()
+    probs = probs.to(DTYPE)
+    c = mean_counts.to(DTYPE)
+    N = par.last.numel()
+    batch = grad.shape[:-1]
+    D = c[..., par.free] / probs[..., par.free] ** 2
+    u_nt = c[..., par.last] / probs[..., par.last] ** 2
+    u = u_nt[..., par.param_nt]
+    mx = torch.zeros(*batch, N, dtype=DTYPE).index_reduce(-1, par.param_nt, D + u, "amax", include_self=True)
+    lam_nt = torch.where(mx > 0, damping * mx, torch.ones_like(mx))
+    Dp = D + lam_nt[..., par.param_nt]
+    a = grad.to(DTYPE) / Dp
+    b = 1.0 / Dp
+    sa = torch.zeros(*batch, N, dtype=DTYPE).index_add(-1, par.param_nt, a)
+    sb = torch.zeros(*batch, N, dtype=DTYPE).index_add(-1, par.param_nt, b)
+    coef = u_nt * sa / (1.0 + u_nt * sb)
+    return a - b * coef[..., par.param_nt]
 
 
 def project_to_simplex(par: Parametrisation, probs: torch.Tensor, min_prob: float = 1e-6) -> torch.Tensor:
@@ -403,7 +431,14 @@ class NPG:
     ``fit(task)`` runs ``iterations`` updates, each from ``samples`` paths per trial; ``trials``
     independent learners run as one batch.  ``damping``: relative Fisher damping; ``min_prob``:
     the simplex interior kept after each step; ``record_params``: store the probabilities of
-    every iteration in ``history["params"]`` (for small grammars)."""
+    every iteration in ``history["params"]`` (for small grammars).
+
+    ``prior_visits`` κ ≥ 0 regularises the sample Fisher with κ/n pseudo-visits of every
+    nonterminal at the current probabilities, F_A + (κ/n)·F_cat(θ_A) (= the count formula at
+    c̄ + (κ/n)·p): a nonterminal seen v times in the batch then moves v/(v + κ) of its natural
+    gradient step, so one noisy visit cannot make a rare state's choice deterministic, and every
+    block is invertible.  ``normalize`` divides the advantages by the trial's return standard
+    deviation (scale-free learning rates).  Defaults reproduce the thesis' estimator."""
 
     iterations: int = 100
     samples: int = 500
@@ -415,6 +450,8 @@ class NPG:
     record_params: bool = False
     natural: bool = True
     learning_rate: float | None = None  # constant rate instead of Rprop (REINFORCE)
+    prior_visits: float = 0.0
+    normalize: bool = False
 
     def _check(self):
         for name in ("iterations", "samples", "trials"):
@@ -425,12 +462,17 @@ class NPG:
     def direction(self, par: Parametrisation, probs: torch.Tensor, rollout: Rollout) -> torch.Tensor:
         """The ascent direction (K, Q): F⁻¹∇J (NPG) or ∇J (REINFORCE)."""
         grad = policy_gradient(par, probs, rollout, self.baseline)
+        if self.normalize:
+            sd = rollout.returns.to(DTYPE).std(-1, keepdim=True)
+            grad = grad / torch.where(sd > 0, sd, torch.ones_like(sd))
         if not self.natural:
             return grad
         K, n = rollout.returns.shape
-        mean_counts = counts_from_derivations(rollout.derivations, par.n_productions).sum(-2) / n
-        F = -log_policy_hessian(par, probs, mean_counts)
-        return natural_gradient(par, grad, F, self.damping)
+        der = rollout.derivations.reshape(K, -1)
+        mean_counts = counts_from_derivations(der, par.n_productions) / n
+        if self.prior_visits:
+            mean_counts = mean_counts + (self.prior_visits / n) * probs
+        return natural_gradient_counts(par, probs, mean_counts, grad, self.damping)
 
     def fit(self, task: Task, *, probs: torch.Tensor | None = None, seed: int | None = 0,
             generator: torch.Generator | None = None, desc: str | None = None) -> NPGResult:
@@ -479,3 +521,16 @@ class Reinforce(NPG):
 
     natural: bool = False
     learning_rate: float | None = 1e-3
+
+
+def curriculum(method: NPG, tasks, *, probs: torch.Tensor | None = None, seed: int | None = 0) -> list[NPGResult]:
+    """Run ``method.fit`` on each task in turn (a curriculum, e.g. the cleaning stages by number
+    of markers), each stage starting from the previous stage's probabilities; one random stream
+    for all stages.  Returns one :class:`NPGResult` per stage (the last holds the final policy)."""
+    generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
+    out = []
+    for i, task in enumerate(tasks):
+        res = method.fit(task, probs=probs, generator=generator, desc=f"stage {i + 1}/{len(tasks)}")
+        probs = res.probs
+        out.append(res)
+    return out

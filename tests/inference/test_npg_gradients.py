@@ -170,3 +170,18 @@ def test_policy_gradient_matches_per_path_average(g):
     per = log_policy_gradient(par, p[:, None, :], C)
     ref = (per * (R - R.mean(-1, keepdim=True))[..., None]).mean(1)
     assert torch.allclose(policy_gradient(par, p, ro), ref, atol=1e-12)
+
+
+def test_sherman_morrison_natural_gradient_matches_block_solve(g):
+    from inference.npg import natural_gradient_counts
+    par = Parametrisation(g)
+    gen = torch.Generator().manual_seed(6)
+    p = project_to_simplex(par, torch.rand(3, len(g.productions), dtype=torch.float64, generator=gen), 1e-2)
+    counts = torch.rand(3, len(g.productions), dtype=torch.float64, generator=gen) * 3
+    counts[0, par.nt_prods[1][par.nt_prods[1] >= 0]] = 0.0  # an unvisited nonterminal
+    grad = torch.randn(3, par.n_params, dtype=torch.float64, generator=gen)
+    grad[0, par.production_param[par.nt_prods[1][:2]]] = 0.0
+    for damping in (0.0, 1e-3):
+        ref = natural_gradient(par, grad, -log_policy_hessian(par, p, counts), damping)
+        got = natural_gradient_counts(par, p, counts, grad, damping)
+        assert torch.allclose(got, ref, atol=1e-9, rtol=1e-9)

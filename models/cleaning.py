@@ -1,0 +1,163 @@
+"""The bimanual cleaning grammar of §5.2.3 and its curriculum learning task.
+
+One nonterminal per board met while cleaning (named by its board string, see
+:func:`sim.cleaning.cleaning_boards`); terminals ``l0..l8`` (the left arm removes the o on that
+field), ``r0..r8`` (the right arm removes the x) and ``idle``.  Every legal step (l, r) of a
+board B is a production ``B -> l B' r`` (B' the board after the step) or ``B -> l r`` when the
+step clears the board.  The sentence of a tree is executed from both ends at once: the left arm
+runs the left half from the left, the right arm the right half from the right, so the k-th
+production pairs the k-th simultaneous actions (THESIS-NOTES, chapter 5).
+
+Reward of a plan: −(number of steps) − ``collision_penalty`` · (number of colliding steps);
+with a penalty > 1 the optimum is a collision-free plan with the minimum number of steps
+(:func:`sim.cleaning.min_steps`).  The task learns by a curriculum over the number of markers
+(2, 3, …, 9): each stage samples every board of that size that holds both marker kinds
+(boards with one kind only are trivial), credits each choice with the reward-to-go from its node
+and baselines it by the average reward-to-go of the same board.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+
+from pgm.grammar import Grammar, Production
+
+DTYPE = torch.float64
+IDLE = "idle"
+LEFT = tuple(f"l{i}" for i in range(9))
+RIGHT = tuple(f"r{i}" for i in range(9))
+
+
+@lru_cache(maxsize=1)
+def cleaning_grammar() -> Grammar:
+    """The cleaning grammar with uniform probabilities (≈15 000 nonterminals, ≈198 000 productions).
+    The start symbol is the first board; trees are rooted at the board to be cleaned."""
+    from sim.cleaning import apply_step, cleaning_boards, legal_steps
+
+    prods = []
+    for b in cleaning_boards():
+        steps = legal_steps(b)
+        p = 1.0 / len(steps)
+        for l, r in steps:
+            ls = IDLE if l is None else LEFT[l]
+            rs = IDLE if r is None else RIGHT[r]
+            b1 = apply_step(b, (l, r))
+            rhs = (ls, rs) if b1 == "." * 9 else (ls, b1, rs)
+            prods.append(Production(b, rhs, p))
+    return Grammar(prods)
+
+
+@dataclass(frozen=True)
+class _Tables:
+    boards: tuple
+    prods: torch.Tensor  # (N, M) production index, −1 pad
+    left: torch.Tensor   # (N, M) o-field or −1 idle
+    right: torch.Tensor  # (N, M) x-field or −1 idle
+    nxt: torch.Tensor    # (N, M) next board id, −1 when cleared
+    size: torch.Tensor   # (N,) number of markers
+    both: torch.Tensor   # (N,) bool: holds x and o
+
+
+@lru_cache(maxsize=1)
+def tables() -> _Tables:
+    g = cleaning_grammar()
+    boards = g.nonterminals
+    bid = {b: i for i, b in enumerate(boards)}
+    rules = [g.rules[b] for b in boards]
+    M = max(len(r) for r in rules)
+    pad = lambda rows: torch.tensor([row + [-1] * (M - len(row)) for row in rows], dtype=torch.long)
+    P, Lf, Rf, Nx = [], [], [], []
+    for rule in rules:
+        P.append([g.production_index[p.key] for p in rule])
+        Lf.append([-1 if p.rhs[0] == IDLE else int(p.rhs[0][1:]) for p in rule])
+        Rf.append([-1 if p.rhs[-1] == IDLE else int(p.rhs[-1][1:]) for p in rule])
+        Nx.append([bid[p.rhs[1]] if len(p.rhs) == 3 else -1 for p in rule])
+    prods, left, right, nxt = pad(P), pad(Lf), pad(Rf), pad(Nx)
+    size = torch.tensor([9 - b.count(".") for b in boards])
+    both = torch.tensor(["x" in b and "o" in b for b in boards])
+    return _Tables(tuple(boards), prods, left, right, nxt, size, both)
+
+
+def greedy_plan(probs: torch.Tensor, board: str) -> list[tuple[int | None, int | None]]:
+    """The most probable plan from ``board`` under ``probs (P,)``: the argmax production at
+    every node, as steps [(left field | None, right field | None), ...]."""
+    t = tables()
+    if board == "." * 9:
+        return []
+    bid = {b: i for i, b in enumerate(t.boards)}
+    s = bid[board]
+    steps = []
+    while s >= 0:
+        pr = t.prods[s]
+        p = torch.where(pr >= 0, probs[pr.clamp(min=0)], torch.full(pr.shape, -1.0, dtype=DTYPE))
+        j = int(p.argmax())
+        l, r = int(t.left[s, j]), int(t.right[s, j])
+        steps.append((None if l < 0 else l, None if r < 0 else r))
+        s = int(t.nxt[s, j])
+    return steps
+
+
+@dataclass(frozen=True)
+class CleaningTask:
+    """One curriculum stage: every board with ``markers`` markers of both kinds, sampled
+    ``n`` times per board per iteration (the ``n`` of :meth:`rollout`)."""
+
+    collision_map: torch.Tensor
+    markers: int = 2
+    collision_penalty: float = 3.0
+
+    @property
+    def grammar(self) -> Grammar:
+        return cleaning_grammar()
+
+    def start_boards(self) -> torch.Tensor:
+        t = tables()
+        return ((t.size == self.markers) & t.both).nonzero()[:, 0]
+
+    def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator):
+        """Clean every stage board n times per trial → Rollout with derivations (K, S·n, 9),
+        reward-to-go credit, per-board groups and stats ``steps``, ``collisions``."""
+        from inference.npg import Rollout
+
+        t = tables()
+        cmap = torch.as_tensor(self.collision_map, dtype=torch.bool)
+        K = probs.shape[0]
+        starts = self.start_boards().repeat(n)
+        S = starts.numel()
+        B = K * S
+        trial = torch.arange(K).repeat_interleave(S)
+        state = starts.repeat(K)
+        L = 9
+        der = torch.full((B, L), -1, dtype=torch.long)
+        grp = torch.zeros((B, L), dtype=torch.long)
+        cost = torch.zeros((B, L), dtype=DTYPE)
+        active = torch.ones(B, dtype=torch.bool)
+        for step in range(L):
+            idx = active.nonzero()[:, 0]
+            if idx.numel() == 0:
+                break
+            s = state[idx]
+            pr = t.prods[s]
+            p = probs[trial[idx, None], pr.clamp(min=0)]
+            p = torch.where(pr >= 0, p, torch.zeros_like(p))
+            j = torch.multinomial(p, 1, generator=generator)[:, 0]
+            ar = torch.arange(idx.numel())
+            der[idx, step] = pr[ar, j]
+            grp[idx, step] = s
+            l, r = t.left[s, j], t.right[s, j]
+            coll = (l >= 0) & (r >= 0) & cmap[l.clamp(min=0), r.clamp(min=0)]
+            cost[idx, step] = 1.0 + self.collision_penalty * coll.to(DTYPE)
+            nx = t.nxt[s, j]
+            state[idx] = nx
+            active[idx[nx < 0]] = False
+        to_go = -torch.flip(torch.cumsum(torch.flip(cost, [1]), 1), [1])  # reward-to-go per node
+        ret = to_go[:, 0]
+        steps = (der >= 0).sum(-1).to(DTYPE)
+        colls = ((cost > 1.0).sum(-1)).to(DTYPE)
+        shape = (K, S)
+        stats = {"steps": steps.reshape(shape), "collisions": colls.reshape(shape)}
+        return Rollout(der.reshape(K, S, L), ret.reshape(shape), stats,
+                       groups=grp.reshape(K, S, L), credit=to_go.reshape(K, S, L))
