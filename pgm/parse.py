@@ -95,6 +95,35 @@ class _Compiled:
             self.closure_prods.append(tuple(p for b in sorted(seen) for p in self.by_lhs[b]))
         self.n_prods = len(grammar.productions)
         self._log_z = None
+        # Unit productions A -> B: a rank with B before A, unless they form a cycle.
+        unit = [set() for _ in range(V)]
+        for i in active:
+            r = self.rhs[i]
+            if len(r) == 1 and r[0] < V:
+                unit[self.lhs[i]].add(r[0])
+        rank = [-1] * V
+        state = [0] * V  # 0 new, 1 on stack, 2 done
+        counter = 0
+        self.unit_cycles = False
+        for a0 in range(V):
+            if state[a0]:
+                continue
+            stack = [(a0, iter(unit[a0]))]
+            state[a0] = 1
+            while stack:
+                a, it = stack[-1]
+                nxt = next(it, None)
+                if nxt is None:
+                    stack.pop()
+                    state[a] = 2
+                    rank[a] = counter
+                    counter += 1
+                elif state[nxt] == 1:
+                    self.unit_cycles = True
+                elif state[nxt] == 0:
+                    state[nxt] = 1
+                    stack.append((nxt, iter(unit[nxt])))
+        self.unit_rank = rank
 
     def codes(self, sentence: Sequence[str]) -> list[int]:
         sentence = self.grammar.check_sentence(sentence)
@@ -322,6 +351,12 @@ class _Builder:
 # ----------------------------------------------------------------------------------------------
 # The forest
 # ----------------------------------------------------------------------------------------------
+def _order_key(key, rank):
+    if key[0] == "N":
+        return (key[3] - key[2], 1, rank[key[1]])
+    return (key[4] - key[3], 2, 0)
+
+
 class Forest:
     """All parse trees of one sentence under one grammar, packed (see the module docstring).
 
@@ -356,14 +391,23 @@ class Forest:
         for e, h in enumerate(b.head):
             inc[h].append(e)
         self._inc = inc
-        kids: list[list[int]] = [[] for _ in self._keys]
-        for h, a, c in zip(b.head, self._c1, self._c2):
-            if a:
-                kids[h].append(a)
-            if c:
-                kids[h].append(c)
-        self._comps = _tarjan(len(self._keys), kids)  # children before parents
-        self._cyclic = [len(c) > 1 or c[0] in kids[c[0]] for c in self._comps]
+        # A topological order, children first, as a list of components.
+        if cg.unit_cycles:
+            kids: list[list[int]] = [[] for _ in self._keys]
+            for h, a, c in zip(b.head, self._c1, self._c2):
+                if a:
+                    kids[h].append(a)
+                if c:
+                    kids[h].append(c)
+            self._comps = _tarjan(len(self._keys), kids)
+            self._cyclic = [len(c) > 1 or c[0] in kids[c[0]] for c in self._comps]
+        else:
+            # Children cover shorter spans, except unit edges (ordered by the unit rank) and
+            # the first two symbols of a long production (an item follows its nonterminals).
+            rank = cg.unit_rank
+            order = sorted(range(1, len(self._keys)), key=lambda v: _order_key(self._keys[v], rank))
+            self._comps = [[v] for v in order]
+            self._cyclic = [False] * len(order)
         self._cache: dict = {}
 
     # -- sizes ---------------------------------------------------------------------------------

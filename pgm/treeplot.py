@@ -128,8 +128,9 @@ def _leaf(tree: Tree, path: tuple) -> str:
     return node.children[path[-1]]
 
 
-def plot_em_history(histories: dict, *, path=None):
-    """Log-likelihood per EM iteration, one line per named history (``{name: [ll, ...]}``)."""
+def plot_em_history(histories: dict, *, path=None, reference: dict | None = None):
+    """Log-likelihood per EM iteration, one panel per named history (``{name: [ll, ...]}``);
+    ``reference[name]`` (optional) is drawn as a dashed line, e.g. the true grammar's value."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -137,7 +138,11 @@ def plot_em_history(histories: dict, *, path=None):
 
     fig, axes = plt.subplots(1, len(histories), figsize=(3.6 * len(histories), 3.0), squeeze=False)
     for ax, (name, hist) in zip(axes[0], histories.items()):
-        ax.plot(range(len(hist)), hist, marker="o", ms=3)
+        ax.plot(range(len(hist)), hist, marker="o", ms=3, label="inside-outside")
+        if reference and name in reference:
+            ax.axhline(reference[name], ls="--", color="gray", lw=1, label="true grammar")
+            ax.legend(fontsize=7, loc="lower right")
+        ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("EM iteration")
         ax.set_ylabel("log-likelihood")

@@ -119,21 +119,26 @@ def demo_stage(ctx) -> dict:
     from ..parse import earley, log_probability
     from ..treeplot import plot_em_history, plot_tree
 
+    import random
+
     results = {}
-    n = 300 if ctx.quick else 3000
+    n = 300 if ctx.quick else 2000
     gen = torch.Generator().manual_seed(ctx.seed)
-    fits = {}
+    rng = random.Random(ctx.seed)
+    fits, refs = {}, {}
     for name, text in (("GR 4.7", GR47_TEXT), ("GR 5.1", GR51_TEXT), ("ambiguous", AMBIGUOUS_TEXT)):
         truth = Grammar.from_text(text)
-        batch = sample(truth, n, generator=gen, max_length=30)
+        batch = sample(truth, n, generator=gen, max_length=40, on_limit="truncate")
         sents = [batch.sentence(i) for i in range(n) if not bool(batch.truncated[i])]
-        start = truth.with_probs([1.0] * len(truth.productions), normalize=True)
-        res = InsideOutside(max_iterations=50 if ctx.quick else 200).fit(start, sents)
+        # start EM from random probabilities (the truth is never used by the fit)
+        start = truth.with_probs([0.2 + rng.random() for _ in truth.productions], normalize=True)
+        res = InsideOutside(max_iterations=100 if ctx.quick else 300, tol=1e-10).fit(start, sents)
         err = max(abs(a.prob - b.prob) for a, b in zip(res.grammar.productions, truth.productions))
         ll_true = float(log_probability(truth, sents).sum())
         fits[name] = res
+        refs[name] = ll_true
         results[f"{name}: max |p_fit - p_true| ({len(sents)} samples)"] = round(err, 4)
-        results[f"{name}: log-likelihood fit vs true"] = [round(res.log_likelihood, 3), round(ll_true, 3)]
+        results[f"{name}: log-likelihood fit / true"] = [round(res.log_likelihood, 3), round(ll_true, 3)]
         results[f"{name}: EM iterations"] = res.iterations
     g47 = Grammar.from_text(GR47_TEXT)
     words = "pick_far close place_left open home".split()
@@ -141,6 +146,6 @@ def demo_stage(ctx) -> dict:
     tree, lp = forest.viterbi()
     results["P(pick_far close place_left open home | GR 4.7) (thesis 0.282)"] = round(math.exp(forest.log_inside()), 6)
     plot_tree(tree, g47, path=ctx.path("parsing-tree.png"), title="GR 4.7: Viterbi parse")
-    plot_em_history({k: r.history for k, r in fits.items()}, path=ctx.path("parsing-em.png"))
+    plot_em_history({k: r.history for k, r in fits.items()}, path=ctx.path("parsing-em.png"), reference=refs)
     ctx.shared["gr47"] = g47
     return results

@@ -1,0 +1,144 @@
+"""`pgm parse`, `pgm fit` and the grammar stage of `pgm demo`."""
+
+import json
+import math
+
+import pytest
+
+from pgm.cli import main
+from pgm.grammar import Grammar
+from pgm.tree import Tree
+
+GR47 = """\
+START -> MOVE (1.00)
+MOVE -> pick_near TO (0.40) | pick_far TO (0.60)
+TO -> LEFT home (0.47) | RIGHT home (0.53)
+LEFT -> close place_left open (1.00)
+RIGHT -> close place_right open (1.00)
+"""
+
+
+def run(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+@pytest.fixture
+def gr47(tmp_path):
+    p = tmp_path / "gr47.txt"
+    p.write_text(GR47)
+    return p
+
+
+def test_parse_json(capsys, gr47, tmp_path):
+    words = "pick_far close place_left open home".split()
+    rc, out, err = run(capsys, "parse", gr47, *words, "--json", "--kbest", "3", "--plot", tmp_path / "t.png")
+    assert rc == 0
+    res = json.loads(out)
+    g = Grammar.from_text(GR47)
+    want = g.prob("MOVE", ("pick_far", "TO")) * g.prob("TO", ("LEFT", "home"))
+    assert res["probability"] == pytest.approx(want, rel=1e-12)
+    assert round(res["probability"], 3) == 0.282
+    assert res["log_probability"] == pytest.approx(math.log(want), rel=1e-12)
+    assert res["n_trees"] == 1 and res["infinite_trees"] is False
+    tree = Tree.from_string(res["viterbi"]["tree"])
+    assert tree.leaves() == tuple(words)
+    assert res["viterbi"]["probability"] == pytest.approx(want)
+    assert res["prefix_probability"] == pytest.approx(want)  # no sentence extends this one
+    assert [k["probability"] for k in res["kbest"]] == pytest.approx([want])
+    assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_parse_ambiguous_and_human(capsys, tmp_path):
+    p = tmp_path / "g.txt"
+    p.write_text("S -> S S [0.4] | a [0.6]\n")
+    rc, out, _ = run(capsys, "parse", p, "a", "a", "a", "a", "--json", "--kbest", "10")
+    res = json.loads(out)
+    assert res["n_trees"] == 5 and len(res["kbest"]) == 5
+    probs = [k["probability"] for k in res["kbest"]]
+    assert probs == sorted(probs, reverse=True)
+    assert sum(probs) == pytest.approx(res["probability"], rel=1e-12)
+    rc, out, _ = run(capsys, "parse", p, "a", "a")
+    assert rc == 0 and "probability" in out and "(S (S a) (S a))" in out
+
+
+def test_parse_unit_cycle_infinite_trees(capsys, tmp_path):
+    p = tmp_path / "g.txt"
+    p.write_text("S -> A [0.5] | a [0.5]\nA -> S [0.5] | b [0.5]\n")
+    rc, out, _ = run(capsys, "parse", p, "a", "--json")
+    res = json.loads(out)
+    assert rc == 0 and res["n_trees"] is None and res["infinite_trees"] is True
+    assert res["probability"] == pytest.approx(2 / 3)
+
+
+def test_parse_unparsable(capsys, gr47):
+    rc, out, _ = run(capsys, "parse", gr47, "close", "open", "--json")
+    res = json.loads(out)
+    assert rc == 0 and res["probability"] == 0.0 and res["log_probability"] is None
+    assert res["viterbi"] is None and res["n_trees"] == 0 and res["prefix_probability"] == 0.0
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["pick_far", "zzz"], "'zzz'"),
+    (["pick_far", "--kbest", "-1"], "kbest"),
+])
+def test_parse_bad_input_one_line(capsys, gr47, argv, needle):
+    rc, out, err = run(capsys, "parse", gr47, *argv, "--json")
+    assert rc == 2 and out == ""
+    assert err.count("\n") == 1 and needle in err
+
+
+def test_bad_grammar_files_one_line(capsys, tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("S -> a [0.5] | b [0.2]\n")
+    rc, out, err = run(capsys, "parse", bad, "a", "--json")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "sum" in err
+    rc, out, err = run(capsys, "parse", tmp_path / "missing.txt", "a", "--json")
+    assert rc == 2 and err.count("\n") == 1 and "missing.txt" in err
+    seqs = tmp_path / "s.txt"
+    seqs.write_text("a\n")
+    rc, out, err = run(capsys, "fit", bad, seqs, "--json")
+    assert rc == 2 and err.count("\n") == 1
+
+
+def test_fit_json_and_human(capsys, gr47, tmp_path):
+    seqs = tmp_path / "seq.txt"
+    seqs.write_text("# three tic-tac-toe turns\n"
+                    "pick_far close place_left open home\n"
+                    "pick_near close place_right open home\n"
+                    "pick_near close place_right open home  # again\n")
+    rc, out, _ = run(capsys, "fit", gr47, seqs, "--json", "--plot", tmp_path / "em.png")
+    assert rc == 0
+    res = json.loads(out)
+    fitted = Grammar.from_text(res["grammar"])
+    assert fitted.prob("MOVE", ("pick_near", "TO")) == pytest.approx(2 / 3)
+    assert fitted.prob("TO", ("RIGHT", "home")) == pytest.approx(2 / 3)
+    h = res["history"]
+    assert all(b >= a - 1e-12 for a, b in zip(h, h[1:])) and h[-1] == res["log_likelihood"]
+    assert res["log_likelihood"] == pytest.approx(math.log(1 / 3 * 1 / 3) + 2 * math.log(2 / 3 * 2 / 3))
+    assert (tmp_path / "em.png").exists()
+    rc, out, _ = run(capsys, "fit", gr47, seqs, "--iterations", "5")
+    assert rc == 0 and "pick_near" in out and "log-likelihood" in out
+
+
+@pytest.mark.parametrize("line,needle", [("pick_far home", "cannot produce"), ("pick_far zz", "'zz'")])
+def test_fit_bad_sequences(capsys, gr47, tmp_path, line, needle):
+    seqs = tmp_path / "seq.txt"
+    seqs.write_text(line + "\n")
+    rc, out, err = run(capsys, "fit", gr47, seqs, "--json")
+    assert rc == 2 and out == "" and err.count("\n") == 1 and needle in err
+
+
+@pytest.mark.slow
+def test_demo_stage_quick(capsys, tmp_path):
+    rc, out, _ = run(capsys, "demo", "--quick", "--only", "parse", "--out", tmp_path / "rep", "--json")
+    assert rc == 0
+    stage = json.loads(out)["stages"][0]
+    assert set(stage["figures"]) == {"parsing-tree.png", "parsing-em.png"}
+    for f in stage["figures"]:
+        assert (tmp_path / "rep" / f).stat().st_size > 1000
+    res = stage["results"]
+    assert res["P(pick_far close place_left open home | GR 4.7) (thesis 0.282)"] == 0.282
+    errors = [v for k, v in res.items() if "max |p_fit - p_true|" in k]
+    assert len(errors) == 3 and max(errors) < 0.08
