@@ -9,6 +9,7 @@ from pgm._lazy import lazy_exports
 
 _EXPORTS = {
     "InsideOutside": "inference.inside_outside",
+    "InsideOutsideResult": "inference.inside_outside",
     "ProbS": "inference.probs",
     "GrammarMH": "inference.induction",
     "BeamSearch": "inference.induction",

@@ -33,6 +33,9 @@ _EXPORTS = {
     # parsing
     "Forest": "pgm.parse",
     "earley": "pgm.parse",
+    "log_probability": "pgm.parse",
+    "prefix_log_probability": "pgm.parse",
+    "plot_tree": "pgm.treeplot",
     # movement primitives
     "ProMP": "pgm.promp",
     "RBFBasis": "pgm.promp",
