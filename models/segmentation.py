@@ -196,8 +196,37 @@ def sample_segmentations(graph: SegmentGraph, log_factors: torch.Tensor, n: int,
 # segment likelihoods for a ProMP library, all segments at once
 # --------------------------------------------------------------------------------------------
 
+def _small_cholesky(cov: torch.Tensor):
+    """Cholesky of a batch of small ``(..., D, D)`` matrices, vectorised over the batch with loops
+    over the D(D+1)/2 entries; returns ``(L, ok)`` with ``ok`` False where not positive definite."""
+    D = cov.shape[-1]
+    cols: list[list[torch.Tensor]] = [[None] * D for _ in range(D)]  # cols[i][j] = L[i, j]
+    ok = torch.ones(cov.shape[:-2], dtype=torch.bool)
+    zero = torch.zeros(cov.shape[:-2], dtype=cov.dtype)
+    for j in range(D):
+        d = cov[..., j, j]
+        for k in range(j):
+            d = d - cols[j][k] ** 2
+        ok = ok & (d > 0)
+        ljj = torch.sqrt(torch.clamp(d, min=torch.finfo(cov.dtype).tiny))
+        cols[j][j] = ljj
+        for i in range(j + 1, D):
+            v = cov[..., i, j]
+            for k in range(j):
+                v = v - cols[i][k] * cols[j][k]
+            cols[i][j] = v / ljj
+        for i in range(j):
+            cols[i][j] = zero
+    L = torch.stack([torch.stack(row, -1) for row in cols], -2)
+    return L, ok
+
+
 def _chol(cov: torch.Tensor) -> torch.Tensor:
     """Cholesky factor with jitter added only where a matrix is not numerically PD."""
+    if cov.shape[-1] <= 4:
+        L, ok = _small_cholesky(cov)
+        if bool(ok.all()):
+            return L
     L, info = torch.linalg.cholesky_ex(cov)
     if bool((info > 0).any()):
         eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
@@ -247,27 +276,53 @@ def _phase_stats(promps, z: torch.Tensor):
     """Means ``(K, P, D)``, inverse Cholesky factors ``U = L^{-1}`` ``(K, P, D, D)`` and
     ``log det(L)`` ``(K, P)`` of the per-step marginals at phases ``z`` (eq. 3.2).
 
-    Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``);
-    the basis is evaluated once per distinct basis of the library.
+    Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
+    ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
+    primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
+    covariance blocks.
     """
     D = promps[0].n_dof
-    feats: dict = {}
-    means, covs = [], []
-    for p in promps:
-        key = p.basis
-        if key not in feats:
-            feats[key] = p.basis.basis(z)                           # (P, B)
-        phi = feats[key]
-        B = phi.shape[-1]
-        means.append(phi @ p.mean_w.reshape(D, B).T)
-        blocks = p.cov_w.reshape(D, B, D, B)
-        tmp = torch.einsum("pb,dbec->pdec", phi, blocks)            # (P, D, D, B)
-        covs.append((tmp * phi[:, None, None, :]).sum(-1) + p.obs_cov)
-    mean, cov = torch.stack(means), torch.stack(covs)
+    K = len(promps)
+    groups: dict = {}
+    for k, p in enumerate(promps):
+        groups.setdefault(p.basis, []).append(k)
+    means, covs, order = [], [], []
+    for basis, ks in groups.items():
+        phi = basis.basis(z)                                        # (P, B)
+        P, B = phi.shape
+        mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks])       # (k, D, B)
+        means.append((phi @ mw.permute(2, 0, 1).reshape(B, -1)).reshape(P, len(ks), D))
+        blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])  # (k, D, B, D, B)
+        outer = (phi[:, :, None] * phi[:, None, :]).reshape(P, B * B)
+        cb = blocks.permute(2, 4, 0, 1, 3).reshape(B * B, -1)       # [(b, c), (k, d, e)]
+        obs = torch.stack([promps[k].obs_cov for k in ks])          # (k, D, D)
+        covs.append((outer @ cb).reshape(P, len(ks), D, D) + obs)
+        order += ks
+    mean = torch.cat(means, 1).transpose(0, 1)                       # (K, P, D)
+    cov = torch.cat(covs, 1).transpose(0, 1)                         # (K, P, D, D)
+    if order != list(range(K)):
+        inv = torch.empty(K, dtype=torch.long)
+        inv[torch.tensor(order)] = torch.arange(K)
+        mean, cov = mean[inv], cov[inv]
     L = _chol(cov)
-    eye = torch.eye(D, dtype=DTYPE).expand_as(L)
-    U = torch.linalg.solve_triangular(L, eye, upper=False)
-    return mean, U, torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return mean, _tril_inverse(L), torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
+
+
+def _tril_inverse(L: torch.Tensor) -> torch.Tensor:
+    """Inverse of a batch of lower-triangular ``(..., D, D)`` matrices by forward substitution.
+
+    Vectorised over the batch with a loop over the D rows (D is small): much faster than a
+    batched LAPACK triangular solve on millions of tiny matrices, and differentiable.
+    """
+    D = L.shape[-1]
+    eye = torch.eye(D, dtype=L.dtype)
+    rows = []
+    for i in range(D):
+        acc = eye[i].expand(L.shape[:-1])
+        for k in range(i):
+            acc = acc - L[..., i, k, None] * rows[k]
+        rows.append(acc / L[..., i, i, None])
+    return torch.stack(rows, -2)
 
 
 def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
@@ -325,14 +380,18 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
         phase_off = torch.cumsum(per, 0) - per
         P = int(per.sum())
         m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
-        z = m.to(DTYPE) / torch.repeat_interleave(uden, per).to(DTYPE)
-        mean, U, half_logdet = _phase_stats(promps, z)
+        dd = torch.repeat_interleave(uden, per)
+        # equal phases of different denominators (0, 1/2 = 2/4, ...) are evaluated once
+        g = torch.gcd(m, dd)
+        key, table = torch.unique((m // g) * (int(uden.max()) + 1) + dd // g, return_inverse=True)
+        z = (key // (int(uden.max()) + 1)).to(DTYPE) / (key % (int(uden.max()) + 1)).to(DTYPE)
+        mean, U, half_logdet = _phase_stats(promps, z)              # per distinct phase
         phase0 = phase_off[inv]
         # (segment, sample) pairs of this chunk
         n = int(c_len.sum())
         sid = torch.repeat_interleave(torch.arange(a1 - a0), c_len)
         within = torch.arange(n) - (torch.cumsum(c_len, 0) - c_len)[sid]
-        ph = phase0[sid] + within
+        ph = table[phase0[sid] + within]
         xt = x[c_start[sid] + within]
         if mode is not None:  # a per-segment reference: the naive method, or (offset) less cancellation
             xt = xt - x[c_start][sid]
@@ -344,7 +403,7 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
         if mode == "offset":
             pr = torch.einsum("knde,knd->kne", Ug, y)               # C^{-1} r
             h = torch.zeros(K, a1 - a0, D, dtype=DTYPE).index_add(1, sid, pr)
-            prec = U.transpose(-1, -2) @ U                          # (K, P, D, D)
+            prec = (U.transpose(-1, -2) @ U)[:, table]              # (K, P, D, D)
             cprec = torch.cat([torch.zeros(K, 1, D, D, dtype=DTYPE), torch.cumsum(prec, 1)], 1)
             H = cprec[:, phase0 + c_len] - cprec[:, phase0]         # prefix sums over phases
             LH = _chol(H)
