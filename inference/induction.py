@@ -57,10 +57,12 @@ class GrammarScorer:
     ``corpus``: the observed sequences (duplicates count).  ``parameters``: ``"inside-outside"``
     (re-estimate, eq. 4.5 likelihood) or ``"uniform"`` (uniform parameters; no data needed).
     ``likelihood=False`` drops the likelihood term (the chain then targets the prior).
+    ``cache=False`` re-estimates every time (the benchmark's baseline).
     """
 
     def __init__(self, corpus: Sequence[Sequence[str]], prior, *, likelihood: bool = True,
-                 parameters: str = "inside-outside", io_iterations: int = 60, io_tol: float = 1e-8):
+                 parameters: str = "inside-outside", io_iterations: int = 60, io_tol: float = 1e-8,
+                 cache: bool = True):
         if parameters not in ("inside-outside", "uniform"):
             raise ConfigError(f"unknown parameter estimate {parameters!r}")
         self.corpus = [tuple(s) for s in corpus]
@@ -69,6 +71,7 @@ class GrammarScorer:
         self.parameters = parameters
         self.io_iterations, self.io_tol = io_iterations, io_tol
         self._cache: dict = {}
+        self.cache = cache
         self.evaluations = 0
 
     def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:
@@ -94,7 +97,9 @@ class GrammarScorer:
             g, ll = self._fit(grammar)
             _, c2 = canonical_form(g)
             probs = {_canon_prod(c2, p): p.prob for p in g.productions}
-            hit = self._cache[key] = (probs, ll)
+            hit = (probs, ll)
+            if self.cache:
+                self._cache[key] = hit
         probs, ll = hit
         g = Grammar([Production(p.lhs, p.rhs, probs.get(_canon_prod(colour, p), 0.0)) for p in grammar.productions],
                     grammar.start, normalize=True)

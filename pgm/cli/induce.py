@@ -188,13 +188,22 @@ def run(args) -> dict:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive")
     if args.t0 <= 0 or args.t_end <= 0:
         raise ConfigError("temperatures must be positive")
+    if args.steps is not None and args.steps < 0:
+        raise ConfigError("--steps must be >= 0")
+    if args.beam_width < 1:
+        raise ConfigError("--beam-width must be >= 1")
+    weights = _parse_weights(args.weights)
+    if weights is not None:
+        from inference.operators import ProposalSpace
+
+        ProposalSpace(weights)  # validates the operator names and weights
     task, conn = _setup(args)
     for name in ("eta_rules", "eta_productions", "eta_length"):
         if getattr(args, name) is not None:
             setattr(task, name, getattr(args, name))
     result, pri = induce(task, conn, prior=args.prior, steps=args.steps, method=args.method, seed=args.seed,
                          t0=args.t0, t_end=args.t_end, beam_width=args.beam_width,
-                         weights=_parse_weights(args.weights))
+                         weights=weights)
     if args.plot:
         plot_induction(result, task, args.plot)
     return result_dict(result, args.prior, task)

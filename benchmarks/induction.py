@@ -1,0 +1,65 @@
+"""Grammar induction benchmark: MH steps per second with and without the per-structure score
+cache, the thesis' step budgets (tictactoe 400 steps, toolbox 400 steps), and MH against the
+beam-search baseline on the best posterior reached.
+
+    python benchmarks/induction.py --json [--quick]
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from _common import case, emit, parse_args
+
+
+def _mh(task, steps, seed, cache=True):
+    from inference.induction import GrammarMH, GrammarScorer, geometric_schedule
+    from models.grammar_prior import make_prior
+
+    prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
+                       eta_length=task.eta_length)
+    mh = GrammarMH(prior, steps=steps, weights=task.weights, connectivity=task.primitive_connectivity.connectivity,
+                   temperature=geometric_schedule(1.0, 0.02, steps))
+    scorer = GrammarScorer(task.sequences, prior, cache=cache)
+    t0 = time.perf_counter()
+    res = mh.fit(task.sequences, seed=seed, scorer=scorer)
+    return time.perf_counter() - t0, res
+
+
+def main():
+    args = parse_args(__doc__)
+    from inference.induction import BeamSearch
+    from models.grammar_prior import make_prior
+    from pgm.cli.induce import load_induction_task
+    from pgm.progress import set_progress
+
+    set_progress(False)
+    cases = []
+    full = 40 if args.quick else 400
+    base_steps = 20 if args.quick else 100
+    for name in ("tictactoe", "toolbox"):
+        task = load_induction_task(name, seed=0)
+        t_nocache, _ = _mh(task, base_steps, seed=0, cache=False)
+        t_cache, _ = _mh(task, base_steps, seed=0, cache=True)
+        cases.append(case(f"{name}: {base_steps} MH steps (steps/s)", "no score cache", base_steps / t_nocache,
+                          "per-structure cache", base_steps / t_cache, higher_is_better=True))
+        t_full, res = _mh(task, full, seed=0)
+        limit = 20.0 if name == "tictactoe" else 120.0
+        prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
+                           eta_length=task.eta_length)
+        t1 = time.perf_counter()
+        beam = BeamSearch(prior, width=3, connectivity=task.primitive_connectivity.connectivity,
+                          max_evaluations=full).fit(task.sequences)
+        t_beam = time.perf_counter() - t1
+        cases.append(case(f"{name}: best posterior, beam (width 3, {full} evaluations) vs MH ({full} steps)",
+                          "beam search", math.exp(beam.log_posterior), "MH", math.exp(res.log_posterior),
+                          higher_is_better=True, log_posterior_beam=beam.log_posterior,
+                          log_posterior_mh=res.log_posterior, seconds_beam=t_beam, seconds_mh=t_full,
+                          mh_steps_per_second=full / t_full, within_time_budget=t_full < limit,
+                          time_budget_s=limit))
+    emit("induction", "steps per second / posterior", cases, args)
+
+
+if __name__ == "__main__":
+    main()

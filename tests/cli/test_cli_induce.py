@@ -1,0 +1,119 @@
+"""``pgm induce`` end to end on small data (in-process)."""
+
+import json
+
+import pytest
+
+from pgm.cli import main
+from pgm.grammar import Grammar
+from pgm.parse import log_probability
+
+TURNS = """# four tic-tac-toe turns
+pick_far close place_right open home
+pick_near close place_right open home
+pick_far close place_left open home   # a comment
+pick_near close place_left open home
+
+pick_far close place_right open home
+"""
+
+
+def run_cli(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def turns(tmp_path):
+    p = tmp_path / "turns.txt"
+    p.write_text(TURNS)
+    return p
+
+
+def test_induce_data_json_shape(capsys, turns, tmp_path):
+    png = tmp_path / "ind.png"
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "3", "--json",
+                             "--plot", str(png))
+    assert code == 0, err
+    res = json.loads(out)
+    for key in ("grammar", "log_posterior", "best_step", "accepted", "steps", "prior", "pretty"):
+        assert key in res
+    assert res["steps"] == 40 and 0 <= res["accepted"] <= 40 and 0 <= res["best_step"] <= 40
+    g = Grammar.from_text(res["grammar"])
+    seqs = [tuple(line.split("#")[0].split()) for line in TURNS.splitlines() if line.split("#")[0].strip()]
+    ll = log_probability(g, seqs)
+    assert bool((ll > float("-inf")).all())          # the best grammar still produces every demonstration
+    assert res["log_likelihood"] == pytest.approx(float(ll.sum()), abs=1e-6)
+    assert len(res["history"]["op"]) == 40
+    assert png.stat().st_size > 10_000
+
+
+def test_induce_is_reproducible_and_beam_runs(capsys, turns):
+    a = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "25", "--seed", "5", "--json")[1])
+    b = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "25", "--seed", "5", "--json")[1])
+    assert a["grammar"] == b["grammar"] and a["history"] == b["history"]
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--method", "beam", "--seed", "0", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["method"] == "beam" and res["log_posterior"] >= res["initial_log_posterior"]
+
+
+@pytest.mark.parametrize("prior", ["mdl", "poisson-mdl", "avg-poisson"])
+def test_induce_other_priors(capsys, turns, prior):
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--prior", prior, "--steps", "15", "--json")
+    assert code == 0, err
+    assert json.loads(out)["prior"] == prior
+
+
+def test_induce_odd_but_valid_sequences(capsys, tmp_path):
+    p = tmp_path / "odd.txt"
+    p.write_text("START N1 a->b\nx\nx\n'q' [r] N1\nDEMO1 DEMO1 DEMO1 x\n")
+    code, out, err = run_cli(capsys, "induce", "--data", str(p), "--steps", "30", "--json")
+    assert code == 0, err
+    g = Grammar.from_text(json.loads(out)["grammar"])
+    seqs = [tuple(line.split()) for line in p.read_text().splitlines()]
+    assert bool((log_probability(g, seqs) > float("-inf")).all())
+
+
+def test_induce_single_short_sequence(capsys, tmp_path):
+    p = tmp_path / "one.txt"
+    p.write_text("a\n")
+    code, out, err = run_cli(capsys, "induce", "--data", str(p), "--steps", "5", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["accepted"] == 0 and Grammar.from_text(res["grammar"]).terminals == ("a",)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--data", "/nonexistent/x.txt"], "x.txt"),
+    (["--task", "chess"], "unknown induction task"),
+    (["--data", "EMPTY", "--steps", "-1"], "steps"),
+    (["--data", "EMPTY"], "no sequences"),
+    (["--data", "TURNS", "--eta-length", "0"], "eta-length"),
+    (["--data", "TURNS", "--weights", "merge=1,jump=2"], "operator"),
+    (["--data", "TURNS", "--t0", "-1"], "temperature"),
+])
+def test_induce_bad_input_exits_2_with_one_line(capsys, tmp_path, turns, argv, needle):
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# nothing\n\n")
+    argv = [str(empty) if a == "EMPTY" else str(turns) if a == "TURNS" else a for a in argv]
+    code, out, err = run_cli(capsys, "induce", *argv, "--json")
+    assert code == 2
+    assert out == ""
+    assert len(err.strip().splitlines()) == 1 and needle in err
+
+
+def test_induce_library_names_must_match(capsys, tmp_path, turns):
+    import torch
+
+    from pgm.io import save_library
+    from pgm.promp import Library, ProMP
+
+    z = torch.linspace(0, 1, 30, dtype=torch.float64)[:, None]
+    prim = ProMP.fit([z * (1 + 0.1 * k) for k in range(5)], n_basis=5)
+    lib = Library((prim, prim), names=("pick_far", "close"))
+    path = tmp_path / "lib.json"
+    save_library(path, lib)
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--library", str(path), "--json")
+    assert code == 2 and "not a primitive" in err
