@@ -114,14 +114,14 @@ def segment_log_likelihoods(segments, means, covs, obs_cov, basis: Basis, likeli
                         f"with B={basis.n_basis}")
     cols = []
     if likelihood == "steps":
-        seg, z = batch.layout.samples()
+        _, z = batch.layout.samples()
     for j in range(k):
         p = ProMP(basis, means[j], covs[j], obs[j])
         if likelihood == "joint":
             cols.append(p._joint_log_prob(batch.x, batch.layout))
         else:
             steps = p.step_log_prob(batch.x, z)
-            cols.append(torch.zeros(len(batch), dtype=DTYPE).index_add(0, seg, steps))
+            cols.append(torch.segment_reduce(steps, "sum", lengths=batch.lengths))
     return torch.stack(cols, -1)
 
 

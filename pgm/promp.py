@@ -314,8 +314,7 @@ def _layout(starts: torch.Tensor, lengths: torch.Tensor, n_samples: int, basis: 
     u_id = torch.repeat_interleave(torch.arange(uniq.shape[0]), uniq)
     u_t = torch.arange(int(uniq.sum())) - u_off[u_id]
     phi_u = basis.basis(u_t.to(DTYPE) / (uniq[u_id] - 1).to(DTYPE))  # (sum_u L_u, B)
-    gram_u = torch.zeros(uniq.shape[0], b, b, dtype=DTYPE).index_add_(
-        0, u_id, phi_u[:, :, None] * phi_u[:, None, :])
+    gram_u = torch.segment_reduce(phi_u[:, :, None] * phi_u[:, None, :], "sum", lengths=uniq, axis=0)
     blk = b * uniq
     blk_off = torch.cumsum(blk, 0) - blk
     e_id = torch.repeat_interleave(torch.arange(uniq.shape[0]), blk)
@@ -514,7 +513,7 @@ class ProMP:
             lay = _layout(starts, lengths, x.shape[0], bas)
             seg, z = lay.samples()
             fitted = torch.einsum("tdb,tb->td", W.reshape(-1, d, bas.n_basis)[seg], bas.basis(z))
-            sq = torch.zeros(len(trajs), d, dtype=DTYPE).index_add_(0, seg, (x - fitted) ** 2)
+            sq = torch.segment_reduce((x - fitted) ** 2, "sum", lengths=lengths, axis=0)
             per_traj = sq / lengths[:, None].to(DTYPE)
             if weights is None:
                 var = per_traj.mean(0)
@@ -617,7 +616,7 @@ class ProMP:
         # residuals of every sample (x is the concatenation of the segments, in order)
         seg, z = lay.samples()
         r = x - self.mean_at(z)
-        q = torch.zeros(n, dtype=DTYPE).index_add_(0, seg, ((r @ P) * r).sum(-1))
+        q = torch.segment_reduce(((r @ P) * r).sum(-1), "sum", lengths=lay.lengths)
         R = lay.phi_sum(r).transpose(1, 2)  # (N, D, B) = sum_t r_t phi_t^T
         u = (P @ R).reshape(n, d * b)  # Phi^T (I (x) P) r, DoF-major
         G = lay.gram_unique[lay.gram_index]

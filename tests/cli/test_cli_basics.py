@@ -1,0 +1,84 @@
+import importlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import pgm
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _pgm(*args, timeout=600):
+    env = dict(os.environ, MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", "pgm", *args], capture_output=True, text=True, cwd=ROOT,
+                          env=env, timeout=timeout)
+
+
+def test_version():
+    r = _pgm("--version")
+    assert r.returncode == 0
+    assert r.stdout.strip() == f"pgm {pgm.__version__}"
+
+
+@pytest.mark.parametrize("args", [("no-such-command",), ("demo", "--no-such-option"), ("--bogus",),
+                                  ("demo", "--seed", "not-a-number")])
+def test_usage_errors_are_one_line_and_exit_2(args):
+    r = _pgm(*args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr and lines[0].startswith("pgm")
+    assert r.stdout == ""
+
+
+def _check_report(out: Path, stdout: str, expected_modules):
+    summary = json.loads((out / "summary.json").read_text())
+    assert json.loads(stdout) == summary  # --json prints exactly the summary, nothing else on stdout
+    assert [s["module"] for s in summary["stages"]] == expected_modules
+    md = (out / "summary.md").read_text()
+    for st in summary["stages"]:
+        assert f"## {st['title']}" in md
+        for fig in st["figures"]:
+            assert (out / fig).stat().st_size > 1000 and f"]({fig})" in md
+    return summary
+
+
+def test_demo_promp_stage_end_to_end(tmp_path):
+    out = tmp_path / "report"
+    r = _pgm("demo", "--quick", "--only", "demo_promp", "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    summary = _check_report(out, r.stdout, ["pgm.cli.demo_promp"])
+    res = summary["stages"][0]["results"]
+    assert res["shapes"] and set(res["per_shape"]) == set(res["shapes"])
+    for fig in res["per_shape"].values():
+        assert 0.0 <= fig["coverage_2std"] <= 1.0
+        assert fig["loo_loglik_per_sample"] > fig["loo_loglik_per_sample_reversed"]
+    assert summary["stages"][0]["figures"] == ["promp_lasa.png"]
+
+
+def _existing_stages():
+    from pgm.cli.demo import STAGES
+
+    mods = []
+    for _, name in STAGES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        if hasattr(module, "demo_stage"):
+            mods.append(name)
+    return mods
+
+
+@pytest.mark.slow
+def test_full_quick_demo_runs_every_existing_stage(tmp_path):
+    out = tmp_path / "report"
+    r = _pgm("demo", "--quick", "--out", str(out), "--json", timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    _check_report(out, r.stdout, _existing_stages())
