@@ -12,7 +12,7 @@ from pyro.distributions.testing.gof import multinomial_goodness_of_fit
 from pgm.grammar import Grammar
 from pgm.tree import Tree
 from pgm.errors import UnknownTerminalError
-from pgm.parse import earley, log_probability, prefix_log_probability
+from pgm.parse import Forest, earley, log_probability, prefix_log_probability
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,8 +164,16 @@ for _ in range(12):
 # ---------------------------------------------------------------------------------------------
 # Semiring passes = brute force
 # ---------------------------------------------------------------------------------------------
+@pytest.fixture(params=["scalar", "vectorised"])
+def mode(request, monkeypatch):
+    """Run a test with the scalar passes of small forests and with the vectorised ones."""
+    if request.param == "vectorised":
+        monkeypatch.setattr(Forest, "VECTORISE_ABOVE", -1)
+    return request.param
+
+
 @pytest.mark.parametrize("grammar,sentence", CASES)
-def test_passes_match_enumeration(grammar, sentence):
+def test_passes_match_enumeration(grammar, sentence, mode):
     words = sentence.split()
     trees = enumerate_trees(grammar, words)
     forest = earley(grammar, words)
@@ -207,7 +215,7 @@ def test_passes_match_enumeration(grammar, sentence):
         assert math.exp(ins[sp] + out[sp] - z) == pytest.approx(p, rel=1e-10)
 
 
-def test_samples_follow_posterior():
+def test_samples_follow_posterior(mode):
     words = "a a b a".split()
     trees = enumerate_trees(AMBIGUOUS, words)
     assert len(trees) >= 6
@@ -255,7 +263,7 @@ def test_exponentially_many_trees_polynomial_forest():
     assert forest.log_inside() == pytest.approx(ins[n], rel=1e-12)
 
 
-def test_unit_cycle_exact():
+def test_unit_cycle_exact(mode):
     g = Grammar.from_text("S -> A [0.5] | a [0.5]\nA -> S [0.5] | b [0.5]")
     forest = earley(g, ["a"])
     # P = 0.5 + 0.25 P  =>  P = 2/3 ; each loop S->A->S has probability 1/4
@@ -271,24 +279,35 @@ def test_unit_cycle_exact():
     assert [lp for _, lp in kb] == pytest.approx([math.log(0.5) + k * math.log(0.25) for k in range(4)])
 
 
-def test_unit_cycles_against_truncated_enumeration():
-    g = Grammar.from_text("""
-    S -> A B [0.4] | A [0.3] | a [0.3]
-    A -> B [0.3] | S [0.2] | a A [0.2] | a [0.3]
-    B -> S [0.25] | b [0.5] | A b [0.25]
-    """)
+CYCLIC = Grammar.from_text("""
+S -> A B [0.4] | A [0.3] | a [0.3]
+A -> B [0.3] | S [0.2] | a A [0.2] | a [0.3]
+B -> S [0.25] | b [0.5] | A b [0.25]
+""")
+_TRUNCATED = {}
+
+
+def truncated_trees(words, budget):
+    key = (tuple(words), budget)
+    if key not in _TRUNCATED:
+        _TRUNCATED[key] = enumerate_trees(CYCLIC, words, max_nodes=budget)
+    return _TRUNCATED[key]
+
+
+def test_unit_cycles_against_truncated_enumeration(mode):
+    g = CYCLIC
     for sentence in ["a b", "a a b", "a"]:
         words = sentence.split()
         forest = earley(g, words)
         prev = -math.inf
         for budget in (6, 10, 14):
-            trees = enumerate_trees(g, words, max_nodes=budget)
+            trees = truncated_trees(words, budget)
             total = logsumexp(lp for _, lp in trees)
             assert total >= prev - 1e-12
             prev = total
         assert forest.log_inside() >= prev - 1e-12
         assert math.exp(forest.log_inside()) - math.exp(prev) < 1e-3
-        trees = sorted(enumerate_trees(g, words, max_nodes=14), key=lambda t: -t[1])
+        trees = sorted(truncated_trees(words, 14), key=lambda t: -t[1])
         kb = forest.kbest(5)
         assert [lp for _, lp in kb] == pytest.approx([lp for _, lp in trees[:5]], abs=1e-12)
         sampled = forest.samples(50, generator=torch.Generator().manual_seed(0))
@@ -346,13 +365,14 @@ def test_log_probability_batch_matches_single():
 # ---------------------------------------------------------------------------------------------
 # Prefix probabilities against brute force over completions
 # ---------------------------------------------------------------------------------------------
-def language(grammar, max_len):
-    """{sentence: probability} of all sentences up to ``max_len`` (by enumerating trees)."""
+def language(grammar, max_len, max_nodes=None):
+    """{sentence: probability} of all sentences up to ``max_len`` (by enumerating trees; with
+    ``max_nodes`` only trees up to that size, a lower bound)."""
     terms = grammar.terminals
     out = {}
     for n in range(1, max_len + 1):
         for words in itertools.product(terms, repeat=n):
-            trees = enumerate_trees(grammar, words)
+            trees = enumerate_trees(grammar, words, max_nodes=max_nodes)
             if trees:
                 out[words] = math.exp(logsumexp(lp for _, lp in trees))
     return out
@@ -380,19 +400,25 @@ def test_prefix_finite_grammar_brute_force():
     assert prefix_log_probability(FINITE, []) == 0.0
 
 
-def test_prefix_left_recursive_grammar_bounds():
-    g = Grammar.from_text("""
-    S -> S a [0.3] | A b [0.4] | b [0.3]
-    A -> A A [0.2] | S [0.3] | a [0.5]
-    """)
-    L = 7
-    lang = language(g, L)
+@pytest.mark.parametrize("text", [
+    "S -> S a [0.3] | A b [0.4] | b [0.3]\nA -> A A [0.2] | S [0.3] | a [0.5]",   # left recursion
+    "S -> A [0.3] | S b [0.3] | a [0.4]\nA -> S [0.5] | a b [0.5]",              # and a unit cycle
+], ids=["left-recursive", "unit-cycle"])
+def test_prefix_left_recursive_grammar_bounds(text):
+    g = Grammar.from_text(text)
+    L = 6
+    lang = language(g, L, max_nodes=13)
     tail = 1.0 - sum(lang.values())  # mass of sentences longer than L
-    assert 0 < tail < 0.2
+    assert 0 < tail < 0.25
     for pre in [("a",), ("b",), ("a", "b"), ("b", "a"), ("a", "a", "b"), ("b", "b")]:
         lower = sum(p for w, p in lang.items() if w[:len(pre)] == pre)
         got = math.exp(prefix_log_probability(g, pre))
         assert lower - 1e-12 <= got <= lower + tail + 1e-12
+    # the exact identity P(w...) = P(w) + sum_t P(w t ...)
+    for pre in [("a",), ("b",), ("a", "b"), ("b", "a", "b")]:
+        whole = math.exp(earley(g, pre).log_inside())
+        ext = sum(math.exp(prefix_log_probability(g, pre + (t,))) for t in g.terminals)
+        assert math.exp(prefix_log_probability(g, pre)) == pytest.approx(whole + ext, rel=1e-10)
     # one-symbol prefixes partition the language
     total = sum(math.exp(prefix_log_probability(g, (t,))) for t in g.terminals)
     assert total == pytest.approx(1.0, abs=1e-12)
