@@ -1,0 +1,584 @@
+"""ProbS: learning a primitive library by probabilistic segmentation (thesis §3.3, Algorithm 1).
+
+Model (one θ, two spaces).  A library Θ = {(λ_k, μ_k, Σ_k)} of ProMPs over a segment phase.  The
+E-step scores segments in *trajectory space* — every segment ``s`` of every demonstration's
+:class:`~pgm.segments.SegmentGraph` gets ``log p(s | θ_k)`` under the per-time-step model of
+eq. 3.1–3.2, and the exact forward-backward recursion of
+:class:`models.segmentation.SegmentedTrajectory` returns the segment marginals α_s (eq. 3.15),
+the MAP segmentation and ``log p(τ | Θ)``.  The M-step fits the same (μ_k, Σ_k) in *weight
+space*: all segments are projected once by ridge regression, ``w = v(s)`` (eq. 3.22), and a
+weighted EM-GMM with weights α_w (eq. 3.25) updates the mixture, its number of components K and
+initial labels coming from G-means (Hamerly & Elkan 2003) on the projections of the segments of
+the current MAP segmentation (THESIS-NOTES).  The per-DoF observation noise of each primitive is
+the α β-weighted mean squared residual of its segments' ridge fits, so the trajectory-space
+likelihood knows how well B basis functions can represent a segment.
+
+Algorithm (``method="probs"``)::
+
+    start:  α = 1 on the over-segmentation (every candidate a transition), 0 elsewhere
+    M-step: G-means on W[over-segmentation] → K, labels; weighted EM-GMM on (W, α) → Θ
+    repeat: E-step α, MAP, log-likelihood under Θ
+            M-step: G-means on W[MAP segments], warm-started from the MAP primitive labels
+                    (so K changes only when a cluster empties or fails the normality test),
+                    weighted EM-GMM on all W with weights α, initialised from those labels
+    until the MAP segmentation is unchanged and the log-likelihood changes by < tol (relative),
+    or max_iter.
+
+Baselines, same model and data, one changed argument:
+
+* ``method="em-gmm"`` — the thesis' EM-GMM comparison: G-means + EM-GMM on the fixed
+  over-segmentation; every candidate stays a transition.
+* ``method="svi"`` — MAP of the same Pyro model by stochastic variational inference: the library
+  (means, Cholesky factors, mixing weights, noise) are ``pyro.param`` s, each demonstration is
+  ``pyro.sample(f"demo_{i}", SegmentedTrajectory(graph, library), obs=x)``, the guide is empty
+  (all unknowns are point estimates), and Adam climbs the exact marginal likelihood.  K and the
+  starting point come from the first M-step.
+
+Translation invariance (``translation_invariant=True``): the E-step integrates a constant
+offset per segment out (SD's ``"offset"`` mode); consistently, segments are projected after
+subtracting their mean, so the weight-space Gaussians describe shapes, not positions.
+
+Defaults are scale-free: the covariance regularisation is relative to the data's weight-space
+variance, the noise floor relative to the data's per-DoF variance, the offset prior follows the
+data range; ``n_basis`` and ``ridge`` are dimensionless (normalised RBF features on [0, 1]).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from pgm.errors import ConfigError, DataError
+from pgm.progress import progress
+
+from .gmeans import gmeans
+from .gmm import GaussianMixture, fit_weighted_gmm
+
+METHODS = ("probs", "em-gmm", "svi")
+DTYPE = torch.float64
+
+Segmentation = list  # list[tuple[int, int, int]]: half-open (start, stop, primitive)
+
+
+@dataclass(frozen=True)
+class ProbSResult:
+    """What :meth:`ProbS.fit` returns.
+
+    Attributes:
+        library: the fitted :class:`pgm.promp.Library` (K ProMPs, mixing weights λ).
+        segmentations: per demonstration ``[(start, stop, k), ...]``, half-open time ranges
+            tiling ``[0, T)`` (the last stop is T) with primitive indices into ``library``.
+        history: one dict per iteration: ``iteration``, ``n_primitives``, ``log_likelihood``
+            (Σ_τ log p(τ | Θ) of the E-step), ``active_transitions`` (mean per demo),
+            ``changed`` (whether any MAP segmentation changed).
+        log_likelihood: Σ_τ log p(τ | Θ) for the returned library (exact, all segmentations).
+        alphas: per demonstration the segment marginals α_s of the last E-step.
+        method, converged, n_iter.
+    """
+
+    library: object
+    segmentations: list
+    history: list = field(default_factory=list)
+    log_likelihood: float = float("nan")
+    alphas: list = field(default_factory=list)
+    method: str = "probs"
+    converged: bool = False
+    n_iter: int = 0
+
+    @property
+    def n_primitives(self) -> int:
+        return len(self.library)
+
+    def encoding_bits(self) -> list[int]:
+        """Bits per demonstration, N_τ = |S_τ|·⌈log2 K⌉ (§3.4.1)."""
+        from pgm.metrics import encoding_bits
+
+        return [encoding_bits(s, self.n_primitives) for s in self.segmentations]
+
+    def boundaries(self) -> list[list[int]]:
+        """Interior transitions used by each demonstration's segmentation."""
+        return [[int(s[0]) for s in seg[1:]] for seg in self.segmentations]
+
+
+# ---------------------------------------------------------------------------------------------
+# weight-space data shared by all iterations
+
+
+@dataclass(frozen=True)
+class _SegmentData:
+    W: torch.Tensor  # (N, D*B) projections (mean-centred when translation invariant)
+    resid: torch.Tensor  # (N, D) mean squared ridge residual per DoF
+    demo: torch.Tensor  # (N,) demonstration of each segment
+    offset: torch.Tensor  # (n_demos + 1,) first row of each demo's segments
+    over: torch.Tensor  # (N,) bool: segment between adjacent boundaries (over-segmentation)
+
+
+def _residuals(x, starts, ends, W, basis, chunk: int = 1 << 21) -> torch.Tensor:
+    """Mean squared residual per DoF of each segment's ridge fit, (N, D); batched in chunks."""
+    D = x.shape[1]
+    B = basis.n_basis
+    lengths = ends - starts + 1
+    Wr = W.reshape(-1, D, B)
+    out = torch.empty(starts.shape[0], D, dtype=DTYPE)
+    cum = torch.cumsum(lengths, 0)
+    a0 = 0
+    N = starts.shape[0]
+    while a0 < N:
+        base = int(cum[a0 - 1]) if a0 > 0 else 0
+        a1 = int(torch.searchsorted(cum, torch.tensor(base + max(1, chunk // (B + D)))), )
+        a1 = min(N, max(a1, a0 + 1))
+        lens = lengths[a0:a1]
+        sid = torch.repeat_interleave(torch.arange(a1 - a0), lens)
+        within = torch.arange(int(lens.sum())) - (torch.cumsum(lens, 0) - lens)[sid]
+        z = within.to(DTYPE) / (lens[sid] - 1).to(DTYPE)
+        phi = basis.basis(z)  # (n, B)
+        fit = torch.einsum("ndb,nb->nd", Wr[a0:a1][sid], phi)
+        r2 = (x[starts[a0:a1][sid] + within] - fit) ** 2
+        out[a0:a1] = torch.zeros(a1 - a0, D, dtype=DTYPE).index_add_(0, sid, r2) / lens[:, None].to(DTYPE)
+        a0 = a1
+    return out
+
+
+def project_graph_segments(x, graph, basis, ridge, translation_invariant=False):
+    """Ridge projections (eq. 3.22) of every segment of ``graph`` on ``x``: ``(W, residuals)``.
+
+    Segment ``s`` covers ``x[starts[s]..ends[s]]`` (inclusive end, phase 0..1).  With
+    ``translation_invariant`` each segment's mean is subtracted first (by linearity: the
+    projection of the constant signal is subtracted, so no per-segment loop).  Returns
+    ``W (|A|, D*B)`` and the mean squared residual per DoF ``(|A|, D)``.
+    """
+    from pgm.promp import project_segments
+
+    starts, ends = graph.starts, graph.ends
+    T, D = x.shape
+    B = basis.n_basis
+    if translation_invariant:
+        # one batched projection of [x, 1]: the last B weights project the constant signal
+        Wx = project_segments(torch.cat([x, torch.ones(T, 1, dtype=DTYPE)], 1), starts, ends, basis, ridge)
+        W, W1 = Wx[:, :D * B], Wx[:, D * B:]
+    else:
+        W = project_segments(x, starts, ends, basis, ridge)
+    resid = _residuals(x, starts, ends, W, basis)
+    if translation_invariant:
+        csum = torch.cat([torch.zeros(1, D, dtype=DTYPE), torch.cumsum(x, 0)])
+        means = (csum[ends + 1] - csum[starts]) / (ends - starts + 1).to(DTYPE)[:, None]  # (N, D)
+        W = W - (means[:, :, None] * W1[:, None, :]).reshape(W.shape[0], -1)
+    return W, resid
+
+
+# ---------------------------------------------------------------------------------------------
+# library construction
+
+
+def _noise_floor(demos) -> torch.Tensor:
+    """A scale-aware floor for the observation variance: 1e-6 of each DoF's data variance."""
+    x = torch.cat(demos)
+    return (x.var(0) * 1e-6).clamp_min(1e-300)
+
+
+def library_from_mixture(mix: GaussianMixture, obs_var: torch.Tensor, basis):
+    """A :class:`pgm.promp.Library` from a weight-space mixture and per-primitive noise (K, D)."""
+    from pgm.promp import Library, ProMP
+
+    promps = tuple(ProMP(basis, mix.means[k], mix.covs[k], torch.diag(obs_var[k])) for k in range(mix.n_components))
+    return Library(promps, mix.weights)
+
+
+def library_from_segments(demos, segmentations, basis, *, ridge=1e-4, cov_reg=1e-3,
+                          translation_invariant=False, noise_floor=None):
+    """Fit one ProMP per primitive label from labelled segmentations (the LOO fit of §3.4.1).
+
+    ``segmentations``: per demo ``[(start, stop, k), ...]`` (half-open).  Labels are renumbered
+    0..K'-1 in increasing order; returns ``(library, labels_used)``.
+    """
+    from pgm.segments import SegmentGraph
+
+    Ws, Rs, labs = [], [], []
+    for x, seg in zip(demos, segmentations):
+        T = x.shape[0]
+        cands = [s[0] for s in seg[1:]]
+        g = SegmentGraph(T, cands, max_skip=0)
+        W, R = project_graph_segments(x, g, basis, ridge, translation_invariant)
+        Ws.append(W)
+        Rs.append(R)
+        labs.append(torch.tensor([int(s[2]) for s in seg], dtype=torch.long))
+    W, R, lab = torch.cat(Ws), torch.cat(Rs), torch.cat(labs)
+    used = torch.unique(lab)
+    remap = torch.full((int(used.max()) + 1,), -1, dtype=torch.long)
+    remap[used] = torch.arange(used.numel())
+    lab = remap[lab]
+    resp = torch.nn.functional.one_hot(lab, used.numel()).to(DTYPE)
+    from .gmm import m_step, regularisation_scale
+
+    rho = cov_reg * regularisation_scale(W)
+    mix, keep = m_step(W, torch.ones(W.shape[0], dtype=DTYPE), resp, rho)
+    floor = _noise_floor(demos) if noise_floor is None else noise_floor
+    obs = (resp.T @ R) / resp.sum(0)[:, None]
+    return library_from_mixture(mix, torch.maximum(obs[keep], floor), basis), used[keep].tolist()
+
+
+# ---------------------------------------------------------------------------------------------
+# ProbS
+
+
+def _check_inputs(demos, graphs):
+    from pgm.segments import SegmentGraph
+
+    if len(demos) == 0:
+        raise DataError("no demonstrations given")
+    if len(demos) != len(graphs):
+        raise DataError(f"{len(demos)} demonstrations but {len(graphs)} segment graphs")
+    out = []
+    D = None
+    for i, (x, g) in enumerate(zip(demos, graphs)):
+        x = torch.as_tensor(x, dtype=DTYPE)
+        if x.ndim != 2:
+            raise DataError(f"demonstration {i} must be a (T, D) array, got shape {tuple(x.shape)}")
+        if not bool(torch.isfinite(x).all()):
+            raise DataError(f"demonstration {i} contains NaN or infinite values")
+        if D is None:
+            D = x.shape[1]
+        elif x.shape[1] != D:
+            raise DataError(f"demonstration {i} has {x.shape[1]} DoFs, expected {D}")
+        if not isinstance(g, SegmentGraph):
+            raise DataError(f"graph {i} is not a pgm.segments.SegmentGraph")
+        if g.n_samples != x.shape[0]:
+            raise DataError(f"graph {i} is for {g.n_samples} samples but demonstration {i} has {x.shape[0]}")
+        out.append(x)
+    return out
+
+
+class ProbS:
+    """Probabilistic segmentation (Algorithm 1) and its two alternatives.
+
+    Args:
+        method: ``"probs"`` (Algorithm 1), ``"em-gmm"`` (the baseline on the fixed
+            over-segmentation) or ``"svi"`` (MAP of the same Pyro model by SVI).
+        n_basis: RBF basis functions per DoF and segment (dimensionless; default 15).
+        ridge: ridge of the segment projections (eq. 2.3), relative to the features' Gram
+            matrix whose diagonal is about ``n_samples / n_basis`` (default 1e-4).
+        cov_reg: covariance regularisation of the EM-GMM, relative to the average weight-space
+            variance of the data (see :mod:`inference.gmm`).
+        translation_invariant: compare segments up to a translation (see module docstring).
+        offset_scale: prior scale of that translation (default: the data range).
+        gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
+        max_primitives: optional cap on K.
+        max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
+            changes by less than ``tol`` relative, or after ``max_iter`` E-steps.
+        svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
+        seed: seeds k-means++ where it is needed.
+    """
+
+    def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
+                 translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
+                 max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-6,
+                 gmm_iter: int = 100, temperature: float = 1.0, init: str = "over-segmentation", svi_steps: int = 150, svi_lr: float = 0.01,
+                 seed: int = 0):
+        if method not in METHODS:
+            raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
+        if int(n_basis) < 2:
+            raise ConfigError("n_basis must be at least 2")
+        self.method = method
+        self.n_basis = int(n_basis)
+        self.ridge = float(ridge)
+        self.cov_reg = float(cov_reg)
+        self.translation_invariant = translation_invariant
+        self.offset_scale = offset_scale
+        self.gmeans_alpha = float(gmeans_alpha)
+        self.max_primitives = max_primitives
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.gmm_iter = int(gmm_iter)
+        self.temperature = float(temperature)
+        if init not in ("over-segmentation", "prior"):
+            raise ConfigError(f"init must be 'over-segmentation' or 'prior', got {init!r}")
+        self.init = init
+        if not self.temperature >= 1.0:
+            raise ConfigError("temperature must be >= 1")
+        self.svi_steps = int(svi_steps)
+        self.svi_lr = float(svi_lr)
+        self.seed = int(seed)
+
+    # ---- pieces -------------------------------------------------------------------------------
+    def basis(self):
+        from pgm.promp import RBFBasis
+
+        return RBFBasis(self.n_basis)
+
+    def _ti_mode(self):
+        return "offset" if self.translation_invariant else False
+
+    def _offset_scale(self, demos):
+        if self.offset_scale is not None or not self.translation_invariant:
+            return self.offset_scale
+        x = torch.cat(demos)
+        return (x.max(0).values - x.min(0).values).clamp_min(1e-12)
+
+    def _segment_data(self, demos, graphs, basis) -> _SegmentData:
+        Ws, Rs, demo_id, over = [], [], [], []
+        for i, (x, g) in enumerate(zip(demos, graphs)):
+            W, R = project_graph_segments(x, g, basis, self.ridge, bool(self.translation_invariant))
+            Ws.append(W)
+            Rs.append(R)
+            demo_id.append(torch.full((W.shape[0],), i, dtype=torch.long))
+            over.append(g.spans == 0)
+        counts = torch.tensor([w.shape[0] for w in Ws])
+        offset = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+        return _SegmentData(torch.cat(Ws), torch.cat(Rs), torch.cat(demo_id), offset, torch.cat(over))
+
+    def _m_step(self, data: _SegmentData, alpha: torch.Tensor, map_rows: torch.Tensor,
+                map_labels: torch.Tensor | None, basis, floor, generator):
+        """G-means on the MAP segments (warm-started), then the weighted EM-GMM on all segments.
+
+        ``map_rows=None``: G-means runs on all segments with weights α (those above 1e-3 of
+        the largest), for the ``init="prior"`` start where no segmentation is preferred yet.
+        """
+        w = alpha.clamp_min(0)
+        gm_weights = None
+        if map_rows is None:
+            map_rows = torch.nonzero(w > 1e-3 * w.max()).flatten()
+            gm_weights = w[map_rows]
+        Wm = data.W[map_rows]
+        gm = gmeans(Wm, gm_weights, alpha=self.gmeans_alpha, init_labels=map_labels, max_k=self.max_primitives,
+                    generator=generator)
+        labels = torch.full((data.W.shape[0],), -1, dtype=torch.long)
+        labels[map_rows] = gm.labels
+        lab_w = w.clone()
+        lab_w[map_rows] = lab_w[map_rows].clamp_min(1e-3)  # MAP segments always seed their cluster
+        fit = fit_weighted_gmm(data.W, lab_w, labels=labels, cov_reg=self.cov_reg, max_iter=self.gmm_iter)
+        # the EM-GMM proper, on all segments weighted by alpha, from that initial fit
+        fit = fit_weighted_gmm(data.W, w, init=fit.mixture, cov_reg=self.cov_reg, max_iter=self.gmm_iter)
+        resp = fit.responsibilities
+        ab = w[:, None] * resp
+        obs = (ab.T @ data.resid) / ab.sum(0).clamp_min(1e-300)[:, None]
+        obs = torch.maximum(obs, floor)
+        return library_from_mixture(fit.mixture, obs, basis), fit
+
+    def _e_step(self, demos, graphs, library, offset_scale):
+        """Segment marginals α, MAP segmentation and Σ log p(τ | Θ) for every demonstration.
+
+        With ``temperature`` κ > 1 the marginals and the MAP use the tempered segment
+        likelihoods ``log p(s | θ_k) / κ`` (see the class docstring); the reported
+        log-likelihood is always the untempered exact ``log p(τ | Θ)``.
+        """
+        from models.segmentation import (log_partition, map_segmentation, segment_log_factors,
+                                         segment_log_likelihood, segment_marginals)
+
+        log_w = torch.log(library.weights)
+        kappa = self.temperature
+        alphas, maps, ll = [], [], 0.0
+        for x, g in zip(demos, graphs):
+            with torch.no_grad():
+                table = segment_log_likelihood(x, g, library, translation_invariant=self._ti_mode(),
+                                               offset_scale=offset_scale)
+                logf = segment_log_factors(g, table, log_w)
+                ll += float(log_partition(g, logf)[-1] + g.log_prior_constant)
+                if kappa != 1.0:
+                    table = table / kappa
+                    logf = segment_log_factors(g, table, log_w)
+                alpha, _ = segment_marginals(g, logf)
+                segs, _ = map_segmentation(g, logf)
+                ks = torch.argmax(table[segs] + log_w, dim=-1)
+            alphas.append(alpha)
+            maps.append((segs, [(int(g.starts[s]), int(g.stops[s]), int(k))
+                                for s, k in zip(segs.tolist(), ks.tolist())]))
+        return alphas, maps, ll
+
+    # ---- fit ----------------------------------------------------------------------------------
+    def fit(self, demos, graphs) -> ProbSResult:
+        """Segment ``demos`` (list of (T_i, D) tensors) over their ``graphs`` (SegmentGraphs)."""
+        demos = _check_inputs(demos, graphs)
+        basis = self.basis()
+        generator = torch.Generator().manual_seed(self.seed)
+        floor = _noise_floor(demos)
+        offset_scale = self._offset_scale(demos)
+        data = self._segment_data(demos, graphs, basis)
+
+        if self.method == "probs" and self.init == "prior":
+            # every segment weighted by its prior marginal (eq. 3.8 alone)
+            from models.segmentation import segment_marginals
+
+            alpha = torch.cat([segment_marginals(g, g.log_prior)[0] for g in graphs])
+            map_rows = None
+        else:
+            # the over-segmentation: every candidate a transition
+            alpha = data.over.to(DTYPE)
+            map_rows = torch.nonzero(data.over).flatten()
+        library, _ = self._m_step(data, alpha, map_rows, None, basis, floor, generator)
+        history = []
+        if self.method == "em-gmm":
+            return self._finish_fixed(demos, graphs, library, data, offset_scale, history)
+        if self.method == "svi":
+            library = self._svi(demos, graphs, library, offset_scale, history)
+            alphas, maps, ll = self._e_step(demos, graphs, library, offset_scale)
+            library, segs = _relabel_library(library, [m[1] for m in maps])
+            return ProbSResult(library, segs, history, ll, alphas, "svi", True, len(history))
+
+        prev_keys, prev_ll, converged = None, None, False
+        alphas, maps, ll = [], [], float("nan")
+        it = 0
+        bar = progress(range(1, self.max_iter + 1), desc="ProbS")
+        for it in bar:
+            alphas, maps, ll = self._e_step(demos, graphs, library, offset_scale)
+            keys = [tuple(m[0].tolist()) for m in maps]
+            changed = prev_keys is None or keys != prev_keys
+            history.append({
+                "iteration": it, "n_primitives": len(library), "log_likelihood": ll,
+                "active_transitions": sum(len(m[1]) - 1 for m in maps) / len(maps), "changed": changed,
+            })
+            if (not changed and prev_ll is not None
+                    and abs(ll - prev_ll) <= self.tol * max(1.0, abs(ll))):
+                converged = True
+                break
+            prev_keys, prev_ll = keys, ll
+            if it == self.max_iter:
+                break
+            # M-step
+            alpha = torch.cat(alphas)
+            rows = torch.cat([data.offset[i] + m[0] for i, m in enumerate(maps)])
+            labels = torch.cat([torch.tensor([k for (_, _, k) in m[1]], dtype=torch.long) for m in maps])
+            library, _ = self._m_step(data, alpha, rows, labels, basis, floor, generator)
+        library, segs = _relabel_library(library, [m[1] for m in maps])
+        return ProbSResult(library, segs, history, ll, alphas, "probs", converged, it)
+
+    def _finish_fixed(self, demos, graphs, library, data, offset_scale, history):
+        """The EM-GMM baseline: keep the over-segmentation, label each segment by the GMM."""
+        from models.segmentation import SegmentedTrajectory
+
+        segs, ll, alphas = [], 0.0, []
+        for i, (x, g) in enumerate(zip(demos, graphs)):
+            dist = SegmentedTrajectory(g, library, translation_invariant=self._ti_mode(), offset_scale=offset_scale)
+            post = dist.posterior(x)
+            ll += float(post.log_z)
+            alphas.append(post.alpha.detach())
+            rows = torch.nonzero(g.spans == 0).flatten()
+            mix_resp = _mixture_of(library).responsibilities(data.W[data.offset[i] + rows])
+            ks = mix_resp.argmax(-1)
+            segs.append([(int(g.starts[s]), int(g.stops[s]), int(k)) for s, k in zip(rows.tolist(), ks.tolist())])
+        history.append({"iteration": 1, "n_primitives": len(library), "log_likelihood": ll,
+                        "active_transitions": sum(len(s) - 1 for s in segs) / len(segs), "changed": True})
+        library, segs = _relabel_library(library, segs)
+        return ProbSResult(library, segs, history, ll, alphas, "em-gmm", True, 1)
+
+    # ---- SVI ----------------------------------------------------------------------------------
+    def _svi(self, demos, graphs, library, offset_scale, history):
+        import pyro
+        import pyro.optim
+        from pyro.distributions import constraints
+        from pyro.infer import SVI, Trace_ELBO
+
+        from models.segmentation import SegmentedTrajectory
+        from pgm.promp import Library, ProMP
+
+        basis = library[0].basis
+        K = len(library)
+        mu0 = torch.stack([p.mean_w for p in library.promps])
+        L0 = torch.linalg.cholesky(torch.stack([p.cov_w for p in library.promps]))
+        obs0 = torch.stack([p.obs_cov.diagonal() for p in library.promps])
+        lam0 = library.weights
+        ti = self._ti_mode()
+        scale = sum(x.shape[0] for x in demos)
+
+        def model():
+            mu = pyro.param("probs_mu", mu0.clone())
+            L = pyro.param("probs_scale_tril", L0.clone(), constraint=constraints.lower_cholesky)
+            obs = pyro.param("probs_obs_var", obs0.clone(), constraint=constraints.positive)
+            lam = pyro.param("probs_weights", lam0.clone(), constraint=constraints.simplex)
+            lib = Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+            with pyro.poutine.scale(scale=1.0 / scale):
+                for i, (x, g) in enumerate(zip(demos, graphs)):
+                    pyro.sample(f"demo_{i}", SegmentedTrajectory(g, lib, translation_invariant=ti,
+                                                                  offset_scale=offset_scale), obs=x)
+
+        def guide():
+            pass
+
+        pyro.clear_param_store()
+        svi = SVI(model, guide, pyro.optim.Adam({"lr": self.svi_lr}), loss=Trace_ELBO())
+        for step in progress(range(1, self.svi_steps + 1), desc="SVI"):
+            loss = svi.step()
+            history.append({"iteration": step, "n_primitives": K, "log_likelihood": -loss * scale,
+                            "active_transitions": float("nan"), "changed": True})
+        store = pyro.get_param_store()
+        mu = store["probs_mu"].detach()
+        L = store["probs_scale_tril"].detach()
+        obs = store["probs_obs_var"].detach()
+        lam = store["probs_weights"].detach()
+        return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+
+
+def _mixture_of(library) -> GaussianMixture:
+    return GaussianMixture(library.weights, torch.stack([p.mean_w for p in library.promps]),
+                           torch.stack([p.cov_w for p in library.promps]))
+
+
+def _relabel_library(library, segmentations):
+    """Drop primitives no segmentation uses and number the rest by first use."""
+    from pgm.promp import Library
+
+    order = []
+    for seg in segmentations:
+        for _, _, k in seg:
+            if k not in order:
+                order.append(k)
+    if not order:
+        return library, segmentations
+    remap = {k: i for i, k in enumerate(order)}
+    lib = Library(tuple(library.promps[k] for k in order), library.weights[torch.tensor(order)])
+    segs = [[(s, e, remap[k]) for s, e, k in seg] for seg in segmentations]
+    return lib, segs
+
+
+# ---------------------------------------------------------------------------------------------
+# leave-one-out (§3.4.1)
+
+
+def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int = 15, ridge: float = 1e-4,
+                                 cov_reg: float = 1e-3, translation_invariant=False, offset_scale=None,
+                                 score: str = "segments") -> float:
+    """Average held-out log-likelihood of learned segmentations (§3.4.1).
+
+    For each demonstration τ, one ProMP per primitive label is fitted to the labelled segments of
+    all *other* demonstrations (mixing weights from their counts), and τ is scored:
+
+    * ``score="segments"`` (the thesis' ℓ̄): Σ_{s ∈ S_τ} log Σ_k λ_k p(s | θ_k) over τ's own
+      learned segments;
+    * ``score="evidence"``: the exact ``log p(τ | Θ)`` summed over all segmentations of τ's graph.
+
+    Returns the average over demonstrations.
+    """
+    from pgm.metrics import leave_one_out
+    from pgm.promp import RBFBasis
+    from pgm.segments import SegmentGraph
+
+    from models.segmentation import SegmentedTrajectory, segment_log_likelihood
+
+    if score not in ("segments", "evidence"):
+        raise ConfigError(f"score must be 'segments' or 'evidence', got {score!r}")
+    demos = _check_inputs(demos, graphs)
+    basis = RBFBasis(int(n_basis))
+    floor = _noise_floor(demos)
+    ti = "offset" if translation_invariant else False
+    if translation_invariant and offset_scale is None:
+        x = torch.cat(demos)
+        offset_scale = (x.max(0).values - x.min(0).values).clamp_min(1e-12)
+
+    def fit(train):
+        lib, _ = library_from_segments([demos[j] for j in train], [segmentations[j] for j in train], basis,
+                                       ridge=ridge, cov_reg=cov_reg,
+                                       translation_invariant=bool(translation_invariant), noise_floor=floor)
+        return lib
+
+    def scorer(lib, i):
+        x = demos[i]
+        if score == "evidence":
+            return float(SegmentedTrajectory(graphs[i], lib, translation_invariant=ti,
+                                             offset_scale=offset_scale).log_prob(x))
+        seg = segmentations[i]
+        g = SegmentGraph(x.shape[0], [s[0] for s in seg[1:]], max_skip=0)
+        ll = segment_log_likelihood(x, g, lib, translation_invariant=ti, offset_scale=offset_scale)
+        return float(torch.logsumexp(ll + torch.log(lib.weights), -1).sum())
+
+    return leave_one_out(len(demos), fit, scorer)
