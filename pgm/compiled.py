@@ -10,12 +10,14 @@ the same distribution over trees (eq. 5.2), the same depth guard, the same trunc
 How a step works (shapes for the ``m`` samples still running):
 
 * ``sym (m, S)`` is the symbol stack (terminals ``0..T-1``, nonterminal ``A`` as ``T + A``),
-  ``H (m,)`` its height; ``ntpos (m, S2)`` lists the stack positions of the nonterminals on it,
-  so the leftmost pending nonterminal is ``sym[ntpos[top2 - 1]]``.
+  ``H (m,)`` its height; ``nts (m, S2)`` lists the stack positions (and depths) of the pending
+  nonterminals, so the leftmost one is ``sym[nts[top2 - 1]]``.
 * The terminals above that nonterminal are the next words of the sentence: they are released in
-  one gather, then the nonterminal is popped, a production drawn by inverse-CDF from its row of
-  cumulative probabilities, and the production's right-hand side pushed in reverse.
-* A sample whose stack holds no nonterminal releases its remaining terminals and finishes.
+  one gather, then the nonterminal is popped, a production drawn by inverse CDF from its row of
+  cumulative probabilities, the production's leading terminals written to the sentence and the
+  rest of its right-hand side pushed in reverse.
+* A sentinel nonterminal at the bottom of every stack, with the production ``DEAD -> DEAD``,
+  keeps finished samples inert without masks.
 
 The number of steps is the largest number of nonterminal nodes in the batch; finished samples
 are dropped from the working set, so the cost follows the total number of nodes.
@@ -23,7 +25,7 @@ are dropped from the working set, so the cost follows the total number of nodes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
@@ -46,7 +48,7 @@ class SampleBatch:
     long`` production indices in pre-order (leftmost derivation), padded with -1; ``truncated
     (n,) bool`` samples stopped by the depth/length guard (their derivation is the prefix that
     was drawn, their sentence the terminals produced so far and their log_prob that of the
-    prefix); ``depths (n,) long`` tree heights (nonterminal levels).
+    prefix).
     """
 
     grammar: Grammar
@@ -56,7 +58,6 @@ class SampleBatch:
     log_prob: torch.Tensor
     derivations: torch.Tensor
     truncated: torch.Tensor
-    depths: torch.Tensor = field(repr=False)
 
     def __len__(self) -> int:
         return int(self.lengths.shape[0])
@@ -132,7 +133,13 @@ class _Tables:
         self.packed = torch.cat([
             torch.stack([self.lead_len, self.rest_len, self.nt_cnt, self.term_cnt], 1), lead, rest, nt_rel,
         ], 1)
-        self.packed = torch.cat([self.packed, torch.zeros(1, self.packed.shape[1], dtype=torch.long)])
+        # Row P: the production "DEAD -> DEAD" of the sentinel nonterminal (code T + V) that sits
+        # at the bottom of every stack; a finished sample keeps re-expanding it, changing nothing.
+        dead = torch.zeros(1, self.packed.shape[1], dtype=torch.long)
+        dead[0, 1] = 1  # rest_len
+        dead[0, 2] = 1  # nt_cnt
+        dead[0, 4 + self.lead_max] = T + V  # rest = (DEAD,), nt_rel = (0,)
+        self.packed = torch.cat([self.packed, dead])
         self.prod_of_ext = torch.cat([prod_of, torch.full((1, kmax), -1, dtype=torch.long)])
         self.prod_of_ext[V, 0] = P
 
@@ -171,7 +178,7 @@ def _limit_error(what: str) -> RecursionLimitError:
 
 def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator | None = None,
            max_depth: int = DEFAULT_MAX_DEPTH, max_length: int = DEFAULT_MAX_LENGTH,
-           on_limit: str = "raise") -> SampleBatch:
+           on_limit: str = "raise", num_threads: int | None = 1) -> SampleBatch:
     """Draw ``n`` parse trees from ``grammar`` at once (the vectorised twin of
     :func:`models.grammar_program`).
 
@@ -194,8 +201,25 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
         ``"raise"`` (default) raises :class:`~pgm.errors.RecursionLimitError`; ``"truncate"``
         stops that sample and flags it in ``truncated``.
 
+    num_threads:
+        torch intra-op threads while sampling (restored afterwards).  The loop is many small,
+        memory-bound tensor operations, for which handing work to other threads costs more
+        than it gains — badly so when the cores are shared (e.g. ``pytest -n 2``); ``None``
+        keeps torch's current setting.
+
     Returns a :class:`SampleBatch`.
     """
+    if num_threads is None or num_threads == torch.get_num_threads():
+        return _sample(grammar, n, probs, generator, max_depth, max_length, on_limit)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(num_threads))
+    try:
+        return _sample(grammar, n, probs, generator, max_depth, max_length, on_limit)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> SampleBatch:
     if on_limit not in ("raise", "truncate"):
         raise DataError(f"on_limit must be 'raise' or 'truncate', not {on_limit!r}")
     n = int(n)
@@ -216,7 +240,7 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
     V1 = V + 1
     cum_flat = cum.reshape(-1, K)
     prod_flat = tab.prod_of_ext.reshape(-1)
-    packed = tab.packed
+    packed = tab.packed.to(torch.int32)
     kmax_nt, lead_max, rest_max = tab.kmax_nt, tab.lead_max, tab.rest_max
     c_lead, c_rest = 4, 4 + lead_max
     c_rel = c_rest + rest_max
@@ -225,22 +249,25 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
     ar_k = torch.arange(kmax_nt)
     SHIFT = 32
     LOW = (1 << SHIFT) - 1
+    I32 = torch.int32  # stored values (not indices) are kept in 32 bits: half the memory traffic
 
-    # Working state of the rows still in the batch; finished rows stay inert until compaction.
+    # Working state of the rows still in the batch.  Position 0 of every symbol stack holds the
+    # sentinel DEAD (code T + V), and the bottom entry of every nonterminal stack points at it:
+    # a sample with no pending nonterminal "expands" DEAD -> DEAD and so stays as it is.
     ids = torch.arange(n)
-    sym = torch.zeros(n, 8 + rest_max, dtype=torch.long)     # symbol stacks (top at H - 1)
-    sym[:, 0] = T + grammar.nonterminal_index[grammar.start]
-    H = torch.ones(n, dtype=torch.long)
+    sym = torch.zeros(n, 8 + rest_max, dtype=I32)     # symbol stacks (top at H - 1)
+    sym[:, 0] = T + V
+    sym[:, 1] = T + grammar.nonterminal_index[grammar.start]
+    H = torch.full((n,), 2, dtype=torch.long)
     # Pending nonterminals, innermost last: stack position | depth << 32 (the root has depth 1).
-    nts = torch.full((n, 8 + kmax_nt), 1 << SHIFT, dtype=torch.long)
-    top2 = torch.ones(n, dtype=torch.long)
+    nts = torch.zeros(n, 8 + kmax_nt, dtype=torch.long)
+    nts[:, 1] = 1 | (1 << SHIFT)
+    top2 = torch.full((n,), 2, dtype=torch.long)
     emitted = torch.zeros(n, dtype=torch.long)
     n_terms = torch.zeros(n, dtype=torch.long)
-    height = torch.zeros(n, dtype=torch.long)
-    live = torch.ones(n, dtype=torch.bool)
     trunc = torch.zeros(n, dtype=torch.bool)
-    sent = torch.full((n, 16), -1, dtype=torch.long)   # the last column is a write-off slot
-    der = torch.full((n, 16), -1, dtype=torch.long)
+    sent = torch.full((n, 8), -1, dtype=I32)   # the last column is a write-off slot
+    der = torch.full((n, 8), -1, dtype=I32)
     done_chunks: list[tuple] = []
 
     def grow(t: torch.Tensor, width: int, fill: int) -> torch.Tensor:
@@ -276,48 +303,49 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
         emitted[rows] = e + add
 
     def truncate(over: torch.Tensor) -> None:
-        nonlocal live, trunc
+        """Flag ``over`` rows, write out their terminals and reduce their stacks to the sentinel."""
+        nonlocal trunc, H, top2
         rows = over.nonzero().squeeze(1)
-        release(rows, H[rows], True)
+        release(rows, H[rows] - 1, True)
         trunc = trunc | over
-        live = live & ~over
+        H = torch.where(over, 1, H)
+        top2 = torch.where(over, 1, top2)
 
     step = 0
     while True:
-        # Compact: move finished rows out once they are half of the working set.
-        n_live = int(live.sum())
-        if n_live == 0 or n_live <= live.numel() // 2:
-            fin = (~live).nonzero().squeeze(1)
-            if fin.numel():
-                done_chunks.append((ids[fin], sent[fin, :-1], der[fin], emitted[fin], trunc[fin], height[fin]))
-            if n_live == 0:
-                break
-            keep = live.nonzero().squeeze(1)
-            ids, sym, H, nts, top2, emitted, n_terms, height, live, trunc, sent, der = (
-                x.index_select(0, keep) for x in
-                (ids, sym, H, nts, top2, emitted, n_terms, height, live, trunc, sent, der))
-        has_nt = top2 > 0
-        slot = (top2 - 1).clamp(min=0)[:, None]
-        info = nts.gather(1, slot).squeeze(1)
-        q = torch.where(has_nt, info & LOW, -1)
+        slot = top2 - 1
+        info = nts.gather(1, slot[:, None]).squeeze(1)
+        q = info & LOW             # stack position of the leftmost pending nonterminal (0: none)
         depth = info >> SHIFT
-        # Release the terminals above the leftmost pending nonterminal (all of them if none).
+        # Release the terminals above it (all that are left if there is none).
         r = H - 1 - q
         if bool((r > 0).any()):
             rows = (r > 0).nonzero().squeeze(1)
             release(rows, r[rows], False)
             H = q + 1
-        if not bool(has_nt.all()):
-            live = live & has_nt
+        live = q > 0
         over = live & (depth > max_depth)
         if bool(over.any()):
             if on_limit == "raise":
                 raise _limit_error(f"max_depth={max_depth}")
             truncate(over)
-        height = torch.where(live, torch.maximum(height, depth), height)
-        # Pop the nonterminal and draw its production by inverse CDF (finished rows: row V).
-        qc = q.clamp(min=0)
-        A = torch.where(live, sym.gather(1, qc[:, None]).squeeze(1) - T, V)
+            q = torch.where(over, 0, q)
+            slot = top2 - 1
+            live = live & ~over
+        # Compact: move finished rows out once they are half of the working set.
+        n_live = int(live.sum())
+        if n_live <= live.numel() // 2:
+            fin = (~live).nonzero().squeeze(1)
+            if fin.numel():
+                done_chunks.append((ids[fin], sent[fin, :-1], der[fin], emitted[fin], trunc[fin]))
+            if n_live == 0:
+                break
+            keep = live.nonzero().squeeze(1)
+            ids, sym, H, nts, top2, emitted, n_terms, trunc, sent, der, slot, q, depth = (
+                x.index_select(0, keep) for x in
+                (ids, sym, H, nts, top2, emitted, n_terms, trunc, sent, der, slot, q, depth))
+        # Pop the nonterminal and draw its production by inverse CDF.
+        A = sym.gather(1, q[:, None]).squeeze(1).long() - T
         c = cum_flat[ids * V1 + A] if per_sample else cum_flat[A]
         u = torch.rand(c.shape[0], dtype=torch.float64, generator=generator)
         k = (c < ((1.0 - u) * c[:, -1])[:, None]).sum(1)
@@ -336,38 +364,37 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
         # Push the rest (reversed) where the nonterminal was.
         if int(q.max()) + rest_max + 1 > sym.shape[1]:
             sym = grow(sym, 2 * sym.shape[1] + rest_max, 0)
-        sym.scatter_(1, qc[:, None] + ar_rest, row[:, c_rest:c_rel])
-        H = qc + row[:, 1]
-        base = slot.squeeze(1)
-        if int(base.max()) + kmax_nt + 1 > nts.shape[1]:
-            nts = grow(nts, 2 * nts.shape[1] + kmax_nt, 1 << SHIFT)
-        nts.scatter_(1, base[:, None] + ar_k, (qc + ((depth + 1) << SHIFT))[:, None] + row[:, c_rel:])
-        top2 = base + row[:, 2]
+        sym.scatter_(1, q[:, None] + ar_rest, row[:, c_rest:c_rel])
+        H = q + row[:, 1]
+        if int(slot.max()) + kmax_nt + 1 > nts.shape[1]:
+            nts = grow(nts, 2 * nts.shape[1] + kmax_nt, 0)
+        nts.scatter_(1, slot[:, None] + ar_k, (q + ((depth + 1) << SHIFT))[:, None] + row[:, c_rel:])
+        top2 = slot + row[:, 2]
         # Length guard (after the production that overflows).
         n_terms = n_terms + row[:, 3]
-        over = live & (n_terms > max_length)
+        over = n_terms > max_length
         if bool(over.any()):
             if on_limit == "raise":
                 raise _limit_error(f"max_length={max_length}")
             truncate(over)
+            n_terms = torch.where(over, 0, n_terms)
 
     # Assemble the outputs in sample order.
     d_width = max((c[2].shape[1] for c in done_chunks), default=1)
     l_width = max((int(c[3].max()) for c in done_chunks if c[3].numel()), default=0)
-    out_der = torch.full((n, d_width), -1, dtype=torch.long)
-    out_sent = torch.full((n, l_width), -1, dtype=torch.long)
+    out_der = torch.full((n, d_width), -1, dtype=I32)
+    out_sent = torch.full((n, l_width), -1, dtype=I32)
     out_len = torch.zeros(n, dtype=torch.long)
     out_trunc = torch.zeros(n, dtype=torch.bool)
-    out_height = torch.zeros(n, dtype=torch.long)
-    for cid, csent, cder, clen, ctr, cht in done_chunks:
+    for cid, csent, cder, clen, ctr in done_chunks:
         out_der[cid, : cder.shape[1]] = cder
         w = min(l_width, csent.shape[1])
         out_sent[cid, :w] = csent[:, :w]
         out_len[cid] = clen
         out_trunc[cid] = ctr
-        out_height[cid] = cht
-    out_der = out_der[:, : max(step, 1)]
+    out_der = out_der[:, : max(step, 1)].long()
     out_der = torch.where(out_der == P, -1, out_der)
+    out_sent = out_sent.long()
     valid = out_der >= 0
     dclamp = out_der.clamp(min=0)
     counts = torch.zeros(n, P, dtype=torch.long).scatter_add_(1, dclamp, valid.long())
@@ -375,7 +402,7 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
     lp = logp_table.gather(1, dclamp) if per_sample else logp_table[dclamp]
     log_prob = torch.where(valid, lp, torch.zeros((), dtype=torch.float64)).sum(1)
     return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent, lengths=out_len,
-                       log_prob=log_prob, derivations=out_der, truncated=out_trunc, depths=out_height)
+                       log_prob=log_prob, derivations=out_der, truncated=out_trunc)
 
 
 def log_prob_counts(grammar_or_probs, counts: torch.Tensor) -> torch.Tensor:

@@ -82,7 +82,6 @@ def test_batch_fields_agree_with_the_trees(grammar):
         assert int(batch.lengths[i]) == len(tree.leaves())
         d = batch.derivations[i]
         assert derivation_from_tree(grammar, tree) == d[d >= 0].tolist()
-        assert int(batch.depths[i]) == tree.height
         assert batch.log_prob[i].item() == pytest.approx(tree.log_prob(grammar), abs=1e-12)
         assert lp_counts[i].item() == pytest.approx(tree.log_prob(grammar), abs=1e-12)
     # Padding is -1 beyond each sentence / derivation.
@@ -168,7 +167,6 @@ def test_depth_guard_truncates_at_the_exact_rate():
     p_trunc = 1.0 - prob_height_at_most(d)
     assert_discrete_gof(batch.truncated.tolist(), {True: p_trunc, False: 1.0 - p_trunc}, FAILURE)
     ok = ~batch.truncated
-    assert (batch.depths[ok] <= d).all()
     for i in torch.nonzero(batch.truncated).squeeze(1)[:200].tolist():
         tree = batch.tree(i)  # partial: unexpanded nonterminals stay as leaves
         assert "S" in tree.leaves()

@@ -1,0 +1,92 @@
+"""Sampling parse trees: the compiled batched sampler against the Pyro program, traced once per
+tree (the definition), on GR 5.1.  Both sides run in this process; rates are medians.
+
+    python benchmarks/sampling.py --json
+
+Cases (unit: trees per second, higher is better; ratio = compiled / Pyro):
+
+* GR 5.1, one probability vector for the whole batch;
+* GR 5.1 with per-sample probabilities, 50 trials x 500 trees in one batch (the NPG set-up of
+  §5.2.1), against Pyro traces whose program gets the trial's probabilities;
+* scoring given trees: ``log_prob_counts`` on production counts against conditioning the Pyro
+  program on each tree (``tree_log_prob``).
+
+Before timing, both samplers' mean sentence lengths are checked against the exact value 8.
+"""
+
+from __future__ import annotations
+
+import math
+
+from _common import case, emit, median_time, parse_args
+
+GR51 = """
+START -> A (1.00)
+A -> a A b (0.25) | c A b (0.25) | a A c (0.25) | a b (0.25)
+"""
+
+
+def main():
+    args = parse_args(__doc__)
+    import pyro
+    import torch
+    from pyro import poutine
+
+    from models.program import grammar_program, tree_log_prob
+    from pgm.compiled import log_prob_counts, sample
+    from pgm.grammar import Grammar
+
+    g = Grammar.from_text(GR51)
+    n_pyro = 100 if args.quick else 400
+    trials, per_trial = (10, 100) if args.quick else (50, 500)
+    n = trials * per_trial
+    repeats = 1 if args.quick else 3
+    gen = torch.Generator().manual_seed(0)
+    pyro.set_rng_seed(0)
+    program = grammar_program(g)
+
+    # Sanity: both samplers produce GR 5.1's mean sentence length 8 (sd of a length: sqrt(48)).
+    lengths = sample(g, n, generator=gen).lengths.double()
+    pyro_len = [len(poutine.trace(program).get_trace().nodes["_RETURN"]["value"].leaves()) for _ in range(n_pyro)]
+    for mean, m in ((lengths.mean().item(), n), (sum(pyro_len) / n_pyro, n_pyro)):
+        assert abs(mean - 8.0) < 5 * math.sqrt(48 / m), f"mean length {mean} is not 8"
+
+    def pyro_rate(programs):
+        def run():
+            for i in range(n_pyro):
+                poutine.trace(programs[i % len(programs)]).get_trace()
+        return n_pyro / median_time(run, repeats=repeats)
+
+    cases = []
+    base = pyro_rate([program])
+    ours = n / median_time(lambda: sample(g, n, generator=gen), repeats=repeats)
+    cases.append(case(f"GR 5.1, {n} trees in one batch", "pyro_trace", base, "compiled", ours,
+                      higher_is_better=True))
+
+    # Per-sample probabilities: 50 trials with different parameters (as NPG trials drift apart).
+    theta = torch.distributions.Dirichlet(torch.full((4,), 4.0, dtype=torch.float64)).sample((trials,))
+    trial_probs = torch.cat([torch.ones(trials, 1, dtype=torch.float64), theta], 1)  # START -> A, then A's 4
+    probs = trial_probs.repeat_interleave(per_trial, 0)
+    programs = [grammar_program(g, probs=trial_probs[t]) for t in range(trials)]
+    base_ps = pyro_rate(programs)
+    ours_ps = n / median_time(lambda: sample(g, n, probs=probs, generator=gen), repeats=repeats)
+    cases.append(case(f"GR 5.1, per-sample probabilities ({trials} trials x {per_trial} trees)",
+                      "pyro_trace", base_ps, "compiled_per_sample", ours_ps, higher_is_better=True))
+
+    # Scoring given trees.
+    batch = sample(g, n, generator=gen)
+    trees = [batch.tree(i) for i in range(n_pyro)]
+
+    def pyro_score():
+        for t in trees:
+            tree_log_prob(g, t)
+
+    base_sc = n_pyro / median_time(pyro_score, repeats=repeats)
+    ours_sc = n / median_time(lambda: log_prob_counts(g, batch.counts), repeats=repeats)
+    cases.append(case("GR 5.1, scoring given trees", "pyro_condition", base_sc, "log_prob_counts", ours_sc,
+                      higher_is_better=True))
+    emit("sampling", "trees/s", cases, args, torch_threads=torch.get_num_threads())
+
+
+if __name__ == "__main__":
+    main()
