@@ -45,6 +45,7 @@ _EXPORTS = {
     "project_segments": "pgm.promp",
     # segmentation
     "SegmentGraph": "pgm.segments",
+    "find_candidates": "pgm.segments",
     # progress
     "progress": "pgm.progress",
     "set_progress": "pgm.progress",
