@@ -86,12 +86,19 @@ def log_partition(graph: SegmentGraph, log_factors: torch.Tensor, semiring: str 
         ``beta`` of shape ``(M + 1,)``.
     """
     logf = _check_factors(graph, log_factors)
+    if semiring not in ("log", "max"):
+        raise ConfigError(f"semiring must be 'log' or 'max', got {semiring!r}")
     ptr = graph.end_ptr.tolist()
     lo = graph.pred_lo.tolist()
-    beta = torch.zeros(1, dtype=logf.dtype)
+    reduce = (lambda v: torch.logsumexp(v, 0)) if semiring == "log" else (lambda v: v.max())
+    if not (logf.requires_grad and torch.is_grad_enabled()):
+        beta = torch.zeros(graph.n_boundaries, dtype=logf.dtype)   # filled in place
+        for j in range(1, graph.n_boundaries):
+            beta[j] = reduce(beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]])
+        return beta
+    beta = torch.zeros(1, dtype=logf.dtype)  # autograd-friendly: grow out of place
     for j in range(1, graph.n_boundaries):
-        scores = beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]]
-        new = torch.logsumexp(scores, 0) if semiring == "log" else scores.max()
+        new = reduce(beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]])
         beta = torch.cat([beta, new.reshape(1)])
     return beta
 
@@ -109,6 +116,11 @@ def backward_messages(graph: SegmentGraph, log_factors: torch.Tensor) -> torch.T
     sptr = graph.start_ptr.tolist()
     hi = graph.succ_hi.tolist()
     M = graph.n_boundaries - 1
+    if not (logf.requires_grad and torch.is_grad_enabled()):
+        gamma = torch.zeros(M + 1, dtype=logf.dtype)   # filled in place
+        for i in range(M - 1, -1, -1):
+            gamma[i] = torch.logsumexp(by_start[sptr[i]:sptr[i + 1]] + gamma[i + 1:hi[i] + 1], 0)
+        return gamma
     gamma = torch.zeros(1, dtype=logf.dtype)  # gamma[k] holds boundary i + k after prepending
     for i in range(M - 1, -1, -1):
         # successors of boundary i end at i+1 .. hi[i], i.e. gamma positions 0 .. hi[i]-i-1
