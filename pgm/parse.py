@@ -133,7 +133,8 @@ class _Compiled:
     def log_partition(self) -> np.ndarray:
         """(V,) log Z_A: the probability that A derives a finite string (1 for tight grammars)."""
         if self._log_z is None:
-            self._log_z = np.log(np.maximum(_partition(self), 0.0)) if self.V else np.zeros(0)
+            with np.errstate(divide="ignore"):
+                self._log_z = np.log(np.maximum(_partition(self), 0.0)) if self.V else np.zeros(0)
         return self._log_z
 
 
@@ -153,8 +154,11 @@ def _compiled(grammar: Grammar, keep_zero: bool = False) -> _Compiled:
 def _partition(cg: _Compiled) -> np.ndarray:
     """Termination probabilities: the least fixed point of Z_A = Σ_p P(p) Π_{B in rhs} Z_B.
 
-    Subcritical grammars (spectral radius of the expected-children matrix < 1) have Z = 1
-    exactly; otherwise Newton's method from 0 (monotone, Etessami & Yannakakis 2009).
+    A proper grammar (each left side's probabilities sum to one) whose expected-children matrix
+    has spectral radius ρ < 1 is consistent, Z = 1 (Booth & Thompson 1973).  Otherwise Z comes
+    from Newton's method started at 0 (monotone; Etessami & Yannakakis 2009); in the critical
+    case ρ = 1, where Newton converges only linearly, values within 1e-6 of 1 are the fixed
+    point 1 (degenerate cycles such as ``A -> a A [1]`` stay at their exact value 0).
     """
     V = cg.V
     P = np.exp(cg.log_probs)
@@ -163,7 +167,8 @@ def _partition(cg: _Compiled) -> np.ndarray:
         for s in cg.rhs[p]:
             if s < V:
                 J1[cg.lhs[p], s] += P[p]
-    if V == 0 or np.max(np.abs(np.linalg.eigvals(J1))) < 1.0 - 1e-12:
+    rho = np.max(np.abs(np.linalg.eigvals(J1))) if V else 0.0
+    if rho < 1.0 - 1e-12:
         return np.ones(V)
 
     def F(z):
@@ -196,6 +201,8 @@ def _partition(cg: _Compiled) -> np.ndarray:
             z = z_new
             break
         z = z_new
+    if rho <= 1.0 + 1e-9:
+        z = np.where(z > 1.0 - 1e-6, 1.0, z)
     return z
 
 
@@ -667,14 +674,12 @@ class Forest:
             es = self._inc[v]
             cum = np.cumsum([math.exp(w[e] + ins[c1[e]] + ins[c2[e]] - ins[v]) for e in es])
             table[v] = (es, cum / cum[-1])
-        u_all = torch.rand(n * max(1, 4 * len(self._keys)), generator=generator, dtype=torch.float64).tolist()
-        pos = [0]
+        buf: list[float] = []
 
-        def uniform():
-            if pos[0] >= len(u_all):
-                u_all.extend(torch.rand(len(u_all), generator=generator, dtype=torch.float64).tolist())
-            pos[0] += 1
-            return u_all[pos[0] - 1]
+        def uniform():  # uniforms drawn from the generator in chunks
+            if not buf:
+                buf.extend(reversed(torch.rand(4096, generator=generator, dtype=torch.float64).tolist()))
+            return buf.pop()
 
         def choose(v):
             es, cum = table[v]

@@ -429,6 +429,11 @@ def test_prefix_inconsistent_grammar():
     g = Grammar.from_text("S -> S S [0.7] | a [0.3]")
     assert math.exp(prefix_log_probability(g, ["a"])) == pytest.approx(3 / 7, rel=1e-10)
     assert math.exp(prefix_log_probability(g, ["a", "a"])) == pytest.approx(3 / 7 - 0.3, rel=1e-9)
+    # critical (expected children exactly 1): consistent, every sentence starts with a
+    critical = Grammar.from_text("S -> S S [0.5] | a [0.5]")
+    assert prefix_log_probability(critical, ["a"]) == 0.0
+    # a derivation that never ends: nothing can be completed
+    assert prefix_log_probability(Grammar.from_text("S -> a S [1.0]"), ["a"]) == -math.inf
 
 
 def test_prefix_gr47():
