@@ -42,6 +42,7 @@ def _save(fig, path) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=150, bbox_inches="tight")
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a figure is an ordinary readable file
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -254,7 +254,7 @@ def test_exponentially_many_trees_polynomial_forest():
     n = 40
     forest = earley(g, ["a"] * n)
     catalan = math.comb(2 * (n - 1), n - 1) // n
-    assert forest.n_trees() == catalan  # exact Python int (~1.7e21)
+    assert forest.n_trees() == catalan  # exact Python int (~6.8e20)
     assert forest.n_edges <= n ** 3
     # inside by the closed-form recursion over lengths
     ins = [None, math.log(0.6)]
