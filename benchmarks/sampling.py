@@ -12,11 +12,16 @@ Cases (unit: trees per second, higher is better; ratio = compiled / Pyro):
   program on each tree (``tree_log_prob``).
 
 Before timing, both samplers' mean sentence lengths are checked against the exact value 8.
+Each case also reports rates per CPU second (``cpu``), which do not count time spent waiting
+for a core on a shared machine.
 """
 
 from __future__ import annotations
 
 import math
+
+import statistics
+import time
 
 from _common import case, emit, median_time, parse_args
 
@@ -24,6 +29,18 @@ GR51 = """
 START -> A (1.00)
 A -> a A b (0.25) | c A b (0.25) | a A c (0.25) | a b (0.25)
 """
+
+
+def median_cpu_time(fn, repeats: int = 3) -> float:
+    """Median process CPU time of ``fn()`` (all threads): unlike wall time it does not count
+    waiting for a core, so it stays meaningful on a shared, loaded machine."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        fn()
+        times.append(time.process_time() - t0)
+    return statistics.median(times)
 
 
 def main():
@@ -51,27 +68,35 @@ def main():
     for mean, m in ((lengths.mean().item(), n), (sum(pyro_len) / n_pyro, n_pyro)):
         assert abs(mean - 8.0) < 5 * math.sqrt(48 / m), f"mean length {mean} is not 8"
 
-    def pyro_rate(programs):
+    def pyro_run(programs):
         def run():
             for i in range(n_pyro):
                 poutine.trace(programs[i % len(programs)]).get_trace()
-        return n_pyro / median_time(run, repeats=repeats)
+        return run
+
+    def rates(fn, count):
+        """(trees per wall second, trees per CPU second)."""
+        return count / median_time(fn, repeats=repeats), count / median_cpu_time(fn, repeats=repeats)
+
+    def cpu_case(name, base_name, base, ours_name, ours):
+        return case(name, base_name, base[0], ours_name, ours[0], higher_is_better=True,
+                    cpu={"baseline": base[1], "ours": ours[1], "ratio": ours[1] / base[1]})
 
     cases = []
-    base = pyro_rate([program])
-    ours = n / median_time(lambda: sample(g, n, generator=gen), repeats=repeats)
-    cases.append(case(f"GR 5.1, {n} trees in one batch", "pyro_trace", base, "compiled", ours,
-                      higher_is_better=True))
+    base = rates(pyro_run([program]), n_pyro)
+    ours = rates(lambda: sample(g, n, generator=gen), n)
+    cases.append(cpu_case(f"GR 5.1, {n} trees in one batch", "pyro_trace", base, "compiled", ours))
 
     # Per-sample probabilities: 50 trials with different parameters (as NPG trials drift apart).
-    theta = torch.distributions.Dirichlet(torch.full((4,), 4.0, dtype=torch.float64)).sample((trials,))
+    # Near GR 5.1's own (0.25 each), so that the trees, and hence the work, are comparable.
+    theta = torch.distributions.Dirichlet(torch.full((4,), 400.0, dtype=torch.float64)).sample((trials,))
     trial_probs = torch.cat([torch.ones(trials, 1, dtype=torch.float64), theta], 1)  # START -> A, then A's 4
     probs = trial_probs.repeat_interleave(per_trial, 0)
     programs = [grammar_program(g, probs=trial_probs[t]) for t in range(trials)]
-    base_ps = pyro_rate(programs)
-    ours_ps = n / median_time(lambda: sample(g, n, probs=probs, generator=gen), repeats=repeats)
-    cases.append(case(f"GR 5.1, per-sample probabilities ({trials} trials x {per_trial} trees)",
-                      "pyro_trace", base_ps, "compiled_per_sample", ours_ps, higher_is_better=True))
+    base_ps = rates(pyro_run(programs), n_pyro)
+    ours_ps = rates(lambda: sample(g, n, probs=probs, generator=gen), n)
+    cases.append(cpu_case(f"GR 5.1, per-sample probabilities ({trials} trials x {per_trial} trees)",
+                          "pyro_trace", base_ps, "compiled_per_sample", ours_ps))
 
     # Scoring given trees.
     batch = sample(g, n, generator=gen)
@@ -81,10 +106,9 @@ def main():
         for t in trees:
             tree_log_prob(g, t)
 
-    base_sc = n_pyro / median_time(pyro_score, repeats=repeats)
-    ours_sc = n / median_time(lambda: log_prob_counts(g, batch.counts), repeats=repeats)
-    cases.append(case("GR 5.1, scoring given trees", "pyro_condition", base_sc, "log_prob_counts", ours_sc,
-                      higher_is_better=True))
+    base_sc = rates(pyro_score, n_pyro)
+    ours_sc = rates(lambda: log_prob_counts(g, batch.counts), n)
+    cases.append(cpu_case("GR 5.1, scoring given trees", "pyro_condition", base_sc, "log_prob_counts", ours_sc))
     emit("sampling", "trees/s", cases, args, torch_threads=torch.get_num_threads())
 
 

@@ -264,7 +264,10 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     nts[:, 1] = 1 | (1 << SHIFT)
     top2 = torch.full((n,), 2, dtype=torch.long)
     emitted = torch.zeros(n, dtype=torch.long)
-    n_terms = torch.zeros(n, dtype=torch.long)
+    n_terms = None  # tracked only once the length guard can fire
+    tmax = int(tab.term_cnt.max())
+    term_all = torch.cat([tab.term_cnt, torch.zeros(1, dtype=torch.long)])  # DEAD -> DEAD: none
+    bound_terms = bound_h = bound_nt = 2  # upper bounds: terminals drawn, stack height, pending
     trunc = torch.zeros(n, dtype=torch.bool)
     sent = torch.full((n, 8), -1, dtype=I32)   # the last column is a write-off slot
     der = torch.full((n, 8), -1, dtype=I32)
@@ -324,8 +327,9 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
             release(rows, r[rows], False)
             H = q + 1
         live = q > 0
-        over = live & (depth > max_depth)
-        if bool(over.any()):
+        # A node at depth d needs d - 1 expansions above it: no check before step max_depth.
+        over = live & (depth > max_depth) if step >= max_depth else None
+        if over is not None and bool(over.any()):
             if on_limit == "raise":
                 raise _limit_error(f"max_depth={max_depth}")
             truncate(over)
@@ -341,9 +345,11 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
             if n_live == 0:
                 break
             keep = live.nonzero().squeeze(1)
-            ids, sym, H, nts, top2, emitted, n_terms, trunc, sent, der, slot, q, depth = (
+            ids, sym, H, nts, top2, emitted, trunc, sent, der, slot, q, depth = (
                 x.index_select(0, keep) for x in
-                (ids, sym, H, nts, top2, emitted, n_terms, trunc, sent, der, slot, q, depth))
+                (ids, sym, H, nts, top2, emitted, trunc, sent, der, slot, q, depth))
+            if n_terms is not None:
+                n_terms = n_terms.index_select(0, keep)
         # Pop the nonterminal and draw its production by inverse CDF.
         A = sym.gather(1, q[:, None]).squeeze(1).long() - T
         c = cum_flat[ids * V1 + A] if per_sample else cum_flat[A]
@@ -357,27 +363,37 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         row = packed[p]
         # Emit the production's leading terminals at once.
         ll = row[:, 0]
-        ensure_sent(int((emitted + ll).max()))
+        if bound_terms + lead_max + 1 > sent.shape[1]:
+            ensure_sent(int((emitted + ll).max()))
         pos = torch.where(ar_lead < ll[:, None], emitted[:, None] + ar_lead, sent.shape[1] - 1)
         sent.scatter_(1, pos, row[:, c_lead:c_rest])
         emitted = emitted + ll
         # Push the rest (reversed) where the nonterminal was.
-        if int(q.max()) + rest_max + 1 > sym.shape[1]:
+        # Capacity: a step adds at most rest_max - 1 stack entries and kmax_nt - 1 pending
+        # nonterminals, so the bounds below avoid a reduction per step.
+        bound_h += rest_max - 1
+        if bound_h + 1 > sym.shape[1] and int(q.max()) + rest_max + 1 > sym.shape[1]:
             sym = grow(sym, 2 * sym.shape[1] + rest_max, 0)
         sym.scatter_(1, q[:, None] + ar_rest, row[:, c_rest:c_rel])
         H = q + row[:, 1]
-        if int(slot.max()) + kmax_nt + 1 > nts.shape[1]:
+        bound_nt += kmax_nt - 1
+        if bound_nt + 1 > nts.shape[1] and int(slot.max()) + kmax_nt + 1 > nts.shape[1]:
             nts = grow(nts, 2 * nts.shape[1] + kmax_nt, 0)
         nts.scatter_(1, slot[:, None] + ar_k, (q + ((depth + 1) << SHIFT))[:, None] + row[:, c_rel:])
         top2 = slot + row[:, 2]
-        # Length guard (after the production that overflows).
-        n_terms = n_terms + row[:, 3]
-        over = n_terms > max_length
-        if bool(over.any()):
-            if on_limit == "raise":
-                raise _limit_error(f"max_length={max_length}")
-            truncate(over)
-            n_terms = torch.where(over, 0, n_terms)
+        # Length guard (after the production that overflows), once it can fire.
+        bound_terms += tmax
+        if bound_terms > max_length:
+            if n_terms is None:  # terminals drawn so far, from the derivations
+                n_terms = term_all[der[:, :step].long()].sum(1)
+            else:
+                n_terms = n_terms + row[:, 3]
+            over = n_terms > max_length
+            if bool(over.any()):
+                if on_limit == "raise":
+                    raise _limit_error(f"max_length={max_length}")
+                truncate(over)
+                n_terms = torch.where(over, 0, n_terms)
 
     # Assemble the outputs in sample order.
     d_width = max((c[2].shape[1] for c in done_chunks), default=1)
