@@ -337,6 +337,73 @@ def _tril_inverse(L: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, -2)
 
 
+class _Chunk:
+    __slots__ = ("c_start", "c_len", "phase0", "table", "z", "sid", "t", "ph")
+
+
+class _PairPlan:
+    """Index bookkeeping of the segment likelihood that depends only on the graph (cached)."""
+
+    __slots__ = ("chunks", "inv_order")
+
+
+_PLAN_CACHE_PAIRS = 1 << 21  # plans of graphs with more (segment, sample) pairs are not kept
+
+
+def _pair_plan(graph: SegmentGraph, per_pair: int, chunk_elements: int) -> _PairPlan:
+    """Sort segments by phase denominator, cut them into chunks of about ``chunk_elements``
+    numbers, and precompute per chunk its distinct phases and the (segment, sample) gathers.
+    Kept on the graph (it is immutable) so that EM iterations on the same graph reuse it."""
+    key = (per_pair, chunk_elements)
+    cache = graph._cache
+    if key in cache:
+        return cache[key]
+    A = graph.n_segments
+    den_all = graph.ends - graph.starts  # >= 1
+    order = torch.argsort(den_all, stable=True)
+    starts, lengths, den = graph.starts[order], graph.lengths[order], den_all[order]
+    # chunk boundaries: cost of a segment = its pairs + the phase table of a new denominator
+    new_den = torch.cat([torch.ones(1, dtype=torch.bool), den[1:] != den[:-1]])
+    cost = (lengths + torch.where(new_den, den + 1, torch.zeros_like(den))) * per_pair
+    cum = torch.cumsum(cost, 0)
+    cut_at = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_elements + 1) * chunk_elements)
+    cuts = sorted(set([0, A] + [int(c) + 1 for c in cut_at.tolist() if 0 <= int(c) + 1 < A]))
+    chunks = []
+    for a0, a1 in zip(cuts[:-1], cuts[1:]):
+        ch = _Chunk()
+        c_den, c_len, c_start = den[a0:a1], lengths[a0:a1], starts[a0:a1]
+        # phase table of this chunk: m / d for m = 0..d for its distinct denominators
+        uden, inv = torch.unique(c_den, return_inverse=True)
+        per = uden + 1
+        phase_off = torch.cumsum(per, 0) - per
+        P = int(per.sum())
+        m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
+        dd = torch.repeat_interleave(uden, per)
+        # equal phases of different denominators (0, 1/2 = 2/4, ...) are evaluated once;
+        # (m/g) / (d/g) is the same double as m / d
+        g = torch.gcd(m, dd)
+        base = int(uden.max()) + 1
+        keys, table = torch.unique((m // g) * base + dd // g, return_inverse=True)
+        ch.z = (keys // base).to(DTYPE) / (keys % base).to(DTYPE)
+        ch.table = table
+        ch.phase0 = phase_off[inv]
+        n = int(c_len.sum())
+        ch.sid = torch.repeat_interleave(torch.arange(a1 - a0), c_len)
+        within = torch.arange(n) - (torch.cumsum(c_len, 0) - c_len)[ch.sid]
+        ch.ph = table[ch.phase0[ch.sid] + within]
+        ch.t = c_start[ch.sid] + within
+        ch.c_start, ch.c_len = c_start, c_len
+        chunks.append(ch)
+    plan = _PairPlan()
+    plan.chunks = chunks
+    inv_order = torch.empty_like(order)
+    inv_order[order] = torch.arange(A)
+    plan.inv_order = inv_order
+    if int(graph.lengths.sum()) <= _PLAN_CACHE_PAIRS:
+        cache[key] = plan
+    return plan
+
+
 def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                            translation_invariant=False, offset_scale=None,
                            chunk_elements: int = 1 << 21) -> torch.Tensor:
@@ -373,51 +440,26 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     x = _check_x(x, graph, D)
     mode = _translation_mode(translation_invariant)
     K, A = len(promps), graph.n_segments
-    den_all = graph.ends - graph.starts  # >= 1
-    order = torch.argsort(den_all, stable=True)
-    starts, lengths, den = graph.starts[order], graph.lengths[order], den_all[order]
-    # chunk boundaries: cost of a segment = its pairs + the phase table of a new denominator
-    new_den = torch.cat([torch.ones(1, dtype=torch.bool), den[1:] != den[:-1]])
-    cost = (lengths + torch.where(new_den, den + 1, torch.zeros_like(den))) * (K * D * (D + 2))
-    cum = torch.cumsum(cost, 0)
-    cut_at = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_elements + 1) * chunk_elements)
-    cuts = sorted(set([0, A] + [int(c) + 1 for c in cut_at.tolist() if 0 <= int(c) + 1 < A]))
+    plan = _pair_plan(graph, K * D * (D + 2), chunk_elements)
     const = 0.5 * D * _LOG_2PI
     hs = []
-    for a0, a1 in zip(cuts[:-1], cuts[1:]):
-        c_den, c_len, c_start = den[a0:a1], lengths[a0:a1], starts[a0:a1]
-        # phase table of this chunk: m / d for m = 0..d for its distinct denominators
-        uden, inv = torch.unique(c_den, return_inverse=True)
-        per = uden + 1
-        phase_off = torch.cumsum(per, 0) - per
-        P = int(per.sum())
-        m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
-        dd = torch.repeat_interleave(uden, per)
-        # equal phases of different denominators (0, 1/2 = 2/4, ...) are evaluated once
-        g = torch.gcd(m, dd)
-        key, table = torch.unique((m // g) * (int(uden.max()) + 1) + dd // g, return_inverse=True)
-        z = (key // (int(uden.max()) + 1)).to(DTYPE) / (key % (int(uden.max()) + 1)).to(DTYPE)
-        mean, U, half_logdet = _phase_stats(promps, z)              # per distinct phase
-        phase0 = phase_off[inv]
-        # (segment, sample) pairs of this chunk
-        n = int(c_len.sum())
-        sid = torch.repeat_interleave(torch.arange(a1 - a0), c_len)
-        within = torch.arange(n) - (torch.cumsum(c_len, 0) - c_len)[sid]
-        ph = table[phase0[sid] + within]
-        xt = x[c_start[sid] + within]
+    for ch in plan.chunks:
+        mean, U, half_logdet = _phase_stats(promps, ch.z)            # per distinct phase
+        n_seg = ch.c_len.numel()
+        xt = x[ch.t]
         if mode is not None:  # a per-segment reference: the naive method, or (offset) less cancellation
-            xt = xt - x[c_start][sid]
-        r = xt[None] - mean.index_select(1, ph)                     # (K, n, D)
-        Ug = U.index_select(1, ph)                                  # (K, n, D, D)
+            xt = xt - x[ch.c_start][ch.sid]
+        r = xt[None] - mean.index_select(1, ch.ph)                  # (K, n, D)
+        Ug = U.index_select(1, ch.ph)                               # (K, n, D, D)
         y = torch.einsum("knde,kne->knd", Ug, r)                    # L^{-1} r
-        q = -0.5 * (y * y).sum(-1) - half_logdet.index_select(1, ph) - const  # (K, n)
-        seg_q = torch.zeros(K, a1 - a0, dtype=DTYPE).index_add(1, sid, q)
+        q = -0.5 * (y * y).sum(-1) - half_logdet.index_select(1, ch.ph) - const  # (K, n)
+        seg_q = torch.zeros(K, n_seg, dtype=DTYPE).index_add(1, ch.sid, q)
         if mode == "offset":
             pr = torch.einsum("knde,knd->kne", Ug, y)               # C^{-1} r
-            h = torch.zeros(K, a1 - a0, D, dtype=DTYPE).index_add(1, sid, pr)
-            prec = (U.transpose(-1, -2) @ U)[:, table]              # (K, P, D, D)
+            h = torch.zeros(K, n_seg, D, dtype=DTYPE).index_add(1, ch.sid, pr)
+            prec = (U.transpose(-1, -2) @ U)[:, ch.table]           # (K, P, D, D)
             cprec = torch.cat([torch.zeros(K, 1, D, D, dtype=DTYPE), torch.cumsum(prec, 1)], 1)
-            H = cprec[:, phase0 + c_len] - cprec[:, phase0]         # prefix sums over phases
+            H = cprec[:, ch.phase0 + ch.c_len] - cprec[:, ch.phase0]  # prefix sums over phases
             LH = _chol(H)
             v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
             seg_q = seg_q + 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1)
@@ -431,9 +473,7 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
             if not bool((scale > 0).all()):
                 raise ConfigError("offset_scale must be positive")
         ll = ll - torch.log(scale).sum()
-    inv_order = torch.empty_like(order)
-    inv_order[order] = torch.arange(A)
-    return ll.T[inv_order]
+    return ll.T[plan.inv_order]
 
 
 def segment_log_factors(graph: SegmentGraph, seg_ll: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:

@@ -420,7 +420,7 @@ class SegmentGraph:
     __slots__ = ("n_samples", "candidates", "boundaries", "n_boundaries", "max_span", "max_skip",
                  "transition_prob", "start_boundary", "end_boundary", "starts", "ends", "stops",
                  "lengths", "spans", "log_prior", "log_prior_constant", "end_ptr", "pred_lo",
-                 "start_order", "start_ptr", "succ_hi", "_frozen")
+                 "start_order", "start_ptr", "succ_hi", "_cache", "_frozen")
 
     def __init__(self, n_samples: int, candidates=(), max_span: int | None = None,
                  max_skip: int | None = None, transition_prob: float = 0.5):
@@ -493,6 +493,7 @@ class SegmentGraph:
         self.start_order = start_order
         self.start_ptr = start_ptr
         self.succ_hi = succ_hi
+        self._cache = {}  # memo for derived index plans (models.segmentation); not part of the value
         self._frozen = True
 
     def __setattr__(self, name, value):

@@ -89,19 +89,20 @@ def test_alpha_is_gradient_of_log_z(spec):
     torch.testing.assert_close(grad, alpha, rtol=1e-10, atol=1e-14)
 
 
-@pytest.mark.parametrize("mode", [False, "offset"])
+@pytest.mark.parametrize("mode", [False, "offset", "first-sample"])
 def test_distribution_matches_brute_force_with_library(mode):
     graph = SegmentGraph(36, [6, 11, 19, 27], transition_prob=0.35)
     lib = random_library(K=3)
     x = torch.randn(36, 2, dtype=F64, generator=torch.Generator().manual_seed(3))
     dist = SegmentedTrajectory(graph, lib, translation_invariant=mode, offset_scale=2.0)
     ll = dist.segment_log_likelihood(x)
-    if not mode:  # the table itself against ProMP.step_log_prob, one segment at a time
+    if mode != "offset":  # the table itself against ProMP.step_log_prob, one segment at a time
         for s in range(graph.n_segments):
             a, b, e = int(graph.starts[s]), int(graph.stops[s]), int(graph.ends[s])
             z = (torch.arange(a, b) - a).to(F64) / (e - a)
+            seg = x[a:b] - (x[a] if mode == "first-sample" else 0.0)
             for k in range(3):
-                assert abs(float(lib[k].step_log_prob(x[a:b], z).sum() - ll[s, k])) < 1e-9
+                assert abs(float(lib[k].step_log_prob(seg, z).sum() - ll[s, k])) < 1e-9
     # independent brute force: normalised Bernoulli prior times the product of mixtures
     pc = graph.transition_prob
     total = []
