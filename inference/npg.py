@@ -240,7 +240,8 @@ def natural_gradient_counts(par: Parametrisation, probs: torch.Tensor, mean_coun
     D = c[..., par.free] / probs[..., par.free] ** 2
     u_nt = c[..., par.last] / probs[..., par.last] ** 2
     u = u_nt[..., par.param_nt]
-    mx = torch.zeros(*batch, N, dtype=DTYPE).index_reduce(-1, par.param_nt, D + u, "amax", include_self=True)
+    mx = torch.zeros(*batch, N, dtype=DTYPE).scatter_reduce(
+        -1, par.param_nt.expand(*batch, -1), D + u, "amax", include_self=True)
     lam_nt = torch.where(mx > 0, damping * mx, torch.ones_like(mx))
     Dp = D + lam_nt[..., par.param_nt]
     a = grad.to(DTYPE) / Dp

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 
@@ -38,6 +39,7 @@ A -> a A b [0.25] | c A b [0.25] | a A c [0.25] | a b [0.25]
 DTYPE = torch.float64
 
 
+@lru_cache(maxsize=1)
 def anbn_grammar() -> Grammar:
     """GR 5.1 (the c-productions are ``c A b`` and ``a A c``)."""
     return Grammar.from_text(GRAMMAR_TEXT)
@@ -50,9 +52,8 @@ def reward(length: torch.Tensor, n_c: torch.Tensor, desired_length: float = 10.0
 
 
 def _split(probs) -> tuple[float, float, float, float]:
-    g = anbn_grammar()
     p = torch.as_tensor(probs, dtype=DTYPE)
-    if p.shape[-1] == len(g.productions):
+    if p.shape[-1] == 5:
         p = p[..., 1:]
     return tuple(float(v) for v in p)  # aAb, cAb, aAc, ab
 
@@ -64,7 +65,7 @@ def length_distribution(p_ab: float, tol: float = 1e-15) -> tuple[torch.Tensor, 
     q = 1.0 - p_ab
     K = 0 if q == 0 else max(0, int(math.ceil(math.log(tol) / math.log(q))))
     k = torch.arange(K + 1, dtype=DTYPE)
-    return 2 * k + 2, p_ab * q ** k
+    return 2 * k + 2, p_ab * torch.as_tensor(q, dtype=DTYPE) ** k
 
 
 def expected_reward(probs, desired_length: float = 10.0, tol: float = 1e-15) -> float:
@@ -101,7 +102,7 @@ def optimum(desired_length: float = 10.0) -> AnbnOptimum:
 
     f = lambda pab: -expected_reward((1 - pab, 0.0, 0.0, pab), desired_length)
     # coarse grid then a bounded refinement (the function is smooth and unimodal in practice)
-    grid = torch.linspace(1e-3, 1.0, 1000, dtype=DTYPE)
+    grid = torch.linspace(1e-3, 1.0, 200, dtype=DTYPE)
     vals = torch.tensor([f(float(x)) for x in grid])
     i = int(vals.argmin())
     lo, hi = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
