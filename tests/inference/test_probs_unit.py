@@ -1,0 +1,164 @@
+"""ProbS building blocks: projections, E-step consistency, invariances, baselines, SVI, LOO."""
+
+import pytest
+import torch
+
+from inference.probs import ProbS, leave_one_out_log_likelihood, library_from_segments, project_graph_segments
+from models.segmentation import SegmentedTrajectory
+from pgm.errors import ConfigError, DataError
+from pgm.promp import RBFBasis, project
+from pgm.segments import SegmentGraph
+
+F64 = torch.float64
+
+
+def _toy(seed=0, n_demos=6):
+    """2-D demos chaining two shapes ("bump", "ramp"); a false candidate inside every bump."""
+    g = torch.Generator().manual_seed(seed)
+    demos, cands, truths = [], [], []
+    for _ in range(n_demos):
+        pen = torch.zeros(2, dtype=F64)
+        parts, c, b, n = [], [], [], 0
+        for kind in torch.randint(0, 2, (3,), generator=g).tolist():
+            L = int(torch.randint(18, 26, (), generator=g))
+            z = torch.linspace(0, 1, L, dtype=F64)[:, None]
+            if kind == 0:
+                shape = torch.cat([z, torch.sin(torch.pi * z)], 1) * torch.tensor([3.0, 2.0], dtype=F64)
+            else:
+                shape = torch.cat([0.5 * z, -z ** 2], 1) * torch.tensor([2.0, 3.0], dtype=F64)
+            piece = pen + shape + 0.01 * torch.randn(L, 2, generator=g, dtype=F64)
+            if n > 0:
+                piece = piece[1:]
+                c.append(n - 1)
+                b.append(n - 1)
+            if kind == 0:
+                c.append(n + piece.shape[0] // 2)
+            parts.append(piece)
+            n += piece.shape[0]
+            pen = piece[-1].clone()
+        x = torch.cat(parts)
+        demos.append(x)
+        cands.append(torch.tensor(sorted(v for v in c if 0 < v < x.shape[0] - 1), dtype=torch.long))
+        truths.append(b)
+    return demos, cands, truths
+
+
+def _graphs(demos, cands):
+    return [SegmentGraph(x.shape[0], c) for x, c in zip(demos, cands)]
+
+
+def test_projections_match_a_per_segment_loop():
+    demos, cands, _ = _toy()
+    x, g = demos[0], SegmentGraph(demos[0].shape[0], cands[0])
+    basis = RBFBasis(6)
+    W, R = project_graph_segments(x, g, basis, 1e-4)
+    Wt, Rt = project_graph_segments(x, g, basis, 1e-4, translation_invariant=True)
+    for s in range(g.n_segments):
+        seg = x[int(g.starts[s]):int(g.ends[s]) + 1]
+        ref = project([seg], basis, 1e-4)[0]
+        assert torch.allclose(W[s], ref, atol=1e-9)
+        assert torch.allclose(Wt[s], project([seg - seg.mean(0)], basis, 1e-4)[0], atol=1e-9)
+        fit = torch.einsum("db,tb->td", ref.reshape(2, 6), basis.basis(torch.linspace(0, 1, seg.shape[0], dtype=F64)))
+        assert torch.allclose(R[s], ((seg - fit) ** 2).mean(0), atol=1e-9)
+        fit_c = torch.einsum("db,tb->td", Wt[s].reshape(2, 6), basis.basis(torch.linspace(0, 1, seg.shape[0], dtype=F64)))
+        assert torch.allclose(Rt[s], ((seg - seg.mean(0) - fit_c) ** 2).mean(0), atol=1e-9)
+
+
+def test_e_step_is_the_segmented_trajectory_posterior():
+    demos, cands, _ = _toy()
+    graphs = _graphs(demos, cands)
+    algo = ProbS("em-gmm", n_basis=6)
+    lib = algo.fit(demos, graphs).library
+    alphas, maps, ll = algo._e_step(demos, graphs, lib, None)
+    ref_ll = 0.0
+    for x, g, a, m in zip(demos, graphs, alphas, maps):
+        post = SegmentedTrajectory(g, lib).posterior(x)
+        assert torch.allclose(a, post.alpha, atol=1e-10)
+        assert m[1] == post.map()
+        ref_ll += float(post.log_z)
+    assert ll == pytest.approx(ref_ll, rel=1e-12)
+
+
+def test_em_gmm_baseline_keeps_every_candidate():
+    demos, cands, _ = _toy()
+    res = ProbS("em-gmm", n_basis=6).fit(demos, _graphs(demos, cands))
+    for seg, c, x in zip(res.segmentations, cands, demos):
+        assert [s for s, _, _ in seg[1:]] == c.tolist()
+        assert seg[0][0] == 0 and seg[-1][1] == x.shape[0]
+    assert res.method == "em-gmm" and res.n_primitives == len(res.library)
+
+
+def test_probs_result_is_well_formed():
+    demos, cands, _ = _toy()
+    res = ProbS("probs", n_basis=6, max_iter=5).fit(demos, _graphs(demos, cands))
+    assert 1 <= res.n_iter <= 5 and len(res.history) == res.n_iter
+    for h in res.history:
+        assert set(h) >= {"iteration", "n_primitives", "log_likelihood", "active_transitions", "changed"}
+    used = set()
+    for seg, c, x in zip(res.segmentations, cands, demos):
+        assert seg[0][0] == 0 and seg[-1][1] == x.shape[0]
+        assert all(a[1] == b[0] for a, b in zip(seg, seg[1:]))  # tiles [0, T)
+        assert {s for s, _, _ in seg[1:]} <= set(c.tolist())  # only candidates become transitions
+        used |= {k for _, _, k in seg}
+    assert used == set(range(res.n_primitives))  # every returned primitive is used
+    assert res.encoding_bits() == [len(s) * max(0, (res.n_primitives - 1).bit_length()) for s in res.segmentations]
+
+
+def test_translation_invariant_results_do_not_depend_on_position():
+    demos, cands, _ = _toy(1)
+    shifted = [x + torch.tensor([100.0 * i, -50.0], dtype=F64) for i, x in enumerate(demos)]
+    graphs = _graphs(demos, cands)
+    kw = dict(n_basis=6, max_iter=4, translation_invariant=True, offset_scale=torch.tensor([10.0, 10.0]))
+    a = ProbS("probs", **kw).fit(demos, graphs)
+    b = ProbS("probs", **kw).fit(shifted, graphs)
+    assert a.segmentations == b.segmentations
+    assert a.log_likelihood == pytest.approx(b.log_likelihood, rel=1e-6)
+
+
+def test_results_do_not_depend_on_units():
+    demos, cands, _ = _toy(2)
+    graphs = _graphs(demos, cands)
+    a = ProbS("probs", n_basis=6, max_iter=4).fit(demos, graphs)
+    b = ProbS("probs", n_basis=6, max_iter=4).fit([1000.0 * x for x in demos], graphs)
+    assert a.segmentations == b.segmentations
+    # log-likelihoods of the same samples differ by the Jacobian T·D·log(1000)
+    n = sum(x.numel() for x in demos)
+    assert b.log_likelihood == pytest.approx(a.log_likelihood - n * torch.log(torch.tensor(1000.0)).item(), rel=1e-6)
+
+
+def test_svi_climbs_the_marginal_likelihood():
+    demos, cands, _ = _toy(3, n_demos=4)
+    graphs = _graphs(demos, cands)
+    base = ProbS("em-gmm", n_basis=5).fit(demos, graphs)
+    svi = ProbS("svi", n_basis=5, svi_steps=15, svi_lr=0.01).fit(demos, graphs)
+    assert len(svi.history) == 15 and svi.method == "svi"
+    assert svi.log_likelihood >= base.log_likelihood - 1e-6 * abs(base.log_likelihood)
+
+
+def test_leave_one_out_log_likelihood():
+    demos, cands, truths = _toy(4)
+    graphs = _graphs(demos, cands)
+    res = ProbS("em-gmm", n_basis=6).fit(demos, graphs)
+    seg_score = leave_one_out_log_likelihood(demos, graphs, res.segmentations, n_basis=6)
+    ev_score = leave_one_out_log_likelihood(demos, graphs, res.segmentations, n_basis=6, score="evidence")
+    assert torch.isfinite(torch.tensor([seg_score, ev_score])).all()
+    # by hand for the first held-out demo
+    lib, _ = library_from_segments(demos[1:], res.segmentations[1:], RBFBasis(6))
+    assert len(lib) >= 1
+    with pytest.raises(ConfigError):
+        leave_one_out_log_likelihood(demos, graphs, res.segmentations, score="nope")
+
+
+def test_bad_input():
+    demos, cands, _ = _toy()
+    graphs = _graphs(demos, cands)
+    with pytest.raises(ConfigError):
+        ProbS("nope")
+    with pytest.raises(DataError):
+        ProbS().fit(demos[:2], graphs[:3])
+    bad = [demos[0].clone()] + demos[1:]
+    bad[0][3, 0] = float("nan")
+    with pytest.raises(DataError):
+        ProbS().fit(bad, graphs)
+    with pytest.raises(DataError):
+        ProbS().fit(demos, graphs[1:] + graphs[:1])  # graphs of the wrong lengths
