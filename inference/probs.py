@@ -115,8 +115,10 @@ class _SegmentData:
     over: torch.Tensor  # (N,) bool: segment between adjacent boundaries (over-segmentation)
 
 
-def _residuals(x, starts, ends, W, basis, chunk: int = 1 << 21) -> torch.Tensor:
-    """Mean squared residual per DoF of each segment's ridge fit, (N, D); batched in chunks."""
+def _residuals(x, starts, ends, W, basis, offsets=None, chunk: int = 1 << 21) -> torch.Tensor:
+    """Mean squared residual per DoF of each segment's ridge fit, (N, D); batched in chunks.
+
+    ``offsets`` (N, D): subtracted from each segment's samples first (translation invariance)."""
     D = x.shape[1]
     B = basis.n_basis
     lengths = ends - starts + 1
@@ -135,7 +137,10 @@ def _residuals(x, starts, ends, W, basis, chunk: int = 1 << 21) -> torch.Tensor:
         z = within.to(DTYPE) / (lens[sid] - 1).to(DTYPE)
         phi = basis.basis(z)  # (n, B)
         fit = torch.einsum("ndb,nb->nd", Wr[a0:a1][sid], phi)
-        r2 = (x[starts[a0:a1][sid] + within] - fit) ** 2
+        xs = x[starts[a0:a1][sid] + within]
+        if offsets is not None:
+            xs = xs - offsets[a0:a1][sid]
+        r2 = (xs - fit) ** 2
         out[a0:a1] = torch.zeros(a1 - a0, D, dtype=DTYPE).index_add_(0, sid, r2) / lens[:, None].to(DTYPE)
         a0 = a1
     return out
@@ -160,11 +165,13 @@ def project_graph_segments(x, graph, basis, ridge, translation_invariant=False):
         W, W1 = Wx[:, :D * B], Wx[:, D * B:]
     else:
         W = project_segments(x, starts, ends, basis, ridge)
-    resid = _residuals(x, starts, ends, W, basis)
     if translation_invariant:
         csum = torch.cat([torch.zeros(1, D, dtype=DTYPE), torch.cumsum(x, 0)])
         means = (csum[ends + 1] - csum[starts]) / (ends - starts + 1).to(DTYPE)[:, None]  # (N, D)
         W = W - (means[:, :, None] * W1[:, None, :]).reshape(W.shape[0], -1)
+        resid = _residuals(x, starts, ends, W, basis, offsets=means)
+    else:
+        resid = _residuals(x, starts, ends, W, basis)
     return W, resid
 
 
@@ -173,9 +180,15 @@ def project_graph_segments(x, graph, basis, ridge, translation_invariant=False):
 
 
 def _noise_floor(demos) -> torch.Tensor:
-    """A scale-aware floor for the observation variance: 1e-6 of each DoF's data variance."""
-    x = torch.cat(demos)
-    return (x.var(0) * 1e-6).clamp_min(1e-300)
+    """A scale-aware floor for the observation variance: 1e-6 of each DoF's variance within a
+    demonstration (averaged over demonstrations, so it does not depend on where they lie)."""
+    var = torch.stack([x.var(0) if x.shape[0] > 1 else torch.zeros(x.shape[1], dtype=DTYPE) for x in demos]).mean(0)
+    return (var * 1e-6).clamp_min(1e-300)
+
+
+def _default_offset_scale(demos) -> torch.Tensor:
+    """Prior scale of a segment's offset: the largest per-DoF range within one demonstration."""
+    return torch.stack([x.max(0).values - x.min(0).values for x in demos]).max(0).values.clamp_min(1e-12)
 
 
 def library_from_mixture(mix: GaussianMixture, obs_var: torch.Tensor, basis):
@@ -313,8 +326,7 @@ class ProbS:
     def _offset_scale(self, demos):
         if self.offset_scale is not None or not self.translation_invariant:
             return self.offset_scale
-        x = torch.cat(demos)
-        return (x.max(0).values - x.min(0).values).clamp_min(1e-12)
+        return _default_offset_scale(demos)
 
     def _segment_data(self, demos, graphs, basis) -> _SegmentData:
         Ws, Rs, demo_id, over = [], [], [], []
@@ -562,8 +574,7 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
     floor = _noise_floor(demos)
     ti = "offset" if translation_invariant else False
     if translation_invariant and offset_scale is None:
-        x = torch.cat(demos)
-        offset_scale = (x.max(0).values - x.min(0).values).clamp_min(1e-12)
+        offset_scale = _default_offset_scale(demos)
 
     def fit(train):
         lib, _ = library_from_segments([demos[j] for j in train], [segmentations[j] for j in train], basis,
