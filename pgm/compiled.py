@@ -239,11 +239,12 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     K = cum.shape[-1]
     V1 = V + 1
     cum_flat = cum.reshape(-1, K)
-    prod_flat = tab.prod_of_ext.reshape(-1)
-    packed = tab.packed.to(torch.int32)
+    prod_flat = tab.prod_of_ext.reshape(-1).to(torch.int32)
     kmax_nt, lead_max, rest_max = tab.kmax_nt, tab.lead_max, tab.rest_max
-    c_lead, c_rest = 4, 4 + lead_max
-    c_rel = c_rest + rest_max
+    # Per production: counts and offsets (64-bit, they index) and the symbols (32-bit, stored).
+    packed = torch.cat([tab.packed[:, :4], tab.packed[:, 4 + lead_max + rest_max:]], 1)
+    packed_sym = tab.packed[:, 4: 4 + lead_max + rest_max].to(torch.int32)
+    c_rel = 4
     ar_lead = torch.arange(lead_max)
     ar_rest = torch.arange(rest_max)
     ar_k = torch.arange(kmax_nt)
@@ -361,12 +362,13 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         der[:, step] = p
         step += 1
         row = packed[p]
-        # Emit the production's leading terminals at once.
+        row_sym = packed_sym[p]
+        # Emit the production's leading terminals at once.  All lead_max slots are written;
+        # the ones past the lead are overwritten later or cleared at the end.
         ll = row[:, 0]
         if bound_terms + lead_max + 1 > sent.shape[1]:
-            ensure_sent(int((emitted + ll).max()))
-        pos = torch.where(ar_lead < ll[:, None], emitted[:, None] + ar_lead, sent.shape[1] - 1)
-        sent.scatter_(1, pos, row[:, c_lead:c_rest])
+            ensure_sent(int(emitted.max()) + lead_max)
+        sent.scatter_(1, emitted[:, None] + ar_lead, row_sym[:, :lead_max])
         emitted = emitted + ll
         # Push the rest (reversed) where the nonterminal was.
         # Capacity: a step adds at most rest_max - 1 stack entries and kmax_nt - 1 pending
@@ -374,7 +376,7 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         bound_h += rest_max - 1
         if bound_h + 1 > sym.shape[1] and int(q.max()) + rest_max + 1 > sym.shape[1]:
             sym = grow(sym, 2 * sym.shape[1] + rest_max, 0)
-        sym.scatter_(1, q[:, None] + ar_rest, row[:, c_rest:c_rel])
+        sym.scatter_(1, q[:, None] + ar_rest, row_sym[:, lead_max:])
         H = q + row[:, 1]
         bound_nt += kmax_nt - 1
         if bound_nt + 1 > nts.shape[1] and int(slot.max()) + kmax_nt + 1 > nts.shape[1]:
@@ -411,6 +413,7 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     out_der = out_der[:, : max(step, 1)].long()
     out_der = torch.where(out_der == P, -1, out_der)
     out_sent = out_sent.long()
+    out_sent.masked_fill_(torch.arange(out_sent.shape[1]) >= out_len[:, None], -1)
     valid = out_der >= 0
     dclamp = out_der.clamp(min=0)
     counts = torch.zeros(n, P, dtype=torch.long).scatter_add_(1, dclamp, valid.long())
