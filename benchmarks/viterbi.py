@@ -67,7 +67,7 @@ def main():
     suites = [("GR 5.1, %d sampled sentences (mean length %.1f)" % (len(s51), sum(map(len, s51)) / len(s51)), g51, s51),
               ("GR 4.7, 4 tic-tac-toe turns", g47, [list(s) for s in dict.fromkeys(map(tuple, TICTACTOE))]),
               ("GR 4.8, 3 toolbox sequences of 40 terminals", g48, TOOLBOX)]
-    repeats = 1 if args.quick else 3
+    repeats = 1 if args.quick else 7
     cases = []
     for name, g, sents in suites:
         parser = nltk.ViterbiParser(g.to_nltk())

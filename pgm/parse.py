@@ -330,23 +330,49 @@ class _Builder:
         return self.node(("I", p, d, i, k))
 
     def run(self) -> None:
+        """Expand every pending node (the same as :meth:`item`/:meth:`child`, inlined: this
+        loop is most of the cost of building a small forest)."""
         cg = self.chart.cg
+        V, rhs = cg.V, cg.rhs
         items, done = self.chart.items, self.chart.done
-        while self.todo:
-            key = self.todo.pop()
-            v = self.ids[key]
+        ids, keys, todo = self.ids, self.keys, self.todo
+        head, c1, c2, prod = self.head, self.c1, self.c2, self.prod
+
+        def node(key):
+            v = ids.get(key)
+            if v is None:
+                v = len(keys)
+                ids[key] = v
+                keys.append(key)
+                todo.append(key)
+            return v
+
+        while todo:
+            key = todo.pop()
+            v = ids[key]
             if key[0] == "N":
                 _, a, i, j = key
-                for p in done[j][(a, i)]:
-                    r = cg.rhs[p]
-                    n = len(r)
-                    for k in items[j][(p, n, i)]:
-                        self._edge(v, self.item(p, n - 1, i, k), self.child(r[n - 1], k, j), p)
+                jobs = [(p, len(rhs[p]), p) for p in done[j][(a, i)]]
             else:
-                _, p, d, i, j = key
-                r = cg.rhs[p]
+                _, p0, d0, i, j = key
+                jobs = [(p0, d0, -1)]
+            for p, d, weight in jobs:
+                r = rhs[p]
+                x = r[d - 1]
                 for k in items[j][(p, d, i)]:
-                    self._edge(v, self.item(p, d - 1, i, k), self.child(r[d - 1], k, j), -1)
+                    # left part: the first d-1 symbols over [i, k)
+                    if d == 1:
+                        left = 0
+                    elif d == 2:
+                        y = r[0]
+                        left = -(1 + i) if y >= V else node(("N", y, i, k))
+                    else:
+                        left = node(("I", p, d - 1, i, k))
+                    right = -(1 + k) if x >= V else node(("N", x, k, j))
+                    head.append(v)
+                    c1.append(left)
+                    c2.append(right)
+                    prod.append(weight)
 
     def _edge(self, h, a, b, p):
         self.head.append(h)
@@ -531,29 +557,35 @@ class Forest:
 
     # -- trees ---------------------------------------------------------------------------------
     def _tree(self, choose) -> Tree:
-        """Build a tree top-down, ``choose(node) -> edge`` picking each node occurrence's edge."""
+        """Build a tree top-down, ``choose(node) -> edge`` picking each node occurrence's edge.
+
+        Nodes are chosen in pre-order, left child first (the order :meth:`kbest` expands them);
+        iterative, so deep trees do not hit Python's recursion limit."""
         nts = self.grammar.nonterminals
         sent = self.sentence
         keys = self._keys
         raw1, raw2 = self._raw1, self._raw2
-
-        def expand(e, out):
-            for c in (raw1[e], raw2[e]):
-                if c < 0:
-                    out.append(sent[-c - 1])
-                elif c > 0:
-                    if keys[c][0] == "I":
-                        expand(choose(c), out)
-                    else:
-                        out.append(build(c))
-
-        def build(v):
-            e = choose(v)
-            kids: list = []
-            expand(e, kids)
-            return Tree(nts[keys[v][1]], tuple(kids))
-
-        return build(1)
+        e = choose(1)
+        stack = [(nts[keys[1][1]], [], [raw2[e], raw1[e]])]
+        while True:
+            label, kids, todo = stack[-1]
+            if not todo:
+                stack.pop()
+                t = Tree(label, tuple(kids))
+                if not stack:
+                    return t
+                stack[-1][1].append(t)
+                continue
+            c = todo.pop()
+            if c < 0:
+                kids.append(sent[-c - 1])
+            elif c > 0:
+                e = choose(c)
+                if keys[c][0] == "I":
+                    todo.append(raw2[e])
+                    todo.append(raw1[e])
+                else:
+                    stack.append((nts[keys[c][1]], [], [raw2[e], raw1[e]]))
 
     def _viterbi(self) -> tuple[list[float], list[int]]:
         if "viterbi" in self._cache:
