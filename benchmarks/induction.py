@@ -20,7 +20,7 @@ def _mh(task, steps, seed, cache=True):
     prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
                        eta_length=task.eta_length)
     mh = GrammarMH(prior, steps=steps, weights=task.weights, connectivity=task.primitive_connectivity.connectivity,
-                   temperature=geometric_schedule(1.0, 0.02, steps))
+                   temperature=geometric_schedule(0.3, 0.02, steps))
     scorer = GrammarScorer(task.sequences, prior, cache=cache)
     t0 = time.perf_counter()
     res = mh.fit(task.sequences, seed=seed, scorer=scorer)

@@ -160,7 +160,7 @@ def geometric_schedule(t0: float = 1.0, t_end: float = 0.1, steps: int = 400) ->
 
 def _schedule(temperature, steps):
     if temperature is None:
-        return geometric_schedule(1.0, 0.02, steps)
+        return geometric_schedule(0.3, 0.02, steps)
     if callable(temperature):
         return temperature
     t = float(temperature)
@@ -237,7 +237,7 @@ class GrammarMH:
     connectivity:
         A :class:`inference.operators.Connectivity` (default unrestricted).
     temperature:
-        A float, a callable ``step -> T`` or ``None`` (geometric decay from 1 to 0.02 over ``steps``).
+        A float, a callable ``step -> T`` or ``None`` (geometric decay from 0.3 to 0.02 over ``steps``).
     likelihood, parameters:
         Passed to :class:`GrammarScorer` (``likelihood=False`` samples the prior).
     exact:

@@ -125,7 +125,7 @@ def register(sub):
     p.add_argument("--eta-length", type=float, default=None, help="η_r, desired production length")
     p.add_argument("--weights", default=None, metavar="merge=1,split=1,chunk=2,insert=2",
                    help="operator weights η_op")
-    p.add_argument("--t0", type=float, default=1.0, help="initial temperature (default 1)")
+    p.add_argument("--t0", type=float, default=0.3, help="initial temperature (default 0.3)")
     p.add_argument("--t-end", type=float, default=0.02, help="final temperature (geometric decay, default 0.02)")
     p.add_argument("--beam-width", type=int, default=3)
     add_output_options(p, seed=True, plot=True)
@@ -161,7 +161,7 @@ def _setup(args):
 
 
 def induce(task: InductionTask, connectivity, *, prior: str = "grammar-poisson", steps: int | None = None,
-           method: str = "mh", seed: int = 0, t0: float = 1.0, t_end: float = 0.02, beam_width: int = 3,
+           method: str = "mh", seed: int = 0, t0: float = 0.3, t_end: float = 0.02, beam_width: int = 3,
            weights=None):
     """Run the search on a task; returns ``(InductionResult, prior object)``."""
     from inference.induction import BeamSearch, GrammarMH, geometric_schedule
