@@ -13,6 +13,7 @@ _EXPORTS = {
     "ProbS": "inference.probs",
     "GrammarMH": "inference.induction",
     "BeamSearch": "inference.induction",
+    "GrammarScorer": "inference.induction",
     "NPG": "inference.npg",
     "Reinforce": "inference.npg",
 }

@@ -15,6 +15,11 @@ _EXPORTS = {
     "promp_mixture_model": "models.promp_mixture",
     "mixture_params": "models.promp_mixture",
     "SegmentedTrajectory": "models.segmentation",
+    "GrammarPoissonPrior": "models.grammar_prior",
+    "MDLPrior": "models.grammar_prior",
+    "PoissonMDLPrior": "models.grammar_prior",
+    "AvgPoissonPrior": "models.grammar_prior",
+    "make_prior": "models.grammar_prior",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -45,6 +45,8 @@ _EXPORTS = {
     "project_segments": "pgm.promp",
     # segmentation
     "SegmentGraph": "pgm.segments",
+    "Connectivity": "pgm.connectivity",
+    "primitive_connectivity": "pgm.connectivity",
     "find_candidates": "pgm.segments",
     # progress
     "progress": "pgm.progress",
