@@ -53,6 +53,9 @@ def main():
     from pgm.compiled import log_prob_counts, sample
     from pgm.grammar import Grammar
 
+    # One intra-op thread for both sides: the compiled sampler uses one by default, and Pyro's
+    # per-site operations are far too small to gain from more (extra threads only spin).
+    torch.set_num_threads(1)
     g = Grammar.from_text(GR51)
     n_pyro = 100 if args.quick else 400
     trials, per_trial = (10, 100) if args.quick else (50, 500)

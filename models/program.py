@@ -111,7 +111,8 @@ class GrammarProgram:
                 truncated = True
                 break
             row = self._rows[label] if self._rows is not None else self.probs[self._rule_idx[label]]
-            k = pyro.sample(address(label, path), dist.Categorical(probs=row, validate_args=False), infer={"pgm_grammar": g})
+            k = pyro.sample(address(label, path), dist.Categorical(probs=row, validate_args=False),
+                            infer={"pgm_grammar": g})
             i = self._first[label] + int(k)
             derivation.append(i)
             rhs = g.productions[i].rhs
@@ -135,7 +136,8 @@ def grammar_program(grammar: Grammar, max_depth: int = DEFAULT_MAX_DEPTH, *, pro
 
     ``probs`` replaces the grammar's production probabilities (shape ``(P,)`` in
     ``grammar.productions`` order; a tensor that requires grad makes ``log_prob_sum``
-    differentiable, eq. 5.9).  Each nonterminal's entries are normalised by ``Categorical``.
+    differentiable, eq. 5.9; otherwise it is read once, here).  Each nonterminal's entries are
+    normalised by ``Categorical``.
     See the module docstring for the site addresses and the depth guard.
 
     Example::

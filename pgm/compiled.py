@@ -140,6 +140,11 @@ class _Tables:
         dead[0, 2] = 1  # nt_cnt
         dead[0, 4 + self.lead_max] = T + V  # rest = (DEAD,), nt_rel = (0,)
         self.packed = torch.cat([self.packed, dead])
+        # Split for the sampler: counts and nonterminal offsets (64-bit, they index) and the
+        # symbols to write (32-bit, they are stored).
+        sym_cols = slice(4, 4 + self.lead_max + self.rest_max)
+        self.packed_idx = torch.cat([self.packed[:, :4], self.packed[:, sym_cols.stop:]], 1)
+        self.packed_sym = self.packed[:, sym_cols].to(torch.int32)
         self.prod_of_ext = torch.cat([prod_of, torch.full((1, kmax), -1, dtype=torch.long)])
         self.prod_of_ext[V, 0] = P
 
@@ -200,7 +205,6 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
     on_limit:
         ``"raise"`` (default) raises :class:`~pgm.errors.RecursionLimitError`; ``"truncate"``
         stops that sample and flags it in ``truncated``.
-
     num_threads:
         torch intra-op threads while sampling (restored afterwards).  The loop is many small,
         memory-bound tensor operations, for which handing work to other threads costs more
@@ -241,9 +245,7 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     cum_flat = cum.reshape(-1, K)
     prod_flat = tab.prod_of_ext.reshape(-1).to(torch.int32)
     kmax_nt, lead_max, rest_max = tab.kmax_nt, tab.lead_max, tab.rest_max
-    # Per production: counts and offsets (64-bit, they index) and the symbols (32-bit, stored).
-    packed = torch.cat([tab.packed[:, :4], tab.packed[:, 4 + lead_max + rest_max:]], 1)
-    packed_sym = tab.packed[:, 4: 4 + lead_max + rest_max].to(torch.int32)
+    packed, packed_sym = tab.packed_idx, tab.packed_sym
     c_rel = 4
     ar_lead = torch.arange(lead_max)
     ar_rest = torch.arange(rest_max)
