@@ -401,7 +401,7 @@ class Forest:
     """
 
     #: forests with more edges than this use the vectorised passes for inside and Viterbi
-    VECTORISE_ABOVE = 3000
+    VECTORISE_ABOVE = 100_000
 
     def __init__(self, grammar: Grammar, sentence: tuple[str, ...], cg: _Compiled, chart: _Chart):
         self.grammar = grammar
@@ -461,7 +461,8 @@ class Forest:
     def _hypergraph(self) -> Hypergraph:
         if "hg" not in self._cache:
             hg = Hypergraph(len(self._keys), self._head, self._c1, self._c2, self._prod,
-                            [1] if self.recognized else [], np.zeros(len(self._keys), dtype=np.int64))
+                            [1] if self.recognized else [], np.zeros(len(self._keys), dtype=np.int64),
+                            acyclic=not self._cg.unit_cycles)
             self._cache["hg"] = (hg, hg.edge_weights(self._cg.log_probs))
         return self._cache["hg"]
 
@@ -782,7 +783,7 @@ class CompiledCorpus:
             n_nodes += len(b.keys) - 1
         self.parsable = np.array(parsable, dtype=bool)
         self._rows = np.flatnonzero(self.parsable)
-        self.hypergraph = Hypergraph(n_nodes, heads, c1, c2, prod, roots, owner)
+        self.hypergraph = Hypergraph(n_nodes, heads, c1, c2, prod, roots, owner, acyclic=not cg.unit_cycles)
 
     def log_likelihoods(self, log_probs: np.ndarray) -> np.ndarray:
         """(S,) log P(s) of each distinct sentence (``-inf`` where unparsable)."""
@@ -864,7 +865,7 @@ def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
                 b.node(("I", p, d, i, j))
     b.run()
     hg = Hypergraph(len(b.keys), b.head, np.maximum(b.c1, 0), np.maximum(b.c2, 0), b.prod, [],
-                    np.zeros(len(b.keys), dtype=np.int64))
+                    np.zeros(len(b.keys), dtype=np.int64), acyclic=not cg.unit_cycles)
     ins = hg.inside(hg.edge_weights(cg.log_probs))
     lp = cg.log_probs
 

@@ -116,9 +116,13 @@ class Hypergraph:
         (R,) node ids, one per compiled forest.
     forest_of_node:
         (n_nodes,) which forest each node belongs to (``-1`` for node 0).
+    acyclic:
+        The caller guarantees there is no cycle (no unit-production cycle in the grammar):
+        levels then come from a vectorised longest-path relaxation instead of Tarjan's
+        strongly connected components.
     """
 
-    def __init__(self, n_nodes, head, c1, c2, prod, roots, forest_of_node):
+    def __init__(self, n_nodes, head, c1, c2, prod, roots, forest_of_node, *, acyclic: bool = False):
         head = np.asarray(head, dtype=np.int64)
         c1 = np.asarray(c1, dtype=np.int64)
         c2 = np.asarray(c2, dtype=np.int64)
@@ -126,30 +130,44 @@ class Hypergraph:
         self.n_nodes = int(n_nodes)
         self.roots = np.asarray(roots, dtype=np.int64)
         self.forest_of_node = np.asarray(forest_of_node, dtype=np.int64)
-        children: list[list[int]] = [[] for _ in range(self.n_nodes)]
-        for h, a, b in zip(head.tolist(), c1.tolist(), c2.tolist()):
-            if a:
-                children[h].append(a)
-            if b:
-                children[h].append(b)
-        comps = _tarjan(self.n_nodes, children)
-        comp_of = np.empty(self.n_nodes, dtype=np.int64)
-        level = np.zeros(self.n_nodes, dtype=np.int64)
         cyclic: list[list[int]] = []
-        for ci, comp in enumerate(comps):
-            members = set(comp)
-            for v in comp:
-                comp_of[v] = ci
-            lv = 0
-            for v in comp:
-                for w in children[v]:
-                    if w not in members:
-                        lv = max(lv, int(level[w]))
-            lv = 0 if comp == [0] else lv + 1
-            for v in comp:
-                level[v] = lv
-            if len(comp) > 1 or comp[0] in children[comp[0]]:
-                cyclic.append(comp)
+        if acyclic:
+            # Longest-path levels by relaxation: one vectorised sweep per level of depth.
+            level = np.zeros(self.n_nodes, dtype=np.int64)
+            if head.shape[0]:
+                for _ in range(self.n_nodes + 1):
+                    new = np.zeros(self.n_nodes, dtype=np.int64)
+                    np.maximum.at(new, head, 1 + np.maximum(level[c1], level[c2]))
+                    if np.array_equal(new, level):
+                        break
+                    level = new
+                else:
+                    raise GrammarError("internal error: the forest is cyclic")  # pragma: no cover
+            comp_of = np.arange(self.n_nodes)
+        else:
+            children: list[list[int]] = [[] for _ in range(self.n_nodes)]
+            for h, a, b in zip(head.tolist(), c1.tolist(), c2.tolist()):
+                if a:
+                    children[h].append(a)
+                if b:
+                    children[h].append(b)
+            comps = _tarjan(self.n_nodes, children)
+            comp_of = np.empty(self.n_nodes, dtype=np.int64)
+            level = np.zeros(self.n_nodes, dtype=np.int64)
+            for ci, comp in enumerate(comps):
+                members = set(comp)
+                for v in comp:
+                    comp_of[v] = ci
+                lv = 0
+                for v in comp:
+                    for w in children[v]:
+                        if w not in members:
+                            lv = max(lv, int(level[w]))
+                lv = 0 if comp == [0] else lv + 1
+                for v in comp:
+                    level[v] = lv
+                if len(comp) > 1 or comp[0] in children[comp[0]]:
+                    cyclic.append(comp)
         self.level = level
         self.has_cycles = bool(cyclic)
         internal = np.zeros(head.shape[0], dtype=bool)
