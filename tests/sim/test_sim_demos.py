@@ -132,3 +132,61 @@ def test_segments_by_label_feed_promp_fit(ttt_clean):
     arm = robots.panda()
     assert (arm.fk(mean[0])[0] - arm.fk(arm.rest)[0]).norm() < 0.02
     assert (arm.fk(mean[-1])[0] - scenes.site_position("far")).norm() < 0.03
+
+
+# ---------------------------------------------------------------- table tennis
+@pytest.fixture(scope="module")
+def tennis():
+    from sim.tasks import load_task
+
+    return load_task("table-tennis", seed=0)
+
+
+def test_table_tennis_task_shape_and_labels(tennis):
+    assert tennis.name == "table-tennis" and len(tennis.demos) == 16 and tennis.dt == 0.01
+    assert tennis.heuristic == "low_velocity" and "threshold" in tennis.heuristic_params
+    swings = Counter()
+    for x, b, lab in zip(tennis.demos, tennis.true_boundaries, tennis.true_labels):
+        assert x.shape[1] == 7 and x.dtype == F64 and len(b) == len(lab) - 1
+        assert lab[0] == "wait" and lab[-1] == "wait"
+        assert all(l == "wait" for l in lab[::2]) and all(l in ("forehand", "backhand") for l in lab[1::2])
+        swings.update(lab[1::2])
+    assert swings["forehand"] > 5 and swings["backhand"] > 5
+
+
+def test_table_tennis_waits_are_still_and_swings_move(tennis):
+    for i in range(len(tennis.demos)):
+        x, b = tennis.demos[i], tennis.true_boundaries[i]
+        edges = [0] + b.tolist() + [x.shape[0] - 1]
+        for k, label in enumerate(tennis.true_labels[i]):
+            seg = x[edges[k]: edges[k + 1] + 1]
+            span = (seg - seg[0]).abs().amax()
+            if label == "wait":
+                assert span < 0.03 + 6 * 2e-4  # the thesis: waiting primitives move at most 0.03 rad
+            else:
+                assert span > 0.3
+
+
+def test_low_velocity_candidates_cover_the_true_boundaries(tennis):
+    from pgm.segments import find_candidates
+
+    n_true = n_cand = 0
+    for x, b in zip(tennis.demos, tennis.true_boundaries):
+        c = find_candidates(x, tennis.heuristic, **tennis.heuristic_params)
+        n_true += len(b)
+        n_cand += len(c)
+        assert ((c[None, :] - b[:, None]).abs().amin(1) <= 10).all()  # within 0.1 s
+    assert n_cand >= n_true  # an over-segmentation, as ProbS expects
+
+
+def test_plot_cartesian(tennis, tmp_path):
+    from sim.table_tennis import plot_cartesian
+
+    segs = demos.segments_by_label(tennis)
+    out = tmp_path / "tt.png"
+    plot_cartesian({k: v[:3] for k, v in segs.items()}, out, demos=tennis.demos[:1])
+    assert out.stat().st_size > 5000
+    from pgm.errors import DataError
+
+    with pytest.raises(DataError):
+        plot_cartesian({"bad": [torch.zeros(5, 3, dtype=F64)]}, out)
