@@ -12,8 +12,14 @@ Cases:
   ``ProMP.step_log_prob`` on each segment, then the forward and backward recursions of
   eq. 3.18-3.21 over segments in plain Python floats.  Both give the same alpha (checked).
 * ``scaling``: E-step time against |C| for a fixed trajectory (T = 1000 samples, equally
-  spaced candidates), without a maximum span and with ``max_skip=10``; the fitted exponent is
-  the least-squares slope of log time against log |C|.  Reported as extra fields.
+  spaced candidates), without a maximum span (|C| up to 200: the segment table then holds
+  7 million (segment, sample) pairs; 500 would be 42 million, about a minute) and with
+  ``max_skip=10`` (|C| up to 500); the fitted exponent is the least-squares slope of log time
+  against log |C|, also for |A| and the number of pairs.  ``dp_s`` times the forward-backward
+  recursion alone on a given table.  Reported as extra fields.
+
+Both sides run single-threaded (``torch.set_num_threads(1)``).  "Ours" is a repeated E-step on
+the same graph, as in EM (the graph-only index plan is cached on the graph after the first call).
 """
 
 from __future__ import annotations
@@ -107,9 +113,14 @@ def scaling(sizes, T, max_skip, lib, repeats):
         dp = median_time(lambda: segment_marginals(graph, logf), repeats=5, warmup=1)
         out.append({"n_candidates": n, "n_segments": graph.n_segments,
                     "pairs": int(graph.lengths.sum()), "estep_s": full, "dp_s": dp})
+    ns = [o["n_candidates"] for o in out]
+    big = [i for i, n in enumerate(ns) if n >= 50] or list(range(len(ns)))
     return {"sizes": out,
-            "exponent_estep": slope([o["n_candidates"] for o in out], [o["estep_s"] for o in out]),
-            "exponent_dp": slope([o["n_candidates"] for o in out], [o["dp_s"] for o in out])}
+            "exponent_estep": slope(ns, [o["estep_s"] for o in out]),
+            "exponent_estep_C_ge_50": slope([ns[i] for i in big], [out[i]["estep_s"] for i in big]),
+            "exponent_pairs": slope(ns, [o["pairs"] for o in out]),
+            "exponent_segments": slope(ns, [o["n_segments"] for o in out]),
+            "exponent_dp": slope(ns, [o["dp_s"] for o in out])}
 
 
 # ---- translation-invariance study -----------------------------------------------------------

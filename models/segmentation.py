@@ -424,7 +424,8 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     ``r_t = x_t - mu_k(z_t)``, ``H = sum_t C_t^{-1}``, ``h = sum_t C_t^{-1} r_t`` — exactly
     invariant to adding a constant to a segment.  The last term charges each segment for its
     free offset (the Occam factor); ``offset_scale`` (data units, scalar or ``(D,)``) is how far
-    apart the same primitive may appear, default the per-DoF range of ``x``.
+    apart the same primitive may appear, default the per-DoF range of ``x`` (floored at 1% of the
+    largest range, so a DoF that never moves does not make offsets free).
     ``"first-sample"``: the naive alternative, ``x_t - x_{b_i}`` is scored (biased, see module doc).
 
     Args:
@@ -466,8 +467,10 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
         hs.append(seg_q)
     ll = torch.cat(hs, 1)                                            # in den order
     if mode == "offset":
-        if offset_scale is None:
-            scale = (x.max(0).values - x.min(0).values).clamp(min=1e-12)
+        if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
+            rng = x.max(0).values - x.min(0).values
+            top = float(rng.max())
+            scale = rng.clamp(min=0.01 * top if top > 0 else 1.0)
         else:
             scale = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
             if not bool((scale > 0).all()):

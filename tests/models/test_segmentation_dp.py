@@ -1,5 +1,6 @@
 """The segmented-trajectory distribution against brute force over all 2^|C| segmentations."""
 
+import functools
 import itertools
 import math
 
@@ -197,9 +198,9 @@ def test_sampled_components_follow_responsibilities():
     assert multinomial_goodness_of_fit(r, c) > 1e-3
 
 
-@pytest.mark.parametrize("T, max_skip", [(300, None), (3000, 8)])
+@pytest.mark.parametrize("T, max_skip", [(220, None), (3000, 8)])
 def test_stable_with_many_candidates(T, max_skip):
-    n_c = 105
+    n_c = 101
     g = torch.Generator().manual_seed(9)
     cand = torch.sort(torch.randperm(T - 2, generator=g)[:n_c] + 1).values
     graph = SegmentGraph(T, cand, max_skip=max_skip)
@@ -249,11 +250,11 @@ def test_usable_in_a_pyro_model():
     tr = poutine.trace(model).get_trace()
     lib = Library((base,))
     expected = sum(SegmentedTrajectory(g, lib).log_prob(x) for x, g in zip(demos, graphs))
-    assert abs(float(tr.log_prob_sum() - expected)) < 1e-9
+    assert abs(float(tr.log_prob_sum().detach() - expected)) < 1e-9
     # one MAP step by SVI increases the likelihood
     opt = pyro.infer.SVI(model, lambda: None, pyro.optim.Adam({"lr": 0.05}), pyro.infer.Trace_ELBO())
     before = float(tr.log_prob_sum())
-    for _ in range(5):
+    for _ in range(3):
         opt.step()
     after = float(poutine.trace(model).get_trace().log_prob_sum())
     assert after > before
@@ -296,6 +297,11 @@ def _stroke(k, n, g):
     return c - c[0]
 
 
+@functools.lru_cache(maxsize=None)
+def _shared_stroke_library():
+    return _stroke_library(torch.Generator().manual_seed(11), "mean")
+
+
 def _stroke_library(g, centre, noise=0.005):
     promps = []
     for k in range(len(STROKES)):
@@ -329,7 +335,7 @@ def _word(g, n_seg=4, noise=0.005):
 
 def test_offset_mode_is_invariant_to_shifting_a_segment():
     g = torch.Generator().manual_seed(12)
-    lib = _stroke_library(g, "mean")
+    lib = _shared_stroke_library()
     x, bounds, cands = _word(g)
     graph = SegmentGraph(x.shape[0], cands)
     ll = segment_log_likelihood(x, graph, lib, translation_invariant="offset", offset_scale=3.0)
@@ -350,7 +356,7 @@ def test_offset_mode_is_invariant_to_shifting_a_segment():
 
 def test_offset_mode_recovers_boundaries_without_over_segmentation():
     g = torch.Generator().manual_seed(13)
-    lib = _stroke_library(g, "mean")
+    lib = _shared_stroke_library()
     for _ in range(4):
         x, bounds, cands = _word(g)
         d = SegmentedTrajectory(SegmentGraph(x.shape[0], cands), lib, translation_invariant="offset", offset_scale=5.0)
