@@ -315,23 +315,13 @@ class _Builder:
             self.todo.append(key)
         return v
 
-    def child(self, x: int, k: int, j: int) -> int:
-        """Symbol ``x`` over ``[k, j)``: a terminal (coded ``-(1 + k)``) or a nonterminal node."""
-        if x >= self.chart.cg.V:
-            return -(1 + k)
-        return self.node(("N", x, k, j))
-
-    def item(self, p: int, d: int, i: int, k: int) -> int:
-        """The item ``p`` with ``d`` symbols matched over ``[i, k)`` as a child reference."""
-        if d == 0:
-            return 0
-        if d == 1:
-            return self.child(self.chart.cg.rhs[p][0], i, k)
-        return self.node(("I", p, d, i, k))
-
     def run(self) -> None:
-        """Expand every pending node (the same as :meth:`item`/:meth:`child`, inlined: this
-        loop is most of the cost of building a small forest)."""
+        """Expand every pending node into its edges.
+
+        A child reference is ``0`` (nothing: the empty start of a production), ``-(1 + k)`` (the
+        terminal at position ``k``), or a node id: ``("N", X, k, j)`` for nonterminal ``X`` over
+        ``[k, j)``, ``("I", p, d, i, k)`` for the first ``d >= 2`` symbols of production ``p``.
+        The first symbol alone is never a node (it is the symbol's own reference)."""
         cg = self.chart.cg
         V, rhs = cg.V, cg.rhs
         items, done = self.chart.items, self.chart.done
@@ -374,16 +364,7 @@ class _Builder:
                     c2.append(right)
                     prod.append(weight)
 
-    def _edge(self, h, a, b, p):
-        self.head.append(h)
-        self.c1.append(a)
-        self.c2.append(b)
-        self.prod.append(p)
 
-
-# ----------------------------------------------------------------------------------------------
-# The forest
-# ----------------------------------------------------------------------------------------------
 def _order_key(key, rank):
     if key[0] == "N":
         return (key[3] - key[2], 1, rank[key[1]])
