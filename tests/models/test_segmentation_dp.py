@@ -364,3 +364,15 @@ def test_offset_mode_recovers_boundaries_without_over_segmentation():
         assert [s[0] for s in post.map()[1:]] == bounds
         # the posterior expects as many transitions as there are, not more
         assert abs(float(post.alpha.sum()) - 1 - len(bounds)) < 0.05
+
+
+@pytest.mark.parametrize("mode", [False, "offset"])
+def test_chunking_does_not_change_the_table(mode):
+    graph = SegmentGraph(80, [7, 15, 22, 31, 44, 52, 60, 71], max_span=50)
+    lib = random_library(K=2)
+    x = torch.randn(80, 2, dtype=F64, generator=torch.Generator().manual_seed(14))
+    whole = segment_log_likelihood(x, graph, lib, translation_invariant=mode, offset_scale=2.0)
+    tiny = segment_log_likelihood(x, graph, lib, translation_invariant=mode, offset_scale=2.0, chunk_elements=300)
+    torch.testing.assert_close(tiny, whole, rtol=1e-12, atol=1e-10)
+    again = segment_log_likelihood(x, graph, lib, translation_invariant=mode, offset_scale=2.0)  # cached plan
+    assert torch.equal(again, whole)
