@@ -509,6 +509,7 @@ class SegmentGraph:
 
     @property
     def n_candidates(self) -> int:
+        """``|C|``, the number of interior candidate transition points."""
         return int(self.candidates.numel())
 
     def __len__(self) -> int:
