@@ -288,7 +288,8 @@ class GrammarMH:
         best, best_step = self._pruned(scorer, cur), 0
         history: list[StepRecord] = []
         n_acc = 0
-        for i in progress(range(self.steps), total=self.steps, desc="grammar MH"):
+        steps = progress(range(self.steps), total=self.steps, desc="grammar MH") if self.progress_bar else range(self.steps)
+        for i in steps:
             t = float(self.temperature(i))
             move, lq_f = propose(cur.grammar, space)
             if move is None:

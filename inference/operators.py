@@ -166,6 +166,34 @@ def _unit_graph(grammar: Grammar) -> dict[str, set[str]]:
     return g
 
 
+def _unit_closure(graph: dict[str, set[str]], a: str) -> set[str]:
+    """Nonterminals reachable from ``a`` through unit productions (``a`` included)."""
+    stack, seen = [a], {a}
+    while stack:
+        for y in graph.get(stack.pop(), ()):
+            if y not in seen:
+                seen.add(y)
+                stack.append(y)
+    return seen
+
+
+def _compat_signatures(grammar: Grammar, nts, connectivity: Connectivity) -> dict:
+    """(I←(first A), I→(last A)) per nonterminal: equal signatures = compatible (module doc)."""
+    first, last = first_last_sets(grammar)
+    universe = grammar.terminals
+    prev = {t: connectivity.con_prev(t, universe) for t in universe}
+    nxt = {t: connectivity.con_next(t, universe) for t in universe}
+    full = frozenset(universe)
+
+    def inter(terms, table):
+        out = full
+        for t in terms:
+            out = out & table[t]
+        return out
+
+    return {a: (inter(first[a], prev), inter(last[a], nxt)) for a in nts}
+
+
 def _unit_reaches(graph: dict[str, set[str]], a: str, b: str) -> bool:
     stack, seen = [a], {a}
     while stack:
@@ -239,15 +267,25 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
                         continue
                     seen.setdefault(r[i:j], None)
     chunk = tuple(seen)
-    sets = first_last_sets(grammar) if connectivity.successors is not None else None
     units = _unit_graph(grammar)
+    closure = {a: _unit_closure(units, a) for a in nts} if any(units.values()) else None
+    if connectivity.successors is None:
+        groups = [nts]
+    else:
+        sig = _compat_signatures(grammar, nts, connectivity)
+        by_sig: dict = {}
+        for a in nts:
+            by_sig.setdefault(sig[a], []).append(a)
+        groups = list(by_sig.values())
+    order = {a: i for i, a in enumerate(nts)}
     merge = []
-    for i, a in enumerate(nts):
-        for b in nts[i + 1:]:
-            if _unit_reaches(units, a, b) or _unit_reaches(units, b, a):
-                continue
-            if compatible(grammar, a, b, connectivity, sets):
+    for group in groups:
+        for i, a in enumerate(group):
+            for b in group[i + 1:]:
+                if closure is not None and (b in closure[a] or a in closure[b]):
+                    continue
                 merge.append((a, b))
+    merge.sort(key=lambda pr: (order[pr[0]], order[pr[1]]))
     return Domains(tuple(merge), split, chunk, insert)
 
 

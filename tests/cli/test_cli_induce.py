@@ -117,3 +117,19 @@ def test_induce_library_names_must_match(capsys, tmp_path, turns):
     save_library(path, lib)
     code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--library", str(path), "--json")
     assert code == 2 and "not a primitive" in err
+
+
+@pytest.mark.slow
+def test_demo_stage_quick(tmp_path):
+    from pgm.cli.demo import DemoContext
+    from pgm.cli.induce import demo_stage
+
+    ctx = DemoContext(out=tmp_path, seed=0, quick=True)
+    res = demo_stage(ctx)
+    assert res["n_sequences"] == 15 and res["steps"] == 150
+    assert (tmp_path / "induction_tictactoe.png").stat().st_size > 10_000
+    assert (tmp_path / "induction_connectivity.png").stat().st_size > 10_000
+    g = ctx.shared["induced_grammar"]
+    from sim.demos import make_demos, sequences
+
+    assert bool((log_probability(g, sequences(make_demos("tictactoe", seed=0))) > float("-inf")).all())

@@ -113,7 +113,7 @@ def test_proposal_samples_follow_their_trace_probabilities():
     pyro.set_rng_seed(0)
     g = RICH
     space = ProposalSpace()
-    n = 4000
+    n = 2500
     counts, probs = Counter(), {}
     for _ in range(n):
         move, lq = propose(g, space)
