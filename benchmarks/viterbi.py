@@ -11,6 +11,8 @@ The ``inside_outside`` field reports full fits to convergence (milliseconds, med
 from __future__ import annotations
 
 import math
+import statistics
+import time
 
 from _common import case, emit, median_time, parse_args
 
@@ -50,6 +52,19 @@ TICTACTOE = ([("pick_far close place_right open home".split())] * 5 + [("pick_ne
              + [("pick_far close place_left open home".split())] * 4 + [("pick_near close place_left open home".split())] * 3)
 
 
+def interleaved(a, b, repeats):
+    """Median times of ``a`` and ``b`` measured alternately (so that a change in machine load
+    during the run affects both sides alike)."""
+    a(), b()
+    ta, tb = [], []
+    for _ in range(repeats):
+        for fn, out in ((a, ta), (b, tb)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return statistics.median(ta), statistics.median(tb)
+
+
 def main():
     args = parse_args(__doc__)
     import nltk
@@ -67,7 +82,7 @@ def main():
     suites = [("GR 5.1, %d sampled sentences (mean length %.1f)" % (len(s51), sum(map(len, s51)) / len(s51)), g51, s51),
               ("GR 4.7, 4 tic-tac-toe turns", g47, [list(s) for s in dict.fromkeys(map(tuple, TICTACTOE))]),
               ("GR 4.8, 3 toolbox sequences of 40 terminals", g48, TOOLBOX)]
-    repeats = 1 if args.quick else 7
+    repeats = 1 if args.quick else 15
     cases = []
     for name, g, sents in suites:
         parser = nltk.ViterbiParser(g.to_nltk())
@@ -82,8 +97,7 @@ def main():
             assert (a is None) == (b is None)
             if a is not None:
                 assert math.isclose(a.prob(), math.exp(b[1]), rel_tol=1e-9), (a.prob(), b[1])
-        t_nltk = median_time(theirs, repeats=repeats)
-        t_ours = median_time(ours, repeats=repeats)
+        t_nltk, t_ours = interleaved(theirs, ours, repeats)
         cases.append(case(name, "nltk.ViterbiParser", t_nltk, "pgm.parse.earley().viterbi()", t_ours,
                           n_sentences=len(sents)))
     io = {}

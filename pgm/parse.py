@@ -70,6 +70,7 @@ class _Compiled:
         probs = np.array([p.prob for p in grammar.productions], dtype=np.float64)
         with np.errstate(divide="ignore"):
             self.log_probs = np.log(probs)
+        self.log_probs_list = self.log_probs.tolist()
         active = [i for i, p in enumerate(probs) if keep_zero or p > 0.0]
         self.by_lhs: list[list[int]] = [[] for _ in range(V)]
         for i in active:
@@ -93,6 +94,17 @@ class _Compiled:
                         todo.append(c)
             self.closure_nts.append(frozenset(seen))
             self.closure_prods.append(tuple(p for b in sorted(seen) for p in self.by_lhs[b]))
+        # Each nonterminal's productions split by their first symbol, so that prediction adds
+        # only those starting with a nonterminal or with the next word (scanned at once).
+        self.nt_first: list[tuple[int, ...]] = []
+        self.t_first: list[dict[int, tuple[int, ...]]] = []
+        for a in range(V):
+            self.nt_first.append(tuple(p for p in self.by_lhs[a] if self.rhs[p][0] < V))
+            tf: dict[int, list[int]] = {}
+            for p in self.by_lhs[a]:
+                if self.rhs[p][0] >= V:
+                    tf.setdefault(self.rhs[p][0], []).append(p)
+            self.t_first.append({t: tuple(ps) for t, ps in tf.items()})
         self.n_prods = len(grammar.productions)
         self._log_z = None
         # Unit productions A -> B: a rank with B before A, unless they form a cycle.
@@ -230,20 +242,31 @@ class _Chart:
         done: list[dict] = [dict() for _ in range(n + 1)]
         waiting: list[dict] = [dict() for _ in range(n + 1)]
         predicted: list[set] = [set() for _ in range(n + 1)]
+        nt_first, t_first = cg.nt_first, cg.t_first
         for j in range(n + 1):
             S = items[j]
-            agenda: list = []
-            if j == 0:
-                predicted[0].update(cg.closure_nts[cg.start])
-                for r in cg.closure_prods[cg.start]:
-                    S[(r, 0, 0)] = []
-                    agenda.append((r, 0, 0))
-            else:
-                agenda.extend(S.keys())
+            agenda: list = list(S.keys())
             tok = tokens[j] if j < n else -1
             nxt = items[j + 1] if j < n else None
             wait_j = waiting[j]
             pred_j = predicted[j]
+
+            def predict(new):
+                # (r, 0, j) for productions starting with a nonterminal; those starting with
+                # the next word go straight to set j + 1 as (r, 1, j); the others are dead.
+                for b in new:
+                    for r2 in nt_first[b]:
+                        k2 = (r2, 0, j)
+                        if k2 not in S:
+                            S[k2] = []
+                            agenda.append(k2)
+                    if nxt is not None:
+                        for r2 in t_first[b].get(tok, ()):
+                            nxt.setdefault((r2, 1, j), []).append(j)
+
+            if j == 0:
+                pred_j.update(cg.closure_nts[cg.start])
+                predict(cg.closure_nts[cg.start])
             while agenda:
                 key = agenda.pop()
                 p, d, i = key
@@ -275,12 +298,7 @@ class _Chart:
                     if x not in pred_j:
                         new = cg.closure_nts[x] - pred_j
                         pred_j.update(new)
-                        for r2 in cg.closure_prods[x]:
-                            if lhs[r2] in new:
-                                k2 = (r2, 0, j)
-                                if k2 not in S:
-                                    S[k2] = []
-                                    agenda.append(k2)
+                        predict(new)
                 elif x == tok:
                     k2 = (p, d + 1, i)
                     bp = nxt.get(k2)
@@ -365,12 +383,6 @@ class _Builder:
                     prod.append(weight)
 
 
-def _order_key(key, rank):
-    if key[0] == "N":
-        return (key[3] - key[2], 1, rank[key[1]])
-    return (key[4] - key[3], 2, 0)
-
-
 class Forest:
     """All parse trees of one sentence under one grammar, packed (see the module docstring).
 
@@ -399,8 +411,8 @@ class Forest:
         self._c1 = [x if x > 0 else 0 for x in b.c1]
         self._c2 = [x if x > 0 else 0 for x in b.c2]
         self._head = b.head
-        lp = cg.log_probs
-        self._w = [float(lp[p]) if p >= 0 else 0.0 for p in b.prod]
+        lp = cg.log_probs_list
+        self._w = [lp[p] if p >= 0 else 0.0 for p in b.prod]
         inc: list[list[int]] = [[] for _ in self._keys]
         for e, h in enumerate(b.head):
             inc[h].append(e)
@@ -419,7 +431,9 @@ class Forest:
             # Children cover shorter spans, except unit edges (ordered by the unit rank) and
             # the first two symbols of a long production (an item follows its nonterminals).
             rank = cg.unit_rank
-            order = sorted(range(1, len(self._keys)), key=lambda v: _order_key(self._keys[v], rank))
+            ks = [(k[3] - k[2], 1, rank[k[1]]) if k[0] == "N" else (k[4] - k[3], 2, 0)
+                  for k in self._keys[1:]]
+            order = [v + 1 for v in sorted(range(len(ks)), key=ks.__getitem__)]
             self._comps = [[v] for v in order]
             self._cyclic = [False] * len(order)
         self._cache: dict = {}
