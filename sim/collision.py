@@ -263,7 +263,7 @@ def pair_distances(method: str = "capsules", n_steps: int = DEFAULT_STEPS, pairs
 
 
 def _pybullet_distances(left_paths, right_paths, ls, rs, horizon: float = 0.3) -> torch.Tensor:
-    import pybullet as p
+    p = _scenes._bullet()
 
     from pgm.progress import progress
 

@@ -19,6 +19,8 @@ Geometry (world frame, metres, z up, table top at z = 0, robots facing +x):
 from __future__ import annotations
 
 import math
+import os
+import sys
 from functools import lru_cache
 from dataclasses import dataclass, field
 
@@ -35,14 +37,14 @@ FIELD_SPACING = 0.10
 STONE_RADIUS = 0.02
 STONE_HEIGHT = 0.02
 # grasp height of the end effector (between the fingertips) above the table
-GRASP_HEIGHT = 0.015
+GRASP_HEIGHT = 0.02
 # height of the approach point above a grasp
 APPROACH_HEIGHT = 0.10
 
 NEAR_SUPPLY = (0.30, 0.32, 0.0)
 FAR_SUPPLY = (0.62, 0.36, 0.0)
-SIDE_PANEL = (0.40, -0.38, 0.0)
-BASKET = (0.30, 0.42, 0.0)
+SIDE_PANEL = (0.50, -0.52, 0.0)
+BASKET = (0.50, 0.52, 0.0)
 HANDOVER = (0.45, -0.15, 0.25)  # where the toolbox parts are handed to the human
 
 # bimanual cell: arms side by side behind the board, both facing it
@@ -76,8 +78,25 @@ def site_position(name: str, z: float = GRASP_HEIGHT) -> torch.Tensor:
 
 
 def _bullet():
-    import pybullet
+    """The pybullet module, imported with its build-time banner (printed on file descriptor 2
+    at import) silenced, so that the CLI's stderr carries only its own lines."""
+    mod = sys.modules.get("pybullet")
+    if mod is not None:
+        return mod
+    try:
+        saved = os.dup(2)
+    except OSError:  # no real stderr (embedded interpreters)
+        import pybullet
 
+        return pybullet
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
     return pybullet
 
 
@@ -185,7 +204,7 @@ def _add_arm(scene: Scene, name: str, robot: _robots.Robot) -> SceneArm:
 
 def _table_and_board(scene: Scene) -> None:
     cid = scene.client
-    scene.bodies["table"] = _box(cid, [0.55, 0.75, 0.02], [0.45, 0.0, -0.02], [0.76, 0.62, 0.45, 1])
+    scene.bodies["table"] = _box(cid, [0.6, 0.8, 0.02], [0.4, 0.0, -0.02], [0.76, 0.62, 0.45, 1])
     cx, cy, _ = BOARD_CENTER
     half = 1.5 * FIELD_SPACING
     scene.bodies["board"] = _box(cid, [half, half, 0.002], [cx, cy, 0.002], [0.95, 0.95, 0.92, 1])
@@ -195,9 +214,11 @@ def _table_and_board(scene: Scene) -> None:
         _box(cid, [0.004, half, 0.001], [cx + k * FIELD_SPACING, cy, 0.005], [0.1, 0.1, 0.1, 1], collide=False)
 
 
-def _supplies(scene: Scene, n_each: int = 4) -> None:
+def _supplies(scene: Scene, n_each: int = 4, pads: bool = True) -> None:
     cid = scene.client
     for label, site, rgba in (("near", NEAR_SUPPLY, [0.85, 0.15, 0.1, 1]), ("far", FAR_SUPPLY, [0.85, 0.15, 0.1, 1])):
+        if not pads:
+            break
         scene.bodies[f"{label}_supply"] = _box(cid, [0.06, 0.06, 0.003], [site[0], site[1], 0.003], [0.35, 0.35, 0.38, 1])
         for k in range(n_each):
             dx = (k % 2 - 0.5) * 0.05
@@ -206,7 +227,7 @@ def _supplies(scene: Scene, n_each: int = 4) -> None:
             scene.stones.append(body)
             scene.bodies[f"stone_{label}_{k}"] = body
     px, py, _ = SIDE_PANEL
-    scene.bodies["side_panel"] = _box(cid, [0.12, 0.015, 0.08], [px, py - 0.05, 0.08], [0.2, 0.45, 0.7, 1])
+    scene.bodies["side_panel"] = _box(cid, [0.12, 0.015, 0.08], [px, py - 0.06, 0.08], [0.2, 0.45, 0.7, 1])
     bx, by, _ = BASKET
     wall = [0.55, 0.45, 0.3, 1]
     scene.bodies["basket"] = _box(cid, [0.07, 0.07, 0.004], [bx, by, 0.004], wall)
@@ -222,7 +243,7 @@ def _board_stones(scene: Scene, board: str) -> None:
         rgba = [0.85, 0.15, 0.1, 1] if ch == "x" else [0.15, 0.3, 0.85, 1]
         body = _cylinder(scene.client, STONE_RADIUS, STONE_HEIGHT, [float(pos[i, 0]), float(pos[i, 1]), 0.004 + STONE_HEIGHT / 2], rgba, mass=0.02)
         scene.stones.append(body)
-        scene.bodies[f"field_{i}_{ch}"] = body
+        scene.bodies[f"stone_field_{i}_{ch}"] = body
 
 
 def _check_board(board: str) -> str:
@@ -270,7 +291,7 @@ def cleaning_scene(board: str = "xo.ox.o.x", gui: bool = False, objects: bool = 
     try:
         if objects:
             _table_and_board(scene)
-            _supplies(scene, n_each=0)
+            _supplies(scene, n_each=0, pads=False)
             _board_stones(scene, _check_board(board))
         homes = cleaning_homes()
         for name, robot in cleaning_robots().items():

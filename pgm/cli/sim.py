@@ -1,0 +1,145 @@
+"""``pgm sim``: the simulated robots — render scenes, the cleaning collision map, demonstrations.
+
+    pgm sim render --task tictactoe|cleaning --out P.png [--width W] [--height H] [--board B]
+    pgm sim collision-map [--margin M] [--steps N] [--method exact|pybullet|capsules] [--no-cache] --json [--plot P.png]
+    pgm sim demos --task tictactoe|toolbox|table-tennis --out F.npz [-n N] --seed S --json
+
+``collision-map`` JSON: ``collision_map`` (9×9 bools, [left field][right field], true =
+collision), ``n_collisions``, ``margin`` (m), ``distances`` (9×9 m), ``method``, ``n_steps``,
+``pybullet_checks``, ``cached``.  ``demos`` writes the .npz format of DESIGN.md (``demo_000``, ...)
+plus ``boundaries_000``, ... (true interior boundaries), ``labels_json`` (a JSON string: one list
+of primitive names per demo), ``dof_names_json`` and ``dt``; it prints ``task``, ``out``,
+``n_demos``, ``lengths``, ``n_dof``, ``labels``.  This module also provides the simulation stage
+of ``pgm demo``.
+"""
+
+from __future__ import annotations
+
+import json
+
+from . import add_output_options
+
+DEMO_TASKS = ("tictactoe", "toolbox", "table-tennis")
+
+
+def register(sub):
+    p = sub.add_parser("sim", help="simulation: render scenes, collision map, demonstrations")
+    actions = p.add_subparsers(dest="sim_command", metavar="ACTION", parser_class=type(p))
+    actions.required = True
+
+    r = actions.add_parser("render", help="render a scene to PNG (pybullet TinyRenderer)")
+    r.add_argument("--task", required=True, metavar="NAME", help="tictactoe or cleaning")
+    r.add_argument("--out", required=True, metavar="P.png", help="output PNG file")
+    r.add_argument("--width", type=int, default=640)
+    r.add_argument("--height", type=int, default=480)
+    r.add_argument("--board", default=None, metavar="B", help="9 characters x/o/. (row-major)")
+    add_output_options(r, seed=False)
+    r.set_defaults(run=run_render, human=lambda res: f"wrote {res['path']} ({res['width']}x{res['height']}, {res['distinct_colours']} colours)")
+
+    c = actions.add_parser("collision-map", help="the bimanual cleaning cell's 9x9 collision map (Figure 5.8)")
+    c.add_argument("--margin", type=float, default=None, metavar="M", help="distance in metres below which links collide (default 0.01)")
+    c.add_argument("--steps", type=int, default=None, metavar="N", help="time steps per simultaneous reach (default 24)")
+    c.add_argument("--method", default="exact", choices=("exact", "pybullet", "capsules"))
+    c.add_argument("--no-cache", action="store_true", help="recompute instead of using $PGM_CACHE_DIR")
+    add_output_options(c, seed=False, plot=True)
+    c.set_defaults(run=run_collision_map, human=human_collision_map)
+
+    d = actions.add_parser("demos", help="generate demonstrations with ground truth to an .npz file")
+    d.add_argument("--task", required=True, metavar="NAME", help=", ".join(DEMO_TASKS))
+    d.add_argument("--out", required=True, metavar="F.npz")
+    d.add_argument("-n", type=int, default=None, metavar="N", help="number of demonstrations (default per task)")
+    add_output_options(d, seed=True)
+    d.set_defaults(run=run_demos, human=lambda res: f"wrote {res['n_demos']} demonstrations of {res['task']} to {res['out']}")
+    return p
+
+
+def run_render(args) -> dict:
+    from sim.render import render_task
+
+    kwargs = {"board": args.board} if args.board is not None else {}
+    return render_task(args.task, args.out, args.width, args.height, **kwargs)
+
+
+def run_collision_map(args) -> dict:
+    from sim import collision
+
+    margin = collision.DEFAULT_MARGIN if args.margin is None else args.margin
+    steps = collision.DEFAULT_STEPS if args.steps is None else args.steps
+    data = collision.collision_data(margin=margin, cache=not args.no_cache, method=args.method, n_steps=steps)
+    if args.plot:
+        import torch
+
+        collision.plot_collision_map(torch.tensor(data["collision_map"]), args.plot)
+        data = {**data, "plot": args.plot}
+    return data
+
+
+def human_collision_map(res: dict) -> str:
+    rows = []
+    for l in range(9):
+        rows.append(f"left {l}: " + " ".join("X" if v else "." for v in res["collision_map"][l]))
+    return f"{res['n_collisions']}/81 pairs collide (margin {res['margin']} m; X = collision, columns = right field)\n" + "\n".join(rows)
+
+
+def load_demo_task(name: str, seed: int, n=None):
+    """A demonstration task by name: ``tictactoe``/``toolbox`` (:func:`sim.demos.make_demos`) or
+    ``table-tennis`` (:func:`sim.table_tennis.make_task`)."""
+    from ..errors import ConfigError
+
+    if name in ("tictactoe", "toolbox"):
+        from sim.demos import make_demos
+
+        return make_demos(name, seed=seed, n=n)
+    if name == "table-tennis":
+        from sim.table_tennis import make_task
+
+        return make_task(seed=seed) if n is None else make_task(seed=seed, n_demos=n)
+    raise ConfigError(f"unknown demonstration task {name!r} (known: {', '.join(DEMO_TASKS)})")
+
+
+def save_task_npz(task, path) -> None:
+    """Write a task's demonstrations with their ground truth (see the module docstring)."""
+    import numpy as np
+
+    from ..io import save_demos
+
+    extra = {f"boundaries_{i:03d}": b.numpy() for i, b in enumerate(task.true_boundaries)}
+    extra["labels_json"] = np.array(json.dumps(task.true_labels))
+    extra["dof_names_json"] = np.array(json.dumps(list(task.dof_names)))
+    extra["dt"] = np.array(task.dt)
+    save_demos(path, task.demos, **extra)
+
+
+def run_demos(args) -> dict:
+    task = load_demo_task(args.task, args.seed, args.n)
+    save_task_npz(task, args.out)
+    return {"task": task.name, "out": args.out, "n_demos": len(task.demos),
+            "lengths": [int(x.shape[0]) for x in task.demos], "n_dof": int(task.demos[0].shape[1]),
+            "dt": task.dt, "labels": task.true_labels}
+
+
+def demo_stage(ctx) -> dict:
+    """Simulation stage of ``pgm demo``: tic-tac-toe demonstrations with ground truth, rendered
+    scenes (tic-tac-toe table, bimanual cleaning cell) and the cleaning collision map."""
+    import torch
+
+    from sim import collision, demos, render
+
+    quick = ctx.quick
+    task = demos.make_demos("tictactoe", seed=ctx.seed, n=4 if quick else None)
+    ctx.shared["tictactoe_demos"] = task
+    save_task_npz(task, ctx.path("sim/tictactoe_demos.npz"))
+    size = (320, 240) if quick else (640, 480)
+    ttt = render.render_task("tictactoe", ctx.path("sim_tictactoe.png"), *size)
+    cell = render.render_task("cleaning", ctx.path("sim_cleaning.png"), *size)
+    data = collision.collision_data(n_steps=8 if quick else collision.DEFAULT_STEPS)
+    collision.plot_collision_map(torch.tensor(data["collision_map"]), ctx.path("sim_collision_map.png"))
+    ctx.shared["collision_map"] = torch.tensor(data["collision_map"])
+    lengths = [int(x.shape[0]) for x in task.demos]
+    return {
+        "tictactoe_demos": len(task.demos),
+        "tictactoe_sequences": len({tuple(l) for l in task.true_labels}),
+        "mean_demo_seconds": round(sum(lengths) / len(lengths) * task.dt, 2),
+        "collision_pairs": f"{data['n_collisions']}/81 (margin {data['margin']} m, {data['n_steps']} steps)",
+        "rendered_colours": {"tictactoe": ttt["distinct_colours"], "cleaning": cell["distinct_colours"]},
+    }
