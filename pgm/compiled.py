@@ -239,10 +239,13 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     # row total, and the extra row V (finished samples) always picks the do-nothing row P.
     pad = tab.prod_of < 0
     cum = pr[..., tab.prod_of.clamp(min=0)].masked_fill(pad, 0.0).cumsum(-1)
+    cum = cum / cum[..., -1:]  # the last entry (and the padding) is exactly 1.0
     cum = torch.cat([cum, torch.ones(cum.shape[:-2] + (1, cum.shape[-1]), dtype=torch.float64)], -2)
     K = cum.shape[-1]
     V1 = V + 1
-    cum_flat = cum.reshape(-1, K)
+    # Column-major, without the last column (a draw v in (0, 1] never exceeds it): the draw is
+    # k = #{j : cum[j] < v}, computed column by column (much faster than an (m, K) compare).
+    cum_cols = [cum.reshape(-1, K)[:, j].contiguous() for j in range(K - 1)]
     prod_flat = tab.prod_of_ext.reshape(-1).to(torch.int32)
     kmax_nt, lead_max, rest_max = tab.kmax_nt, tab.lead_max, tab.rest_max
     packed, packed_sym = tab.packed_idx, tab.packed_sym
@@ -295,17 +298,19 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
             return
         j = torch.arange(width)
         h = H[rows]
-        vals = sym[rows].gather(1, (h[:, None] - 1 - j).clamp(min=0))
+        r2 = rows[:, None]
+        vals = sym[r2, (h[:, None] - 1 - j).clamp(min=0)]
         keep = j < count[:, None]
+        e = emitted[rows]
         if skip_nonterminals:
             keep &= vals < T
-        e = emitted[rows]
-        add = keep.sum(1)
+            add = keep.sum(1)
+            pos = e[:, None] + keep.cumsum(1) - 1
+        else:
+            add = count
+            pos = e[:, None] + j
         ensure_sent(int((e + add).max()))
-        pos = torch.where(keep, e[:, None] + keep.long().cumsum(1) - 1, sent.shape[1] - 1)
-        srow = sent[rows]
-        srow.scatter_(1, pos, vals)
-        sent[rows] = srow
+        sent[r2, torch.where(keep, pos, sent.shape[1] - 1)] = vals
         emitted[rows] = e + add
 
     def truncate(over: torch.Tensor) -> None:
@@ -344,7 +349,11 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         if n_live <= live.numel() // 2:
             fin = (~live).nonzero().squeeze(1)
             if fin.numel():
-                done_chunks.append((ids[fin], sent[fin, :-1], der[fin], emitted[fin], trunc[fin]))
+                fsent = sent[fin]
+                fe = emitted[fin]
+                # Lead writes may have left up to lead_max - 1 ... lead_max values past the end.
+                fsent.scatter_(1, (fe[:, None] + ar_lead).clamp(max=fsent.shape[1] - 1), -1)
+                done_chunks.append((ids[fin], fsent[:, :-1], der[fin], fe, trunc[fin]))
             if n_live == 0:
                 break
             keep = live.nonzero().squeeze(1)
@@ -355,10 +364,12 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
                 n_terms = n_terms.index_select(0, keep)
         # Pop the nonterminal and draw its production by inverse CDF.
         A = sym.gather(1, q[:, None]).squeeze(1).long() - T
-        c = cum_flat[ids * V1 + A] if per_sample else cum_flat[A]
-        u = torch.rand(c.shape[0], dtype=torch.float64, generator=generator)
-        k = (c < ((1.0 - u) * c[:, -1])[:, None]).sum(1)
-        p = prod_flat[A * K + k]
+        at = ids * V1 + A if per_sample else A
+        v = 1.0 - torch.rand(A.shape[0], dtype=torch.float64, generator=generator)
+        k = A * K
+        for col in cum_cols:
+            k += col[at] < v
+        p = prod_flat[k]
         if step + 1 > der.shape[1]:
             der = grow(der, 2 * der.shape[1], -1)
         der[:, step] = p
@@ -412,17 +423,14 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         out_sent[cid, :w] = csent[:, :w]
         out_len[cid] = clen
         out_trunc[cid] = ctr
-    out_der = out_der[:, : max(step, 1)].long()
-    out_der = torch.where(out_der == P, -1, out_der)
-    out_sent = out_sent.long()
-    out_sent.masked_fill_(torch.arange(out_sent.shape[1]) >= out_len[:, None], -1)
-    valid = out_der >= 0
-    dclamp = out_der.clamp(min=0)
-    counts = torch.zeros(n, P, dtype=torch.long).scatter_add_(1, dclamp, valid.long())
-    logp_table = pr.log()
-    lp = logp_table.gather(1, dclamp) if per_sample else logp_table[dclamp]
-    log_prob = torch.where(valid, lp, torch.zeros((), dtype=torch.float64)).sum(1)
-    return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent, lengths=out_len,
+    out_der = out_der[:, : max(step, 1)]
+    out_der.masked_fill_(out_der == P, -1)  # the sentinel's DEAD -> DEAD steps
+    out_der = out_der.long()
+    counts = torch.zeros(n, P + 1, dtype=torch.long)
+    counts.scatter_add_(1, out_der + 1, torch.ones((), dtype=torch.long).expand(out_der.shape))
+    counts = counts[:, 1:].contiguous()
+    log_prob = log_prob_counts(pr, counts)
+    return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent.long(), lengths=out_len,
                        log_prob=log_prob, derivations=out_der, truncated=out_trunc)
 
 
