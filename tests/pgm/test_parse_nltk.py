@@ -8,6 +8,8 @@ from contextlib import redirect_stdout
 
 import nltk
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pgm.cli import main
 from pgm.grammar import Grammar
@@ -120,3 +122,41 @@ def test_batch_agrees_with_nltk():
     for s, lp in zip(sents, got):
         total = math.fsum(t.prob() for t in nltk_parses(g, s))
         assert math.exp(lp) == pytest.approx(total, rel=1e-10)
+
+
+# Hypothesis: grammars drawn symbol by symbol (any mix of terminals and nonterminals on the right,
+# unit productions only towards later nonterminals so that NLTK's exhaustive parser terminates).
+SYMBOLS_T = ["a", "b", "c"]
+
+
+@st.composite
+def pcfg_and_sentence(draw):
+    n_nt = draw(st.integers(1, 3))
+    nts = [f"N{i}" for i in range(n_nt)]
+    prods = []
+    for i, lhs in enumerate(nts):
+        rhss = {(draw(st.sampled_from(SYMBOLS_T)),)}
+        for _ in range(draw(st.integers(0, 3))):
+            length = draw(st.integers(1, 4))
+            if length == 1:
+                pool = nts[i + 1:] + SYMBOLS_T
+                rhss.add((draw(st.sampled_from(pool)),))
+            else:
+                rhss.add(tuple(draw(st.sampled_from(nts + SYMBOLS_T)) for _ in range(length)))
+        weights = [draw(st.integers(1, 9)) for _ in rhss]
+        prods += [(lhs, r, w) for r, w in zip(sorted(rhss), weights)]
+    g = Grammar(prods, normalize=True)
+    words = draw(st.lists(st.sampled_from(list(g.terminals)), min_size=1, max_size=5))
+    return g, words
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(pcfg_and_sentence())
+def test_hypothesis_grammars_agree_with_nltk(case):
+    grammar, words = case
+    parses = nltk_parses(grammar, words)
+    forest = earley(grammar, words)
+    assert forest.n_trees() == len(parses)
+    total = math.fsum(t.prob() for t in parses)
+    got = math.exp(forest.log_inside())
+    assert got == pytest.approx(total, rel=1e-10, abs=1e-300)
