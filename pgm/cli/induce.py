@@ -301,18 +301,28 @@ def demo_stage(ctx) -> dict:
     from pgm.connectivity import plot_connectivity
 
     task = load_induction_task("tictactoe", seed=ctx.seed)
-    labelled = ctx.shared.get("tictactoe_sequences")
+    seg = ctx.shared.get("segmentation") or {}
     source = "true labels of the simulated demonstrations"
-    if labelled:
-        task.sequences = [tuple(s) for s in labelled]
-        source = "segmentation labels"
+    if seg.get("task") == "tictactoe" and seg.get("sequences"):
+        from pgm.connectivity import primitive_connectivity
+
+        task.sequences = [tuple(s) for s in seg["sequences"]]
+        source = "segmentation labels (pgm segment stage)"
+        try:
+            task.primitive_connectivity = primitive_connectivity(seg["library"], task.sequences,
+                                                                 {"arm": list(range(7)), "hand": [7, 8]})
+        except (DataError, TypeError, AttributeError):
+            task.primitive_connectivity = None
     steps = 150 if ctx.quick else task.steps
-    conn = task.primitive_connectivity.connectivity
-    result, _ = induce(task, conn, steps=steps, seed=ctx.seed)
+    pc = task.primitive_connectivity
+    from pgm.connectivity import UNRESTRICTED
+
+    result, _ = induce(task, pc.connectivity if pc is not None else UNRESTRICTED, steps=steps, seed=ctx.seed)
     plot_induction(result, task, ctx.path("induction_tictactoe.png"))
-    plot_connectivity(task.primitive_connectivity, ctx.path("induction_connectivity.png"), category="arm")
+    if pc is not None:
+        plot_connectivity(pc, ctx.path("induction_connectivity.png"), category="arm")
     ctx.shared["induced_grammar"] = result.grammar
     return {"sequences": source, "n_sequences": len(task.sequences), "steps": steps,
             "accepted": result.accepted, "best_step": result.best_step,
             "log_posterior": round(result.log_posterior, 4), "grammar": result.grammar.pretty(),
-            "epsilon_overlap": round(task.primitive_connectivity.epsilon, 3)}
+            "epsilon_overlap": round(pc.epsilon, 3) if pc is not None else None}
