@@ -237,7 +237,7 @@ def main():
     torch.set_num_threads(1)  # both sides single-threaded: stable figures on a shared machine
     lib = random_library()
     cases = []
-    configs = [(200, 10)] if args.quick else [(400, 20), (600, 40)]
+    configs = [(150, 8)] if args.quick else [(400, 20), (600, 40)]
     for T, n in configs:
         x, cand = demo(T, n)
         graph = SegmentGraph(T, cand)
@@ -248,9 +248,9 @@ def main():
         t_ours = median_time(lambda: ours_estep(x, graph, lib), repeats=3, warmup=1)
         cases.append(case(f"vectorised-vs-loop T={T} |C|={n} |A|={graph.n_segments} K=3", "per-segment loop",
                           t_loop, "vectorised", t_ours, max_abs_alpha_difference=err))
-    T = 300 if args.quick else 1000
-    no_span = [10, 20, 50] if args.quick else [10, 20, 50, 100, 200]
-    with_span = [10, 20, 50] if args.quick else [10, 20, 50, 100, 200, 500]
+    T = 200 if args.quick else 1000
+    no_span = [10, 20, 40] if args.quick else [10, 20, 50, 100, 200]
+    with_span = [10, 20, 40] if args.quick else [10, 20, 50, 100, 200, 500]
     rep = 1 if args.quick else 3
     extra = {"scaling_T": T,
              "scaling_no_max_span": scaling(no_span, T, None, lib, rep),
