@@ -92,7 +92,7 @@ LEFT -> close place_left open (1.00)
 RIGHT -> close place_right open (1.00)
 """
 
-# GR 5.1 with an extra ambiguity-free start; its c-productions read as in THESIS-NOTES.md.
+# GR 5.1 (a^n b^n with occasional c), its c-productions read as in THESIS-NOTES.md.
 GR51_TEXT = """\
 START -> A (1.00)
 A -> a A b (0.25) | c A b (0.25) | a A c (0.25) | a b (0.25)
