@@ -353,7 +353,9 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
                 fe = emitted[fin]
                 # Lead writes may have left up to lead_max - 1 ... lead_max values past the end.
                 fsent.scatter_(1, (fe[:, None] + ar_lead).clamp(max=fsent.shape[1] - 1), -1)
-                done_chunks.append((ids[fin], fsent[:, :-1], der[fin], fe, trunc[fin]))
+                fder = der[fin]
+                fder.masked_fill_(fder == P, -1)  # the sentinel's DEAD -> DEAD steps
+                done_chunks.append((ids[fin], fsent[:, :-1].long(), fder.long(), fe, trunc[fin]))
             if n_live == 0:
                 break
             keep = live.nonzero().squeeze(1)
@@ -413,8 +415,8 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     # Assemble the outputs in sample order.
     d_width = max((c[2].shape[1] for c in done_chunks), default=1)
     l_width = max((int(c[3].max()) for c in done_chunks if c[3].numel()), default=0)
-    out_der = torch.full((n, d_width), -1, dtype=I32)
-    out_sent = torch.full((n, l_width), -1, dtype=I32)
+    out_der = torch.full((n, d_width), -1, dtype=torch.long)
+    out_sent = torch.full((n, l_width), -1, dtype=torch.long)
     out_len = torch.zeros(n, dtype=torch.long)
     out_trunc = torch.zeros(n, dtype=torch.bool)
     for cid, csent, cder, clen, ctr in done_chunks:
@@ -424,13 +426,11 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         out_len[cid] = clen
         out_trunc[cid] = ctr
     out_der = out_der[:, : max(step, 1)]
-    out_der.masked_fill_(out_der == P, -1)  # the sentinel's DEAD -> DEAD steps
-    out_der = out_der.long()
     counts = torch.zeros(n, P + 1, dtype=torch.long)
     counts.scatter_add_(1, out_der + 1, torch.ones((), dtype=torch.long).expand(out_der.shape))
     counts = counts[:, 1:].contiguous()
     log_prob = log_prob_counts(pr, counts)
-    return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent.long(), lengths=out_len,
+    return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent, lengths=out_len,
                        log_prob=log_prob, derivations=out_der, truncated=out_trunc)
 
 
