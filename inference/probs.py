@@ -15,14 +15,34 @@ likelihood knows how well B basis functions can represent a segment.
 
 Algorithm (``method="probs"``)::
 
-    start:  α = 1 on the over-segmentation (every candidate a transition), 0 elsewhere
-    M-step: G-means on W[over-segmentation] → K, labels; weighted EM-GMM on (W, α) → Θ
+    start:  α = the prior marginals of eq. 3.8 (every segment, short and long, weighted by how
+            probable it is before seeing the data); or, with ``init="over-segmentation"``,
+            α = 1 on the over-segmentation (every candidate a transition), 0 elsewhere
+    M-step: G-means on W (weighted by α) → K, labels; weighted EM-GMM on (W, α) → Θ
     repeat: E-step α, MAP, log-likelihood under Θ
             M-step: G-means on W[MAP segments], warm-started from the MAP primitive labels
                     (so K changes only when a cluster empties or fails the normality test),
                     weighted EM-GMM on all W with weights α, initialised from those labels
     until the MAP segmentation is unchanged and the log-likelihood changes by < tol (relative),
     or max_iter.
+
+Two departures from a literal reading, both measured (README, docs/readme/segmentation.md):
+
+* **Start.**  Started from the over-segmentation (THESIS-NOTES' reading), the library holds only
+  primitives for the short pieces between candidates; a longer segment then has a negligible
+  likelihood under every primitive, α never moves to it, and EM stays at the over-segmentation
+  (measured on letters and on LASA words: ~9 of ~11 candidates stay active).  The default
+  ``init="prior"`` lets the first M-step see every segment with its prior weight.
+* **Tempered E-step.**  The per-time-step likelihood (eq. 3.1) treats the samples of a segment
+  as independent, so cutting a smooth movement at any candidate buys a large likelihood gain
+  from re-aligned time steps; the segment prior and the mixing weights cannot compete with
+  ``n`` counted samples.  The E-step therefore uses ``log p(s | θ_k) / κ`` for α and the MAP
+  (a power likelihood), with the temperature κ derived from the data
+  (``temperature="auto"``: the mean number of samples between consecutive candidates, see
+  :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
+  log-likelihoods are always the untempered exact ``log p(τ | Θ)``.  The segment graphs'
+  transition prior ``p_c`` matters with tempering; 0.2 (the CLI default) prefers fewer
+  transitions (eq. 3.8).
 
 Baselines, same model and data, one changed argument:
 
@@ -278,6 +298,8 @@ class ProbS:
         offset_scale: prior scale of that translation (default: the data range).
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
+        temperature: E-step temperature κ ≥ 1 or ``"auto"`` (module docstring).
+        init: ``"prior"`` (default) or ``"over-segmentation"`` (module docstring).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative, or after ``max_iter`` E-steps.
         svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
@@ -287,7 +309,7 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-6,
-                 gmm_iter: int = 100, temperature: float = 1.0, init: str = "over-segmentation", svi_steps: int = 150, svi_lr: float = 0.01,
+                 gmm_iter: int = 100, temperature="auto", init: str = "prior", svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -304,12 +326,17 @@ class ProbS:
         self.max_iter = int(max_iter)
         self.tol = float(tol)
         self.gmm_iter = int(gmm_iter)
-        self.temperature = float(temperature)
+        if temperature != "auto":
+            try:
+                temperature = float(temperature)
+            except (TypeError, ValueError):
+                raise ConfigError(f"temperature must be a number >= 1 or 'auto', got {temperature!r}") from None
+            if not temperature >= 1.0:
+                raise ConfigError("temperature must be >= 1 or 'auto'")
+        self.temperature = temperature
         if init not in ("over-segmentation", "prior"):
             raise ConfigError(f"init must be 'over-segmentation' or 'prior', got {init!r}")
         self.init = init
-        if not self.temperature >= 1.0:
-            raise ConfigError("temperature must be >= 1")
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
@@ -379,7 +406,7 @@ class ProbS:
                                          segment_log_likelihood, segment_marginals)
 
         log_w = torch.log(library.weights)
-        kappa = self.temperature
+        kappa = self._kappa
         alphas, maps, ll = [], [], 0.0
         for x, g in zip(demos, graphs):
             with torch.no_grad():
@@ -402,6 +429,7 @@ class ProbS:
     def fit(self, demos, graphs) -> ProbSResult:
         """Segment ``demos`` (list of (T_i, D) tensors) over their ``graphs`` (SegmentGraphs)."""
         demos = _check_inputs(demos, graphs)
+        self._kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
         basis = self.basis()
         generator = torch.Generator().manual_seed(self.seed)
         floor = _noise_floor(demos)
@@ -519,6 +547,19 @@ class ProbS:
         obs = store["probs_obs_var"].detach()
         lam = store["probs_weights"].detach()
         return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+
+
+def auto_temperature(graphs) -> float:
+    """The data-derived E-step temperature: the mean number of samples between consecutive
+    candidates (the mean over-segmentation segment length), at least 1.
+
+    The per-time-step likelihood (eq. 3.1) counts every sample as independent evidence, but the
+    samples of a smooth movement between two candidate points are strongly correlated; dividing
+    the segment log-likelihoods by this length counts each inter-candidate stretch about once,
+    which keeps the segment priors and mixing weights from being swamped.
+    """
+    lengths = [g.n_samples / (g.n_candidates + 1) for g in graphs]
+    return max(1.0, sum(lengths) / len(lengths))
 
 
 def _mixture_of(library) -> GaussianMixture:

@@ -3,10 +3,10 @@
 Every word is one continuous 2-D pen trajectory (board coordinates in centimetres, 100 Hz).  A
 letter is a few *strokes* between cusps — points where the pen stops and turns sharply — and each
 stroke is a smooth Catmull-Rom curve through jittered control points, traversed with a
-minimum-jerk speed profile (zero speed at the cusps, like a human writer).  Letters are joined
-continuously: a letter's lead-in stroke starts wherever the previous letter's pen left off, so a
-letter following ``y`` (which ends low, at the tip of its descender's hook) has a longer lead-in
-than one following ``a`` or ``u`` — the context effect the thesis observed.
+the speed of a human writer (the power law v ∝ κ^(-β): slow in tight turns, fast on straight
+parts, at rest where letters meet).  Letters are joined
+continuously: each letter ends at rest on the baseline (``y`` after closing the loop of its
+descender) and the next one's lead-in stroke starts there.
 
 Human-like variation per word: position on the board, size, width, slant, a small rotation,
 control-point jitter, stroke durations (speed) and sensor noise.
@@ -47,7 +47,7 @@ _LETTERS = {
     "y": [
         [(0.0, 0.0), (0.2, 0.75), (0.3, 1.0)],
         [(0.3, 1.0), (0.42, 0.55), (0.55, 0.2), (0.68, 0.6), (0.78, 1.0)],
-        [(0.78, 1.0), (0.72, 0.1), (0.62, -0.65), (0.45, -0.95), (0.28, -0.85), (0.22, -0.55)],
+        [(0.78, 1.0), (0.74, 0.1), (0.66, -0.6), (0.5, -0.92), (0.36, -0.72), (0.55, -0.3), (0.92, 0.0)],
     ],
 }
 _ADVANCE = 1.0  # letter origin spacing (letter units)
@@ -80,12 +80,32 @@ def _traverse(curve: torch.Tensor, n: int) -> torch.Tensor:
     return curve[idx - 1] * (1 - f) + curve[idx] * f
 
 
+def _traverse_power_law(curve: torch.Tensor, n: int, beta: float) -> torch.Tensor:
+    """n + 1 samples along a dense curve, like a writer: the speed follows the power law
+    ``v ∝ κ^(-β)`` (slower in tight turns; β = 1/3 is the classical two-thirds law) under a
+    bell-shaped envelope that starts and ends at rest."""
+    seg = (curve[1:] - curve[:-1]).norm(dim=-1).clamp_min(1e-12)
+    arc = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(seg, 0)])
+    d1 = torch.gradient(curve, spacing=(arc,), dim=0)[0]
+    d2 = torch.gradient(d1, spacing=(arc,), dim=0)[0]
+    kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]).abs() / d1.norm(dim=-1).clamp_min(1e-9) ** 3
+    u = arc / arc[-1]
+    env = (u * (1 - u)).clamp_min(0) ** 0.5 + 1e-3
+    speed = env * (kappa + 1.0 / arc[-1]) ** (-beta)
+    v_mid = 0.5 * (speed[1:] + speed[:-1])
+    t = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(seg / v_mid, 0)])
+    tt = torch.linspace(0, float(t[-1]), n + 1, dtype=torch.float64)
+    idx = torch.searchsorted(t, tt).clamp(1, t.shape[0] - 1)
+    f = ((tt - t[idx - 1]) / (t[idx] - t[idx - 1]).clamp_min(1e-12))[:, None]
+    return curve[idx - 1] * (1 - f) + curve[idx] * f
+
+
 def write_word(word: str, generator: torch.Generator, *, dt: float = 0.01, height: float = 3.0,
                noise: float = 0.01):
     """One pen trajectory of ``word``.
 
-    Returns ``(x (T, 2) float64 cm, boundaries list[int], cusps list[int])``: the interior
-    indices where each letter after the first starts, and the indices of every cusp.
+    Returns ``(x (T, 2) float64 cm, boundaries list[int])``: the interior indices where each
+    letter after the first starts (the pen stops there).
     """
     def u(lo, hi):
         return lo + (hi - lo) * float(torch.rand((), generator=generator, dtype=torch.float64))
@@ -100,42 +120,37 @@ def write_word(word: str, generator: torch.Generator, *, dt: float = 0.01, heigh
     origin = torch.tensor([u(0.0, 40.0), u(0.0, 25.0)], dtype=torch.float64)
     speed = u(0.8, 1.25)  # overall writing speed factor
 
-    pieces, boundaries, cusps = [], [], []
+    pieces, boundaries = [], []
     pen = None
     n_total = 0
     for li, letter in enumerate(word):
         if letter not in _LETTERS:
             raise ConfigError(f"letter {letter!r} is not in the alphabet {ALPHABET}")
         shift = torch.tensor([li * _ADVANCE, 0.0], dtype=torch.float64)
-        for si, stroke in enumerate(_LETTERS[letter]):
-            pts = torch.tensor(stroke, dtype=torch.float64)
-            pts = pts + nrm(0.025, pts.shape)
-            pts = pts * torch.tensor([width, 1.0], dtype=torch.float64) + shift
-            if si == 0 and pen is not None:
-                pts[0] = pen
-            elif si > 0:
-                pts[0] = pen
-            pen = pts[-1].clone()
-            curve = _catmull_rom(pts)
-            length = float((curve[1:] - curve[:-1]).norm(dim=-1).sum()) * size
-            duration = 0.16 * length ** 0.55 * u(0.85, 1.15) / speed
-            n = max(int(round(duration / dt)), 6)
-            samples = _traverse(curve, n)
-            if pieces:
-                samples = samples[1:]  # the cusp sample is shared with the previous stroke
-            if si == 0 and li > 0:
-                boundaries.append(n_total - 1)
-            if pieces:
-                cusps.append(n_total - 1)
-            pieces.append(samples)
-            n_total += samples.shape[0]
+        # one smooth movement through all control points of the letter's strokes
+        pts = torch.cat([torch.tensor(st if i == 0 else st[1:], dtype=torch.float64)
+                         for i, st in enumerate(_LETTERS[letter])])
+        pts = pts + nrm(0.025, pts.shape)
+        pts = pts * torch.tensor([width, 1.0], dtype=torch.float64) + shift
+        if pen is not None:
+            pts[0] = pen
+        pen = pts[-1].clone()
+        curve = _catmull_rom(pts)
+        length = float((curve[1:] - curve[:-1]).norm(dim=-1).sum()) * size
+        duration = 0.2 * length ** 0.6 * u(0.85, 1.15) / speed
+        samples = _traverse_power_law(curve, max(int(round(duration / dt)), 10), u(0.25, 0.4))
+        if pieces:
+            samples = samples[1:]  # the junction sample is shared with the previous letter
+            boundaries.append(n_total - 1)
+        pieces.append(samples)
+        n_total += samples.shape[0]
     local = torch.cat(pieces)
     c, s = math.cos(rot), math.sin(rot)
     shear = torch.tensor([[1.0, 0.0], [slant, 1.0]], dtype=torch.float64)  # x += slant * y
     R = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
     x = (local @ shear) @ R.T * size + origin
     x = x + nrm(noise, x.shape)
-    return x, boundaries, cusps
+    return x, boundaries
 
 
 def make_task(seed: int = 0, words: tuple[str, ...] | list[str] | None = None, *, n_repeats: int = 1,
@@ -155,7 +170,7 @@ def make_task(seed: int = 0, words: tuple[str, ...] | list[str] | None = None, *
     demos, bounds, labels, names = [], [], [], []
     for _ in range(n_repeats):
         for w in words:
-            x, b, _ = write_word(w, g)
+            x, b = write_word(w, g)
             demos.append(x)
             bounds.append(torch.tensor(b, dtype=torch.long))
             labels.append(list(w))
@@ -175,4 +190,4 @@ def make_task(seed: int = 0, words: tuple[str, ...] | list[str] | None = None, *
     )
 
 
-_HEURISTIC: dict = {"threshold": 2.0, "dt": 0.01, "smooth": 0.02, "min_gap": 0.05}
+_HEURISTIC: dict = {"threshold": 5.0, "dt": 0.01, "smooth": 0.01, "min_gap": 0.05}

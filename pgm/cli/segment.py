@@ -40,7 +40,7 @@ def register(sub):
     p.add_argument("--n-basis", type=int, default=None, metavar="B", help="basis functions per segment (default 15)")
     p.add_argument("--temperature", type=float, default=None, metavar="K",
                    help="E-step likelihood temperature (default: derived from the data, see inference.probs)")
-    p.add_argument("--transition-prob", type=float, default=0.5, metavar="P",
+    p.add_argument("--transition-prob", type=float, default=0.2, metavar="P",
                    help="prior probability p_c that a candidate is a transition (eq. 3.8)")
     p.add_argument("--max-iter", type=int, default=30, metavar="N", help="maximum ProbS iterations")
     p.add_argument("--words", default=None, metavar="W,W,...", help="letters task: the words to write")
@@ -110,7 +110,7 @@ def _inputs(args):
 
 
 def segment(demos, candidates, *, method="probs", translation_invariant=False, seed=0, n_basis=None,
-            temperature=None, transition_prob=0.5, max_iter=30):
+            temperature=None, transition_prob=0.2, max_iter=30):
     """Run ProbS (or a baseline) on demonstrations with candidates; returns (result, graphs)."""
     import torch
 
@@ -286,3 +286,63 @@ def human(result: dict) -> str:
     for i, d in enumerate(result["demos"][:10]):
         lines.append(f"  demo {i}: " + " ".join(f"[{s},{e})→{k}" for s, e, k in d["segments"]))
     return "\n".join(lines)
+
+
+def _plot_history(results: dict, path) -> None:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..io import atomic_write_bytes
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3))
+    for name, res in results.items():
+        it = [h["iteration"] for h in res.history]
+        axes[0].plot(it, [h["active_transitions"] for h in res.history], "o-", label=name)
+        axes[1].plot(it, [h["n_primitives"] for h in res.history], "o-", label=name)
+        axes[2].plot(it, [h["log_likelihood"] for h in res.history], "o-", label=name)
+    for ax, title in zip(axes, ("active transitions per demo", "primitives K", "Σ log p(τ | Θ)")):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("iteration")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def demo_stage(ctx) -> dict:
+    """ProbS against the EM-GMM baseline on the letters task (thesis §3.4.1, Figs. 3.7–3.10)."""
+    from sim.letters import WORDS
+    from sim.tasks import load_task
+
+    words = WORDS[::3] if ctx.quick else WORDS
+    task = load_task("letters", seed=ctx.seed, words=words)
+    out, results = {}, {}
+    for method in ("em-gmm", "probs"):
+        res, graphs = segment(task.demos, task.candidates, method=method, translation_invariant=True, seed=ctx.seed,
+                              max_iter=8 if ctx.quick else 30)
+        results[method] = res
+        bits = res.encoding_bits()
+        scores = ground_truth_scores(res, task)
+        out[method] = {"n_primitives": res.n_primitives, "iterations": res.n_iter,
+                       "mean_encoding_bits": sum(bits) / len(bits),
+                       "active_transitions": sum(len(s) - 1 for s in res.segmentations) / len(bits),
+                       "boundary_f1": round(scores["boundary_f1"], 3), "ari": round(scores["ari"], 3),
+                       "log_likelihood": round(res.log_likelihood, 1)}
+    plot_segmentation(task.demos, results["probs"], ctx.path("segmentation-letters.png"),
+                      title="ProbS on the letters task")
+    _plot_history(results, ctx.path("segmentation-history.png"))
+    best = results["probs"]
+    ctx.shared["segmentation"] = {
+        "library": best.library,
+        "sequences": [tuple(best.library.name(k) for _, _, k in seg) for seg in best.segmentations],
+        "task": "letters",
+    }
+    out["words"] = len(words)
+    out["candidates_per_word"] = sum(int(c.numel()) for c in task.candidates) / len(words)
+    return out
