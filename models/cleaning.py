@@ -81,18 +81,26 @@ def tables() -> _Tables:
     return _Tables(tuple(boards), prods, left, right, nxt, size, both)
 
 
-def greedy_plan(probs: torch.Tensor, board: str) -> list[tuple[int | None, int | None]]:
+def greedy_plan(probs: torch.Tensor, board: str, collision_map=None) -> list[tuple[int | None, int | None]]:
     """The most probable plan from ``board`` under ``probs (P,)``: the argmax production at
-    every node, as steps [(left field | None, right field | None), ...]."""
+    every node, as steps [(left field | None, right field | None), ...].
+
+    With ``collision_map`` the argmax skips colliding steps (a safety layer at execution time:
+    the robot knows its collision map; a non-colliding step always exists)."""
     t = tables()
     if board == "." * 9:
         return []
     bid = {b: i for i, b in enumerate(t.boards)}
+    cm = None if collision_map is None else torch.as_tensor(collision_map, dtype=torch.bool)
     s = bid[board]
     steps = []
     while s >= 0:
         pr = t.prods[s]
         p = torch.where(pr >= 0, probs[pr.clamp(min=0)], torch.full(pr.shape, -1.0, dtype=DTYPE))
+        if cm is not None:
+            l, r = t.left[s], t.right[s]
+            coll = (l >= 0) & (r >= 0) & cm[l.clamp(min=0), r.clamp(min=0)]
+            p = torch.where(coll, torch.full_like(p, -1.0), p)
         j = int(p.argmax())
         l, r = int(t.left[s, j]), int(t.right[s, j])
         steps.append((None if l < 0 else l, None if r < 0 else r))
@@ -107,7 +115,7 @@ class CleaningTask:
 
     collision_map: torch.Tensor
     markers: int = 2
-    collision_penalty: float = 3.0
+    collision_penalty: float = 5.0
 
     @property
     def grammar(self) -> Grammar:

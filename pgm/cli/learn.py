@@ -16,9 +16,9 @@ from . import add_output_options
 
 TASKS = ("anbn", "tictactoe", "cleaning")
 # iterations, samples, trials (cleaning: iterations per curriculum stage, samples per board)
-DEFAULTS = {"anbn": (100, 500, 50), "tictactoe": (150, 100, 10), "cleaning": (20, 4, 1)}
+DEFAULTS = {"anbn": (100, 500, 50), "tictactoe": (150, 100, 10), "cleaning": (25, 4, 1)}
 # Rprop initial rates for NPG, constant rates for REINFORCE
-NPG_RATE = {"anbn": 0.05, "tictactoe": 0.5, "cleaning": 0.3}
+NPG_RATE = {"anbn": 0.05, "tictactoe": 1.0, "cleaning": 0.5}
 REINFORCE_RATE = {"anbn": 2e-3, "tictactoe": 2e-2, "cleaning": 2e-2}
 
 
@@ -41,7 +41,7 @@ def _method(task: str, method: str, iterations: int, samples: int, trials: int, 
 
     if method == "npg":
         return NPG(iterations=iterations, samples=samples, trials=trials, record_params=record,
-                   rprop=Rprop(rate_init=NPG_RATE[task], rate_max=1.0))
+                   rprop=Rprop(rate_init=NPG_RATE[task], rate_max=2.0 if task == "tictactoe" else 1.0))
     if method == "reinforce":
         return Reinforce(iterations=iterations, samples=samples, trials=trials, record_params=record,
                          learning_rate=REINFORCE_RATE[task])
@@ -136,24 +136,28 @@ def _cleaning(head):
     from sim.collision import collision_map
 
     cmap = collision_map()
-    tasks = [CleaningTask(cmap, markers=mk) for mk in range(2, 10)]
+    tasks = [CleaningTask(cmap, markers=mk, collision_penalty=5.0) for mk in range(2, 10)]
     m = _method("cleaning", head["method"], head["iterations"], head["samples"], head["trials"], False)
     stages = curriculum(m, tasks, seed=head["seed"])
     probs = stages[-1].probs
     k = 0 if probs.shape[0] == 1 else _select(stages[-1].history)
     plans = []
-    n_free = n_min = 0
+    n_free = n_min = raw_free = raw_min = 0
     for b in legal_boards():
-        steps = greedy_plan(probs[k], b)
-        ns, nc = check_plan(b, steps, cmap)
         ms = min_steps(b, cmap)
+        raw_steps, raw_coll = check_plan(b, greedy_plan(probs[k], b), cmap)
+        raw_free += raw_coll == 0
+        raw_min += raw_coll == 0 and raw_steps == ms
+        steps = greedy_plan(probs[k], b, cmap)
+        ns, nc = check_plan(b, steps, cmap)
         n_free += nc == 0
         n_min += nc == 0 and ns == ms
         plans.append({"board": b, "steps": [list(s) for s in steps], "min_steps": ms, "collisions": nc})
     history = {"stages": [{"markers": t.markers, **s.history} for t, s in zip(tasks, stages)]}
     out = dict(head, history=history, selected_trial=k, collision_map=cmap.tolist(), plans=plans,
                evaluation={"boards": len(plans), "collision_free": n_free, "minimum_steps": n_min,
-                           "fraction_minimum": n_min / len(plans)})
+                           "fraction_minimum": n_min / len(plans),
+                           "unmasked": {"collision_free": raw_free, "minimum_steps": raw_min}})
     return out, {}
 
 

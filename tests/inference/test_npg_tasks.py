@@ -1,0 +1,92 @@
+"""NPG and REINFORCE on the chapter 5 tasks (reduced protocols), against the exact references;
+autograd through the Pyro trace of the grammar program agrees with the closed forms."""
+
+import pytest
+import torch
+
+from inference.npg import (NPG, Parametrisation, Reinforce, Rprop, curriculum, log_policy_gradient,
+                           log_policy_hessian)
+from models import anbn
+
+
+def test_pyro_trace_gradient_and_hessian_match_closed_form():
+    from models.program import tree_log_prob
+    from pgm.compiled import sample
+
+    g = anbn.anbn_grammar().with_probs([1.0, 0.3, 0.1, 0.2, 0.4])
+    par = Parametrisation(g)
+    batch = sample(g, 6, generator=torch.Generator().manual_seed(0))
+    theta0 = par.theta(g.prob_tensor())
+    for i in range(6):
+        tree = batch.tree(i)
+        f = lambda th: tree_log_prob(g, tree, probs=par.probs(th))
+        th = theta0.clone().requires_grad_(True)
+        (auto,) = torch.autograd.grad(f(th), th)
+        closed = log_policy_gradient(par, g.prob_tensor(), batch.counts[i])
+        assert torch.allclose(auto, closed, atol=1e-10)
+        H = torch.autograd.functional.hessian(f, theta0)
+        assert torch.allclose(H, par.dense(log_policy_hessian(par, g.prob_tensor(), batch.counts[i])), atol=1e-9)
+        assert float(f(theta0)) == pytest.approx(float(batch.log_prob[i]), abs=1e-10)
+
+
+def test_npg_anbn_reaches_the_exact_optimum():
+    task = anbn.AnbnTask(desired_length=10.0)
+    res = NPG(iterations=100, samples=300, trials=4, rprop=Rprop(rate_init=0.05, rate_max=1.0)).fit(task, seed=0)
+    opt = anbn.optimum(10.0)
+    for p in res.probs:
+        assert anbn.expected_c(p) < 0.02                    # the c-productions vanish
+        assert abs(anbn.expected_length(p) - opt.expected_length) < 1.0
+        assert anbn.expected_reward(p) > opt.expected_reward - 0.01
+    assert res.probs[:, 2:4].max() < 0.01
+    # the learning curve improves
+    h = torch.tensor(res.history["return"])
+    assert h[-10:].mean() > h[:10].mean() + 0.1
+
+
+def test_reinforce_improves_anbn():
+    task = anbn.AnbnTask(desired_length=10.0)
+    res = Reinforce(iterations=40, samples=300, trials=2, learning_rate=2e-3).fit(task, seed=1)
+    start = anbn.expected_reward(task.grammar.prob_tensor())
+    assert all(anbn.expected_reward(p) > start + 0.05 for p in res.probs)
+
+
+def test_trials_are_independent_and_seeded():
+    task = anbn.AnbnTask()
+    m = NPG(iterations=3, samples=50, trials=2)
+    a, b = m.fit(task, seed=3), m.fit(task, seed=3)
+    assert torch.equal(a.probs, b.probs)
+    assert not torch.equal(a.probs[0], a.probs[1])
+
+
+@pytest.mark.slow
+def test_tictactoe_npg_close_to_expectimax_with_near_zero_losses():
+    from models.tictactoe import TicTacToeTask
+    from sim.tictactoe import evaluate_policy, expectimax
+
+    task = TicTacToeTask()
+    res = NPG(iterations=150, samples=100, trials=3, rprop=Rprop(rate_init=1.0, rate_max=2.0)).fit(task, seed=0)
+    ex = expectimax().expected_return
+    start = evaluate_policy(task.policy_fn(task.grammar.prob_tensor())).expected_return
+    for p in res.probs:
+        e = evaluate_policy(task.policy_fn(p))  # raises if an occupied field has mass
+        assert e.loss < 0.01
+        assert e.expected_return > start + 0.75 * (ex - start)
+
+
+@pytest.mark.slow
+def test_cleaning_curriculum_learns_collision_free_minimum_plans():
+    from models.cleaning import CleaningTask, greedy_plan, tables
+    from sim.cleaning import check_plan, min_steps
+
+    cmap = torch.rand(9, 9, generator=torch.Generator().manual_seed(8)) < 0.6
+    tasks = [CleaningTask(cmap, markers=m, collision_penalty=5.0) for m in range(2, 6)]
+    stages = curriculum(NPG(iterations=15, samples=4, rprop=Rprop(rate_init=0.5, rate_max=1.0)), tasks, seed=0)
+    p = stages[-1].probs[0]
+    boards = [b for b in tables().boards if 9 - b.count(".") <= 5]
+    n_free = n_min = 0
+    for b in boards:
+        ns, nc = check_plan(b, greedy_plan(p, b), cmap)
+        n_free += nc == 0
+        n_min += nc == 0 and ns == min_steps(b, cmap)
+    assert n_free == len(boards)
+    assert n_min >= 0.97 * len(boards)
