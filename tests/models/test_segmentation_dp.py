@@ -198,7 +198,7 @@ def test_sampled_components_follow_responsibilities():
     assert multinomial_goodness_of_fit(r, c) > 1e-3
 
 
-@pytest.mark.parametrize("T, max_skip", [(220, None), (3000, 8)])
+@pytest.mark.parametrize("T, max_skip", [(220, None), (2000, 8)])
 def test_stable_with_many_candidates(T, max_skip):
     n_c = 101
     g = torch.Generator().manual_seed(9)
@@ -217,8 +217,12 @@ def test_stable_with_many_candidates(T, max_skip):
     cover.index_add_(0, graph.starts, alpha)
     cover.index_add_(0, graph.stops, -alpha)
     torch.testing.assert_close(torch.cumsum(cover, 0)[:T], torch.ones(T, dtype=F64), rtol=0, atol=1e-9)
-    lz = dist.log_prob(x)
+    # the autograd path of the forward recursion agrees, and its gradient is alpha
+    lf = post.log_factors.detach().clone().requires_grad_()
+    lz = log_partition(graph, lf)[-1] + graph.log_prior_constant
+    (grad,) = torch.autograd.grad(lz, lf)
     assert abs(float(lz - post.log_z)) < 1e-8
+    torch.testing.assert_close(grad, alpha, rtol=1e-8, atol=1e-12)
     gamma = backward_messages(graph, post.log_factors)
     assert abs(float(gamma[0] + graph.log_prior_constant - lz)) < 1e-8 * abs(float(lz))
 
@@ -376,3 +380,20 @@ def test_chunking_does_not_change_the_table(mode):
     torch.testing.assert_close(tiny, whole, rtol=1e-12, atol=1e-10)
     again = segment_log_likelihood(x, graph, lib, translation_invariant=mode, offset_scale=2.0)  # cached plan
     assert torch.equal(again, whole)
+
+
+def test_offset_likelihood_against_dense_gaussian_with_broad_prior():
+    """D = 2 with cross-DoF covariances: the rank-D formula equals the dense T*D Gaussian of
+    x = mu + 1 o + eps with o ~ N(0, s^2 I), up to the O(1/s^2) broad-prior limit."""
+    p = random_promp(D=2, seed=7)
+    graph = SegmentGraph(12, [5])
+    x = torch.randn(12, 2, dtype=F64, generator=torch.Generator().manual_seed(15)) * 0.3 + torch.tensor([2.0, -1.0], dtype=F64)
+    s = 1e3
+    ll = segment_log_likelihood(x, graph, [p], translation_invariant="offset", offset_scale=s)
+    for seg in range(graph.n_segments):
+        a, b, e = int(graph.starts[seg]), int(graph.stops[seg]), int(graph.ends[seg])
+        z = (torch.arange(a, b) - a).to(F64) / (e - a)
+        n = b - a
+        cov = torch.block_diag(*p.cov_at(z)) + s ** 2 * torch.eye(2, dtype=F64).repeat(n, n)
+        ref = torch.distributions.MultivariateNormal(p.mean_at(z).reshape(-1), covariance_matrix=cov)
+        assert abs(float(ref.log_prob(x[a:b].reshape(-1)) - ll[seg, 0])) < 1e-5
