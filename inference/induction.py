@@ -274,7 +274,11 @@ class GrammarMH:
 
     def fit(self, sequences: Sequence[Sequence[str]], init: Grammar | None = None, *, seed: int | None = None,
             scorer: GrammarScorer | None = None) -> InductionResult:
-        """Run the chain from ``init`` (default: the least-general grammar, GR 4.6)."""
+        """Run the chain from ``init`` (default: the least-general grammar, GR 4.6).
+
+        ``sequences``: the observed primitive sequences (duplicates count).  ``seed`` seeds Pyro's
+        (global) random state before the run.  ``scorer`` lets several runs share one score cache.
+        """
         import pyro
 
         seqs = _prepare(sequences)

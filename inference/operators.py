@@ -223,23 +223,12 @@ class Domains:
         return len(getattr(self, op))
 
 
-def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity,
-               sets=None) -> bool:
+def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity) -> bool:
     """Whether ``a`` and ``b`` may be merged without breaking connectivity (intersection form, see module doc)."""
     if connectivity.successors is None:
         return True
-    first, last = sets if sets is not None else first_last_sets(grammar)
-    universe = grammar.terminals
-
-    def inter(terms, fn):
-        out = None
-        for t in terms:
-            s = fn(t, universe)
-            out = s if out is None else out & s
-        return out if out is not None else frozenset(universe)
-
-    return (inter(first[a], connectivity.con_prev) == inter(first[b], connectivity.con_prev)
-            and inter(last[a], connectivity.con_next) == inter(last[b], connectivity.con_next))
+    sig = _compat_signatures(grammar, (a, b), connectivity)
+    return sig[a] == sig[b]
 
 
 def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Domains:
@@ -705,12 +694,3 @@ def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: b
         return (math.log(wk / total) - math.log(n_split) + math.log(2.0)
                 - math.log(2.0 ** r - 2.0) - math.log(2.0 ** n - 2.0))
     return -math.inf
-
-
-def split_log_q(grammar: Grammar, space: ProposalSpace, a: str) -> float:
-    """Closed form of one split proposal (eq. 4.11 × 4.12) — a reference for tests and docs."""
-    d = space.domains(grammar)
-    w = space.op_probs(grammar)
-    r, n = len(grammar.rules[a]), len(occurrences(grammar, a))
-    return (math.log(float(w[OPERATORS.index("split")]) / float(w.sum())) - math.log(d.size("split"))
-            + math.log(2.0 / ((2.0 ** r - 2.0) * (2.0 ** n - 2.0))))
