@@ -323,6 +323,7 @@ class _Builder:
         self.c2: list[int] = []
         self.prod: list[int] = []
         self.todo: list[tuple] = []
+        self.ranges: dict[int, tuple[int, int]] = {}  # node -> its edges head[a:b]
 
     def node(self, key: tuple) -> int:
         v = self.ids.get(key)
@@ -343,7 +344,7 @@ class _Builder:
         cg = self.chart.cg
         V, rhs = cg.V, cg.rhs
         items, done = self.chart.items, self.chart.done
-        ids, keys, todo = self.ids, self.keys, self.todo
+        ids, keys, todo, ranges = self.ids, self.keys, self.todo, self.ranges
         head, c1, c2, prod = self.head, self.c1, self.c2, self.prod
 
         def node(key):
@@ -364,6 +365,7 @@ class _Builder:
             else:
                 _, p0, d0, i, j = key
                 jobs = [(p0, d0, -1)]
+            first = len(head)
             for p, d, weight in jobs:
                 r = rhs[p]
                 x = r[d - 1]
@@ -381,6 +383,7 @@ class _Builder:
                     c1.append(left)
                     c2.append(right)
                     prod.append(weight)
+            ranges[v] = (first, len(head))
 
 
 class Forest:
@@ -408,22 +411,25 @@ class Forest:
             b.run()
         self._keys = b.keys
         self._raw1, self._raw2, self._prod = b.c1, b.c2, b.prod
-        self._c1 = [x if x > 0 else 0 for x in b.c1]
-        self._c2 = [x if x > 0 else 0 for x in b.c2]
+        # The scalar passes index value lists with the raw child references: a terminal
+        # -(1 + k) lands in a tail of neutral values appended after the nodes (Python's negative
+        # indexing), so no clipping is needed.
+        self._c1, self._c2 = b.c1, b.c2
+        self._pad = n + 1
         self._head = b.head
         lp = cg.log_probs_list
         self._w = [lp[p] if p >= 0 else 0.0 for p in b.prod]
-        inc: list[list[int]] = [[] for _ in self._keys]
-        for e, h in enumerate(b.head):
-            inc[h].append(e)
+        inc: list = [range(0)] * len(self._keys)
+        for v, (lo, hi) in b.ranges.items():
+            inc[v] = range(lo, hi)
         self._inc = inc
         # A topological order, children first, as a list of components.
         if cg.unit_cycles:
             kids: list[list[int]] = [[] for _ in self._keys]
             for h, a, c in zip(b.head, self._c1, self._c2):
-                if a:
+                if a > 0:
                     kids[h].append(a)
-                if c:
+                if c > 0:
                     kids[h].append(c)
             self._comps = _tarjan(len(self._keys), kids)
             self._cyclic = [len(c) > 1 or c[0] in kids[c[0]] for c in self._comps]
@@ -455,7 +461,8 @@ class Forest:
     # -- compiled (vectorised) view -------------------------------------------------------------
     def _hypergraph(self) -> Hypergraph:
         if "hg" not in self._cache:
-            hg = Hypergraph(len(self._keys), self._head, self._c1, self._c2, self._prod,
+            hg = Hypergraph(len(self._keys), self._head, np.maximum(np.asarray(self._c1, dtype=np.int64), 0),
+                            np.maximum(np.asarray(self._c2, dtype=np.int64), 0), self._prod,
                             [1] if self.recognized else [], np.zeros(len(self._keys), dtype=np.int64),
                             acyclic=not self._cg.unit_cycles)
             self._cache["hg"] = (hg, hg.edge_weights(self._cg.log_probs))
@@ -483,9 +490,9 @@ class Forest:
             return self._cache["inside"]
         if self.n_edges > self.VECTORISE_ABOVE:
             hg, w = self._hypergraph()
-            ins = hg.inside(w).tolist()
+            ins = hg.inside(w).tolist() + [0.0] * self._pad
         else:
-            ins = [NEG_INF] * len(self._keys)
+            ins = [NEG_INF] * len(self._keys) + [0.0] * self._pad
             ins[0] = 0.0
             w, c1, c2, inc = self._w, self._c1, self._c2, self._inc
             exp, log = math.exp, math.log
@@ -516,7 +523,7 @@ class Forest:
     def _outside(self) -> np.ndarray:
         if "outside" not in self._cache:
             hg, w = self._hypergraph()
-            self._cache["outside"] = hg.outside(w, np.asarray(self._inside()))
+            self._cache["outside"] = hg.outside(w, np.asarray(self._inside()[: len(self._keys)]))
         return self._cache["outside"]
 
     def log_inside(self) -> float:
@@ -548,7 +555,7 @@ class Forest:
         if not self.recognized or not math.isfinite(self.log_inside()):
             return torch.zeros(P, dtype=torch.float64)
         hg, w = self._hypergraph()
-        c = hg.expected_counts(w, np.asarray(self._inside()), self._outside(), P)
+        c = hg.expected_counts(w, np.asarray(self._inside()[: len(self._keys)]), self._outside(), P)
         return torch.as_tensor(c, dtype=torch.float64)
 
     # -- trees ---------------------------------------------------------------------------------
@@ -590,10 +597,10 @@ class Forest:
             hg, w = self._hypergraph()
             best, arg = hg.viterbi(w)
             perm = hg.permutation
-            out = (best.tolist(), [int(perm[a]) if a >= 0 else -1 for a in arg.tolist()])
+            out = (best.tolist() + [0.0] * self._pad, [int(perm[a]) if a >= 0 else -1 for a in arg.tolist()])
         else:
             n = len(self._keys)
-            best = [NEG_INF] * n
+            best = [NEG_INF] * n + [0.0] * self._pad
             best[0] = 0.0
             arg = [-1] * n
             w, c1, c2, inc = self._w, self._c1, self._c2, self._inc
@@ -674,7 +681,7 @@ class Forest:
         if any(self._cyclic):
             return math.inf
         if "n_trees" not in self._cache:
-            count = [0] * len(self._keys)
+            count = [0] * len(self._keys) + [1] * self._pad
             count[0] = 1
             c1, c2, inc = self._c1, self._c2, self._inc
             for comp in self._comps:
