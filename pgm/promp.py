@@ -27,7 +27,6 @@ Main entry points::
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -272,26 +271,64 @@ def make_basis(basis, n_basis: int | None = None) -> Basis:
 # batched sufficient statistics and ridge projection (eq. 2.3)
 # --------------------------------------------------------------------------------------------
 
+_CHUNK_ELEMENTS = 250_000  # padded samples x basis functions per chunk in _Layout.phi_sum (cache-sized)
+_GROUP_MIN = 16  # a length shared by at least this many segments gets exact-length chunks
+
+
 @dataclass(frozen=True)
 class _Layout:
     """Where N segments x[s_n : s_n + L_n] lie in a sample array, and their features.
 
     ``gram_unique`` (U, B, B) are the Gram matrices sum_t phi_t phi_t^T of the U distinct
     lengths (they depend only on the length); ``gram_index`` (N,) picks each segment's one.
-    ``matrix`` is the sparse CSR (N*B, Tx) matrix with row (n, b), column s_n + t and value
-    phi_b(z_t), so ``matrix @ v`` is sum_t phi_t v_t^T for every segment at once.
+    :meth:`phi_sum` computes sum_t phi_t v_t^T for every segment in a few batched matrix
+    products -- never a loop over segments.  Segments are cut into chunks of bounded size:
+    a length shared by many segments gets chunks of exactly that length (one features matrix
+    broadcast over the chunk); the remaining segments are sorted by length and padded with
+    zero features within their chunk.
     """
 
     starts: torch.Tensor
     lengths: torch.Tensor
     gram_unique: torch.Tensor
     gram_index: torch.Tensor
-    matrix: torch.Tensor
+    basis: Basis
+    chunks: tuple  # of (segment indices (c,), padded length Lc, exact: bool)
+    phi_unique: torch.Tensor  # (sum_u L_u, B) features of the distinct lengths, concatenated
+    unique_offsets: dict  # length -> row offset in phi_unique
+
+    def _features(self, lengths: torch.Tensor, lc: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zero-padded transposed features (Uc, B, Lc) of the distinct lengths, and the index."""
+        uniq, inv = torch.unique(lengths, return_inverse=True)
+        t = torch.arange(lc, dtype=DTYPE)
+        z = (t / (uniq[:, None] - 1).to(DTYPE)).clamp(max=1.0)
+        phi = self.basis.basis(z) * (t < uniq[:, None])[:, :, None]  # (Uc, Lc, B)
+        return phi.transpose(1, 2).contiguous(), inv
 
     def phi_sum(self, v: torch.Tensor) -> torch.Tensor:
-        """sum_t phi(z_t) v_t^T per segment for v (Tx, D) indexed like x: (N, B, D)."""
-        n = self.lengths.shape[0]
-        return (self.matrix @ v).reshape(n, -1, v.shape[-1])
+        """sum_t phi(z_t) v_t^T per segment for v (Tx, D') indexed like x: (N, B, D')."""
+        n, b, d = self.lengths.shape[0], self.basis.n_basis, v.shape[-1]
+        lmax = max(lc for _, lc, _ in self.chunks)
+        vp = torch.cat([v, v.new_zeros(lmax, d)])  # contiguous, padded so every window fits
+        idxs, results = [], []
+        for idx, lc, exact in self.chunks:
+            if vp.requires_grad:
+                win = vp[self.starts[idx, None] + torch.arange(lc)]  # (c, Lc, D')
+            else:  # the same windows as a strided view, copied once (faster)
+                win = torch.as_strided(vp, (vp.shape[0] - lc + 1, lc, d), (d, d, 1)).index_select(0, self.starts[idx])
+            if exact:
+                off = self.unique_offsets[lc]
+                res = torch.matmul(self.phi_unique[off:off + lc].T, win)  # (B, L) broadcast over the chunk
+            else:
+                phi_t, inv = self._features(self.lengths[idx], lc)
+                res = torch.bmm(phi_t.index_select(0, inv), win)
+            idxs.append(idx)
+            results.append(res)
+        if len(results) == 1:
+            res_all, idx_all = results[0], idxs[0]
+        else:
+            res_all, idx_all = torch.cat(results), torch.cat(idxs)
+        return torch.zeros(n, b, d, dtype=res_all.dtype).index_copy(0, idx_all, res_all)
 
     def samples(self):
         """(seg, z) for the concatenated samples of all segments: segment id and phase, (sum L,)."""
@@ -300,42 +337,38 @@ class _Layout:
         return seg, local.to(DTYPE) / (self.lengths[seg] - 1).to(DTYPE)
 
 
-def _layout(starts: torch.Tensor, lengths: torch.Tensor, n_samples: int, basis: Basis) -> _Layout:
-    """Build the :class:`_Layout` of segments (vectorised; no Python loop over segments).
+def _cut(order: torch.Tensor, sorted_lengths: torch.Tensor, b: int, exact: bool) -> list:
+    """Cut length-sorted segments into chunks of about _CHUNK_ELEMENTS padded elements."""
+    if order.numel() == 0:
+        return []
+    cost = torch.cumsum(sorted_lengths, 0) * b
+    cid = torch.div(cost - 1, _CHUNK_ELEMENTS, rounding_mode="floor")
+    if exact:  # never mix two lengths in an exact chunk
+        cid = cid + torch.cumsum(torch.cat([torch.zeros(1, dtype=torch.long),
+                                            (sorted_lengths[1:] != sorted_lengths[:-1]).long()]), 0) * (cost[-1] + 1)
+    _, counts = torch.unique_consecutive(cid, return_counts=True)
+    chunks, pos = [], 0
+    for c in counts.tolist():  # a handful of chunks, not one per segment
+        chunks.append((order[pos:pos + c], int(sorted_lengths[pos + c - 1]), exact))
+        pos += c
+    return chunks
 
-    Features are computed once per distinct length: for length L the block phi(z)^T (B, L) is
-    stored flat, so each segment's CSR values are a contiguous slice of that table.
-    """
-    n = starts.shape[0]
+
+def _layout(starts: torch.Tensor, lengths: torch.Tensor, n_samples: int, basis: Basis) -> _Layout:
+    """Build the :class:`_Layout` of segments (vectorised; no Python loop over segments)."""
     b = basis.n_basis
-    uniq, inv = torch.unique(lengths, return_inverse=True)
-    # per distinct length L: features phi (L, B), Gram, and the flat (B, L) block
+    uniq, inv, counts = torch.unique(lengths, return_inverse=True, return_counts=True)
     u_off = torch.cumsum(uniq, 0) - uniq
     u_id = torch.repeat_interleave(torch.arange(uniq.shape[0]), uniq)
     u_t = torch.arange(int(uniq.sum())) - u_off[u_id]
     phi_u = basis.basis(u_t.to(DTYPE) / (uniq[u_id] - 1).to(DTYPE))  # (sum_u L_u, B)
     gram_u = torch.segment_reduce(phi_u[:, :, None] * phi_u[:, None, :], "sum", lengths=uniq, axis=0)
-    blk = b * uniq
-    blk_off = torch.cumsum(blk, 0) - blk
-    e_id = torch.repeat_interleave(torch.arange(uniq.shape[0]), blk)
-    e_q = torch.arange(int(blk.sum())) - blk_off[e_id]
-    e_b = torch.div(e_q, uniq[e_id], rounding_mode="floor")
-    e_t = e_q - e_b * uniq[e_id]
-    table_values = phi_u[u_off[e_id] + e_t, e_b]  # flat blocks, row b then t
-    # every segment's CSR entries: a slice of its length's block
-    nnz_per_seg = b * lengths
-    seg_off = torch.cumsum(nnz_per_seg, 0) - nnz_per_seg
-    idx = torch.repeat_interleave(blk_off[inv] - seg_off, nnz_per_seg)
-    idx += torch.arange(idx.shape[0])
-    cols = torch.repeat_interleave(starts, nnz_per_seg)
-    cols += e_t[idx]
-    crow = torch.zeros(n * b + 1, dtype=torch.long)
-    torch.cumsum(torch.repeat_interleave(lengths, b), 0, out=crow[1:])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        matrix = torch.sparse_csr_tensor(crow, cols, table_values[idx], size=(n * b, n_samples),
-                                         dtype=DTYPE, check_invariants=False)
-    return _Layout(starts, lengths, gram_u, inv, matrix)
+    order = torch.argsort(lengths, stable=True)
+    common = (counts >= _GROUP_MIN)[inv][order]
+    chunks = (_cut(order[common], lengths[order][common], b, True)
+              + _cut(order[~common], lengths[order][~common], b, False))
+    offsets = dict(zip(uniq.tolist(), u_off.tolist()))
+    return _Layout(starts, lengths, gram_u, inv, basis, tuple(chunks), phi_u, offsets)
 
 
 def _concat(trajs: list[torch.Tensor]):
@@ -350,7 +383,8 @@ def _ridge_solve(x: torch.Tensor, lay: _Layout, ridge: float) -> torch.Tensor:
         raise DataError(f"ridge must be a non-negative number, got {ridge!r}")
     b = lay.gram_unique.shape[-1]
     chol_u = _cholesky(lay.gram_unique + ridge * torch.eye(b, dtype=DTYPE), "ridge Gram matrix")
-    w = torch.cholesky_solve(lay.phi_sum(x), chol_u[lay.gram_index])  # (N, B, D)
+    inv_u = torch.cholesky_inverse(chol_u)  # one small inverse per distinct length
+    w = torch.bmm(inv_u[lay.gram_index], lay.phi_sum(x))  # (N, B, D)
     return w.transpose(1, 2).reshape(w.shape[0], -1)
 
 

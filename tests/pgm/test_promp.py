@@ -323,3 +323,25 @@ def test_library():
         Library((a, b), torch.tensor([-1.0, 2.0]))
     with pytest.raises(DataError, match="distinct"):
         Library((a, b), names=("x", "x"))
+
+
+@pytest.mark.parametrize("group_min", [2, 10_000])  # exact-length chunks / padded chunks
+def test_batched_paths_with_many_chunks_match_per_segment_results(monkeypatch, group_min):
+    import pgm.promp as promp_module
+
+    monkeypatch.setattr(promp_module, "_CHUNK_ELEMENTS", 60)  # force many small chunks
+    monkeypatch.setattr(promp_module, "_GROUP_MIN", group_min)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(80, 2, dtype=F64, generator=g)
+    starts = torch.randint(0, 60, (40,), generator=g)
+    ends = starts + torch.randint(1, 8, (40,), generator=g)
+    basis = RBFBasis(4)
+    W = project_segments(x, starts, ends, basis)
+    for n in range(40):
+        seg = x[starts[n]:ends[n] + 1]
+        phi = basis.basis(torch.linspace(0, 1, seg.shape[0], dtype=F64))
+        w = torch.linalg.solve(phi.T @ phi + 1e-6 * torch.eye(4, dtype=F64), phi.T @ seg)
+        assert torch.allclose(W[n], w.T.reshape(-1), atol=1e-9)
+    p = _random_promp(d=2, b=4, seed=4)
+    segs = [x[s:e + 1] for s, e in zip(starts.tolist(), ends.tolist())]
+    assert torch.allclose(p.log_prob_many(segs), torch.stack([p.log_prob(s) for s in segs]), atol=1e-10)
