@@ -198,3 +198,16 @@ def test_bad_arguments():
     with pytest.raises(DataError, match="on_limit"):
         sample(GR_2_1, 4, on_limit="ignore")
     assert len(sample(GR_2_1, 0)) == 0
+
+
+def test_thread_setting_is_restored():
+    before = torch.get_num_threads()
+    sample(GR_5_1, 100, generator=torch.Generator().manual_seed(13))
+    assert torch.get_num_threads() == before
+    with pytest.raises(DataError):
+        sample(GR_5_1, 10, on_limit="nope")
+    assert torch.get_num_threads() == before
+    # Same draws whatever the thread setting.
+    a = sample(GR_5_1, 300, generator=torch.Generator().manual_seed(14))
+    b = sample(GR_5_1, 300, generator=torch.Generator().manual_seed(14), num_threads=None)
+    assert torch.equal(a.derivations, b.derivations)
