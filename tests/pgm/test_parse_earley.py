@@ -238,6 +238,24 @@ def test_samples_follow_posterior(mode):
     assert str(single) in keys
 
 
+GR47_THESIS = """
+START → MOVE                  (1.00)
+MOVE  → pick_near TO          (0.40)
+      → pick_far TO           (0.60)
+TO    → LEFT home             (0.47)
+      → RIGHT home            (0.53)
+LEFT  → close place_left open (1.00)
+RIGHT → close place_right open (1.00)
+"""
+
+
+def test_gr47_thesis_layout_is_the_same_grammar():
+    g = Grammar.from_text(GR47_THESIS)  # arrows and continuation lines as printed in the thesis
+    assert g == GR47
+    words = "pick_far close place_left open home".split()
+    assert round(math.exp(earley(g, words).log_inside()), 3) == 0.282
+
+
 def test_gr47_tictactoe_probability():
     words = "pick_far close place_left open home".split()
     expected = GR47.prob("MOVE", ("pick_far", "TO")) * GR47.prob("TO", ("LEFT", "home"))
