@@ -198,8 +198,9 @@ def _f1(pred, true):
 
 def translation_study(n_demos=12, seed=0):
     """MAP boundary F1 and active transitions on synthetic pen paths at random places, for the
-    offset-integrated likelihood, naive first-sample subtraction and absolute positions, each
-    with a library fitted to correctly segmented strokes centred the same way."""
+    offset-integrated likelihood, sample differences ("velocity"), naive first-sample
+    subtraction and absolute positions, each with a library fitted to correctly segmented
+    strokes centred the way the mode expects."""
     scenarios = {
         "distinct-strokes": (("drop", "arc", "wave"), False),
         "lines-and-arcs-midpoint-candidates": (("line", "arc"), True),
@@ -211,6 +212,7 @@ def translation_study(n_demos=12, seed=0):
             libs = {"offset": _study_library(shapes, "mean", g, noise),
                     "first-sample": _study_library(shapes, "first", g, noise),
                     "absolute": _study_library(shapes, "abs", g, noise)}
+            libs["velocity"] = libs["offset"]  # differences ignore the centring
             words = [_study_word(shapes, g, noise, mid) for _ in range(n_demos)]
             row = {"true_transitions": 3.0,
                    "candidates": sum(len(w[2]) for w in words) / n_demos}

@@ -31,7 +31,8 @@ segment an unknown constant offset ``o ~ N(0, diag(offset_scale^2))`` added to e
 integrated out analytically in the broad-prior limit (a rank-D update per segment, see
 :func:`segment_log_likelihood`); it is exactly invariant to shifting a segment and, unlike
 subtracting a segment's first sample (``"first-sample"``, kept only for comparison — it
-rewards extra cuts, THESIS-NOTES), it has no bias towards over-segmentation.
+rewards extra cuts, THESIS-NOTES), it has no bias towards over-segmentation.  ``"velocity"``
+compares the segments' sample differences instead.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ __all__ = [
 DTYPE = torch.float64
 _LOG_2PI = math.log(2.0 * math.pi)
 _TRANSLATION_MODES = {False: None, None: None, "none": None, True: "offset", "offset": "offset",
-                      "first-sample": "first-sample"}
+                      "first-sample": "first-sample", "velocity": "velocity"}
 
 
 # --------------------------------------------------------------------------------------------
@@ -268,7 +269,7 @@ def _translation_mode(translation_invariant) -> str | None:
     try:
         return _TRANSLATION_MODES[key]
     except (KeyError, TypeError):
-        raise ConfigError(f"translation_invariant must be False, True, 'offset' or 'first-sample', "
+        raise ConfigError(f"translation_invariant must be False, True, 'offset', 'velocity' or 'first-sample', "
                           f"got {translation_invariant!r}") from None
 
 
@@ -284,14 +285,15 @@ def _check_x(x, graph: SegmentGraph, n_dof: int) -> torch.Tensor:
     return x.to(DTYPE)
 
 
-def _phase_stats(promps, z: torch.Tensor):
+def _phase_stats(promps, z: torch.Tensor, z_next: torch.Tensor | None = None):
     """Means ``(K, P, D)``, inverse Cholesky factors ``U = L^{-1}`` ``(K, P, D, D)`` and
     ``log det(L)`` ``(K, P)`` of the per-step marginals at phases ``z`` (eq. 3.2).
 
     Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
     ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
     primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
-    covariance blocks.
+    covariance blocks.  With ``z_next`` the statistics are those of the sample difference
+    ``x(z_next) - x(z)``: features ``phi(z_next) - phi(z)`` and twice the observation noise.
     """
     D = promps[0].n_dof
     K = len(promps)
@@ -300,14 +302,14 @@ def _phase_stats(promps, z: torch.Tensor):
         groups.setdefault(p.basis, []).append(k)
     means, covs, order = [], [], []
     for basis, ks in groups.items():
-        phi = basis.basis(z)                                        # (P, B)
+        phi = basis.basis(z) if z_next is None else basis.basis(z_next) - basis.basis(z)  # (P, B)
         P, B = phi.shape
         mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks])       # (k, D, B)
         means.append((phi @ mw.permute(2, 0, 1).reshape(B, -1)).reshape(P, len(ks), D))
         blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])  # (k, D, B, D, B)
         outer = (phi[:, :, None] * phi[:, None, :]).reshape(P, B * B)
         cb = blocks.permute(2, 4, 0, 1, 3).reshape(B * B, -1)       # [(b, c), (k, d, e)]
-        obs = torch.stack([promps[k].obs_cov for k in ks])          # (k, D, D)
+        obs = torch.stack([promps[k].obs_cov for k in ks]) * (1.0 if z_next is None else 2.0)
         covs.append((outer @ cb).reshape(P, len(ks), D, D) + obs)
         order += ks
     mean = torch.cat(means, 1).transpose(0, 1)                       # (K, P, D)
@@ -338,7 +340,7 @@ def _tril_inverse(L: torch.Tensor) -> torch.Tensor:
 
 
 class _Chunk:
-    __slots__ = ("c_start", "c_len", "phase0", "table", "z", "sid", "t", "ph")
+    __slots__ = ("c_start", "c_len", "phase0", "table", "z", "z_next", "sid", "t", "ph")
 
 
 class _PairPlan:
@@ -350,11 +352,14 @@ class _PairPlan:
 _PLAN_CACHE_PAIRS = 1 << 21  # plans of graphs with more (segment, sample) pairs are not kept
 
 
-def _pair_plan(graph: SegmentGraph, per_pair: int, chunk_elements: int) -> _PairPlan:
+def _pair_plan(graph: SegmentGraph, per_pair: int, chunk_elements: int, differences: bool = False) -> _PairPlan:
     """Sort segments by phase denominator, cut them into chunks of about ``chunk_elements``
     numbers, and precompute per chunk its distinct phases and the (segment, sample) gathers.
-    Kept on the graph (it is immutable) so that EM iterations on the same graph reuse it."""
-    key = (per_pair, chunk_elements)
+    Kept on the graph (it is immutable) so that EM iterations on the same graph reuse it.
+
+    ``differences``: plan for the sample differences ``x_{t+1} - x_t`` instead, ``d = b_j - b_i``
+    of them per segment (``t = b_i .. b_j - 1``), between phases ``m/d`` and ``(m+1)/d``."""
+    key = (per_pair, chunk_elements, differences)
     cache = graph._cache
     if key in cache:
         return cache[key]
@@ -362,6 +367,8 @@ def _pair_plan(graph: SegmentGraph, per_pair: int, chunk_elements: int) -> _Pair
     den_all = graph.ends - graph.starts  # >= 1
     order = torch.argsort(den_all, stable=True)
     starts, lengths, den = graph.starts[order], graph.lengths[order], den_all[order]
+    if differences:
+        lengths = den
     # chunk boundaries: cost of a segment = its pairs + the phase table of a new denominator
     new_den = torch.cat([torch.ones(1, dtype=torch.bool), den[1:] != den[:-1]])
     cost = (lengths + torch.where(new_den, den + 1, torch.zeros_like(den))) * per_pair
@@ -379,13 +386,18 @@ def _pair_plan(graph: SegmentGraph, per_pair: int, chunk_elements: int) -> _Pair
         P = int(per.sum())
         m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
         dd = torch.repeat_interleave(uden, per)
-        # equal phases of different denominators (0, 1/2 = 2/4, ...) are evaluated once;
-        # (m/g) / (d/g) is the same double as m / d
-        g = torch.gcd(m, dd)
-        base = int(uden.max()) + 1
-        keys, table = torch.unique((m // g) * base + dd // g, return_inverse=True)
-        ch.z = (keys // base).to(DTYPE) / (keys % base).to(DTYPE)
-        ch.table = table
+        if differences:  # phase pairs (m/d, (m+1)/d); m = d is never used
+            ch.table = torch.arange(P)
+            ch.z, ch.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).clamp(max=dd).to(DTYPE) / dd.to(DTYPE)
+        else:
+            # equal phases of different denominators (0, 1/2 = 2/4, ...) are evaluated once;
+            # (m/g) / (d/g) is the same double as m / d
+            g = torch.gcd(m, dd)
+            base = int(uden.max()) + 1
+            keys, table = torch.unique((m // g) * base + dd // g, return_inverse=True)
+            ch.z, ch.z_next = (keys // base).to(DTYPE) / (keys % base).to(DTYPE), None
+            ch.table = table
+        table = ch.table
         ch.phase0 = phase_off[inv]
         n = int(c_len.sum())
         ch.sid = torch.repeat_interleave(torch.arange(a1 - a0), c_len)
@@ -426,6 +438,11 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     free offset (the Occam factor); ``offset_scale`` (data units, scalar or ``(D,)``) is how far
     apart the same primitive may appear, default the per-DoF range of ``x`` (floored at 1% of the
     largest range, so a DoF that never moves does not make offsets free).
+    ``"velocity"``: the segment is compared through its sample differences
+    ``x_{t+1} - x_t`` for ``t = b_i .. b_j - 1`` (it spans the closed range ``[b_i, b_j]``; every
+    segmentation scores the ``T - 1`` differences once), each ``N(Dphi^T mu_k, Dphi^T Sigma_k Dphi
+    + 2 Sigma_obs)`` with ``Dphi = phi(z_{t+1}) - phi(z_t)`` — invariant to translation, no offset
+    prior needed, but blind to where within the segment the noise sits.
     ``"first-sample"``: the naive alternative, ``x_t - x_{b_i}`` is scored (biased, see module doc).
 
     Args:
@@ -441,14 +458,15 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     x = _check_x(x, graph, D)
     mode = _translation_mode(translation_invariant)
     K, A = len(promps), graph.n_segments
-    plan = _pair_plan(graph, K * D * (D + 2), chunk_elements)
+    plan = _pair_plan(graph, K * D * (D + 2), chunk_elements, differences=mode == "velocity")
     const = 0.5 * D * _LOG_2PI
+    source = x[1:] - x[:-1] if mode == "velocity" else x
     hs = []
     for ch in plan.chunks:
-        mean, U, half_logdet = _phase_stats(promps, ch.z)            # per distinct phase
+        mean, U, half_logdet = _phase_stats(promps, ch.z, ch.z_next)  # per distinct phase
         n_seg = ch.c_len.numel()
-        xt = x[ch.t]
-        if mode is not None:  # a per-segment reference: the naive method, or (offset) less cancellation
+        xt = source[ch.t]
+        if mode in ("offset", "first-sample"):  # per-segment reference: the naive method, or (offset) less cancellation
             xt = xt - x[ch.c_start][ch.sid]
         r = xt[None] - mean.index_select(1, ch.ph)                  # (K, n, D)
         Ug = U.index_select(1, ch.ph)                               # (K, n, D, D)
@@ -581,8 +599,9 @@ class SegmentedTrajectory(TorchDistribution):
     Args:
         graph: a :class:`pgm.segments.SegmentGraph` (prior ``p_c`` and maximum span included).
         library: a ``pgm.promp.Library`` (ProMPs and mixing weights) with ``D`` DoFs.
-        translation_invariant: ``False``, ``True``/``"offset"`` (offset integrated out) or
-            ``"first-sample"`` (naive, for comparison) — see :func:`segment_log_likelihood`.
+        translation_invariant: ``False``, ``True``/``"offset"`` (offset integrated out),
+            ``"velocity"`` (sample differences) or ``"first-sample"`` (naive, for comparison) —
+            see :func:`segment_log_likelihood`.
         offset_scale: prior scale of the offset in data units (see there).
 
     ``sample()`` draws a segmentation from the prior, a primitive per segment from

@@ -397,3 +397,31 @@ def test_offset_likelihood_against_dense_gaussian_with_broad_prior():
         cov = torch.block_diag(*p.cov_at(z)) + s ** 2 * torch.eye(2, dtype=F64).repeat(n, n)
         ref = torch.distributions.MultivariateNormal(p.mean_at(z).reshape(-1), covariance_matrix=cov)
         assert abs(float(ref.log_prob(x[a:b].reshape(-1)) - ll[seg, 0])) < 1e-5
+
+
+def test_velocity_mode_against_dense_difference_model_and_invariance():
+    p = random_promp(D=2, seed=8)
+    lib = Library((p, random_promp(D=2, seed=9)))
+    graph = SegmentGraph(30, [9, 17, 24])
+    x = torch.randn(30, 2, dtype=F64, generator=torch.Generator().manual_seed(16))
+    ll = segment_log_likelihood(x, graph, lib, translation_invariant="velocity")
+    B = p.basis.n_basis
+    for s in range(graph.n_segments):
+        a, e = int(graph.starts[s]), int(graph.ends[s])
+        z = torch.arange(e - a + 1, dtype=F64) / (e - a)
+        Phi = torch.kron(torch.eye(2, dtype=F64), p.basis.basis(z))          # ((d+1) * 2 ... ) DoF-major
+        Phi = Phi.reshape(2, e - a + 1, 2 * B).transpose(0, 1)               # (d+1, D, D*B)
+        dPhi = Phi[1:] - Phi[:-1]
+        mean = dPhi @ p.mean_w
+        cov = dPhi @ p.cov_w @ dPhi.transpose(-1, -2) + 2 * p.obs_cov
+        ref = torch.distributions.MultivariateNormal(mean, covariance_matrix=cov).log_prob(x[a + 1:e + 1] - x[a:e]).sum()
+        assert abs(float(ref - ll[s, 0])) < 1e-9
+    # shifting a segment's closed range leaves its entry unchanged; shifting everything, log_prob
+    s = graph.segment_index(1, 3)
+    a, e = int(graph.starts[s]), int(graph.ends[s])
+    y = x.clone()
+    y[a:e + 1] += torch.tensor([7.0, -3.0], dtype=F64)
+    ll2 = segment_log_likelihood(y, graph, lib, translation_invariant="velocity")
+    assert abs(float(ll2[s, 0] - ll[s, 0])) < 1e-9 and abs(float(ll2[s, 1] - ll[s, 1])) < 1e-9
+    d = SegmentedTrajectory(graph, lib, translation_invariant="velocity")
+    assert abs(float(d.log_prob(x + 50.0) - d.log_prob(x))) < 1e-9
