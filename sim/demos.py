@@ -190,14 +190,13 @@ def _toolbox_demo(g: _Generator, order: str, grasp, above) -> tuple[torch.Tensor
 
 def _tictactoe(seed: int, n: int | None, dt: float, noise: float) -> SegmentationTask:
     g = _Generator(seed, dt, noise)
-    plan = [k for k, (_, count) in enumerate(TICTACTOE_TURNS) for _ in range(count)]
-    if n is not None:
-        if n < 1:
-            raise ConfigError(f"n must be positive, got {n}")
-        # n observations in the thesis' proportions 5:3:4:3 (cycled)
-        plan = [plan[i % len(plan)] for i in range(n)]
-    order = torch.randperm(len(plan), generator=g.g).tolist()
-    plan = [plan[i] for i in order]
+    full = [k for k, (_, count) in enumerate(TICTACTOE_TURNS) for _ in range(count)]
+    if n is not None and n < 1:
+        raise ConfigError(f"n must be positive, got {n}")
+    # the 15 observations in random order; other n cycle through that order (so every block of
+    # 15 keeps the thesis' 5:3:4:3 proportions)
+    order = torch.randperm(len(full), generator=g.g).tolist()
+    plan = [full[order[i % len(full)]] for i in range(len(full) if n is None else n)]
     fields = _scenes.field_positions()
     info, targets = [], []
     for k in plan:
@@ -261,8 +260,8 @@ def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT
     task: ``"tictactoe"`` (15 turns: the 4 sequences of GR 4.6 observed 5, 3, 4 and 3 times, in
         random order) or ``"toolbox"`` (the 3 handover orders of §4.7.2, 40 primitives each).
     seed: random seed (targets, durations, order, noise).
-    n: number of demonstrations (default 15 / 3); tic-tac-toe keeps the 5:3:4:3 proportions
-        cyclically, toolbox cycles through the orders.
+    n: number of demonstrations (default 15 / 3); tic-tac-toe takes them from the shuffled 15
+        observations (cyclically), toolbox cycles through the orders.
     dt: sampling interval (s); noise: standard deviation of the additive sensor noise.
 
     Returns a :class:`~sim.tasks.SegmentationTask` whose ``demos`` are ``(T_i, 9)`` float64,

@@ -190,3 +190,11 @@ def test_plot_cartesian(tennis, tmp_path):
 
     with pytest.raises(DataError):
         plot_cartesian({"bad": [torch.zeros(5, 3, dtype=F64)]}, out)
+
+
+def test_fewer_tictactoe_demos_mix_the_sequences():
+    task = demos.make_demos("tictactoe", seed=0, n=30)
+    counts = Counter(tuple(l) for l in task.true_labels)
+    assert counts == Counter({k: 2 * v for k, v in GR46.items()})
+    small = demos.make_demos("tictactoe", seed=0, n=6)
+    assert len({tuple(l) for l in small.true_labels}) >= 2
