@@ -230,8 +230,12 @@ class Hypergraph:
                                  slice(sa, sb), cs[sstarts] if sb > sa else cs, sstarts,
                                  sstarts.shape[0] == sb - sa, tuple(scc_by_level.get(lv, ())), lv - 1))
         self.levels = tuple(levels)
-        root_levels = level[self.roots]
-        self._roots_by_level = [np.unique(self.roots[root_levels == lv]) for lv in range(1, max_level + 1)]
+        by_level: dict[int, set] = {}
+        for r, lv in zip(self.roots.tolist(), level[self.roots].tolist()):
+            by_level.setdefault(lv, set()).add(r)
+        empty = np.zeros(0, dtype=np.int64)
+        self._roots_by_level = [np.array(sorted(by_level[lv]), dtype=np.int64) if lv in by_level else empty
+                                for lv in range(1, max_level + 1)]
 
     # -- weights -------------------------------------------------------------------------------
     def edge_weights(self, log_probs: np.ndarray) -> np.ndarray:
