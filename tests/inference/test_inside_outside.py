@@ -74,10 +74,18 @@ def test_likelihood_never_decreases_on_random_grammars():
     assert checked >= 15  # most runs actually moved
 
 
-def test_one_em_step_equals_normalised_expected_counts():
+CYCLIC = Grammar.from_text("""
+S -> A B (0.4) | A (0.3) | a (0.3)
+A -> B (0.3) | S (0.2) | a A (0.2) | a (0.3)
+B -> S (0.25) | b (0.5) | A b (0.25)
+""")
+
+
+@pytest.mark.parametrize("truth", [LONG, CYCLIC], ids=["long-rhs", "unit-cycles"])
+def test_one_em_step_equals_normalised_expected_counts(truth):
     rng = random.Random(1)
-    corpus, _ = sampled_corpus(LONG, 30, seed=3)
-    start = perturbed(LONG, rng)
+    corpus, _ = sampled_corpus(truth, 30, seed=3)
+    start = perturbed(truth, rng)
     counts = sum(earley(start, s).expected_counts() for s in corpus)
     lhs = start.lhs_tensor()
     totals = torch.zeros(len(start.nonterminals), dtype=torch.float64).index_add_(0, lhs, counts)
