@@ -50,7 +50,7 @@ def shape_figures(demos, promp, n_basis: int = N_BASIS) -> dict:
     }
 
 
-def plot_shapes(fits: dict, path) -> None:
+def plot_shapes(fits: dict, path, dpi: int = 110) -> None:
     """Figure: per shape, the 2-D demos with the ProMP mean, samples and a conditioned mean,
     and x(z), y(z) with the mean +- 2 std band over the demonstrations."""
     import matplotlib
@@ -93,7 +93,7 @@ def plot_shapes(fits: dict, path) -> None:
             if row == 0 and j == 0:
                 ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
 
