@@ -178,3 +178,11 @@ def test_plot(tmp_path):
     out = tmp_path / "map.png"
     collision.plot_collision_map(torch.eye(9, dtype=torch.bool), out)
     assert out.stat().st_size > 1000
+
+
+def test_capsule_map_never_misses_a_pybullet_collision(cmap_data):
+    full = collision.collision_map(method="pybullet", n_steps=STEPS, cache=False)
+    caps = collision.collision_map(method="capsules", n_steps=STEPS, cache=False)
+    exact = torch.tensor(cmap_data[0]["collision_map"])  # method="exact"
+    assert not (full & ~caps).any()  # conservative: every pybullet collision is a capsule collision
+    assert torch.equal(exact, full)  # the capsule filter + pybullet gives exactly the pybullet map
