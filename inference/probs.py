@@ -18,7 +18,8 @@ Algorithm (``method="probs"``)::
     start:  α = the prior marginals of eq. 3.8 (every segment, short and long, weighted by how
             probable it is before seeing the data); or, with ``init="over-segmentation"``,
             α = 1 on the over-segmentation (every candidate a transition), 0 elsewhere
-    M-step: G-means on W (weighted by α) → K, labels; weighted EM-GMM on (W, α) → Θ
+    M-step: prior start: one primitive fitted to all (W, α); over-segmentation start: G-means
+            on W[over-segmentation] → K, labels, then the weighted EM-GMM on (W, α) → Θ
     repeat: E-step α, MAP, log-likelihood under Θ
             M-step: G-means on W[MAP segments], warm-started from the MAP primitive labels
                     (so K changes only when a cluster empties or fails the normality test),
@@ -371,19 +372,20 @@ class ProbS:
                 map_labels: torch.Tensor | None, basis, floor, generator):
         """G-means on the MAP segments (warm-started), then the weighted EM-GMM on all segments.
 
-        ``map_rows=None``: G-means runs on all segments with weights α (those above 1e-3 of
-        the largest), for the ``init="prior"`` start where no segmentation is preferred yet.
+        ``map_rows=None`` (the ``init="prior"`` start, where no segmentation is preferred yet):
+        a single primitive is fitted to all segments weighted by α — G-means starts from one
+        cluster too — and the following M-steps split it where the MAP segments are not Gaussian.
         """
         w = alpha.clamp_min(0)
-        gm_weights = None
-        if map_rows is None:
-            map_rows = torch.nonzero(w > 1e-3 * w.max()).flatten()
-            gm_weights = w[map_rows]
-        Wm = data.W[map_rows]
-        gm = gmeans(Wm, gm_weights, alpha=self.gmeans_alpha, init_labels=map_labels, max_k=self.max_primitives,
-                    generator=generator)
         labels = torch.full((data.W.shape[0],), -1, dtype=torch.long)
-        labels[map_rows] = gm.labels
+        if map_rows is None:
+            # the prior start: one primitive for all segments; G-means splits it from the next M-step on
+            map_rows = torch.nonzero(w > 1e-3 * w.max()).flatten()
+            labels[map_rows] = 0
+        else:
+            gm = gmeans(data.W[map_rows], alpha=self.gmeans_alpha, init_labels=map_labels,
+                        max_k=self.max_primitives, generator=generator)
+            labels[map_rows] = gm.labels
         lab_w = w.clone()
         lab_w[map_rows] = lab_w[map_rows].clamp_min(1e-3)  # MAP segments always seed their cluster
         fit = fit_weighted_gmm(data.W, lab_w, labels=labels, cov_reg=self.cov_reg, max_iter=self.gmm_iter)

@@ -67,7 +67,7 @@ def test_projections_match_a_per_segment_loop():
 def test_e_step_is_the_segmented_trajectory_posterior():
     demos, cands, _ = _toy()
     graphs = _graphs(demos, cands)
-    algo = ProbS("em-gmm", n_basis=6)
+    algo = ProbS("em-gmm", n_basis=6, temperature=1.0)
     lib = algo.fit(demos, graphs).library
     alphas, maps, ll = algo._e_step(demos, graphs, lib, None)
     ref_ll = 0.0
