@@ -159,10 +159,10 @@ def test_cache_is_used_and_keyed(cmap_data):
 
 def test_corrupt_cache_is_recomputed(tmp_path, monkeypatch):
     monkeypatch.setenv("PGM_CACHE_DIR", str(tmp_path))
-    a = collision.collision_data(n_steps=3, method="capsules")
+    a = collision.collision_data(n_steps=STEPS, method="capsules")
     path = next(tmp_path.glob("collision-*.json"))
     path.write_text("{not json")
-    b = collision.collision_data(n_steps=3, method="capsules")
+    b = collision.collision_data(n_steps=STEPS, method="capsules")
     assert not b["cached"] and b["collision_map"] == a["collision_map"]
     assert json.loads(path.read_text())["collision_map"] == a["collision_map"]
 
