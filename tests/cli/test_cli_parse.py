@@ -142,3 +142,24 @@ def test_demo_stage_quick(capsys, tmp_path):
     assert res["P(pick_far close place_left open home | GR 4.7) (thesis 0.282)"] == 0.282
     errors = [v for k, v in res.items() if "max |p_fit - p_true|" in k]
     assert len(errors) == 3 and max(errors) < 0.08
+
+
+def test_tree_plot_draws_figure_4_7_elements(tmp_path):
+    from matplotlib.patches import Circle, Rectangle
+
+    from pgm.parse import earley
+    from pgm.treeplot import plot_tree
+
+    g = Grammar.from_text(GR47)
+    tree, _ = earley(g, "pick_far close place_left open home".split()).viterbi()
+    fig = plot_tree(tree, g, path=tmp_path / "t.png")
+    ax = fig.axes[0]
+    squares = [p for p in ax.patches if isinstance(p, Rectangle) and p.get_linestyle() in ("-", "solid")]
+    dashed = [p for p in ax.patches if isinstance(p, Rectangle) and p.get_linestyle() in ("--", "dashed")]
+    circles = [p for p in ax.patches if isinstance(p, Circle)]
+    assert len(squares) == len(tree) == 4          # one square per nonterminal
+    assert len(dashed) == 4                         # one dashed box per production used
+    assert len(circles) == 2 * len(tree.leaves())   # terminals in the tree and in the sequence
+    texts = {t.get_text() for t in ax.texts}
+    assert {"0.60", "0.47", "1.00"} <= texts and {"MOVE", "TO", "LEFT"} <= texts
+    assert ax.lines  # the solid separating line
