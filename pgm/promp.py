@@ -599,9 +599,19 @@ class ProMP:
         """Mean trajectory on linspace(0, 1, T): (T, D)."""
         return self.mean_at(self._grid(T))
 
-    def std(self, T: int) -> torch.Tensor:
-        """Per-step marginal standard deviation (observation noise included): (T, D)."""
-        return self.cov_at(self._grid(T)).diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    def std(self, T: int, observation_noise: bool = False) -> torch.Tensor:
+        """Per-step standard deviation of the trajectory on linspace(0, 1, T): (T, D).
+
+        By default that of the movement Phi_t w itself, sqrt(diag(Phi_t Sigma_w Phi_t^T)) --
+        the spread of the demonstrations the ProMP describes, which a via-point collapses to
+        zero (:meth:`condition`).  With ``observation_noise=True`` the noise obs_cov of eq. 2.1
+        is added (the marginal :meth:`cov_at` uses for the likelihoods).  Matches
+        :meth:`sample` with the same ``observation_noise``.
+        """
+        cov = self._features_cov(self.basis.basis(self._grid(T)))
+        if observation_noise:
+            cov = cov + self.obs_cov
+        return cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
 
     # ---- sampling ----------------------------------------------------------------------------
 
@@ -612,11 +622,11 @@ class ProMP:
         return self.mean_w + eps @ L.T
 
     def sample(self, n: int, T: int, generator: torch.Generator | None = None,
-               observation_noise: bool = True) -> torch.Tensor:
-        """n trajectories of T samples from the generative model (eq. 2.1, 2.4): (n, T, D).
+               observation_noise: bool = False) -> torch.Tensor:
+        """n trajectories of T samples, tau = Phi w with w ~ N(mean_w, cov_w) (eq. 2.4): (n, T, D).
 
-        With ``observation_noise`` the samples include eps_t ~ N(0, obs_cov), so their
-        moments match :meth:`mean` and :meth:`std`.
+        With ``observation_noise=True`` the noise eps_t ~ N(0, obs_cov) of eq. 2.1 is added.
+        Their moments match :meth:`mean` and :meth:`std` with the same ``observation_noise``.
         """
         z = self._grid(T)
         w = self.sample_weights(n, generator).reshape(int(n), self.n_dof, self.n_basis)

@@ -141,13 +141,14 @@ def assert_discrete_gof(samples: Iterable[Hashable], probs: Mapping[Hashable, fl
     return pval
 
 
-def promp_moment_zscores(promp, samples: torch.Tensor, observation_noise: bool = True):
+def promp_moment_zscores(promp, samples: torch.Tensor, observation_noise: bool = False):
     """z-scores of the per-step sample mean and variance of ProMP samples.
 
     ``samples`` (n, T, D) are supposed to come from ``promp`` on linspace(0, 1, T).  Returns
     ``(z_mean, z_var)``, both (T, D): ``z_mean = (mean - mu) / (sigma / sqrt(n))`` and
     ``z_var = (s^2 / sigma^2 - 1) / sqrt(2 / (n - 1))`` (the standardised chi-square of a
-    Gaussian sample variance).  With ``observation_noise=False`` sigma excludes obs_cov.
+    Gaussian sample variance).  sigma is :meth:`ProMP.std` with the same ``observation_noise``
+    as the sampler (default False, like :meth:`ProMP.sample`).
     """
     x = torch.as_tensor(samples, dtype=torch.float64)
     if x.ndim != 3 or x.shape[-1] != promp.n_dof:
@@ -156,19 +157,21 @@ def promp_moment_zscores(promp, samples: torch.Tensor, observation_noise: bool =
     if n < 10:
         raise ValueError("moment checks need at least 10 samples")
     mu = promp.mean(T)
-    z = torch.linspace(0.0, 1.0, T, dtype=torch.float64)
-    cov = promp.cov_at(z) if observation_noise else promp.cov_at(z) - promp.obs_cov
-    var = cov.diagonal(dim1=-2, dim2=-1)
-    if bool((var <= 0).any()):
-        raise ValueError("the ProMP has zero variance at some step; moment z-scores are undefined")
-    z_mean = (x.mean(0) - mu) / (var / n).sqrt()
+    var = promp.std(T, observation_noise=observation_noise) ** 2
+    if not float(var.max()) > 0:
+        raise ValueError("the ProMP has zero variance everywhere; moment z-scores are undefined")
+    # steps pinned by a via-point have (numerically) zero variance: no variance test there,
+    # and the mean is compared on the scale of 1e-5 of the largest standard deviation
+    floor = 1e-10 * var.max()
+    pinned = var < floor
+    z_mean = (x.mean(0) - mu) / (var.clamp_min(floor) / n).sqrt()
     s2 = x.var(0, unbiased=True)
-    z_var = (s2 / var - 1.0) / math.sqrt(2.0 / (n - 1))
+    z_var = torch.where(pinned, torch.zeros_like(s2), (s2 / var.clamp_min(floor) - 1.0) / math.sqrt(2.0 / (n - 1)))
     return z_mean, z_var
 
 
 def assert_promp_moments(promp, samples: torch.Tensor, failure_rate: float = 1e-3,
-                         observation_noise: bool = True) -> dict:
+                         observation_noise: bool = False) -> dict:
     """Assert that ProMP samples (n, T, D) have the analytic per-step mean and std.
 
     Each of the 2*T*D z-scores of :func:`promp_moment_zscores` must stay below the two-sided

@@ -175,11 +175,16 @@ def test_sample_moments_match_analytic_mean_and_std():
     samples = p.sample(4000, 25, generator=torch.Generator().manual_seed(7))
     assert samples.shape == (4000, 25, 2) and samples.dtype == F64
     assert_promp_moments(p, samples)
-    # without observation noise the samples lie in the span of the basis
-    clean = p.sample(4000, 25, generator=torch.Generator().manual_seed(8), observation_noise=False)
-    assert_promp_moments(p, clean, observation_noise=False)
+    assert torch.allclose(p.std(25), (p.cov_at(torch.linspace(0, 1, 25, dtype=F64)) - p.obs_cov)
+                          .diagonal(dim1=-2, dim2=-1).sqrt(), atol=1e-12)
+    # with observation noise (eq. 2.1) the samples spread more, and std(T, True) says so
+    noisy = p.sample(4000, 25, generator=torch.Generator().manual_seed(8), observation_noise=True)
+    assert_promp_moments(p, noisy, observation_noise=True)
     with pytest.raises(AssertionError):
-        assert_promp_moments(p, clean)  # analytic std with noise is larger: the check sees it
+        assert_promp_moments(p, noisy)  # the noise-free std is smaller: the check sees it
+    # a conditioned ProMP: pinned steps are skipped by the variance test, the rest is checked
+    c = p.condition([0.0, 1.0], torch.zeros(2, 2, dtype=F64))
+    assert_promp_moments(c, c.sample(4000, 25, generator=torch.Generator().manual_seed(9)))
 
 
 # ---------------------------------------------------------------------------------- conditioning
@@ -191,6 +196,9 @@ def test_conditioned_promp_passes_through_via_points():
     c = p.condition(t, y)
     assert isinstance(c, ProMP) and c is not p
     assert torch.allclose(c.mean_at(t), y, atol=1e-6)
+    T = 11  # t = 0, 0.4, 1 lie on linspace(0, 1, 11)
+    assert (c.std(T)[[0, 4, 10]] < 1e-5 * p.std(T)[[0, 4, 10]]).all()
+    assert torch.allclose(c.mean(T)[[0, 4, 10]], y, atol=1e-6)
     weight_var = (c.cov_at(t) - c.obs_cov).diagonal(dim1=-2, dim2=-1)
     prior_var = (p.cov_at(t) - p.obs_cov).diagonal(dim1=-2, dim2=-1)
     assert (weight_var.abs() < 1e-6 * prior_var).all()
