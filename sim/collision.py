@@ -33,6 +33,7 @@ from pgm.errors import ConfigError
 
 from . import robots as _robots
 from . import scenes as _scenes
+from .demos import min_jerk
 
 DTYPE = torch.float64
 DEFAULT_MARGIN = 0.01  # metres
@@ -41,7 +42,7 @@ GRIPPER_YAW = math.pi / 2  # tool x along world y: the hand's long side points a
 _GEOMETRY_VERSION = 3  # bump when the cell, the motions or the capsule model change
 
 __all__ = ["segment_distance", "panda_capsules", "capsule_points", "arm_distance", "reach_paths",
-           "pair_distances", "collision_map", "plot_collision_map", "cache_dir", "min_jerk"]
+           "pair_distances", "collision_data", "collision_map", "plot_collision_map", "cache_dir"]
 
 
 # ---------------------------------------------------------------------------- geometry
@@ -200,11 +201,6 @@ def arm_distance(robot_a: _robots.Robot, qa: torch.Tensor, robot_b: _robots.Robo
 
 
 # ---------------------------------------------------------------------------- motions
-def min_jerk(s: torch.Tensor) -> torch.Tensor:
-    """Minimum-jerk time scaling ``10 s³ − 15 s⁴ + 6 s⁵`` of a phase ``s`` in [0, 1]."""
-    return s**3 * (10 - 15 * s + 6 * s**2)
-
-
 def reach_keyframes(robot: _robots.Robot, targets: torch.Tensor, approach: float = _scenes.APPROACH_HEIGHT) -> tuple[torch.Tensor, torch.Tensor]:
     """IK key configurations for reaching ``targets (F, 3)`` from above with the gripper pointing
     down: ``(approach_q (F, n), grasp_q (F, n))``."""
@@ -223,8 +219,8 @@ def reach_paths(robot: _robots.Robot, targets: torch.Tensor, n_steps: int = DEFA
     home = robot.rest if home is None else home
     q_above, q_grasp = reach_keyframes(robot, targets)
     s = torch.linspace(0, 2, n_steps, dtype=DTYPE)
-    first = min_jerk(s.clamp(max=1.0)).view(1, -1, 1)
-    second = min_jerk((s - 1).clamp(min=0.0)).view(1, -1, 1)
+    first = min_jerk(s).view(1, -1, 1)  # min_jerk clamps its phase to [0, 1]
+    second = min_jerk(s - 1).view(1, -1, 1)
     return home + first * (q_above - home).unsqueeze(1) + second * (q_grasp - q_above).unsqueeze(1)
 
 
