@@ -524,18 +524,18 @@ class ProMP:
         return cls(basis, mean, cov, _as_cov(obs_cov, d, "obs_cov"))
 
     @classmethod
-    def fit(cls, trajectories, n_basis: int | None = 10, basis="rbf", ridge: float = 1e-6,
+    def fit(cls, trajectories, n_basis: int | None = None, basis="rbf", ridge: float = 1e-6,
             cov_reg: float = 1e-6, obs_noise=None, weights=None) -> "ProMP":
         """Fit a ProMP to demonstrations of any durations.
 
-        Args: ``trajectories`` list of (T_i, D) tensors; ``n_basis`` B; ``basis`` 'rbf',
-        'vonmises' or a :class:`Basis`; ``ridge`` of the projection (eq. 2.3); ``cov_reg``
+        Args: ``trajectories`` list of (T_i, D) tensors; ``n_basis`` B (default 10 for a named
+        basis, or the given Basis object's); ``basis`` 'rbf', 'vonmises' or a :class:`Basis`; ``ridge`` of the projection (eq. 2.3); ``cov_reg``
         added to the weight covariance; ``obs_noise`` None (estimated: the weighted mean
         squared ridge residual per DoF, diagonal), a float variance or a (D, D) matrix;
         ``weights`` optional (N,) per-trajectory weights.
         """
-        if isinstance(basis, Basis) and n_basis == 10 and basis.n_basis != 10:
-            n_basis = None  # the default n_basis does not override an explicit basis object
+        if n_basis is None and not isinstance(basis, Basis):
+            n_basis = 10
         bas = make_basis(basis, n_basis)
         if isinstance(trajectories, torch.Tensor) and trajectories.ndim == 3:
             trajectories = list(trajectories)
