@@ -410,6 +410,18 @@ def policy_gradient(par: Parametrisation, probs: torch.Tensor, rollout: Rollout,
     return log_policy_gradient(par, probs, w / n)
 
 
+def _kl_clip(par: Parametrisation, probs: torch.Tensor, delta: torch.Tensor, max_kl: float) -> torch.Tensor:
+    """Scale each nonterminal's step so that ½ Δθᵀ F_cat Δθ ≤ max_kl, with
+    Δθᵀ F_cat Δθ = Σ_i Δθ_i²/θ_i + (Σ_i Δθ_i)²/θ_last (the categorical Fisher, §5.1 coordinates)."""
+    N = par.last.numel()
+    batch = delta.shape[:-1]
+    quad = torch.zeros(*batch, N, dtype=DTYPE).index_add(-1, par.param_nt, delta ** 2 / probs[..., par.free])
+    tot = torch.zeros(*batch, N, dtype=DTYPE).index_add(-1, par.param_nt, delta)
+    kl = 0.5 * (quad + tot ** 2 / probs[..., par.last])
+    scale = torch.where(kl > max_kl, torch.sqrt(max_kl / kl.clamp(min=1e-300)), torch.ones_like(kl))
+    return delta * scale[..., par.param_nt]
+
+
 @dataclass(frozen=True)
 class NPGResult:
     """Learned probabilities ``probs (K, P)`` (one row per trial) and the per-iteration history:
@@ -439,7 +451,11 @@ class NPG:
     c̄ + (κ/n)·p): a nonterminal seen v times in the batch then moves v/(v + κ) of its natural
     gradient step, so one noisy visit cannot make a rare state's choice deterministic, and every
     block is invertible.  ``normalize`` divides the advantages by the trial's return standard
-    deviation (scale-free learning rates).  Defaults reproduce the thesis' estimator."""
+    deviation (scale-free learning rates).  ``max_kl`` caps, per nonterminal and iteration, the
+    KL divergence between its old and new production distribution (to second order,
+    ½ Δθᵀ F_cat Δθ) by shrinking that nonterminal's step — a trust region that keeps a
+    frequently visited early choice (e.g. tic-tac-toe's opening) from committing before the
+    later choices it depends on have been learned.  Defaults reproduce the thesis' estimator."""
 
     iterations: int = 100
     samples: int = 500
@@ -453,6 +469,7 @@ class NPG:
     learning_rate: float | None = None  # constant rate instead of Rprop (REINFORCE)
     prior_visits: float = 0.0
     normalize: bool = False
+    max_kl: float | None = None
 
     def _check(self):
         for name in ("iterations", "samples", "trials"):
@@ -508,6 +525,8 @@ class NPG:
                 delta = self.learning_rate * d
             else:
                 delta, state = self.rprop.step(state, d)
+            if self.max_kl is not None:
+                delta = _kl_clip(par, p, delta, self.max_kl)
             theta = par.theta(p) + delta
             p = project_to_simplex(par, par.probs(theta), self.min_prob)
         if self.record_params:

@@ -137,7 +137,7 @@ class AnbnTask:
         K = probs.shape[0]
         H = self.horizon
         per = probs.to(DTYPE).repeat_interleave(n * H, dim=0)
-        batch = sample(g, K * n * H, probs=per, generator=generator, max_depth=self.max_depth)
+        batch = sample(g, K * n * H, probs=per, generator=generator, max_depth=self.max_depth, on_limit="truncate")
         c = g.terminal_index["c"]
         sent = batch.sentences
         n_c = ((sent == c) & (sent >= 0)).sum(-1)

@@ -18,7 +18,7 @@ TASKS = ("anbn", "tictactoe", "cleaning")
 # iterations, samples, trials (cleaning: iterations per curriculum stage, samples per board)
 DEFAULTS = {"anbn": (100, 500, 50), "tictactoe": (150, 100, 10), "cleaning": (25, 4, 1)}
 # Rprop initial rates for NPG, constant rates for REINFORCE
-NPG_RATE = {"anbn": 0.05, "tictactoe": 1.0, "cleaning": 0.5}
+NPG_RATE = {"anbn": 0.2, "tictactoe": 1.0, "cleaning": 0.5}
 REINFORCE_RATE = {"anbn": 2e-3, "tictactoe": 2e-2, "cleaning": 2e-2}
 
 
@@ -40,8 +40,11 @@ def _method(task: str, method: str, iterations: int, samples: int, trials: int, 
     from pgm.errors import ConfigError
 
     if method == "npg":
+        if task == "tictactoe":  # trust region per state: the opening must not commit first
+            return NPG(iterations=iterations, samples=samples, trials=trials, record_params=record,
+                       rprop=Rprop(rate_init=NPG_RATE[task], rate_max=2.0), min_prob=1e-4, max_kl=0.3)
         return NPG(iterations=iterations, samples=samples, trials=trials, record_params=record,
-                   rprop=Rprop(rate_init=NPG_RATE[task], rate_max=2.0 if task == "tictactoe" else 1.0))
+                   rprop=Rprop(rate_init=NPG_RATE[task], rate_max=1.0))
     if method == "reinforce":
         return Reinforce(iterations=iterations, samples=samples, trials=trials, record_params=record,
                          learning_rate=REINFORCE_RATE[task])

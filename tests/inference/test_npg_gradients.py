@@ -185,3 +185,19 @@ def test_sherman_morrison_natural_gradient_matches_block_solve(g):
         ref = natural_gradient(par, grad, -log_policy_hessian(par, p, counts), damping)
         got = natural_gradient_counts(par, p, counts, grad, damping)
         assert torch.allclose(got, ref, atol=1e-9, rtol=1e-9)
+
+
+def test_kl_clip_bounds_the_per_nonterminal_step(g):
+    from inference.npg import _kl_clip
+    par = Parametrisation(g)
+    p = g.prob_tensor()
+    delta = torch.tensor([0.2, -0.1, 0.2, 0.1, -0.3], dtype=torch.float64)
+    out = _kl_clip(par, p, delta, 0.01)
+    q = par.probs(par.theta(p) + out)
+    for a in range(len(g.nonterminals)):
+        idx = par.nt_prods[a][par.nt_prods[a] >= 0]
+        # second-order KL ≈ ½ Σ (Δp)²/p over all productions of the nonterminal
+        kl2 = 0.5 * ((q[idx] - p[idx]) ** 2 / p[idx]).sum()
+        assert kl2 <= 0.01 + 1e-12
+    small = delta * 1e-3
+    assert torch.equal(_kl_clip(par, p, small, 0.01), small)
