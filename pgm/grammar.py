@@ -13,6 +13,7 @@ The first rule's left side is the start symbol.  Probabilities may use exponents
 share the remaining mass of their left side uniformly; a left side whose probabilities do not
 sum to one (±1e-6) is an error naming the line.  A line that starts with ``|`` continues the
 previous rule.  Arrows may be written ``->`` or ``→``; probabilities ``[p]`` or ``(p)``.
+NLTK's ``%start SYMBOL`` directive names the start symbol explicitly.
 """
 
 from __future__ import annotations
@@ -249,9 +250,20 @@ class Grammar:
         entries: list[tuple[str, tuple[str, ...], float | None, int]] = []
         quoted: set[str] = set()
         current: str | None = None
+        start_directive: tuple[str, int] | None = None
         for lineno, raw in enumerate(text.splitlines(), start=1):
             line = _strip_comment(raw).strip()
             if not line:
+                continue
+            if line.startswith("%"):
+                # NLTK's directive: ``%start SYMBOL`` names the start symbol.
+                parts = line.split()
+                if parts[0] != "%start" or len(parts) != 2:
+                    raise GrammarError(f"unknown directive {line!r} (only '%start SYMBOL' is supported)",
+                                       line=lineno, source=source)
+                if start_directive is not None:
+                    raise GrammarError("a second %start directive", line=lineno, source=source)
+                start_directive = (parts[1], lineno)
                 continue
             tokens = _tokenize(line, lineno, source)
             if tokens[0][0] == "bar":
@@ -330,7 +342,13 @@ class Grammar:
                 if entries[i][2] is not None:
                     probs[i] = float(entries[i][2])
         prods = [Production(lhs, rhs, p) for (lhs, rhs, _, _), p in zip(entries, probs)]
-        return cls(prods, entries[0][0], source=source, lines=first_line, terminal_hint=quoted)
+        start = entries[0][0]
+        if start_directive is not None:
+            start = start_directive[0]
+            if start not in first_line:
+                raise GrammarError(f"%start symbol {start!r} has no production", line=start_directive[1],
+                                   source=source)
+        return cls(prods, start, source=source, lines=first_line, terminal_hint=quoted)
 
     fromstring = from_text
 

@@ -261,3 +261,24 @@ def test_derivation_errors():
         derivation_from_tree(g, Tree.from_string("(START (A z))"))
     with pytest.raises(DataError, match="not complete"):
         derivation_from_tree(g, Tree("START", ("A",)))
+
+
+def test_nltk_start_directive_sets_the_start_symbol_and_matches_nltk():
+    import nltk
+
+    text = "%start S\nNP -> 'a' [0.5] | 'b' [0.5]\nS -> NP VP [1.0]\nVP -> 'c' [1.0]\n"
+    g = Grammar.from_text(text)
+    assert g.start == str(nltk.PCFG.fromstring(text).start()) == "S"
+    assert g.nonterminals[0] == "S"
+    assert Grammar.from_text(g.to_text()) == g
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("%start\nS -> a [1.0]", "directive"),
+    ("%foo S\nS -> a [1.0]", "directive"),
+    ("%start X\nS -> a [1.0]", "no production"),
+    ("%start S\n%start S\nS -> a [1.0]", "second %start"),
+])
+def test_bad_directives_name_the_line(text, problem):
+    with pytest.raises(GrammarError, match=problem):
+        Grammar.from_text(text)
