@@ -16,6 +16,7 @@ _EXPORTS = {
     "GrammarScorer": "inference.induction",
     "NPG": "inference.npg",
     "Reinforce": "inference.npg",
+    "curriculum": "inference.npg",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
