@@ -264,8 +264,8 @@ def demo_stage(ctx) -> dict:
     """The learning stage of ``pgm demo``: a^n b^n, tic-tac-toe and (not quick) cleaning."""
     quick = ctx.quick
     out = {}
-    a, extra = learn("anbn", iterations=30 if quick else 100, samples=200 if quick else 500,
-                     trials=5 if quick else 50, seed=ctx.seed)
+    a, extra = learn("anbn", iterations=80 if quick else 100, samples=200 if quick else 500,
+                     trials=3 if quick else 50, seed=ctx.seed)
     plot(a, ctx.path("rl-anbn.png"), extra)
     out["anbn expected length (learned / optimum)"] = [round(a["learned"]["expected_length"], 3),
                                                       round(a["reference"]["expected_length"], 3)]
