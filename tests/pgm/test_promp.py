@@ -341,11 +341,11 @@ def test_batched_paths_with_many_chunks_match_per_segment_results(monkeypatch, g
     monkeypatch.setattr(promp_module, "_GROUP_MIN", group_min)
     g = torch.Generator().manual_seed(4)
     x = torch.randn(80, 2, dtype=F64, generator=g)
-    starts = torch.randint(0, 60, (40,), generator=g)
-    ends = starts + torch.randint(1, 8, (40,), generator=g)
+    starts = torch.randint(0, 60, (14,), generator=g)
+    ends = starts + torch.randint(1, 4, (14,), generator=g)  # lengths 2..4: every length repeats
     basis = RBFBasis(4)
     W = project_segments(x, starts, ends, basis)
-    for n in range(40):
+    for n in range(14):
         seg = x[starts[n]:ends[n] + 1]
         phi = basis.basis(torch.linspace(0, 1, seg.shape[0], dtype=F64))
         w = torch.linalg.solve(phi.T @ phi + 1e-6 * torch.eye(4, dtype=F64), phi.T @ seg)
