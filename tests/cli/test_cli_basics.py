@@ -24,15 +24,25 @@ def test_version():
     assert r.stdout.strip() == f"pgm {pgm.__version__}"
 
 
-@pytest.mark.parametrize("args", [("no-such-command",), ("demo", "--no-such-option"), ("--bogus",),
-                                  ("demo", "--seed", "not-a-number")])
-def test_usage_errors_are_one_line_and_exit_2(args):
-    r = _pgm(*args)
+def test_unknown_subcommand_is_one_line_and_exit_2():
+    r = _pgm("no-such-command")
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
     assert "Traceback" not in r.stderr and lines[0].startswith("pgm")
     assert r.stdout == ""
+
+
+@pytest.mark.parametrize("args", [["demo", "--no-such-option"], ["--bogus"], ["demo", "--seed", "not-a-number"]])
+def test_bad_options_are_one_line_and_exit_2(args, capsys):
+    from pgm.cli import main
+
+    assert main(args) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert "Traceback" not in captured.err and lines[0].startswith("pgm")
+    assert captured.out == ""
 
 
 def _check_report(out: Path, stdout: str, expected_modules):
