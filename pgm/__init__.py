@@ -43,6 +43,16 @@ _EXPORTS = {
     "Library": "pgm.promp",
     "project": "pgm.promp",
     "project_segments": "pgm.promp",
+    # data files and built-in data
+    "load_demos": "pgm.io",
+    "save_demos": "pgm.io",
+    "load_sequences": "pgm.io",
+    "save_sequences": "pgm.io",
+    "load_library": "pgm.io",
+    "save_library": "pgm.io",
+    "load_grammar": "pgm.io",
+    "save_grammar": "pgm.io",
+    "lasa_shape": "pgm.datasets",
     # segmentation
     "SegmentGraph": "pgm.segments",
     "Connectivity": "pgm.connectivity",
