@@ -72,7 +72,7 @@ def plot_shapes(fits: dict, path, dpi: int = 110) -> None:
         for s in p.sample(5, T, generator=g, observation_noise=False):
             ax.plot(s[:, 0], s[:, 1], color="tab:blue", lw=0.6, alpha=0.6)
         ax.plot(mean[:, 0], mean[:, 1], color="tab:blue", lw=2, label="ProMP mean")
-        via = mean[T // 2] + torch.tensor([6.0, -6.0], dtype=torch.float64)
+        via = mean[T // 2] + 1.5 * std[T // 2] * torch.tensor([1.0, -1.0], dtype=torch.float64)  # 1.5 std off
         c = p.condition(0.5, via, y_cov=1e-4)
         cm = c.mean(T)
         ax.plot(cm[:, 0], cm[:, 1], "--", color="tab:red", lw=1.5, label="conditioned")
