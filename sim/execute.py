@@ -33,7 +33,8 @@ class ExecutionResult:
     time steps; ``max_tracking_error`` and ``rms_tracking_error`` (rad / m, over all DoFs and
     steps); ``collisions``: contacts of the arm with bodies not in ``allowed`` as dicts
     ``{"step", "body", "link"}`` (first contact per body/link pair); ``object_poses``: final
-    world positions of the scene's bodies; ``frames``: paths of the PNG frames written.
+    world positions of the scene's bodies; ``frames``: paths of the PNG frames written;
+    ``grasps``: ``{"step", "body", "action": "attach" | "release"}`` events.
     """
 
     commanded: torch.Tensor
@@ -43,6 +44,7 @@ class ExecutionResult:
     collisions: list = field(default_factory=list)
     object_poses: dict = field(default_factory=dict)
     frames: list = field(default_factory=list)
+    grasps: list = field(default_factory=list)
 
 
 def conditioned_mean(promp, n_samples: int, start=None, target=None, y_cov=None) -> torch.Tensor:
@@ -84,13 +86,19 @@ def sequence_trajectory(promps, start, targets, n_samples) -> tuple[torch.Tensor
 
 def execute(scene: _scenes.Scene, trajectory, arm: str | None = None, dt: float = 0.02,
             allowed=("stone",), frames_every: int | None = None, frame_dir=None,
-            frame_size=(320, 240), force: float = 200.0) -> ExecutionResult:
+            frame_size=(320, 240), force: float = 200.0, grasp: bool = True,
+            grasp_radius: float = 0.03) -> ExecutionResult:
     """Play a joint trajectory ``(T, n)`` on ``scene``'s arm with position control.
 
     The arm is reset to the first sample, then every ``dt`` seconds the next sample becomes the
     position target and the physics steps at 240 Hz.  Contacts between the arm and bodies whose
     name does not contain one of ``allowed`` are reported as collisions.  With ``frames_every=k``
     every k-th step is rendered into ``frame_dir/frame_XXXX.png``.
+
+    With ``grasp=True`` (arms with fingers) a stone within ``grasp_radius`` of the grasp point is
+    attached to the hand by a fixed constraint when the commanded fingers close (below 75 % of
+    their range), and released when they open again (above 90 %) (friction grasps of small cylinders are unreliable in pybullet), so
+    ``object_poses`` shows where the stones were put.
     """
     p = _scenes._bullet()
 
@@ -118,7 +126,24 @@ def execute(scene: _scenes.Scene, trajectory, arm: str | None = None, dt: float 
         from .render import render, save_png
 
         frame_dir = Path(frame_dir or ".")
+    hand = list(a.robot.hand_dofs)
+    ee = a.link_indices.get(a.robot.ee_link)
+    stone_names = {body: name for name, body in scene.bodies.items() if "stone" in name}
+    held, constraint, grasps = None, None, []
+    if hand:  # hysteresis on the commanded finger opening: closed below 75 %, open above 90 %
+        top = float(a.robot.upper[hand].mean())
+        close_level, open_level = 0.75 * top, 0.9 * top
     for t in range(x.shape[0]):
+        if grasp and hand and ee is not None:
+            width = float(x[t, hand].mean())
+            if held is None and width < close_level:
+                held, constraint = _attach(p, cid, a.body, ee, stone_names, grasp_radius)
+                if held is not None:
+                    grasps.append({"step": t, "body": stone_names[held], "action": "attach"})
+            elif held is not None and width > open_level:
+                p.removeConstraint(constraint, physicsClientId=cid)
+                grasps.append({"step": t, "body": stone_names[held], "action": "release"})
+                held, constraint = None, None
         p.setJointMotorControlArray(a.body, joints, p.POSITION_CONTROL, targetPositions=x[t].tolist(),
                                     forces=[force] * len(joints), physicsClientId=cid)
         for _ in range(substeps):
@@ -139,4 +164,25 @@ def execute(scene: _scenes.Scene, trajectory, arm: str | None = None, dt: float 
     err = (measured - x).abs()
     return ExecutionResult(commanded=x, measured=measured, max_tracking_error=float(err.max()),
                            rms_tracking_error=float(err.pow(2).mean().sqrt()), collisions=collisions,
-                           object_poses=scene.object_poses(), frames=frames)
+                           object_poses=scene.object_poses(), frames=frames, grasps=grasps)
+
+
+def _attach(p, cid, body, link, stones: dict, radius: float):
+    """Fix the stone nearest to the grasp point (within ``radius``) to the hand link."""
+    state = p.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=cid)
+    pos, orn = state[4], state[5]
+    best, best_d = None, radius
+    for stone in stones:
+        spos, _ = p.getBasePositionAndOrientation(stone, physicsClientId=cid)
+        d = sum((u - v) ** 2 for u, v in zip(spos, pos)) ** 0.5
+        if d < best_d:
+            best, best_d = stone, d
+    if best is None:
+        return None, None
+    spos, sorn = p.getBasePositionAndOrientation(best, physicsClientId=cid)
+    inv_pos, inv_orn = p.invertTransform(pos, orn)
+    rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, spos, sorn)
+    c = p.createConstraint(body, link, best, -1, p.JOINT_FIXED, [0, 0, 0], rel_pos, [0, 0, 0],
+                           parentFrameOrientation=rel_orn, physicsClientId=cid)
+    p.changeConstraint(c, maxForce=50, physicsClientId=cid)
+    return best, c
