@@ -39,7 +39,7 @@ Two departures from a literal reading, both measured (README, docs/readme/segmen
   from re-aligned time steps; the segment prior and the mixing weights cannot compete with
   ``n`` counted samples.  The E-step therefore uses ``log p(s | θ_k) / κ`` for α and the MAP
   (a power likelihood), with the temperature κ derived from the data
-  (``temperature="auto"``: the mean number of samples between consecutive candidates, see
+  (``temperature="auto"``: twice the mean number of samples between consecutive candidates, see
   :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
   log-likelihoods are always the untempered exact ``log p(τ | Θ)``.  The segment graphs'
   transition prior ``p_c`` matters with tempering; 0.2 (the CLI default) prefers fewer
@@ -552,16 +552,18 @@ class ProbS:
 
 
 def auto_temperature(graphs) -> float:
-    """The data-derived E-step temperature: the mean number of samples between consecutive
-    candidates (the mean over-segmentation segment length), at least 1.
+    """The data-derived E-step temperature: twice the mean number of samples between
+    consecutive candidates (the mean over-segmentation segment length), at least 1.
 
     The per-time-step likelihood (eq. 3.1) counts every sample as independent evidence, but the
     samples of a smooth movement between two candidate points are strongly correlated; dividing
-    the segment log-likelihoods by this length counts each inter-candidate stretch about once,
-    which keeps the segment priors and mixing weights from being swamped.
+    the segment log-likelihoods by this length counts every other inter-candidate stretch about
+    once, which keeps the segment priors and mixing weights from being swamped.  (Factor 2:
+    measured on the letters and LASA words, 1× still leaves a letter split in two, 2–2.5× finds
+    the letters on both; see the README section.)
     """
     lengths = [g.n_samples / (g.n_candidates + 1) for g in graphs]
-    return max(1.0, sum(lengths) / len(lengths))
+    return max(1.0, 2.0 * sum(lengths) / len(lengths))
 
 
 def _mixture_of(library) -> GaussianMixture:
