@@ -250,7 +250,8 @@ def pair_distances(method: str = "capsules", n_steps: int = DEFAULT_STEPS, pairs
         rs = torch.tensor([p[1] for p in pairs], dtype=torch.long)
     if method == "capsules":
         arms = _scenes.cleaning_robots()
-        d = arm_distance(arms["left"], left_paths[ls], arms["right"], right_paths[rs]).amin(-1)
+        with _robots._few_threads(0):  # a few thousand tiny kernels: one thread is faster
+            d = arm_distance(arms["left"], left_paths[ls], arms["right"], right_paths[rs]).amin(-1)
     elif method == "pybullet":
         d = _pybullet_distances(left_paths, right_paths, ls, rs)
     else:
