@@ -28,7 +28,9 @@ def main():
     from models.anbn import AnbnTask
     from models.tictactoe import TicTacToeTask
 
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    # many small tensor ops: intra-op threads only add synchronisation (measured: 1 thread is
+    # several times faster than 2 on a 2-core machine), so one thread, leaving the other core free
+    torch.set_num_threads(1)
     q = args.quick
     cases = []
 

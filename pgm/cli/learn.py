@@ -165,8 +165,17 @@ def _cleaning(head):
 
 
 def run(args) -> dict:
-    out, extra = learn(args.task, iterations=args.iterations, samples=args.samples, trials=args.trials,
-                       method=args.method, seed=args.seed, desired_length=args.desired_length)
+    import torch
+
+    # The learners run many small tensor ops, where intra-op threads only add synchronisation
+    # (one thread is several times faster than two on a 2-core machine).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        out, extra = learn(args.task, iterations=args.iterations, samples=args.samples, trials=args.trials,
+                           method=args.method, seed=args.seed, desired_length=args.desired_length)
+    finally:
+        torch.set_num_threads(threads)
     if args.plot:
         plot(out, args.plot, extra)
     return out
