@@ -53,9 +53,9 @@ def main():
                           max_evaluations=full).fit(task.sequences)
         t_beam = time.perf_counter() - t1
         cases.append(case(f"{name}: best posterior, beam (width 3, {full} evaluations) vs MH ({full} steps)",
-                          "beam search", math.exp(beam.log_posterior), "MH", math.exp(res.log_posterior),
+                          "beam search", math.exp(beam.log_posterior), "MH", math.exp(res.map.log_posterior),
                           higher_is_better=True, log_posterior_beam=beam.log_posterior,
-                          log_posterior_mh=res.log_posterior, seconds_beam=t_beam, seconds_mh=t_full,
+                          log_posterior_mh=res.map.log_posterior, seconds_beam=t_beam, seconds_mh=t_full,
                           mh_steps_per_second=full / t_full, within_time_budget=t_full < limit,
                           time_budget_s=limit))
     emit("induction", "steps per second / posterior", cases, args)

@@ -143,6 +143,27 @@ def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
     return Grammar([p for p in grammar.productions if p.key in keep], grammar.start, normalize=True)
 
 
+def occam_select(scores: Sequence[Score], window: float) -> Score:
+    """The grammar of minimum description length among ``scores`` whose log posterior lies within
+    ``window`` nats of the best one (Occam's window, Madigan & Raftery 1994).
+
+    ``window = 0`` returns the maximum-a-posteriori grammar.  Ties in description length go to
+    the higher posterior.  The description length is §4.5.1's MDL in bits
+    (:func:`models.grammar_prior.description_length`).  A posterior ratio below e (``window = 1``,
+    Kass & Raftery 1995's "not worth more than a bare mention") does not distinguish two
+    grammars; the smallest of them is the most readable one of equal fit.
+    """
+    from models.grammar_prior import description_length
+
+    if not scores:
+        raise ConfigError("occam_select needs at least one scored grammar")
+    if not window >= 0:
+        raise ConfigError(f"the Occam window must be >= 0 nats, got {window!r}")
+    top = max(s.log_posterior for s in scores)
+    inside = [s for s in scores if s.log_posterior >= top - window]
+    return min(inside, key=lambda s: (round(description_length(s.grammar), 9), -s.log_posterior))
+
+
 def _canon_prod(colour, p: Production):
     return (colour[p.lhs], tuple(("N", colour[s]) if s in colour else ("T", s) for s in p.rhs))
 
@@ -191,7 +212,9 @@ class StepRecord:
 
 @dataclass(frozen=True)
 class InductionResult:
-    """Best grammar found (readable nonterminal names), its scores and the search history."""
+    """The reported grammar (readable nonterminal names; see :func:`occam_select`), its scores and
+    the search history.  ``best_step`` is the step at which the reported grammar was first scored;
+    ``map`` / ``map_step`` the maximum-a-posteriori grammar over the run."""
 
     grammar: Grammar
     log_posterior: float
@@ -203,6 +226,9 @@ class InductionResult:
     history: list = field(default_factory=list)
     initial: Score | None = None
     method: str = "mh"
+    map: Score | None = None          # the maximum-a-posteriori grammar among all scored ones
+    map_step: int = 0
+    occam_window: float = 0.0         # nats; the reported grammar is occam_select(visited, window)
 
 
 def _prepare(sequences) -> list[tuple[str, ...]]:
@@ -245,14 +271,29 @@ class GrammarMH:
         :func:`inference.operators.reverse_log_prob`).  Default ``False`` (the thesis' scoring).
     keep_grammars:
         Store each proposed grammar in the history (needed for plots under other priors).
+    chains:
+        Independent chains of ``steps`` steps each, run one after the other from the initial
+        grammar with one shared score cache; the reported grammar is selected over all of them and
+        the history holds their steps in order (``chains * steps`` records).  Default 1 (the thesis).
+    occam_window:
+        The reported grammar is the one of minimum description length among all scored grammars
+        whose log posterior is within this many nats of the best (:func:`occam_select`); ``0``
+        reports the maximum-a-posteriori grammar.  The MAP grammar is always in
+        ``InductionResult.map``.  Default 1 nat (posterior ratio e).
     """
 
     def __init__(self, prior, *, steps: int = 400, weights: Mapping[str, float] | None = None,
                  connectivity: Connectivity = UNRESTRICTED, temperature=None, likelihood: bool = True,
                  parameters: str = "inside-outside", exact: bool = False, keep_grammars: bool = True,
-                 progress_bar: bool = True):
+                 progress_bar: bool = True, occam_window: float = 1.0, chains: int = 1):
         if int(steps) < 0:
             raise ConfigError("steps must be >= 0")
+        if int(chains) < 1:
+            raise ConfigError("chains must be >= 1")
+        self.chains = int(chains)
+        if not float(occam_window) >= 0:
+            raise ConfigError(f"the Occam window must be >= 0 nats, got {occam_window!r}")
+        self.occam_window = float(occam_window)
         self.prior = prior
         self.steps = int(steps)
         self.weights = dict(weights) if weights is not None else {op: 1.0 for op in OPERATORS}
@@ -290,14 +331,19 @@ class GrammarMH:
         cur = scorer.score(current)
         initial = cur
         best, best_step = self._pruned(scorer, cur), 0
+        visited = {canonical_form(best.grammar)[0]: (best, 0)}
         history: list[StepRecord] = []
         n_acc = 0
-        steps = progress(range(self.steps), total=self.steps, desc="grammar MH") if self.progress_bar else range(self.steps)
-        for i in steps:
+        total = self.steps * self.chains
+        steps = progress(range(total), total=total, desc="grammar MH") if self.progress_bar else range(total)
+        for j in steps:
+            i = j % self.steps
+            if i == 0:
+                cur = initial          # every chain starts from the initial grammar
             t = float(self.temperature(i))
             move, lq_f = propose(cur.grammar, space)
             if move is None:
-                history.append(StepRecord(i + 1, None, False, cur.log_posterior, cur.log_likelihood, cur.log_prior,
+                history.append(StepRecord(j + 1, None, False, cur.log_posterior, cur.log_likelihood, cur.log_prior,
                                           -math.inf, -math.inf, t, None, cur.log_posterior))
                 continue
             new = scorer.score(move.grammar)
@@ -306,17 +352,22 @@ class GrammarMH:
             accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
                 log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
             cand = self._pruned(scorer, new)
+            visited.setdefault(canonical_form(cand.grammar)[0], (cand, j + 1))
             if cand.log_posterior > best.log_posterior:
-                best, best_step = cand, i + 1
+                best, best_step = cand, j + 1
             if accepted:
                 cur = new
                 n_acc += 1
-            history.append(StepRecord(i + 1, move.op, accepted, new.log_posterior, new.log_likelihood,
+            history.append(StepRecord(j + 1, move.op, accepted, new.log_posterior, new.log_likelihood,
                                       new.log_prior, lq_f, lq_r, t,
                                       new.grammar if self.keep_grammars else None, cur.log_posterior))
-        named = readable_names(best.grammar)
-        return InductionResult(named, best.log_posterior, best.log_likelihood, best.log_prior, best_step, n_acc,
-                               self.steps, history, initial, "mh")
+        chosen = occam_select([sc for sc, _ in visited.values()], self.occam_window)
+        named = readable_names(chosen.grammar)
+        return InductionResult(named, chosen.log_posterior, chosen.log_likelihood, chosen.log_prior,
+                               visited[canonical_form(chosen.grammar)[0]][1], n_acc,
+                               total, history, initial, "mh",
+                               Score(readable_names(best.grammar), best.log_likelihood, best.log_prior), best_step,
+                               self.occam_window)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -383,7 +434,8 @@ class BeamSearch:
             if scorer.evaluations >= self.max_evaluations:
                 break
         return InductionResult(readable_names(best.grammar), best.log_posterior, best.log_likelihood,
-                               best.log_prior, best_it, len(history), it, history, s0, "beam")
+                               best.log_prior, best_it, len(history), it, history, s0, "beam",
+                               Score(readable_names(best.grammar), best.log_likelihood, best.log_prior), best_it)
 
 
 def _beam_neighbours(grammar: Grammar, connectivity: Connectivity):

@@ -38,6 +38,7 @@ class InductionTask:
     steps: int
     primitive_connectivity: object = None
     extra: dict = field(default_factory=dict)
+    chains: int = 1
 
 
 TASK_SETTINGS = {
@@ -128,6 +129,11 @@ def register(sub):
     p.add_argument("--t0", type=float, default=0.3, help="initial temperature (default 0.3)")
     p.add_argument("--t-end", type=float, default=0.02, help="final temperature (geometric decay, default 0.02)")
     p.add_argument("--beam-width", type=int, default=3)
+    p.add_argument("--chains", type=int, default=None,
+                   help="independent MH chains of --steps steps each (task default, else 1)")
+    p.add_argument("--occam-window", type=float, default=1.0,
+                   help="report the smallest (MDL) grammar within this many nats of the best posterior "
+                        "(default 1; 0 = the MAP grammar)")
     add_output_options(p, seed=True, plot=True)
     p.set_defaults(run=run, human=human)
     return p
@@ -162,8 +168,11 @@ def _setup(args):
 
 def induce(task: InductionTask, connectivity, *, prior: str = "grammar-poisson", steps: int | None = None,
            method: str = "mh", seed: int = 0, t0: float = 0.3, t_end: float = 0.02, beam_width: int = 3,
-           weights=None):
-    """Run the search on a task; returns ``(InductionResult, prior object)``."""
+           weights=None, chains: int | None = None, occam_window: float = 1.0):
+    """Run the search on a task; returns ``(InductionResult, prior object)``.
+
+    ``chains`` defaults to the task's setting; ``occam_window`` (nats) selects the reported grammar
+    (:func:`inference.induction.occam_select`; 0 = the MAP grammar)."""
     from inference.induction import BeamSearch, GrammarMH, geometric_schedule
     from models.grammar_prior import make_prior
 
@@ -174,7 +183,8 @@ def induce(task: InductionTask, connectivity, *, prior: str = "grammar-poisson",
         raise ConfigError("--steps must be >= 0")
     if method == "mh":
         mh = GrammarMH(pri, steps=n, weights=weights or task.weights, connectivity=connectivity,
-                       temperature=geometric_schedule(t0, t_end, max(n, 1)))
+                       temperature=geometric_schedule(t0, t_end, max(n, 1)),
+                       chains=task.chains if chains is None else chains, occam_window=occam_window)
         return mh.fit(task.sequences, seed=seed), pri
     if method == "beam":
         return BeamSearch(pri, width=beam_width, connectivity=connectivity).fit(task.sequences, seed=seed), pri
@@ -192,6 +202,10 @@ def run(args) -> dict:
         raise ConfigError("--steps must be >= 0")
     if args.beam_width < 1:
         raise ConfigError("--beam-width must be >= 1")
+    if args.chains is not None and args.chains < 1:
+        raise ConfigError("--chains must be >= 1")
+    if not (math.isfinite(args.occam_window) and args.occam_window >= 0):
+        raise ConfigError("--occam-window must be >= 0")
     weights = _parse_weights(args.weights)
     if weights is not None:
         from inference.operators import ProposalSpace
@@ -203,7 +217,7 @@ def run(args) -> dict:
             setattr(task, name, getattr(args, name))
     result, pri = induce(task, conn, prior=args.prior, steps=args.steps, method=args.method, seed=args.seed,
                          t0=args.t0, t_end=args.t_end, beam_width=args.beam_width,
-                         weights=weights)
+                         weights=weights, chains=args.chains, occam_window=args.occam_window)
     if args.plot:
         plot_induction(result, task, args.plot)
     return result_dict(result, args.prior, task)
@@ -227,6 +241,10 @@ def result_dict(result, prior_name: str, task) -> dict:
         "n_sequences": len(task.sequences),
         "n_unique_sequences": len(set(task.sequences)),
         "initial_log_posterior": result.initial.log_posterior if result.initial else None,
+        "occam_window": result.occam_window,
+        "map_grammar": result.map.grammar.to_text() if result.map else None,
+        "map_log_posterior": result.map.log_posterior if result.map else None,
+        "map_step": result.map_step,
         "history": {
             "op": [r.op for r in h],
             "accepted": [r.accepted for r in h],
@@ -238,8 +256,12 @@ def result_dict(result, prior_name: str, task) -> dict:
 
 
 def human(res: dict) -> str:
+    sel = ""
+    if res.get("map_log_posterior") is not None and res["log_posterior"] < res["map_log_posterior"]:
+        sel = (f"; the smallest within {res['occam_window']:g} nats of the MAP grammar's "
+               f"{res['map_log_posterior']:.3f}")
     return (f"best grammar (step {res['best_step']} of {res['steps']}, {res['accepted']} accepted, "
-            f"log posterior {res['log_posterior']:.3f}, prior {res['prior']}):\n{res['pretty']}")
+            f"log posterior {res['log_posterior']:.3f}{sel}, prior {res['prior']}):\n{res['pretty']}")
 
 
 # ---------------------------------------------------------------------------------------------

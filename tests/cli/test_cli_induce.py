@@ -59,6 +59,25 @@ def test_induce_is_reproducible_and_beam_runs(capsys, turns):
     assert res["method"] == "beam" and res["log_posterior"] >= res["initial_log_posterior"]
 
 
+def test_induce_occam_window_and_chains(capsys, turns):
+    from models.grammar_prior import description_length
+
+    m = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "1",
+                           "--occam-window", "0", "--json")[1])
+    assert m["log_posterior"] == pytest.approx(m["map_log_posterior"], abs=1e-12)
+    o = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "1", "--json")[1])
+    assert o["map_log_posterior"] == pytest.approx(m["map_log_posterior"], abs=1e-12)   # same chain
+    assert o["map_log_posterior"] - 1.0 <= o["log_posterior"] <= o["map_log_posterior"]
+    assert (description_length(Grammar.from_text(o["grammar"]))
+            <= description_length(Grammar.from_text(m["grammar"])) + 1e-9)
+    c = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "20", "--chains", "3", "--seed", "1",
+                           "--json")[1])
+    assert c["steps"] == 60 and len(c["history"]["op"]) == 60
+    for bad in (("--chains", "0"), ("--occam-window", "-1")):
+        code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "5", *bad)
+        assert code == 2 and err.strip()
+
+
 @pytest.mark.parametrize("prior", ["mdl", "poisson-mdl", "avg-poisson"])
 def test_induce_other_priors(capsys, turns, prior):
     code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--prior", prior, "--steps", "15", "--json")

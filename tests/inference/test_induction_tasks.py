@@ -87,11 +87,62 @@ def test_worked_check_through_the_scorer():
     assert sc.evaluations == n
 
 
+# A grammar that keeps near/far and left/right *dependent* (F and N are copies with their own
+# parameters): it reaches the upper bounds of both factors of the posterior.
+MEMORISE = Grammar.from_text("""
+START -> pick_far F | pick_near N
+F -> close place_right D | close place_left D
+N -> close place_right D | close place_left D
+D -> open home
+""")
+
+
+def test_the_posterior_mode_of_eq_4_8_does_not_generalise():
+    """Why GR 4.7 is not the MAP grammar: p(G) ≤ max_n Pois(n | η_R) · max_A γ_A (eq. 4.8 is an
+    average of γ times Pois(|R|)/|R|·|R|), and p(D | G) ≤ the empirical distribution's likelihood.
+    MEMORISE attains both bounds, so it is a global maximum of the posterior, 0.091 nats above GR 4.7."""
+    from models.grammar_prior import poisson_log_pmf
+
+    pri = GrammarPoissonPrior(5, 2, 3)
+    sc = GrammarScorer(TTT, pri)
+    m, g47 = sc.score(MEMORISE), sc.score(G47)
+    gamma_max = max(poisson_log_pmf(k, 2) for k in range(1, 6)) + max(poisson_log_pmf(k, 3) for k in range(1, 9))
+    prior_bound = max(poisson_log_pmf(n, 5) for n in range(1, 12)) + gamma_max
+    c = Counter(TTT)
+    lik_bound = sum(n * math.log(n / 15) for n in c.values())
+    assert m.log_prior == pytest.approx(prior_bound, abs=1e-9)
+    assert m.log_likelihood == pytest.approx(lik_bound, abs=1e-6)
+    assert g47.log_likelihood < lik_bound - 0.02 and g47.log_prior < prior_bound - 0.06
+    assert m.log_posterior > g47.log_posterior
+    assert language(MEMORISE) == language(G47) == set(TTT)
+    assert size(MEMORISE) > size(G47)
+
+
+def test_occam_select_picks_the_smallest_grammar_inside_the_window():
+    from inference.induction import occam_select
+    from models.grammar_prior import description_length
+
+    sc = GrammarScorer(TTT, GrammarPoissonPrior(5, 2, 3))
+    flat = Grammar.from_text("START -> P close L open home\nP -> pick_far | pick_near\nL -> place_left | place_right")
+    scores = [sc.score(g) for g in (MEMORISE, G47, flat, least_general_grammar(TTT))]
+    lp = [s.log_posterior for s in scores]
+    assert occam_select(scores, 0.0) is scores[0]                      # the MAP grammar
+    assert occam_select(scores, 0.1) is scores[1]                      # GR 4.7 is 0.09 nats below
+    for w in (0.0, 0.05, 0.1, 0.5, 1.0, 3.0):
+        ch = occam_select(scores, w)
+        inside = [s for s in scores if s.log_posterior >= max(lp) - w]
+        assert ch in inside
+        assert description_length(ch.grammar) == min(description_length(s.grammar) for s in inside)
+    with pytest.raises(Exception):
+        occam_select(scores, -1.0)
+
+
 def test_mh_result_is_consistent_with_its_history():
     res = GrammarMH(GrammarPoissonPrior(5, 2, 3), steps=60).fit(TTT, seed=2)
     assert len(res.history) == 60 and res.steps == 60
     assert res.accepted == sum(r.accepted for r in res.history)
-    assert res.log_posterior >= res.initial.log_posterior
+    assert res.map.log_posterior >= res.initial.log_posterior
+    assert res.map.log_posterior - res.occam_window <= res.log_posterior <= res.map.log_posterior
     assert bool((log_probability(res.grammar, TTT) > -math.inf).all())
     assert res.log_likelihood == pytest.approx(float(log_probability(res.grammar, TTT).sum()), abs=1e-6)
     # the chain's current posterior changes only on accepted steps
@@ -137,9 +188,11 @@ def _task(name):
 def tictactoe_outcome(res, task):
     """``(structural, as_good)`` for one run.
 
-    structural: GR 4.7 up to names, or a grammar of GR 4.7's fit (same likelihood: near/far and
-    left/right chosen independently) with no more symbols that produces exactly the four turns.
-    as_good: produces exactly the four observed turns and scores at least GR 4.7's posterior.
+    structural (the reported, Occam-selected grammar): GR 4.7 up to names, or a grammar of GR 4.7's
+    fit (same likelihood: near/far and left/right chosen independently) with no more symbols that
+    produces exactly the four turns.
+    as_good (the MAP grammar of the run): produces exactly the four observed turns and scores at
+    least GR 4.7's posterior.
     """
     sc = GrammarScorer(task.sequences, GrammarPoissonPrior(5, 2, 3))
     ref = sc.score(G47)
@@ -147,26 +200,31 @@ def tictactoe_outcome(res, task):
     exact = language(g) == set(task.sequences)
     structural = exact and (structure(g).isomorphic(structure(G47))
                             or (abs(res.log_likelihood - ref.log_likelihood) < 1e-6 and size(g) <= size(G47)))
-    as_good = exact and res.log_posterior >= ref.log_posterior - 1e-9
+    m = res.map if res.map is not None else res
+    as_good = language(m.grammar) == set(task.sequences) and m.log_posterior >= ref.log_posterior - 1e-9
     return structural, as_good
 
 
 @pytest.mark.slow
-def test_tictactoe_finds_gr47_or_an_equal_fit_smaller_grammar_in_most_seeds():
+def test_tictactoe_finds_gr47_or_an_equal_fit_smaller_grammar():
     from pgm.cli.induce import induce
 
     task = _task("tictactoe")
     assert len(task.sequences) == 15 and len(set(task.sequences)) == 4
+    bound = GrammarScorer(task.sequences, GrammarPoissonPrior(5, 2, 3)).score(MEMORISE).log_posterior
     outcomes = []
     for seed in range(5):
         res, _ = induce(task, task.primitive_connectivity.connectivity, seed=seed)
+        assert res.map.log_posterior <= bound + 1e-9          # MEMORISE is a global maximum
+        assert res.log_posterior >= res.map.log_posterior - 1.0 - 1e-12   # inside the Occam window
         outcomes.append(tictactoe_outcome(res, task))
-    print("tictactoe (structural, as good as GR 4.7) per seed:", outcomes)
-    # Most runs reach a grammar producing exactly the four turns at least as probable as GR 4.7;
-    # the structural criterion is met less often (measured 2 of 8 seeds, README): the posterior of
-    # eq. 4.8-4.10 ranks several non-generalising grammars above GR 4.7.
+    print("tictactoe (structural, MAP as good as GR 4.7) per seed:", outcomes)
+    # The MAP grammar of most runs produces exactly the four turns and beats GR 4.7's posterior
+    # (the posterior mode does not generalise, test above).  The reported grammar, the smallest
+    # within 1 nat of the MAP, meets the structural criterion in 3 of 8 seeds (README); seeds
+    # 0-4: 2 of 5.  "Most seeds" is not reached.
     assert sum(a for _, a in outcomes) >= 3, outcomes
-    assert sum(s for s, _ in outcomes) >= 1, outcomes
+    assert sum(s for s, _ in outcomes) >= 2, outcomes
 
 
 BOARD = ("take_board", "close_board", "give_board", "open_board", "home")
@@ -200,7 +258,7 @@ def test_gr48_abstracts_the_turns_and_produces_the_simulated_orders():
 @pytest.mark.slow
 def test_toolbox_mh_reaches_at_least_the_posterior_of_gr48():
     """The search half of GR 4.8's claim: under the thesis' score (η = 9, 2, 2, inside-outside
-    parameters) MH reaches a posterior at least as high as GR 4.8's within 400 steps.  (Whether the
+    parameters) MH's MAP grammar reaches a posterior at least as high as GR 4.8's within 400 steps.  (Whether the
     best grammar abstracts both full turns is reported, not asserted: under eq. 4.8–4.10 grammars
     without that abstraction score higher — see docs/readme/induction.md.)"""
     from pgm.cli.induce import induce
@@ -214,4 +272,5 @@ def test_toolbox_mh_reaches_at_least_the_posterior_of_gr48():
         ys = set(yields(res.grammar).values())
         print(f"toolbox seed {seed}: log posterior {res.log_posterior:.3f} (GR 4.8: {ref.log_posterior:.3f}), "
               f"board turn abstracted: {BOARD in ys}, screw turn: {SCREW in ys}")
-        assert res.log_posterior >= ref.log_posterior
+        assert res.map.log_posterior >= ref.log_posterior
+        assert res.log_posterior >= res.map.log_posterior - 1.0 - 1e-12

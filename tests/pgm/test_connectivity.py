@@ -64,7 +64,7 @@ def test_velocity_feature_bounds_the_mean_velocity(library):
 
 
 def _interval(p, which, n_std):
-    m, s = p.mean(50), p.std(50)
+    m, s = p.mean(50), p.std(50, observation_noise=True)   # the marginal of cov_at (interfaces.md)
     row = 0 if which == "start" else -1
     return m[row] - n_std * s[row], m[row] + n_std * s[row]
 
