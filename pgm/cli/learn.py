@@ -19,7 +19,7 @@ TASKS = ("anbn", "tictactoe", "cleaning")
 DEFAULTS = {"anbn": (100, 500, 50), "tictactoe": (150, 100, 10), "cleaning": (25, 4, 1)}
 # Rprop initial rates for NPG, constant rates for REINFORCE
 NPG_RATE = {"anbn": 0.2, "tictactoe": 1.0, "cleaning": 0.5}
-REINFORCE_RATE = {"anbn": 2e-3, "tictactoe": 2e-2, "cleaning": 2e-2}
+REINFORCE_RATE = {"anbn": 1e-2, "tictactoe": 5e-2, "cleaning": 2e-2}
 
 
 def register(sub):
