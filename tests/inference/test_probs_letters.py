@@ -32,7 +32,7 @@ def test_probs_beats_the_em_gmm_baseline_on_letters():
 
 
 def test_probs_segments_real_lasa_words_up_to_translation():
-    task = load_task("lasa", seed=1, n_words=8)
+    task = load_task("lasa", seed=0, n_words=12)
     res, _ = _fit(task, "probs")
     scores = ground_truth_scores(res, task)
     assert scores["boundary_f1"] >= 0.9
