@@ -106,3 +106,17 @@ def test_cleaning_curriculum_learns_collision_free_minimum_plans():
         assert nc == 0
     assert n_free >= 0.995 * len(boards)
     assert n_min >= 0.97 * len(boards)
+
+
+def test_benchmark_script_quick_smoke():
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "npg.py"), "--quick", "--json"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    obj = json.loads(out)
+    assert obj["benchmark"] == "npg" and len(obj["cases"]) == 3
+    assert all(c["ours"]["value"] > 0 and c["ratio"] > 0 for c in obj["cases"])
