@@ -23,6 +23,7 @@ from ..errors import ConfigError, DataError
 from . import add_output_options
 
 METHODS = ("mh", "beam")
+INITS = ("lgg", "beam")
 
 
 @dataclass
@@ -39,13 +40,16 @@ class InductionTask:
     primitive_connectivity: object = None
     extra: dict = field(default_factory=dict)
     chains: int = 1
+    init: str = "lgg"
 
 
 TASK_SETTINGS = {
     "tictactoe": dict(eta_rules=5.0, eta_productions=2.0, eta_length=3.0,
                       weights={"merge": 1.0, "split": 1.0, "chunk": 1.0, "insert": 1.0}, steps=400),
+    # toolbox: MH starts from the beam-search grammar (the plain chain from GR 4.6, init="lgg",
+    # does not abstract the board and screw turns in 400 steps; docs/readme/induction.md)
     "toolbox": dict(eta_rules=9.0, eta_productions=2.0, eta_length=2.0,
-                    weights={"merge": 1.0, "split": 1.0, "chunk": 2.0, "insert": 2.0}, steps=400),
+                    weights={"merge": 1.0, "split": 1.0, "chunk": 2.0, "insert": 2.0}, steps=400, init="beam"),
 }
 
 
@@ -131,6 +135,8 @@ def register(sub):
     p.add_argument("--beam-width", type=int, default=3)
     p.add_argument("--chains", type=int, default=None,
                    help="independent MH chains of --steps steps each (task default, else 1)")
+    p.add_argument("--init", default=None, choices=INITS,
+                   help="MH's initial grammar: lgg (GR 4.6) or beam (the beam-search result); task default, else lgg")
     p.add_argument("--occam-window", type=float, default=1.0,
                    help="report the smallest (MDL) grammar within this many nats of the best posterior "
                         "(default 1; 0 = the MAP grammar)")
@@ -168,10 +174,13 @@ def _setup(args):
 
 def induce(task: InductionTask, connectivity, *, prior: str = "grammar-poisson", steps: int | None = None,
            method: str = "mh", seed: int = 0, t0: float = 0.3, t_end: float = 0.02, beam_width: int = 3,
-           weights=None, chains: int | None = None, occam_window: float = 1.0):
+           weights=None, chains: int | None = None, occam_window: float = 1.0, init: str | None = None):
     """Run the search on a task; returns ``(InductionResult, prior object)``.
 
-    ``chains`` defaults to the task's setting; ``occam_window`` (nats) selects the reported grammar
+    ``chains`` and ``init`` default to the task's settings.  ``init``: ``"lgg"`` starts MH from the
+    least-general grammar (GR 4.6, the thesis); ``"beam"`` first runs the beam-search baseline and
+    starts MH from its grammar (one shared score cache; ``result.initial`` is then the beam's
+    grammar).  ``occam_window`` (nats) selects the reported grammar
     (:func:`inference.induction.occam_select`; 0 = the MAP grammar)."""
     from inference.induction import BeamSearch, GrammarMH, geometric_schedule
     from models.grammar_prior import make_prior
@@ -181,11 +190,19 @@ def induce(task: InductionTask, connectivity, *, prior: str = "grammar-poisson",
     n = task.steps if steps is None else int(steps)
     if n < 0:
         raise ConfigError("--steps must be >= 0")
+    init = task.init if init is None else init
+    if init not in INITS:
+        raise ConfigError(f"unknown initial grammar {init!r} (choose from {', '.join(INITS)})")
     if method == "mh":
         mh = GrammarMH(pri, steps=n, weights=weights or task.weights, connectivity=connectivity,
                        temperature=geometric_schedule(t0, t_end, max(n, 1)),
                        chains=task.chains if chains is None else chains, occam_window=occam_window)
-        return mh.fit(task.sequences, seed=seed), pri
+        scorer = mh.scorer(task.sequences)
+        start = None
+        if init == "beam":
+            start = BeamSearch(pri, width=beam_width, connectivity=connectivity).fit(
+                task.sequences, scorer=scorer).grammar
+        return mh.fit(task.sequences, init=start, seed=seed, scorer=scorer), pri
     if method == "beam":
         return BeamSearch(pri, width=beam_width, connectivity=connectivity).fit(task.sequences, seed=seed), pri
     raise ConfigError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
@@ -217,10 +234,12 @@ def run(args) -> dict:
             setattr(task, name, getattr(args, name))
     result, pri = induce(task, conn, prior=args.prior, steps=args.steps, method=args.method, seed=args.seed,
                          t0=args.t0, t_end=args.t_end, beam_width=args.beam_width,
-                         weights=weights, chains=args.chains, occam_window=args.occam_window)
+                         weights=weights, chains=args.chains, occam_window=args.occam_window, init=args.init)
     if args.plot:
         plot_induction(result, task, args.plot)
-    return result_dict(result, args.prior, task)
+    out = result_dict(result, args.prior, task)
+    out["init"] = (args.init or task.init) if args.method == "mh" else None
+    return out
 
 
 def result_dict(result, prior_name: str, task) -> dict:

@@ -73,6 +73,13 @@ def test_induce_occam_window_and_chains(capsys, turns):
     c = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "20", "--chains", "3", "--seed", "1",
                            "--json")[1])
     assert c["steps"] == 60 and len(c["history"]["op"]) == 60
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "10", "--init", "beam",
+                             "--occam-window", "0", "--json")
+    assert code == 0, err
+    bi = json.loads(out)
+    beam = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--method", "beam", "--json")[1])
+    assert bi["init"] == "beam" and bi["initial_log_posterior"] == pytest.approx(beam["log_posterior"], abs=1e-9)
+    assert bi["log_posterior"] >= beam["log_posterior"] - 1e-9
     for bad in (("--chains", "0"), ("--occam-window", "-1")):
         code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "5", *bad)
         assert code == 2 and err.strip()

@@ -256,21 +256,33 @@ def test_gr48_abstracts_the_turns_and_produces_the_simulated_orders():
 
 
 @pytest.mark.slow
-def test_toolbox_mh_reaches_at_least_the_posterior_of_gr48():
-    """The search half of GR 4.8's claim: under the thesis' score (η = 9, 2, 2, inside-outside
-    parameters) MH's MAP grammar reaches a posterior at least as high as GR 4.8's within 400 steps.  (Whether the
-    best grammar abstracts both full turns is reported, not asserted: under eq. 4.8–4.10 grammars
-    without that abstraction score higher — see docs/readme/induction.md.)"""
+def test_toolbox_abstracts_both_turns_and_beats_gr48():
+    """GR 4.8's claims on the simulated demonstrations (η = 9, 2, 2, inside-outside parameters).
+
+    Plain MH from GR 4.6 (``init="lgg"``, the thesis): its MAP grammar reaches at least GR 4.8's
+    posterior in 400 steps, but does not abstract the turns (measured: board turn 1 of 6 seeds,
+    screw turn 0 of 6; README).  The task default (``init="beam"``: MH from the beam-search grammar)
+    reports a grammar in which nonterminals produce exactly the full board turn and the full
+    screw turn, with a MAP posterior at least GR 4.8's (measured 6 of 6 seeds)."""
     from pgm.cli.induce import induce
 
     task = _task("toolbox")
     assert len(task.sequences) == 3 and all(len(s) == 40 for s in task.sequences)
+    assert task.init == "beam"
     ref = GrammarScorer(task.sequences, GrammarPoissonPrior(9, 2, 2)).score(Grammar.from_text(GR48))
+    conn = task.primitive_connectivity.connectivity
+    plain, _ = induce(task, conn, seed=0, init="lgg")
+    assert plain.map.log_posterior >= ref.log_posterior
+    assert bool((log_probability(plain.grammar, task.sequences) > -math.inf).all())
+    from inference.operators import is_connected
+
     for seed in range(2):
-        res, _ = induce(task, task.primitive_connectivity.connectivity, seed=seed)
-        assert bool((log_probability(res.grammar, task.sequences) > -math.inf).all())
+        res, _ = induce(task, conn, seed=seed)
+        assert language(res.grammar, 40) == set(task.sequences)
+        assert is_connected(res.grammar, conn)
         ys = set(yields(res.grammar).values())
-        print(f"toolbox seed {seed}: log posterior {res.log_posterior:.3f} (GR 4.8: {ref.log_posterior:.3f}), "
-              f"board turn abstracted: {BOARD in ys}, screw turn: {SCREW in ys}")
+        print(f"toolbox seed {seed}: log posterior {res.log_posterior:.3f} (MAP {res.map.log_posterior:.3f}, "
+              f"GR 4.8: {ref.log_posterior:.3f}), board turn abstracted: {BOARD in ys}, screw turn: {SCREW in ys}")
         assert res.map.log_posterior >= ref.log_posterior
         assert res.log_posterior >= res.map.log_posterior - 1.0 - 1e-12
+        assert BOARD in ys and SCREW in ys
