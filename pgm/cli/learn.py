@@ -271,10 +271,21 @@ def plot(result: dict, path, extra: dict | None = None) -> None:
 
 def demo_stage(ctx) -> dict:
     """The learning stage of ``pgm demo``: a^n b^n, tic-tac-toe and (not quick) cleaning."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _demo_stage(ctx)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _demo_stage(ctx) -> dict:
     quick = ctx.quick
     out = {}
     a, extra = learn("anbn", iterations=80 if quick else 100, samples=200 if quick else 500,
-                     trials=3 if quick else 50, seed=ctx.seed)
+                     trials=3 if quick else 10, seed=ctx.seed)
     plot(a, ctx.path("rl-anbn.png"), extra)
     out["anbn expected length (learned / optimum)"] = [round(a["learned"]["expected_length"], 3),
                                                       round(a["reference"]["expected_length"], 3)]
