@@ -18,8 +18,8 @@ def main():
 
     words = WORDS[:4] if args.quick else WORDS
     task = make_task(0, words=words)
-    graphs = [SegmentGraph(x.shape[0], c) for x, c in zip(task.demos, task.candidates)]
-    repeats = 1 if args.quick else 2
+    graphs = [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(task.demos, task.candidates)]
+    repeats = 1  # a full fit takes minutes; one timed run per method
     cases = []
 
     # 1. full ProbS vs the EM-GMM baseline (same data, same defaults)
@@ -35,7 +35,8 @@ def main():
 
     # 2. batched projections of every segment (eq. 3.22) vs one ridge regression per segment
     basis = RBFBasis(15)
-    x, g = task.demos[0], graphs[0]
+    i = max(range(len(graphs)), key=lambda j: graphs[j].n_segments)
+    x, g = task.demos[i], graphs[i]
 
     def loop():
         return torch.stack([project([x[int(s):int(e) + 1]], basis, 1e-4)[0] for s, e in zip(g.starts, g.ends)])
