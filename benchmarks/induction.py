@@ -1,6 +1,7 @@
 """Grammar induction benchmark: MH steps per second with and without the per-structure score
 cache, the thesis' step budgets (tictactoe 400 steps, toolbox 400 steps), and MH against the
-beam-search baseline on the best posterior reached.
+beam-search baseline on the best posterior reached, and the toolbox task default (MH started from the
+beam grammar) against the plain chain.
 
     python benchmarks/induction.py --json [--quick]
 """
@@ -58,6 +59,20 @@ def main():
                           log_posterior_mh=res.map.log_posterior, seconds_beam=t_beam, seconds_mh=t_full,
                           mh_steps_per_second=full / t_full, within_time_budget=t_full < limit,
                           time_budget_s=limit))
+    # the toolbox task default: MH started from the beam-search grammar (pgm.cli.induce.induce)
+    from pgm.cli.induce import induce
+
+    task = load_induction_task("toolbox", seed=0)
+    t1 = time.perf_counter()
+    res_b, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0, init="beam")
+    t_b = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    res_p, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0, init="lgg")
+    t_p = time.perf_counter() - t1
+    cases.append(case(f"toolbox: MAP posterior, MH from GR 4.6 vs beam -> MH ({full} steps, task default)",
+                      "MH from GR 4.6", math.exp(res_p.map.log_posterior), "beam -> MH",
+                      math.exp(res_b.map.log_posterior), higher_is_better=True, seconds_lgg=t_p, seconds_beam_mh=t_b,
+                      within_time_budget=t_b < 120.0, time_budget_s=120.0))
     emit("induction", "steps per second / posterior", cases, args)
 
 

@@ -263,7 +263,8 @@ def test_toolbox_abstracts_both_turns_and_beats_gr48():
     posterior in 400 steps, but does not abstract the turns (measured: board turn 1 of 6 seeds,
     screw turn 0 of 6; README).  The task default (``init="beam"``: MH from the beam-search grammar)
     reports a grammar in which nonterminals produce exactly the full board turn and the full
-    screw turn, with a MAP posterior at least GR 4.8's (measured 6 of 6 seeds)."""
+    screw turn, with a MAP posterior at least GR 4.8's (measured: both turns in 5 of 6 seeds, seeds
+    0-5; seed 3 keeps only the board turn)."""
     from pgm.cli.induce import induce
 
     task = _task("toolbox")
