@@ -277,7 +277,8 @@ def result_dict(result, prior_name: str, task) -> dict:
 def human(res: dict) -> str:
     sel = ""
     if res.get("map_log_posterior") is not None and res["log_posterior"] < res["map_log_posterior"]:
-        sel = (f"; the smallest within {res['occam_window']:g} nats of the MAP grammar's "
+        unit = "nat" if res["occam_window"] == 1 else "nats"
+        sel = (f"; the smallest within {res['occam_window']:g} {unit} of the MAP grammar's "
                f"{res['map_log_posterior']:.3f}")
     return (f"best grammar (step {res['best_step']} of {res['steps']}, {res['accepted']} accepted, "
             f"log posterior {res['log_posterior']:.3f}{sel}, prior {res['prior']}):\n{res['pretty']}")
