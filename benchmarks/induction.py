@@ -73,6 +73,17 @@ def main():
                       "MH from GR 4.6", math.exp(res_p.map.log_posterior), "beam -> MH",
                       math.exp(res_b.map.log_posterior), higher_is_better=True, seconds_lgg=t_p, seconds_beam_mh=t_b,
                       within_time_budget=t_b < 120.0, time_budget_s=120.0))
+    task = load_induction_task("tictactoe", seed=0)
+    t1 = time.perf_counter()
+    res_1, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0, chains=1)
+    t_1 = time.perf_counter() - t1
+    t1 = time.perf_counter()
+    res_8, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0)
+    t_8 = time.perf_counter() - t1
+    cases.append(case(f"tictactoe: MAP posterior, 1 chain vs {task.chains} chains of {full} steps (task default)",
+                      "1 chain", math.exp(res_1.map.log_posterior), f"{task.chains} chains",
+                      math.exp(res_8.map.log_posterior), higher_is_better=True, seconds_1_chain=t_1,
+                      seconds_task_default=t_8, within_time_budget=t_8 < 20.0, time_budget_s=20.0))
     emit("induction", "steps per second / posterior", cases, args)
 
 

@@ -44,8 +44,11 @@ class InductionTask:
 
 
 TASK_SETTINGS = {
+    # tictactoe: 8 independent chains of 400 steps (one score cache): the posterior is flat around
+    # its non-generalising mode, and one chain visits a small grammar of GR 4.7's fit in 3 of 8 seeds
+    # (8 chains: 6 of 8; docs/readme/induction.md)
     "tictactoe": dict(eta_rules=5.0, eta_productions=2.0, eta_length=3.0,
-                      weights={"merge": 1.0, "split": 1.0, "chunk": 1.0, "insert": 1.0}, steps=400),
+                      weights={"merge": 1.0, "split": 1.0, "chunk": 1.0, "insert": 1.0}, steps=400, chains=8),
     # toolbox: MH starts from the beam-search grammar (the plain chain from GR 4.6, init="lgg",
     # does not abstract the board and screw turns in 400 steps; docs/readme/induction.md)
     "toolbox": dict(eta_rules=9.0, eta_productions=2.0, eta_length=2.0,
@@ -359,7 +362,8 @@ def demo_stage(ctx) -> dict:
     pc = task.primitive_connectivity
     from pgm.connectivity import UNRESTRICTED
 
-    result, _ = induce(task, pc.connectivity if pc is not None else UNRESTRICTED, steps=steps, seed=ctx.seed)
+    result, _ = induce(task, pc.connectivity if pc is not None else UNRESTRICTED, steps=steps, seed=ctx.seed,
+                       chains=2 if ctx.quick else None)
     plot_induction(result, task, ctx.path("induction_tictactoe.png"))
     if pc is not None:
         plot_connectivity(pc, ctx.path("induction_connectivity.png"), category="arm")

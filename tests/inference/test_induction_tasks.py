@@ -206,7 +206,7 @@ def tictactoe_outcome(res, task):
 
 
 @pytest.mark.slow
-def test_tictactoe_finds_gr47_or_an_equal_fit_smaller_grammar():
+def test_tictactoe_finds_gr47_or_an_equal_fit_smaller_grammar_in_most_seeds():
     from pgm.cli.induce import induce
 
     task = _task("tictactoe")
@@ -220,11 +220,12 @@ def test_tictactoe_finds_gr47_or_an_equal_fit_smaller_grammar():
         outcomes.append(tictactoe_outcome(res, task))
     print("tictactoe (structural, MAP as good as GR 4.7) per seed:", outcomes)
     # The MAP grammar of most runs produces exactly the four turns and beats GR 4.7's posterior
-    # (the posterior mode does not generalise, test above).  The reported grammar, the smallest
-    # within 1 nat of the MAP, meets the structural criterion in 3 of 8 seeds (README); seeds
-    # 0-4: 2 of 5.  "Most seeds" is not reached.
-    assert sum(a for _, a in outcomes) >= 3, outcomes
-    assert sum(s for s, _ in outcomes) >= 2, outcomes
+    # (the posterior mode does not generalise, test above).  The reported grammar (task default:
+    # 8 chains of 400 steps, the smallest within 1 nat of the MAP) meets the structural criterion
+    # in most seeds (README: 6 of 8 for seeds 0-7; seeds 0-4: 4 of 5).
+    assert task.chains == 8
+    assert sum(a for _, a in outcomes) >= 4, outcomes
+    assert sum(s for s, _ in outcomes) >= 3, outcomes
 
 
 BOARD = ("take_board", "close_board", "give_board", "open_board", "home")
