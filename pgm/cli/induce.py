@@ -330,7 +330,7 @@ def plot_induction(result, task, path) -> None:
     ax.set_xlabel("accepted grammar index")
     ax = fig.add_subplot(gs[:, 1])
     ax.axis("off")
-    ax.set_title(f"best grammar ({task.name}, {result.method}, step {result.best_step})", fontsize=9)
+    ax.set_title(f"reported grammar ({task.name}, {result.method}, step {result.best_step})", fontsize=9)
     ax.text(0, 1, result.grammar.pretty(), family="monospace", fontsize=6.5, va="top")
     fig.suptitle("normalised posteriors exp(log p - max) of the traversed grammars (Figures 4.6 / 4.9)", fontsize=10)
     fig.tight_layout()
