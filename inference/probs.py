@@ -604,6 +604,8 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
       learned segments;
     * ``score="evidence"``: the exact ``log p(τ | Θ)`` summed over all segmentations of τ's graph.
 
+    Nothing fitted sees τ: the noise floor and (translation-invariant, ``offset_scale=None``)
+    the offset prior's scale are computed from the other demonstrations of each fold too.
     Returns the average over demonstrations.
     """
     from pgm.metrics import leave_one_out
@@ -616,25 +618,30 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
         raise ConfigError(f"score must be 'segments' or 'evidence', got {score!r}")
     demos = _check_inputs(demos, graphs)
     basis = RBFBasis(int(n_basis))
-    floor = _noise_floor(demos)
     ti = "offset" if translation_invariant else False
-    if translation_invariant and offset_scale is None:
-        offset_scale = _default_offset_scale(demos)
 
     def fit(train):
-        lib, _ = library_from_segments([demos[j] for j in train], [segmentations[j] for j in train], basis,
+        # everything the held-out demonstration is scored with -- primitives, noise floor and
+        # the offset prior's scale -- comes from the other demonstrations only
+        others = [demos[j] for j in train]
+        lib, _ = library_from_segments(others, [segmentations[j] for j in train], basis,
                                        ridge=ridge, cov_reg=cov_reg,
-                                       translation_invariant=bool(translation_invariant), noise_floor=floor)
-        return lib
+                                       translation_invariant=bool(translation_invariant),
+                                       noise_floor=_noise_floor(others))
+        scale = offset_scale
+        if translation_invariant and scale is None:
+            scale = _default_offset_scale(others)
+        return lib, scale
 
-    def scorer(lib, i):
+    def scorer(fitted, i):
+        lib, scale = fitted
         x = demos[i]
         if score == "evidence":
             return float(SegmentedTrajectory(graphs[i], lib, translation_invariant=ti,
-                                             offset_scale=offset_scale).log_prob(x))
+                                             offset_scale=scale).log_prob(x))
         seg = segmentations[i]
         g = SegmentGraph(x.shape[0], [s[0] for s in seg[1:]], max_skip=0)
-        ll = segment_log_likelihood(x, g, lib, translation_invariant=ti, offset_scale=offset_scale)
+        ll = segment_log_likelihood(x, g, lib, translation_invariant=ti, offset_scale=scale)
         return float(torch.logsumexp(ll + torch.log(lib.weights), -1).sum())
 
     return leave_one_out(len(demos), fit, scorer)

@@ -142,11 +142,37 @@ def test_leave_one_out_log_likelihood():
     seg_score = leave_one_out_log_likelihood(demos, graphs, res.segmentations, n_basis=6)
     ev_score = leave_one_out_log_likelihood(demos, graphs, res.segmentations, n_basis=6, score="evidence")
     assert torch.isfinite(torch.tensor([seg_score, ev_score])).all()
-    # by hand for the first held-out demo
-    lib, _ = library_from_segments(demos[1:], res.segmentations[1:], RBFBasis(6))
-    assert len(lib) >= 1
     with pytest.raises(ConfigError):
         leave_one_out_log_likelihood(demos, graphs, res.segmentations, score="nope")
+
+
+@pytest.mark.parametrize("score", ["segments", "evidence"])
+def test_leave_one_out_matches_a_by_hand_refit_without_the_held_out_demo(score):
+    """§3.4.1: Θ is learned from the other demonstrations only.  Demo 0 is stretched 3x, so its
+    range would set the offset prior's scale (and its variance the noise floor) of every other
+    fold if anything were computed from all demonstrations."""
+    from models.segmentation import segment_log_likelihood
+
+    demos, cands, _ = _toy(4)
+    demos = [demos[0] * 3.0] + demos[1:]
+    graphs = _graphs(demos, cands)
+    segs = ProbS("em-gmm", n_basis=6).fit(demos, graphs).segmentations
+    got = leave_one_out_log_likelihood(demos, graphs, segs, n_basis=6, translation_invariant=True, score=score)
+    total = 0.0
+    for i in range(len(demos)):
+        others = [x for j, x in enumerate(demos) if j != i]
+        floor = 1e-6 * torch.stack([x.var(0) for x in others]).mean(0)
+        lib, _ = library_from_segments(others, [s for j, s in enumerate(segs) if j != i], RBFBasis(6),
+                                       translation_invariant=True, noise_floor=floor)
+        scale = torch.stack([x.max(0).values - x.min(0).values for x in others]).max(0).values
+        if score == "evidence":
+            total += float(SegmentedTrajectory(graphs[i], lib, translation_invariant="offset",
+                                               offset_scale=scale).log_prob(demos[i]))
+        else:
+            g = SegmentGraph(demos[i].shape[0], [s[0] for s in segs[i][1:]], max_skip=0)
+            ll = segment_log_likelihood(demos[i], g, lib, translation_invariant="offset", offset_scale=scale)
+            total += float(torch.logsumexp(ll + torch.log(lib.weights), -1).sum())
+    assert got == pytest.approx(total / len(demos), rel=1e-10, abs=1e-8)
 
 
 def test_bad_input():
