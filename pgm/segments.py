@@ -98,6 +98,14 @@ def _derivative(x: torch.Tensor, dt: float) -> torch.Tensor:
     return torch.gradient(x, spacing=dt, dim=0)[0]
 
 
+
+def _velocity(x, dims, smooth: float, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The validated trajectory (restricted to ``dims``) and its velocity after smoothing."""
+    x = _as_trajectory(x)
+    if dims is not None:
+        x = x[:, list(dims)]
+    return x, _derivative(_smooth(x, smooth, dt), dt)
+
 def _interior(idx: torch.Tensor, T: int) -> torch.Tensor:
     idx = torch.unique(idx.to(torch.long))
     return idx[(idx > 0) & (idx < T - 1)]
@@ -167,11 +175,7 @@ def curvature(x, threshold: float, *, dt: float = 1.0, smooth: float = 0.0, min_
     Returns:
         Sorted long tensor of interior candidate indices.
     """
-    x = _as_trajectory(x)
-    if dims is not None:
-        x = x[:, list(dims)]
-    xs = _smooth(x, smooth, dt)
-    v = _derivative(xs, dt)
+    x, v = _velocity(x, dims, smooth, dt)
     a = _derivative(v, dt)
     vv = (v * v).sum(-1)
     aa = (a * a).sum(-1)
@@ -223,10 +227,8 @@ def velocity_extrema(x, *, dt: float = 1.0, smooth: float = 0.0, min_gap: float 
     """
     if kind not in ("max", "min", "both"):
         raise ConfigError(f"kind must be 'max', 'min' or 'both', got {kind!r}")
-    x = _as_trajectory(x)
-    if dims is not None:
-        x = x[:, list(dims)]
-    speed = _derivative(_smooth(x, smooth, dt), dt).norm(dim=-1)
+    x, v = _velocity(x, dims, smooth, dt)
+    speed = v.norm(dim=-1)
     T = x.shape[0]
     parts = []
     if kind in ("max", "both"):
@@ -264,10 +266,7 @@ def low_velocity(x, threshold: float, *, dt: float = 1.0, smooth: float = 0.0, m
     """
     if mode not in ("edges", "center", "both"):
         raise ConfigError(f"mode must be 'edges', 'center' or 'both', got {mode!r}")
-    x = _as_trajectory(x)
-    if dims is not None:
-        x = x[:, list(dims)]
-    v = _derivative(_smooth(x, smooth, dt), dt)
+    x, v = _velocity(x, dims, smooth, dt)
     rest = (v.abs() < threshold).all(dim=-1)
     starts, stops = _run_bounds(rest)
     keep = (stops - starts) >= max(1, _samples(min_duration, dt, "min_duration"))
@@ -300,10 +299,7 @@ def zero_velocity_crossings(x, *, dt: float = 1.0, smooth: float = 0.0, min_gap:
     Returns:
         Sorted long tensor of interior candidate indices.
     """
-    x = _as_trajectory(x)
-    if dims is not None:
-        x = x[:, list(dims)]
-    v = _derivative(_smooth(x, smooth, dt), dt)
+    x, v = _velocity(x, dims, smooth, dt)
     s = torch.sign(v) * (v.abs() > deadband)
     T, D = s.shape
     # carry the last non-zero sign forward per DoF, then report where it flips

@@ -214,18 +214,10 @@ class Hypergraph:
         for lv in range(1, max_level + 1):
             a, b = int(e_bounds[lv]), int(e_bounds[lv + 1])
             hs = self.head[a:b]
-            if b > a:
-                brk = np.flatnonzero(np.diff(hs)) + 1
-                starts = np.concatenate([[0], brk]).astype(np.int64)
-            else:
-                starts = np.zeros(0, dtype=np.int64)
+            starts = _run_starts(hs)
             sa, sb = int(s_bounds[lv]), int(s_bounds[lv + 1])
             cs = self.slot_child[sa:sb]
-            if sb > sa:
-                sbrk = np.flatnonzero(np.diff(cs)) + 1
-                sstarts = np.concatenate([[0], sbrk]).astype(np.int64)
-            else:
-                sstarts = np.zeros(0, dtype=np.int64)
+            sstarts = _run_starts(cs)
             levels.append(_Level(slice(a, b), hs[starts] if b > a else hs, starts, starts.shape[0] == b - a,
                                  slice(sa, sb), cs[sstarts] if sb > sa else cs, sstarts,
                                  sstarts.shape[0] == sb - sa, tuple(scc_by_level.get(lv, ())), lv - 1))
@@ -359,3 +351,10 @@ def _solve_log(b_log: np.ndarray, hl, cl, w_log, *, transpose: bool) -> np.ndarr
                            "the grammar never finishes a derivation through it")
     with np.errstate(divide="ignore"):
         return np.log(np.maximum(x, 0.0)) + top
+
+
+def _run_starts(keys: np.ndarray) -> np.ndarray:
+    """Start offsets of the runs of equal values in a grouped (sorted) key array."""
+    if keys.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.concatenate([[0], np.flatnonzero(np.diff(keys)) + 1]).astype(np.int64)
