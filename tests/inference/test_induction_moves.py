@@ -16,11 +16,10 @@ from inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonic
                                  propose, reverse_log_prob, inverse_choice)
 from models.grammar_prior import GrammarPoissonPrior
 from pgm.grammar import Grammar, Production, least_general_grammar
+from sim.demos import TICTACTOE_TURNS
 
-TTT = ([("pick_far", "close", "place_right", "open", "home")] * 5
-       + [("pick_near", "close", "place_right", "open", "home")] * 3
-       + [("pick_far", "close", "place_left", "open", "home")] * 4
-       + [("pick_near", "close", "place_left", "open", "home")] * 3)
+# the thesis' 15 observations (GR 4.6: 5, 3, 4, 3), in that order
+TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]
 
 G47 = Grammar.from_text("""
 START -> MOVE [1.0]

@@ -11,11 +11,10 @@ from models.grammar_prior import (AvgPoissonPrior, GrammarPoissonPrior, MDLPrior
                                   description_length, dirichlet_log_density, make_prior, poisson_log_pmf)
 from pgm.errors import ConfigError
 from pgm.grammar import Grammar, least_general_grammar
+from sim.demos import TICTACTOE_TURNS
 
-TTT = ([("pick_far", "close", "place_right", "open", "home")] * 5
-       + [("pick_near", "close", "place_right", "open", "home")] * 3
-       + [("pick_far", "close", "place_left", "open", "home")] * 4
-       + [("pick_near", "close", "place_left", "open", "home")] * 3)
+# the thesis' 15 observations (GR 4.6: 5, 3, 4, 3), in that order
+TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]
 
 GR47 = """
 START -> MOVE [1.0]
