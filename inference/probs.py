@@ -27,7 +27,14 @@ Algorithm (``method="probs"``)::
     until the MAP segmentation is unchanged and the log-likelihood changes by < tol (relative),
     or max_iter.
 
-Two departures from a literal reading, both measured (README, docs/readme/segmentation.md):
+Multiple starts (default ``init="auto"``).  EM from the prior start is deterministic but can
+end in a local optimum that splits a letter into two primitives; the ``"annealed"`` start is
+the same start with the E-step temperature lowered from 4κ to κ over the first four E-steps
+(:data:`ANNEAL`: fewer cuts while the library is still coarse).  Both are run and the one with
+the higher *objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM
+increases — is returned, as one keeps the best of several EM restarts of a mixture model.
+
+Two departures from a literal reading, both measured (README):
 
 * **Start.**  Started from the over-segmentation (THESIS-NOTES' reading), the library holds only
   primitives for the short pieces between candidates; a longer segment then has a negligible
@@ -66,6 +73,7 @@ data range; ``n_basis`` and ``ridge`` are dimensionless (normalised RBF features
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -78,6 +86,9 @@ from .gmeans import gmeans
 from .gmm import GaussianMixture, fit_weighted_gmm
 
 METHODS = ("probs", "em-gmm", "svi")
+STARTS = ("auto", "prior", "annealed", "over-segmentation")
+#: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
+ANNEAL = (4.0, 3.0, 2.0, 1.5)
 DTYPE = torch.float64
 
 Segmentation = list  # list[tuple[int, int, int]]: half-open (start, stop, primitive)
@@ -96,6 +107,13 @@ class ProbSResult:
             ``changed`` (whether any MAP segmentation changed).
         log_likelihood: Σ_τ log p(τ | Θ) for the returned library (exact, all segmentations).
         alphas: per demonstration the segment marginals α_s of the last E-step.
+        objective: the tempered evidence Σ_τ log Z_κ(τ) of the last E-step (what the tempered
+            EM climbs; equals ``log_likelihood`` when κ = 1) — compares runs from different
+            starts.
+        start: which start the returned run came from (``"prior"``, ``"annealed"``,
+            ``"over-segmentation"`` or ``"given"``).
+        alternatives: with ``init="auto"``, one dict per run (``start``, ``objective``,
+            ``n_primitives``, ``n_iter``, ``converged``).
         method, converged, n_iter.
     """
 
@@ -107,6 +125,9 @@ class ProbSResult:
     method: str = "probs"
     converged: bool = False
     n_iter: int = 0
+    objective: float = float("nan")
+    start: str = ""
+    alternatives: tuple = ()
 
     @property
     def n_primitives(self) -> int:
@@ -257,6 +278,18 @@ def library_from_segments(demos, segmentations, basis, *, ridge=1e-4, cov_reg=1e
 # ProbS
 
 
+@dataclass(frozen=True)
+class _FitContext:
+    """What every start of one :meth:`ProbS.fit` shares: data, projections, noise floor."""
+
+    demos: list
+    graphs: list
+    basis: object
+    floor: torch.Tensor
+    offset_scale: object
+    data: _SegmentData
+
+
 def _check_inputs(demos, graphs):
     from pgm.segments import SegmentGraph
 
@@ -300,7 +333,12 @@ class ProbS:
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
         temperature: E-step temperature κ ≥ 1 or ``"auto"`` (module docstring).
-        init: ``"prior"`` (default) or ``"over-segmentation"`` (module docstring).
+        init: ``"auto"`` (default: the better of the ``"prior"`` and ``"annealed"`` runs by the
+            tempered evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
+            temperature lowered from 4κ to κ over the first iterations, :data:`ANNEAL`),
+            ``"over-segmentation"`` (the literal start), or labelled segmentations per
+            demonstration ``[[(start, stop, k), ...], ...]`` whose cuts are candidates (a warm
+            start, e.g. from a previous result).  See the module docstring.
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative, or after ``max_iter`` E-steps.
         svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
@@ -310,7 +348,7 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-6,
-                 gmm_iter: int = 100, temperature="auto", init: str = "prior", svi_steps: int = 150, svi_lr: float = 0.01,
+                 gmm_iter: int = 100, temperature="auto", init="auto", svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -335,8 +373,11 @@ class ProbS:
             if not temperature >= 1.0:
                 raise ConfigError("temperature must be >= 1 or 'auto'")
         self.temperature = temperature
-        if init not in ("over-segmentation", "prior"):
-            raise ConfigError(f"init must be 'over-segmentation' or 'prior', got {init!r}")
+        if isinstance(init, str):
+            if init not in STARTS:
+                raise ConfigError(f"init must be one of {', '.join(STARTS)} or a list of segmentations, got {init!r}")
+        else:
+            init = [[(int(a), int(b), int(k)) for a, b, k in seg] for seg in init]
         self.init = init
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
@@ -398,18 +439,20 @@ class ProbS:
         return library_from_mixture(fit.mixture, obs, basis), fit
 
     def _e_step(self, demos, graphs, library, offset_scale):
-        """Segment marginals α, MAP segmentation and Σ log p(τ | Θ) for every demonstration.
+        """Segment marginals α, MAP segmentation, Σ log p(τ | Θ) and the objective for every
+        demonstration.
 
         With ``temperature`` κ > 1 the marginals and the MAP use the tempered segment
         likelihoods ``log p(s | θ_k) / κ`` (see the class docstring); the reported
-        log-likelihood is always the untempered exact ``log p(τ | Θ)``.
+        log-likelihood is always the untempered exact ``log p(τ | Θ)``; the objective is the
+        tempered evidence ``Σ_τ log Z_κ(τ)`` (equal to the log-likelihood when κ = 1).
         """
         from models.segmentation import (log_partition, map_segmentation, segment_log_factors,
                                          segment_log_likelihood, segment_marginals)
 
         log_w = torch.log(library.weights)
         kappa = self._kappa
-        alphas, maps, ll = [], [], 0.0
+        alphas, maps, ll, obj = [], [], 0.0, 0.0
         for x, g in zip(demos, graphs):
             with torch.no_grad():
                 table = segment_log_likelihood(x, g, library, translation_invariant=self._ti_mode(),
@@ -419,26 +462,50 @@ class ProbS:
                 if kappa != 1.0:
                     table = table / kappa
                     logf = segment_log_factors(g, table, log_w)
+                    obj += float(log_partition(g, logf)[-1] + g.log_prior_constant)
                 alpha, _ = segment_marginals(g, logf)
                 segs, _ = map_segmentation(g, logf)
                 ks = torch.argmax(table[segs] + log_w, dim=-1)
             alphas.append(alpha)
             maps.append((segs, [(int(g.starts[s]), int(g.stops[s]), int(k))
                                 for s, k in zip(segs.tolist(), ks.tolist())]))
-        return alphas, maps, ll
+        return alphas, maps, ll, (ll if kappa == 1.0 else obj)
 
     # ---- fit ----------------------------------------------------------------------------------
     def fit(self, demos, graphs) -> ProbSResult:
-        """Segment ``demos`` (list of (T_i, D) tensors) over their ``graphs`` (SegmentGraphs)."""
+        """Segment ``demos`` (list of (T_i, D) tensors) over their ``graphs`` (SegmentGraphs).
+
+        With ``init="auto"`` (method ``"probs"``) EM runs from the ``"prior"`` and from the
+        ``"annealed"`` start and the run with the higher objective (the tempered evidence
+        Σ_τ log Z_κ(τ) that the tempered EM climbs) is returned; ``result.alternatives`` lists
+        both runs.
+        """
         demos = _check_inputs(demos, graphs)
         self._kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
         basis = self.basis()
-        generator = torch.Generator().manual_seed(self.seed)
-        floor = _noise_floor(demos)
-        offset_scale = self._offset_scale(demos)
-        data = self._segment_data(demos, graphs, basis)
+        ctx = _FitContext(demos, graphs, basis, _noise_floor(demos), self._offset_scale(demos),
+                          self._segment_data(demos, graphs, basis))
+        if self.method != "probs":  # the baselines start from the over-segmentation
+            return self._fit_from(ctx, "over-segmentation" if isinstance(self.init, str) else self.init)
+        if isinstance(self.init, list) or self.init != "auto":
+            return self._fit_from(ctx, self.init)
+        runs = [self._fit_from(ctx, start) for start in ("prior", "annealed")]
+        best = max(runs, key=lambda r: r.objective)
+        alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
+                              "n_iter": r.n_iter, "converged": r.converged} for r in runs)
+        return dataclasses.replace(best, alternatives=alternatives)
 
-        if self.method == "probs" and self.init == "prior":
+    def _first_library(self, ctx, start, generator):
+        """The first M-step of a start: ``(library, schedule)`` (schedule: κ factors per E-step)."""
+        data, graphs = ctx.data, ctx.graphs
+        map_labels = None
+        schedule = ANNEAL if start == "annealed" else ()
+        if not isinstance(start, str):
+            # a warm start from given labelled segmentations (e.g. a previous result's)
+            map_rows, map_labels = _rows_of(graphs, data, start)
+            alpha = torch.zeros(data.W.shape[0], dtype=DTYPE)
+            alpha[map_rows] = 1.0
+        elif start in ("prior", "annealed"):
             # every segment weighted by its prior marginal (eq. 3.8 alone)
             from models.segmentation import segment_marginals
 
@@ -448,29 +515,43 @@ class ProbS:
             # the over-segmentation: every candidate a transition
             alpha = data.over.to(DTYPE)
             map_rows = torch.nonzero(data.over).flatten()
-        library, _ = self._m_step(data, alpha, map_rows, None, basis, floor, generator)
+        library, _ = self._m_step(data, alpha, map_rows, map_labels, ctx.basis, ctx.floor, generator)
+        return library, schedule
+
+    def _fit_from(self, ctx, start) -> ProbSResult:
+        demos, graphs, data = ctx.demos, ctx.graphs, ctx.data
+        generator = torch.Generator().manual_seed(self.seed)
+        library, schedule = self._first_library(ctx, start, generator)
+        name = start if isinstance(start, str) else "given"
         history = []
         if self.method == "em-gmm":
-            return self._finish_fixed(demos, graphs, library, data, offset_scale, history)
+            return self._finish_fixed(demos, graphs, library, data, ctx.offset_scale, history)
         if self.method == "svi":
-            library = self._svi(demos, graphs, library, offset_scale, history)
-            alphas, maps, ll = self._e_step(demos, graphs, library, offset_scale)
+            library = self._svi(demos, graphs, library, ctx.offset_scale, history)
+            alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale)
             library, segs = _relabel_library(library, [m[1] for m in maps])
-            return ProbSResult(library, segs, history, ll, alphas, "svi", True, len(history))
+            return ProbSResult(library, segs, history, ll, alphas, "svi", True, len(history), obj, name)
 
+        kappa = self._kappa
         prev_keys, prev_ll, converged = None, None, False
-        alphas, maps, ll = [], [], float("nan")
+        alphas, maps, ll, obj = [], [], float("nan"), float("nan")
         it = 0
-        bar = progress(range(1, self.max_iter + 1), desc="ProbS")
+        bar = progress(range(1, self.max_iter + 1), desc=f"ProbS ({name})")
         for it in bar:
-            alphas, maps, ll = self._e_step(demos, graphs, library, offset_scale)
+            factor = schedule[it - 1] if it <= len(schedule) else 1.0
+            self._kappa = kappa * factor
+            try:
+                alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale)
+            finally:
+                self._kappa = kappa
             keys = [tuple(m[0].tolist()) for m in maps]
             changed = prev_keys is None or keys != prev_keys
             history.append({
-                "iteration": it, "n_primitives": len(library), "log_likelihood": ll,
+                "iteration": it, "n_primitives": len(library), "log_likelihood": ll, "objective": obj,
+                "temperature": kappa * factor,
                 "active_transitions": sum(len(m[1]) - 1 for m in maps) / len(maps), "changed": changed,
             })
-            if (not changed and prev_ll is not None
+            if (not changed and prev_ll is not None and it > len(schedule) + 1
                     and abs(ll - prev_ll) <= self.tol * max(1.0, abs(ll))):
                 converged = True
                 break
@@ -481,9 +562,9 @@ class ProbS:
             alpha = torch.cat(alphas)
             rows = torch.cat([data.offset[i] + m[0] for i, m in enumerate(maps)])
             labels = torch.cat([torch.tensor([k for (_, _, k) in m[1]], dtype=torch.long) for m in maps])
-            library, _ = self._m_step(data, alpha, rows, labels, basis, floor, generator)
+            library, _ = self._m_step(data, alpha, rows, labels, ctx.basis, ctx.floor, generator)
         library, segs = _relabel_library(library, [m[1] for m in maps])
-        return ProbSResult(library, segs, history, ll, alphas, "probs", converged, it)
+        return ProbSResult(library, segs, history, ll, alphas, "probs", converged, it, obj, name)
 
     def _finish_fixed(self, demos, graphs, library, data, offset_scale, history):
         """The EM-GMM baseline: keep the over-segmentation, label each segment by the GMM."""
@@ -549,6 +630,26 @@ class ProbS:
         obs = store["probs_obs_var"].detach()
         lam = store["probs_weights"].detach()
         return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+
+
+def _rows_of(graphs, data, segmentations):
+    """Row indices (into the stacked segment data) and labels of given labelled segmentations."""
+    if len(segmentations) != len(graphs):
+        raise DataError(f"init has {len(segmentations)} segmentations for {len(graphs)} demonstrations")
+    rows, labels = [], []
+    for i, (g, seg) in enumerate(zip(graphs, segmentations)):
+        if not seg or seg[0][0] != 0 or seg[-1][1] != g.n_samples:
+            raise DataError(f"init segmentation {i} must tile [0, {g.n_samples})")
+        cuts = [a for a, _, _ in seg[1:]]
+        try:
+            idx = g.segmentation_from_active(torch.tensor(cuts, dtype=torch.long))
+        except DataError as e:
+            raise DataError(f"init segmentation {i}: {e}") from None
+        rows.append(data.offset[i] + idx)
+        labels.extend(k for _, _, k in seg)
+    lab = torch.tensor(labels, dtype=torch.long)
+    _, lab = torch.unique(lab, return_inverse=True)
+    return torch.cat(rows), lab
 
 
 def auto_temperature(graphs) -> float:

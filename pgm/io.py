@@ -117,7 +117,9 @@ def load_demos(path):
     """Read demonstrations: ``(demos, candidates)``.
 
     ``demos`` a list of (T_i, D) float64 tensors; ``candidates`` a list of long tensors (sorted
-    interior indices, one per demonstration) or None when the file has none.
+    interior indices, one per demonstration) or None when the file has none.  Candidate arrays
+    may be in any order, repeat indices and include the ends ``0`` and ``T - 1`` (which are
+    always boundaries and are dropped); indices outside ``0..T-1`` are an error.
     """
     arrays = _load_npz(path)
     demo_keys, cand_keys = {}, {}
@@ -166,10 +168,12 @@ def load_demos(path):
             raise FileFormatError(path, f"{name} has non-integer dtype {c.dtype}")
         c = c.astype(np.int64)
         T = demos[i].shape[0]
-        if c.size and (c.min() <= 0 or c.max() >= T - 1):
-            raise FileFormatError(path, f"{name} has indices outside the interior 1..{T - 2} of demo_{i:03d} (T={T})")
-        if c.size > 1 and not (np.diff(c) > 0).all():
-            raise FileFormatError(path, f"{name} is not sorted strictly increasing")
+        if c.size and (c.min() < 0 or c.max() > T - 1):
+            raise FileFormatError(path, f"{name} has indices outside 0..{T - 1} of demo_{i:03d} (T={T})")
+        # the two ends are always boundaries: candidates there (a common convention) are dropped;
+        # order and repeats carry no information, so the set is sorted
+        c = np.unique(c)
+        c = c[(c > 0) & (c < T - 1)]
         candidates.append(torch.as_tensor(c, dtype=torch.long))
     return demos, candidates
 

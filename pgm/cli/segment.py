@@ -10,7 +10,8 @@ built-in task with ground truth (``letters``, ``chair``, ``lasa``, ``table-tenni
 
 JSON: ``n_primitives``, ``demos`` [{``segments``: [[start, stop, primitive], ...]}] (half-open
 time indices), ``encoding_bits`` (per demo), ``log_likelihood`` (Σ log p(τ | Θ)),
-``iterations``, ``method``, ``active_transitions`` (per demo), ``n_candidates`` (per demo),
+``iterations``, ``method``, ``objective`` (tempered evidence), ``start`` and ``alternatives``
+(the runs of ``--init auto``), ``active_transitions`` (per demo), ``n_candidates`` (per demo),
 ``history``; with ground truth also ``boundary_f1``, ``boundary_precision``, ``boundary_recall``
 (tolerance ``boundary_tolerance`` samples) and ``ari`` (per-sample labels).
 
@@ -43,6 +44,8 @@ def register(sub):
     p.add_argument("--transition-prob", type=float, default=0.2, metavar="P",
                    help="prior probability p_c that a candidate is a transition (eq. 3.8)")
     p.add_argument("--max-iter", type=int, default=30, metavar="N", help="maximum ProbS iterations")
+    p.add_argument("--init", default="auto", choices=("auto", "prior", "annealed", "over-segmentation"),
+                   help="ProbS start (default auto: the better of prior and annealed by the tempered evidence)")
     p.add_argument("--words", default=None, metavar="W,W,...", help="letters task: the words to write")
     p.add_argument("--tolerance", type=int, default=3, metavar="N",
                    help="boundary tolerance in samples for boundary_f1 (default 3)")
@@ -110,7 +113,7 @@ def _inputs(args):
 
 
 def segment(demos, candidates, *, method="probs", translation_invariant=False, seed=0, n_basis=None,
-            temperature=None, transition_prob=0.2, max_iter=30):
+            temperature=None, transition_prob=0.2, max_iter=30, init="auto"):
     """Run ProbS (or a baseline) on demonstrations with candidates; returns (result, graphs)."""
     import torch
 
@@ -124,7 +127,7 @@ def segment(demos, candidates, *, method="probs", translation_invariant=False, s
         kw["n_basis"] = n_basis
     if temperature is not None:
         kw["temperature"] = temperature
-    algo = ProbS(method, translation_invariant=translation_invariant, max_iter=max_iter, seed=seed, **kw)
+    algo = ProbS(method, translation_invariant=translation_invariant, max_iter=max_iter, seed=seed, init=init, **kw)
     return algo.fit(demos, graphs), graphs
 
 
@@ -162,7 +165,7 @@ def run(args) -> dict:
     demos, candidates, ti, task = _inputs(args)
     result, graphs = segment(demos, candidates, method=args.method, translation_invariant=ti, seed=args.seed,
                              n_basis=args.n_basis, temperature=args.temperature,
-                             transition_prob=args.transition_prob, max_iter=args.max_iter)
+                             transition_prob=args.transition_prob, max_iter=args.max_iter, init=args.init)
     out = {
         "n_primitives": result.n_primitives,
         "demos": [{"segments": [[int(s), int(e), int(k)] for s, e, k in seg]} for seg in result.segmentations],
@@ -171,6 +174,9 @@ def run(args) -> dict:
         "iterations": result.n_iter,
         "method": result.method,
         "converged": result.converged,
+        "objective": result.objective,
+        "start": result.start,
+        "alternatives": list(result.alternatives),
         "translation_invariant": ti,
         "active_transitions": [len(seg) - 1 for seg in result.segmentations],
         "n_candidates": [int(c.numel()) for c in candidates],

@@ -69,7 +69,8 @@ def test_e_step_is_the_segmented_trajectory_posterior():
     graphs = _graphs(demos, cands)
     algo = ProbS("em-gmm", n_basis=6, temperature=1.0)
     lib = algo.fit(demos, graphs).library
-    alphas, maps, ll = algo._e_step(demos, graphs, lib, None)
+    alphas, maps, ll, objective = algo._e_step(demos, graphs, lib, None)
+    assert objective == ll  # untempered: the objective is the log-likelihood
     ref_ll = 0.0
     for x, g, a, m in zip(demos, graphs, alphas, maps):
         post = SegmentedTrajectory(g, lib).posterior(x)
@@ -77,6 +78,52 @@ def test_e_step_is_the_segmented_trajectory_posterior():
         assert m[1] == post.map()
         ref_ll += float(post.log_z)
     assert ll == pytest.approx(ref_ll, rel=1e-12)
+
+
+def _tempered_evidence(demos, graphs, library, kappa):
+    """Σ_τ log Z_κ(τ) from the building blocks: segment table / κ, factors, forward pass."""
+    from models.segmentation import log_partition, segment_log_factors, segment_log_likelihood
+
+    total = 0.0
+    for x, g in zip(demos, graphs):
+        table = segment_log_likelihood(x, g, library) / kappa
+        total += float(log_partition(g, segment_log_factors(g, table, torch.log(library.weights)))[-1])
+        total += g.log_prior_constant
+    return total
+
+
+def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
+    demos, cands, _ = _toy(5)
+    graphs = _graphs(demos, cands)
+    kw = dict(n_basis=6, max_iter=8, temperature=4.0)
+    res = ProbS("probs", **kw).fit(demos, graphs)
+    assert [a["start"] for a in res.alternatives] == ["prior", "annealed"]
+    single = {s: ProbS("probs", init=s, **kw).fit(demos, graphs) for s in ("prior", "annealed")}
+    for alt in res.alternatives:
+        assert alt["objective"] == pytest.approx(single[alt["start"]].objective, rel=1e-12)
+    best = max(single.values(), key=lambda r: r.objective)
+    assert res.start == best.start and res.segmentations == best.segmentations
+    # the reported objective is the tempered evidence of the returned library (relabelled)
+    assert res.objective == pytest.approx(_tempered_evidence(demos, graphs, res.library, 4.0), rel=1e-9)
+    # the annealed run's first E-steps are hotter, then the target temperature
+    temps = [h["temperature"] for h in single["annealed"].history]
+    assert temps[:2] == [16.0, 12.0] and temps[-1] == 4.0
+
+
+def test_warm_start_from_given_segmentations():
+    demos, cands, truths = _toy(6)
+    graphs = _graphs(demos, cands)
+    labelled = [[(a, b, 0) for a, b in zip([0] + t, t + [x.shape[0]])] for x, t in zip(demos, truths)]
+    res = ProbS("probs", n_basis=6, max_iter=1, init=labelled).fit(demos, graphs)
+    assert res.start == "given" and res.n_primitives == 1  # one label given -> one primitive
+    with pytest.raises(DataError, match="init segmentation 0"):
+        bad = [list(s) for s in labelled]
+        bad[0] = [(0, 5, 0), (5, demos[0].shape[0], 0)]  # 5 is not a candidate
+        ProbS("probs", n_basis=6, max_iter=1, init=bad).fit(demos, graphs)
+    with pytest.raises(DataError, match="segmentations for"):
+        ProbS("probs", n_basis=6, init=labelled[:2]).fit(demos, graphs)
+    with pytest.raises(ConfigError):
+        ProbS(init="sometimes")
 
 
 def test_em_gmm_baseline_keeps_every_candidate():

@@ -49,9 +49,8 @@ def _write(p, **arrays):
     (dict(demo_000=np.zeros((1, 2))), "at least 2 samples"),
     (dict(demo_000=np.array([[0.0, np.nan], [1.0, 2.0]])), "NaN"),
     (dict(demo_000=np.zeros((5, 2)), demo_001=np.zeros((5, 3))), "D=3"),
-    (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([4, 2])), "sorted"),
-    (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([0, 4])), "interior"),
-    (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([4, 8])), "interior"),
+    (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([-1, 4])), "outside 0..8"),
+    (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([4, 9])), "outside 0..8"),
     (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([2.5])), "integer"),
     (dict(demo_000=np.zeros((9, 2)), demo_001=np.zeros((9, 2)), candidates_000=np.array([2])), "candidates_001 missing"),
     (dict(demo_000=np.zeros((9, 2)), candidates_000=np.array([2]), candidates_001=np.array([3])), "no matching demo_001"),
@@ -61,6 +60,13 @@ def test_malformed_demo_files_name_file_and_problem(tmp_path, arrays, problem):
     with pytest.raises(FileFormatError, match=problem) as info:
         load_demos(p)
     assert str(p) in str(info.value) and info.value.path == str(p)
+
+
+def test_candidates_may_include_the_ends_and_come_in_any_order(tmp_path):
+    p = _write(tmp_path / "c.npz", demo_000=np.zeros((9, 2)), candidates_000=np.array([8, 4, 0, 2, 4]),
+               demo_001=np.zeros((5, 2)), candidates_001=np.array([0, 4]))
+    _, cands = load_demos(p)
+    assert [c.tolist() for c in cands] == [[2, 4], []]
 
 
 def test_demo_files_never_unpickle(tmp_path):
