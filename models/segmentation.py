@@ -285,149 +285,190 @@ def _check_x(x, graph: SegmentGraph, n_dof: int) -> torch.Tensor:
     return x.to(DTYPE)
 
 
-def _phase_stats(promps, z: torch.Tensor, z_next: torch.Tensor | None = None):
-    """Means ``(K, P, D)``, inverse Cholesky factors ``U = L^{-1}`` ``(K, P, D, D)`` and
-    ``log det(L)`` ``(K, P)`` of the per-step marginals at phases ``z`` (eq. 3.2).
+def _tril_entries(D: int) -> list[tuple[int, int]]:
+    """The lower-triangular positions ``(i, j)``, ``j <= i``, in row-major order."""
+    return [(i, j) for i in range(D) for j in range(i + 1)]
+
+
+def _features(basis, z: torch.Tensor) -> torch.Tensor:
+    """Basis features ``phi(z)`` with the phase last, ``(B, P)``.
+
+    For the normalised bases of ``pgm.promp`` (``phi = softmax(logits)``, a partition of unity)
+    the normalisation runs along the first axis, which is several times faster than a softmax
+    over a short last axis; other bases are evaluated by ``basis.basis``.
+    """
+    if getattr(basis, "partition_of_unity", False) and hasattr(basis, "_logits"):
+        logits = basis._logits(z).T                                   # (B, P)
+        e = torch.exp(logits - logits.amax(0))
+        return e / e.sum(0)
+    return basis.basis(z).T
+
+
+def _phase_stats(promps, z: torch.Tensor, z_next: torch.Tensor | None = None, precision: bool = False):
+    """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as one
+    table ``(F, K, P)`` with the phase last, so that any row can be gathered per sample at once.
+
+    Rows: the ``D`` mean entries, the ``D(D+1)/2`` entries ``(i, j), j <= i`` of the inverse
+    Cholesky factor ``U = L^{-1}`` (row-major), ``log det L + D log(2 pi) / 2`` and, with
+    ``precision``, the entries ``(i, j), j <= i`` of ``C^{-1} = U^T U``.
 
     Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
     ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
     primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
-    covariance blocks.  With ``z_next`` the statistics are those of the sample difference
-    ``x(z_next) - x(z)``: features ``phi(z_next) - phi(z)`` and twice the observation noise.
+    covariance blocks (only the entries ``e <= d``).  The factorisation is closed-form per
+    entry, vectorised over primitives and phases; where a matrix is not numerically positive
+    definite it falls back to :func:`_chol` (jitter).  With ``z_next`` the statistics are those
+    of the sample difference ``x(z_next) - x(z)``: features ``phi(z_next) - phi(z)`` and twice
+    the observation noise.
     """
     D = promps[0].n_dof
     K = len(promps)
+    P = z.numel()
+    ent = _tril_entries(D)
+    di = torch.tensor([i for i, _ in ent])
+    dj = torch.tensor([j for _, j in ent])
     groups: dict = {}
     for k, p in enumerate(promps):
         groups.setdefault(p.basis, []).append(k)
-    means, covs, order = [], [], []
+    means = [None] * K
+    covs = [None] * K
     for basis, ks in groups.items():
-        phi = basis.basis(z) if z_next is None else basis.basis(z_next) - basis.basis(z)  # (P, B)
-        P, B = phi.shape
-        mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks])       # (k, D, B)
-        means.append((phi @ mw.permute(2, 0, 1).reshape(B, -1)).reshape(P, len(ks), D))
-        blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])  # (k, D, B, D, B)
-        outer = (phi[:, :, None] * phi[:, None, :]).reshape(P, B * B)
-        cb = blocks.permute(2, 4, 0, 1, 3).reshape(B * B, -1)       # [(b, c), (k, d, e)]
-        obs = torch.stack([promps[k].obs_cov for k in ks]) * (1.0 if z_next is None else 2.0)
-        covs.append((outer @ cb).reshape(P, len(ks), D, D) + obs)
-        order += ks
-    mean = torch.cat(means, 1).transpose(0, 1)                       # (K, P, D)
-    cov = torch.cat(covs, 1).transpose(0, 1)                         # (K, P, D, D)
-    if order != list(range(K)):
-        inv = torch.empty(K, dtype=torch.long)
-        inv[torch.tensor(order)] = torch.arange(K)
-        mean, cov = mean[inv], cov[inv]
-    L = _chol(cov)
-    return mean, _tril_inverse(L), torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)
-
-
-def _tril_inverse(L: torch.Tensor) -> torch.Tensor:
-    """Inverse of a batch of lower-triangular ``(..., D, D)`` matrices by forward substitution.
-
-    Vectorised over the batch with a loop over the D rows (D is small): much faster than a
-    batched LAPACK triangular solve on millions of tiny matrices, and differentiable.
-    """
-    D = L.shape[-1]
-    eye = torch.eye(D, dtype=L.dtype)
-    rows = []
-    for i in range(D):
-        acc = eye[i].expand(L.shape[:-1])
-        for k in range(i):
-            acc = acc - L[..., i, k, None] * rows[k]
-        rows.append(acc / L[..., i, i, None])
-    return torch.stack(rows, -2)
+        phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
+        B = phi.shape[0]
+        mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks]).reshape(-1, B)   # (k d, B)
+        mean = (mw @ phi).reshape(len(ks), D, P)
+        blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])[:, di, :, dj]  # (E, k, B, B)
+        cb = blocks.permute(1, 0, 2, 3).reshape(len(ks) * len(ent), B * B)
+        outer = (phi[:, None] * phi[None, :]).reshape(B * B, P)
+        obs = torch.stack([promps[k].obs_cov[di, dj] for k in ks]) * (1.0 if z_next is None else 2.0)
+        cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs[..., None]
+        for a, k in enumerate(ks):
+            means[k], covs[k] = mean[a], cov[a]
+    mean = torch.stack(means)                                         # (K, D, P)
+    cov = torch.stack(covs)                                           # (K, E, P)
+    c = {e: cov[:, n] for n, e in enumerate(ent)}
+    L: dict = {}
+    ok = torch.ones((), dtype=torch.bool)
+    for j in range(D):  # Cholesky, one entry at a time
+        d = c[(j, j)]
+        for k in range(j):
+            d = d - L[(j, k)] ** 2
+        ok = ok & (d > 0).all()
+        L[(j, j)] = torch.sqrt(torch.clamp(d, min=torch.finfo(cov.dtype).tiny))
+        for i in range(j + 1, D):
+            v = c[(i, j)]
+            for k in range(j):
+                v = v - L[(i, k)] * L[(j, k)]
+            L[(i, j)] = v / L[(j, j)]
+    if not bool(ok):  # not numerically positive definite somewhere: jitter
+        full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
+        Lf = _chol(full)                                              # (K, P, D, D)
+        L = {(i, j): Lf[..., i, j] for i, j in ent}
+    U: dict = {}
+    for i in range(D):  # U = L^{-1} by forward substitution
+        U[(i, i)] = 1.0 / L[(i, i)]
+        for j in range(i):
+            v = L[(i, j)] * U[(j, j)]
+            for k in range(j + 1, i):
+                v = v + L[(i, k)] * U[(k, j)]
+            U[(i, j)] = -v * U[(i, i)]
+    rows = [mean[:, d] for d in range(D)] + [U[e] for e in ent]
+    rows.append(sum(torch.log(L[(i, i)]) for i in range(D)) + 0.5 * D * _LOG_2PI)
+    if precision:
+        for i, j in ent:
+            rows.append(sum(U[(m, i)] * U[(m, j)] for m in range(i, D)))
+    return torch.stack(rows)
 
 
 class _Chunk:
-    __slots__ = ("c_start", "c_len", "phase0", "table", "z", "z_next", "sid", "t", "ph")
+    __slots__ = ("lo", "hi", "lengths", "t", "ph", "sid")
 
 
 class _PairPlan:
     """Index bookkeeping of the segment likelihood that depends only on the graph (cached)."""
 
-    __slots__ = ("chunks", "inv_order")
+    __slots__ = ("z", "z_next", "chunks", "starts", "lengths", "seg_phase", "phase_index")
 
 
-_PLAN_CACHE_PAIRS = 1 << 21  # plans of graphs with more (segment, sample) pairs are not kept
+_PLAN_CACHE_PAIRS = 1 << 22  # plans of graphs with more (segment, sample) pairs keep no per-pair indices
 
 
-def _pair_plan(graph: SegmentGraph, per_pair: int, chunk_elements: int, differences: bool = False) -> _PairPlan:
-    """Sort segments by phase denominator, cut them into chunks of about ``chunk_elements``
-    numbers, and precompute per chunk its distinct phases and the (segment, sample) gathers.
-    Kept on the graph (it is immutable) so that EM iterations on the same graph reuse it.
+def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False) -> _PairPlan:
+    """The distinct phases of the whole graph and the segment chunks of about ``chunk_pairs``
+    (segment, sample) pairs each, kept on the graph (it is immutable) so that EM iterations on
+    the same graph reuse them.
 
-    ``differences``: plan for the sample differences ``x_{t+1} - x_t`` instead, ``d = b_j - b_i``
-    of them per segment (``t = b_i .. b_j - 1``), between phases ``m/d`` and ``(m+1)/d``."""
-    key = (per_pair, chunk_elements, differences)
+    Sample ``b_i + m`` of a segment with denominator ``d = b_j - b_i`` has phase ``m / d``; equal
+    phases of different denominators (``0``, ``1/2 = 2/4``, ...) are one table entry
+    (``(m/g) / (d/g)`` is the same double as ``m / d``).  The table is built from the distinct
+    denominators alone (``m < `` the longest segment with that denominator), never from the pairs.
+
+    ``differences``: plan for the sample differences ``x_{t+1} - x_t`` instead, ``d`` of them per
+    segment (``t = b_i .. b_j - 1``), between phases ``m/d`` and ``(m+1)/d``."""
+    key = ("pairs", chunk_pairs, differences)
     cache = graph._cache
     if key in cache:
         return cache[key]
-    A = graph.n_segments
-    den_all = graph.ends - graph.starts  # >= 1
-    order = torch.argsort(den_all, stable=True)
-    starts, lengths, den = graph.starts[order], graph.lengths[order], den_all[order]
-    if differences:
-        lengths = den
-    # chunk boundaries: cost of a segment = its pairs + the phase table of a new denominator
-    new_den = torch.cat([torch.ones(1, dtype=torch.bool), den[1:] != den[:-1]])
-    cost = (lengths + torch.where(new_den, den + 1, torch.zeros_like(den))) * per_pair
-    cum = torch.cumsum(cost, 0)
-    cut_at = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_elements + 1) * chunk_elements)
-    cuts = sorted(set([0, A] + [int(c) + 1 for c in cut_at.tolist() if 0 <= int(c) + 1 < A]))
-    chunks = []
-    for a0, a1 in zip(cuts[:-1], cuts[1:]):
-        ch = _Chunk()
-        c_den, c_len, c_start = den[a0:a1], lengths[a0:a1], starts[a0:a1]
-        # phase table of this chunk: m / d for m = 0..d for its distinct denominators
-        uden, inv = torch.unique(c_den, return_inverse=True)
-        per = uden + 1
-        phase_off = torch.cumsum(per, 0) - per
-        P = int(per.sum())
-        m = torch.arange(P) - torch.repeat_interleave(phase_off, per)
-        dd = torch.repeat_interleave(uden, per)
-        if differences:  # phase pairs (m/d, (m+1)/d); m = d is never used
-            ch.table = torch.arange(P)
-            ch.z, ch.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).clamp(max=dd).to(DTYPE) / dd.to(DTYPE)
-        else:
-            # equal phases of different denominators (0, 1/2 = 2/4, ...) are evaluated once;
-            # (m/g) / (d/g) is the same double as m / d
-            g = torch.gcd(m, dd)
-            base = int(uden.max()) + 1
-            keys, table = torch.unique((m // g) * base + dd // g, return_inverse=True)
-            ch.z, ch.z_next = (keys // base).to(DTYPE) / (keys % base).to(DTYPE), None
-            ch.table = table
-        table = ch.table
-        ch.phase0 = phase_off[inv]
-        n = int(c_len.sum())
-        ch.sid = torch.repeat_interleave(torch.arange(a1 - a0), c_len)
-        within = torch.arange(n) - (torch.cumsum(c_len, 0) - c_len)[ch.sid]
-        ch.ph = table[ch.phase0[ch.sid] + within]
-        ch.t = c_start[ch.sid] + within
-        ch.c_start, ch.c_len = c_start, c_len
-        chunks.append(ch)
+    den = graph.ends - graph.starts  # >= 1
+    lengths = den if differences else graph.lengths
+    uden, dinv = torch.unique(den, return_inverse=True)
+    longest = torch.zeros_like(uden).scatter_reduce(0, dinv, lengths, "amax", include_self=False)
+    off = torch.cumsum(longest, 0) - longest
+    m = torch.arange(int(longest.sum())) - torch.repeat_interleave(off, longest)
+    dd = torch.repeat_interleave(uden, longest)
     plan = _PairPlan()
-    plan.chunks = chunks
-    inv_order = torch.empty_like(order)
-    inv_order[order] = torch.arange(A)
-    plan.inv_order = inv_order
-    if int(graph.lengths.sum()) <= _PLAN_CACHE_PAIRS:
+    if differences:  # phase pairs (m/d, (m+1)/d) are distinct for distinct (m, d)
+        plan.z, plan.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).to(DTYPE) / dd.to(DTYPE)
+        plan.phase_index = torch.arange(m.numel())
+    else:
+        g = torch.gcd(m, dd)
+        base = int(uden.max()) + 1
+        keys, plan.phase_index = torch.unique((m // g) * base + dd // g, return_inverse=True)
+        plan.z, plan.z_next = (keys // base).to(DTYPE) / (keys % base).to(DTYPE), None
+    plan.seg_phase = off[dinv]          # first table row of each segment's denominator
+    plan.starts, plan.lengths = graph.starts, lengths
+    # chunks: consecutive segments with about chunk_pairs pairs in all
+    cum = torch.cumsum(lengths, 0)
+    cuts = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_pairs + 1) * chunk_pairs, right=True)
+    cuts = torch.unique(torch.cat([torch.tensor([0]), cuts, torch.tensor([graph.n_segments])])).tolist()
+    keep = int(cum[-1]) <= _PLAN_CACHE_PAIRS
+    plan.chunks = []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        ch = _Chunk()
+        ch.lo, ch.hi, ch.lengths = lo, hi, lengths[lo:hi]
+        ch.t = ch.ph = ch.sid = None
+        if keep:
+            ch.t, ch.ph, ch.sid = _chunk_indices(plan, ch)
+        plan.chunks.append(ch)
+    if keep:
         cache[key] = plan
     return plan
 
 
+def _chunk_indices(plan: _PairPlan, ch: _Chunk):
+    """Per (segment, sample) pair of a chunk: its sample ``t``, phase-table row and segment."""
+    if ch.t is not None:
+        return ch.t, ch.ph, ch.sid
+    lens = ch.lengths
+    sid = torch.repeat_interleave(torch.arange(ch.hi - ch.lo), lens)
+    within = torch.arange(sid.numel()) - (torch.cumsum(lens, 0) - lens)[sid]
+    t = plan.starts[ch.lo:ch.hi][sid] + within
+    ph = plan.seg_phase[ch.lo:ch.hi][sid] + within
+    return t, ph, sid
+
+
 def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                            translation_invariant=False, offset_scale=None,
-                           chunk_elements: int = 1 << 21) -> torch.Tensor:
+                           chunk_elements: int = 1 << 18) -> torch.Tensor:
     """``log p(s | theta_k)`` for every segment of ``graph`` and every primitive (eq. 3.1-3.2).
 
     Sample ``t`` of segment ``s_ij`` has phase ``z = (t - b_i) / (b_j - b_i)`` and density
     ``N(x_t | mu_k(z), C_k(z))`` with ``C_k(z) = Phi_z Sigma_k Phi_z^T + Sigma_obs``.
-    Segments are sorted by their phase denominator ``d = b_j - b_i`` and processed in chunks of
-    about ``chunk_elements`` numbers: per chunk, the means and inverse Cholesky factors are
-    computed once per distinct phase ``m / d`` of its denominators, every (segment, sample) pair
-    is scored by gathering, and the pairs are summed into their segments — no Python loop over
-    segments or time steps, and memory bounded by the chunk size.
+    The means and inverse Cholesky factors are computed once per distinct phase ``m / d`` of
+    the whole graph (:func:`_phase_stats`); the (segment, sample) pairs are then scored in
+    chunks of about ``chunk_elements`` numbers by gathering those statistics, and summed into
+    their segments — no Python loop over segments or time steps, and memory bounded by the
+    chunk size (the default keeps a chunk in a CPU core's cache).
 
     ``translation_invariant="offset"`` (or ``True``): ``x_t = mu_k(z_t) + o + eps_t`` with one
     offset ``o`` per segment and prior ``N(0, S)``, ``S = diag(offset_scale^2)``, integrated out
@@ -457,34 +498,62 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     D = promps[0].n_dof
     x = _check_x(x, graph, D)
     mode = _translation_mode(translation_invariant)
-    K, A = len(promps), graph.n_segments
-    plan = _pair_plan(graph, K * D * (D + 2), chunk_elements, differences=mode == "velocity")
-    const = 0.5 * D * _LOG_2PI
-    source = x[1:] - x[:-1] if mode == "velocity" else x
-    hs = []
+    offset = mode == "offset"
+    K = len(promps)
+    ent = _tril_entries(D)
+    E = len(ent)
+    n_sum = 1 + (D + E if offset else 0)        # per-pair quantities summed into segments
+    chunk_pairs = max(1, chunk_elements // (K * (D + E + 1 + n_sum + 2 * D) + D + 3))
+    plan = _pair_plan(graph, chunk_pairs, differences=mode == "velocity")
+    # per-phase statistics, computed in blocks of phases (bounded memory)
+    step = 1 << 15
+    tab = torch.cat([_phase_stats(promps, plan.z[a:a + step],
+                                  None if plan.z_next is None else plan.z_next[a:a + step], precision=offset)
+                     for a in range(0, plan.z.numel(), step)], -1)      # (F, K, P)
+    F = tab.shape[0]
+    tab = tab.permute(2, 0, 1).reshape(-1, F * K)                    # (P, F K): one row per phase
+    tab = tab.index_select(0, plan.phase_index)                      # rows m of each denominator in order
+    source = x[1:] - x[:-1] if mode == "velocity" else x              # (T', D)
+    pieces = []
     for ch in plan.chunks:
-        mean, U, half_logdet = _phase_stats(promps, ch.z, ch.z_next)  # per distinct phase
-        n_seg = ch.c_len.numel()
-        xt = source[ch.t]
+        t, ph, sid = _chunk_indices(plan, ch)
+        n_seg = ch.hi - ch.lo
+        g = tab.index_select(0, ph)                                  # (n, F K)
+        col = [g[:, f * K:(f + 1) * K] for f in range(F)]            # (n, K) each
+        xt = source.index_select(0, t)                               # (n, D)
         if mode in ("offset", "first-sample"):  # per-segment reference: the naive method, or (offset) less cancellation
-            xt = xt - x[ch.c_start][ch.sid]
-        r = xt[None] - mean.index_select(1, ch.ph)                  # (K, n, D)
-        Ug = U.index_select(1, ch.ph)                               # (K, n, D, D)
-        y = torch.einsum("knde,kne->knd", Ug, r)                    # L^{-1} r
-        q = -0.5 * (y * y).sum(-1) - half_logdet.index_select(1, ch.ph) - const  # (K, n)
-        seg_q = torch.zeros(K, n_seg, dtype=DTYPE).index_add(1, ch.sid, q)
-        if mode == "offset":
-            pr = torch.einsum("knde,knd->kne", Ug, y)               # C^{-1} r
-            h = torch.zeros(K, n_seg, D, dtype=DTYPE).index_add(1, ch.sid, pr)
-            prec = (U.transpose(-1, -2) @ U)[:, ch.table]           # (K, P, D, D)
-            cprec = torch.cat([torch.zeros(K, 1, D, D, dtype=DTYPE), torch.cumsum(prec, 1)], 1)
-            H = cprec[:, ch.phase0 + ch.c_len] - cprec[:, ch.phase0]  # prefix sums over phases
+            xt = xt - x.index_select(0, plan.starts[ch.lo:ch.hi]).index_select(0, sid)
+        r = [xt[:, d, None] - col[d] for d in range(D)]             # x - mu, (n, K) each
+        y = []                                                       # L^{-1} r
+        for i in range(D):
+            v = col[D + ent.index((i, 0))] * r[0]
+            for j in range(1, i + 1):
+                v = v + col[D + ent.index((i, j))] * r[j]
+            y.append(v)
+        quad = y[0] * y[0]
+        for i in range(1, D):
+            quad = quad + y[i] * y[i]
+        parts = [-0.5 * quad - col[D + E]]                           # log N(x_t | mu, C)
+        if offset:
+            for j in range(D):                                       # C^{-1} r = U^T y
+                v = col[D + ent.index((j, j))] * y[j]
+                for i in range(j + 1, D):
+                    v = v + col[D + ent.index((i, j))] * y[i]
+                parts.append(v)
+            parts += [col[D + E + 1 + n] for n in range(E)]           # C^{-1} entries
+        summed = torch.zeros(n_seg, n_sum, K, dtype=DTYPE).index_add_(0, sid, torch.stack(parts, 1))
+        seg_q = summed[:, 0]                                         # (n_seg, K)
+        if offset:
+            h = summed[:, 1:1 + D].transpose(1, 2)                   # (n_seg, K, D)
+            prec = {e: summed[:, 1 + D + n] for n, e in enumerate(ent)}
+            H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
+                             for i in range(D)], -2)                 # (n_seg, K, D, D)
             LH = _chol(H)
             v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
             seg_q = seg_q + 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1)
-        hs.append(seg_q)
-    ll = torch.cat(hs, 1)                                            # in den order
-    if mode == "offset":
+        pieces.append(seg_q)
+    ll = torch.cat(pieces, 0)                                        # (|A|, K)
+    if offset:
         if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
             rng = x.max(0).values - x.min(0).values
             top = float(rng.max())
@@ -494,7 +563,7 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
             if not bool((scale > 0).all()):
                 raise ConfigError("offset_scale must be positive")
         ll = ll - torch.log(scale).sum()
-    return ll.T[plan.inv_order]
+    return ll
 
 
 def segment_log_factors(graph: SegmentGraph, seg_ll: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:
