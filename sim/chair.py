@@ -8,15 +8,15 @@ OptiTrack recording of the thesis, sampled here at 50 Hz).
 Human variation, drawn per demonstration:
 
 * every sub-movement is a minimum-jerk movement of position and orientation together; its
-  duration varies independently (±25 %), on top of a personal tempo (±15 %), so the phases do
-  not keep their share of the demonstration's time;
+  duration varies independently (±25 %), every phase is hurried or careful (×0.7–1.45) and the
+  person has a tempo (±15 %), so the phases do not keep their share of the demonstration's time
+  and one time-normalised movement cannot follow them all;
 * phases are made of overlapping sub-movements — pick: reach above the leg, then a slow, careful
-  descent onto it (how long the hand takes to settle on the leg varies 0.4–1.1 s); show: lift the
-  leg off the table, hesitate (a short still pause in some demonstrations, an overlap in
-  others), carry it to the camera and turn it there to show its tip (0.3–1.0 s); insert: reach
-  above the hole and push the leg in (0.5–1.2 s, with a screwing twist); return: go home.  How
-  much consecutive sub-movements overlap varies, so the speed profile has a varying number of
-  extrema;
+  descent onto it (how long the hand takes to settle on the leg varies 0.4–1.1 s); show: carry
+  the leg from the table to the camera, turning its tip to the camera over the last 30–60 % of
+  the carry; insert: reach above the hole, then push the leg in with a screwing twist
+  (0.5–1.2 s); return: go home.  How much consecutive sub-movements overlap varies, so the speed
+  profile has a varying number of extrema;
 * which leg and which hole are used is a random permutation per seed; the camera and home pose
   stay put up to human variation (1.5–2 cm);
 * between two phases the hand either stops briefly (up to 0.1 s) or already starts the next
@@ -49,6 +49,8 @@ _LEGS = ((0.65, -0.35, 0.05), (0.72, -0.28, 0.05), (0.58, -0.25, 0.05), (0.66, -
 _SEAT = (0.75, 0.18, 0.22)
 _HOLES = ((0.07, 0.07), (-0.07, 0.07), (0.07, -0.07), (-0.07, -0.07))
 DTYPE = torch.float64
+_PACE = (0.7, 1.45)  # per-phase duration factor: a hurried or a careful phase
+_NOISE = (0.0003, 0.0005)  # sensor noise: position (m), quaternion component
 
 
 def _quat_from_rpy(r: float, p: float, y: float) -> torch.Tensor:
@@ -151,9 +153,10 @@ def make_task(seed: int = 0, n_demos: int = 6, *, dt: float = 0.02, candidates: 
     demos, bounds, labels = [], [], []
     for d in range(n_demos):
         tempo = u(0.85, 1.15)
+        pace = [u(*_PACE) for _ in PHASES]  # how hurried or careful each phase is
 
-        def dur(lo, hi):
-            return tempo * u(lo, hi)
+        def dur(lo, hi, k):
+            return tempo * pace[k] * u(lo, hi)
 
         home = torch.tensor(_HOME, dtype=DTYPE) + nrm(0.015, (3,))
         leg = torch.tensor(_LEGS[legs[d % len(legs)]], dtype=DTYPE) + nrm(0.01, (3,))
@@ -162,7 +165,6 @@ def make_task(seed: int = 0, n_demos: int = 6, *, dt: float = 0.02, candidates: 
             (*_HOLES[holes[d % len(holes)]], 0.0), dtype=DTYPE) + nrm(0.005, (3,))
         q_home = _quat_from_rpy(math.pi, 0.0, u(-0.1, 0.1))
         q_leg = _quat_from_rpy(math.pi, 0.1, u(-0.6, 0.6))
-        q_lift = _quat_from_rpy(math.pi - 0.3, 0.1, u(-0.3, 0.3))
         q_cam = _quat_from_rpy(math.pi / 2 + u(-0.15, 0.15), 0.3, 1.2 + u(-0.2, 0.2))
         q_turn = _qmul(q_cam, _qexp((u(0.3, 0.6) * torch.tensor([[0.0, 0.0, 1.0]], dtype=DTYPE)))[0])
         q_above = _quat_from_rpy(math.pi, -0.05, u(-0.3, 0.3))
@@ -170,12 +172,12 @@ def make_task(seed: int = 0, n_demos: int = 6, *, dt: float = 0.02, candidates: 
         # phases as sub-movements (duration, target pos, target quat, overlap with the next one:
         # the next starts ``overlap`` of this duration before this one ends)
         plan = [
-            [(dur(1.1, 1.7), leg + up * u(0.08, 0.14), q_leg, u(0.15, 0.4)),
-             (dur(0.4, 1.1), leg, q_leg, None)],
-            [(dur(1.2, 1.9), cam, q_cam, None)],
-            [(dur(1.1, 1.7), hole + up * u(0.10, 0.14), q_above, u(0.1, 0.35)),
-             (dur(0.5, 1.2), hole - up * u(0.02, 0.04), q_in, None)],
-            [(dur(1.2, 1.8), home, q_home, None)],
+            [(dur(1.1, 1.7, 0), leg + up * u(0.08, 0.14), q_leg, u(0.15, 0.4)),
+             (dur(0.4, 1.1, 0), leg, q_leg, None)],
+            [(dur(1.2, 1.9, 1), cam, q_cam, None)],
+            [(dur(1.1, 1.7, 2), hole + up * u(0.10, 0.14), q_above, u(0.1, 0.35)),
+             (dur(0.5, 1.2, 2), hole - up * u(0.02, 0.04), q_in, None)],
+            [(dur(1.2, 1.8, 3), home, q_home, None)],
         ]
         moves, phase_span, t = [], [], u(0.04, 0.1)
         for k, phase in enumerate(plan):
@@ -211,8 +213,8 @@ def make_task(seed: int = 0, n_demos: int = 6, *, dt: float = 0.02, candidates: 
         sign = torch.sign((Q[1:] * Q[:-1]).sum(-1))
         sign = torch.cat([torch.ones(1, dtype=DTYPE), torch.cumprod(sign, 0)])
         Q = Q * sign[:, None]
-        P = P + nrm(0.0003, P.shape)
-        Q = Q + nrm(0.0005, Q.shape)
+        P = P + nrm(_NOISE[0], P.shape)
+        Q = Q + nrm(_NOISE[1], Q.shape)
         Q = Q / Q.norm(dim=-1, keepdim=True)
         demos.append(torch.cat([P, Q], dim=1))
         bounds.append(torch.tensor(ends, dtype=torch.long))
