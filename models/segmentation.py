@@ -304,44 +304,59 @@ def _features(basis, z: torch.Tensor) -> torch.Tensor:
     return basis.basis(z).T
 
 
-def _phase_stats(promps, z: torch.Tensor, z_next: torch.Tensor | None = None, precision: bool = False):
-    """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as one
-    table ``(F, K, P)`` with the phase last, so that any row can be gathered per sample at once.
-
-    Rows: the ``D`` mean entries, the ``D(D+1)/2`` entries ``(i, j), j <= i`` of the inverse
-    Cholesky factor ``U = L^{-1}`` (row-major), ``log det L + D log(2 pi) / 2`` and, with
-    ``precision``, the entries ``(i, j), j <= i`` of ``C^{-1} = U^T U``.
-
-    Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
-    ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
-    primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
-    covariance blocks (only the entries ``e <= d``).  The factorisation is closed-form per
-    entry, vectorised over primitives and phases; where a matrix is not numerically positive
-    definite it falls back to :func:`_chol` (jitter).  With ``z_next`` the statistics are those
-    of the sample difference ``x(z_next) - x(z)``: features ``phi(z_next) - phi(z)`` and twice
-    the observation noise.
-    """
+def _library_pack(promps, differences: bool = False) -> list:
+    """The library's tensors arranged for :func:`_phase_stats`, once per call: per group of
+    primitives sharing a basis, ``(basis, ks, mean weights (k D, B), covariance blocks
+    (k E, B B), observation noise (k, E, 1))`` with ``E = D(D+1)/2`` entries ``(i, j), j <= i``."""
     D = promps[0].n_dof
-    K = len(promps)
-    P = z.numel()
     ent = _tril_entries(D)
     di = torch.tensor([i for i, _ in ent])
     dj = torch.tensor([j for _, j in ent])
     groups: dict = {}
     for k, p in enumerate(promps):
         groups.setdefault(p.basis, []).append(k)
-    means = [None] * K
-    covs = [None] * K
+    pack = []
     for basis, ks in groups.items():
-        phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
-        B = phi.shape[0]
-        mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks]).reshape(-1, B)   # (k d, B)
-        mean = (mw @ phi).reshape(len(ks), D, P)
+        B = basis.n_basis
+        mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks]).reshape(-1, B)
         blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])[:, di, :, dj]  # (E, k, B, B)
         cb = blocks.permute(1, 0, 2, 3).reshape(len(ks) * len(ent), B * B)
+        obs = torch.stack([promps[k].obs_cov[di, dj] for k in ks]) * (2.0 if differences else 1.0)
+        pack.append((basis, ks, mw, cb, obs[..., None]))
+    return pack
+
+
+def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None = None,
+                 precision: bool = False) -> torch.Tensor:
+    """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as a
+    table ``(P, F K)``: one row per phase, so that a sample gathers all it needs at once.
+
+    Fields ``F`` (each ``K`` wide, one per primitive): the ``D`` mean entries, the ``D(D+1)/2``
+    entries ``(i, j), j <= i`` of the inverse Cholesky factor ``U = L^{-1}`` (row-major),
+    ``log det L + D log(2 pi) / 2`` and, with ``precision``, the entries ``(i, j), j <= i`` of
+    ``C^{-1} = U^T U``.
+
+    Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
+    ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
+    primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
+    covariance blocks (only the entries ``e <= d``; ``pack`` from :func:`_library_pack`).  The
+    factorisation is closed-form per entry, vectorised over primitives and phases; where a
+    matrix is not numerically positive definite it falls back to :func:`_chol` (jitter).  With
+    ``z_next`` the statistics are those of the sample difference ``x(z_next) - x(z)``: features
+    ``phi(z_next) - phi(z)`` (and the pack's doubled observation noise).
+    """
+    D = n_dof
+    K = sum(len(ks) for _, ks, _, _, _ in pack)
+    P = z.numel()
+    ent = _tril_entries(D)
+    means = [None] * K
+    covs = [None] * K
+    for basis, ks, mw, cb, obs in pack:
+        phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
+        B = phi.shape[0]
+        mean = (mw @ phi).reshape(len(ks), D, P)
         outer = (phi[:, None] * phi[None, :]).reshape(B * B, P)
-        obs = torch.stack([promps[k].obs_cov[di, dj] for k in ks]) * (1.0 if z_next is None else 2.0)
-        cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs[..., None]
+        cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
         for a, k in enumerate(ks):
             means[k], covs[k] = mean[a], cov[a]
     mean = torch.stack(means)                                         # (K, D, P)
@@ -377,7 +392,7 @@ def _phase_stats(promps, z: torch.Tensor, z_next: torch.Tensor | None = None, pr
     if precision:
         for i, j in ent:
             rows.append(sum(U[(m, i)] * U[(m, j)] for m in range(i, D)))
-    return torch.stack(rows)
+    return torch.stack(rows).permute(2, 0, 1).reshape(P, -1)
 
 
 class _Chunk:
@@ -387,21 +402,23 @@ class _Chunk:
 class _PairPlan:
     """Index bookkeeping of the segment likelihood that depends only on the graph (cached)."""
 
-    __slots__ = ("z", "z_next", "chunks", "starts", "lengths", "seg_phase", "phase_index")
+    __slots__ = ("z", "z_next", "chunks", "starts", "lengths", "seg_phase")
 
 
 _PLAN_CACHE_PAIRS = 1 << 22  # plans of graphs with more (segment, sample) pairs keep no per-pair indices
 
 
 def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False) -> _PairPlan:
-    """The distinct phases of the whole graph and the segment chunks of about ``chunk_pairs``
+    """The phase table of the whole graph and the segment chunks of about ``chunk_pairs``
     (segment, sample) pairs each, kept on the graph (it is immutable) so that EM iterations on
     the same graph reuse them.
 
-    Sample ``b_i + m`` of a segment with denominator ``d = b_j - b_i`` has phase ``m / d``; equal
-    phases of different denominators (``0``, ``1/2 = 2/4``, ...) are one table entry
-    (``(m/g) / (d/g)`` is the same double as ``m / d``).  The table is built from the distinct
-    denominators alone (``m < `` the longest segment with that denominator), never from the pairs.
+    Sample ``b_i + m`` of a segment with denominator ``d = b_j - b_i`` has phase ``m / d``.  The
+    table holds ``m / d`` for ``m = 0 ..`` (the longest segment with denominator ``d``) - 1 for
+    each distinct ``d``, in that order, so the samples of a segment read consecutive rows
+    (``seg_phase[s] + m``) and segments sharing a denominator share its rows.  (Merging equal
+    fractions such as ``1/2 = 2/4`` would shrink the table but turn these reads into scattered
+    ones, which costs more than it saves.)
 
     ``differences``: plan for the sample differences ``x_{t+1} - x_t`` instead, ``d`` of them per
     segment (``t = b_i .. b_j - 1``), between phases ``m/d`` and ``(m+1)/d``."""
@@ -417,14 +434,8 @@ def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False)
     m = torch.arange(int(longest.sum())) - torch.repeat_interleave(off, longest)
     dd = torch.repeat_interleave(uden, longest)
     plan = _PairPlan()
-    if differences:  # phase pairs (m/d, (m+1)/d) are distinct for distinct (m, d)
-        plan.z, plan.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).to(DTYPE) / dd.to(DTYPE)
-        plan.phase_index = torch.arange(m.numel())
-    else:
-        g = torch.gcd(m, dd)
-        base = int(uden.max()) + 1
-        keys, plan.phase_index = torch.unique((m // g) * base + dd // g, return_inverse=True)
-        plan.z, plan.z_next = (keys // base).to(DTYPE) / (keys % base).to(DTYPE), None
+    plan.z = m.to(DTYPE) / dd.to(DTYPE)
+    plan.z_next = (m + 1).to(DTYPE) / dd.to(DTYPE) if differences else None
     plan.seg_phase = off[dinv]          # first table row of each segment's denominator
     plan.starts, plan.lengths = graph.starts, lengths
     # chunks: consecutive segments with about chunk_pairs pairs in all
@@ -453,8 +464,7 @@ def _chunk_indices(plan: _PairPlan, ch: _Chunk):
     sid = torch.repeat_interleave(torch.arange(ch.hi - ch.lo), lens)
     within = torch.arange(sid.numel()) - (torch.cumsum(lens, 0) - lens)[sid]
     t = plan.starts[ch.lo:ch.hi][sid] + within
-    ph = plan.seg_phase[ch.lo:ch.hi][sid] + within
-    return t, ph, sid
+    return t, plan.seg_phase[ch.lo:ch.hi][sid] + within, sid
 
 
 def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
@@ -506,13 +516,12 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     chunk_pairs = max(1, chunk_elements // (K * (D + E + 1 + n_sum + 2 * D) + D + 3))
     plan = _pair_plan(graph, chunk_pairs, differences=mode == "velocity")
     # per-phase statistics, computed in blocks of phases (bounded memory)
-    step = 1 << 15
-    tab = torch.cat([_phase_stats(promps, plan.z[a:a + step],
+    pack = _library_pack(promps, differences=mode == "velocity")
+    step = 1 << 13
+    tab = torch.cat([_phase_stats(pack, D, plan.z[a:a + step],
                                   None if plan.z_next is None else plan.z_next[a:a + step], precision=offset)
-                     for a in range(0, plan.z.numel(), step)], -1)      # (F, K, P)
-    F = tab.shape[0]
-    tab = tab.permute(2, 0, 1).reshape(-1, F * K)                    # (P, F K): one row per phase
-    tab = tab.index_select(0, plan.phase_index)                      # rows m of each denominator in order
+                     for a in range(0, plan.z.numel(), step)], 0)       # (P, F K): one row per phase
+    F = tab.shape[1] // K
     source = x[1:] - x[:-1] if mode == "velocity" else x              # (T', D)
     pieces = []
     for ch in plan.chunks:
