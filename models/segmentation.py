@@ -298,10 +298,10 @@ def _features(basis, z: torch.Tensor) -> torch.Tensor:
     over a short last axis; other bases are evaluated by ``basis.basis``.
     """
     if getattr(basis, "partition_of_unity", False) and hasattr(basis, "_logits"):
-        logits = basis._logits(z).T                                   # (B, P)
+        logits = basis._logits(z).T.contiguous()                      # (B, P)
         e = torch.exp(logits - logits.amax(0))
         return e / e.sum(0)
-    return basis.basis(z).T
+    return basis.basis(z).T.contiguous()
 
 
 def _library_pack(promps, differences: bool = False) -> list:
@@ -402,23 +402,23 @@ class _Chunk:
 class _PairPlan:
     """Index bookkeeping of the segment likelihood that depends only on the graph (cached)."""
 
-    __slots__ = ("z", "z_next", "chunks", "starts", "lengths", "seg_phase")
+    __slots__ = ("z", "z_next", "chunks", "starts", "lengths", "seg_phase", "phase_index")
 
 
-_PLAN_CACHE_PAIRS = 1 << 22  # plans of graphs with more (segment, sample) pairs keep no per-pair indices
+_PLAN_CACHE_PAIRS = 1 << 21  # graphs with more (segment, sample) pairs rebuild the per-pair indices per call
 
 
 def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False) -> _PairPlan:
-    """The phase table of the whole graph and the segment chunks of about ``chunk_pairs``
+    """The phase tables of the whole graph and the segment chunks of about ``chunk_pairs``
     (segment, sample) pairs each, kept on the graph (it is immutable) so that EM iterations on
     the same graph reuse them.
 
     Sample ``b_i + m`` of a segment with denominator ``d = b_j - b_i`` has phase ``m / d``.  The
-    table holds ``m / d`` for ``m = 0 ..`` (the longest segment with denominator ``d``) - 1 for
-    each distinct ``d``, in that order, so the samples of a segment read consecutive rows
-    (``seg_phase[s] + m``) and segments sharing a denominator share its rows.  (Merging equal
-    fractions such as ``1/2 = 2/4`` would shrink the table but turn these reads into scattered
-    ones, which costs more than it saves.)
+    statistics are computed once per distinct phase ``z`` (equal fractions of different
+    denominators, ``0``, ``1/2 = 2/4``, ..., are one entry: ``(m/g) / (d/g)`` is the same double
+    as ``m / d``), then laid out by ``phase_index`` as ``m = 0 ..`` (longest segment with
+    denominator ``d``) - 1 for each distinct ``d`` in turn, so that the samples of a segment read
+    consecutive rows ``seg_phase[s] + m`` and segments sharing a denominator share them.
 
     ``differences``: plan for the sample differences ``x_{t+1} - x_t`` instead, ``d`` of them per
     segment (``t = b_i .. b_j - 1``), between phases ``m/d`` and ``(m+1)/d``."""
@@ -434,8 +434,14 @@ def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False)
     m = torch.arange(int(longest.sum())) - torch.repeat_interleave(off, longest)
     dd = torch.repeat_interleave(uden, longest)
     plan = _PairPlan()
-    plan.z = m.to(DTYPE) / dd.to(DTYPE)
-    plan.z_next = (m + 1).to(DTYPE) / dd.to(DTYPE) if differences else None
+    if differences:  # phase pairs (m/d, (m+1)/d) are distinct for distinct (m, d)
+        plan.z, plan.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).to(DTYPE) / dd.to(DTYPE)
+        plan.phase_index = None
+    else:
+        g = torch.gcd(m, dd)
+        base = int(uden.max()) + 1
+        keys, plan.phase_index = torch.unique((m // g) * base + dd // g, return_inverse=True)
+        plan.z, plan.z_next = (keys // base).to(DTYPE) / (keys % base).to(DTYPE), None
     plan.seg_phase = off[dinv]          # first table row of each segment's denominator
     plan.starts, plan.lengths = graph.starts, lengths
     # chunks: consecutive segments with about chunk_pairs pairs in all
@@ -522,6 +528,8 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                                   None if plan.z_next is None else plan.z_next[a:a + step], precision=offset)
                      for a in range(0, plan.z.numel(), step)], 0)       # (P, F K): one row per phase
     F = tab.shape[1] // K
+    if plan.phase_index is not None:  # distinct phases -> rows per denominator
+        tab = tab.index_select(0, plan.phase_index)
     source = x[1:] - x[:-1] if mode == "velocity" else x              # (T', D)
     pieces = []
     for ch in plan.chunks:
