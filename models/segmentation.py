@@ -359,8 +359,8 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
         cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
         for a, k in enumerate(ks):
             means[k], covs[k] = mean[a], cov[a]
-    mean = torch.stack(means)                                         # (K, D, P)
-    cov = torch.stack(covs)                                           # (K, E, P)
+    if len(pack) > 1:  # several bases: back to library order
+        mean, cov = torch.stack(means), torch.stack(covs)             # (K, D, P), (K, E, P)
     c = {e: cov[:, n] for n, e in enumerate(ent)}
     L: dict = {}
     ok = torch.ones((), dtype=torch.bool)
@@ -369,7 +369,7 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
         for k in range(j):
             d = d - L[(j, k)] ** 2
         ok = ok & (d > 0).all()
-        L[(j, j)] = torch.sqrt(torch.clamp(d, min=torch.finfo(cov.dtype).tiny))
+        L[(j, j)] = torch.sqrt(d)  # NaN where d <= 0: then the jitter path below replaces L
         for i in range(j + 1, D):
             v = c[(i, j)]
             for k in range(j):
@@ -545,30 +545,29 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
         for i in range(D):
             v = col[D + ent.index((i, 0))] * r[0]
             for j in range(1, i + 1):
-                v = v + col[D + ent.index((i, j))] * r[j]
+                v = torch.addcmul(v, col[D + ent.index((i, j))], r[j])
             y.append(v)
-        quad = y[0] * y[0]
-        for i in range(1, D):
-            quad = quad + y[i] * y[i]
-        parts = [-0.5 * quad - col[D + E]]                           # log N(x_t | mu, C)
-        if offset:
-            for j in range(D):                                       # C^{-1} r = U^T y
-                v = col[D + ent.index((j, j))] * y[j]
-                for i in range(j + 1, D):
-                    v = v + col[D + ent.index((i, j))] * y[i]
-                parts.append(v)
-            parts += [col[D + E + 1 + n] for n in range(E)]           # C^{-1} entries
+        nlp = col[D + E]                                             # -log N(x_t | mu, C)
+        for i in range(D):
+            nlp = torch.addcmul(nlp, y[i], y[i], value=0.5)
+        if not offset:
+            pieces.append(torch.zeros(n_seg, K, dtype=DTYPE).index_add_(0, sid, nlp).neg())
+            continue
+        parts = [nlp]
+        for j in range(D):                                           # C^{-1} r = U^T y
+            v = col[D + ent.index((j, j))] * y[j]
+            for i in range(j + 1, D):
+                v = torch.addcmul(v, col[D + ent.index((i, j))], y[i])
+            parts.append(v)
+        parts += [col[D + E + 1 + n] for n in range(E)]               # C^{-1} entries
         summed = torch.zeros(n_seg, n_sum, K, dtype=DTYPE).index_add_(0, sid, torch.stack(parts, 1))
-        seg_q = summed[:, 0]                                         # (n_seg, K)
-        if offset:
-            h = summed[:, 1:1 + D].transpose(1, 2)                   # (n_seg, K, D)
-            prec = {e: summed[:, 1 + D + n] for n, e in enumerate(ent)}
-            H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
-                             for i in range(D)], -2)                 # (n_seg, K, D, D)
-            LH = _chol(H)
-            v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
-            seg_q = seg_q + 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1)
-        pieces.append(seg_q)
+        h = summed[:, 1:1 + D].transpose(1, 2)                       # (n_seg, K, D)
+        prec = {e: summed[:, 1 + D + n] for n, e in enumerate(ent)}
+        H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
+                         for i in range(D)], -2)                     # (n_seg, K, D, D)
+        LH = _chol(H)
+        v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
+        pieces.append(0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - summed[:, 0])
     ll = torch.cat(pieces, 0)                                        # (|A|, K)
     if offset:
         if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
