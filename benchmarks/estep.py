@@ -1,6 +1,6 @@
 """E-step of probabilistic segmentation: vectorised vs a per-segment loop, and cost against |C|.
 
-    python benchmarks/estep.py --json            # ~1-2 minutes
+    python benchmarks/estep.py --json            # about a minute
     python benchmarks/estep.py --json --quick    # smoke test, a few seconds
     python benchmarks/estep.py --json --translation   # adds the translation-invariance study
 
@@ -12,11 +12,12 @@ Cases:
   ``ProMP.step_log_prob`` on each segment, then the forward and backward recursions of
   eq. 3.18-3.21 over segments in plain Python floats.  Both give the same alpha (checked).
 * ``scaling``: E-step time against |C| for a fixed trajectory (T = 1000 samples, equally
-  spaced candidates), without a maximum span (|C| up to 200: the segment table then holds
-  7 million (segment, sample) pairs; 500 would be 42 million, about a minute) and with
-  ``max_skip=10`` (|C| up to 500); the fitted exponent is the least-squares slope of log time
-  against log |C|, also for |A| and the number of pairs.  ``dp_s`` times the forward-backward
-  recursion alone on a given table.  Reported as extra fields.
+  spaced candidates), without a maximum span (|C| up to 500: 125 751 segments and 42 million
+  (segment, sample) pairs, scored in cache-sized chunks in a few seconds and a few hundred MB;
+  sizes above 10 million pairs are timed once, without warm-up) and with ``max_skip=10`` (|C|
+  up to 500); the fitted exponent is the least-squares slope of log time against log |C|, also
+  for |A| and the number of pairs.  ``dp_s`` times the forward-backward recursion alone on a
+  given table.  Reported as extra fields.
 
 Both sides run single-threaded (``torch.set_num_threads(1)``).  "Ours" is a repeated E-step on
 the same graph, as in EM (the graph-only index plan is cached on the graph after the first call).
@@ -109,7 +110,8 @@ def scaling(sizes, T, max_skip, lib, repeats):
         graph = SegmentGraph(T, cand, max_skip=max_skip)
         dist = SegmentedTrajectory(graph, lib)
         logf = torch.randn(graph.n_segments, dtype=F64)
-        full = median_time(lambda: dist.marginals(x), repeats=repeats, warmup=1)
+        huge = int(graph.lengths.sum()) > 10_000_000  # seconds per E-step: one timed run
+        full = median_time(lambda: dist.marginals(x), repeats=1 if huge else repeats, warmup=0 if huge else 1)
         dp = median_time(lambda: segment_marginals(graph, logf), repeats=5, warmup=1)
         out.append({"n_candidates": n, "n_segments": graph.n_segments,
                     "pairs": int(graph.lengths.sum()), "estep_s": full, "dp_s": dp})
@@ -251,7 +253,7 @@ def main():
         cases.append(case(f"vectorised-vs-loop T={T} |C|={n} |A|={graph.n_segments} K=3", "per-segment loop",
                           t_loop, "vectorised", t_ours, max_abs_alpha_difference=err))
     T = 200 if args.quick else 1000
-    no_span = [10, 20, 40] if args.quick else [10, 20, 50, 100, 200]
+    no_span = [10, 20, 40] if args.quick else [10, 20, 50, 100, 200, 500]
     with_span = [10, 20, 40] if args.quick else [10, 20, 50, 100, 200, 500]
     rep = 1 if args.quick else 3
     extra = {"scaling_T": T,

@@ -370,7 +370,7 @@ def test_offset_mode_recovers_boundaries_without_over_segmentation():
         assert abs(float(post.alpha.sum()) - 1 - len(bounds)) < 0.05
 
 
-@pytest.mark.parametrize("mode", [False, "offset"])
+@pytest.mark.parametrize("mode", [False, "offset", "velocity", "first-sample"])
 def test_chunking_does_not_change_the_table(mode):
     graph = SegmentGraph(80, [7, 15, 22, 31, 44, 52, 60, 71], max_span=50)
     lib = random_library(K=2)
@@ -425,3 +425,75 @@ def test_velocity_mode_against_dense_difference_model_and_invariance():
     assert abs(float(ll2[s, 0] - ll[s, 0])) < 1e-9 and abs(float(ll2[s, 1] - ll[s, 1])) < 1e-9
     d = SegmentedTrajectory(graph, lib, translation_invariant="velocity")
     assert abs(float(d.log_prob(x + 50.0) - d.log_prob(x))) < 1e-9
+
+
+def _table_by_step_log_prob(x, graph, promps):
+    """The segment table one segment and one primitive at a time (the reference)."""
+    out = torch.empty(graph.n_segments, len(promps), dtype=F64)
+    for s in range(graph.n_segments):
+        a, b, e = int(graph.starts[s]), int(graph.stops[s]), int(graph.ends[s])
+        z = (torch.arange(a, b) - a).to(F64) / (e - a)
+        for k, p in enumerate(promps):
+            out[s, k] = p.step_log_prob(x[a:b], z).sum()
+    return out
+
+
+@pytest.mark.parametrize("D", [1, 3])
+def test_table_for_other_dof_counts_and_mixed_bases(D):
+    """The closed-form per-entry factorisation for D != 2, and a library whose primitives use
+    different bases (grouped per basis, then put back in library order)."""
+    from pgm.promp import VonMisesBasis
+
+    g = torch.Generator().manual_seed(21)
+    promps = []
+    for k, basis in enumerate([RBFBasis(5), RBFBasis(7), RBFBasis(5), VonMisesBasis(6)]):
+        B = basis.n_basis
+        a = 0.3 * torch.randn(D * B, D * B, dtype=F64, generator=g)
+        o = 0.1 * torch.randn(D, D, dtype=F64, generator=g)
+        promps.append(ProMP(basis, torch.randn(D * B, dtype=F64, generator=g),
+                            a @ a.T + 0.01 * torch.eye(D * B, dtype=F64), o @ o.T + 0.02 * torch.eye(D, dtype=F64)))
+    graph = SegmentGraph(45, [7, 16, 23, 31, 38])
+    x = torch.randn(45, D, dtype=F64, generator=g)
+    ref = _table_by_step_log_prob(x, graph, promps)
+    torch.testing.assert_close(segment_log_likelihood(x, graph, promps), ref, rtol=1e-12, atol=1e-9)
+
+
+def test_table_with_singular_per_step_covariances_uses_jitter():
+    """A primitive with a rank-1 weight covariance and no observation noise has singular
+    per-step covariances: the table falls back to the jittered factorisation of ``_chol``
+    (``C + 1e-10 mean|diag C| I`` for every matrix of the batch) and stays finite."""
+    B = 4
+    g = torch.Generator().manual_seed(22)
+    v = torch.randn(2 * B, 1, dtype=F64, generator=g)
+    sing = ProMP(RBFBasis(B), torch.randn(2 * B, dtype=F64, generator=g), v @ v.T, torch.zeros(2, 2, dtype=F64))
+    good = random_promp(B=B, seed=23)
+    graph = SegmentGraph(30, [9, 18])
+    x = torch.randn(30, 2, dtype=F64, generator=g)
+    ll = segment_log_likelihood(x, graph, [good, sing])
+    assert torch.isfinite(ll).all()
+    for s in range(graph.n_segments):
+        a, b, e = int(graph.starts[s]), int(graph.stops[s]), int(graph.ends[s])
+        z = (torch.arange(a, b) - a).to(F64) / (e - a)
+        for k, p in enumerate([good, sing]):
+            cov = p.cov_at(z)
+            cov = cov + 1e-10 * cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1)[:, None, None] * torch.eye(2, dtype=F64)
+            ref = torch.distributions.MultivariateNormal(p.mean_at(z), covariance_matrix=cov).log_prob(x[a:b]).sum()
+            # relative 1e-4: rounding of C (~1e-16 |C|) is amplified by the 1e-10 jitter; the next
+            # jitter level (1e-9) would change the singular primitive's entries ~10-fold
+            assert abs(float(ref - ll[s, k])) < 1e-4 * max(1.0, abs(float(ref)))
+
+
+@pytest.mark.parametrize("mode", [False, "offset", "velocity"])
+def test_uncached_plan_gives_the_same_table(mode, monkeypatch):
+    """Graphs too large to keep per-pair indices rebuild them per chunk: same table."""
+    import models.segmentation as seg
+
+    graph = SegmentGraph(70, [8, 19, 27, 40, 51, 60])
+    lib = random_library(K=2)
+    x = torch.randn(70, 2, dtype=F64, generator=torch.Generator().manual_seed(24))
+    cached = segment_log_likelihood(x, graph, lib, translation_invariant=mode, offset_scale=2.0, chunk_elements=2000)
+    monkeypatch.setattr(seg, "_PLAN_CACHE_PAIRS", 0)
+    fresh = SegmentGraph(70, [8, 19, 27, 40, 51, 60])
+    again = segment_log_likelihood(x, fresh, lib, translation_invariant=mode, offset_scale=2.0, chunk_elements=2000)
+    assert not fresh._cache  # nothing kept
+    assert torch.equal(again, cached)
