@@ -27,20 +27,23 @@ Algorithm (``method="probs"``)::
     until the MAP segmentation is unchanged and the log-likelihood changes by < tol (relative),
     or max_iter.
 
-Multiple starts (default ``init="auto"``).  EM from the prior start is deterministic but can
-end in a local optimum that splits a letter into two primitives; the ``"annealed"`` start is
-the same start with the E-step temperature lowered from 4κ to κ over the first four E-steps
-(:data:`ANNEAL`: fewer cuts while the library is still coarse).  Both are run and the one with
-the higher *objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM
-increases — is returned, as one keeps the best of several EM restarts of a mixture model.
+Multiple starts (default ``init="auto"``).  EM is deterministic given its start, and each
+start has tasks where it ends in a poor local optimum: from the prior start a letter can end
+up split into two primitives, and on table tennis one primitive swallows whole
+demonstrations; from the over-segmentation start most false candidates of the letters stay
+active.  The ``"annealed"`` start is the prior start with the E-step temperature lowered from
+4κ to κ over the first four E-steps (:data:`ANNEAL`: fewer cuts while the library is still
+coarse).  ``"auto"`` runs all three (:data:`AUTO_STARTS`) and returns the one with the highest
+*objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM increases —
+as one keeps the best of several EM restarts of a mixture model.
 
 Two departures from a literal reading, both measured (README):
 
-* **Start.**  Started from the over-segmentation (THESIS-NOTES' reading), the library holds only
-  primitives for the short pieces between candidates; a longer segment then has a negligible
-  likelihood under every primitive, α never moves to it, and EM stays at the over-segmentation
-  (measured on letters and on LASA words: ~9 of ~11 candidates stay active).  The default
-  ``init="prior"`` lets the first M-step see every segment with its prior weight.
+* **Start.**  Started from the over-segmentation alone (THESIS-NOTES' reading), the library
+  holds only primitives for the short pieces between candidates; a longer segment then has a
+  small likelihood under every primitive and EM keeps many false candidates (letters, seeds
+  1–7: boundary F1 0.44–0.79).  The prior start lets the first M-step see every segment with
+  its prior weight; ``"auto"`` keeps the literal start as one of its three runs.
 * **Tempered E-step.**  The per-time-step likelihood (eq. 3.1) treats the samples of a segment
   as independent, so cutting a smooth movement at any candidate buys a large likelihood gain
   from re-aligned time steps; the segment prior and the mixing weights cannot compete with
@@ -87,6 +90,8 @@ from .gmm import GaussianMixture, fit_weighted_gmm
 
 METHODS = ("probs", "em-gmm", "svi")
 STARTS = ("auto", "prior", "annealed", "over-segmentation")
+#: the starts of ``init="auto"``, in this order (the first of equal objectives wins)
+AUTO_STARTS = ("prior", "annealed", "over-segmentation")
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
 ANNEAL = (4.0, 3.0, 2.0, 1.5)
 DTYPE = torch.float64
@@ -333,8 +338,8 @@ class ProbS:
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
         temperature: E-step temperature κ ≥ 1 or ``"auto"`` (module docstring).
-        init: ``"auto"`` (default: the better of the ``"prior"`` and ``"annealed"`` runs by the
-            tempered evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
+        init: ``"auto"`` (default: the best of the ``"prior"``, ``"annealed"`` and
+            ``"over-segmentation"`` runs by the tempered evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
             temperature lowered from 4κ to κ over the first iterations, :data:`ANNEAL`),
             ``"over-segmentation"`` (the literal start), or labelled segmentations per
             demonstration ``[[(start, stop, k), ...], ...]`` whose cuts are candidates (a warm
@@ -475,10 +480,9 @@ class ProbS:
     def fit(self, demos, graphs) -> ProbSResult:
         """Segment ``demos`` (list of (T_i, D) tensors) over their ``graphs`` (SegmentGraphs).
 
-        With ``init="auto"`` (method ``"probs"``) EM runs from the ``"prior"`` and from the
-        ``"annealed"`` start and the run with the higher objective (the tempered evidence
-        Σ_τ log Z_κ(τ) that the tempered EM climbs) is returned; ``result.alternatives`` lists
-        both runs.
+        With ``init="auto"`` (method ``"probs"``) EM runs from each of :data:`AUTO_STARTS` and
+        the run with the highest objective (the tempered evidence Σ_τ log Z_κ(τ) that the
+        tempered EM climbs) is returned; ``result.alternatives`` lists all runs.
         """
         demos = _check_inputs(demos, graphs)
         self._kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
@@ -489,7 +493,7 @@ class ProbS:
             return self._fit_from(ctx, "over-segmentation" if isinstance(self.init, str) else self.init)
         if isinstance(self.init, list) or self.init != "auto":
             return self._fit_from(ctx, self.init)
-        runs = [self._fit_from(ctx, start) for start in ("prior", "annealed")]
+        runs = [self._fit_from(ctx, start) for start in AUTO_STARTS]
         best = max(runs, key=lambda r: r.objective)
         alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
                               "n_iter": r.n_iter, "converged": r.converged} for r in runs)

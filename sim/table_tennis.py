@@ -37,6 +37,9 @@ STROKES = {
 }
 # defaults of the low-velocity heuristic (pgm.segments.low_velocity): rad/s, s
 HEURISTIC_PARAMS = {"threshold": 0.5, "dt": DT, "smooth": 0.02, "min_duration": 0.05}
+# samples: every true transition lies within 0.1 s of a low-velocity candidate (a swing leaves
+# the ready posture slowly), so found transitions are scored with this tolerance
+CANDIDATE_PRECISION = 10
 
 __all__ = ["make_task", "plot_cartesian", "HEURISTIC_PARAMS"]
 
@@ -92,7 +95,7 @@ def make_task(seed: int = 0, n_demos: int = N_DEMOS, noise: float = NOISE_STD) -
     return SegmentationTask(
         name="table-tennis", demos=demos, heuristic="low_velocity", heuristic_params=dict(HEURISTIC_PARAMS),
         true_boundaries=bounds, true_labels=labels, translation_invariant=False, dt=DT,
-        dof_names=robot.joint_names, meta={"seed": seed, "robot": "kuka", "categories": {"arm": list(range(7))}},
+        dof_names=robot.joint_names, tolerance=CANDIDATE_PRECISION, meta={"seed": seed, "robot": "kuka", "categories": {"arm": list(range(7))}},
     )
 
 

@@ -33,6 +33,9 @@ class SegmentationTask:
     translation_invariant: whether segments should be compared up to translation.
     dt: the sampling interval in seconds.
     dof_names: names of the D columns.
+    tolerance: boundary tolerance in samples for scoring (:func:`pgm.metrics.boundary_f1`): how
+        far a found transition may lie from the true one — about the precision of the task's
+        candidate heuristic.
     meta: anything else a generator wants to keep (words, seeds, ...).
     """
 
@@ -46,6 +49,7 @@ class SegmentationTask:
     translation_invariant: bool = False
     dt: float = 0.01
     dof_names: tuple[str, ...] = ()
+    tolerance: int = 3
     meta: dict[str, Any] = field(default_factory=dict)
 
 

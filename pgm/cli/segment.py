@@ -45,10 +45,11 @@ def register(sub):
                    help="prior probability p_c that a candidate is a transition (eq. 3.8)")
     p.add_argument("--max-iter", type=int, default=30, metavar="N", help="maximum ProbS iterations")
     p.add_argument("--init", default="auto", choices=("auto", "prior", "annealed", "over-segmentation"),
-                   help="ProbS start (default auto: the better of prior and annealed by the tempered evidence)")
+                   help="ProbS start (default auto: the best of the prior, annealed and over-segmentation runs by the tempered evidence)")
     p.add_argument("--words", default=None, metavar="W,W,...", help="letters task: the words to write")
-    p.add_argument("--tolerance", type=int, default=3, metavar="N",
-                   help="boundary tolerance in samples for boundary_f1 (default 3)")
+    p.add_argument("--tolerance", type=int, default=None, metavar="N",
+                   help="boundary tolerance in samples for boundary_f1 (default: the task's, 3 for "
+                        "letters, chair and lasa, 10 for table-tennis)")
     add_output_options(p, seed=True, plot=True)
     p.set_defaults(run=run, human=human)
     return p
@@ -131,13 +132,16 @@ def segment(demos, candidates, *, method="probs", translation_invariant=False, s
     return algo.fit(demos, graphs), graphs
 
 
-def ground_truth_scores(result, task, tolerance=3) -> dict:
-    """Boundary precision/recall/F1 and the ARI of per-sample labels against a task's truth."""
+def ground_truth_scores(result, task, tolerance=None) -> dict:
+    """Boundary precision/recall/F1 and the ARI of per-sample labels against a task's truth
+    (``tolerance`` in samples, default the task's)."""
     from ..metrics import adjusted_rand_index, boundary_scores, sample_labels
 
     out = {}
     if task is None or task.true_boundaries is None:
         return out
+    if tolerance is None:
+        tolerance = task.tolerance
     sc = boundary_scores(result.boundaries(), [b.tolist() for b in task.true_boundaries], tolerance)
     out.update(boundary_f1=sc["f1"], boundary_precision=sc["precision"], boundary_recall=sc["recall"],
                boundary_tolerance=tolerance)
@@ -162,6 +166,8 @@ def run(args) -> dict:
         raise ConfigError("--transition-prob must lie strictly between 0 and 1")
     if args.temperature is not None and not args.temperature >= 1.0:
         raise ConfigError("--temperature must be >= 1")
+    if args.tolerance is not None and args.tolerance < 0:
+        raise ConfigError("--tolerance must be a non-negative number of samples")
     demos, candidates, ti, task = _inputs(args)
     result, graphs = segment(demos, candidates, method=args.method, translation_invariant=ti, seed=args.seed,
                              n_basis=args.n_basis, temperature=args.temperature,

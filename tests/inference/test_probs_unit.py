@@ -97,11 +97,11 @@ def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
     graphs = _graphs(demos, cands)
     kw = dict(n_basis=6, max_iter=8, temperature=4.0)
     res = ProbS("probs", **kw).fit(demos, graphs)
-    assert [a["start"] for a in res.alternatives] == ["prior", "annealed"]
-    single = {s: ProbS("probs", init=s, **kw).fit(demos, graphs) for s in ("prior", "annealed")}
+    assert [a["start"] for a in res.alternatives] == ["prior", "annealed", "over-segmentation"]
+    single = {s: ProbS("probs", init=s, **kw).fit(demos, graphs) for s in ("prior", "annealed", "over-segmentation")}
     for alt in res.alternatives:
         assert alt["objective"] == pytest.approx(single[alt["start"]].objective, rel=1e-12)
-    best = max(single.values(), key=lambda r: r.objective)
+    best = max(single.values(), key=lambda r: r.objective)  # max keeps the first of equals, as fit does
     assert res.start == best.start and res.segmentations == best.segmentations
     # the reported objective is the tempered evidence of the returned library (relabelled)
     assert res.objective == pytest.approx(_tempered_evidence(demos, graphs, res.library, 4.0), rel=1e-9)
