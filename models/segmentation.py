@@ -560,15 +560,18 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                 v = torch.addcmul(v, col[D + ent.index((i, j))], y[i])
             parts.append(v)
         parts += [col[D + E + 1 + n] for n in range(E)]               # C^{-1} entries
-        summed = torch.zeros(n_seg, n_sum, K, dtype=DTYPE).index_add_(0, sid, torch.stack(parts, 1))
-        h = summed[:, 1:1 + D].transpose(1, 2)                       # (n_seg, K, D)
+        pieces.append(torch.zeros(n_seg, n_sum, K, dtype=DTYPE).index_add_(0, sid, torch.stack(parts, 1)))
+    if not offset:
+        ll = torch.cat(pieces, 0)                                    # (|A|, K)
+    else:  # the offset integral, all segments at once
+        summed = torch.cat(pieces, 0)                                # (|A|, n_sum, K)
+        h = summed[:, 1:1 + D].transpose(1, 2)                       # (|A|, K, D)
         prec = {e: summed[:, 1 + D + n] for n, e in enumerate(ent)}
         H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
-                         for i in range(D)], -2)                     # (n_seg, K, D, D)
+                         for i in range(D)], -2)                     # (|A|, K, D, D)
         LH = _chol(H)
         v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
-        pieces.append(0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - summed[:, 0])
-    ll = torch.cat(pieces, 0)                                        # (|A|, K)
+        ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - summed[:, 0]
     if offset:
         if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
             rng = x.max(0).values - x.min(0).values
