@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from pyro.distributions import TorchDistribution, constraints
 
@@ -74,6 +75,26 @@ def _check_factors(graph: SegmentGraph, log_factors: torch.Tensor) -> torch.Tens
     return log_factors
 
 
+def _np_logsumexp(v: np.ndarray) -> float:
+    """``log sum exp(v)`` of a short float array (``-inf`` when empty or all ``-inf``)."""
+    if v.size == 0:
+        return -math.inf
+    m = v.max()
+    if not math.isfinite(m):
+        return float(m)
+    return float(m + math.log(np.exp(v - m).sum()))
+
+
+def _np_max(v: np.ndarray) -> float:
+    return float(v.max()) if v.size else -math.inf
+
+
+# The recursions below run over the boundaries, vectorised over each boundary's predecessors
+# (or successors).  Without autograd they run on NumPy views of the same float64 buffers, whose
+# per-call overhead is several times smaller than torch's for these short slices; with autograd
+# they build the messages out of place with torch.
+
+
 def log_partition(graph: SegmentGraph, log_factors: torch.Tensor, semiring: str = "log") -> torch.Tensor:
     """Forward messages over the boundaries (eq. 3.20-3.21), log space.
 
@@ -91,12 +112,14 @@ def log_partition(graph: SegmentGraph, log_factors: torch.Tensor, semiring: str 
         raise ConfigError(f"semiring must be 'log' or 'max', got {semiring!r}")
     ptr = graph.end_ptr.tolist()
     lo = graph.pred_lo.tolist()
-    reduce = (lambda v: torch.logsumexp(v, 0)) if semiring == "log" else (lambda v: v.max())
     if not (logf.requires_grad and torch.is_grad_enabled()):
-        beta = torch.zeros(graph.n_boundaries, dtype=logf.dtype)   # filled in place
+        reduce = _np_logsumexp if semiring == "log" else _np_max
+        lf = logf.detach().numpy()
+        beta = np.zeros(graph.n_boundaries, dtype=lf.dtype)        # filled in place
         for j in range(1, graph.n_boundaries):
-            beta[j] = reduce(beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]])
-        return beta
+            beta[j] = reduce(beta[lo[j]:j] + lf[ptr[j]:ptr[j + 1]])
+        return torch.from_numpy(beta)
+    reduce = (lambda v: torch.logsumexp(v, 0)) if semiring == "log" else (lambda v: v.max())
     beta = torch.zeros(1, dtype=logf.dtype)  # autograd-friendly: grow out of place
     for j in range(1, graph.n_boundaries):
         new = reduce(beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]])
@@ -118,10 +141,11 @@ def backward_messages(graph: SegmentGraph, log_factors: torch.Tensor) -> torch.T
     hi = graph.succ_hi.tolist()
     M = graph.n_boundaries - 1
     if not (logf.requires_grad and torch.is_grad_enabled()):
-        gamma = torch.zeros(M + 1, dtype=logf.dtype)   # filled in place
+        bs = by_start.detach().numpy()
+        gamma = np.zeros(M + 1, dtype=bs.dtype)        # filled in place
         for i in range(M - 1, -1, -1):
-            gamma[i] = torch.logsumexp(by_start[sptr[i]:sptr[i + 1]] + gamma[i + 1:hi[i] + 1], 0)
-        return gamma
+            gamma[i] = _np_logsumexp(bs[sptr[i]:sptr[i + 1]] + gamma[i + 1:hi[i] + 1])
+        return torch.from_numpy(gamma)
     gamma = torch.zeros(1, dtype=logf.dtype)  # gamma[k] holds boundary i + k after prepending
     for i in range(M - 1, -1, -1):
         # successors of boundary i end at i+1 .. hi[i], i.e. gamma positions 0 .. hi[i]-i-1
@@ -157,20 +181,21 @@ def map_segmentation(graph: SegmentGraph, log_factors: torch.Tensor) -> tuple[to
     ptr = graph.end_ptr.tolist()
     lo = graph.pred_lo.tolist()
     M = graph.n_boundaries - 1
-    beta = torch.zeros(M + 1, dtype=logf.dtype)
+    lf = logf.numpy()
+    beta = np.zeros(M + 1, dtype=lf.dtype)
     back = [0] * (M + 1)
     for j in range(1, M + 1):
-        scores = beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]]
-        best = torch.argmax(scores)
+        scores = beta[lo[j]:j] + lf[ptr[j]:ptr[j + 1]]
+        best = int(np.argmax(scores))
         beta[j] = scores[best]
-        back[j] = int(best)
+        back[j] = best
     segs = []
     j = M
     while j > 0:
         s = ptr[j] + back[j]
         segs.append(s)
         j = lo[j] + back[j]
-    return torch.tensor(segs[::-1], dtype=torch.long), beta[M]
+    return torch.tensor(segs[::-1], dtype=torch.long), torch.from_numpy(beta)[M]
 
 
 def sample_segmentations(graph: SegmentGraph, log_factors: torch.Tensor, n: int,
