@@ -5,6 +5,7 @@ import torch
 
 from pgm.errors import ConfigError
 from pgm.metrics import boundary_scores
+from sim.chair import _HEURISTIC as CHAIR_HEURISTIC
 from sim.tasks import load_task
 
 
@@ -59,20 +60,114 @@ def test_letters_are_reproducible():
         load_task("letters", words=["abc"])
 
 
-def test_chair_demonstrations():
-    t = load_task("chair", seed=0)
-    assert len(t.demos) == 6 and not t.translation_invariant
+@pytest.fixture(scope="module")
+def chair():
+    return load_task("chair", seed=0)
+
+
+def _chair_speed(x):
+    # the heuristic's own smoothed wrist speed (m/s)
+    from pgm.segments import _velocity
+
+    p = CHAIR_HEURISTIC
+    return _velocity(x, p["dims"], p["smooth"], p["dt"])[1].norm(dim=-1)
+
+
+def test_chair_demonstrations(chair):
+    t = chair
+    assert len(t.demos) == 6 and not t.translation_invariant and t.dt == 0.02
     for x, b, lab in zip(t.demos, t.true_boundaries, t.true_labels):
         assert x.shape[1] == 7 and x.dtype == torch.float64
         q = x[:, 3:]
         assert torch.allclose(q.norm(dim=-1), torch.ones(x.shape[0], dtype=torch.float64), atol=1e-12)
         assert bool(((q[1:] * q[:-1]).sum(-1) > 0).all())  # no quaternion sign flips
         assert lab == ["pick", "show", "insert", "return"] and b.numel() == 3
+        assert 0 < int(b[0]) < int(b[1]) < int(b[2]) < x.shape[0] - 1
         assert float((x[1:, :3] - x[:-1, :3]).norm(dim=-1).max()) < 0.05  # continuous wrist path (m)
+        assert 4.0 < x.shape[0] * t.dt < 12.0  # seconds per demonstration, a plausible human pace
     n = torch.tensor([c.numel() for c in t.candidates], dtype=torch.float64)
     assert 7.0 <= float(n.mean()) <= 12.0  # about 9 per demonstration
     sc = boundary_scores([c.tolist() for c in t.candidates], [b.tolist() for b in t.true_boundaries], 3)
     assert sc["recall"] == 1.0
+
+
+def test_chair_candidates_keep_the_phase_boundaries_across_seeds():
+    # C* ⊆ C is what ProbS needs; checked on other seeds than the fixture's
+    for seed in (1, 2, 3):
+        t = load_task("chair", seed=seed)
+        n = sum(c.numel() for c in t.candidates) / len(t.candidates)
+        assert 7.0 <= n <= 12.0
+        sc = boundary_scores([c.tolist() for c in t.candidates], [b.tolist() for b in t.true_boundaries], 3)
+        assert sc["recall"] == 1.0
+
+
+def test_chair_boundaries_are_stops_between_movements(chair):
+    for x, b in zip(chair.demos, chair.true_boundaries):
+        v = _chair_speed(x)
+        cuts = [0, *b.tolist(), x.shape[0]]
+        peaks = [float(v[cuts[i]:cuts[i + 1]].max()) for i in range(4)]
+        for j, c in enumerate(b.tolist()):
+            # the wrist (nearly) stops at a phase boundary, every phase moves at > 0.2 m/s
+            assert float(v[max(0, c - 3):c + 4].min()) < 0.05
+            assert min(peaks[j], peaks[j + 1]) > 0.2
+
+
+def test_chair_phases_vary_like_a_human(chair):
+    t = chair
+    T = torch.tensor([x.shape[0] for x in t.demos], dtype=torch.float64)
+    cuts = torch.stack([torch.cat([torch.zeros(1), b.to(torch.float64), torch.tensor([float(n)])])
+                        for b, n in zip(t.true_boundaries, T)])
+    shares = (cuts[:, 1:] - cuts[:, :-1]) / T[:, None]  # (6, 4) fraction of the demo per phase
+    # phases keep no fixed share of the demonstration's time (timing varies phase by phase)
+    assert float((shares.std(0) / shares.mean(0)).min()) > 0.05
+    # different legs and holes: the wrist ends the pick and the insert phase at different places
+    pick_end = torch.stack([x[int(b[0]), :3] for x, b in zip(t.demos, t.true_boundaries)])
+    insert_end = torch.stack([x[int(b[2]), :3] for x, b in zip(t.demos, t.true_boundaries)])
+    assert float(torch.cdist(pick_end, pick_end).max()) > 0.08
+    assert float(torch.cdist(insert_end, insert_end).max()) > 0.08
+    assert sorted(set(t.meta["legs"])) == [0, 1, 2, 3] and sorted(set(t.meta["holes"])) == [0, 1, 2, 3]
+    # the wrist turns: the show phase ends far from the pick orientation
+    for x, b in zip(t.demos, t.true_boundaries):
+        assert abs(float((x[int(b[0]), 3:] * x[int(b[1]), 3:]).sum())) < 0.95
+
+
+def test_chair_true_phases_are_the_better_model(chair):
+    # The library fitted to the true phases (cut at the nearest candidates, the segments ProbS can
+    # use) explains the demonstrations better, summed over all segmentations of their candidate
+    # graphs, than one time-normalised primitive per demonstration -- untempered and at ProbS'
+    # tempered E-step -- and, untempered, better than any library that merges two phases.
+    from inference.probs import auto_temperature, library_from_segments
+    from models.segmentation import log_partition, segment_log_factors, segment_log_likelihood
+    from pgm.promp import RBFBasis
+    from pgm.segments import SegmentGraph
+
+    t = chair
+    graphs = [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(t.demos, t.candidates)]
+    kappa = auto_temperature(graphs)
+    basis = RBFBasis(15)
+
+    def evidence(lib):
+        """Σ_τ log Z(τ) untempered and with the segment table divided by κ (ProbS' E-step)."""
+        tot = torch.zeros(2, dtype=torch.float64)
+        for x, g in zip(t.demos, graphs):
+            table = segment_log_likelihood(x, g, lib)
+            for i, k in enumerate((1.0, kappa)):
+                logf = segment_log_factors(g, table / k, torch.log(lib.weights))
+                tot[i] += log_partition(g, logf)[-1] + g.log_prior_constant
+        return tot
+
+    def library(cuts_per_demo):
+        segs = [[(a, b, i) for i, (a, b) in enumerate(zip([0, *c], [*c, x.shape[0]]))]
+                for x, c in zip(t.demos, cuts_per_demo)]
+        return library_from_segments(t.demos, segs, basis)[0]
+
+    snapped = [[int(c[(c - v).abs().argmin()]) for v in b.tolist()] for b, c in zip(t.true_boundaries, t.candidates)]
+    true_ev, one_ev = evidence(library(snapped)), evidence(library([[] for _ in t.demos]))
+    assert float(true_ev[0]) > float(one_ev[0]) + 1000.0
+    assert float(true_ev[1]) > float(one_ev[1]) + 20.0
+    for j in range(3):
+        merged = evidence(library([c[:j] + c[j + 1:] for c in snapped]))
+        assert float(true_ev[0]) > float(merged[0])
 
 
 def test_lasa_words_chain_real_shapes():
