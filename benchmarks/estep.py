@@ -249,7 +249,7 @@ def main():
         a_ours = ours_estep(x, graph, lib)
         err = float((a_loop - a_ours).abs().max())
         t_loop = median_time(lambda: loop_estep(x, graph, lib), repeats=1 if args.quick else 3, warmup=0)
-        t_ours = median_time(lambda: ours_estep(x, graph, lib), repeats=3, warmup=1)
+        t_ours = median_time(lambda: ours_estep(x, graph, lib), repeats=10, warmup=1)  # ms each: more repeats
         cases.append(case(f"vectorised-vs-loop T={T} |C|={n} |A|={graph.n_segments} K=3", "per-segment loop",
                           t_loop, "vectorised", t_ours, max_abs_alpha_difference=err))
     T = 200 if args.quick else 1000
