@@ -1,6 +1,9 @@
 """ProbS timings: the full algorithm on the letters task against the EM-GMM baseline, and the
 batched M-step projections against a per-segment loop.
 
+The full fit is ProbS with its defaults (``init="auto"``: three EM runs from different starts,
+the best kept); ``runs`` reports each run's iterations.
+
     python benchmarks/probs.py --json [--quick]
 """
 
@@ -30,8 +33,11 @@ def main():
 
     t_em = median_time(lambda: run("em-gmm"), repeats=repeats, warmup=0)
     t_probs = median_time(lambda: run("probs"), repeats=repeats, warmup=0)
+    best = results["probs"]
     cases.append(case(f"letters ({len(words)} words): full fit", "em-gmm baseline", t_em, "probs", t_probs,
-                      probs_iterations=results["probs"].n_iter, n_segments=sum(g.n_segments for g in graphs)))
+                      probs_iterations=best.n_iter, probs_start=best.start,
+                      runs={a["start"]: a["n_iter"] for a in best.alternatives},
+                      n_segments=sum(g.n_segments for g in graphs)))
 
     # 2. batched projections of every segment (eq. 3.22) vs one ridge regression per segment
     basis = RBFBasis(15)

@@ -22,7 +22,9 @@ Algorithm (``method="probs"``)::
             on W[over-segmentation] → K, labels, then the weighted EM-GMM on (W, α) → Θ
     repeat: E-step α, MAP, log-likelihood under Θ
             M-step: G-means on W[MAP segments], warm-started from the MAP primitive labels
-                    (so K changes only when a cluster empties or fails the normality test),
+                    (so K changes only when a cluster empties or fails the normality test;
+                    a primitive used by fewer than ``min_support`` MAP segments is dropped
+                    and its segments join the nearest other cluster),
                     weighted EM-GMM on all W with weights α, initialised from those labels
     until the MAP segmentation is unchanged and the log-likelihood changes by < tol (relative),
     or max_iter.
@@ -36,6 +38,12 @@ active.  The ``"annealed"`` start is the prior start with the E-step temperature
 coarse).  ``"auto"`` runs all three (:data:`AUTO_STARTS`) and returns the one with the highest
 *objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM increases —
 as one keeps the best of several EM restarts of a mixture model.
+
+Degenerate primitives.  Like any EM for mixtures, the weighted EM-GMM can let a component
+collapse onto one or two segments; such a primitive explains them very well, raises the
+objective, and cuts its words wherever those segments fit (measured on letters: K = 7 with four
+primitives used by 1–2 segments each, boundary F1 0.90).  ``min_support`` (default 3) removes
+primitives that fewer MAP segments use before G-means (K = 3 on the same data, F1 0.94).
 
 Two departures from a literal reading, both measured (README):
 
@@ -344,16 +352,19 @@ class ProbS:
             ``"over-segmentation"`` (the literal start), or labelled segmentations per
             demonstration ``[[(start, stop, k), ...], ...]`` whose cuts are candidates (a warm
             start, e.g. from a previous result).  See the module docstring.
+        min_support: a primitive used by fewer MAP segments than this (over all
+            demonstrations) is dropped at the next M-step and its segments are re-clustered
+            (default 3; 1 keeps every primitive).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
-            changes by less than ``tol`` relative, or after ``max_iter`` E-steps.
+            changes by less than ``tol`` relative (default 1e-4), or after ``max_iter`` E-steps.
         svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
         seed: seeds k-means++ where it is needed.
     """
 
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
-                 max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-6,
-                 gmm_iter: int = 100, temperature="auto", init="auto", svi_steps: int = 150, svi_lr: float = 0.01,
+                 max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
+                 gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3, svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -384,6 +395,9 @@ class ProbS:
         else:
             init = [[(int(a), int(b), int(k)) for a, b, k in seg] for seg in init]
         self.init = init
+        if int(min_support) < 1:
+            raise ConfigError("min_support must be at least 1")
+        self.min_support = int(min_support)
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
@@ -429,6 +443,11 @@ class ProbS:
             map_rows = torch.nonzero(w > 1e-3 * w.max()).flatten()
             labels[map_rows] = 0
         else:
+            if map_labels is not None and self.min_support > 1:
+                # a primitive that only a couple of MAP segments use is a mixture component
+                # collapsing onto them; its segments are re-clustered with the others
+                counts = torch.bincount(map_labels)
+                map_labels = torch.where(counts[map_labels] >= self.min_support, map_labels, -1)
             gm = gmeans(data.W[map_rows], alpha=self.gmeans_alpha, init_labels=map_labels,
                         max_k=self.max_primitives, generator=generator)
             labels[map_rows] = gm.labels

@@ -126,6 +126,43 @@ def test_warm_start_from_given_segmentations():
         ProbS(init="sometimes")
 
 
+def test_primitives_of_too_few_map_segments_are_reclustered():
+    from inference.probs import _noise_floor
+
+    demos, cands, _ = _toy(7)
+    graphs = _graphs(demos, cands)
+    basis = RBFBasis(6)
+    rows = None
+
+    def m_step(min_support, labels):
+        algo = ProbS("probs", n_basis=6, min_support=min_support)
+        data = algo._segment_data(demos, graphs, basis)
+        nonlocal rows
+        rows = torch.nonzero(data.over).flatten()
+        lab = labels(rows.numel())
+        lib, _ = algo._m_step(data, data.over.to(F64), rows, lab, basis, _noise_floor(demos),
+                              torch.Generator().manual_seed(0))
+        return torch.stack([p.mean_w for p in lib.promps])
+
+    def with_singleton(n):  # primitive 1 is the label of a single MAP segment
+        lab = torch.zeros(n, dtype=torch.long)
+        lab[0] = 1
+        return lab
+
+    def without(n):
+        lab = with_singleton(n)
+        lab[0] = -1
+        return lab
+
+    kept = m_step(1, with_singleton)
+    dropped = m_step(3, with_singleton)
+    reference = m_step(1, without)  # the singleton's label ignored by hand
+    assert torch.equal(dropped, reference)
+    assert kept.shape[0] > dropped.shape[0] or not torch.allclose(kept, dropped)
+    with pytest.raises(ConfigError):
+        ProbS(min_support=0)
+
+
 def test_em_gmm_baseline_keeps_every_candidate():
     demos, cands, _ = _toy()
     res = ProbS("em-gmm", n_basis=6).fit(demos, _graphs(demos, cands))
