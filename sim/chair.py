@@ -25,8 +25,11 @@ Human variation, drawn per demonstration:
 The true phase boundary is where the noise-free wrist speed is lowest between the last
 sub-movement of one phase and the first of the next (the middle of the stop, if any) — the
 kinematic definition a person annotating the recording would use.  The velocity-extrema
-heuristic (speed extrema of the smoothed positions) gives about 9 candidates per demonstration
-with the phase boundaries among them.  Positions are absolute (``translation_invariant=False``).
+heuristic (speed extrema of the smoothed positions) gives about 10 candidates per demonstration
+(9–12; the thesis had 9) with the phase boundaries among them within 2–3 samples.  Still rests
+longer than about 0.1 s are avoided at phase boundaries on purpose: sensor noise puts the speed
+minimum anywhere inside a still rest, so no speed-extremum heuristic could find the boundary;
+the time a person spends at a target is a slow, careful final approach instead.  Positions are absolute (``translation_invariant=False``).
 """
 
 from __future__ import annotations
