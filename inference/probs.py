@@ -98,6 +98,8 @@ from .gmm import GaussianMixture, fit_weighted_gmm
 
 METHODS = ("probs", "em-gmm", "svi")
 STARTS = ("auto", "prior", "annealed", "over-segmentation")
+#: a merge move is tried for primitives that follow each other in at least this share of their uses
+MERGE_COOCCURRENCE = 0.75
 #: the starts of ``init="auto"``, in this order (the first of equal objectives wins)
 AUTO_STARTS = ("prior", "annealed", "over-segmentation")
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
@@ -355,6 +357,8 @@ class ProbS:
         min_support: a primitive used by fewer MAP segments than this (over all
             demonstrations) is dropped at the next M-step and its segments are re-clustered
             (default 3; 1 keeps every primitive).
+        merge_cooccurring: after EM, try joining primitives that always follow each other
+            (merge moves, see :meth:`_merge_refine`; default True).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative (default 1e-4), or after ``max_iter`` E-steps.
         svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
@@ -364,7 +368,8 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
-                 gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3, svi_steps: int = 150, svi_lr: float = 0.01,
+                 gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
+                 merge_cooccurring: bool = True, svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -398,6 +403,7 @@ class ProbS:
         if int(min_support) < 1:
             raise ConfigError("min_support must be at least 1")
         self.min_support = int(min_support)
+        self.merge_cooccurring = bool(merge_cooccurring)
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
@@ -511,12 +517,48 @@ class ProbS:
         if self.method != "probs":  # the baselines start from the over-segmentation
             return self._fit_from(ctx, "over-segmentation" if isinstance(self.init, str) else self.init)
         if isinstance(self.init, list) or self.init != "auto":
-            return self._fit_from(ctx, self.init)
-        runs = [self._fit_from(ctx, start) for start in AUTO_STARTS]
+            runs = [self._fit_from(ctx, self.init)]
+        else:
+            runs = [self._fit_from(ctx, start) for start in AUTO_STARTS]
         best = max(runs, key=lambda r: r.objective)
+        if self.merge_cooccurring:
+            best, merged = self._merge_refine(ctx, best)
+            runs += merged
         alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
                               "n_iter": r.n_iter, "converged": r.converged} for r in runs)
-        return dataclasses.replace(best, alternatives=alternatives)
+        return dataclasses.replace(best, alternatives=alternatives if len(runs) > 1 else ())
+
+    def _merge_refine(self, ctx, best):
+        """Merge moves out of over-split local optima: ``(best, tried runs)``.
+
+        A pair of primitives ``(a, b)`` where, in the MAP segmentations, ``a`` is followed by
+        ``b`` in at least :data:`MERGE_COOCCURRENCE` of ``a``'s uses *and* ``b`` preceded by
+        ``a`` in as many of ``b``'s uses, is most likely one movement cut in two.  EM is
+        restarted from the segmentations with those pairs joined (a warm start, the joined
+        segments under a new label), and the result is kept if its objective is higher.
+        Repeated until no pair qualifies or nothing improves.  Pairs that do not always occur
+        together (different letters, different phases) are never tried, so a good solution
+        costs nothing extra.
+        """
+        tried = []
+        seen = set()
+        while True:
+            pairs = _cooccurring_pairs(best.segmentations, MERGE_COOCCURRENCE, self.min_support)
+            pairs = [p for p in pairs if (p, _segmentation_key(best.segmentations)) not in seen]
+            if not pairs:
+                return best, tried
+            improved = None
+            for pair in pairs:
+                seen.add((pair, _segmentation_key(best.segmentations)))
+                run = self._fit_from(ctx, _join_pairs(best.segmentations, pair))
+                run = dataclasses.replace(run, start=f"merge {pair[0]}+{pair[1]} of {best.start}")
+                tried.append(run)
+                if run.objective > best.objective + 1e-9 * abs(best.objective) and (
+                        improved is None or run.objective > improved.objective):
+                    improved = run
+            if improved is None:
+                return best, tried
+            best = improved
 
     def _first_library(self, ctx, start, generator):
         """The first M-step of a start: ``(library, schedule)`` (schedule: κ factors per E-step)."""
@@ -653,6 +695,42 @@ class ProbS:
         obs = store["probs_obs_var"].detach()
         lam = store["probs_weights"].detach()
         return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+
+
+def _segmentation_key(segmentations):
+    return tuple(tuple(seg) for seg in segmentations)
+
+
+def _cooccurring_pairs(segmentations, fraction: float, min_count: int) -> list:
+    """Primitive pairs ``(a, b)`` that follow each other in at least ``fraction`` of the uses of
+    both (and at least ``min_count`` times), most frequent first."""
+    from collections import Counter
+
+    uses, pairs = Counter(), Counter()
+    for seg in segmentations:
+        labels = [k for _, _, k in seg]
+        uses.update(labels)
+        pairs.update(zip(labels, labels[1:]))
+    out = [(n, p) for p, n in pairs.items()
+           if n >= min_count and n >= fraction * uses[p[0]] and n >= fraction * uses[p[1]]]
+    return [p for n, p in sorted(out, key=lambda t: (-t[0], t[1]))]
+
+
+def _join_pairs(segmentations, pair) -> list:
+    """Segmentations with every consecutive ``(a, b)`` joined into one segment (new label)."""
+    new = 1 + max(k for seg in segmentations for _, _, k in seg)
+    out = []
+    for seg in segmentations:
+        joined, i = [], 0
+        while i < len(seg):
+            if i + 1 < len(seg) and (seg[i][2], seg[i + 1][2]) == tuple(pair):
+                joined.append((seg[i][0], seg[i + 1][1], new))
+                i += 2
+            else:
+                joined.append(seg[i])
+                i += 1
+        out.append(joined)
+    return out
 
 
 def _rows_of(graphs, data, segmentations):

@@ -95,7 +95,7 @@ def _tempered_evidence(demos, graphs, library, kappa):
 def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
     demos, cands, _ = _toy(5)
     graphs = _graphs(demos, cands)
-    kw = dict(n_basis=6, max_iter=8, temperature=4.0)
+    kw = dict(n_basis=6, max_iter=8, temperature=4.0, merge_cooccurring=False)
     res = ProbS("probs", **kw).fit(demos, graphs)
     assert [a["start"] for a in res.alternatives] == ["prior", "annealed", "over-segmentation"]
     single = {s: ProbS("probs", init=s, **kw).fit(demos, graphs) for s in ("prior", "annealed", "over-segmentation")}
@@ -108,6 +108,44 @@ def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
     # the annealed run's first E-steps are hotter, then the target temperature
     temps = [h["temperature"] for h in single["annealed"].history]
     assert temps[:2] == [16.0, 12.0] and temps[-1] == 4.0
+
+
+def test_cooccurring_pairs_and_joins():
+    from inference.probs import _cooccurring_pairs, _join_pairs
+
+    segs = [[(0, 5, 0), (5, 9, 1), (9, 14, 2)], [(0, 4, 2), (4, 8, 0), (8, 12, 1)],
+            [(0, 3, 0), (3, 7, 1), (7, 9, 0), (9, 11, 2)]]
+    # 0 is followed by 1 in 3 of its 4 uses, 1 always preceded by 0; (1, 2) and (2, 0) are rare
+    assert _cooccurring_pairs(segs, 0.75, 3) == [(0, 1)]
+    assert _cooccurring_pairs(segs, 0.8, 3) == []
+    assert _cooccurring_pairs(segs, 0.75, 4) == []
+    assert _join_pairs(segs, (0, 1)) == [[(0, 9, 3), (9, 14, 2)], [(0, 4, 2), (4, 12, 3)],
+                                         [(0, 7, 3), (7, 9, 0), (9, 11, 2)]]
+
+
+def test_merge_moves_only_keep_a_higher_objective():
+    demos, cands, truths = _toy(8)
+    graphs = _graphs(demos, cands)
+    # start from the over-segmentation with every bump cut in two halves labelled 0 and 1
+    # (always consecutive), ramps labelled 2
+    start = []
+    for x, c, t in zip(demos, cands, truths):
+        edges = [0] + c.tolist() + [x.shape[0]]
+        true_edges = {0, *t}
+        start.append([(a, b, 2 if (a in true_edges and b in true_edges | {x.shape[0]}) else (0 if a in true_edges else 1))
+                      for a, b in zip(edges, edges[1:])])
+    kw = dict(n_basis=6, max_iter=4, temperature=2.0, init=start)
+    plain = ProbS("probs", merge_cooccurring=False, **kw).fit(demos, graphs)
+    merged = ProbS("probs", **kw).fit(demos, graphs)
+    assert plain.alternatives == ()
+    tried = [a for a in merged.alternatives if a["start"].startswith("merge")]
+    assert merged.alternatives[0]["objective"] == pytest.approx(plain.objective, rel=1e-12)
+    from inference.probs import MERGE_COOCCURRENCE, _cooccurring_pairs
+
+    # a merge is tried exactly when the plain result has an always-together pair
+    assert bool(tried) == bool(_cooccurring_pairs(plain.segmentations, MERGE_COOCCURRENCE, 3))
+    assert merged.objective == max(a["objective"] for a in merged.alternatives)
+    assert merged.objective >= plain.objective
 
 
 def test_warm_start_from_given_segmentations():
