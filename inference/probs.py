@@ -37,7 +37,12 @@ active.  The ``"annealed"`` start is the prior start with the E-step temperature
 4κ to κ over the first four E-steps (:data:`ANNEAL`: fewer cuts while the library is still
 coarse).  ``"auto"`` runs all three (:data:`AUTO_STARTS`) and returns the one with the highest
 *objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM increases —
-as one keeps the best of several EM restarts of a mixture model.
+as one keeps the best of several EM restarts of a mixture model.  The opt-in ``"rests"`` start
+cuts each demonstration where it (nearly) stops and starts primitive k from the k-th movement
+of every demonstration, for tasks whose demonstrations repeat one sequence of phases: on chair
+assembly (six demonstrations) every other start locks into its first labelling, because a
+ProMP fitted to six segments explains them almost exactly.  It assumes that structure, so it
+is not one of :data:`AUTO_STARTS`.
 
 Degenerate primitives.  Like any EM for mixtures, the weighted EM-GMM can let a component
 collapse onto one or two segments; such a primitive explains them very well, raises the
@@ -97,11 +102,13 @@ from .gmeans import gmeans
 from .gmm import GaussianMixture, fit_weighted_gmm
 
 METHODS = ("probs", "em-gmm", "svi")
-STARTS = ("auto", "prior", "annealed", "over-segmentation")
+STARTS = ("auto", "prior", "annealed", "over-segmentation", "rests")
 #: a merge move is tried for primitives that follow each other in at least this share of their uses
 MERGE_COOCCURRENCE = 0.75
 #: the starts of ``init="auto"``, in this order (the first of equal objectives wins)
 AUTO_STARTS = ("prior", "annealed", "over-segmentation")
+#: the ``"rests"`` start cuts at candidates slower than this fraction of the demo's peak speed
+REST_SPEED = 0.1
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
 ANNEAL = (4.0, 3.0, 2.0, 1.5)
 DTYPE = torch.float64
@@ -351,14 +358,20 @@ class ProbS:
         init: ``"auto"`` (default: the best of the ``"prior"``, ``"annealed"`` and
             ``"over-segmentation"`` runs by the tempered evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
             temperature lowered from 4κ to κ over the first iterations, :data:`ANNEAL`),
-            ``"over-segmentation"`` (the literal start), or labelled segmentations per
+            ``"over-segmentation"`` (the literal start), ``"rests"`` (cut where the movement
+            nearly stops, the k-th movement of every demonstration starts as primitive k:
+            for demonstrations of one fixed sequence of phases, see the module docstring),
+            or labelled segmentations per
             demonstration ``[[(start, stop, k), ...], ...]`` whose cuts are candidates (a warm
             start, e.g. from a previous result).  See the module docstring.
         min_support: a primitive used by fewer MAP segments than this (over all
             demonstrations) is dropped at the next M-step and its segments are re-clustered
             (default 3; 1 keeps every primitive).
         merge_cooccurring: after EM, try joining primitives that always follow each other
-            (merge moves, see :meth:`_merge_refine`; default True).
+            (merge moves, see :meth:`_merge_refine`); default: on with ``init="auto"``, off
+            for an explicitly chosen start.  Off for demonstrations of one fixed sequence of
+            phases (every pair of phases always follows each other, and at the auto
+            temperature joining two phases can score higher — measured on chair assembly).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative (default 1e-4), or after ``max_iter`` E-steps.
         svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
@@ -369,7 +382,7 @@ class ProbS:
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
                  gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
-                 merge_cooccurring: bool = True, svi_steps: int = 150, svi_lr: float = 0.01,
+                 merge_cooccurring: bool | None = None, svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -403,7 +416,7 @@ class ProbS:
         if int(min_support) < 1:
             raise ConfigError("min_support must be at least 1")
         self.min_support = int(min_support)
-        self.merge_cooccurring = bool(merge_cooccurring)
+        self.merge_cooccurring = (init == "auto") if merge_cooccurring is None else bool(merge_cooccurring)
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
@@ -570,6 +583,12 @@ class ProbS:
             map_rows, map_labels = _rows_of(graphs, data, start)
             alpha = torch.zeros(data.W.shape[0], dtype=DTYPE)
             alpha[map_rows] = 1.0
+        elif start == "rests":
+            # cut where the movement (nearly) stops; the k-th movement of every demo starts as
+            # primitive k, G-means splits those that differ
+            map_rows, map_labels = _rows_of(graphs, data, _rest_segmentations(ctx.demos, graphs, self.n_basis))
+            alpha = torch.zeros(data.W.shape[0], dtype=DTYPE)
+            alpha[map_rows] = 1.0
         elif start in ("prior", "annealed"):
             # every segment weighted by its prior marginal (eq. 3.8 alone)
             from models.segmentation import segment_marginals
@@ -695,6 +714,23 @@ class ProbS:
         obs = store["probs_obs_var"].detach()
         lam = store["probs_weights"].detach()
         return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+
+
+def _rest_segmentations(demos, graphs, min_length: int):
+    """The ``"rests"`` start: per demo, cut at the candidates where the speed of the per-DoF
+    standardised trajectory is below :data:`REST_SPEED` of its peak (the movement nearly stops),
+    keeping segments of at least ``min_length`` samples; segment k of a demo is labelled k."""
+    out = []
+    for x, g in zip(demos, graphs):
+        T = x.shape[0]
+        speed = (torch.gradient(x, dim=0)[0] / x.std(0).clamp_min(1e-12)).norm(dim=-1)
+        cuts = []
+        for c in g.candidates.tolist():  # a handful of candidates per demo, not a hot path
+            if speed[c] < REST_SPEED * speed.max() and c - (cuts[-1] if cuts else 0) >= min_length \
+                    and T - c >= min_length:
+                cuts.append(int(c))
+        out.append([(a, b, k) for k, (a, b) in enumerate(zip([0, *cuts], [*cuts, T]))])
+    return out
 
 
 def _segmentation_key(segmentations):

@@ -33,6 +33,8 @@ class SegmentationTask:
     translation_invariant: whether segments should be compared up to translation.
     dt: the sampling interval in seconds.
     dof_names: names of the D columns.
+    init: the ProbS start suited to the task (:class:`inference.probs.ProbS` ``init``):
+        ``"auto"``, or ``"rests"`` for demonstrations of one fixed sequence of phases.
     tolerance: boundary tolerance in samples for scoring (:func:`pgm.metrics.boundary_f1`): how
         far a found transition may lie from the true one — about the precision of the task's
         candidate heuristic.
@@ -50,6 +52,7 @@ class SegmentationTask:
     dt: float = 0.01
     dof_names: tuple[str, ...] = ()
     tolerance: int = 3
+    init: str = "auto"
     meta: dict[str, Any] = field(default_factory=dict)
 
 

@@ -44,8 +44,9 @@ def register(sub):
     p.add_argument("--transition-prob", type=float, default=0.2, metavar="P",
                    help="prior probability p_c that a candidate is a transition (eq. 3.8)")
     p.add_argument("--max-iter", type=int, default=30, metavar="N", help="maximum ProbS iterations")
-    p.add_argument("--init", default="auto", choices=("auto", "prior", "annealed", "over-segmentation"),
-                   help="ProbS start (default auto: the best of the prior, annealed and over-segmentation runs by the tempered evidence)")
+    p.add_argument("--init", default=None, choices=("auto", "prior", "annealed", "over-segmentation", "rests"),
+                   help="ProbS start (default: the task's, else auto = the best of the prior, annealed and "
+                        "over-segmentation runs by the tempered evidence; rests for one fixed sequence of phases)")
     p.add_argument("--words", default=None, metavar="W,W,...", help="letters task: the words to write")
     p.add_argument("--tolerance", type=int, default=None, metavar="N",
                    help="boundary tolerance in samples for boundary_f1 (default: the task's, 3 for "
@@ -171,7 +172,8 @@ def run(args) -> dict:
     demos, candidates, ti, task = _inputs(args)
     result, graphs = segment(demos, candidates, method=args.method, translation_invariant=ti, seed=args.seed,
                              n_basis=args.n_basis, temperature=args.temperature,
-                             transition_prob=args.transition_prob, max_iter=args.max_iter, init=args.init)
+                             transition_prob=args.transition_prob, max_iter=args.max_iter,
+                             init=args.init or (task.init if task is not None else "auto"))
     out = {
         "n_primitives": result.n_primitives,
         "demos": [{"segments": [[int(s), int(e), int(k)] for s, e, k in seg]} for seg in result.segmentations],

@@ -136,7 +136,7 @@ def test_merge_moves_only_keep_a_higher_objective():
                       for a, b in zip(edges, edges[1:])])
     kw = dict(n_basis=6, max_iter=4, temperature=2.0, init=start)
     plain = ProbS("probs", merge_cooccurring=False, **kw).fit(demos, graphs)
-    merged = ProbS("probs", **kw).fit(demos, graphs)
+    merged = ProbS("probs", merge_cooccurring=True, **kw).fit(demos, graphs)
     assert plain.alternatives == ()
     tried = [a for a in merged.alternatives if a["start"].startswith("merge")]
     assert merged.alternatives[0]["objective"] == pytest.approx(plain.objective, rel=1e-12)
