@@ -230,6 +230,6 @@ def make_task(seed: int = 0, n_demos: int = 6, *, dt: float = 0.02, candidates: 
         cands = [find_candidates(x, "velocity-extrema", **params) for x in demos]
     return SegmentationTask(
         name="chair", demos=demos, candidates=cands, heuristic="velocity-extrema", heuristic_params=params,
-        true_boundaries=bounds, true_labels=labels, translation_invariant=False, dt=dt,
+        true_boundaries=bounds, true_labels=labels, translation_invariant=False, dt=dt, init="rests",
         dof_names=("x [m]", "y [m]", "z [m]", "qw", "qx", "qy", "qz"), meta={"legs": legs, "holes": holes},
     )
