@@ -131,6 +131,7 @@ def test_chair_phases_vary_like_a_human(chair):
         assert abs(float((x[int(b[0]), 3:] * x[int(b[1]), 3:]).sum())) < 0.95
 
 
+@pytest.mark.slow
 def test_chair_true_phases_are_the_better_model(chair):
     # The library fitted to the true phases (cut at the nearest candidates, the segments ProbS can
     # use) explains the demonstrations better, summed over all segmentations of their candidate
