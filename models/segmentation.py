@@ -234,28 +234,35 @@ def sample_segmentations(graph: SegmentGraph, log_factors: torch.Tensor, n: int,
 # segment likelihoods for a ProMP library, all segments at once
 # --------------------------------------------------------------------------------------------
 
-def _small_cholesky(cov: torch.Tensor):
-    """Cholesky of a batch of small ``(..., D, D)`` matrices, vectorised over the batch with loops
-    over the D(D+1)/2 entries; returns ``(L, ok)`` with ``ok`` False where not positive definite."""
-    D = cov.shape[-1]
-    cols: list[list[torch.Tensor]] = [[None] * D for _ in range(D)]  # cols[i][j] = L[i, j]
-    ok = torch.ones(cov.shape[:-2], dtype=torch.bool)
-    zero = torch.zeros(cov.shape[:-2], dtype=cov.dtype)
+def _cholesky_entries(c: dict, D: int):
+    """Cholesky of a batch of small matrices given by their lower entries ``c[(i, j)]``
+    (``j <= i``, tensors of one batch shape), vectorised over the batch with loops over the
+    D(D+1)/2 entries.  Returns ``(L, ok)``: the entries ``L[(i, j)]`` of the factor and a mask
+    that is False where a matrix is not positive definite (its entries are then meaningless)."""
+    L: dict = {}
+    ok = None
     for j in range(D):
-        d = cov[..., j, j]
+        d = c[(j, j)]
         for k in range(j):
-            d = d - cols[j][k] ** 2
-        ok = ok & (d > 0)
-        ljj = torch.sqrt(torch.clamp(d, min=torch.finfo(cov.dtype).tiny))
-        cols[j][j] = ljj
+            d = d - L[(j, k)] ** 2
+        ok = (d > 0) if ok is None else ok & (d > 0)
+        L[(j, j)] = torch.sqrt(torch.clamp(d, min=torch.finfo(d.dtype).tiny))
         for i in range(j + 1, D):
-            v = cov[..., i, j]
+            v = c[(i, j)]
             for k in range(j):
-                v = v - cols[i][k] * cols[j][k]
-            cols[i][j] = v / ljj
-        for i in range(j):
-            cols[i][j] = zero
-    L = torch.stack([torch.stack(row, -1) for row in cols], -2)
+                v = v - L[(i, k)] * L[(j, k)]
+            L[(i, j)] = v / L[(j, j)]
+    return L, ok
+
+
+def _small_cholesky(cov: torch.Tensor):
+    """Cholesky of a batch of small ``(..., D, D)`` matrices (:func:`_cholesky_entries`);
+    returns ``(L, ok)`` with ``ok`` False where not positive definite."""
+    D = cov.shape[-1]
+    entries, ok = _cholesky_entries({(i, j): cov[..., i, j] for i in range(D) for j in range(i + 1)}, D)
+    zero = torch.zeros(cov.shape[:-2], dtype=cov.dtype)
+    L = torch.stack([torch.stack([entries[(i, j)] if j <= i else zero for j in range(D)], -1)
+                     for i in range(D)], -2)
     return L, ok
 
 
@@ -387,20 +394,8 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     if len(pack) > 1:  # several bases: back to library order
         mean, cov = torch.stack(means), torch.stack(covs)             # (K, D, P), (K, E, P)
     c = {e: cov[:, n] for n, e in enumerate(ent)}
-    L: dict = {}
-    ok = torch.ones((), dtype=torch.bool)
-    for j in range(D):  # Cholesky, one entry at a time
-        d = c[(j, j)]
-        for k in range(j):
-            d = d - L[(j, k)] ** 2
-        ok = ok & (d > 0).all()
-        L[(j, j)] = torch.sqrt(d)  # NaN where d <= 0: then the jitter path below replaces L
-        for i in range(j + 1, D):
-            v = c[(i, j)]
-            for k in range(j):
-                v = v - L[(i, k)] * L[(j, k)]
-            L[(i, j)] = v / L[(j, j)]
-    if not bool(ok):  # not numerically positive definite somewhere: jitter
+    L, ok = _cholesky_entries(c, D)  # closed form, one entry at a time
+    if not bool(ok.all()):  # not numerically positive definite somewhere: jitter
         full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
         Lf = _chol(full)                                              # (K, P, D, D)
         L = {(i, j): Lf[..., i, j] for i, j in ent}
@@ -597,7 +592,6 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
         LH = _chol(H)
         v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
         ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - summed[:, 0]
-    if offset:
         if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
             rng = x.max(0).values - x.min(0).values
             top = float(rng.max())
