@@ -302,7 +302,8 @@ def library_from_segments(demos, segmentations, basis, *, ridge=1e-4, cov_reg=1e
 
 @dataclass(frozen=True)
 class _FitContext:
-    """What every start of one :meth:`ProbS.fit` shares: data, projections, noise floor."""
+    """What every start of one :meth:`ProbS.fit` shares: data, projections, noise floor and
+    the E-step temperature κ."""
 
     demos: list
     graphs: list
@@ -310,6 +311,7 @@ class _FitContext:
     floor: torch.Tensor
     offset_scale: object
     data: _SegmentData
+    kappa: float
 
 
 def _check_inputs(demos, graphs):
@@ -481,11 +483,11 @@ class ProbS:
         obs = torch.maximum(obs, floor)
         return library_from_mixture(fit.mixture, obs, basis), fit
 
-    def _e_step(self, demos, graphs, library, offset_scale):
+    def _e_step(self, demos, graphs, library, offset_scale, kappa):
         """Segment marginals α, MAP segmentation, Σ log p(τ | Θ) and the objective for every
         demonstration.
 
-        With ``temperature`` κ > 1 the marginals and the MAP use the tempered segment
+        With temperature ``kappa`` κ > 1 the marginals and the MAP use the tempered segment
         likelihoods ``log p(s | θ_k) / κ`` (see the class docstring); the reported
         log-likelihood is always the untempered exact ``log p(τ | Θ)``; the objective is the
         tempered evidence ``Σ_τ log Z_κ(τ)`` (equal to the log-likelihood when κ = 1).
@@ -494,7 +496,6 @@ class ProbS:
                                          segment_log_likelihood, segment_marginals)
 
         log_w = torch.log(library.weights)
-        kappa = self._kappa
         alphas, maps, ll, obj = [], [], 0.0, 0.0
         for x, g in zip(demos, graphs):
             with torch.no_grad():
@@ -523,13 +524,13 @@ class ProbS:
         tempered EM climbs) is returned; ``result.alternatives`` lists all runs.
         """
         demos = _check_inputs(demos, graphs)
-        self._kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
+        kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
         basis = self.basis()
         ctx = _FitContext(demos, graphs, basis, _noise_floor(demos), self._offset_scale(demos),
-                          self._segment_data(demos, graphs, basis))
+                          self._segment_data(demos, graphs, basis), kappa)
         if self.method != "probs":  # the baselines start from the over-segmentation
             return self._fit_from(ctx, "over-segmentation" if isinstance(self.init, str) else self.init)
-        if isinstance(self.init, list) or self.init != "auto":
+        if self.init != "auto":
             runs = [self._fit_from(ctx, self.init)]
         else:
             runs = [self._fit_from(ctx, start) for start in AUTO_STARTS]
@@ -554,15 +555,12 @@ class ProbS:
         costs nothing extra.
         """
         tried = []
-        seen = set()
-        while True:
+        while True:  # the objective rises strictly every round, so no state is visited twice
             pairs = _cooccurring_pairs(best.segmentations, MERGE_COOCCURRENCE, self.min_support)
-            pairs = [p for p in pairs if (p, _segmentation_key(best.segmentations)) not in seen]
             if not pairs:
                 return best, tried
             improved = None
             for pair in pairs:
-                seen.add((pair, _segmentation_key(best.segmentations)))
                 run = self._fit_from(ctx, _join_pairs(best.segmentations, pair))
                 run = dataclasses.replace(run, start=f"merge {pair[0]}+{pair[1]} of {best.start}")
                 tried.append(run)
@@ -578,15 +576,13 @@ class ProbS:
         data, graphs = ctx.data, ctx.graphs
         map_labels = None
         schedule = ANNEAL if start == "annealed" else ()
-        if not isinstance(start, str):
-            # a warm start from given labelled segmentations (e.g. a previous result's)
-            map_rows, map_labels = _rows_of(graphs, data, start)
-            alpha = torch.zeros(data.W.shape[0], dtype=DTYPE)
-            alpha[map_rows] = 1.0
-        elif start == "rests":
+        if start == "rests":
             # cut where the movement (nearly) stops; the k-th movement of every demo starts as
             # primitive k, G-means splits those that differ
-            map_rows, map_labels = _rows_of(graphs, data, _rest_segmentations(ctx.demos, graphs, self.n_basis))
+            start = _rest_segmentations(ctx.demos, graphs, self.n_basis)
+        if not isinstance(start, str):
+            # a warm start from labelled segmentations (given, e.g. a previous result's, or rests)
+            map_rows, map_labels = _rows_of(graphs, data, start)
             alpha = torch.zeros(data.W.shape[0], dtype=DTYPE)
             alpha[map_rows] = 1.0
         elif start in ("prior", "annealed"):
@@ -612,22 +608,18 @@ class ProbS:
             return self._finish_fixed(demos, graphs, library, data, ctx.offset_scale, history)
         if self.method == "svi":
             library = self._svi(demos, graphs, library, ctx.offset_scale, history)
-            alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale)
+            alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale, ctx.kappa)
             library, segs = _relabel_library(library, [m[1] for m in maps])
             return ProbSResult(library, segs, history, ll, alphas, "svi", True, len(history), obj, name)
 
-        kappa = self._kappa
+        kappa = ctx.kappa
         prev_keys, prev_ll, converged = None, None, False
         alphas, maps, ll, obj = [], [], float("nan"), float("nan")
         it = 0
         bar = progress(range(1, self.max_iter + 1), desc=f"ProbS ({name})")
         for it in bar:
             factor = schedule[it - 1] if it <= len(schedule) else 1.0
-            self._kappa = kappa * factor
-            try:
-                alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale)
-            finally:
-                self._kappa = kappa
+            alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale, kappa * factor)
             keys = [tuple(m[0].tolist()) for m in maps]
             changed = prev_keys is None or keys != prev_keys
             history.append({
@@ -731,10 +723,6 @@ def _rest_segmentations(demos, graphs, min_length: int):
                 cuts.append(int(c))
         out.append([(a, b, k) for k, (a, b) in enumerate(zip([0, *cuts], [*cuts, T]))])
     return out
-
-
-def _segmentation_key(segmentations):
-    return tuple(tuple(seg) for seg in segmentations)
 
 
 def _cooccurring_pairs(segmentations, fraction: float, min_count: int) -> list:

@@ -69,7 +69,7 @@ def test_e_step_is_the_segmented_trajectory_posterior():
     graphs = _graphs(demos, cands)
     algo = ProbS("em-gmm", n_basis=6, temperature=1.0)
     lib = algo.fit(demos, graphs).library
-    alphas, maps, ll, objective = algo._e_step(demos, graphs, lib, None)
+    alphas, maps, ll, objective = algo._e_step(demos, graphs, lib, None, 1.0)
     assert objective == ll  # untempered: the objective is the log-likelihood
     ref_ll = 0.0
     for x, g, a, m in zip(demos, graphs, alphas, maps):
