@@ -223,13 +223,9 @@ def make_task(seed: int = 0, n_demos: int = 6, *, dt: float = 0.02, candidates: 
         bounds.append(torch.tensor(ends, dtype=torch.long))
         labels.append(list(PHASES))
     params = dict(_HEURISTIC)
-    cands = None
-    if candidates:
-        from pgm.segments import find_candidates
-
-        cands = [find_candidates(x, "velocity-extrema", **params) for x in demos]
-    return SegmentationTask(
-        name="chair", demos=demos, candidates=cands, heuristic="velocity-extrema", heuristic_params=params,
+    task = SegmentationTask(
+        name="chair", demos=demos, heuristic="velocity-extrema", heuristic_params=params,
         true_boundaries=bounds, true_labels=labels, translation_invariant=False, dt=dt, init="rests",
         dof_names=("x [m]", "y [m]", "z [m]", "qw", "qx", "qy", "qz"), meta={"legs": legs, "holes": holes},
     )
+    return task.with_candidates() if candidates else task

@@ -53,16 +53,12 @@ def make_task(seed: int = 0, alphabet: tuple[str, ...] = DEFAULT_ALPHABET, *, n_
         bounds.append(torch.tensor(b, dtype=torch.long))
         labels.append(list(word))
     params = dict(_HEURISTIC)
-    cands = None
-    if candidates:
-        from pgm.segments import find_candidates
-
-        cands = [find_candidates(x, "curvature", **params) for x in demos]
-    return SegmentationTask(
-        name="lasa", demos=demos, candidates=cands, heuristic="curvature", heuristic_params=params,
+    task = SegmentationTask(
+        name="lasa", demos=demos, heuristic="curvature", heuristic_params=params,
         true_boundaries=bounds, true_labels=labels, translation_invariant=True, dt=0.01 * downsample,
         dof_names=("x [mm]", "y [mm]"), meta={"words": [" ".join(w) for w in words], "alphabet": list(alphabet)},
     )
+    return task.with_candidates() if candidates else task
 
 
 _HEURISTIC = {"threshold": 0.1, "min_gap": 4}  # 1/mm and samples: about 10 candidates per word

@@ -178,16 +178,12 @@ def make_task(seed: int = 0, words: tuple[str, ...] | list[str] | None = None, *
     params = dict(_HEURISTIC)
     if curvature_threshold is not None:
         params["threshold"] = curvature_threshold
-    cands = None
-    if candidates:
-        from pgm.segments import find_candidates
-
-        cands = [find_candidates(x, "curvature", **params) for x in demos]
-    return SegmentationTask(
-        name="letters", demos=demos, candidates=cands, heuristic="curvature", heuristic_params=params,
+    task = SegmentationTask(
+        name="letters", demos=demos, heuristic="curvature", heuristic_params=params,
         true_boundaries=bounds, true_labels=labels, translation_invariant=True, dt=0.01,
         dof_names=("x [cm]", "y [cm]"), meta={"words": names},
     )
+    return task.with_candidates() if candidates else task
 
 
 _HEURISTIC: dict = {"threshold": 5.0, "dt": 0.01, "smooth": 0.01, "min_gap": 0.05}

@@ -8,6 +8,7 @@ here by import path, so that ``load_task(name)`` imports only what it needs.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -54,6 +55,16 @@ class SegmentationTask:
     tolerance: int = 3
     init: str = "auto"
     meta: dict[str, Any] = field(default_factory=dict)
+
+    def with_candidates(self) -> "SegmentationTask":
+        """This task with every demonstration's candidates found by its own ``heuristic``
+        (:func:`pgm.segments.find_candidates` with ``heuristic_params``)."""
+        if self.heuristic is None:
+            raise ConfigError(f"task {self.name!r} names no candidate heuristic")
+        from pgm.segments import find_candidates
+
+        return dataclasses.replace(
+            self, candidates=[find_candidates(x, self.heuristic, **self.heuristic_params) for x in self.demos])
 
 
 # name -> "module:function"; the function takes ``seed`` (and optional keyword arguments).

@@ -101,10 +101,10 @@ def _inputs(args):
                 raise ConfigError("--words only applies to --task letters")
             kwargs["words"] = [w.strip() for w in args.words.split(",") if w.strip()]
         task = load_task(args.task, seed=args.seed, **kwargs)
+        if task.candidates is None and args.heuristic is None and task.heuristic:
+            task = task.with_candidates()
         demos, candidates = task.demos, task.candidates
         ti = bool(args.translation_invariant or task.translation_invariant)
-        if candidates is None and args.heuristic is None and task.heuristic:
-            candidates = [find_candidates(x, task.heuristic, **task.heuristic_params) for x in demos]
     if args.heuristic is not None or candidates is None:
         name, params = parse_heuristic(args.heuristic or DEFAULT_HEURISTIC)
         candidates = [find_candidates(x, name, **params) for x in demos]

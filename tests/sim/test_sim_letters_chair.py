@@ -184,3 +184,18 @@ def test_lasa_words_chain_real_shapes():
 def test_unknown_task():
     with pytest.raises(ConfigError):
         load_task("no-such-task")
+
+
+def test_tasks_find_their_own_candidates():
+    from pgm.segments import find_candidates
+    from sim.tasks import SegmentationTask
+
+    bare = load_task("letters", seed=3, words=["auy", "yua"], candidates=False)
+    assert bare.candidates is None
+    found = bare.with_candidates()
+    assert [c.tolist() for c in found.candidates] == [
+        find_candidates(x, "curvature", **bare.heuristic_params).tolist() for x in bare.demos]
+    assert [c.tolist() for c in found.candidates] == [
+        c.tolist() for c in load_task("letters", seed=3, words=["auy", "yua"]).candidates]
+    with pytest.raises(ConfigError, match="no candidate heuristic"):
+        SegmentationTask(name="plain", demos=bare.demos).with_candidates()
