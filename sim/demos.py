@@ -40,6 +40,14 @@ TICTACTOE_TURNS = (
     (("pick_far", "close", "place_left", "open", "home"), 4),
     (("pick_near", "close", "place_left", "open", "home"), 3),
 )
+#: GR 4.7, the thesis' grammar of those turns (§4.7.1), in the text format of ``pgm.grammar``
+TICTACTOE_GRAMMAR = """\
+START -> MOVE (1.00)
+MOVE -> pick_near TO (0.40) | pick_far TO (0.60)
+TO -> LEFT home (0.47) | RIGHT home (0.53)
+LEFT -> close place_left open (1.00)
+RIGHT -> close place_right open (1.00)
+"""
 #: the three toolbox orders of §4.7.2 (S = screw, B = board)
 TOOLBOX_ORDERS = ("SBSBSBSB", "BSBSBSBS", "BBSBSBSS")
 

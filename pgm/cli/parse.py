@@ -84,20 +84,6 @@ def human(result: dict) -> str:
 # ----------------------------------------------------------------------------------------------
 # pgm demo stage
 # ----------------------------------------------------------------------------------------------
-GR47_TEXT = """\
-START -> MOVE (1.00)
-MOVE -> pick_near TO (0.40) | pick_far TO (0.60)
-TO -> LEFT home (0.47) | RIGHT home (0.53)
-LEFT -> close place_left open (1.00)
-RIGHT -> close place_right open (1.00)
-"""
-
-# GR 5.1 (a^n b^n with occasional c), its c-productions read as in THESIS-NOTES.md.
-GR51_TEXT = """\
-START -> A (1.00)
-A -> a A b (0.25) | c A b (0.25) | a A c (0.25) | a b (0.25)
-"""
-
 # An ambiguous grammar (several trees per sentence), so that EM has real work to do.
 AMBIGUOUS_TEXT = """\
 S -> S S (0.3) | a S b (0.2) | a (0.3) | b (0.2)
@@ -113,6 +99,8 @@ def demo_stage(ctx) -> dict:
     import torch
 
     from inference.inside_outside import InsideOutside
+    from models.anbn import GRAMMAR_TEXT as GR51_TEXT  # GR 5.1, c-productions as in THESIS-NOTES
+    from sim.demos import TICTACTOE_GRAMMAR as GR47_TEXT
 
     from ..compiled import sample
     from ..grammar import Grammar

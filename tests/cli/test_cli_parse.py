@@ -8,14 +8,9 @@ import pytest
 from pgm.cli import main
 from pgm.grammar import Grammar
 from pgm.tree import Tree
+from sim.demos import TICTACTOE_GRAMMAR
 
-GR47 = """\
-START -> MOVE (1.00)
-MOVE -> pick_near TO (0.40) | pick_far TO (0.60)
-TO -> LEFT home (0.47) | RIGHT home (0.53)
-LEFT -> close place_left open (1.00)
-RIGHT -> close place_right open (1.00)
-"""
+GR47 = TICTACTOE_GRAMMAR
 
 
 def run(capsys, *argv):

@@ -16,18 +16,12 @@ from inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonic
                                  propose, reverse_log_prob, inverse_choice)
 from models.grammar_prior import GrammarPoissonPrior
 from pgm.grammar import Grammar, Production, least_general_grammar
-from sim.demos import TICTACTOE_TURNS
+from sim.demos import TICTACTOE_GRAMMAR, TICTACTOE_TURNS
 
 # the thesis' 15 observations (GR 4.6: 5, 3, 4, 3), in that order
 TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]
 
-G47 = Grammar.from_text("""
-START -> MOVE [1.0]
-MOVE -> pick_near TO [0.4] | pick_far TO [0.6]
-TO -> LEFT home [0.47] | RIGHT home [0.53]
-LEFT -> close place_left open [1.0]
-RIGHT -> close place_right open [1.0]
-""")
+G47 = Grammar.from_text(TICTACTOE_GRAMMAR)  # GR 4.7
 
 # A grammar with every operator applicable, recursion and shared symbols.
 RICH = Grammar.from_text("""

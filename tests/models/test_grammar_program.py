@@ -12,6 +12,7 @@ from pyro import poutine
 from scipy.stats import chi2_contingency
 
 from models import grammar_program
+from models.anbn import anbn_grammar
 from models.program import (address, trace_to_tree, trace_truncated, tree_log_prob,
                             tree_to_trace_data)
 from pgm.compiled import log_prob_counts, sample
@@ -22,7 +23,7 @@ from pgm.tree import Tree
 
 FAILURE = 1e-3
 
-GR_5_1 = Grammar.from_text("START -> A [1.0]\nA -> a A b [0.25] | c A b [0.25] | a A c [0.25] | a b [0.25]")
+GR_5_1 = anbn_grammar()
 AMBIGUOUS = Grammar.from_text("S -> S S [0.3] | a [0.5] | b [0.2]")
 MIXED = Grammar.from_text("""
     START -> x B y C z [0.5] | C [0.3] | B B w [0.2]

@@ -14,6 +14,7 @@ from collections import defaultdict
 import pytest
 import torch
 
+from models.anbn import anbn_grammar
 from pgm.compiled import log_prob_counts, sample
 from pgm.errors import DataError, RecursionLimitError
 from pgm.grammar import Grammar, derivation_from_tree, enumerate_trees
@@ -23,7 +24,7 @@ FAILURE = 1e-3  # per-test false-alarm rate of the chi-square tests
 
 GR_2_1 = Grammar.from_text("START -> A [1.0]\nA -> a b [0.7] | a A b [0.3]")
 # GR 5.1 with the c-productions of THESIS-NOTES: cAb and aAc.
-GR_5_1 = Grammar.from_text("START -> A [1.0]\nA -> a A b [0.25] | c A b [0.25] | a A c [0.25] | a b [0.25]")
+GR_5_1 = anbn_grammar()
 # Ambiguous: a sentence of length L has Catalan(L-1) trees, each with 2L-1 productions.
 AMBIGUOUS = Grammar.from_text("S -> S S [0.3] | a [0.5] | b [0.2]")
 # Terminals between and after nonterminals, a unit production, two levels.
