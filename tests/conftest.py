@@ -5,11 +5,10 @@ import torch
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-# Under pytest-xdist every worker already occupies a core; torch's intra-op thread pool on top
-# of that makes the many small tensor operations of the tests much slower, not faster.
-if os.environ.get("PYTEST_XDIST_WORKER"):
-    torch.set_num_threads(1)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+# The tests run many small tensor operations: torch's intra-op thread pool makes them slower,
+# not faster, and under pytest-xdist every worker already occupies a core.
+torch.set_num_threads(1)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(autouse=True)

@@ -9,16 +9,6 @@ from inference.npg import (NPG, Parametrisation, Reinforce, Rprop, curriculum, l
 from models import anbn
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These learners run many small tensor ops: one intra-op thread is much faster."""
-    import torch
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_pyro_trace_gradient_and_hessian_match_closed_form():
     from models.program import tree_log_prob
     from pgm.compiled import sample

@@ -14,16 +14,6 @@ from models.tictactoe import FIELDS, TicTacToeTask, field_probs, tables, tictact
 from sim import tictactoe as ttt
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These learners run many small tensor ops: one intra-op thread is much faster."""
-    import torch
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_gr51_and_initial_length():
     g = anbn.anbn_grammar()
     assert [(p.lhs, " ".join(p.rhs), p.prob) for p in g.productions] == [
