@@ -33,7 +33,7 @@ import _common  # noqa: F401  (puts the repository on sys.path)
 import torch
 
 from _common import case, emit, median_time
-from models.segmentation import SegmentedTrajectory, segment_marginals
+from pgm.models.segmentation import SegmentedTrajectory, segment_marginals
 from pgm.promp import Library, ProMP, RBFBasis
 from pgm.segments import SegmentGraph
 

@@ -15,8 +15,8 @@ from _common import case, emit, parse_args
 
 
 def _mh(task, steps, seed, cache=True):
-    from inference.induction import GrammarMH, GrammarScorer, geometric_schedule
-    from models.grammar_prior import make_prior
+    from pgm.inference.induction import GrammarMH, GrammarScorer, geometric_schedule
+    from pgm.models.grammar_prior import make_prior
 
     prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
                        eta_length=task.eta_length)
@@ -30,8 +30,8 @@ def _mh(task, steps, seed, cache=True):
 
 def main():
     args = parse_args(__doc__)
-    from inference.induction import BeamSearch
-    from models.grammar_prior import make_prior
+    from pgm.inference.induction import BeamSearch
+    from pgm.models.grammar_prior import make_prior
     from pgm.cli.induce import load_induction_task
     from pgm.progress import set_progress
 

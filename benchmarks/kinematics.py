@@ -17,7 +17,7 @@ from _common import case, emit, median_time, parse_args
 
 def main():
     args = parse_args(__doc__.splitlines()[0])
-    from sim import collision, robots, scenes
+    from pgm.sim import collision, robots, scenes
 
     n_fk, n_loop, n_col, n_ik = (200, 20, 200, 8) if args.quick else (4096, 200, 4096, 64)
     repeats = 1 if args.quick else 3

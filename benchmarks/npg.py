@@ -24,9 +24,9 @@ def main():
     args = parse_args(__doc__.splitlines()[0])
     import torch
 
-    from inference.npg import NPG, Parametrisation, Rprop, counts_from_derivations, fisher_information
-    from models.anbn import AnbnTask
-    from models.tictactoe import TicTacToeTask
+    from pgm.inference.npg import NPG, Parametrisation, Rprop, counts_from_derivations, fisher_information
+    from pgm.models.anbn import AnbnTask
+    from pgm.models.tictactoe import TicTacToeTask
 
     # many small tensor ops: intra-op threads only add synchronisation (measured: 1 thread is
     # several times faster than 2 on a 2-core machine), so one thread, leaving the other core free
@@ -45,7 +45,7 @@ def main():
     # --- tic-tac-toe protocol
     task = TicTacToeTask()
     task.grammar  # build the grammar and tables outside the timing
-    from models.tictactoe import tables
+    from pgm.models.tictactoe import tables
     tables()
     K, I, M = (2, 5, 50) if q else (25, 150, 100)
     m = NPG(iterations=I, samples=M, trials=K, rprop=Rprop(rate_init=1.0, rate_max=2.0), min_prob=1e-4, max_kl=0.3)
@@ -57,7 +57,7 @@ def main():
     # --- one iteration: compiled vs Pyro-traced
     import pyro.poutine as poutine
 
-    from models.program import grammar_program, trace_to_tree
+    from pgm.models.program import grammar_program, trace_to_tree
 
     n = 50 if q else 500
     atask = AnbnTask()
@@ -74,7 +74,7 @@ def main():
     def traced():
         theta = par.theta(probs).clone().requires_grad_(True)
         grads, hess, returns = [], [], []
-        from models.anbn import reward
+        from pgm.models.anbn import reward
         for _ in range(n):
             program = grammar_program(g, probs=par.probs(theta), max_depth=400)
             tr = poutine.trace(program).get_trace()

@@ -14,10 +14,10 @@ def main():
     args = parse_args(__doc__.splitlines()[0])
     import torch
 
-    from inference.probs import ProbS, project_graph_segments
+    from pgm.inference.probs import ProbS, project_graph_segments
     from pgm.promp import RBFBasis, project
     from pgm.segments import SegmentGraph
-    from sim.letters import WORDS, make_task
+    from pgm.sim.letters import WORDS, make_task
 
     words = WORDS[:4] if args.quick else WORDS
     task = make_task(0, words=words)

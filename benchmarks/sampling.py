@@ -49,7 +49,7 @@ def main():
     import torch
     from pyro import poutine
 
-    from models.program import grammar_program, tree_log_prob
+    from pgm.models.program import grammar_program, tree_log_prob
     from pgm.compiled import log_prob_counts, sample
     from pgm.grammar import Grammar
 

@@ -70,7 +70,7 @@ def main():
     import nltk
     import torch
 
-    from inference.inside_outside import InsideOutside
+    from pgm.inference.inside_outside import InsideOutside
     from pgm.compiled import sample
     from pgm.grammar import Grammar
     from pgm.parse import earley

@@ -4,8 +4,8 @@ baseline (Stolcke 1994; Lee et al. 2013) with the same score.
 ::
 
     from pgm.grammar import least_general_grammar
-    from models.grammar_prior import GrammarPoissonPrior
-    from inference import GrammarMH
+    from pgm.models.grammar_prior import GrammarPoissonPrior
+    from pgm.inference import GrammarMH
 
     seqs = [("pick_far", "close", "place_right", "open", "home"), ...]
     result = GrammarMH(GrammarPoissonPrior(5, 2, 3), steps=400).fit(seqs, seed=0)
@@ -83,7 +83,7 @@ class GrammarScorer:
             from pgm.parse import log_probability
 
             return uniform, float(log_probability(uniform, self.corpus).sum())
-        from inference.inside_outside import InsideOutside
+        from pgm.inference.inside_outside import InsideOutside
 
         res = InsideOutside(max_iterations=self.io_iterations, tol=self.io_tol).fit(uniform, self.corpus)
         return res.grammar, float(res.log_likelihood)
@@ -153,7 +153,7 @@ def occam_select(scores: Sequence[Score], window: float) -> Score:
     Kass & Raftery 1995's "not worth more than a bare mention") does not distinguish two
     grammars; the smallest of them is the most readable one of equal fit.
     """
-    from models.grammar_prior import description_length
+    from pgm.models.grammar_prior import description_length
 
     if not scores:
         raise ConfigError("occam_select needs at least one scored grammar")

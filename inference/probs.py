@@ -492,7 +492,7 @@ class ProbS:
         log-likelihood is always the untempered exact ``log p(τ | Θ)``; the objective is the
         tempered evidence ``Σ_τ log Z_κ(τ)`` (equal to the log-likelihood when κ = 1).
         """
-        from models.segmentation import (log_partition, map_segmentation, segment_log_factors,
+        from pgm.models.segmentation import (log_partition, map_segmentation, segment_log_factors,
                                          segment_log_likelihood, segment_marginals)
 
         log_w = torch.log(library.weights)
@@ -587,7 +587,7 @@ class ProbS:
             alpha[map_rows] = 1.0
         elif start in ("prior", "annealed"):
             # every segment weighted by its prior marginal (eq. 3.8 alone)
-            from models.segmentation import segment_marginals
+            from pgm.models.segmentation import segment_marginals
 
             alpha = torch.cat([segment_marginals(g, g.log_prior)[0] for g in graphs])
             map_rows = None
@@ -644,7 +644,7 @@ class ProbS:
 
     def _finish_fixed(self, demos, graphs, library, data, offset_scale, history):
         """The EM-GMM baseline: keep the over-segmentation, label each segment by the GMM."""
-        from models.segmentation import SegmentedTrajectory
+        from pgm.models.segmentation import SegmentedTrajectory
 
         segs, ll, alphas = [], 0.0, []
         for i, (x, g) in enumerate(zip(demos, graphs)):
@@ -668,7 +668,7 @@ class ProbS:
         from pyro.distributions import constraints
         from pyro.infer import SVI, Trace_ELBO
 
-        from models.segmentation import SegmentedTrajectory
+        from pgm.models.segmentation import SegmentedTrajectory
         from pgm.promp import Library, ProMP
 
         basis = library[0].basis
@@ -838,7 +838,7 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
     from pgm.promp import RBFBasis
     from pgm.segments import SegmentGraph
 
-    from models.segmentation import SegmentedTrajectory, segment_log_likelihood
+    from pgm.models.segmentation import SegmentedTrajectory, segment_log_likelihood
 
     if score not in ("segments", "evidence"):
         raise ConfigError(f"score must be 'segments' or 'evidence', got {score!r}")

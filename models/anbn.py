@@ -130,7 +130,7 @@ class AnbnTask:
     def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator):
         """Sample n paths per trial for ``probs (K, P)`` → :class:`inference.npg.Rollout`-like
         object (derivations (K, n, H·D), returns (K, n), stats length / n_c)."""
-        from inference.npg import Rollout, discounted_return
+        from pgm.inference.npg import Rollout, discounted_return
         from pgm.compiled import sample
 
         g = self.grammar

@@ -35,7 +35,7 @@ RIGHT = tuple(f"r{i}" for i in range(9))
 def cleaning_grammar() -> Grammar:
     """The cleaning grammar with uniform probabilities (≈15 000 nonterminals, ≈198 000 productions).
     The start symbol is the first board; trees are rooted at the board to be cleaned."""
-    from sim.cleaning import apply_step, cleaning_boards, legal_steps
+    from pgm.sim.cleaning import apply_step, cleaning_boards, legal_steps
 
     prods = []
     for b in cleaning_boards():
@@ -128,7 +128,7 @@ class CleaningTask:
     def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator):
         """Clean every stage board n times per trial → Rollout with derivations (K, S·n, 9),
         reward-to-go credit, per-board groups and stats ``steps``, ``collisions``."""
-        from inference.npg import Rollout
+        from pgm.inference.npg import Rollout
 
         t = tables()
         cmap = torch.as_tensor(self.collision_map, dtype=torch.bool)

@@ -7,7 +7,7 @@ integrated out analytically, so the segment's likelihood is the ProMP marginal
 ``likelihood="steps"``).  The component site is enumerated exactly by Pyro::
 
     from pyro.infer import TraceEnum_ELBO
-    from models.promp_mixture import promp_mixture_model, mixture_params, responsibilities
+    from pgm.models.promp_mixture import promp_mixture_model, mixture_params, responsibilities
 
     params = mixture_params(library)                 # weights, means, covs, obs_cov, basis
     elbo = TraceEnum_ELBO(max_plate_nesting=1)

@@ -30,7 +30,7 @@ FIELDS = tuple(str(i) for i in range(9))
 @lru_cache(maxsize=1)
 def tictactoe_grammar() -> Grammar:
     """The §5.2.2 grammar with uniform probabilities over the empty fields of canonical boards."""
-    from sim.tictactoe import canonical, empty_fields, x_states
+    from pgm.sim.tictactoe import canonical, empty_fields, x_states
 
     prods = []
     for b in x_states():
@@ -58,7 +58,7 @@ class _Tables:
 @lru_cache(maxsize=1)
 def tables() -> _Tables:
     """Lookup tables for vectorised play (built once)."""
-    from sim.tictactoe import canonical, opponent, place, winner, x_states
+    from pgm.sim.tictactoe import canonical, opponent, place, winner, x_states
 
     g = tictactoe_grammar()
     boards = x_states()
@@ -127,7 +127,7 @@ class TicTacToeTask:
         """Play n games per trial for ``probs (K, P)`` → Rollout with derivations (K, n, 10)
         (two productions per x move: transformation, field), returns (K, n) and stats
         ``win``, ``draw``, ``loss``, ``moves``."""
-        from inference.npg import Rollout
+        from pgm.inference.npg import Rollout
 
         t = tables()
         K = probs.shape[0]

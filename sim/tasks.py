@@ -69,10 +69,10 @@ class SegmentationTask:
 
 # name -> "module:function"; the function takes ``seed`` (and optional keyword arguments).
 SEGMENTATION_TASKS = {
-    "letters": "sim.letters:make_task",
-    "chair": "sim.chair:make_task",
-    "lasa": "sim.lasa:make_task",
-    "table-tennis": "sim.table_tennis:make_task",
+    "letters": "pgm.sim.letters:make_task",
+    "chair": "pgm.sim.chair:make_task",
+    "lasa": "pgm.sim.lasa:make_task",
+    "table-tennis": "pgm.sim.table_tennis:make_task",
 }
 
 

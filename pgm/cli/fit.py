@@ -31,7 +31,7 @@ def register(sub):
 
 
 def run(args) -> dict:
-    from inference.inside_outside import InsideOutside
+    from pgm.inference.inside_outside import InsideOutside
 
     from ..errors import ConfigError, InfeasibleError
     from ..io import load_grammar, load_sequences

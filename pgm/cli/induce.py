@@ -60,7 +60,7 @@ def load_induction_task(name: str, seed: int = 0, *, connectivity: bool = True) 
     """A built-in task: simulated demonstrations → true label sequences (+ ProMP connectivity)."""
     if name not in TASK_SETTINGS:
         raise ConfigError(f"unknown induction task {name!r} (known: {', '.join(TASK_SETTINGS)})")
-    from sim.demos import make_demos, segments_by_label, sequences
+    from pgm.sim.demos import make_demos, segments_by_label, sequences
 
     demos = make_demos(name, seed=seed)
     seqs = sequences(demos)
@@ -185,8 +185,8 @@ def induce(task: InductionTask, connectivity, *, prior: str = "grammar-poisson",
     starts MH from its grammar (one shared score cache; ``result.initial`` is then the beam's
     grammar).  ``occam_window`` (nats) selects the reported grammar
     (:func:`inference.induction.occam_select`; 0 = the MAP grammar)."""
-    from inference.induction import BeamSearch, GrammarMH, geometric_schedule
-    from models.grammar_prior import make_prior
+    from pgm.inference.induction import BeamSearch, GrammarMH, geometric_schedule
+    from pgm.models.grammar_prior import make_prior
 
     pri = make_prior(prior, eta_rules=task.eta_rules, eta_productions=task.eta_productions,
                      eta_length=task.eta_length)
@@ -228,7 +228,7 @@ def run(args) -> dict:
         raise ConfigError("--occam-window must be >= 0")
     weights = _parse_weights(args.weights)
     if weights is not None:
-        from inference.operators import ProposalSpace
+        from pgm.inference.operators import ProposalSpace
 
         ProposalSpace(weights)  # validates the operator names and weights
     task, conn = _setup(args)
@@ -292,7 +292,7 @@ def human(res: dict) -> str:
 # ---------------------------------------------------------------------------------------------
 def posterior_traces(result, task) -> dict:
     """Log posteriors of the chain's accepted grammars under all four priors, and the likelihood."""
-    from models.grammar_prior import PRIOR_NAMES, make_prior
+    from pgm.models.grammar_prior import PRIOR_NAMES, make_prior
 
     priors = {n: make_prior(n, eta_rules=task.eta_rules, eta_productions=task.eta_productions,
                             eta_length=task.eta_length) for n in PRIOR_NAMES}

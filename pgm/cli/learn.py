@@ -36,7 +36,7 @@ def register(sub):
 
 
 def _method(task: str, method: str, iterations: int, samples: int, trials: int, record: bool):
-    from inference.npg import NPG, Reinforce, Rprop
+    from pgm.inference.npg import NPG, Reinforce, Rprop
     from pgm.errors import ConfigError
 
     if method == "npg":
@@ -77,7 +77,7 @@ def learn(task: str, *, iterations=None, samples=None, trials=None, method="npg"
 def _anbn(head, d):
     import torch
 
-    from models.anbn import AnbnTask, expected_c, expected_length, expected_reward, optimum
+    from pgm.models.anbn import AnbnTask, expected_c, expected_length, expected_reward, optimum
     from pgm.errors import ConfigError
 
     if not (d > 0 and math.isfinite(d)):
@@ -109,8 +109,8 @@ def _select(history, key="return", last=10):
 
 
 def _tictactoe(head):
-    from models.tictactoe import TicTacToeTask
-    from sim.tictactoe import evaluate_policy, expectimax, reachable_states
+    from pgm.models.tictactoe import TicTacToeTask
+    from pgm.sim.tictactoe import evaluate_policy, expectimax, reachable_states
 
     task = TicTacToeTask()
     m = _method("tictactoe", head["method"], head["iterations"], head["samples"], head["trials"], False)
@@ -133,10 +133,10 @@ def _tictactoe(head):
 def _cleaning(head):
     import torch
 
-    from inference.npg import curriculum
-    from models.cleaning import CleaningTask, greedy_plan
-    from sim.cleaning import check_plan, legal_boards, min_steps
-    from sim.collision import collision_map
+    from pgm.inference.npg import curriculum
+    from pgm.models.cleaning import CleaningTask, greedy_plan
+    from pgm.sim.cleaning import check_plan, legal_boards, min_steps
+    from pgm.sim.collision import collision_map
 
     cmap = collision_map()
     tasks = [CleaningTask(cmap, markers=mk, collision_penalty=5.0) for mk in range(2, 10)]

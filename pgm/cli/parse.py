@@ -98,9 +98,9 @@ def demo_stage(ctx) -> dict:
     """
     import torch
 
-    from inference.inside_outside import InsideOutside
-    from models.anbn import GRAMMAR_TEXT as GR51_TEXT  # GR 5.1, c-productions as in THESIS-NOTES
-    from sim.demos import TICTACTOE_GRAMMAR as GR47_TEXT
+    from pgm.inference.inside_outside import InsideOutside
+    from pgm.models.anbn import GRAMMAR_TEXT as GR51_TEXT  # GR 5.1, c-productions as in THESIS-NOTES
+    from pgm.sim.demos import TICTACTOE_GRAMMAR as GR47_TEXT
 
     from ..compiled import sample
     from ..grammar import Grammar

@@ -51,7 +51,7 @@ def draw(grammar, n: int, seed: int, method: str = "compiled", max_depth=None, m
     import pyro
     from pyro import poutine
 
-    from models.program import grammar_program
+    from pgm.models.program import grammar_program
 
     from ..progress import progress
 

@@ -93,7 +93,7 @@ def _inputs(args):
         demos, candidates = load_demos(args.data)
         ti = bool(args.translation_invariant)
     else:
-        from sim.tasks import load_task
+        from pgm.sim.tasks import load_task
 
         kwargs = {}
         if args.words:
@@ -119,7 +119,7 @@ def segment(demos, candidates, *, method="probs", translation_invariant=False, s
     """Run ProbS (or a baseline) on demonstrations with candidates; returns (result, graphs)."""
     import torch
 
-    from inference.probs import ProbS
+    from pgm.inference.probs import ProbS
     from ..segments import SegmentGraph
 
     torch.manual_seed(seed)
@@ -196,7 +196,7 @@ def run(args) -> dict:
     if args.plot:
         plot_segmentation(demos, result, args.plot, dof_names=task.dof_names if task else ())
         if task is not None and task.name == "table-tennis":
-            from sim.table_tennis import plot_cartesian
+            from pgm.sim.table_tennis import plot_cartesian
 
             plot_cartesian(_segments_by_label(demos, result), _sibling(args.plot, "cartesian"), demos=demos)
     return out
@@ -331,8 +331,8 @@ def _plot_history(results: dict, path) -> None:
 
 def demo_stage(ctx) -> dict:
     """ProbS against the EM-GMM baseline on the letters task (thesis §3.4.1, Figs. 3.7–3.10)."""
-    from sim.letters import WORDS
-    from sim.tasks import load_task
+    from pgm.sim.letters import WORDS
+    from pgm.sim.tasks import load_task
 
     words = WORDS[::3] if ctx.quick else WORDS
     task = load_task("letters", seed=ctx.seed, words=words)

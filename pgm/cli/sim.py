@@ -54,14 +54,14 @@ def register(sub):
 
 
 def run_render(args) -> dict:
-    from sim.render import render_task
+    from pgm.sim.render import render_task
 
     kwargs = {"board": args.board} if args.board is not None else {}
     return render_task(args.task, args.out, args.width, args.height, **kwargs)
 
 
 def run_collision_map(args) -> dict:
-    from sim import collision
+    from pgm.sim import collision
 
     margin = collision.DEFAULT_MARGIN if args.margin is None else args.margin
     steps = collision.DEFAULT_STEPS if args.steps is None else args.steps
@@ -87,11 +87,11 @@ def load_demo_task(name: str, seed: int, n=None):
     from ..errors import ConfigError
 
     if name in ("tictactoe", "toolbox"):
-        from sim.demos import make_demos
+        from pgm.sim.demos import make_demos
 
         return make_demos(name, seed=seed, n=n)
     if name == "table-tennis":
-        from sim.table_tennis import make_task
+        from pgm.sim.table_tennis import make_task
 
         return make_task(seed=seed) if n is None else make_task(seed=seed, n_demos=n)
     raise ConfigError(f"unknown demonstration task {name!r} (known: {', '.join(DEMO_TASKS)})")
@@ -123,7 +123,7 @@ def demo_stage(ctx) -> dict:
     scenes (tic-tac-toe table, bimanual cleaning cell) and the cleaning collision map."""
     import torch
 
-    from sim import collision, demos, render
+    from pgm.sim import collision, demos, render
 
     quick = ctx.quick
     task = demos.make_demos("tictactoe", seed=ctx.seed, n=4 if quick else None)

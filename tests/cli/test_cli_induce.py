@@ -60,7 +60,7 @@ def test_induce_is_reproducible_and_beam_runs(capsys, turns):
 
 
 def test_induce_occam_window_and_chains(capsys, turns):
-    from models.grammar_prior import description_length
+    from pgm.models.grammar_prior import description_length
 
     m = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "1",
                            "--occam-window", "0", "--json")[1])
@@ -156,6 +156,6 @@ def test_demo_stage_quick(tmp_path):
     assert (tmp_path / "induction_tictactoe.png").stat().st_size > 10_000
     assert (tmp_path / "induction_connectivity.png").stat().st_size > 10_000
     g = ctx.shared["induced_grammar"]
-    from sim.demos import make_demos, sequences
+    from pgm.sim.demos import make_demos, sequences
 
     assert bool((log_probability(g, sequences(make_demos("tictactoe", seed=0))) > float("-inf")).all())

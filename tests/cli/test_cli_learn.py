@@ -18,7 +18,7 @@ def run_json(capsys, *argv):
 
 
 def test_anbn_json_and_plot(capsys, tmp_path):
-    from models.anbn import expected_reward, optimum
+    from pgm.models.anbn import expected_reward, optimum
 
     png = tmp_path / "anbn.png"
     r = run_json(capsys, "--task", "anbn", "--iterations", "5", "--samples", "50", "--trials", "3",
@@ -34,7 +34,7 @@ def test_anbn_json_and_plot(capsys, tmp_path):
 
 
 def test_tictactoe_json_policy_is_legal_and_evaluation_exact(capsys):
-    from sim.tictactoe import evaluate_policy, expectimax, reachable_states
+    from pgm.sim.tictactoe import evaluate_policy, expectimax, reachable_states
 
     r = run_json(capsys, "--task", "tictactoe", "--iterations", "4", "--samples", "30", "--trials", "2", "--seed", "0")
     pol = r["policy"]
@@ -53,7 +53,7 @@ def test_tictactoe_json_policy_is_legal_and_evaluation_exact(capsys):
 
 @pytest.mark.slow
 def test_cleaning_json_plans_are_legal(capsys):
-    from sim.cleaning import check_plan, legal_boards, min_steps
+    from pgm.sim.cleaning import check_plan, legal_boards, min_steps
 
     r = run_json(capsys, "--task", "cleaning", "--iterations", "2", "--samples", "1", "--seed", "0")
     cmap = r["collision_map"]

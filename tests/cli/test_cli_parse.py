@@ -8,7 +8,7 @@ import pytest
 from pgm.cli import main
 from pgm.grammar import Grammar
 from pgm.tree import Tree
-from sim.demos import TICTACTOE_GRAMMAR
+from pgm.sim.demos import TICTACTOE_GRAMMAR
 
 GR47 = TICTACTOE_GRAMMAR
 

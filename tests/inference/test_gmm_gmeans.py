@@ -6,9 +6,9 @@ import pytest
 import scipy.stats
 import torch
 
-from inference.gmeans import (ad_critical_value, ad_pvalue, anderson_darling, effective_sample_size, gmeans,
+from pgm.inference.gmeans import (ad_critical_value, ad_pvalue, anderson_darling, effective_sample_size, gmeans,
                               kmeans)
-from inference.gmm import GaussianMixture, fit_weighted_gmm, gaussian_log_prob
+from pgm.inference.gmm import GaussianMixture, fit_weighted_gmm, gaussian_log_prob
 from pgm.errors import DataError
 from pgm.metrics import adjusted_rand_index
 

@@ -10,13 +10,13 @@ import torch
 from hypothesis import given, settings, strategies as st
 from pyro.distributions.testing.gof import multinomial_goodness_of_fit
 
-from inference.induction import GrammarMH
-from inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonical_form, domains,
+from pgm.inference.induction import GrammarMH
+from pgm.inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonical_form, domains,
                                  first_last_sets, is_connected, log_prob_of_choice, merge, occurrences,
                                  propose, reverse_log_prob, inverse_choice)
-from models.grammar_prior import GrammarPoissonPrior
+from pgm.models.grammar_prior import GrammarPoissonPrior
 from pgm.grammar import Grammar, Production, least_general_grammar
-from sim.demos import TICTACTOE_GRAMMAR, TICTACTOE_TURNS
+from pgm.sim.demos import TICTACTOE_GRAMMAR, TICTACTOE_TURNS
 
 # the thesis' 15 observations (GR 4.6: 5, 3, 4, 3), in that order
 TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]

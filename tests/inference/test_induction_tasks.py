@@ -6,11 +6,11 @@ from collections import Counter
 
 import pytest
 
-from inference.induction import (BeamSearch, GrammarMH, GrammarScorer, prune_unused, readable_names)
-from models.grammar_prior import GrammarPoissonPrior
+from pgm.inference.induction import (BeamSearch, GrammarMH, GrammarScorer, prune_unused, readable_names)
+from pgm.models.grammar_prior import GrammarPoissonPrior
 from pgm.grammar import Grammar, Production, least_general_grammar
 from pgm.parse import log_probability
-from sim.demos import TICTACTOE_GRAMMAR, TICTACTOE_TURNS
+from pgm.sim.demos import TICTACTOE_GRAMMAR, TICTACTOE_TURNS
 
 # the thesis' 15 observations (GR 4.6: 5, 3, 4, 3), in that order
 TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]
@@ -94,7 +94,7 @@ def test_the_posterior_mode_of_eq_4_8_does_not_generalise():
     """Why GR 4.7 is not the MAP grammar: p(G) ≤ max_n Pois(n | η_R) · max_A γ_A (eq. 4.8 is an
     average of γ times Pois(|R|)/|R|·|R|), and p(D | G) ≤ the empirical distribution's likelihood.
     MEMORISE attains both bounds, so it is a global maximum of the posterior, 0.091 nats above GR 4.7."""
-    from models.grammar_prior import poisson_log_pmf
+    from pgm.models.grammar_prior import poisson_log_pmf
 
     pri = GrammarPoissonPrior(5, 2, 3)
     sc = GrammarScorer(TTT, pri)
@@ -112,8 +112,8 @@ def test_the_posterior_mode_of_eq_4_8_does_not_generalise():
 
 
 def test_occam_select_picks_the_smallest_grammar_inside_the_window():
-    from inference.induction import occam_select
-    from models.grammar_prior import description_length
+    from pgm.inference.induction import occam_select
+    from pgm.models.grammar_prior import description_length
 
     sc = GrammarScorer(TTT, GrammarPoissonPrior(5, 2, 3))
     flat = Grammar.from_text("START -> P close L open home\nP -> pick_far | pick_near\nL -> place_left | place_right")
@@ -244,7 +244,7 @@ def test_gr48_abstracts_the_turns_and_produces_the_simulated_orders():
     g = Grammar.from_text(GR48)
     ys = yields(g)
     assert ys["BOARD"] == BOARD and ys["SCREW"] == SCREW
-    from sim.demos import make_demos, sequences
+    from pgm.sim.demos import make_demos, sequences
 
     assert language(g, 40) == set(sequences(make_demos("toolbox", seed=0)))
 
@@ -269,7 +269,7 @@ def test_toolbox_abstracts_both_turns_and_beats_gr48():
     plain, _ = induce(task, conn, seed=0, init="lgg")
     assert plain.map.log_posterior >= ref.log_posterior
     assert bool((log_probability(plain.grammar, task.sequences) > -math.inf).all())
-    from inference.operators import is_connected
+    from pgm.inference.operators import is_connected
 
     for seed in range(2):
         res, _ = induce(task, conn, seed=seed)

@@ -6,7 +6,7 @@ import random
 import pytest
 import torch
 
-from inference.inside_outside import InsideOutside
+from pgm.inference.inside_outside import InsideOutside
 from pgm.compiled import sample
 from pgm.errors import ConfigError, UnknownTerminalError
 from pgm.grammar import Grammar

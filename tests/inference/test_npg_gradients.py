@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from inference.npg import (NPG, Parametrisation, Reinforce, Rollout, Rprop, fisher_information,
+from pgm.inference.npg import (NPG, Parametrisation, Reinforce, Rollout, Rprop, fisher_information,
                            log_policy, log_policy_gradient, log_policy_hessian, natural_gradient,
                            policy_gradient, project_to_simplex, counts_from_derivations)
 from pgm.grammar import Grammar
@@ -173,7 +173,7 @@ def test_policy_gradient_matches_per_path_average(g):
 
 
 def test_sherman_morrison_natural_gradient_matches_block_solve(g):
-    from inference.npg import natural_gradient_counts
+    from pgm.inference.npg import natural_gradient_counts
     par = Parametrisation(g)
     gen = torch.Generator().manual_seed(6)
     p = project_to_simplex(par, torch.rand(3, len(g.productions), dtype=torch.float64, generator=gen), 1e-2)
@@ -188,7 +188,7 @@ def test_sherman_morrison_natural_gradient_matches_block_solve(g):
 
 
 def test_kl_clip_bounds_the_per_nonterminal_step(g):
-    from inference.npg import _kl_clip
+    from pgm.inference.npg import _kl_clip
     par = Parametrisation(g)
     p = g.prob_tensor()
     delta = torch.tensor([0.2, -0.1, 0.2, 0.1, -0.3], dtype=torch.float64)

@@ -4,13 +4,13 @@ autograd through the Pyro trace of the grammar program agrees with the closed fo
 import pytest
 import torch
 
-from inference.npg import (NPG, Parametrisation, Reinforce, Rprop, curriculum, log_policy_gradient,
+from pgm.inference.npg import (NPG, Parametrisation, Reinforce, Rprop, curriculum, log_policy_gradient,
                            log_policy_hessian)
-from models import anbn
+from pgm.models import anbn
 
 
 def test_pyro_trace_gradient_and_hessian_match_closed_form():
-    from models.program import tree_log_prob
+    from pgm.models.program import tree_log_prob
     from pgm.compiled import sample
 
     g = anbn.anbn_grammar().with_probs([1.0, 0.3, 0.1, 0.2, 0.4])
@@ -60,8 +60,8 @@ def test_trials_are_independent_and_seeded():
 
 @pytest.mark.slow
 def test_tictactoe_npg_close_to_expectimax_with_near_zero_losses():
-    from models.tictactoe import TicTacToeTask
-    from sim.tictactoe import evaluate_policy, expectimax
+    from pgm.models.tictactoe import TicTacToeTask
+    from pgm.sim.tictactoe import evaluate_policy, expectimax
 
     task = TicTacToeTask()
     res = NPG(iterations=150, samples=100, trials=3, rprop=Rprop(rate_init=1.0, rate_max=2.0),
@@ -79,8 +79,8 @@ def test_tictactoe_npg_close_to_expectimax_with_near_zero_losses():
 
 @pytest.mark.slow
 def test_cleaning_curriculum_learns_collision_free_minimum_plans():
-    from models.cleaning import CleaningTask, greedy_plan, tables
-    from sim.cleaning import check_plan, min_steps
+    from pgm.models.cleaning import CleaningTask, greedy_plan, tables
+    from pgm.sim.cleaning import check_plan, min_steps
 
     cmap = torch.rand(9, 9, generator=torch.Generator().manual_seed(8)) < 0.6
     tasks = [CleaningTask(cmap, markers=m, collision_penalty=5.0) for m in range(2, 5)]

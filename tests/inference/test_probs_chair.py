@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from inference.probs import ProbS
+from pgm.inference.probs import ProbS
 from pgm.metrics import adjusted_rand_index, boundary_f1, sample_labels
 from pgm.segments import SegmentGraph
-from sim.tasks import load_task
+from pgm.sim.tasks import load_task
 
 
 @pytest.mark.slow

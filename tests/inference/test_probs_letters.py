@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from inference.probs import ProbS, leave_one_out_log_likelihood
+from pgm.inference.probs import ProbS, leave_one_out_log_likelihood
 from pgm.cli import main
 from pgm.cli.segment import ground_truth_scores
 from pgm.metrics import adjusted_rand_index, boundary_f1, sample_labels
 from pgm.segments import SegmentGraph
-from sim.letters import WORDS
-from sim.tasks import load_task
+from pgm.sim.letters import WORDS
+from pgm.sim.tasks import load_task
 
 
 def _fit(task, method, pc=0.2):

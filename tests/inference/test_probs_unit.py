@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from inference.probs import ProbS, leave_one_out_log_likelihood, library_from_segments, project_graph_segments
-from models.segmentation import SegmentedTrajectory
+from pgm.inference.probs import ProbS, leave_one_out_log_likelihood, library_from_segments, project_graph_segments
+from pgm.models.segmentation import SegmentedTrajectory
 from pgm.errors import ConfigError, DataError
 from pgm.promp import RBFBasis, project
 from pgm.segments import SegmentGraph
@@ -82,7 +82,7 @@ def test_e_step_is_the_segmented_trajectory_posterior():
 
 def _tempered_evidence(demos, graphs, library, kappa):
     """Σ_τ log Z_κ(τ) from the building blocks: segment table / κ, factors, forward pass."""
-    from models.segmentation import log_partition, segment_log_factors, segment_log_likelihood
+    from pgm.models.segmentation import log_partition, segment_log_factors, segment_log_likelihood
 
     total = 0.0
     for x, g in zip(demos, graphs):
@@ -111,7 +111,7 @@ def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
 
 
 def test_cooccurring_pairs_and_joins():
-    from inference.probs import _cooccurring_pairs, _join_pairs
+    from pgm.inference.probs import _cooccurring_pairs, _join_pairs
 
     segs = [[(0, 5, 0), (5, 9, 1), (9, 14, 2)], [(0, 4, 2), (4, 8, 0), (8, 12, 1)],
             [(0, 3, 0), (3, 7, 1), (7, 9, 0), (9, 11, 2)]]
@@ -140,7 +140,7 @@ def test_merge_moves_only_keep_a_higher_objective():
     assert plain.alternatives == ()
     tried = [a for a in merged.alternatives if a["start"].startswith("merge")]
     assert merged.alternatives[0]["objective"] == pytest.approx(plain.objective, rel=1e-12)
-    from inference.probs import MERGE_COOCCURRENCE, _cooccurring_pairs
+    from pgm.inference.probs import MERGE_COOCCURRENCE, _cooccurring_pairs
 
     # a merge is tried exactly when the plain result has an always-together pair
     assert bool(tried) == bool(_cooccurring_pairs(plain.segmentations, MERGE_COOCCURRENCE, 3))
@@ -165,7 +165,7 @@ def test_warm_start_from_given_segmentations():
 
 
 def test_primitives_of_too_few_map_segments_are_reclustered():
-    from inference.probs import _noise_floor
+    from pgm.inference.probs import _noise_floor
 
     demos, cands, _ = _toy(7)
     graphs = _graphs(demos, cands)
@@ -273,7 +273,7 @@ def test_leave_one_out_matches_a_by_hand_refit_without_the_held_out_demo(score):
     """§3.4.1: Θ is learned from the other demonstrations only.  Demo 0 is stretched 3x, so its
     range would set the offset prior's scale (and its variance the noise floor) of every other
     fold if anything were computed from all demonstrations."""
-    from models.segmentation import segment_log_likelihood
+    from pgm.models.segmentation import segment_log_likelihood
 
     demos, cands, _ = _toy(4)
     demos = [demos[0] * 3.0] + demos[1:]

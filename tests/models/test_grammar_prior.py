@@ -7,11 +7,11 @@ import pytest
 import torch
 from scipy import stats
 
-from models.grammar_prior import (AvgPoissonPrior, GrammarPoissonPrior, MDLPrior, PoissonMDLPrior,
+from pgm.models.grammar_prior import (AvgPoissonPrior, GrammarPoissonPrior, MDLPrior, PoissonMDLPrior,
                                   description_length, dirichlet_log_density, make_prior, poisson_log_pmf)
 from pgm.errors import ConfigError
 from pgm.grammar import Grammar, least_general_grammar
-from sim.demos import TICTACTOE_TURNS
+from pgm.sim.demos import TICTACTOE_TURNS
 
 # the thesis' 15 observations (GR 4.6: 5, 3, 4, 3), in that order
 TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]

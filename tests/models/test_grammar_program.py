@@ -11,9 +11,9 @@ import torch
 from pyro import poutine
 from scipy.stats import chi2_contingency
 
-from models import grammar_program
-from models.anbn import anbn_grammar
-from models.program import (address, trace_to_tree, trace_truncated, tree_log_prob,
+from pgm.models import grammar_program
+from pgm.models.anbn import anbn_grammar
+from pgm.models.program import (address, trace_to_tree, trace_truncated, tree_log_prob,
                             tree_to_trace_data)
 from pgm.compiled import log_prob_counts, sample
 from pgm.errors import DataError, RecursionLimitError

@@ -5,7 +5,7 @@ import pytest
 import torch
 from pyro.infer import TraceEnum_ELBO
 
-from models.promp_mixture import (SegmentBatch, enumerated_log_likelihood, map_components, mixture_log_likelihood,
+from pgm.models.promp_mixture import (SegmentBatch, enumerated_log_likelihood, map_components, mixture_log_likelihood,
                                   mixture_params, promp_mixture_model, responsibilities, sample_components,
                                   segment_log_likelihoods)
 from pgm.promp import Library, ProMP, RBFBasis

@@ -10,7 +10,7 @@ import pytest
 import torch
 from pyro.distributions.testing.gof import multinomial_goodness_of_fit
 
-from models.segmentation import (SegmentedTrajectory, backward_messages, log_partition,
+from pgm.models.segmentation import (SegmentedTrajectory, backward_messages, log_partition,
                                  map_segmentation, sample_segmentations, segment_log_likelihood,
                                  segment_marginals)
 from pgm.errors import ConfigError, DataError
@@ -181,7 +181,7 @@ def test_posterior_samples_follow_exact_posterior():
 
 
 def test_sampled_components_follow_responsibilities():
-    from models.segmentation import SegmentationPosterior
+    from pgm.models.segmentation import SegmentationPosterior
 
     graph = SegmentGraph(20, [9])
     table = torch.tensor([[-1.0, -0.2], [-0.7, -1.5], [-2.2, -1.9]], dtype=F64)  # (|A|=3, K=2)
@@ -486,7 +486,7 @@ def test_table_with_singular_per_step_covariances_uses_jitter():
 @pytest.mark.parametrize("mode", [False, "offset", "velocity"])
 def test_uncached_plan_gives_the_same_table(mode, monkeypatch):
     """Graphs too large to keep per-pair indices rebuild them per chunk: same table."""
-    import models.segmentation as seg
+    import pgm.models.segmentation as seg
 
     graph = SegmentGraph(70, [8, 19, 27, 40, 51, 60])
     lib = random_library(K=2)

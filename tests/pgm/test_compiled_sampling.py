@@ -14,7 +14,7 @@ from collections import defaultdict
 import pytest
 import torch
 
-from models.anbn import anbn_grammar
+from pgm.models.anbn import anbn_grammar
 from pgm.compiled import log_prob_counts, sample
 from pgm.errors import DataError, RecursionLimitError
 from pgm.grammar import Grammar, derivation_from_tree, enumerate_trees

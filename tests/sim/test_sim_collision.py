@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pgm.errors import ConfigError
-from sim import collision, scenes
+from pgm.sim import collision, scenes
 
 F64 = torch.float64
 STEPS = 8  # a coarse time discretisation keeps the tests fast

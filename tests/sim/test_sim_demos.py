@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from pgm.errors import ConfigError
-from sim import demos, robots, scenes
+from pgm.sim import demos, robots, scenes
 
 F64 = torch.float64
 
@@ -137,7 +137,7 @@ def test_segments_by_label_feed_promp_fit(ttt_clean):
 # ---------------------------------------------------------------- table tennis
 @pytest.fixture(scope="module")
 def tennis():
-    from sim.tasks import load_task
+    from pgm.sim.tasks import load_task
 
     return load_task("table-tennis", seed=0)
 
@@ -180,7 +180,7 @@ def test_low_velocity_candidates_cover_the_true_boundaries(tennis):
 
 
 def test_plot_cartesian(tennis, tmp_path):
-    from sim.table_tennis import plot_cartesian
+    from pgm.sim.table_tennis import plot_cartesian
 
     segs = demos.segments_by_label(tennis)
     out = tmp_path / "tt.png"

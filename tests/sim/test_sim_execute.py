@@ -5,7 +5,7 @@ import torch
 
 from pgm.errors import DataError
 from pgm.promp import ProMP
-from sim import demos, execute, robots, scenes
+from pgm.sim import demos, execute, robots, scenes
 
 F64 = torch.float64
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from pgm.errors import DataError
-from sim import cleaning as cl
-from sim import tictactoe as ttt
+from pgm.sim import cleaning as cl
+from pgm.sim import tictactoe as ttt
 
 
 def test_symmetries_form_the_dihedral_group():

@@ -5,8 +5,8 @@ import torch
 
 from pgm.errors import ConfigError
 from pgm.metrics import boundary_scores
-from sim.chair import _HEURISTIC as CHAIR_HEURISTIC
-from sim.tasks import load_task
+from pgm.sim.chair import _HEURISTIC as CHAIR_HEURISTIC
+from pgm.sim.tasks import load_task
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +137,8 @@ def test_chair_true_phases_are_the_better_model(chair):
     # use) explains the demonstrations better, summed over all segmentations of their candidate
     # graphs, than one time-normalised primitive per demonstration -- untempered and at ProbS'
     # tempered E-step -- and, untempered, better than any library that merges two phases.
-    from inference.probs import auto_temperature, library_from_segments
-    from models.segmentation import log_partition, segment_log_factors, segment_log_likelihood
+    from pgm.inference.probs import auto_temperature, library_from_segments
+    from pgm.models.segmentation import log_partition, segment_log_factors, segment_log_likelihood
     from pgm.promp import RBFBasis
     from pgm.segments import SegmentGraph
 
@@ -188,7 +188,7 @@ def test_unknown_task():
 
 def test_tasks_find_their_own_candidates():
     from pgm.segments import find_candidates
-    from sim.tasks import SegmentationTask
+    from pgm.sim.tasks import SegmentationTask
 
     bare = load_task("letters", seed=3, words=["auy", "yua"], candidates=False)
     assert bare.candidates is None

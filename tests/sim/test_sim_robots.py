@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pgm.errors import DataError, InfeasibleError
-from sim import robots, scenes
+from pgm.sim import robots, scenes
 
 F64 = torch.float64
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from pgm.errors import ConfigError
-from sim import render, robots, scenes
+from pgm.sim import render, robots, scenes
 
 
 def test_scenes_coexist_on_their_own_clients():
