@@ -486,7 +486,7 @@ def test_table_with_singular_per_step_covariances_uses_jitter():
 @pytest.mark.parametrize("mode", [False, "offset", "velocity"])
 def test_uncached_plan_gives_the_same_table(mode, monkeypatch):
     """Graphs too large to keep per-pair indices rebuild them per chunk: same table."""
-    import pgm.models.segmentation as seg
+    import pgm.likelihood as seg
 
     graph = SegmentGraph(70, [8, 19, 27, 40, 51, 60])
     lib = random_library(K=2)

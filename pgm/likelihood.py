@@ -1,0 +1,406 @@
+"""Segment likelihoods of a ProMP library, all segments of a segment graph at once (eq. 3.1-3.2).
+
+``p(s | theta_k)`` treats time steps as independent given the primitive:
+``prod_t N(x_t | Phi_t mu_k, Phi_t Sigma_k Phi_t^T + Sigma_obs)`` with the segment phase
+``z_t = (t - b_i) / (b_j - b_i)``.  :func:`segment_log_likelihood` returns the ``(|A|, K)``
+table of these log-likelihoods for every segment of a :class:`pgm.segments.SegmentGraph` and
+every primitive, vectorised over (segment, sample) pairs in cache-sized chunks.
+
+Translation invariance (``translation_invariant``): ``"offset"`` (or ``True``) gives each
+segment an unknown constant offset ``o ~ N(0, diag(offset_scale^2))`` added to every sample,
+integrated out analytically in the broad-prior limit (a rank-D update per segment); it is
+exactly invariant to shifting a segment and, unlike subtracting a segment's first sample
+(``"first-sample"``, kept only for comparison: it rewards extra cuts), it has no bias towards
+over-segmentation.  ``"velocity"`` compares the segments' sample differences instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .errors import ConfigError, DataError
+from .segments import SegmentGraph
+
+__all__ = ["segment_log_likelihood"]
+
+DTYPE = torch.float64
+_LOG_2PI = math.log(2.0 * math.pi)
+_TRANSLATION_MODES = {False: None, None: None, "none": None, True: "offset", "offset": "offset",
+                      "first-sample": "first-sample", "velocity": "velocity"}
+
+# --------------------------------------------------------------------------------------------
+# segment likelihoods for a ProMP library, all segments at once
+# --------------------------------------------------------------------------------------------
+
+def _cholesky_entries(c: dict, D: int):
+    """Cholesky of a batch of small matrices given by their lower entries ``c[(i, j)]``
+    (``j <= i``, tensors of one batch shape), vectorised over the batch with loops over the
+    D(D+1)/2 entries.  Returns ``(L, ok)``: the entries ``L[(i, j)]`` of the factor and a mask
+    that is False where a matrix is not positive definite (its entries are then meaningless)."""
+    L: dict = {}
+    ok = None
+    for j in range(D):
+        d = c[(j, j)]
+        for k in range(j):
+            d = d - L[(j, k)] ** 2
+        ok = (d > 0) if ok is None else ok & (d > 0)
+        L[(j, j)] = torch.sqrt(torch.clamp(d, min=torch.finfo(d.dtype).tiny))
+        for i in range(j + 1, D):
+            v = c[(i, j)]
+            for k in range(j):
+                v = v - L[(i, k)] * L[(j, k)]
+            L[(i, j)] = v / L[(j, j)]
+    return L, ok
+
+
+def _small_cholesky(cov: torch.Tensor):
+    """Cholesky of a batch of small ``(..., D, D)`` matrices (:func:`_cholesky_entries`);
+    returns ``(L, ok)`` with ``ok`` False where not positive definite."""
+    D = cov.shape[-1]
+    entries, ok = _cholesky_entries({(i, j): cov[..., i, j] for i in range(D) for j in range(i + 1)}, D)
+    zero = torch.zeros(cov.shape[:-2], dtype=cov.dtype)
+    L = torch.stack([torch.stack([entries[(i, j)] if j <= i else zero for j in range(D)], -1)
+                     for i in range(D)], -2)
+    return L, ok
+
+
+def _chol(cov: torch.Tensor) -> torch.Tensor:
+    """Cholesky factor with jitter added only where a matrix is not numerically PD."""
+    if cov.shape[-1] <= 4:
+        L, ok = _small_cholesky(cov)
+        if bool(ok.all()):
+            return L
+    L, info = torch.linalg.cholesky_ex(cov)
+    if bool((info > 0).any()):
+        eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
+        scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp(min=1e-12)[..., None, None]
+        jitter = 1e-10
+        while bool((info > 0).any()):
+            if jitter > 1e-2:
+                raise DataError("a per-step covariance of the library is not positive definite")
+            L, info = torch.linalg.cholesky_ex(cov + (jitter * scale).detach() * eye)
+            jitter *= 10
+    return L
+
+
+def _library_parts(library):
+    promps = tuple(library.promps) if hasattr(library, "promps") else tuple(library)
+    if not promps:
+        raise DataError("the library is empty")
+    weights = getattr(library, "weights", None)
+    if weights is None:
+        weights = torch.full((len(promps),), 1.0 / len(promps), dtype=DTYPE)
+    weights = torch.as_tensor(weights, dtype=DTYPE)
+    return promps, weights
+
+
+def _translation_mode(translation_invariant) -> str | None:
+    key = translation_invariant.lower() if isinstance(translation_invariant, str) else translation_invariant
+    try:
+        return _TRANSLATION_MODES[key]
+    except (KeyError, TypeError):
+        raise ConfigError(f"translation_invariant must be False, True, 'offset', 'velocity' or 'first-sample', "
+                          f"got {translation_invariant!r}") from None
+
+
+def _check_x(x, graph: SegmentGraph, n_dof: int) -> torch.Tensor:
+    x = torch.as_tensor(x)
+    if not x.is_floating_point():
+        x = x.to(DTYPE)
+    if x.shape != (graph.n_samples, n_dof):
+        raise DataError(f"trajectory must have shape ({graph.n_samples}, {n_dof}) for this graph and "
+                        f"library, got {tuple(x.shape)}")
+    if not bool(torch.isfinite(x).all()):
+        raise DataError("trajectory contains NaN or infinite values")
+    return x.to(DTYPE)
+
+
+def _tril_entries(D: int) -> list[tuple[int, int]]:
+    """The lower-triangular positions ``(i, j)``, ``j <= i``, in row-major order."""
+    return [(i, j) for i in range(D) for j in range(i + 1)]
+
+
+def _features(basis, z: torch.Tensor) -> torch.Tensor:
+    """Basis features ``phi(z)`` with the phase last, ``(B, P)``.
+
+    For the normalised bases of ``pgm.promp`` (``phi = softmax(logits)``, a partition of unity)
+    the normalisation runs along the first axis, which is several times faster than a softmax
+    over a short last axis; other bases are evaluated by ``basis.basis``.
+    """
+    if getattr(basis, "partition_of_unity", False) and hasattr(basis, "_logits"):
+        logits = basis._logits(z).T.contiguous()                      # (B, P)
+        e = torch.exp(logits - logits.amax(0))
+        return e / e.sum(0)
+    return basis.basis(z).T.contiguous()
+
+
+def _library_pack(promps, differences: bool = False) -> list:
+    """The library's tensors arranged for :func:`_phase_stats`, once per call: per group of
+    primitives sharing a basis, ``(basis, ks, mean weights (k D, B), covariance blocks
+    (k E, B B), observation noise (k, E, 1))`` with ``E = D(D+1)/2`` entries ``(i, j), j <= i``."""
+    D = promps[0].n_dof
+    ent = _tril_entries(D)
+    di = torch.tensor([i for i, _ in ent])
+    dj = torch.tensor([j for _, j in ent])
+    groups: dict = {}
+    for k, p in enumerate(promps):
+        groups.setdefault(p.basis, []).append(k)
+    pack = []
+    for basis, ks in groups.items():
+        B = basis.n_basis
+        mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks]).reshape(-1, B)
+        blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])[:, di, :, dj]  # (E, k, B, B)
+        cb = blocks.permute(1, 0, 2, 3).reshape(len(ks) * len(ent), B * B)
+        obs = torch.stack([promps[k].obs_cov[di, dj] for k in ks]) * (2.0 if differences else 1.0)
+        pack.append((basis, ks, mw, cb, obs[..., None]))
+    return pack
+
+
+def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None = None,
+                 precision: bool = False) -> torch.Tensor:
+    """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as a
+    table ``(P, F K)``: one row per phase, so that a sample gathers all it needs at once.
+
+    Fields ``F`` (each ``K`` wide, one per primitive): the ``D`` mean entries, the ``D(D+1)/2``
+    entries ``(i, j), j <= i`` of the inverse Cholesky factor ``U = L^{-1}`` (row-major),
+    ``log det L + D log(2 pi) / 2`` and, with ``precision``, the entries ``(i, j), j <= i`` of
+    ``C^{-1} = U^T U``.
+
+    Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
+    ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
+    primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
+    covariance blocks (only the entries ``e <= d``; ``pack`` from :func:`_library_pack`).  The
+    factorisation is closed-form per entry, vectorised over primitives and phases; where a
+    matrix is not numerically positive definite it falls back to :func:`_chol` (jitter).  With
+    ``z_next`` the statistics are those of the sample difference ``x(z_next) - x(z)``: features
+    ``phi(z_next) - phi(z)`` (and the pack's doubled observation noise).
+    """
+    D = n_dof
+    K = sum(len(ks) for _, ks, _, _, _ in pack)
+    P = z.numel()
+    ent = _tril_entries(D)
+    means = [None] * K
+    covs = [None] * K
+    for basis, ks, mw, cb, obs in pack:
+        phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
+        B = phi.shape[0]
+        mean = (mw @ phi).reshape(len(ks), D, P)
+        outer = (phi[:, None] * phi[None, :]).reshape(B * B, P)
+        cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
+        for a, k in enumerate(ks):
+            means[k], covs[k] = mean[a], cov[a]
+    if len(pack) > 1:  # several bases: back to library order
+        mean, cov = torch.stack(means), torch.stack(covs)             # (K, D, P), (K, E, P)
+    c = {e: cov[:, n] for n, e in enumerate(ent)}
+    L, ok = _cholesky_entries(c, D)  # closed form, one entry at a time
+    if not bool(ok.all()):  # not numerically positive definite somewhere: jitter
+        full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
+        Lf = _chol(full)                                              # (K, P, D, D)
+        L = {(i, j): Lf[..., i, j] for i, j in ent}
+    U: dict = {}
+    for i in range(D):  # U = L^{-1} by forward substitution
+        U[(i, i)] = 1.0 / L[(i, i)]
+        for j in range(i):
+            v = L[(i, j)] * U[(j, j)]
+            for k in range(j + 1, i):
+                v = v + L[(i, k)] * U[(k, j)]
+            U[(i, j)] = -v * U[(i, i)]
+    rows = [mean[:, d] for d in range(D)] + [U[e] for e in ent]
+    rows.append(sum(torch.log(L[(i, i)]) for i in range(D)) + 0.5 * D * _LOG_2PI)
+    if precision:
+        for i, j in ent:
+            rows.append(sum(U[(m, i)] * U[(m, j)] for m in range(i, D)))
+    return torch.stack(rows).permute(2, 0, 1).reshape(P, -1)
+
+
+class _Chunk:
+    __slots__ = ("lo", "hi", "lengths", "t", "ph", "sid")
+
+
+class _PairPlan:
+    """Index bookkeeping of the segment likelihood that depends only on the graph (cached)."""
+
+    __slots__ = ("z", "z_next", "chunks", "starts", "lengths", "seg_phase", "phase_index")
+
+
+_PLAN_CACHE_PAIRS = 1 << 21  # graphs with more (segment, sample) pairs rebuild the per-pair indices per call
+
+
+def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False) -> _PairPlan:
+    """The phase tables of the whole graph and the segment chunks of about ``chunk_pairs``
+    (segment, sample) pairs each, kept on the graph (it is immutable) so that EM iterations on
+    the same graph reuse them.
+
+    Sample ``b_i + m`` of a segment with denominator ``d = b_j - b_i`` has phase ``m / d``.  The
+    statistics are computed once per distinct phase ``z`` (equal fractions of different
+    denominators, ``0``, ``1/2 = 2/4``, ..., are one entry: ``(m/g) / (d/g)`` is the same double
+    as ``m / d``), then laid out by ``phase_index`` as ``m = 0 ..`` (longest segment with
+    denominator ``d``) - 1 for each distinct ``d`` in turn, so that the samples of a segment read
+    consecutive rows ``seg_phase[s] + m`` and segments sharing a denominator share them.
+
+    ``differences``: plan for the sample differences ``x_{t+1} - x_t`` instead, ``d`` of them per
+    segment (``t = b_i .. b_j - 1``), between phases ``m/d`` and ``(m+1)/d``."""
+    key = ("pairs", chunk_pairs, differences)
+    cache = graph._cache
+    if key in cache:
+        return cache[key]
+    den = graph.ends - graph.starts  # >= 1
+    lengths = den if differences else graph.lengths
+    uden, dinv = torch.unique(den, return_inverse=True)
+    longest = torch.zeros_like(uden).scatter_reduce(0, dinv, lengths, "amax", include_self=False)
+    off = torch.cumsum(longest, 0) - longest
+    m = torch.arange(int(longest.sum())) - torch.repeat_interleave(off, longest)
+    dd = torch.repeat_interleave(uden, longest)
+    plan = _PairPlan()
+    if differences:  # phase pairs (m/d, (m+1)/d) are distinct for distinct (m, d)
+        plan.z, plan.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).to(DTYPE) / dd.to(DTYPE)
+        plan.phase_index = None
+    else:
+        g = torch.gcd(m, dd)
+        base = int(uden.max()) + 1
+        keys, plan.phase_index = torch.unique((m // g) * base + dd // g, return_inverse=True)
+        plan.z, plan.z_next = (keys // base).to(DTYPE) / (keys % base).to(DTYPE), None
+    plan.seg_phase = off[dinv]          # first table row of each segment's denominator
+    plan.starts, plan.lengths = graph.starts, lengths
+    # chunks: consecutive segments with about chunk_pairs pairs in all
+    cum = torch.cumsum(lengths, 0)
+    cuts = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_pairs + 1) * chunk_pairs, right=True)
+    cuts = torch.unique(torch.cat([torch.tensor([0]), cuts, torch.tensor([graph.n_segments])])).tolist()
+    keep = int(cum[-1]) <= _PLAN_CACHE_PAIRS
+    plan.chunks = []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        ch = _Chunk()
+        ch.lo, ch.hi, ch.lengths = lo, hi, lengths[lo:hi]
+        ch.t = ch.ph = ch.sid = None
+        if keep:
+            ch.t, ch.ph, ch.sid = _chunk_indices(plan, ch)
+        plan.chunks.append(ch)
+    if keep:
+        cache[key] = plan
+    return plan
+
+
+def _chunk_indices(plan: _PairPlan, ch: _Chunk):
+    """Per (segment, sample) pair of a chunk: its sample ``t``, phase-table row and segment."""
+    if ch.t is not None:
+        return ch.t, ch.ph, ch.sid
+    lens = ch.lengths
+    sid = torch.repeat_interleave(torch.arange(ch.hi - ch.lo), lens)
+    within = torch.arange(sid.numel()) - (torch.cumsum(lens, 0) - lens)[sid]
+    t = plan.starts[ch.lo:ch.hi][sid] + within
+    return t, plan.seg_phase[ch.lo:ch.hi][sid] + within, sid
+
+
+def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
+                           translation_invariant=False, offset_scale=None,
+                           chunk_elements: int = 1 << 18) -> torch.Tensor:
+    """``log p(s | theta_k)`` for every segment of ``graph`` and every primitive (eq. 3.1-3.2).
+
+    Sample ``t`` of segment ``s_ij`` has phase ``z = (t - b_i) / (b_j - b_i)`` and density
+    ``N(x_t | mu_k(z), C_k(z))`` with ``C_k(z) = Phi_z Sigma_k Phi_z^T + Sigma_obs``.
+    The means and inverse Cholesky factors are computed once per distinct phase ``m / d`` of
+    the whole graph (:func:`_phase_stats`); the (segment, sample) pairs are then scored in
+    chunks of about ``chunk_elements`` numbers by gathering those statistics, and summed into
+    their segments — no Python loop over segments or time steps, and memory bounded by the
+    chunk size (the default keeps a chunk in a CPU core's cache).
+
+    ``translation_invariant="offset"`` (or ``True``): ``x_t = mu_k(z_t) + o + eps_t`` with one
+    offset ``o`` per segment and prior ``N(0, S)``, ``S = diag(offset_scale^2)``, integrated out
+    in the broad-prior limit ``S >> noise``:
+    ``log p = sum_t log N(r_t | 0, C_t) + h^T H^{-1} h / 2 - log|H| / 2 - log|S| / 2`` with
+    ``r_t = x_t - mu_k(z_t)``, ``H = sum_t C_t^{-1}``, ``h = sum_t C_t^{-1} r_t`` — exactly
+    invariant to adding a constant to a segment.  The last term charges each segment for its
+    free offset (the Occam factor); ``offset_scale`` (data units, scalar or ``(D,)``) is how far
+    apart the same primitive may appear, default the per-DoF range of ``x`` (floored at 1% of the
+    largest range, so a DoF that never moves does not make offsets free).
+    ``"velocity"``: the segment is compared through its sample differences
+    ``x_{t+1} - x_t`` for ``t = b_i .. b_j - 1`` (it spans the closed range ``[b_i, b_j]``; every
+    segmentation scores the ``T - 1`` differences once), each ``N(Dphi^T mu_k, Dphi^T Sigma_k Dphi
+    + 2 Sigma_obs)`` with ``Dphi = phi(z_{t+1}) - phi(z_t)`` — invariant to translation, no offset
+    prior needed, but blind to where within the segment the noise sits.
+    ``"first-sample"``: the naive alternative, ``x_t - x_{b_i}`` is scored (biased, see module doc).
+
+    Args:
+        x: ``(T, D)`` demonstration (float64).
+        graph: its :class:`~pgm.segments.SegmentGraph`.
+        library: a ``pgm.promp.Library`` (or a sequence of ProMPs).
+
+    Returns:
+        ``(|A|, K)`` float64 tensor, differentiable in the library's tensors.
+    """
+    promps, _ = _library_parts(library)
+    D = promps[0].n_dof
+    x = _check_x(x, graph, D)
+    mode = _translation_mode(translation_invariant)
+    offset = mode == "offset"
+    K = len(promps)
+    ent = _tril_entries(D)
+    E = len(ent)
+    n_sum = 1 + (D + E if offset else 0)        # per-pair quantities summed into segments
+    chunk_pairs = max(1, chunk_elements // (K * (D + E + 1 + n_sum + 2 * D) + D + 3))
+    plan = _pair_plan(graph, chunk_pairs, differences=mode == "velocity")
+    # per-phase statistics, computed in blocks of phases (bounded memory)
+    pack = _library_pack(promps, differences=mode == "velocity")
+    step = 1 << 13
+    tab = torch.cat([_phase_stats(pack, D, plan.z[a:a + step],
+                                  None if plan.z_next is None else plan.z_next[a:a + step], precision=offset)
+                     for a in range(0, plan.z.numel(), step)], 0)       # (P, F K): one row per phase
+    F = tab.shape[1] // K
+    if plan.phase_index is not None:  # distinct phases -> rows per denominator
+        tab = tab.index_select(0, plan.phase_index)
+    source = x[1:] - x[:-1] if mode == "velocity" else x              # (T', D)
+    pieces = []
+    for ch in plan.chunks:
+        t, ph, sid = _chunk_indices(plan, ch)
+        n_seg = ch.hi - ch.lo
+        g = tab.index_select(0, ph)                                  # (n, F K)
+        col = [g[:, f * K:(f + 1) * K] for f in range(F)]            # (n, K) each
+        xt = source.index_select(0, t)                               # (n, D)
+        if mode in ("offset", "first-sample"):  # per-segment reference: the naive method, or (offset) less cancellation
+            xt = xt - x.index_select(0, plan.starts[ch.lo:ch.hi]).index_select(0, sid)
+        r = [xt[:, d, None] - col[d] for d in range(D)]             # x - mu, (n, K) each
+        y = []                                                       # L^{-1} r
+        for i in range(D):
+            v = col[D + ent.index((i, 0))] * r[0]
+            for j in range(1, i + 1):
+                v = torch.addcmul(v, col[D + ent.index((i, j))], r[j])
+            y.append(v)
+        nlp = col[D + E]                                             # -log N(x_t | mu, C)
+        for i in range(D):
+            nlp = torch.addcmul(nlp, y[i], y[i], value=0.5)
+        if not offset:
+            pieces.append(torch.zeros(n_seg, K, dtype=DTYPE).index_add_(0, sid, nlp).neg())
+            continue
+        parts = [nlp]
+        for j in range(D):                                           # C^{-1} r = U^T y
+            v = col[D + ent.index((j, j))] * y[j]
+            for i in range(j + 1, D):
+                v = torch.addcmul(v, col[D + ent.index((i, j))], y[i])
+            parts.append(v)
+        parts += [col[D + E + 1 + n] for n in range(E)]               # C^{-1} entries
+        pieces.append(torch.zeros(n_seg, n_sum, K, dtype=DTYPE).index_add_(0, sid, torch.stack(parts, 1)))
+    if not offset:
+        ll = torch.cat(pieces, 0)                                    # (|A|, K)
+    else:  # the offset integral, all segments at once
+        summed = torch.cat(pieces, 0)                                # (|A|, n_sum, K)
+        h = summed[:, 1:1 + D].transpose(1, 2)                       # (|A|, K, D)
+        prec = {e: summed[:, 1 + D + n] for n, e in enumerate(ent)}
+        H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
+                         for i in range(D)], -2)                     # (|A|, K, D, D)
+        LH = _chol(H)
+        v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
+        ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - summed[:, 0]
+        if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
+            rng = x.max(0).values - x.min(0).values
+            top = float(rng.max())
+            scale = rng.clamp(min=0.01 * top if top > 0 else 1.0)
+        else:
+            scale = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
+            if not bool((scale > 0).all()):
+                raise ConfigError("offset_scale must be positive")
+        ll = ll - torch.log(scale).sum()
+    return ll
+
+
