@@ -42,14 +42,15 @@ Rprop (Riedmiller & Braun 1992) from sign changes of the natural-gradient compon
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
-from typing import Protocol
+from dataclasses import dataclass, replace
 
 import torch
 
 from pgm.errors import ConfigError, DataError
 from pgm.grammar import Grammar
 from pgm.progress import progress
+# The task protocol lives with the task models; re-exported here for existing importers.
+from pgm.models.task import Rollout, Task, counts_from_derivations, discounted_return  # noqa: F401
 
 __all__ = [
     "Parametrisation", "log_policy", "log_policy_gradient", "log_policy_hessian", "fisher_information",
@@ -153,17 +154,6 @@ class Parametrisation:
             k = ix.numel()
             out[..., ix[:, None], ix[None, :]] = blocks[..., b, :k, :k]
         return out
-
-
-def counts_from_derivations(derivations: torch.Tensor, n_productions: int, weights: torch.Tensor | None = None) -> torch.Tensor:
-    """Production counts (..., P) from padded derivations (..., L) (−1 = padding); with
-    ``weights (...)`` each derivation's counts are scaled by its weight."""
-    mask = derivations >= 0
-    w = mask.to(DTYPE)
-    if weights is not None:
-        w = w * weights.to(DTYPE)[..., None]
-    out = torch.zeros(*derivations.shape[:-1], n_productions, dtype=DTYPE)
-    return out.scatter_add_(-1, derivations.clamp(min=0), w)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,76 +318,6 @@ class Rprop:
 # ---------------------------------------------------------------------------------------------
 # rollouts and the learning loop
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Rollout:
-    """A batch of sampled paths for K trials × n paths.
-
-    ``derivations (K, n, L)`` — production indices used by each path (all its trees; order does
-    not matter; −1 pads), ``returns (K, n)`` — Σ_t β_t r(T_t) (eq. 5.5), ``stats`` — extra
-    per-path figures (K, n) averaged into the history.
-
-    Optional variance reduction (both keep the estimator unbiased):
-
-    * ``credit (K, n, L)`` — the return credited to each derivation entry instead of the path
-      return, e.g. the reward-to-go from that node (causality: choices cannot affect earlier
-      rewards);
-    * ``groups`` (K, n) or (K, n, L) — integer ids; the baseline of an entry is the average
-      credit of the entries (of the same trial) in its group, e.g. the start board or the
-      state in which the choice was made (a state-dependent average-reward baseline).  Without
-      groups the baseline is the trial's average return (the thesis' choice)."""
-
-    derivations: torch.Tensor
-    returns: torch.Tensor
-    stats: dict = field(default_factory=dict)
-    groups: torch.Tensor | None = None
-    credit: torch.Tensor | None = None
-
-    def counts(self, n_productions: int) -> torch.Tensor:
-        """Dense path counts (K, n, P)."""
-        return counts_from_derivations(self.derivations, n_productions)
-
-    def advantages(self, baseline: bool = True) -> torch.Tensor:
-        """Per-entry advantages (K, n, L): credit minus its baseline (zero on padding)."""
-        der = self.derivations
-        mask = der >= 0
-        R = self.returns.to(DTYPE)
-        credit = R[..., None].expand(der.shape) if self.credit is None else self.credit.to(DTYPE)
-        if not baseline:
-            return torch.where(mask, credit, torch.zeros_like(credit))
-        if self.groups is None:
-            b = R.mean(-1)[:, None, None]
-            if self.credit is not None:
-                m = mask.to(DTYPE)
-                b = ((credit * m).sum((1, 2)) / m.sum((1, 2)).clamp(min=1))[:, None, None]
-            adv = credit - b
-        else:
-            grp = self.groups if self.groups.dim() == 3 else self.groups[..., None].expand(der.shape)
-            K = der.shape[0]
-            G = int(grp.max()) + 1
-            m = mask.to(DTYPE)
-            flat_g = grp.reshape(K, -1).clamp(min=0)
-            s = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, flat_g, (credit * m).reshape(K, -1))
-            c = torch.zeros(K, G, dtype=DTYPE).scatter_add_(1, flat_g, m.reshape(K, -1))
-            b = torch.gather(s / c.clamp(min=1), 1, flat_g).reshape(der.shape)
-            adv = credit - b
-        return torch.where(mask, adv, torch.zeros_like(adv))
-
-
-class Task(Protocol):
-    """What :meth:`NPG.fit` learns on: a grammar and a sampler of paths with their returns."""
-
-    grammar: Grammar
-
-    def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator) -> Rollout: ...
-
-
-def discounted_return(rewards: torch.Tensor, discount: float = 1.0) -> torch.Tensor:
-    """Σ_t β_t r_t with β_t = discount^t over the last axis (H) of ``rewards`` (eq. 5.5)."""
-    H = rewards.shape[-1]
-    beta = torch.as_tensor(discount, dtype=DTYPE) ** torch.arange(H, dtype=DTYPE)
-    return (rewards.to(DTYPE) * beta).sum(-1)
-
-
 def policy_gradient(par: Parametrisation, probs: torch.Tensor, rollout: Rollout, baseline: bool = True) -> torch.Tensor:
     """Likelihood-ratio gradient (eq. 5.7) ⟨Σ_entries ∇ log p(α) (G − b)⟩ → (K, Q), accumulated
     from the derivations without forming per-path gradients (with the default credit and

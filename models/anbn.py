@@ -128,9 +128,9 @@ class AnbnTask:
         return anbn_grammar()
 
     def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator):
-        """Sample n paths per trial for ``probs (K, P)`` → :class:`inference.npg.Rollout`-like
+        """Sample n paths per trial for ``probs (K, P)`` → :class:`pgm.models.task.Rollout`
         object (derivations (K, n, H·D), returns (K, n), stats length / n_c)."""
-        from pgm.inference.npg import Rollout, discounted_return
+        from pgm.models.task import Rollout, discounted_return
         from pgm.compiled import sample
 
         g = self.grammar

@@ -128,7 +128,7 @@ class CleaningTask:
     def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator):
         """Clean every stage board n times per trial → Rollout with derivations (K, S·n, 9),
         reward-to-go credit, per-board groups and stats ``steps``, ``collisions``."""
-        from pgm.inference.npg import Rollout
+        from pgm.models.task import Rollout
 
         t = tables()
         cmap = torch.as_tensor(self.collision_map, dtype=torch.bool)

@@ -127,7 +127,7 @@ class TicTacToeTask:
         """Play n games per trial for ``probs (K, P)`` → Rollout with derivations (K, n, 10)
         (two productions per x move: transformation, field), returns (K, n) and stats
         ``win``, ``draw``, ``loss``, ``moves``."""
-        from pgm.inference.npg import Rollout
+        from pgm.models.task import Rollout
 
         t = tables()
         K = probs.shape[0]
