@@ -61,7 +61,7 @@ def test_trials_are_independent_and_seeded():
 @pytest.mark.slow
 def test_tictactoe_npg_close_to_expectimax_with_near_zero_losses():
     from pgm.models.tictactoe import TicTacToeTask
-    from pgm.sim.tictactoe import evaluate_policy, expectimax
+    from pgm.models.tictactoe import evaluate_policy, expectimax
 
     task = TicTacToeTask()
     res = NPG(iterations=150, samples=100, trials=3, rprop=Rprop(rate_init=1.0, rate_max=2.0),
@@ -80,7 +80,7 @@ def test_tictactoe_npg_close_to_expectimax_with_near_zero_losses():
 @pytest.mark.slow
 def test_cleaning_curriculum_learns_collision_free_minimum_plans():
     from pgm.models.cleaning import CleaningTask, greedy_plan, tables
-    from pgm.sim.cleaning import check_plan, min_steps
+    from pgm.models.cleaning import check_plan, min_steps
 
     cmap = torch.rand(9, 9, generator=torch.Generator().manual_seed(8)) < 0.6
     tasks = [CleaningTask(cmap, markers=m, collision_penalty=5.0) for m in range(2, 5)]

@@ -11,7 +11,7 @@ import torch
 
 from pgm.models import anbn
 from pgm.models.tictactoe import FIELDS, TicTacToeTask, field_probs, tables, tictactoe_grammar
-from pgm.sim import tictactoe as ttt
+from pgm.models import tictactoe as ttt
 
 
 def test_gr51_and_initial_length():
@@ -125,7 +125,7 @@ def test_field_probs_and_rollout_against_exact_evaluation():
 @pytest.mark.slow
 def test_cleaning_grammar_and_rollout_are_consistent():
     from pgm.models.cleaning import CleaningTask, cleaning_grammar, greedy_plan, tables as ctables
-    from pgm.sim.cleaning import apply_step, check_plan, cleaning_boards, legal_steps
+    from pgm.models.cleaning import apply_step, check_plan, cleaning_boards, legal_steps
 
     g = cleaning_grammar()
     assert set(g.nonterminals) == set(cleaning_boards())

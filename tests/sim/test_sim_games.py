@@ -1,5 +1,8 @@
 """Tic-tac-toe rules, symmetries, opponent and exact evaluation; cleaning steps and the
-minimum number of steps (against brute-force search)."""
+minimum number of steps (against brute-force search).
+
+The rules are part of the tasks' models (pgm.models.tictactoe, pgm.models.cleaning);
+pgm.sim.tictactoe and pgm.sim.cleaning keep the old names as aliases of the same objects."""
 
 import itertools
 import random
@@ -8,8 +11,8 @@ import pytest
 import torch
 
 from pgm.errors import DataError
-from pgm.sim import cleaning as cl
-from pgm.sim import tictactoe as ttt
+from pgm.models import cleaning as cl
+from pgm.models import tictactoe as ttt
 
 
 def test_symmetries_form_the_dihedral_group():
@@ -122,3 +125,13 @@ def test_steps_and_plans_are_checked():
     with pytest.raises(DataError):
         cl.check_collision_map(torch.zeros(3, 3))
     assert cl.min_steps(b, cmap) == 2 and cl.min_steps(b, torch.zeros(9, 9, dtype=torch.bool)) == 1
+
+
+def test_sim_aliases_are_the_model_rules():
+    from pgm.sim import cleaning as sim_cl
+    from pgm.sim import tictactoe as sim_ttt
+
+    for alias, model in ((sim_ttt, ttt), (sim_cl, cl)):
+        assert alias.__all__
+        for name in alias.__all__:
+            assert getattr(alias, name) is getattr(model, name), name
