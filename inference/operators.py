@@ -52,7 +52,7 @@ from torch.distributions import constraints
 
 from pgm.connectivity import UNRESTRICTED, Connectivity
 from pgm.errors import ConfigError
-from pgm.grammar import Grammar, Production
+from pgm.grammar import Grammar, Production, canonical_form  # noqa: F401 (canonical_form re-exported)
 
 OPERATORS = ("merge", "split", "chunk", "insert")
 INVERSE = {"merge": "split", "split": "merge", "chunk": "insert", "insert": "chunk"}
@@ -359,64 +359,8 @@ def insert(grammar: Grammar, a: str) -> tuple[Grammar, bool]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Canonical form (grammars up to renaming of nonterminals)
+# Grammars up to renaming of nonterminals: the canonical form lives in pgm.grammar
 # ---------------------------------------------------------------------------------------------
-def canonical_form(grammar: Grammar, *, with_probs: bool = False):
-    """A hashable key equal for grammars that differ only in nonterminal names.
-
-    Colour refinement over nonterminals (terminals and the start symbol keep their identity),
-    ties broken by trying each member of the first tied class (exact canonical labelling for
-    the small grammars of an induction run).  Returns ``(key, labels)`` where ``labels`` maps
-    each nonterminal to its canonical label.
-    """
-    start = grammar.start
-    nts = [a for a in grammar.nonterminals if a != start]
-    rules = {a: [(p.rhs, round(p.prob, 9)) for p in grammar.rules[a]] for a in grammar.nonterminals}
-
-    def lab(colour, s):
-        return ("N", colour[s]) if s in colour else ("T", s)
-
-    def refine(colour):
-        while True:
-            sigs = {}
-            for a in nts:
-                alts = sorted((tuple(lab(colour, s) for s in rhs), p if with_probs else 0.0) for rhs, p in rules[a])
-                sigs[a] = (colour[a], tuple(alts))
-            order = sorted(set(sigs.values()))
-            new = {a: order.index(sigs[a]) + 1 for a in nts}
-            new[start] = 0
-            if len(set(new.values())) == len(set(colour.values())):
-                return new
-            colour = new
-
-    def key_of(colour):
-        return tuple(sorted((colour[a], tuple(sorted((tuple(lab(colour, s) for s in rhs), p if with_probs else 0.0)
-                                                     for rhs, p in rules[a])))
-                            for a in grammar.nonterminals))
-
-    def search(colour, depth=0):
-        colour = refine(colour)
-        classes: dict[int, list[str]] = {}
-        for a in nts:
-            classes.setdefault(colour[a], []).append(a)
-        tied = [members for _, members in sorted(classes.items()) if len(members) > 1]
-        if not tied or depth > 6:
-            return key_of(colour), colour
-        best = None
-        for a in tied[0]:
-            c2 = {x: 2 * v for x, v in colour.items()}
-            c2[a] = 2 * colour[a] - 1
-            cand = search(c2, depth + 1)
-            if best is None or cand[0] < best[0]:
-                best = cand
-        return best
-
-    init = {a: 1 for a in nts}
-    init[start] = 0
-    key, colour = search(init)
-    return (start, key), colour
-
-
 def isomorphic_structure(g1: Grammar, g2: Grammar) -> bool:
     """Same rule structure up to renaming nonterminals (parameters ignored)."""
     return canonical_form(g1)[0] == canonical_form(g2)[0]

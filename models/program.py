@@ -33,7 +33,7 @@ from pyro import poutine
 
 from pgm.compiled import DEFAULT_MAX_DEPTH, DEFAULT_MAX_LENGTH
 from pgm.errors import DataError, RecursionLimitError
-from pgm.grammar import Grammar, derivation_from_tree, tree_from_derivation
+from pgm.grammar import Grammar, derivation_from_tree, production_probs, tree_from_derivation
 from pgm.tree import Tree
 
 __all__ = ["GrammarProgram", "grammar_program", "address", "trace_to_tree", "tree_to_trace_data",
@@ -72,25 +72,18 @@ class GrammarProgram:
         if max_depth < 1 or max_length < 1:
             raise DataError("max_depth and max_length must be at least 1")
         self.grammar = grammar
-        if probs is None:
-            probs = grammar.prob_tensor(torch.float64)
-        elif not torch.is_tensor(probs):
-            probs = torch.tensor(probs, dtype=torch.float64)
-        if probs.shape != (len(grammar.productions),):
-            raise DataError(f"probs has shape {tuple(probs.shape)}, expected ({len(grammar.productions)},)")
-        if not bool(torch.isfinite(probs).all()) or bool((probs < 0).any()):
-            raise DataError("probs must be finite and non-negative")
-        self.probs = probs
+        self.probs = production_probs(grammar, probs, normalize=False)
         self.max_depth = int(max_depth)
         self.max_length = int(max_length)
         self.on_limit = on_limit
-        self._rule_idx = {a: torch.tensor([grammar.production_index[p.key] for p in rules], dtype=torch.long)
-                          for a, rules in grammar.rules.items()}
-        self._first = {a: int(idx[0]) for a, idx in self._rule_idx.items()}
+        ix = grammar.index
+        rows = {a: ix.prods[i, : int(ix.count[i])] for i, a in enumerate(grammar.nonterminals)}
+        self._rule_idx = rows
+        self._first = dict(zip(grammar.nonterminals, ix.first.tolist()))
         # Rows are sliced once unless gradients must flow (then per call, so that each trace
         # has its own graph back to ``probs``).
-        self._rows = None if probs.requires_grad else {a: probs[idx] for a, idx in self._rule_idx.items()}
-        self._n_terms = [sum(1 for s in p.rhs if not grammar.is_nonterminal(s)) for p in grammar.productions]
+        self._rows = None if self.probs.requires_grad else {a: self.probs[idx] for a, idx in rows.items()}
+        self._n_terms = ix.n_rhs_terminals.tolist()
 
     def _limit(self, what: str) -> None:
         if self.on_limit == "raise":
@@ -136,8 +129,9 @@ def grammar_program(grammar: Grammar, max_depth: int = DEFAULT_MAX_DEPTH, *, pro
 
     ``probs`` replaces the grammar's production probabilities (shape ``(P,)`` in
     ``grammar.productions`` order; a tensor that requires grad makes ``log_prob_sum``
-    differentiable, eq. 5.9; otherwise it is read once, here).  Each nonterminal's entries are
-    normalised by ``Categorical``.
+    differentiable, eq. 5.9; otherwise it is read once, here); it is checked by
+    :func:`pgm.grammar.production_probs` and each nonterminal's entries are normalised by
+    ``Categorical``.
     See the module docstring for the site addresses and the depth guard.
 
     Example::

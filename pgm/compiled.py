@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import DataError, RecursionLimitError
-from .grammar import Grammar, tree_from_derivation
+from .grammar import Grammar, production_probs, tree_from_derivation
 
 DEFAULT_MAX_DEPTH = 200
 DEFAULT_MAX_LENGTH = 10_000
@@ -80,22 +80,20 @@ class SampleBatch:
 
 
 class _Tables:
-    """Index tables of a grammar for the stack machine (built once per grammar).
+    """The stack machine's tables of a grammar (built once per grammar, from ``grammar.index``).
 
     A production ``A -> t1 .. tj X ...`` is split into its *lead* (the terminals before the
     first nonterminal, emitted as soon as the production is drawn) and its *rest* (pushed on
-    the stack in reverse, so its first symbol ends on top).
+    the stack in reverse, so its first symbol ends on top).  Symbol codes are those of
+    :class:`~pgm.grammar.GrammarIndex` (terminals ``0..T-1``, nonterminal ``A`` as ``T + A``).
     """
 
     def __init__(self, grammar: Grammar):
-        T = len(grammar.terminals)
-        V = len(grammar.nonterminals)
-        P = len(grammar.productions)
-        code = {t: i for i, t in enumerate(grammar.terminals)}
-        code.update({a: T + i for i, a in enumerate(grammar.nonterminals)})
+        ix = grammar.index
+        T, V, P = ix.n_terminals, ix.n_nonterminals, ix.n_productions
         leads, rests = [], []
-        for p in grammar.productions:
-            codes = [code[s] for s in p.rhs]
+        for codes, n in zip(ix.rhs.tolist(), ix.rhs_len.tolist()):
+            codes = codes[:n]
             first_nt = next((j for j, c in enumerate(codes) if c >= T), len(codes))
             leads.append(codes[:first_nt])
             rests.append(codes[first_nt:][::-1])
@@ -119,15 +117,11 @@ class _Tables:
         self.lead_len = torch.tensor([len(x) for x in leads], dtype=torch.long)
         self.rest_len = torch.tensor([len(x) for x in rests], dtype=torch.long)
         self.nt_cnt = torch.tensor([sum(c >= T for c in x) for x in rests], dtype=torch.long)
-        self.term_cnt = torch.tensor([sum(not grammar.is_nonterminal(s) for s in p.rhs)
-                                      for p in grammar.productions], dtype=torch.long)
-        kmax = max(len(r) for r in grammar.rules.values())
-        prod_of = torch.full((V, kmax), -1, dtype=torch.long)
-        for a, rules in grammar.rules.items():
-            idx = [grammar.production_index[p.key] for p in rules]
-            prod_of[grammar.nonterminal_index[a], : len(idx)] = torch.tensor(idx)
+        self.term_cnt = ix.n_rhs_terminals
+        prod_of = ix.prods
+        kmax = prod_of.shape[1]
         self.prod_of = prod_of
-        self.lhs = grammar.lhs_tensor()
+        self.lhs = ix.lhs
         # One row per production (plus a do-nothing row P for finished samples), so a step
         # needs a single lookup: [lead_len, rest_len, nt_cnt, term_cnt, lead..., rest..., nt_rel...].
         self.packed = torch.cat([
@@ -157,24 +151,6 @@ def _tables(grammar: Grammar) -> _Tables:
     return cached
 
 
-def _normalized_probs(grammar: Grammar, tab: _Tables, probs, n: int | None) -> torch.Tensor:
-    """Production probabilities as float64 (P,) or (n, P), normalised per left-hand side."""
-    if probs is None:
-        return grammar.prob_tensor(torch.float64)
-    probs = torch.as_tensor(probs).detach().to(torch.float64)
-    if probs.shape[-1] != tab.P or probs.dim() not in (1, 2) or (probs.dim() == 2 and n is not None
-                                                                 and probs.shape[0] != n):
-        want = f"({tab.P},)" + (f" or ({n}, {tab.P})" if n is not None else " or (n, P)")
-        raise DataError(f"probs has shape {tuple(probs.shape)}, expected {want}")
-    if not bool(torch.isfinite(probs).all()) or bool((probs < 0).any()):
-        raise DataError("probs must be finite and non-negative")
-    lhs = tab.lhs
-    totals = torch.zeros(probs.shape[:-1] + (tab.V,), dtype=torch.float64).index_add_(-1, lhs, probs)
-    if bool((totals <= 0).any()):
-        raise DataError("every nonterminal needs a production with positive probability")
-    return probs / totals[..., lhs]
-
-
 def _limit_error(what: str) -> RecursionLimitError:
     return RecursionLimitError(
         f"sampling exceeded {what} (the grammar may recurse forever or its trees are very large); "
@@ -193,7 +169,8 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
         Production probabilities in ``grammar.productions`` order instead of the grammar's own:
         shape ``(P,)`` for all samples, or ``(n, P)`` one row per sample (e.g. several policy
         parameter vectors in one batch).  Each left-hand side's entries are normalised to sum
-        to one (as ``pyro.distributions.Categorical`` does).  No gradient flows through sampling;
+        to one (as ``pyro.distributions.Categorical`` does; :func:`pgm.grammar.production_probs`
+        checks them).  No gradient flows through sampling;
         use :func:`log_prob_counts` on ``counts`` for differentiable scores.
     generator:
         A ``torch.Generator`` for reproducible draws (default: torch's global generator, which
@@ -232,7 +209,7 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     if max_depth < 1 or max_length < 1:
         raise DataError("max_depth and max_length must be at least 1")
     tab = _tables(grammar)
-    pr = _normalized_probs(grammar, tab, probs, n)
+    pr = production_probs(grammar, None if probs is None else torch.as_tensor(probs).detach(), batch=n)
     per_sample = pr.dim() == 2
     T, V, P = tab.T, tab.V, tab.P
     # Cumulative probabilities per nonterminal row, (V+1, K) or (n, V+1, K); padding repeats the

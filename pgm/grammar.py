@@ -14,6 +14,19 @@ share the remaining mass of their left side uniformly; a left side whose probabi
 sum to one (±1e-6) is an error naming the line.  A line that starts with ``|`` continues the
 previous rule.  Arrows may be written ``->`` or ``→``; probabilities ``[p]`` or ``(p)``.
 NLTK's ``%start SYMBOL`` directive names the start symbol explicitly.
+
+The parameter form shared by the parser, the sampler, the grammar program, inside-outside, the
+policy gradient and the induction scorer: a grammar's production probabilities are a float64
+tensor of shape ``(P,)`` (or ``(n, P)``, one row per sample or trial) in ``grammar.productions``
+order — :meth:`Grammar.prob_tensor` gives the grammar's own, :func:`production_probs` validates
+and normalises user-given ones — and the integer layout they are read with is one cached
+:class:`GrammarIndex` per grammar (``grammar.index``): the left side of every production, each
+nonterminal's production indices (padded), the right-hand sides as integer codes.
+
+Isomorphism (equality up to renaming nonterminals) is decided from one canonical form,
+:func:`canonical_form`: colour refinement plus individualisation gives a key equal for grammars
+that differ only in their nonterminals' names; :meth:`Grammar.isomorphic` compares keys and then
+matches the probabilities.
 """
 
 from __future__ import annotations
@@ -26,7 +39,7 @@ from typing import Iterable, Mapping, Sequence
 
 import torch
 
-from .errors import GrammarError, UnknownTerminalError
+from .errors import DataError, GrammarError, UnknownTerminalError
 
 SUM_TOLERANCE = 1e-6
 
@@ -64,6 +77,106 @@ class Production:
 
     def __str__(self) -> str:
         return f"{self.lhs} -> {' '.join(self.rhs)} [{self.prob!r}]"
+
+
+class GrammarIndex:
+    """The integer layout of a grammar, shared by every tensor computation on its parameters.
+
+    Built once per grammar (``grammar.index``).  Symbols are coded ``0 .. T-1`` for the terminals
+    (``grammar.terminals`` order) and ``T + A`` for nonterminal ``A`` (``grammar.nonterminals``
+    order).  Productions are numbered in ``grammar.productions`` order, where each left side's
+    productions are contiguous.  Attributes (long tensors unless noted; treat them as
+    read-only):
+
+    * ``n_terminals`` T, ``n_nonterminals`` V, ``n_productions`` P (ints);
+    * ``lhs (P,)`` — the left side of each production (nonterminal index);
+    * ``position (P,)`` — its place among its left side's productions (``grammar.rules`` order),
+      the value of that nonterminal's site in the grammar program;
+    * ``first (V,)``, ``count (V,)`` — each nonterminal's first production and number of
+      productions (production ``first[A] + k`` is ``A``'s ``k``-th);
+    * ``prods (V, K)`` — each nonterminal's production indices, padded with −1
+      (K = the most productions of one nonterminal);
+    * ``rhs (P, L)`` — right-hand sides as symbol codes, padded with −1; ``rhs_len (P,)``;
+      ``n_rhs_terminals (P,)`` — terminals on each right-hand side.
+    """
+
+    def __init__(self, grammar: "Grammar"):
+        T, V, P = len(grammar.terminals), len(grammar.nonterminals), len(grammar.productions)
+        self.n_terminals, self.n_nonterminals, self.n_productions = T, V, P
+        code = {t: i for i, t in enumerate(grammar.terminals)}
+        code.update({a: T + i for i, a in enumerate(grammar.nonterminals)})
+        nt = grammar.nonterminal_index
+        lhs = [nt[p.lhs] for p in grammar.productions]
+        counts = [len(grammar.rules[a]) for a in grammar.nonterminals]
+        firsts, pos, acc = [], [], 0
+        for c in counts:
+            firsts.append(acc)
+            pos.extend(range(c))
+            acc += c
+        self.lhs = torch.tensor(lhs, dtype=torch.long)
+        self.position = torch.tensor(pos, dtype=torch.long)
+        self.first = torch.tensor(firsts, dtype=torch.long)
+        self.count = torch.tensor(counts, dtype=torch.long)
+        K = max(counts)
+        k = torch.arange(K)
+        self.prods = torch.where(k < self.count[:, None], self.first[:, None] + k, torch.full((), -1))
+        L = max(len(p.rhs) for p in grammar.productions)
+        rhs = torch.full((P, L), -1, dtype=torch.long)
+        for i, p in enumerate(grammar.productions):
+            rhs[i, : len(p.rhs)] = torch.tensor([code[s] for s in p.rhs], dtype=torch.long)
+        self.rhs = rhs
+        self.rhs_len = torch.tensor([len(p.rhs) for p in grammar.productions], dtype=torch.long)
+        self.n_rhs_terminals = ((rhs >= 0) & (rhs < T)).sum(1)
+
+    def __repr__(self) -> str:
+        return (f"GrammarIndex({self.n_terminals} terminals, {self.n_nonterminals} nonterminals, "
+                f"{self.n_productions} productions)")
+
+
+def production_probs(grammar: "Grammar", probs=None, *, batch: bool | int = False,
+                     normalize: bool = True) -> torch.Tensor:
+    """User-given production probabilities, checked, as a float64 tensor in
+    ``grammar.productions`` order (the shared parameter form; see the module docstring).
+
+    ``probs`` is ``None`` (the grammar's own), a sequence or a tensor of shape ``(P,)``; with
+    ``batch=True`` also ``(n, P)`` for any n, with ``batch=n`` (an int) ``(n, P)`` for that n.
+    Entries must be finite and non-negative.  With ``normalize=True`` each left side's entries
+    are rescaled to sum to one (every nonterminal needs a positive entry), as
+    ``pyro.distributions.Categorical`` does; ``normalize=False`` returns them as given.  The
+    conversion keeps the autograd graph of a tensor that requires grad.  Raises
+    :class:`~pgm.errors.DataError` naming the problem.
+    """
+    P = len(grammar.productions)
+    if probs is None:
+        return grammar.prob_tensor(torch.float64)
+    if torch.is_tensor(probs):
+        if not (probs.is_floating_point() or probs.dtype in (torch.long, torch.int, torch.bool)):
+            raise DataError(f"probs must be a real tensor, got dtype {probs.dtype}")
+        probs = probs.to(torch.float64)
+    else:
+        try:
+            probs = torch.as_tensor(probs, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise DataError(f"probs must be numbers in productions order: {exc}") from None
+    if batch is False or batch is None:
+        ok, want = probs.shape == (P,), f"({P},)"
+    elif batch is True:
+        ok, want = probs.dim() in (1, 2) and probs.shape[-1] == P, f"({P},) or (n, {P})"
+    else:
+        n = int(batch)
+        ok, want = probs.shape in ((P,), (n, P)), f"({P},) or ({n}, {P})"
+    if not ok:
+        raise DataError(f"probs has shape {tuple(probs.shape)}, expected {want}")
+    if not bool(torch.isfinite(probs).all()) or bool((probs < 0).any()):
+        raise DataError("probs must be finite and non-negative")
+    if not normalize:
+        return probs
+    lhs = grammar.index.lhs
+    totals = torch.zeros(probs.shape[:-1] + (len(grammar.nonterminals),), dtype=torch.float64)
+    totals = totals.index_add(-1, lhs, probs)
+    if bool((totals <= 0).any()):
+        raise DataError("every nonterminal needs a production with positive probability")
+    return probs / totals[..., lhs]
 
 
 def _format_symbol(symbol: str, terminal: bool) -> str:
@@ -216,8 +329,17 @@ class Grammar:
         return torch.tensor([p.prob for p in self._productions], dtype=dtype)
 
     def lhs_tensor(self) -> torch.Tensor:
-        """For each production, the index of its left side in ``nonterminals``."""
-        return torch.tensor([self.nonterminal_index[p.lhs] for p in self._productions], dtype=torch.long)
+        """For each production, the index of its left side in ``nonterminals`` (a copy of
+        ``index.lhs``)."""
+        return self.index.lhs.clone()
+
+    @property
+    def index(self) -> "GrammarIndex":
+        """The grammar's integer layout (:class:`GrammarIndex`), built on first use and cached."""
+        idx = self.__dict__.get("_index")
+        if idx is None:
+            idx = self.__dict__["_index"] = GrammarIndex(self)
+        return idx
 
     def check_sentence(self, sentence: Sequence[str]) -> tuple[str, ...]:
         """Return ``sentence`` as a tuple, or raise :class:`UnknownTerminalError` naming the symbol."""
@@ -400,6 +522,11 @@ class Grammar:
         or ``None`` if there is none."""
         return _isomorphism(self, other, tol)
 
+    def canonical_form(self, *, with_probs: bool = False):
+        """``(key, labels)`` of :func:`canonical_form`: equal keys for grammars equal up to
+        renaming nonterminals."""
+        return canonical_form(self, with_probs=with_probs)
+
     def pretty(self, digits: int = 2) -> str:
         """The grammar in the thesis' notation (as GR 4.7)::
 
@@ -492,38 +619,118 @@ def _pretty(grammar: "Grammar", digits: int = 2) -> str:
     return "\n".join(f"{a:<{wl}} → {b:<{wr}}  {c}" for a, b, c in rows) + "\n"
 
 
+def canonical_form(grammar: "Grammar", *, with_probs: bool = False):
+    """A hashable key equal for grammars that differ only in their nonterminals' names.
+
+    Returns ``(key, labels)``: ``labels`` maps each nonterminal to its canonical label (the start
+    symbol gets 0; terminals keep their identity), and ``key`` is ``(start, rules)`` with every
+    rule written in those labels.  With ``with_probs`` the probabilities (rounded to 9 decimals)
+    are part of the key; otherwise only the rule structure is.
+
+    Method: colour refinement — a nonterminal's colour is refined by the sorted multiset of its
+    right-hand sides written in the current colours, until the partition is stable — then, while
+    a colour class holds several nonterminals, each member of the first such class is
+    individualised in turn and the lexicographically smallest key wins (exact canonical labelling
+    for the small grammars of an induction run; the search stops individualising below depth 6,
+    where the key stays an invariant of the grammar).  Equal keys with injective labels give the
+    renaming ``labels_h⁻¹ ∘ labels_g``.
+    """
+    start = grammar.start
+    nts = [a for a in grammar.nonterminals if a != start]
+    rules = {a: [(p.rhs, round(p.prob, 9)) for p in grammar.rules[a]] for a in grammar.nonterminals}
+
+    def lab(colour, s):
+        return ("N", colour[s]) if s in colour else ("T", s)
+
+    def key_of(colour):
+        return tuple(sorted((colour[a], tuple(sorted((tuple(lab(colour, s) for s in rhs), p if with_probs else 0.0)
+                                                     for rhs, p in rules[a])))
+                            for a in grammar.nonterminals))
+
+    def search(colour, depth=0):
+        colour = _refine(nts, start, rules, colour, with_probs)
+        classes: dict[int, list[str]] = {}
+        for a in nts:
+            classes.setdefault(colour[a], []).append(a)
+        tied = [members for _, members in sorted(classes.items()) if len(members) > 1]
+        if not tied or depth > 6:
+            return key_of(colour), colour
+        best = None
+        for a in tied[0]:
+            c2 = {x: 2 * v for x, v in colour.items()}
+            c2[a] = 2 * colour[a] - 1
+            cand = search(c2, depth + 1)
+            if best is None or cand[0] < best[0]:
+                best = cand
+        return best
+
+    key, colour = search(_initial_colouring(nts, start))
+    return (start, key), colour
+
+
+def _initial_colouring(nts, start) -> dict[str, int]:
+    init = {a: 1 for a in nts}
+    init[start] = 0
+    return init
+
+
+def _refine(nts, start, rules, colour, with_probs) -> dict[str, int]:
+    """Colour refinement to the stable partition; the new colours are ranks of sorted
+    signatures, so they are canonical (equal for isomorphic inputs)."""
+
+    def lab(s):
+        return ("N", colour[s]) if s in colour else ("T", s)
+
+    while True:
+        sigs = {}
+        for a in nts:
+            alts = sorted((tuple(lab(s) for s in rhs), p if with_probs else 0.0) for rhs, p in rules[a])
+            sigs[a] = (colour[a], tuple(alts))
+        order = sorted(set(sigs.values()))
+        new = {a: order.index(sigs[a]) + 1 for a in nts}
+        new[start] = 0
+        if len(set(new.values())) == len(set(colour.values())):
+            return new
+        colour = new
+
+
 def _isomorphism(g: "Grammar", h: "Grammar", tol: float) -> dict[str, str] | None:
     """A renaming of ``g``'s nonterminals onto ``h``'s (start onto start) under which the two
-    grammars have the same productions with probabilities within ``tol``; ``None`` if none."""
+    grammars have the same productions with probabilities within ``tol``; ``None`` if none.
+
+    The structures must have equal canonical forms (:func:`canonical_form`); then the canonical
+    renaming is tried, and if the probabilities do not match under it (a grammar with symmetric
+    nonterminals has several renamings of its structure), the renamings that respect the stable
+    colours of the refinement are searched with backtracking."""
     if (len(g.nonterminals) != len(h.nonterminals) or len(g.productions) != len(h.productions)
             or set(g.terminals) != set(h.terminals)):
         return None
-    # Colour refinement on the structure (probabilities are compared exactly later, with tol).
-    colour: dict[tuple[int, str], object] = {}
-    for which, gram in ((0, g), (1, h)):
-        for a in gram.nonterminals:
-            colour[(which, a)] = ("start" if a == gram.start else "nt", len(gram.rules[a]))
-    grams = (g, h)
-    n_classes = len(set(colour.values()))
-    while True:
-        new = {}
-        for (which, a), c in colour.items():
-            gram = grams[which]
-            sig = sorted(
-                tuple(("t", s) if gram.is_terminal(s) else ("n", repr(colour[(which, s)])) for s in p.rhs)
-                for p in gram.rules[a])
-            new[(which, a)] = repr((c, sig))
-        # Re-number colours compactly so signatures do not grow without bound.
-        ids: dict[object, int] = {}
-        colour = {k: ids.setdefault(v, len(ids)) for k, v in sorted(new.items(), key=lambda kv: kv[1])}
-        if len(ids) == n_classes:
-            break
-        n_classes = len(ids)
-    from collections import Counter
-
-    if Counter(c for (w, _), c in colour.items() if w == 0) != Counter(c for (w, _), c in colour.items() if w == 1):
+    (kg, lg), (kh, lh) = canonical_form(g), canonical_form(h)
+    if kg != kh:
         return None
-    # Backtracking over the remaining choices, in breadth-first order from the start symbol.
+    h_rules = {b: {p.rhs: p.prob for p in h.rules[b]} for b in h.nonterminals}
+
+    def rule_ok(a: str, mapping: dict[str, str]) -> bool:
+        target = h_rules[mapping[a]]
+        for p in g.rules[a]:
+            rhs = tuple(mapping.get(s, s) if g.is_nonterminal(s) else s for s in p.rhs)
+            q = target.get(rhs)
+            if q is None or abs(q - p.prob) > tol:
+                return False
+        return True
+
+    inverse = {v: b for b, v in lh.items()}
+    if len(inverse) == len(lh) and len(set(lg.values())) == len(lg):
+        mapping = {a: inverse[lg[a]] for a in g.nonterminals}
+        if all(rule_ok(a, mapping) for a in g.nonterminals):
+            return mapping
+    # Backtracking over nonterminals of equal stable colour, breadth-first from the start symbol.
+    colours = []
+    for gram in (g, h):
+        nts = [a for a in gram.nonterminals if a != gram.start]
+        rules = {a: [(p.rhs, 0.0) for p in gram.rules[a]] for a in gram.nonterminals}
+        colours.append(_refine(nts, gram.start, rules, _initial_colouring(nts, gram.start), False))
+    cg, ch = colours
     order: list[str] = []
     seen: set[str] = set()
     queue = [g.start]
@@ -536,24 +743,13 @@ def _isomorphism(g: "Grammar", h: "Grammar", tol: float) -> dict[str, str] | Non
         for p in g.rules[a]:
             queue.extend(s for s in p.rhs if g.is_nonterminal(s) and s not in seen)
     order += [a for a in g.nonterminals if a not in seen]
-    candidates = {a: [b for b in h.nonterminals if colour[(1, b)] == colour[(0, a)]] for a in order}
+    candidates = {a: [b for b in h.nonterminals if ch[b] == cg[a]] for a in order}
     # A rule of g can be checked once its left side and all nonterminals of its right sides are mapped.
     needs = {a: {a} | {s for p in g.rules[a] for s in p.rhs if g.is_nonterminal(s)} for a in g.nonterminals}
     position = {a: i for i, a in enumerate(order)}
     check_at: dict[str, list[str]] = {a: [] for a in order}
     for a, need in needs.items():
         check_at[max(need, key=position.__getitem__)].append(a)
-    h_rules = {b: {p.rhs: p.prob for p in h.rules[b]} for b in h.nonterminals}
-
-    def rule_ok(a: str, mapping: dict[str, str]) -> bool:
-        target = h_rules[mapping[a]]
-        for p in g.rules[a]:
-            rhs = tuple(mapping.get(s, s) if g.is_nonterminal(s) else s for s in p.rhs)
-            q = target.get(rhs)
-            if q is None or abs(q - p.prob) > tol:
-                return False
-        return True
-
     mapping: dict[str, str] = {}
     used: set[str] = set()
 
@@ -562,7 +758,7 @@ def _isomorphism(g: "Grammar", h: "Grammar", tol: float) -> dict[str, str] | Non
             return True
         a = order[i]
         for b in candidates[a]:
-            if b in used or ((a == g.start) != (b == h.start)):
+            if b in used:
                 continue
             mapping[a] = b
             used.add(b)
@@ -573,8 +769,6 @@ def _isomorphism(g: "Grammar", h: "Grammar", tol: float) -> dict[str, str] | Non
         return False
 
     return dict(mapping) if extend(0) else None
-
-
 
 
 def least_general_grammar(sequences: Iterable[Sequence[str]], start: str = "START",
