@@ -30,8 +30,6 @@ Example::
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import math
 import weakref
 from typing import Iterable, Sequence
@@ -39,9 +37,9 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from .errors import GrammarError, InfeasibleError
+from .errors import DataError, GrammarError, InfeasibleError
 from .grammar import Grammar
-from .semiring import NEG_INF, Hypergraph, _solve_log, _tarjan
+from .semiring import LOG, NEG_INF, Hypergraph, _tarjan
 from .tree import Tree
 
 __all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests"]
@@ -391,12 +389,13 @@ class Forest:
 
     Build with :func:`earley`.  Attributes: ``grammar``, ``sentence`` (tuple of terminals),
     ``n_nodes`` and ``n_edges`` (the forest's size), ``recognized`` (the sentence has a tree).
-    Inside and Viterbi run as scalar passes in topological order for small forests and as the
-    vectorised :class:`~pgm.semiring.Hypergraph` passes for large ones (outside and expected
-    counts always vectorised); results are cached.
+    Every pass runs in the semiring core (:class:`pgm.semiring.Hypergraph`): its scalar no-grad
+    pass for small forests, its vectorised passes for large ones and for outside / expected
+    counts, its differentiable torch pass when :meth:`log_inside` gets production
+    log-probabilities that require grad.  Results for the grammar's own probabilities are cached.
     """
 
-    #: forests with more edges than this use the vectorised passes for inside and Viterbi
+    #: forests with more edges than this use the vectorised no-grad passes for inside and Viterbi
     VECTORISE_ABOVE = 100_000
 
     def __init__(self, grammar: Grammar, sentence: tuple[str, ...], cg: _Compiled, chart: _Chart):
@@ -410,38 +409,34 @@ class Forest:
             b.node(("N", cg.start, 0, n))
             b.run()
         self._keys = b.keys
+        # Raw child references keep the terminal positions -(1 + k) for building trees; the
+        # hypergraph sees every terminal (and a missing child) as the unit node 0.
         self._raw1, self._raw2, self._prod = b.c1, b.c2, b.prod
-        # The scalar passes index value lists with the raw child references: a terminal
-        # -(1 + k) lands in a tail of neutral values appended after the nodes (Python's negative
-        # indexing), so no clipping is needed.
-        self._c1, self._c2 = b.c1, b.c2
-        self._pad = n + 1
         self._head = b.head
         lp = cg.log_probs_list
         self._w = [lp[p] if p >= 0 else 0.0 for p in b.prod]
-        inc: list = [range(0)] * len(self._keys)
-        for v, (lo, hi) in b.ranges.items():
-            inc[v] = range(lo, hi)
-        self._inc = inc
         # A topological order, children first, as a list of components.
+        c1 = [x if x > 0 else 0 for x in b.c1]
+        c2 = [x if x > 0 else 0 for x in b.c2]
         if cg.unit_cycles:
             kids: list[list[int]] = [[] for _ in self._keys]
-            for h, a, c in zip(b.head, self._c1, self._c2):
+            for h, a, c in zip(b.head, c1, c2):
                 if a > 0:
                     kids[h].append(a)
                 if c > 0:
                     kids[h].append(c)
-            self._comps = _tarjan(len(self._keys), kids)
-            self._cyclic = [len(c) > 1 or c[0] in kids[c[0]] for c in self._comps]
+            comps = [c for c in _tarjan(len(self._keys), kids) if c != [0]]
+            cyclic = [len(c) > 1 or c[0] in kids[c[0]] for c in comps]
         else:
             # Children cover shorter spans, except unit edges (ordered by the unit rank) and
             # the first two symbols of a long production (an item follows its nonterminals).
             rank = cg.unit_rank
             ks = [(k[3] - k[2], 1, rank[k[1]]) if k[0] == "N" else (k[4] - k[3], 2, 0)
                   for k in self._keys[1:]]
-            order = [v + 1 for v in sorted(range(len(ks)), key=ks.__getitem__)]
-            self._comps = [[v] for v in order]
-            self._cyclic = [False] * len(order)
+            comps = [[v + 1] for v in sorted(range(len(ks)), key=ks.__getitem__)]
+            cyclic = [False] * len(comps)
+        self._hg = Hypergraph(len(self._keys), b.head, c1, c2, b.prod, [1] if self.recognized else [], None,
+                              acyclic=not cg.unit_cycles, components=(comps, cyclic))
         self._cache: dict = {}
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -458,83 +453,54 @@ class Forest:
     def __repr__(self) -> str:
         return f"Forest({len(self.sentence)} terminals, {self.n_nodes} nodes, {self.n_edges} edges)"
 
-    # -- compiled (vectorised) view -------------------------------------------------------------
-    def _hypergraph(self) -> Hypergraph:
-        if "hg" not in self._cache:
-            hg = Hypergraph(len(self._keys), self._head, np.maximum(np.asarray(self._c1, dtype=np.int64), 0),
-                            np.maximum(np.asarray(self._c2, dtype=np.int64), 0), self._prod,
-                            [1] if self.recognized else [], np.zeros(len(self._keys), dtype=np.int64),
-                            acyclic=not self._cg.unit_cycles)
-            self._cache["hg"] = (hg, hg.edge_weights(self._cg.log_probs))
-        return self._cache["hg"]
+    @property
+    def hypergraph(self) -> Hypergraph:
+        """The forest as a :class:`~pgm.semiring.Hypergraph` (edge ``e`` weighted by production
+        ``hypergraph.edge_weights(log_probs)[e]``; the root is node 1)."""
+        self._hg.scalar = self.n_edges <= self.VECTORISE_ABOVE
+        return self._hg
 
-    def _cycle_parts(self, comp):
-        members = np.array(sorted(comp), dtype=np.int64)
-        local = {v: k for k, v in enumerate(members.tolist())}
-        ext_b, hl, cl, es = [], [], [], []
-        for v in members.tolist():
-            for e in self._inc[v]:
-                a, c = self._c1[e], self._c2[e]
-                inner = a if a in local else (c if c in local else None)
-                if inner is not None:
-                    hl.append(local[v])
-                    cl.append(local[inner])
-                    es.append(e)
-                else:
-                    ext_b.append((local[v], e))
-        return members, local, ext_b, np.array(hl, dtype=np.int64), np.array(cl, dtype=np.int64), es
+    def _weights(self, log_probs):
+        """Edge weights for ``log_probs`` (None: the grammar's own, as a list for the scalar
+        pass), checking the shape."""
+        if log_probs is None:
+            return self._w
+        return _edge_weights(self.hypergraph, log_probs, self._cg.n_prods)
 
     # -- inside / outside ----------------------------------------------------------------------
-    def _inside(self) -> list[float]:
-        if "inside" in self._cache:
-            return self._cache["inside"]
-        if self.n_edges > self.VECTORISE_ABOVE:
-            hg, w = self._hypergraph()
-            ins = hg.inside(w).tolist() + [0.0] * self._pad
-        else:
-            ins = [NEG_INF] * len(self._keys) + [0.0] * self._pad
-            ins[0] = 0.0
-            w, c1, c2, inc = self._w, self._c1, self._c2, self._inc
-            exp, log = math.exp, math.log
-            for comp, cyc in zip(self._comps, self._cyclic):
-                if not cyc:
-                    v = comp[0]
-                    es = inc[v]
-                    if not es:
-                        continue
-                    if len(es) == 1:
-                        e = es[0]
-                        ins[v] = w[e] + ins[c1[e]] + ins[c2[e]]
-                        continue
-                    vals = [w[e] + ins[c1[e]] + ins[c2[e]] for e in es]
-                    m = max(vals)
-                    ins[v] = m + log(sum(exp(x - m) for x in vals)) if m > NEG_INF else NEG_INF
-                    continue
-                members, local, ext_b, hl, cl, es = self._cycle_parts(comp)
-                b = np.full(len(members), NEG_INF)
-                for k, e in ext_b:
-                    b[k] = np.logaddexp(b[k], w[e] + ins[c1[e]] + ins[c2[e]])
-                x = _solve_log(b, hl, cl, np.array([w[e] for e in es]), transpose=False)
-                for v, val in zip(members.tolist(), x.tolist()):
-                    ins[v] = val
-        self._cache["inside"] = ins
-        return ins
+    def _inside(self) -> np.ndarray:
+        if "inside" not in self._cache:
+            self._cache["inside"] = self.hypergraph.inside(self._w)
+        return self._cache["inside"]
 
     def _outside(self) -> np.ndarray:
         if "outside" not in self._cache:
-            hg, w = self._hypergraph()
-            self._cache["outside"] = hg.outside(w, np.asarray(self._inside()[: len(self._keys)]))
+            hg = self.hypergraph
+            self._cache["outside"] = hg.outside(np.asarray(self._w), self._inside())
         return self._cache["outside"]
 
-    def log_inside(self) -> float:
-        """log P(sentence | grammar): the sum over all parse trees (eq. 4.5); ``-inf`` if none."""
-        if not self.recognized:
-            return NEG_INF
-        return float(self._inside()[1])
+    def log_inside(self, log_probs=None):
+        """log P(sentence | grammar): the sum over all parse trees (eq. 4.5); ``-inf`` if none.
+
+        ``log_probs``: optional (P,) production log-probabilities in ``grammar.productions``
+        order (default: the grammar's own; then a float is returned).  A torch tensor gives a
+        0-d float64 tensor, differentiable when ``log_probs`` requires grad (its gradient is the
+        expected production counts); a NumPy array gives a float.  The forest holds the
+        productions of positive probability in the grammar (all of them with
+        ``earley(..., keep_zero=True)``): others get no gradient.
+        """
+        if log_probs is None:
+            return float(self._inside()[1]) if self.recognized else NEG_INF
+        w = self._weights(log_probs)
+        if isinstance(log_probs, torch.Tensor):
+            if not self.recognized:
+                return log_probs.sum() * 0.0 + NEG_INF
+            return self.hypergraph.forward(LOG, w)[1]
+        return float(self.hypergraph.inside(w)[1]) if self.recognized else NEG_INF
 
     def inside(self) -> dict[tuple[str, int, int], float]:
         """Log inside value of every nonterminal span ``(A, i, j)`` in the forest."""
-        ins = self._inside()
+        ins = self._inside().tolist()
         nts = self.grammar.nonterminals
         return {(nts[k[1]], k[2], k[3]): float(ins[v]) for v, k in enumerate(self._keys) if k and k[0] == "N"}
 
@@ -544,26 +510,27 @@ class Forest:
         ``inside + outside - log_inside()`` is the log posterior that the span is used."""
         if not self.recognized:
             return {}
-        out = self._outside()
+        out = self._outside().tolist()
         nts = self.grammar.nonterminals
         return {(nts[k[1]], k[2], k[3]): float(out[v]) for v, k in enumerate(self._keys) if k and k[0] == "N"}
 
     def expected_counts(self) -> torch.Tensor:
         """(P,) float64 expected number of uses of each production (``grammar.productions``
-        order) in a tree drawn from the posterior given the sentence; zeros if unparsable."""
+        order) in a tree drawn from the posterior given the sentence; zeros if unparsable.
+        Equal to the gradient of ``log_inside(log_probs)`` at the grammar's log-probabilities."""
         P = self._cg.n_prods
         if not self.recognized or not math.isfinite(self.log_inside()):
             return torch.zeros(P, dtype=torch.float64)
-        hg, w = self._hypergraph()
-        c = hg.expected_counts(w, np.asarray(self._inside()[: len(self._keys)]), self._outside(), P)
+        hg = self.hypergraph
+        c = hg.expected_counts(np.asarray(self._w), self._inside(), self._outside(), P)
         return torch.as_tensor(c, dtype=torch.float64)
 
     # -- trees ---------------------------------------------------------------------------------
     def _tree(self, choose) -> Tree:
         """Build a tree top-down, ``choose(node) -> edge`` picking each node occurrence's edge.
 
-        Nodes are chosen in pre-order, left child first (the order :meth:`kbest` expands them);
-        iterative, so deep trees do not hit Python's recursion limit."""
+        Nodes are chosen in pre-order, left child first (the order of the core's k-best
+        derivations); iterative, so deep trees do not hit Python's recursion limit."""
         nts = self.grammar.nonterminals
         sent = self.sentence
         keys = self._keys
@@ -590,42 +557,15 @@ class Forest:
                 else:
                     stack.append((nts[keys[c][1]], [], [raw2[e], raw1[e]]))
 
-    def _viterbi(self) -> tuple[list[float], list[int]]:
-        if "viterbi" in self._cache:
-            return self._cache["viterbi"]
-        if self.n_edges > self.VECTORISE_ABOVE:
-            hg, w = self._hypergraph()
-            best, arg = hg.viterbi(w)
-            perm = hg.permutation
-            out = (best.tolist() + [0.0] * self._pad, [int(perm[a]) if a >= 0 else -1 for a in arg.tolist()])
-        else:
-            n = len(self._keys)
-            best = [NEG_INF] * n + [0.0] * self._pad
-            best[0] = 0.0
-            arg = [-1] * n
-            w, c1, c2, inc = self._w, self._c1, self._c2, self._inc
-            for comp, cyc in zip(self._comps, self._cyclic):
-                for v in comp:
-                    for e in inc[v]:
-                        s = w[e] + best[c1[e]] + best[c2[e]]
-                        if s > best[v]:
-                            best[v], arg[v] = s, e
-                if cyc:  # Bellman-Ford: going round a unit cycle never helps (weight < 0)
-                    for _ in range(len(comp)):
-                        changed = False
-                        for v in comp:
-                            for e in inc[v]:
-                                s = w[e] + best[c1[e]] + best[c2[e]]
-                                if s > best[v]:
-                                    best[v], arg[v], changed = s, e, True
-                        if not changed:
-                            break
-            out = (best, arg)
-        self._cache["viterbi"] = out
-        return out
+    def _viterbi(self):
+        if "viterbi" not in self._cache:
+            best, arg = self.hypergraph.viterbi(self._w)
+            self._cache["viterbi"] = (best.tolist(), arg.tolist())
+        return self._cache["viterbi"]
 
     def viterbi(self) -> tuple[Tree, float] | None:
-        """The most probable parse tree and its log-probability, or ``None`` if there is none."""
+        """The most probable parse tree and its log-probability, or ``None`` if there is none
+        (the MAX semiring with back-pointers)."""
         if not self.recognized:
             return None
         best, arg = self._viterbi()
@@ -634,62 +574,26 @@ class Forest:
         return self._tree(arg.__getitem__), float(best[1])
 
     def kbest(self, k: int) -> list[tuple[Tree, float]]:
-        """The ``k`` most probable trees (fewer if the forest has fewer), most probable first.
-
-        Best-first search over partial derivations (expanding the leftmost open node); the
-        Viterbi score of the open nodes is an exact heuristic, so trees come out in order of
-        probability (ties in an unspecified order).  Works with unit cycles too.
-        """
+        """The ``k`` most probable trees (fewer if the forest has fewer), most probable first
+        (ties in an unspecified order); works with unit cycles too.  The core's k-best
+        derivations (:meth:`pgm.semiring.Hypergraph.kbest`)."""
         if k <= 0 or not self.recognized:
             return []
         best, _ = self._viterbi()
-        if not math.isfinite(best[1]):
-            return []
-        inc, w, c1, c2 = self._inc, self._w, self._c1, self._c2
-        tie = itertools.count()
-        # Entry: (-f, tiebreak, g, open stack (tuple, top last), choices (linked list)).
-        heap = [(-best[1], next(tie), 0.0, (1,), None)]
-        out: list[tuple[Tree, float]] = []
-        while heap and len(out) < k:
-            negf, _, g, stack, choices = heapq.heappop(heap)
-            if not stack:
-                seq = []
-                while choices is not None:
-                    seq.append(choices[0])
-                    choices = choices[1]
-                seq.reverse()
-                it = iter(seq)
-                out.append((self._tree(lambda v: next(it)), float(g)))
-                continue
-            v = stack[-1]
-            rest = stack[:-1]
-            h_rest = -negf - g - best[v]
-            for e in inc[v]:
-                a, b = c1[e], c2[e]
-                g2 = g + w[e]
-                f2 = g2 + h_rest + best[a] + best[b]
-                if f2 > NEG_INF:
-                    new = rest + tuple(x for x in (b, a) if x > 0)
-                    heapq.heappush(heap, (-f2, next(tie), g2, new, (e, choices)))
+        out = []
+        for edges, score in self.hypergraph.kbest(self._w, k, 1, best=best):
+            it = iter(edges)
+            out.append((self._tree(lambda v: next(it)), score))
         return out
 
     def n_trees(self) -> int | float:
         """Exact number of parse trees (a Python int, possibly huge); ``math.inf`` when a cycle
-        of unit productions lets the forest produce infinitely many; 0 if unparsable."""
+        of unit productions lets the forest produce infinitely many; 0 if unparsable (the
+        COUNT semiring)."""
         if not self.recognized:
             return 0
-        if any(self._cyclic):
-            return math.inf
         if "n_trees" not in self._cache:
-            count = [0] * len(self._keys) + [1] * self._pad
-            count[0] = 1
-            c1, c2, inc = self._c1, self._c2, self._inc
-            for comp in self._comps:
-                v = comp[0]
-                if v == 0:
-                    continue
-                count[v] = sum(count[c1[e]] * count[c2[e]] for e in inc[v])
-            self._cache["n_trees"] = count[1]
+            self._cache["n_trees"] = self.hypergraph.n_derivations(1)
         return self._cache["n_trees"]
 
     def sample(self, generator: torch.Generator | None = None) -> Tree:
@@ -699,40 +603,36 @@ class Forest:
         return self.samples(1, generator=generator)[0]
 
     def samples(self, n: int, generator: torch.Generator | None = None) -> list[Tree]:
-        """``n`` independent posterior samples (see :meth:`sample`)."""
+        """``n`` independent posterior samples (see :meth:`sample`; the core's SAMPLE semiring,
+        a fresh draw at every node visit, so unit cycles are sampled exactly too)."""
         if not self.recognized or not math.isfinite(self.log_inside()):
             raise InfeasibleError(f"the sentence {' '.join(self.sentence)!r} has no parse tree")
-        ins = self._inside()
-        w, c1, c2 = self._w, self._c1, self._c2
-        table = {}
-        for v in range(1, len(self._keys)):
-            es = self._inc[v]
-            cum = np.cumsum([math.exp(w[e] + ins[c1[e]] + ins[c2[e]] - ins[v]) for e in es])
-            table[v] = (es, cum / cum[-1])
-        buf: list[float] = []
-
-        def uniform():  # uniforms drawn from the generator in chunks
-            if not buf:
-                buf.extend(reversed(torch.rand(4096, generator=generator, dtype=torch.float64).tolist()))
-            return buf.pop()
-
-        def choose(v):
-            es, cum = table[v]
-            if len(es) == 1:
-                return es[0]
-            return es[min(int(np.searchsorted(cum, uniform(), side="right")), len(es) - 1)]
-
+        choose = self.hypergraph.chooser(self._w, generator, ins=self._inside().tolist())
         return [self._tree(choose) for _ in range(n)]
 
 
-def earley(grammar: Grammar, sentence: Sequence[str]) -> Forest:
+def _edge_weights(hg: Hypergraph, log_probs, n_prods: int):
+    """(E,) edge weights from (P,) production log-probabilities (torch or NumPy), shape checked."""
+    shape = tuple(log_probs.shape) if hasattr(log_probs, "shape") else (len(log_probs),)
+    if shape != (n_prods,):
+        raise DataError(f"log_probs must have shape ({n_prods},) (one per production, in "
+                        f"grammar.productions order), got {shape}")
+    if isinstance(log_probs, torch.Tensor):
+        if log_probs.dtype != torch.float64:
+            log_probs = log_probs.to(torch.float64)
+        return hg.edge_weights(log_probs)
+    return hg.edge_weights(np.asarray(log_probs, dtype=np.float64))
+
+
+def earley(grammar: Grammar, sentence: Sequence[str], *, keep_zero: bool = False) -> Forest:
     """Parse ``sentence`` (a sequence of terminals) with Earley's algorithm into a :class:`Forest`.
 
     Raises :class:`~pgm.errors.UnknownTerminalError` naming a symbol that is not a terminal of
     the grammar.  An unparsable sentence gives a forest with ``recognized == False``
-    (``log_inside() == -inf``, ``n_trees() == 0``).
+    (``log_inside() == -inf``, ``n_trees() == 0``).  ``keep_zero`` keeps zero-probability
+    productions in the forest (for scoring other probabilities with ``log_inside(log_probs)``).
     """
-    cg = _compiled(grammar)
+    cg = _compiled(grammar, keep_zero)
     tokens = cg.codes(sentence)
     return Forest(grammar, tuple(sentence), cg, _Chart(cg, tokens))
 
@@ -787,10 +687,20 @@ class CompiledCorpus:
         self._rows = np.flatnonzero(self.parsable)
         self.hypergraph = Hypergraph(n_nodes, heads, c1, c2, prod, roots, owner, acyclic=not cg.unit_cycles)
 
-    def log_likelihoods(self, log_probs: np.ndarray) -> np.ndarray:
-        """(S,) log P(s) of each distinct sentence (``-inf`` where unparsable)."""
+    def log_likelihoods(self, log_probs):
+        """(S,) log P(s) of each distinct sentence (``-inf`` where unparsable).
+
+        ``log_probs``: (P,) production log-probabilities in ``grammar.productions`` order.  A
+        NumPy array gives a NumPy array (the no-grad fast path); a torch tensor gives a float64
+        tensor, differentiable when ``log_probs`` requires grad (the gradient of
+        ``Σ_s c_s log P(s)`` is the expected production counts)."""
         hg = self.hypergraph
-        w = hg.edge_weights(log_probs)
+        w = _edge_weights(hg, log_probs, self.n_prods)
+        if isinstance(log_probs, torch.Tensor):
+            out = torch.full((len(self.sentences),), NEG_INF, dtype=torch.float64)
+            if self._rows.shape[0]:
+                out = out.index_put((torch.from_numpy(self._rows),), hg.log_z(w))
+            return out
         out = np.full(len(self.sentences), NEG_INF)
         out[self._rows] = hg.inside(w)[hg.roots]
         return out

@@ -1,36 +1,210 @@
-"""Semiring passes over packed parse forests, compiled to flat arrays.
+"""One dynamic-programming core: semirings and a pass over a hypergraph in topological order.
 
-A packed forest is a hypergraph: *nodes* (a nonterminal over a span, or a partly matched
-production) and *edges* ``head <- (c1, c2)`` with at most two child nodes and an optional
-production whose log-probability weights the edge.  Node ``0`` is the unit node ``ONE`` (inside
-value log 1); a missing child or a terminal child points at it.
+Both of pgm's exact-inference structures are hypergraphs:
 
-:class:`Hypergraph` sorts the edges once into *levels* (a node's level is one more than the
-largest level of its children), so that every pass is a short loop over levels of vectorised
-numpy work — gather, add, segment-logsumexp — instead of Python recursion over nodes.  Several
-forests can be compiled into one hypergraph (one pass then scores a whole corpus).
+* a packed parse forest (:mod:`pgm.parse`): a node is a nonterminal over a span or a partly
+  matched production, an edge ``head <- (c1, c2)`` one way of building it, weighted by the
+  log-probability of its production (if any);
+* a segment graph (:class:`pgm.segments.SegmentGraph`): a node is a boundary, segment ``s_ij``
+  a unary edge ``j <- i`` weighted by ``log f(s_ij)`` (see :meth:`Hypergraph.from_segment_graph`).
 
-Unit-production cycles (``A -> B``, ``B -> A``) make the forest cyclic.  They are handled
+Node ``0`` is the unit node ``ONE`` (its value is the semiring's one); a missing child, a
+terminal child and boundary 0 all point at it.  A *semiring* says how to combine values:
+``times`` along an edge (the weight and the children's values), ``plus`` over a node's edges.
+
+========================  =====================================  ===========================
+semiring                  plus / times                           gives
+========================  =====================================  ===========================
+:data:`LOG`               logsumexp / +  (log space)             log Z, inside; the gradient
+                                                                 of log Z is the marginals
+:data:`MAX`               max / + , with argmax back-pointers    Viterbi score and derivation
+:data:`COUNT`             + / ×                                  number of derivations
+:class:`KBest`            top-k merge / +                        the k best derivations
+:data:`SAMPLE`            log forward, then top-down draws       exact posterior samples
+========================  =====================================  ===========================
+
+:meth:`Hypergraph.forward` is the one pass: nodes are grouped into *levels* (a node's level is
+one more than the largest level of its children) and each level is a few vectorised torch
+operations (gather the children, ``times``, ``plus`` per head), so the pass is differentiable:
+``torch.autograd.grad(log_z, w)`` gives each edge's posterior marginal and, summed per
+production, the expected counts (the E-step of inside-outside is the gradient of log Z).
+Without autograd the same interface runs a no-grad fast path (NumPy level passes, and a scalar
+topological pass for forests small enough that per-call overhead dominates); the outside pass
+(:meth:`Hypergraph.outside`) is the hand-written reverse of the LOG pass for that path.
+
+Unit-production cycles (``A -> B``, ``B -> A``) make a forest cyclic.  They are handled
 exactly: each strongly connected component is solved as a small linear system in probability
 space (scaled by its largest entry), ``x = b + M x``, i.e. ``x = (I - M)^{-1} b`` for inside and
-``y = (I - M^T)^{-1} e`` for outside.  A cycle of probability one has no finite solution and is
-reported as a :class:`~pgm.errors.GrammarError`.
+``y = (I - M^T)^{-1} e`` for outside (differentiable through ``torch.linalg.solve``); MAX runs
+Bellman-Ford there (a cycle has weight < 0), COUNT gives infinity.  A cycle of probability one
+has no finite solution and is reported as a :class:`~pgm.errors.GrammarError`.
 
-All values are float64 natural logarithms.
+All values are float64 natural logarithms (COUNT: counts).
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-from .errors import GrammarError
+from .errors import ConfigError, GrammarError, InfeasibleError
 
 NEG_INF = -math.inf
+DTYPE = torch.float64
+
+__all__ = ["Semiring", "LogSemiring", "MaxSemiring", "CountingSemiring", "KBest", "Sampling",
+           "LOG", "MAX", "COUNT", "SAMPLE", "Hypergraph", "NEG_INF"]
 
 
+# ----------------------------------------------------------------------------------------------
+# Semirings
+# ----------------------------------------------------------------------------------------------
+class Semiring:
+    """A commutative semiring on torch tensors: ``zero``, ``one``, ``times``, ``plus`` per head.
+
+    ``plus(values, group, n)`` reduces ``values`` into ``n`` slots by ``group`` (the edges of a
+    level grouped by their head); ``cycle`` closes a strongly connected component of unit edges.
+    """
+
+    name = "semiring"
+    zero = 0.0
+    one = 1.0
+
+    def times(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def plus(self, values: torch.Tensor, group: torch.Tensor, n: int) -> torch.Tensor:
+        raise NotImplementedError
+
+    def cycle(self, b: torch.Tensor, hl, cl, w: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"<{self.name} semiring>"
+
+
+class LogSemiring(Semiring):
+    """Sum-product in log space: ``plus = logsumexp``, ``times = +``, zero ``-inf``, one ``0``."""
+
+    name = "log"
+    zero = NEG_INF
+    one = 0.0
+
+    def times(self, a, b):
+        return a + b
+
+    def plus(self, values, group, n):
+        m = torch.full((n,), NEG_INF, dtype=values.dtype).scatter_reduce(
+            0, group, values.detach(), "amax", include_self=True)
+        safe = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+        s = torch.zeros(n, dtype=values.dtype).index_add(0, group, torch.exp(values - safe[group]))
+        pos = s > 0
+        return torch.where(pos, torch.log(torch.where(pos, s, torch.ones_like(s))) + safe,
+                           torch.full_like(s, NEG_INF))
+
+    def cycle(self, b, hl, cl, w):
+        k = b.shape[0]
+        M = torch.zeros(k, k, dtype=w.dtype).index_put((hl, cl), torch.exp(w), accumulate=True)
+        top = b.detach().max()
+        if not math.isfinite(float(top)):
+            return torch.full((k,), NEG_INF, dtype=w.dtype)
+        try:
+            x = torch.linalg.solve(torch.eye(k, dtype=w.dtype) - M, torch.exp(b - top))
+        except RuntimeError:
+            raise GrammarError(_CYCLE_ONE) from None
+        xd = x.detach()
+        if not bool(torch.isfinite(xd).all()) or bool((xd < -1e-12 * xd.abs().max()).any()):
+            raise GrammarError(_CYCLE_ONE)
+        pos = xd > 0
+        return torch.where(pos, torch.log(torch.where(pos, x, torch.ones_like(x))) + top,
+                           torch.full_like(x, NEG_INF))
+
+
+class MaxSemiring(Semiring):
+    """Max-plus (Viterbi): ``plus = max`` with argmax back-pointers, ``times = +``.
+
+    :meth:`Hypergraph.forward` returns the best score of every node and the edge attaining it
+    (the first one on ties; ``-1`` for none); the gradient of a best score is the indicator of
+    the edges of the best derivation (it does not flow through unit cycles)."""
+
+    name = "max"
+    zero = NEG_INF
+    one = 0.0
+
+    def times(self, a, b):
+        return a + b
+
+    def plus(self, values, group, n):
+        return torch.full((n,), NEG_INF, dtype=values.dtype).scatter_reduce(
+            0, group, values, "amax", include_self=True)
+
+
+class CountingSemiring(Semiring):
+    """The number of derivations: ``plus = +``, ``times = ×`` (float64 in the torch pass, exact
+    Python integers in :meth:`Hypergraph.n_derivations`); a cycle gives infinity."""
+
+    name = "counting"
+    zero = 0.0
+    one = 1.0
+
+    def times(self, a, b):
+        return a * b
+
+    def plus(self, values, group, n):
+        return torch.zeros(n, dtype=values.dtype).index_add(0, group, values)
+
+    def cycle(self, b, hl, cl, w):
+        return torch.where(b > 0, torch.full_like(b, math.inf), b)
+
+
+class KBest(Semiring):
+    """The ``k`` best derivations (max-plus over lists of the top-``k`` scores).
+
+    :meth:`Hypergraph.kbest` enumerates them best-first: a search over partial derivations
+    (expanding the leftmost open node) whose heuristic, the MAX value of the open nodes, is
+    exact, so derivations come out in order of score (ties in an unspecified order); works with
+    unit cycles too.  Each derivation is its edges in pre-order (first child first)."""
+
+    name = "k-best"
+    zero = NEG_INF
+    one = 0.0
+
+    def __init__(self, k: int):
+        if int(k) < 0:
+            raise ConfigError(f"k must be >= 0, got {k}")
+        self.k = int(k)
+
+    def __repr__(self) -> str:
+        return f"<k-best semiring, k={self.k}>"
+
+
+class Sampling(Semiring):
+    """Exact posterior samples: the LOG forward pass, then top-down draws (each node picks an
+    incoming edge with probability ``w_e · inside(children) / inside(node)``) from a
+    ``torch.Generator`` (:meth:`Hypergraph.sample`, :meth:`Hypergraph.chooser`)."""
+
+    name = "sampling"
+    zero = NEG_INF
+    one = 0.0
+
+
+LOG = LogSemiring()
+MAX = MaxSemiring()
+COUNT = CountingSemiring()
+SAMPLE = Sampling()
+
+_CYCLE_ONE = ("a cycle of unit productions has probability one; "
+              "the grammar never finishes a derivation through it")
+
+
+# ----------------------------------------------------------------------------------------------
+# The hypergraph
+# ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _Level:
     edges: slice          # external edges whose head is on this level (sorted by head)
@@ -102,7 +276,8 @@ def _tarjan(n_nodes: int, children: list[list[int]]) -> list[list[int]]:
 
 
 class Hypergraph:
-    """A compiled packed forest (or several): flat edge arrays grouped by level.
+    """A hypergraph compiled for semiring passes (one forest, a corpus of forests, or a
+    segment graph).
 
     Parameters
     ----------
@@ -111,27 +286,80 @@ class Hypergraph:
     head, c1, c2:
         (E,) int arrays; children ``0`` mean "none" (or a terminal).
     prod:
-        (E,) int array, the production index weighting each edge, ``-1`` for none.
+        (E,) int array, the parameter index weighting each edge (``-1`` for none); only
+        :meth:`edge_weights` uses it.  ``None``: edge ``e`` has parameter ``e``.
     roots:
-        (R,) node ids, one per compiled forest.
+        (R,) node ids, one per compiled structure (their values are the log Z's).
     forest_of_node:
-        (n_nodes,) which forest each node belongs to (``-1`` for node 0).
+        (n_nodes,) which root each node belongs to (``-1`` for node 0).
     acyclic:
-        The caller guarantees there is no cycle (no unit-production cycle in the grammar):
-        levels then come from a vectorised longest-path relaxation instead of Tarjan's
-        strongly connected components.
+        The caller guarantees there is no cycle: levels then come from a vectorised
+        longest-path relaxation (or from ``level``) instead of Tarjan's components.
+    level:
+        Optional (n_nodes,) node levels given by the caller (acyclic graphs only).
+    components:
+        Optional ``(comps, cyclic)`` topological order for the scalar pass (lists of nodes,
+        children first, with a flag per component telling whether it is a cycle).
+    scalar:
+        Use the scalar topological pass (Python floats) for the no-grad LOG/MAX/COUNT passes:
+        cheapest for small single forests, where the fixed cost of the vectorised passes
+        dominates.
+
+    Every method takes and returns edges in the input order.
     """
 
-    def __init__(self, n_nodes, head, c1, c2, prod, roots, forest_of_node, *, acyclic: bool = False):
-        head = np.asarray(head, dtype=np.int64)
-        c1 = np.asarray(c1, dtype=np.int64)
-        c2 = np.asarray(c2, dtype=np.int64)
-        prod = np.asarray(prod, dtype=np.int64)
+    def __init__(self, n_nodes, head, c1, c2, prod=None, roots=(), forest_of_node=None, *,
+                 acyclic: bool = False, level=None, components=None, scalar: bool = False):
         self.n_nodes = int(n_nodes)
+        self._head_in = head
+        self._c1_in = c1
+        self._c2_in = c2
+        self._prod_in = prod
+        self.n_edges = len(head)
         self.roots = np.asarray(roots, dtype=np.int64)
-        self.forest_of_node = np.asarray(forest_of_node, dtype=np.int64)
+        self.forest_of_node = (np.zeros(self.n_nodes, dtype=np.int64) if forest_of_node is None
+                               else np.asarray(forest_of_node, dtype=np.int64))
+        self.acyclic = bool(acyclic)
+        self._level_in = level
+        self._components = components
+        self.scalar = bool(scalar)
+        self._compiled = False
+        self._torch_plan = None
+        self._scalar_plan = None
+
+    # -- constructors --------------------------------------------------------------------------
+    @classmethod
+    def from_segment_graph(cls, graph) -> "Hypergraph":
+        """The hypergraph of a :class:`pgm.segments.SegmentGraph`: node ``j`` is boundary ``j``
+        (boundary 0 is the unit node), segment ``s`` the unary edge ``end_boundary[s] <-
+        start_boundary[s]`` with parameter ``s`` (weight ``log f(s)``); the root is the last
+        boundary and the level of boundary ``j`` is ``j``.  Kept on the graph (immutable)."""
+        hit = graph._cache.get("hypergraph")
+        if hit is not None:
+            return hit
+        M = graph.n_boundaries - 1
+        head = graph.end_boundary.numpy().astype(np.int64)
+        c1 = graph.start_boundary.numpy().astype(np.int64)
+        hg = cls(M + 1, head, c1, np.zeros_like(c1), None, [M], None, acyclic=True,
+                 level=np.arange(M + 1, dtype=np.int64))
+        graph._cache["hypergraph"] = hg
+        return hg
+
+    # -- compilation (lazy) --------------------------------------------------------------------
+    def _compile(self) -> None:
+        """Sort the edges into levels (the vectorised passes' plan); done once, on first use."""
+        if self._compiled:
+            return
+        head = np.asarray(self._head_in, dtype=np.int64)
+        c1 = np.asarray(self._c1_in, dtype=np.int64)
+        c2 = np.asarray(self._c2_in, dtype=np.int64)
+        prod = (np.arange(head.shape[0], dtype=np.int64) if self._prod_in is None
+                else np.asarray(self._prod_in, dtype=np.int64))
         cyclic: list[list[int]] = []
-        if acyclic:
+        if self._level_in is not None:
+            level = np.asarray(self._level_in, dtype=np.int64)
+            comp_of = np.arange(self.n_nodes)
+        elif self.acyclic:
             # Longest-path levels by relaxation: one vectorised sweep per level of depth.
             level = np.zeros(self.n_nodes, dtype=np.int64)
             if head.shape[0]:
@@ -172,16 +400,16 @@ class Hypergraph:
         self.has_cycles = bool(cyclic)
         internal = np.zeros(head.shape[0], dtype=bool)
         if cyclic:
-            same = (comp_of[head] == comp_of[c1]) & (c1 > 0) | (comp_of[head] == comp_of[c2]) & (c2 > 0)
-            internal = same
+            internal = (comp_of[head] == comp_of[c1]) & (c1 > 0) | (comp_of[head] == comp_of[c2]) & (c2 > 0)
         ext = np.flatnonzero(~internal)
         order = ext[np.lexsort((head[ext], level[head[ext]]))]
         int_edges = np.flatnonzero(internal)
         # Re-index: external edges first (sorted), then internal ones.
         perm = np.concatenate([order, int_edges])
-        self.permutation = perm  # hypergraph edge e is input edge permutation[e]
+        self.permutation = perm  # compiled edge e is input edge permutation[e]
+        self._identity = bool(np.array_equal(perm, np.arange(perm.shape[0])))
         self.head, self.c1, self.c2, self.prod = head[perm], c1[perm], c2[perm], prod[perm]
-        self.n_edges = int(perm.shape[0])
+        self._prod_input = prod
         n_ext = order.shape[0]
         ext_levels = level[self.head[:n_ext]]
         # Outside slots: (child, edge, other child) for external edges.
@@ -195,7 +423,6 @@ class Hypergraph:
         self.slot_child, self.slot_edge, self.slot_other = sl_child[so], sl_edge[so], sl_other[so]
         slot_levels = level[self.slot_child]
         max_level = int(level.max()) if self.n_nodes else 0
-        # Cyclic components grouped by level.
         scc_by_level: dict[int, list] = {}
         if cyclic:
             int_range = np.arange(n_ext, self.n_edges)
@@ -228,16 +455,130 @@ class Hypergraph:
         empty = np.zeros(0, dtype=np.int64)
         self._roots_by_level = [np.array(sorted(by_level[lv]), dtype=np.int64) if lv in by_level else empty
                                 for lv in range(1, max_level + 1)]
+        self._compiled = True
+
+    def _to_compiled(self, w):
+        """Input-order edge weights -> compiled order."""
+        return w if self._identity else w[self.permutation]
+
+    def _to_input(self, v, fill):
+        """Compiled-order per-edge values -> input order."""
+        if self._identity:
+            return v
+        out = np.empty_like(v) if isinstance(v, np.ndarray) else torch.empty_like(v)
+        out[self.permutation] = v
+        return out
 
     # -- weights -------------------------------------------------------------------------------
-    def edge_weights(self, log_probs: np.ndarray) -> np.ndarray:
-        """(E,) log weight of every edge from (P,) log production probabilities."""
+    def edge_weights(self, log_probs):
+        """(E,) log weight of every edge (input order) from (P,) log parameters: a NumPy array
+        gives a NumPy array, a torch tensor a torch tensor (differentiable)."""
+        prod = self._prod_input_array()
+        if isinstance(log_probs, torch.Tensor):
+            lp = torch.cat([log_probs.to(DTYPE).reshape(-1), torch.zeros(1, dtype=DTYPE)])
+            return lp[torch.from_numpy(prod)]
         lp = np.append(np.asarray(log_probs, dtype=np.float64), 0.0)
-        return lp[self.prod]  # prod == -1 picks the appended 0.0
+        return lp[prod]  # prod == -1 picks the appended 0.0
 
-    # -- passes --------------------------------------------------------------------------------
+    def _prod_input_array(self) -> np.ndarray:
+        p = getattr(self, "_prod_cache", None)
+        if p is None:
+            p = (np.arange(self.n_edges, dtype=np.int64) if self._prod_in is None
+                 else np.asarray(self._prod_in, dtype=np.int64))
+            self._prod_cache = p
+        return p
+
+    # -- the pass ------------------------------------------------------------------------------
+    def forward(self, semiring: Semiring, w):
+        """One pass in topological order: the value of every node under ``semiring``.
+
+        ``w`` is the (E,) edge weights (input order).  A torch tensor that requires grad runs
+        the differentiable torch pass; otherwise the no-grad fast path runs (same values).
+        Returns a (n_nodes,) float64 tensor; for :data:`MAX` a pair ``(best, arg)`` with the
+        best edge of each node (input order, ``-1`` for none).  The node values of
+        :data:`SAMPLE` are those of :data:`LOG`."""
+        if isinstance(semiring, Sampling):
+            semiring = LOG
+        if isinstance(semiring, KBest):
+            semiring = MAX
+        grad = isinstance(w, torch.Tensor) and w.requires_grad and torch.is_grad_enabled()
+        if semiring is COUNT or isinstance(semiring, CountingSemiring):
+            # one per edge of positive weight (derivations of probability zero do not count)
+            w = torch.as_tensor(w, dtype=DTYPE).detach()
+            return self._torch_pass(semiring, (w > NEG_INF).to(DTYPE))
+        if grad or not isinstance(semiring, (LogSemiring, MaxSemiring)):
+            return self._torch_pass(semiring, torch.as_tensor(w, dtype=DTYPE))
+        wn = w.detach().numpy() if isinstance(w, torch.Tensor) else np.asarray(w, dtype=np.float64)
+        if isinstance(semiring, MaxSemiring):
+            best, arg = self.viterbi(wn)
+            return torch.as_tensor(np.asarray(best)), torch.as_tensor(np.asarray(arg, dtype=np.int64))
+        return torch.as_tensor(np.asarray(self.inside(wn)))
+
+    def log_z(self, w):
+        """(R,) log Z of every root (LOG semiring), differentiable in ``w``."""
+        return self.forward(LOG, w)[torch.from_numpy(self.roots)]
+
+    def _plan_torch(self):
+        if self._torch_plan is None:
+            self._compile()
+            plan = []
+            for L in self.levels:
+                n_e = L.edges.stop - L.edges.start
+                grp = np.repeat(np.arange(L.heads.shape[0]), np.diff(np.append(L.starts, n_e))) if n_e else None
+                sccs = tuple((torch.from_numpy(m), torch.from_numpy(hl), torch.from_numpy(cl), torch.from_numpy(es))
+                             for m, hl, cl, es in L.sccs)
+                plan.append((L.edges, torch.from_numpy(self.c1[L.edges]), torch.from_numpy(self.c2[L.edges]),
+                             torch.from_numpy(L.heads), None if grp is None else torch.from_numpy(grp),
+                             int(L.heads.shape[0]), L.single, sccs))
+            self._torch_plan = plan
+        return self._torch_plan
+
+    def _torch_pass(self, sem: Semiring, w: torch.Tensor):
+        plan = self._plan_torch()
+        wc = w if self._identity else w[torch.from_numpy(self.permutation)]
+        x = torch.full((self.n_nodes,), sem.zero, dtype=DTYPE)
+        x[0] = sem.one
+        is_max = isinstance(sem, MaxSemiring)
+        if is_max:
+            arg = torch.full((self.n_nodes,), -1, dtype=torch.long)
+        for edges, c1, c2, heads, grp, nh, single, sccs in plan:
+            if nh:
+                vals = sem.times(wc[edges], sem.times(x[c1], x[c2]))
+                new = vals if single else sem.plus(vals, grp, nh)
+                x = x.index_put((heads,), new)
+                if is_max:
+                    idx = torch.arange(edges.start, edges.stop)
+                    if single:
+                        a = idx
+                    else:
+                        hit = vals.detach() == new.detach()[grp]
+                        big = torch.iinfo(torch.long).max
+                        a = torch.full((nh,), big, dtype=torch.long).scatter_reduce(
+                            0, grp, torch.where(hit, idx, torch.full_like(idx, big)), "amin", include_self=True)
+                    arg[heads] = torch.where(torch.isfinite(new.detach()), a, torch.full_like(a, -1))
+            for members, hl, cl, es in sccs:
+                if is_max:  # Bellman-Ford on detached values (no gradient through cycles)
+                    xs, bp = _bellman_ford(x.detach().numpy()[members.numpy()], arg.numpy()[members.numpy()],
+                                           hl.numpy(), cl.numpy(), wc.detach().numpy()[es.numpy()], es.numpy())
+                    x = x.index_put((members,), torch.from_numpy(xs))
+                    arg[members] = torch.from_numpy(bp)
+                else:
+                    x = x.index_put((members,), sem.cycle(x[members], hl, cl, wc[es]))
+        if is_max:
+            if not self._identity:
+                perm = torch.from_numpy(self.permutation)
+                arg = torch.where(arg >= 0, perm[arg.clamp(min=0)], arg)
+            return x, arg
+        return x
+
+    # -- no-grad fast path: NumPy level passes -----------------------------------------------
     def inside(self, w: np.ndarray) -> np.ndarray:
-        """(n_nodes,) log inside values (sum over all sub-derivations of each node)."""
+        """(n_nodes,) log inside values, no-grad fast path (NumPy in, NumPy out; ``w`` in
+        input order).  Same values as ``forward(LOG, w)``."""
+        if self.scalar:
+            return np.array(self.scalar_pass(LOG, w.tolist() if isinstance(w, np.ndarray) else list(w))[0])
+        self._compile()
+        w = self._to_compiled(np.asarray(w, dtype=np.float64))
         ins = np.full(self.n_nodes, NEG_INF)
         ins[0] = 0.0
         for L in self.levels:
@@ -250,7 +591,10 @@ class Hypergraph:
         return ins
 
     def outside(self, w: np.ndarray, ins: np.ndarray) -> np.ndarray:
-        """(n_nodes,) log outside values; each root's outside is log 1."""
+        """(n_nodes,) log outside values (each root's outside is log 1): the reverse of the LOG
+        pass, for the no-grad path (with autograd, the gradient of log Z gives the same)."""
+        self._compile()
+        w = self._to_compiled(np.asarray(w, dtype=np.float64))
         out = np.full(self.n_nodes, NEG_INF)
         for L in reversed(self.levels):
             if L.slot_nodes.shape[0]:
@@ -266,26 +610,68 @@ class Hypergraph:
         return out
 
     def edge_log_marginals(self, w: np.ndarray, ins: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """(E,) log of outside(head) · weight · inside(children), un-normalised."""
+        """(E,) log of outside(head) · weight · inside(children), un-normalised (input order)."""
+        self._compile()
+        wc = self._to_compiled(np.asarray(w, dtype=np.float64))
         with np.errstate(invalid="ignore"):
-            m = out[self.head] + w + ins[self.c1] + ins[self.c2]
-        return np.where(np.isnan(m), NEG_INF, m)
+            m = out[self.head] + wc + ins[self.c1] + ins[self.c2]
+        m = np.where(np.isnan(m), NEG_INF, m)
+        return self._to_input(m, NEG_INF)
 
-    def expected_counts(self, w, ins, out, n_prods: int, forest_weights=None) -> np.ndarray:
-        """(P,) expected production counts, summed over forests weighted by ``forest_weights``."""
+    def marginals(self, w) -> torch.Tensor:
+        """(E,) posterior probability of every edge (input order) given its root: the gradient
+        of ``Σ_r log Z_r`` with respect to ``w`` (autograd when ``w`` requires grad, else the
+        outside pass).  Zero for edges of roots with ``log Z = -inf``."""
+        if isinstance(w, torch.Tensor) and w.requires_grad and torch.is_grad_enabled():
+            lz = self.log_z(w)
+            lz = torch.where(torch.isfinite(lz), lz, torch.zeros_like(lz))
+            (g,) = torch.autograd.grad(lz.sum(), w, create_graph=True)
+            return g
+        wn = w.detach().numpy() if isinstance(w, torch.Tensor) else np.asarray(w, dtype=np.float64)
+        ins = self._inside_vec(wn)
+        out = self.outside(wn, ins)
+        return torch.as_tensor(self._posterior(wn, ins, out))
+
+    def _inside_vec(self, w):
+        scalar, self.scalar = self.scalar, False
+        try:
+            return self.inside(w)
+        finally:
+            self.scalar = scalar
+
+    def _posterior(self, w, ins, out, forest_weights=None) -> np.ndarray:
         log_z = ins[self.roots]
         m = self.edge_log_marginals(w, ins, out)
-        fz = log_z[self.forest_of_node[self.head]]
+        fz = log_z[self.forest_of_node[self._head_input()]]
         with np.errstate(invalid="ignore"):
             post = np.exp(m - fz)
         post = np.where(np.isfinite(fz), post, 0.0)
         if forest_weights is not None:
-            post = post * np.asarray(forest_weights, dtype=np.float64)[self.forest_of_node[self.head]]
-        sel = self.prod >= 0
-        return np.bincount(self.prod[sel], weights=post[sel], minlength=n_prods)
+            post = post * np.asarray(forest_weights, dtype=np.float64)[self.forest_of_node[self._head_input()]]
+        return post
+
+    def _head_input(self) -> np.ndarray:
+        h = getattr(self, "_head_cache", None)
+        if h is None:
+            h = self._head_cache = np.asarray(self._head_in, dtype=np.int64)
+        return h
+
+    def expected_counts(self, w, ins, out, n_prods: int, forest_weights=None) -> np.ndarray:
+        """(P,) expected parameter counts (edge marginals summed per ``prod``), summed over the
+        roots weighted by ``forest_weights`` (no-grad path; the gradient of log Z otherwise)."""
+        post = self._posterior(w, ins, out, forest_weights)
+        prod = self._prod_input_array()
+        sel = prod >= 0
+        return np.bincount(prod[sel], weights=post[sel], minlength=n_prods)
 
     def viterbi(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Max-product pass: ((n_nodes,) best log score, (n_nodes,) best edge index, -1 for none)."""
+        """No-grad MAX pass: ((n_nodes,) best log score, (n_nodes,) best edge (input order),
+        ``-1`` for none)."""
+        if self.scalar:
+            best, arg = self.scalar_pass(MAX, w.tolist() if isinstance(w, np.ndarray) else list(w))
+            return np.array(best), np.array(arg, dtype=np.int64)
+        self._compile()
+        w = self._to_compiled(np.asarray(w, dtype=np.float64))
         best = np.full(self.n_nodes, NEG_INF)
         best[0] = 0.0
         arg = np.full(self.n_nodes, -1, dtype=np.int64)
@@ -305,28 +691,279 @@ class Hypergraph:
                     best[L.heads] = m
                     arg[L.heads] = np.where(np.isfinite(m), first, -1)
             for members, hl, cl, es in L.sccs:
-                # Bellman-Ford in the max-plus semiring: a cycle never helps (its weight is < 0).
-                x = best[members].copy()
-                bp = arg[members].copy()
-                we = w[es]
-                for _ in range(len(members)):
-                    changed = False
-                    for h, c, wt, e in zip(hl.tolist(), cl.tolist(), we.tolist(), es.tolist()):
-                        cand = wt + x[c]
-                        if cand > x[h]:
-                            x[h], bp[h], changed = cand, e, True
-                    if not changed:
-                        break
-                best[members] = x
-                arg[members] = bp
+                best[members], arg[members] = _bellman_ford(best[members], arg[members], hl, cl, w[es], es)
+        if not self._identity:
+            arg = np.where(arg >= 0, self.permutation[np.maximum(arg, 0)], -1)
         return best, arg
 
+    # -- no-grad fast path: the scalar topological pass ----------------------------------------
+    def _plan_scalar(self):
+        if self._scalar_plan is None:
+            head = list(self._head_in)
+            c1 = [int(x) for x in self._c1_in]
+            c2 = [int(x) for x in self._c2_in]
+            inc: list[list[int]] = [[] for _ in range(self.n_nodes)]
+            for e, h in enumerate(head):
+                inc[h].append(e)
+            if self._components is not None:
+                comps, cyc = self._components
+            else:
+                kids: list[list[int]] = [[] for _ in range(self.n_nodes)]
+                for h, a, b in zip(head, c1, c2):
+                    if a:
+                        kids[h].append(a)
+                    if b:
+                        kids[h].append(b)
+                comps = [c for c in _tarjan(self.n_nodes, kids) if c != [0]]
+                cyc = [len(c) > 1 or c[0] in kids[c[0]] for c in comps]
+            self._scalar_plan = (inc, c1, c2, comps, cyc)
+        return self._scalar_plan
+
     def incoming(self) -> list[list[int]]:
-        """For each node, the indices of the edges whose head it is."""
-        inc: list[list[int]] = [[] for _ in range(self.n_nodes)]
-        for e, h in enumerate(self.head.tolist()):
-            inc[h].append(e)
-        return inc
+        """For each node, the indices of the edges (input order) whose head it is."""
+        return self._plan_scalar()[0]
+
+    @property
+    def cyclic(self) -> bool:
+        """Whether some component is a cycle (of unit edges)."""
+        if self.acyclic:
+            return False
+        return any(self._plan_scalar()[4])
+
+    def scalar_pass(self, semiring: Semiring, w: list) -> tuple[list, list]:
+        """The no-grad pass as a scalar loop over the nodes in topological order (Python floats;
+        :data:`COUNT` in exact Python integers).  ``w``: (E,) list of edge weights (input
+        order; ignored by COUNT).  Returns ``(values, arg)`` (``arg`` only for MAX)."""
+        inc, c1, c2, comps, cyc = self._plan_scalar()
+        n = self.n_nodes
+        arg = [-1] * n
+        if semiring is COUNT:
+            x = [0] * n
+            x[0] = 1
+            for comp, cy in zip(comps, cyc):
+                if cy:
+                    for v in comp:
+                        x[v] = math.inf
+                    continue
+                v = comp[0]
+                x[v] = sum(x[c1[e]] * x[c2[e]] for e in inc[v])
+            return x, arg
+        x = [NEG_INF] * n
+        x[0] = 0.0
+        if isinstance(semiring, MaxSemiring):
+            for comp, cy in zip(comps, cyc):
+                for v in comp:
+                    for e in inc[v]:
+                        s = w[e] + x[c1[e]] + x[c2[e]]
+                        if s > x[v]:
+                            x[v], arg[v] = s, e
+                if cy:  # Bellman-Ford: going round a unit cycle never helps (weight < 0)
+                    for _ in range(len(comp)):
+                        changed = False
+                        for v in comp:
+                            for e in inc[v]:
+                                s = w[e] + x[c1[e]] + x[c2[e]]
+                                if s > x[v]:
+                                    x[v], arg[v], changed = s, e, True
+                        if not changed:
+                            break
+            return x, arg
+        exp, log = math.exp, math.log
+        for comp, cy in zip(comps, cyc):
+            if not cy:
+                v = comp[0]
+                es = inc[v]
+                if not es:
+                    continue
+                if len(es) == 1:
+                    e = es[0]
+                    x[v] = w[e] + x[c1[e]] + x[c2[e]]
+                    continue
+                vals = [w[e] + x[c1[e]] + x[c2[e]] for e in es]
+                m = max(vals)
+                x[v] = m + log(sum(exp(t - m) for t in vals)) if m > NEG_INF else NEG_INF
+                continue
+            members = sorted(comp)
+            local = {v: k for k, v in enumerate(members)}
+            b = np.full(len(members), NEG_INF)
+            hl, cl, wi = [], [], []
+            for v in members:
+                for e in inc[v]:
+                    a, c = c1[e], c2[e]
+                    inner = a if a in local else (c if c in local else None)
+                    if inner is not None:
+                        hl.append(local[v])
+                        cl.append(local[inner])
+                        wi.append(w[e])
+                    else:
+                        b[local[v]] = np.logaddexp(b[local[v]], w[e] + x[a] + x[c])
+            sol = _solve_log(b, np.array(hl, dtype=np.int64), np.array(cl, dtype=np.int64), np.array(wi),
+                             transpose=False)
+            for v, val in zip(members, sol.tolist()):
+                x[v] = val
+        return x, arg
+
+    def n_derivations(self, root: int) -> int | float:
+        """Exact number of derivations of ``root`` (COUNT semiring in Python integers;
+        ``math.inf`` when a cycle lets it have infinitely many)."""
+        if not self.acyclic and self.cyclic:
+            return math.inf
+        return self.scalar_pass(COUNT, [])[0][root]
+
+    # -- k-best --------------------------------------------------------------------------------
+    def kbest(self, w, k: int | KBest, root: int, best=None) -> list[tuple[list[int], float]]:
+        """The ``k`` best derivations of ``root`` as ``(edges in pre-order, score)``, best
+        first (see :class:`KBest`).  ``best``: the MAX values of the nodes, if known."""
+        k = k.k if isinstance(k, KBest) else KBest(k).k
+        if k <= 0:
+            return []
+        w = w.detach().tolist() if isinstance(w, torch.Tensor) else list(np.asarray(w, dtype=np.float64).tolist())
+        if best is None:
+            best = self.scalar_pass(MAX, w)[0]
+        if not math.isfinite(best[root]):
+            return []
+        inc, c1, c2, _, _ = self._plan_scalar()
+        tie = itertools.count()
+        # Entry: (-f, tiebreak, g, open stack (tuple, top last), choices (linked list)).
+        heap = [(-best[root], next(tie), 0.0, (root,), None)]
+        out: list[tuple[list[int], float]] = []
+        while heap and len(out) < k:
+            negf, _, g, stack, choices = heapq.heappop(heap)
+            if not stack:
+                seq = []
+                while choices is not None:
+                    seq.append(choices[0])
+                    choices = choices[1]
+                seq.reverse()
+                out.append((seq, float(g)))
+                continue
+            v = stack[-1]
+            rest = stack[:-1]
+            h_rest = -negf - g - best[v]
+            for e in inc[v]:
+                a, b = c1[e], c2[e]
+                g2 = g + w[e]
+                f2 = g2 + h_rest + best[a] + best[b]
+                if f2 > NEG_INF:
+                    new = rest + tuple(x for x in (b, a) if x > 0)
+                    heapq.heappush(heap, (-f2, next(tie), g2, new, (e, choices)))
+        return out
+
+    # -- sampling ------------------------------------------------------------------------------
+    def _choice_logits(self, w: np.ndarray, ins: np.ndarray) -> np.ndarray:
+        """(E,) log p(edge | its head) in the posterior (input order)."""
+        head = self._head_input()
+        c1 = np.asarray(self._c1_in, dtype=np.int64)
+        c2 = np.asarray(self._c2_in, dtype=np.int64)
+        with np.errstate(invalid="ignore"):
+            lg = w + ins[c1] + ins[c2] - ins[head]
+        return np.where(np.isnan(lg), NEG_INF, lg)
+
+    def sample(self, w, n: int, generator: torch.Generator | None = None, root: int | None = None) -> torch.Tensor:
+        """``n`` exact posterior derivations of ``root`` (acyclic graphs), drawn top-down level
+        by level, all samples at once: the LOG forward pass, then each used node picks an
+        incoming edge with probability ``w_e · inside(children) / inside(node)`` by inverse CDF
+        from ``generator``.
+
+        Returns an ``(n, n_nodes)`` long tensor: the edge (input order) chosen at each node
+        used by the sample, ``-1`` at unused nodes."""
+        if self.cyclic:
+            raise ConfigError("Hypergraph.sample needs an acyclic hypergraph (use chooser() for cycles)")
+        root = int(self.roots[0]) if root is None else int(root)
+        wn = w.detach().numpy() if isinstance(w, torch.Tensor) else np.asarray(w, dtype=np.float64)
+        ins = self._inside_vec(wn)
+        if not math.isfinite(ins[root]):
+            raise InfeasibleError("the hypergraph's root has no derivation of positive weight")
+        self._compile()
+        plan = self._sample_plan(wn, ins)
+        choice = torch.full((n, self.n_nodes), -1, dtype=torch.long)
+        used = torch.zeros(n, self.n_nodes, dtype=torch.bool)
+        used[:, root] = True
+        c1 = torch.from_numpy(self.c1)
+        c2 = torch.from_numpy(self.c2)
+        perm = torch.from_numpy(self.permutation)
+        for heads, cum, start, lo, hi in reversed(plan):
+            rows, cols = torch.nonzero(used[:, heads], as_tuple=True)
+            if not rows.numel():
+                continue
+            u = torch.rand(rows.shape[0], dtype=DTYPE, generator=generator)
+            # inverse CDF inside each head's run of the level's cumulative probabilities
+            key = u + cols.to(DTYPE)
+            pos = torch.searchsorted(cum, key, right=True) + start
+            e = torch.minimum(torch.maximum(pos, lo[cols]), hi[cols] - 1)
+            v = heads[cols]
+            choice[rows, v] = perm[e]
+            a, b = c1[e], c2[e]
+            used[rows, a] = True
+            used[rows, b] = True
+        return choice
+
+    def _sample_plan(self, wn, ins):
+        """Per level (top-down use): heads, the cumulative conditional edge probabilities with
+        head ``r`` of the level offset by ``r`` (so one searchsorted serves the level), and each
+        head's edge range (compiled order)."""
+        lg = self._to_compiled(self._choice_logits(wn, ins))
+        plan = []
+        for L in self.levels:
+            a, b = L.edges.start, L.edges.stop
+            if b == a:
+                continue
+            n_h = L.heads.shape[0]
+            counts = np.diff(np.append(L.starts, b - a))
+            grp = np.repeat(np.arange(n_h), counts)
+            p = np.exp(lg[a:b])
+            tot = np.add.reduceat(p, L.starts)
+            cum = np.cumsum(p) - np.repeat(np.cumsum(tot) - tot, counts)
+            cum = cum / np.repeat(np.where(tot > 0, tot, 1.0), counts) + grp
+            lo = torch.from_numpy(a + L.starts)
+            hi = torch.from_numpy(a + L.starts + counts)
+            plan.append((torch.from_numpy(L.heads), torch.from_numpy(cum), a, lo, hi))
+        return plan
+
+    def chooser(self, w, generator: torch.Generator | None = None, ins=None):
+        """A function ``node -> edge`` (input order) drawing a fresh posterior choice at every
+        call (one visit of a node in a derivation): top-down sampling for any hypergraph, unit
+        cycles included.  Uniforms come from ``generator`` in chunks."""
+        wl = w.detach().tolist() if isinstance(w, torch.Tensor) else list(np.asarray(w, dtype=np.float64).tolist())
+        if ins is None:
+            ins = self.scalar_pass(LOG, wl)[0] if self.scalar else self._inside_vec(np.asarray(wl)).tolist()
+        inc, c1, c2, _, _ = self._plan_scalar()
+        table: dict[int, tuple] = {}
+        buf: list[float] = []
+        exp = math.exp
+
+        def uniform():
+            if not buf:
+                buf.extend(reversed(torch.rand(4096, generator=generator, dtype=DTYPE).tolist()))
+            return buf.pop()
+
+        def choose(v):
+            t = table.get(v)
+            if t is None:
+                es = inc[v]
+                cum = np.cumsum([exp(wl[e] + ins[c1[e]] + ins[c2[e]] - ins[v]) for e in es])
+                t = table[v] = (es, cum / cum[-1])
+            es, cum = t
+            if len(es) == 1:
+                return es[0]
+            return es[min(int(np.searchsorted(cum, uniform(), side="right")), len(es) - 1)]
+
+        return choose
+
+
+def _bellman_ford(x, bp, hl, cl, we, es):
+    """Max-plus closure of a cyclic component (a cycle never helps: its weight is < 0)."""
+    x = np.array(x, dtype=np.float64)
+    bp = np.array(bp, dtype=np.int64)
+    for _ in range(len(x)):
+        changed = False
+        for h, c, wt, e in zip(hl.tolist(), cl.tolist(), np.asarray(we).tolist(), es.tolist()):
+            cand = wt + x[c]
+            if cand > x[h]:
+                x[h], bp[h], changed = cand, e, True
+        if not changed:
+            break
+    return x, bp
 
 
 def _solve_log(b_log: np.ndarray, hl, cl, w_log, *, transpose: bool) -> np.ndarray:
@@ -344,11 +981,9 @@ def _solve_log(b_log: np.ndarray, hl, cl, w_log, *, transpose: bool) -> np.ndarr
     try:
         x = np.linalg.solve(A, b)
     except np.linalg.LinAlgError:
-        raise GrammarError("a cycle of unit productions has probability one; "
-                           "the grammar never finishes a derivation through it") from None
+        raise GrammarError(_CYCLE_ONE) from None
     if not np.all(np.isfinite(x)) or np.any(x < -1e-12 * np.max(np.abs(x))):
-        raise GrammarError("a cycle of unit productions has probability one; "
-                           "the grammar never finishes a derivation through it")
+        raise GrammarError(_CYCLE_ONE)
     with np.errstate(divide="ignore"):
         return np.log(np.maximum(x, 0.0)) + top
 
