@@ -28,9 +28,18 @@ tensor from terminal strings and :meth:`SentenceDistribution.decode` turns one b
 
 ``event_shape`` is ``(max_length,)``: :meth:`sample` always returns exactly ``max_length``
 columns, so that samples of different draws stack (``Predictive`` stacks the values of its
-draws).  A draw whose sentence would be longer than ``max_length`` raises
-:class:`~pgm.errors.RecursionLimitError` (the sampler's length guard) instead of returning a
-wrong value: raise ``max_length`` for grammars with long sentences.
+draws).  A draw whose sentence would be longer than ``max_length`` terminals (or whose tree
+would be deeper than ``max_depth``) is never cut short: by default (``on_limit="mark"``) its row
+is all ``-1``, the empty sentence, which no grammar derives (there are no ε-productions), so it
+cannot be mistaken for a sentence; ``log_prob`` rejects it (or gives ``-inf``, see below).  So
+``sample`` draws exactly from the sentence distribution with every sentence longer than
+``max_length`` — and, for an inconsistent grammar (e.g. ``S -> S S`` with probability above
+1/2), the mass of the infinite trees — lumped into that one marker outcome.  ``on_limit="raise"``
+raises :class:`~pgm.errors.RecursionLimitError` instead.  Marking is the default because Pyro
+samples from the prior where one does not expect it: ``Predictive`` first runs the model once
+with every latent drawn from the prior (to learn the shapes), and a Dirichlet prior on a
+recursive production puts positive mass on grammars whose trees are infinite with positive
+probability.
 
 Support and validation
 ----------------------
@@ -151,6 +160,9 @@ class SentenceDistribution(TorchDistribution):
         max_length: the width of sampled values (``event_shape == (max_length,)``) and the
             sampler's length guard.
         max_depth: the sampler's depth guard (see :func:`pgm.compiled.sample`).
+        on_limit: what :meth:`sample` does with a draw beyond the guards: ``"mark"`` (default)
+            returns the all ``-1`` row, ``"raise"`` raises
+            :class:`~pgm.errors.RecursionLimitError` (see the module docstring).
         generator: a ``torch.Generator`` used by :meth:`sample` (default: torch's global
             generator, which ``pyro.set_rng_seed`` seeds).
         validate_args: see the module docstring (``log_prob`` of a string with no parse tree
@@ -174,12 +186,15 @@ class SentenceDistribution(TorchDistribution):
     has_enumerate_support = False
 
     def __init__(self, grammar: Grammar, probs=None, *, max_length: int = DEFAULT_SENTENCE_LENGTH,
-                 max_depth: int = DEFAULT_MAX_DEPTH, generator: torch.Generator | None = None,
-                 validate_args=None):
+                 max_depth: int = DEFAULT_MAX_DEPTH, on_limit: str = "mark",
+                 generator: torch.Generator | None = None, validate_args=None):
         if not isinstance(grammar, Grammar):
             raise DataError(f"grammar must be a pgm.Grammar, got {type(grammar).__name__}")
         if int(max_length) < 1 or int(max_depth) < 1:
             raise DataError("max_length and max_depth must be at least 1")
+        if on_limit not in ("mark", "raise"):
+            raise DataError(f"on_limit must be 'mark' or 'raise', not {on_limit!r}")
+        self.on_limit = on_limit
         self.grammar = grammar
         self.probs = _check_probs(grammar, probs)
         self.max_length = int(max_length)
@@ -200,6 +215,7 @@ class SentenceDistribution(TorchDistribution):
         new.probs = self.probs if self.probs.dim() == 1 else self.probs.expand(batch_shape + self.probs.shape[-1:])
         new.max_length = self.max_length
         new.max_depth = self.max_depth
+        new.on_limit = self.on_limit
         new.generator = self.generator
         super(SentenceDistribution, new).__init__(batch_shape, self.event_shape, validate_args=False)
         new._validate_args = self._validate_args
@@ -290,25 +306,29 @@ class SentenceDistribution(TorchDistribution):
     # -- sampling ---------------------------------------------------------------------------
     def sample(self, sample_shape=torch.Size(), generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw sentences: a LongTensor ``sample_shape + batch_shape + (max_length,)`` padded
-        with ``-1``.  ``generator`` (or the one given at construction) makes draws
-        reproducible."""
+        with ``-1`` (a row of ``-1`` only: a draw beyond the guards, see ``on_limit``).
+        ``generator`` (or the one given at construction) makes draws reproducible."""
         shape = torch.Size(sample_shape) + self.batch_shape
         n = shape.numel()
         probs = self.probs.detach()
         if probs.dim() > 1:
             probs = probs.expand(shape + probs.shape[-1:]).reshape(n, probs.shape[-1])
+        mark = self.on_limit == "mark"
         try:
             batch = compiled_sample(self.grammar, n, probs=probs,
                                     generator=generator if generator is not None else self.generator,
-                                    max_depth=self.max_depth, max_length=self.max_length)
+                                    max_depth=self.max_depth, max_length=self.max_length,
+                                    on_limit="truncate" if mark else "raise")
         except RecursionLimitError as exc:
             raise RecursionLimitError(
                 f"a sampled sentence exceeded SentenceDistribution's guard ({exc}); sentences are "
                 f"at most max_length={self.max_length} terminals (the width of a sample): "
-                f"pass a larger max_length (or max_depth)") from None
+                f"pass a larger max_length (or max_depth), or on_limit='mark'") from None
         out = torch.full((n, self.max_length), PAD, dtype=torch.long)
-        w = batch.sentences.shape[1]
-        out[:, :w] = batch.sentences
+        w = min(batch.sentences.shape[1], self.max_length)
+        out[:, :w] = batch.sentences[:, :w]
+        if mark:
+            out[batch.truncated] = PAD
         return out.reshape(shape + (self.max_length,))
 
     def __repr__(self) -> str:
@@ -388,10 +408,4 @@ def _log_likelihoods(corpus, log_probs: torch.Tensor) -> torch.Tensor:
     """(S,) log-likelihood of each distinct sentence of ``corpus`` (differentiable)."""
     if not corpus.sentences:
         return torch.zeros(0, dtype=torch.float64)
-    out = corpus.log_likelihoods(log_probs)
-    if not torch.is_tensor(out):  # pragma: no cover - only before the torch semiring core lands
-        if log_probs.requires_grad:
-            raise NotImplementedError("a differentiable log_prob needs the torch semiring core "
-                                      "(pgm.parse.CompiledCorpus.log_likelihoods on torch tensors)")
-        out = torch.as_tensor(out, dtype=torch.float64)
-    return out
+    return corpus.log_likelihoods(log_probs)
