@@ -32,7 +32,7 @@ def main():
     args = parse_args(__doc__)
     from pgm.inference.induction import BeamSearch
     from pgm.models.grammar_prior import make_prior
-    from pgm.cli.induce import load_induction_task
+    from pgm.sim.tasks import load_induction_task
     from pgm.progress import set_progress
 
     set_progress(False)
@@ -59,8 +59,8 @@ def main():
                           log_posterior_mh=res.map.log_posterior, seconds_beam=t_beam, seconds_mh=t_full,
                           mh_steps_per_second=full / t_full, within_time_budget=t_full < limit,
                           time_budget_s=limit))
-    # the toolbox task default: MH started from the beam-search grammar (pgm.cli.induce.induce)
-    from pgm.cli.induce import induce
+    # the toolbox task default: MH started from the beam-search grammar (pgm.inference.tasks.induce)
+    from pgm.inference.tasks import induce
 
     task = load_induction_task("toolbox", seed=0)
     t1 = time.perf_counter()

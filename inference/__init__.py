@@ -17,6 +17,13 @@ _EXPORTS = {
     "NPG": "pgm.inference.npg",
     "Reinforce": "pgm.inference.npg",
     "curriculum": "pgm.inference.npg",
+    # running a task end to end (the library side of pgm segment / induce / learn)
+    "segment": "pgm.inference.tasks",
+    "induce": "pgm.inference.tasks",
+    "learn": "pgm.inference.tasks",
+    "posterior_traces": "pgm.inference.tasks",
+    "recover_probabilities": "pgm.inference.tasks",
+    "sample_trees": "pgm.inference.tasks",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

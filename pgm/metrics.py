@@ -13,6 +13,11 @@ starts.  The functions here are plain numbers-in, numbers-out: they do not fit a
   labels via :func:`sample_labels`).
 * :func:`leave_one_out` — the generic leave-one-out loop of §3.4.1 (the model-specific fitting
   and scoring are passed in; ``inference.probs`` provides them for ProbS libraries).
+* :func:`ground_truth_scores` — boundary precision/recall/F1 and ARI of a fitted segmentation
+  against a task's ground truth (what ``pgm segment --task`` reports).
+* :func:`promp_scores` — how well one ProMP describes its demonstrations: coverage by mean ± 2
+  standard deviations and leave-one-out log-likelihoods forwards and reversed (eq. 2.5); the one
+  function here that fits (a ProMP per held-out demonstration).
 """
 
 from __future__ import annotations
@@ -143,3 +148,68 @@ def leave_one_out(n: int, fit: Callable[[list[int]], object], score: Callable[[o
         model = fit([j for j in range(n) if j != i])
         total += float(score(model, i))
     return total / n
+
+
+def ground_truth_scores(result, task, tolerance: float | None = None) -> dict:
+    """Scores of a segmentation result against a task's ground truth.
+
+    ``result`` provides ``segmentations`` (per demo a list of ``(start, end, k)``) and
+    ``boundaries()`` (per demo the interior starts), e.g. a ProbS result; ``task`` provides
+    ``demos``, ``true_boundaries`` (per demo the interior true transition indices, or ``None``),
+    ``true_labels`` (per demo the names of its true segments, or ``None``) and ``tolerance``, e.g. a
+    :class:`pgm.sim.tasks.SegmentationTask`.  Returns ``{}`` without ground truth, else
+    ``boundary_f1``, ``boundary_precision``, ``boundary_recall``, ``boundary_tolerance`` (samples;
+    default the task's) and, with true labels, ``ari``: the adjusted Rand index of the per-sample
+    labels (true segment names against fitted primitive indices).
+    """
+    out = {}
+    if task is None or task.true_boundaries is None:
+        return out
+    if tolerance is None:
+        tolerance = task.tolerance
+    sc = boundary_scores(result.boundaries(), [[int(v) for v in b] for b in task.true_boundaries], tolerance)
+    out.update(boundary_f1=sc["f1"], boundary_precision=sc["precision"], boundary_recall=sc["recall"],
+               boundary_tolerance=tolerance)
+    if task.true_labels is not None:
+        truth, pred = [], []
+        for seg, x, b, lab in zip(result.segmentations, task.demos, task.true_boundaries, task.true_labels):
+            T = x.shape[0]
+            edges = [0] + [int(v) for v in b] + [T]
+            if len(lab) != len(edges) - 1:
+                raise DataError(f"{len(lab)} true labels for {len(edges) - 1} true segments")
+            for i, name in enumerate(lab):
+                truth += [name] * (edges[i + 1] - edges[i])
+            pred += sample_labels(seg, T).tolist()
+        out["ari"] = adjusted_rand_index(truth, pred)
+    return out
+
+
+def promp_scores(demos: Sequence[torch.Tensor], promp, n_basis: int) -> dict:
+    """How well ``promp`` (fitted to ``demos``, all of one length T) describes them.
+
+    ``coverage_2std``: the fraction of samples (over all demonstrations) at which every DoF lies
+    inside mean ± 2 std; ``loo_loglik_per_sample`` / ``..._reversed``: the mean over held-out demonstrations
+    of log p(τ_i | ProMP fitted to the others, ``n_basis`` basis functions) / T, for τ_i and for τ_i
+    played backwards (eq. 2.5); ``loo_forward_beats_reverse``: in how many of them forwards scores
+    higher, as ``"k/n"``.
+    """
+    from .promp import ProMP
+
+    if len(demos) < 2:
+        raise DataError("promp_scores needs at least two demonstrations")
+    T = demos[0].shape[0]
+    if any(d.shape[0] != T for d in demos):
+        raise DataError("promp_scores needs demonstrations of one length")
+    mean, std = promp.mean(T), promp.std(T)
+    inside = ((torch.stack(list(demos)) - mean).abs() <= 2 * std).all(-1).double().mean()
+    fwd, rev = [], []
+    for i in range(len(demos)):
+        held_out = ProMP.fit(list(demos[:i]) + list(demos[i + 1:]), n_basis=n_basis)
+        fwd.append(float(held_out.log_prob(demos[i])) / T)
+        rev.append(float(held_out.log_prob(demos[i].flip(0))) / T)
+    return {
+        "coverage_2std": round(float(inside), 4),
+        "loo_loglik_per_sample": round(sum(fwd) / len(fwd), 3),
+        "loo_loglik_per_sample_reversed": round(sum(rev) / len(rev), 3),
+        "loo_forward_beats_reverse": f"{sum(f > r for f, r in zip(fwd, rev))}/{len(fwd)}",
+    }

@@ -55,6 +55,22 @@ def add_output_options(parser: argparse.ArgumentParser, *, seed: bool = True, pl
         parser.add_argument("--plot", metavar="P.png", default=None, help="write a figure to this PNG file")
 
 
+def add_task_argument(parser, kind: str, *, required: bool = False, help: str = "built-in task"):
+    """``--task NAME`` with the names of the registry's tasks of ``kind`` (:mod:`pgm.sim.tasks`)
+    as its choices; an unknown name is reported with the registry's message."""
+    from pgm.sim import tasks
+
+    def task_name(text: str) -> str:
+        try:
+            return tasks.get(text, kind).name
+        except PgmError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    names = tasks.names(kind)
+    parser.add_argument("--task", required=required, type=task_name, choices=names,
+                        help=f"{help}: {', '.join(names)}")
+
+
 def _import_optional(name: str):
     try:
         return importlib.import_module(name)

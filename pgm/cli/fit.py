@@ -13,8 +13,6 @@ draws the log-likelihood per EM iteration.  A sequence the grammar cannot produc
 
 from __future__ import annotations
 
-import math
-
 from . import add_output_options
 
 
@@ -31,26 +29,18 @@ def register(sub):
 
 
 def run(args) -> dict:
-    from pgm.inference.inside_outside import InsideOutside
+    from pgm.inference.tasks import reestimate
 
-    from ..errors import ConfigError, InfeasibleError
     from ..io import load_grammar, load_sequences
-    from ..parse import compile_forests
 
     if args.iterations < 0:
+        from ..errors import ConfigError
+
         raise ConfigError(f"--iterations must be >= 0, got {args.iterations}")
     grammar = load_grammar(args.grammar)
     seqs = load_sequences(args.sequences)
-    for s in seqs:
-        grammar.check_sentence(s)
-    res = InsideOutside(max_iterations=args.iterations, tol=args.tol, pseudocount=args.pseudocount,
-                        show_progress=True).fit(grammar, seqs)
-    if not math.isfinite(res.log_likelihood):
-        corpus = compile_forests(grammar, seqs)
-        bad = [" ".join(s) for s, ok in zip(corpus.sentences, corpus.parsable) if not ok]
-        if bad:
-            raise InfeasibleError(f"the grammar cannot produce {len(bad)} sequence(s), e.g. {bad[0]!r}")
-        raise InfeasibleError("the sequences have probability zero under the grammar")
+    res = reestimate(grammar, seqs, max_iterations=args.iterations, tol=args.tol,
+                     pseudocount=args.pseudocount)
     out = {"grammar": res.grammar.to_text(), "log_likelihood": res.log_likelihood,
            "history": res.history, "iterations": res.iterations, "converged": res.converged,
            "n_sequences": len(seqs)}

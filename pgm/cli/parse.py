@@ -15,6 +15,7 @@ grammar stage of ``pgm demo`` (sample from a thesis grammar, parse, re-estimate)
 from __future__ import annotations
 
 import math
+
 from . import add_output_options
 
 
@@ -96,42 +97,32 @@ def demo_stage(ctx) -> dict:
     Figures: ``parsing-tree.png`` (the Viterbi tree of a GR 4.7 sentence, like Figure 4.7) and
     ``parsing-em.png`` (log-likelihood per EM iteration from a uniform start).
     """
+    import random
+
     import torch
 
-    from pgm.inference.inside_outside import InsideOutside
+    from pgm.inference.tasks import recover_probabilities
     from pgm.models.anbn import GRAMMAR_TEXT as GR51_TEXT  # GR 5.1, c-productions as in THESIS-NOTES
     from pgm.sim.demos import TICTACTOE_GRAMMAR as GR47_TEXT
 
-    from ..compiled import sample
     from ..grammar import Grammar
-    from ..parse import earley, log_probability
+    from ..parse import earley
     from ..treeplot import plot_em_history, plot_tree
 
-    import random
-
-    results = {}
+    results, fits, refs = {}, {}, {}
     n = 300 if ctx.quick else 2000
     gen = torch.Generator().manual_seed(ctx.seed)
     rng = random.Random(ctx.seed)
-    fits, refs = {}, {}
     for name, text in (("GR 4.7", GR47_TEXT), ("GR 5.1", GR51_TEXT), ("ambiguous", AMBIGUOUS_TEXT)):
-        truth = Grammar.from_text(text)
-        batch = sample(truth, n, generator=gen, max_length=40, on_limit="truncate")
-        sents = [batch.sentence(i) for i in range(n) if not bool(batch.truncated[i])]
-        # start EM from random probabilities (the truth is never used by the fit)
-        start = truth.with_probs([0.2 + rng.random() for _ in truth.productions], normalize=True)
-        res = InsideOutside(max_iterations=100 if ctx.quick else 300, tol=1e-10).fit(start, sents)
-        err = max(abs(a.prob - b.prob) for a, b in zip(res.grammar.productions, truth.productions))
-        ll_true = float(log_probability(truth, sents).sum())
+        res, sents, err, refs[name] = recover_probabilities(Grammar.from_text(text), n, generator=gen, rng=rng,
+                                                            max_iterations=100 if ctx.quick else 300)
         fits[name] = res
-        refs[name] = ll_true
         results[f"{name}: max |p_fit - p_true| ({len(sents)} samples)"] = round(err, 4)
-        results[f"{name}: log-likelihood fit / true"] = [round(res.log_likelihood, 3), round(ll_true, 3)]
+        results[f"{name}: log-likelihood fit / true"] = [round(res.log_likelihood, 3), round(refs[name], 3)]
         results[f"{name}: EM iterations"] = res.iterations
     g47 = Grammar.from_text(GR47_TEXT)
-    words = "pick_far close place_left open home".split()
-    forest = earley(g47, words)
-    tree, lp = forest.viterbi()
+    forest = earley(g47, "pick_far close place_left open home".split())
+    tree, _ = forest.viterbi()
     results["P(pick_far close place_left open home | GR 4.7) (thesis 0.282)"] = round(math.exp(forest.log_inside()), 6)
     plot_tree(tree, g47, path=ctx.path("parsing-tree.png"), title="GR 4.7: Viterbi parse")
     plot_em_history({k: r.history for k, r in fits.items()}, path=ctx.path("parsing-em.png"), reference=refs)

@@ -7,7 +7,8 @@ JSON (``--json``)::
 
 Without ``--json`` one sentence per line.  ``--method compiled`` (default) uses the vectorised
 sampler :func:`pgm.compiled.sample`; ``--method pyro`` traces the Pyro program
-:func:`models.grammar_program` once per tree (the definition; slower).  A grammar whose trees
+:func:`pgm.models.grammar_program` once per tree (the definition; slower); both through
+:func:`pgm.inference.tasks.sample_trees`.  A grammar whose trees
 exceed ``--max-depth`` / ``--max-length`` is an error (exit 2) naming the limit.
 """
 
@@ -33,39 +34,6 @@ def register(sub):
     return p
 
 
-def draw(grammar, n: int, seed: int, method: str = "compiled", max_depth=None, max_length=None) -> list[dict]:
-    """``n`` samples as ``{"sentence", "tree", "log_probability"}`` dicts (the CLI's payload)."""
-    import torch
-
-    from ..compiled import DEFAULT_MAX_DEPTH, DEFAULT_MAX_LENGTH, sample
-
-    max_depth = DEFAULT_MAX_DEPTH if max_depth is None else max_depth
-    max_length = DEFAULT_MAX_LENGTH if max_length is None else max_length
-    if method == "compiled":
-        batch = sample(grammar, n, generator=torch.Generator().manual_seed(seed),
-                       max_depth=max_depth, max_length=max_length)
-        sentences = batch.sentences_as_tuples()
-        logp = batch.log_prob.tolist()
-        return [{"sentence": list(sentences[i]), "tree": str(batch.tree(i)), "log_probability": logp[i]}
-                for i in range(n)]
-    import pyro
-    from pyro import poutine
-
-    from pgm.models.program import grammar_program
-
-    from ..progress import progress
-
-    pyro.set_rng_seed(seed)
-    program = grammar_program(grammar, max_depth=max_depth, max_length=max_length)
-    out = []
-    for _ in progress(range(n), total=n, desc="sampling"):
-        trace = poutine.trace(program).get_trace()
-        tree = trace.nodes["_RETURN"]["value"]
-        out.append({"sentence": list(tree.leaves()), "tree": str(tree),
-                    "log_probability": float(trace.log_prob_sum())})
-    return out
-
-
 def run(args) -> dict:
     from ..errors import ConfigError
     from ..io import load_grammar
@@ -76,9 +44,11 @@ def run(args) -> dict:
         raise ConfigError("--max-depth and --max-length must be at least 1")
     from ..errors import RecursionLimitError
 
+    from pgm.inference.tasks import sample_trees
+
     grammar = load_grammar(args.grammar)
     try:
-        samples = draw(grammar, args.n, args.seed, args.method, args.max_depth, args.max_length)
+        samples = sample_trees(grammar, args.n, args.seed, args.method, args.max_depth, args.max_length)
     except RecursionLimitError:
         raise RecursionLimitError(
             f"a sampled tree exceeded --max-depth {args.max_depth} or --max-length {args.max_length} "

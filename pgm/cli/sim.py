@@ -8,18 +8,15 @@
 collision), ``n_collisions``, ``margin`` (m), ``distances`` (9×9 m), ``method``, ``n_steps``,
 ``pybullet_checks``, ``cached``.  ``demos`` writes the .npz format of DESIGN.md (``demo_000``, ...)
 plus ``boundaries_000``, ... (true interior boundaries), ``labels_json`` (a JSON string: one list
-of primitive names per demo), ``dof_names_json`` and ``dt``; it prints ``task``, ``out``,
+of primitive names per demo), ``dof_names_json`` and ``dt`` (:func:`pgm.sim.tasks.save_task_npz`;
+the tasks are the registry's of kind ``demos``); it prints ``task``, ``out``,
 ``n_demos``, ``lengths``, ``n_dof``, ``labels``.  This module also provides the simulation stage
 of ``pgm demo``.
 """
 
 from __future__ import annotations
 
-import json
-
-from . import add_output_options
-
-DEMO_TASKS = ("tictactoe", "toolbox", "table-tennis")
+from . import add_output_options, add_task_argument
 
 
 def register(sub):
@@ -45,7 +42,7 @@ def register(sub):
     c.set_defaults(run=run_collision_map, human=human_collision_map)
 
     d = actions.add_parser("demos", help="generate demonstrations with ground truth to an .npz file")
-    d.add_argument("--task", required=True, metavar="NAME", help=", ".join(DEMO_TASKS))
+    add_task_argument(d, "demos", required=True, help="demonstration task")
     d.add_argument("--out", required=True, metavar="F.npz")
     d.add_argument("-n", type=int, default=None, metavar="N", help="number of demonstrations (default per task)")
     add_output_options(d, seed=True)
@@ -81,36 +78,9 @@ def human_collision_map(res: dict) -> str:
     return f"{res['n_collisions']}/81 pairs collide (margin {res['margin']} m; X = collision, columns = right field)\n" + "\n".join(rows)
 
 
-def load_demo_task(name: str, seed: int, n=None):
-    """A demonstration task by name: ``tictactoe``/``toolbox`` (:func:`sim.demos.make_demos`) or
-    ``table-tennis`` (:func:`sim.table_tennis.make_task`)."""
-    from ..errors import ConfigError
-
-    if name in ("tictactoe", "toolbox"):
-        from pgm.sim.demos import make_demos
-
-        return make_demos(name, seed=seed, n=n)
-    if name == "table-tennis":
-        from pgm.sim.table_tennis import make_task
-
-        return make_task(seed=seed) if n is None else make_task(seed=seed, n_demos=n)
-    raise ConfigError(f"unknown demonstration task {name!r} (known: {', '.join(DEMO_TASKS)})")
-
-
-def save_task_npz(task, path) -> None:
-    """Write a task's demonstrations with their ground truth (see the module docstring)."""
-    import numpy as np
-
-    from ..io import save_demos
-
-    extra = {f"boundaries_{i:03d}": b.numpy() for i, b in enumerate(task.true_boundaries)}
-    extra["labels_json"] = np.array(json.dumps(task.true_labels))
-    extra["dof_names_json"] = np.array(json.dumps(list(task.dof_names)))
-    extra["dt"] = np.array(task.dt)
-    save_demos(path, task.demos, **extra)
-
-
 def run_demos(args) -> dict:
+    from pgm.sim.tasks import load_demo_task, save_task_npz
+
     task = load_demo_task(args.task, args.seed, args.n)
     save_task_npz(task, args.out)
     return {"task": task.name, "out": args.out, "n_demos": len(task.demos),
@@ -123,10 +93,11 @@ def demo_stage(ctx) -> dict:
     scenes (tic-tac-toe table, bimanual cleaning cell) and the cleaning collision map."""
     import torch
 
-    from pgm.sim import collision, demos, render
+    from pgm.sim import collision, render
+    from pgm.sim.tasks import load_demo_task, save_task_npz
 
     quick = ctx.quick
-    task = demos.make_demos("tictactoe", seed=ctx.seed, n=4 if quick else None)
+    task = load_demo_task("tictactoe", seed=ctx.seed, n=4 if quick else None)
     ctx.shared["tictactoe_demos"] = task
     save_task_npz(task, ctx.path("sim/tictactoe_demos.npz"))
     size = (320, 240) if quick else (640, 480)

@@ -173,7 +173,7 @@ def test_beam_search_improves_on_the_least_general_grammar():
 # --- the thesis' tasks on the simulated demonstrations --------------------------------------
 @functools.lru_cache(maxsize=None)
 def _task(name):
-    from pgm.cli.induce import load_induction_task
+    from pgm.sim.tasks import load_induction_task
 
     return load_induction_task(name, seed=0)
 
@@ -200,7 +200,7 @@ def tictactoe_outcome(res, task):
 
 @pytest.mark.slow
 def test_tictactoe_finds_gr47_or_an_equal_fit_smaller_grammar_in_most_seeds():
-    from pgm.cli.induce import induce
+    from pgm.inference.tasks import induce
 
     task = _task("tictactoe")
     assert len(task.sequences) == 15 and len(set(task.sequences)) == 4
@@ -259,7 +259,7 @@ def test_toolbox_abstracts_both_turns_and_beats_gr48():
     reports a grammar in which nonterminals produce exactly the full board turn and the full
     screw turn, with a MAP posterior at least GR 4.8's (measured: both turns in 5 of 6 seeds, seeds
     0-5; seed 3 keeps only the board turn)."""
-    from pgm.cli.induce import induce
+    from pgm.inference.tasks import induce
 
     task = _task("toolbox")
     assert len(task.sequences) == 3 and all(len(s) == 40 for s in task.sequences)

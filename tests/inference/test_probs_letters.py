@@ -8,7 +8,7 @@ import torch
 
 from pgm.inference.probs import ProbS, leave_one_out_log_likelihood
 from pgm.cli import main
-from pgm.cli.segment import ground_truth_scores
+from pgm.metrics import ground_truth_scores
 from pgm.metrics import adjusted_rand_index, boundary_f1, sample_labels
 from pgm.segments import SegmentGraph
 from pgm.sim.letters import WORDS

@@ -1,0 +1,273 @@
+"""Figures of the thesis' results, drawn from result objects and written as PNG files.
+
+Every function draws on its own :class:`matplotlib.figure.Figure` (no pyplot, so no global
+backend is chosen or changed: safe under Agg, in notebooks and in servers) and writes the file
+atomically through :func:`pgm.io.atomic_write_bytes` (the format follows the file suffix, PNG by
+default).
+
+* :func:`plot_segmentation` — demonstrations coloured by primitive and each primitive's mean ± 2
+  standard deviations (Figures 3.8–3.12).
+* :func:`plot_segmentation_history` — active transitions, K and the log-likelihood per iteration
+  of several segmentation runs.
+* :func:`plot_induction` — normalised posteriors of the grammars an MH chain traversed under the
+  four priors, and the reported grammar (Figures 4.6 / 4.9).
+* :func:`plot_learning` — learning curves, mean ± 2 std over trials (Figures 5.2, 5.6, 5.9).
+* :func:`plot_promp_shapes` — ProMPs fitted to handwriting shapes: demonstrations, samples, a
+  via-point and the mean ± 2 std band.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import torch
+
+from .io import atomic_write_bytes
+
+
+def _figure(**kwargs):
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
+def _colours(n: int):
+    import matplotlib
+
+    return matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+
+
+def save_figure(fig, path, dpi: int = 90) -> None:
+    """Write ``fig`` to ``path`` atomically (format from the suffix, PNG without one)."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, dpi=dpi)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def plot_segmentation(demos, result, path, *, dof_names=(), n_demos: int = 4, title: str | None = None) -> None:
+    """The first ``n_demos`` demonstrations coloured by primitive (2-D demonstrations as paths,
+    others as the first three DoFs over time) and every primitive of ``result.library`` as mean ±
+    2 std over the phase (Figures 3.8–3.12).  ``result`` provides ``library`` and
+    ``segmentations`` (e.g. a ProbS result); ``dof_names`` is accepted for callers that know them
+    and not drawn."""
+    lib = result.library
+    K = len(lib)
+    D = lib.n_dof
+    colours = _colours(K)
+    nd = min(n_demos, len(demos))
+    ncols = max(nd, min(K, 6))
+    krows = -(-K // ncols)
+    fig = _figure(figsize=(3.2 * ncols, 2.8 * (1 + krows)))
+    axes = fig.subplots(1 + krows, ncols, squeeze=False)
+    dims = list(range(min(D, 3)))
+    for i in range(ncols):
+        ax = axes[0, i]
+        if i >= nd:
+            ax.axis("off")
+            continue
+        x = demos[i]
+        for s, e, k in result.segmentations[i]:
+            e2 = min(e + 1, x.shape[0])
+            if D == 2:
+                ax.plot(x[s:e2, 0], x[s:e2, 1], color=colours(k % colours.N), lw=2)
+            else:
+                for d in dims:
+                    ax.plot(range(s, e2), x[s:e2, d], color=colours(k % colours.N), lw=1.5)
+            if s > 0:
+                ax.plot(*(x[s, :2] if D == 2 else (s, x[s, 0])), "k|" if D != 2 else "k.", ms=8)
+        ax.set_title(f"demo {i}: {len(result.segmentations[i])} segments", fontsize=9)
+        if D == 2:
+            ax.set_aspect("equal", adjustable="datalim")
+    z = torch.linspace(0, 1, 100, dtype=torch.float64)
+    for k in range(krows * ncols):
+        ax = axes[1 + k // ncols, k % ncols]
+        if k >= K:
+            ax.axis("off")
+            continue
+        p = lib[k]
+        m = p.mean_at(z)
+        sd = p.cov_at(z).diagonal(dim1=-2, dim2=-1).sqrt()
+        c = colours(k % colours.N)
+        if D == 2:
+            ax.plot(m[:, 0], m[:, 1], color=c, lw=2)
+            ax.fill_betweenx(m[:, 1], m[:, 0] - 2 * sd[:, 0], m[:, 0] + 2 * sd[:, 0], color=c, alpha=0.2)
+            ax.fill_between(m[:, 0], m[:, 1] - 2 * sd[:, 1], m[:, 1] + 2 * sd[:, 1], color=c, alpha=0.2)
+            ax.plot(m[0, 0], m[0, 1], "ko", ms=3)
+            ax.set_aspect("equal", adjustable="datalim")
+        else:
+            for d in dims:
+                ax.plot(z, m[:, d], color=c, lw=1.5)
+                ax.fill_between(z, m[:, d] - 2 * sd[:, d], m[:, d] + 2 * sd[:, d], color=c, alpha=0.2)
+            ax.set_xlabel("phase")
+        ax.set_title(f"primitive {lib.name(k)} (λ={float(lib.weights[k]):.2f})", fontsize=9)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)
+
+
+def plot_segmentation_history(results: dict, path) -> None:
+    """Active transitions per demo, K and Σ log p(τ | Θ) per iteration, one line per run
+    (``results``: name -> a result with a ``history`` list of per-iteration dicts)."""
+    fig = _figure(figsize=(12, 3))
+    axes = fig.subplots(1, 3)
+    for name, res in results.items():
+        it = [h["iteration"] for h in res.history]
+        axes[0].plot(it, [h["active_transitions"] for h in res.history], "o-", label=name)
+        axes[1].plot(it, [h["n_primitives"] for h in res.history], "o-", label=name)
+        axes[2].plot(it, [h["log_likelihood"] for h in res.history], "o-", label=name)
+    for ax, title in zip(axes, ("active transitions per demo", "primitives K", "Σ log p(τ | Θ)")):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("iteration")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)
+
+
+# the panels of Figures 4.6 / 4.9: (key of the traces, label)
+INDUCTION_PANELS = (("grammar-poisson", "(a) Grammar Poisson"), ("mdl", "(b) MDL"),
+                    ("poisson-mdl", "(c) Poisson + MDL"), ("avg-poisson", "(d) Avg. Poisson"),
+                    ("log_likelihood", "likelihood"))
+
+
+def plot_induction(traces: dict, path, *, grammar_text: str = "", title: str = "") -> None:
+    """Normalised posteriors exp(log p − max) of the grammars a chain traversed, one panel per
+    prior and one for the likelihood, beside the reported grammar (Figures 4.6 / 4.9).
+
+    ``traces``: per key of :data:`INDUCTION_PANELS` the log values of the accepted grammars in
+    order (see :func:`pgm.inference.tasks.posterior_traces`)."""
+    import numpy as np
+
+    panels = INDUCTION_PANELS
+    fig = _figure(figsize=(13, 8))
+    gs = fig.add_gridspec(len(panels), 2, width_ratios=[1.5, 1])
+    x = np.arange(len(traces["step"]))
+    ax = None
+    for k, (key, label) in enumerate(panels):
+        ax = fig.add_subplot(gs[k, 0])
+        v = np.asarray(traces[key], dtype=float)
+        if len(v):
+            ax.plot(x, np.exp(v - np.nanmax(v)), lw=1)
+            ax.axvline(int(np.nanargmax(v)), ls="--", color="k", lw=0.8)
+        ax.set_ylabel(label, fontsize=8)
+        ax.tick_params(labelsize=7)
+        if k < len(panels) - 1:
+            ax.set_xticklabels([])
+    ax.set_xlabel("accepted grammar index")
+    ax = fig.add_subplot(gs[:, 1])
+    ax.axis("off")
+    ax.set_title(title, fontsize=9)
+    ax.text(0, 1, grammar_text, family="monospace", fontsize=6.5, va="top")
+    fig.suptitle("normalised posteriors exp(log p - max) of the traversed grammars (Figures 4.6 / 4.9)", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+
+
+def _band(ax, rows, label=None, color=None):
+    import numpy as np
+
+    a = np.asarray(rows, dtype=float)  # (iterations, trials)
+    mu, sd = a.mean(1), a.std(1)
+    x = np.arange(len(mu))
+    line, = ax.plot(x, mu, label=label, color=color)
+    ax.fill_between(x, mu - 2 * sd, mu + 2 * sd, alpha=0.25, color=line.get_color())
+
+
+def plot_learning(result: dict, path, extra: dict | None = None) -> None:
+    """Learning curves, mean ± 2 std over trials (Figures 5.2, 5.6, 5.9), from the result of
+    :func:`pgm.inference.tasks.learn`; for a^n b^n also the trajectories of A's production
+    probabilities (``extra``: ``params`` (iterations, trials, productions) and ``grammar``)."""
+    import numpy as np
+
+    t = result["task"]
+    h = result["history"]
+    if t == "anbn":
+        fig = _figure(figsize=(16, 3.4))
+        axes = fig.subplots(1, 4)
+        _band(axes[0], h["return"])
+        axes[0].set_title("average return")
+        d = result["desired_length"]
+        _band(axes[1], np.abs(np.asarray(h["length"]) - d))
+        axes[1].set_title(f"|avg length − d|, d = {d:g}")
+        _band(axes[2], h["n_c"])
+        axes[2].set_title("average number of c")
+        params = (extra or {}).get("params")
+        if params is not None:
+            for i, p in enumerate(extra["grammar"].productions):
+                if p.lhs == "A":
+                    _band(axes[3], params[:, :, i].numpy(), label=" ".join(p.rhs))
+            axes[3].legend(fontsize=8)
+        axes[3].set_title("parameters of A")
+    elif t == "tictactoe":
+        fig = _figure(figsize=(10, 3.4))
+        axes = fig.subplots(1, 2)
+        _band(axes[0], h["return"])
+        axes[0].axhline(result["evaluation"]["expectimax"], ls="--", color="k", lw=1, label="expectimax")
+        axes[0].legend(fontsize=8)
+        axes[0].set_title("average return")
+        for key in ("win", "draw", "loss"):
+            _band(axes[1], h[key], label=key)
+        axes[1].legend(fontsize=8)
+        axes[1].set_title("fraction of games")
+    else:
+        fig = _figure(figsize=(8, 3.4))
+        ax = fig.subplots(1, 1)
+        x0 = 0
+        for st in h["stages"]:
+            # mean ± 2 std over the stage's boards (and trials) per iteration
+            mu = np.asarray(st["return"], dtype=float).mean(1)
+            sd = np.asarray(st["return_std"], dtype=float).mean(1)
+            x = np.arange(x0, x0 + len(mu))
+            line, = ax.plot(x, mu, label=f"{st['markers']} markers")
+            ax.fill_between(x, mu - 2 * sd, mu + 2 * sd, alpha=0.25, color=line.get_color())
+            x0 += len(mu)
+        ax.legend(fontsize=7, ncol=4)
+        ax.set_title("cleaning: average return per curriculum stage")
+    for ax in fig.axes:
+        ax.set_xlabel("iteration")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+
+
+def plot_promp_shapes(fits: dict, path, dpi: int = 110, generator: torch.Generator | None = None) -> None:
+    """Per shape (``fits``: name -> (demos, ProMP)): the 2-D demonstrations with the ProMP mean,
+    five samples (drawn with ``generator``, default seed 0) and the mean conditioned on a
+    via-point 1.5 std off the middle; and x(z), y(z) with the mean ± 2 std band."""
+    names = list(fits)
+    fig = _figure(figsize=(11, 2.9 * len(names)))
+    axes = fig.subplots(len(names), 3, squeeze=False)
+    g = torch.Generator().manual_seed(0) if generator is None else generator
+    for row, name in enumerate(names):
+        demos, p = fits[name]
+        T = demos[0].shape[0]
+        z = torch.linspace(0, 1, T, dtype=torch.float64)
+        mean, std = p.mean(T), p.std(T)
+        ax = axes[row, 0]
+        for d in demos:
+            ax.plot(d[:, 0], d[:, 1], color="0.6", lw=1)
+        for s in p.sample(5, T, generator=g, observation_noise=False):
+            ax.plot(s[:, 0], s[:, 1], color="tab:blue", lw=0.6, alpha=0.6)
+        ax.plot(mean[:, 0], mean[:, 1], color="tab:blue", lw=2, label="ProMP mean")
+        via = mean[T // 2] + 1.5 * std[T // 2] * torch.tensor([1.0, -1.0], dtype=torch.float64)
+        cm = p.condition(0.5, via, y_cov=1e-4).mean(T)
+        ax.plot(cm[:, 0], cm[:, 1], "--", color="tab:red", lw=1.5, label="conditioned")
+        ax.plot(via[0], via[1], "o", color="tab:red")
+        ax.set_title(f"{name}: demos, samples, via-point")
+        ax.set_aspect("equal", adjustable="datalim")
+        if row == 0:
+            ax.legend(fontsize=7, loc="best")
+        for j, label in enumerate(("x", "y")):
+            ax = axes[row, j + 1]
+            ax.fill_between(z, mean[:, j] - 2 * std[:, j], mean[:, j] + 2 * std[:, j], color="tab:blue", alpha=0.25,
+                            label="mean ± 2 std")
+            for d in demos:
+                ax.plot(z, d[:, j], color="0.4", lw=0.8)
+            ax.plot(z, mean[:, j], color="tab:blue", lw=1.5)
+            ax.set_title(f"{name}: {label}(z) [mm]")
+            ax.set_xlabel("phase z")
+            if row == 0 and j == 0:
+                ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=dpi)
