@@ -15,7 +15,13 @@ The score of a grammar is log p(D | G) + log p(G) (eq. 4.4–4.5) with its param
 by inside-outside from uniform starting values (so the score is a function of the rule structure
 alone); scores are cached per structure up to renaming of nonterminals.  Proposals are the
 traced Pyro programs of :mod:`inference.operators`; acceptance is eq. 4.16 with a decaying
-temperature.
+temperature.  One move of the chain is :func:`mh_step`; :meth:`GrammarMH.fit` is a loop over it.
+
+Randomness comes from a ``torch.Generator`` (``fit(seed=...)`` builds one).  The proposal
+programs draw through ``pyro.sample``, which takes no generator and reads torch's global random
+state, so each step runs under :func:`inference.operators.generator_as_global_rng`: the global
+state is the generator's for the step and is restored afterwards — a seed gives the same chain
+whatever ran before, and a run leaves the global state as it found it.
 """
 
 from __future__ import annotations
@@ -28,11 +34,13 @@ from typing import Callable, Mapping, Sequence
 import torch
 
 from pgm.errors import ConfigError, DataError
-from pgm.grammar import Grammar, Production, least_general_grammar
+from pgm.grammar import Grammar, Production, canonical_form, least_general_grammar
+from pgm.history import History, Record
 from pgm.progress import progress
 
-from .operators import (OPERATORS, UNRESTRICTED, Connectivity, ProposalSpace, canonical_form, chunk,
-                        domains, merge, propose, reverse_log_prob)
+from .operators import (OPERATORS, UNRESTRICTED, Connectivity, Move, ProposalSpace, chunk, domains,
+                        generator_as_global_rng, inverse_choice, log_prob_of_choice, merge, propose_traced,
+                        reverse_log_prob)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -89,21 +97,28 @@ class GrammarScorer:
         return res.grammar, float(res.log_likelihood)
 
     def fitted(self, grammar: Grammar) -> tuple[Grammar, float]:
-        """``(grammar with estimated parameters, log p(D | G))``, cached up to renaming."""
+        """``(grammar with estimated parameters, log p(D | G))``, cached up to renaming.
+
+        The cache holds, per canonical structure, the estimated production probabilities as a
+        float64 tensor in canonical production order (the shared parameter form, permuted) and
+        the log-likelihood; a grammar of that structure reads its probabilities through its own
+        canonical order."""
         key, colour = canonical_form(grammar)
+        order = _canonical_order(grammar, colour)
         hit = self._cache.get(key)
         if hit is None:
             self.evaluations += 1
             g, ll = self._fit(grammar)
-            _, c2 = canonical_form(g)
-            probs = {_canon_prod(c2, p): p.prob for p in g.productions}
-            hit = (probs, ll)
+            probs = g.prob_tensor()
+            if [p.key for p in g.productions] != [p.key for p in grammar.productions]:
+                probs = probs[[g.production_index[p.key] for p in grammar.productions]]
+            hit = (probs[order], ll)
             if self.cache:
                 self._cache[key] = hit
-        probs, ll = hit
-        g = Grammar([Production(p.lhs, p.rhs, probs.get(_canon_prod(colour, p), 0.0)) for p in grammar.productions],
-                    grammar.start, normalize=True)
-        return g, ll
+        canonical_probs, ll = hit
+        probs = torch.empty_like(canonical_probs)
+        probs[order] = canonical_probs
+        return grammar.with_probs(probs, normalize=True), ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
         g, ll = self.fitted(grammar)
@@ -168,6 +183,13 @@ def _canon_prod(colour, p: Production):
     return (colour[p.lhs], tuple(("N", colour[s]) if s in colour else ("T", s) for s in p.rhs))
 
 
+def _canonical_order(grammar: Grammar, colour) -> torch.Tensor:
+    """The production indices of ``grammar`` sorted by their canonical form (``colour``: the
+    labels of :func:`pgm.grammar.canonical_form`)."""
+    keys = [_canon_prod(colour, p) for p in grammar.productions]
+    return torch.tensor(sorted(range(len(keys)), key=keys.__getitem__), dtype=torch.long)
+
+
 # ---------------------------------------------------------------------------------------------
 # Temperature schedules
 # ---------------------------------------------------------------------------------------------
@@ -193,27 +215,28 @@ def _schedule(temperature, steps):
 # ---------------------------------------------------------------------------------------------
 # Results
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class StepRecord:
-    """One MH step: the proposed grammar's scores, the operator, whether it was accepted."""
+STEP_FIGURES = ("step", "op", "accepted", "log_posterior", "log_likelihood", "log_prior", "log_q_forward",
+                "log_q_reverse", "temperature", "grammar", "current_log_posterior")
 
-    step: int
-    op: str | None
-    accepted: bool
-    log_posterior: float
-    log_likelihood: float
-    log_prior: float
-    log_q_forward: float
-    log_q_reverse: float
-    temperature: float
-    grammar: Grammar | None           # the proposed grammar (estimated parameters)
-    current_log_posterior: float      # the chain's state after the step
+
+def step_record(step: int, op: str | None, accepted: bool, log_posterior: float, log_likelihood: float,
+                log_prior: float, log_q_forward: float, log_q_reverse: float, temperature: float,
+                grammar: Grammar | None, current_log_posterior: float) -> Record:
+    """One iteration of a grammar search as a :class:`pgm.history.Record`: the proposed grammar's
+    scores (``grammar``: the proposed grammar with estimated parameters, or ``None``), the
+    operator, whether it was accepted, the proposal log-probabilities, the temperature and the
+    chain's log posterior after the step."""
+    return Record(step=step, op=op, accepted=accepted, log_posterior=log_posterior,
+                  log_likelihood=log_likelihood, log_prior=log_prior, log_q_forward=log_q_forward,
+                  log_q_reverse=log_q_reverse, temperature=temperature, grammar=grammar,
+                  current_log_posterior=current_log_posterior)
 
 
 @dataclass(frozen=True)
 class InductionResult:
     """The reported grammar (readable nonterminal names; see :func:`occam_select`), its scores and
-    the search history.  ``best_step`` is the step at which the reported grammar was first scored;
+    the search history (a :class:`pgm.history.History` of :func:`step_record` records, one per
+    step).  ``best_step`` is the step at which the reported grammar was first scored;
     ``map`` / ``map_step`` the maximum-a-posteriori grammar over the run."""
 
     grammar: Grammar
@@ -223,7 +246,7 @@ class InductionResult:
     best_step: int
     accepted: int
     steps: int
-    history: list = field(default_factory=list)
+    history: History = field(default_factory=History)
     initial: Score | None = None
     method: str = "mh"
     map: Score | None = None          # the maximum-a-posteriori grammar among all scored ones
@@ -249,6 +272,102 @@ def _prepare(sequences) -> list[tuple[str, ...]]:
 # ---------------------------------------------------------------------------------------------
 # Metropolis-Hastings
 # ---------------------------------------------------------------------------------------------
+class InvolutionCheckError(RuntimeError):
+    """Raised by ``mh_step(..., check=True)`` when a move and its inverse do not round-trip (a bug
+    in an operator or its inverse, not bad input)."""
+
+
+@dataclass(frozen=True)
+class MHStep:
+    """What one :func:`mh_step` did.
+
+    ``move``: the proposal (:class:`inference.operators.Move`, ``None`` if no operator applies);
+    ``proposed``: its grammar scored (:class:`Score`, estimated parameters); ``log_q_forward`` /
+    ``log_q_reverse``: log q(G', op | G) and log q(G, op̄ | G'); ``log_alpha``: the log acceptance
+    ratio of eq. 4.16 (before the min with 0); ``accepted``; ``temperature``; ``choices``: the
+    forward trace's site values."""
+
+    move: Move | None
+    proposed: Score | None
+    log_q_forward: float
+    log_q_reverse: float
+    log_alpha: float
+    accepted: bool
+    temperature: float
+    choices: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def op(self) -> str | None:
+        return None if self.move is None else self.move.op
+
+
+def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator: torch.Generator | None, *,
+            temperature: float = 1.0, exact: bool = False, check: bool = False,
+            inverse=None) -> tuple[Score, MHStep]:
+    """One Metropolis-Hastings move over grammar space (§4.5.3).
+
+    ``state`` is the chain's current grammar with its scores (a :class:`Score`, e.g.
+    ``scorer.score(grammar)``).  The move: run the proposal program of
+    :mod:`inference.operators` (traced; eq. 4.11–4.15), score the proposed grammar with
+    ``scorer``, score the way back by conditioning the inverse operator's program on G'
+    (:func:`inference.operators.reverse_log_prob`, with ``exact`` as there), and accept with
+    probability min(1, exp(log α)),
+    log α = (log p(G' | D) − log p(G | D)) / T + log q(G, op̄ | G') − log q(G', op | G) (eq. 4.16).
+    Returns ``(new state, MHStep)``; the new state is the proposal if accepted, else ``state``.
+
+    ``generator``: the random stream (``None``: torch's global one).  The proposal's draws and
+    the acceptance draw come from it (see :func:`inference.operators.generator_as_global_rng`).
+
+    ``check=True`` verifies the move at run time, as Gen's involutive MH does, and raises
+    :class:`InvolutionCheckError` if it fails: replaying the forward choices gives the same
+    grammar and log q; the inverse choice (``inverse``, default
+    :func:`inference.operators.inverse_choice`), conditioned on G', gives back the original
+    grammar (up to renaming; not required for the moves that joined identical productions, which
+    have no exact inverse) with exactly the log-probability used in log α; a move with no inverse
+    choice has log q = −inf, or is a merge charged the thesis' closed form (``exact=False``).
+    """
+    t = float(temperature)
+    cur = state
+    with generator_as_global_rng(generator):
+        move, lq_f, choices = propose_traced(cur.grammar, space)
+        if move is None:
+            return cur, MHStep(None, None, -math.inf, -math.inf, -math.inf, False, t)
+        new = scorer.score(move.grammar)
+        lq_r = reverse_log_prob(cur.grammar, move, space, exact=exact, inverse=inverse)
+        log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
+        accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
+            log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
+    if check:
+        _check_round_trip(cur.grammar, move, choices, lq_f, lq_r, space, exact, inverse or inverse_choice)
+    step = MHStep(move, new, lq_f, lq_r, log_a, bool(accepted), t, choices)
+    return (new if accepted else cur), step
+
+
+def _check_round_trip(old: Grammar, move: Move, choices: dict, lq_f: float, lq_r: float, space: ProposalSpace,
+                      exact: bool, inverse) -> None:
+    """The run-time verification of ``mh_step(check=True)`` (see there)."""
+    def fail(what: str):
+        raise InvolutionCheckError(f"{move.op} move {move.choice!r}: {what}")
+
+    lp, again = log_prob_of_choice(old, space, choices)
+    if again is None or again.grammar != move.grammar or not math.isclose(lp, lq_f, rel_tol=0, abs_tol=1e-9):
+        fail(f"replaying the forward choices gives log q {lp!r} instead of {lq_f!r} or another grammar")
+    data = inverse(old, move, space)
+    if data is None:
+        if lq_r > -math.inf and (exact or move.op != "merge"):
+            fail(f"no inverse choice, yet the reverse log-probability is {lq_r!r}")
+        return
+    lp_back, back = log_prob_of_choice(move.grammar, space, data)
+    if back is None:
+        fail("the inverse choice is not a move of the inverse operator at the proposed grammar")
+    round_trip = canonical_form(back.grammar)[0] == canonical_form(old)[0]
+    if move.exact_inverse and not round_trip:
+        fail(f"the inverse {back.op} {back.choice!r} does not give the original grammar back")
+    used = lp_back if (round_trip or not exact) else -math.inf
+    if not (used == lq_r or math.isclose(used, lq_r, rel_tol=0, abs_tol=1e-9)):
+        fail(f"the acceptance ratio used log q(G | G') = {lq_r!r}, the conditioned inverse gives {used!r}")
+
+
 class GrammarMH:
     """Metropolis-Hastings over grammar space (§4.5.3, eq. 4.11–4.16).
 
@@ -314,17 +433,19 @@ class GrammarMH:
         return sc if g is sc.grammar else scorer.score(g)
 
     def fit(self, sequences: Sequence[Sequence[str]], init: Grammar | None = None, *, seed: int | None = None,
-            scorer: GrammarScorer | None = None) -> InductionResult:
-        """Run the chain from ``init`` (default: the least-general grammar, GR 4.6).
+            generator: torch.Generator | None = None, scorer: GrammarScorer | None = None,
+            check: bool = False) -> InductionResult:
+        """Run the chain from ``init`` (default: the least-general grammar, GR 4.6): a loop over
+        :func:`mh_step`.
 
-        ``sequences``: the observed primitive sequences (duplicates count).  ``seed`` seeds Pyro's
-        (global) random state before the run.  ``scorer`` lets several runs share one score cache.
+        ``sequences``: the observed primitive sequences (duplicates count).  Randomness:
+        ``generator`` (a ``torch.Generator``, advanced by the run), or ``seed`` (a fresh generator
+        seeded with it), or neither (torch's global random state).  ``scorer`` lets several runs
+        share one score cache.  ``check``: verify every move's round trip (:func:`mh_step`).
         """
-        import pyro
-
         seqs = _prepare(sequences)
-        if seed is not None:
-            pyro.set_rng_seed(int(seed))
+        if generator is None and seed is not None:
+            generator = torch.Generator().manual_seed(int(seed))
         scorer = scorer or self.scorer(seqs)
         space = ProposalSpace(self.weights, self.connectivity)
         current = init if init is not None else least_general_grammar(seqs)
@@ -332,7 +453,7 @@ class GrammarMH:
         initial = cur
         best, best_step = self._pruned(scorer, cur), 0
         visited = {canonical_form(best.grammar)[0]: (best, 0)}
-        history: list[StepRecord] = []
+        history: list[Record] = []
         n_acc = 0
         total = self.steps * self.chains
         steps = progress(range(total), total=total, desc="grammar MH") if self.progress_bar else range(total)
@@ -340,32 +461,27 @@ class GrammarMH:
             i = j % self.steps
             if i == 0:
                 cur = initial          # every chain starts from the initial grammar
-            t = float(self.temperature(i))
-            move, lq_f = propose(cur.grammar, space)
-            if move is None:
-                history.append(StepRecord(j + 1, None, False, cur.log_posterior, cur.log_likelihood, cur.log_prior,
-                                          -math.inf, -math.inf, t, None, cur.log_posterior))
+            cur, st = mh_step(cur, scorer, space, generator, temperature=float(self.temperature(i)),
+                              exact=self.exact, check=check)
+            if st.move is None:
+                history.append(step_record(j + 1, None, False, cur.log_posterior, cur.log_likelihood,
+                                           cur.log_prior, -math.inf, -math.inf, st.temperature, None,
+                                           cur.log_posterior))
                 continue
-            new = scorer.score(move.grammar)
-            lq_r = reverse_log_prob(cur.grammar, move, space, exact=self.exact)
-            log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
-            accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
-                log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
+            new = st.proposed
             cand = self._pruned(scorer, new)
             visited.setdefault(canonical_form(cand.grammar)[0], (cand, j + 1))
             if cand.log_posterior > best.log_posterior:
                 best, best_step = cand, j + 1
-            if accepted:
-                cur = new
-                n_acc += 1
-            history.append(StepRecord(j + 1, move.op, accepted, new.log_posterior, new.log_likelihood,
-                                      new.log_prior, lq_f, lq_r, t,
-                                      new.grammar if self.keep_grammars else None, cur.log_posterior))
+            n_acc += st.accepted
+            history.append(step_record(j + 1, st.op, st.accepted, new.log_posterior, new.log_likelihood,
+                                       new.log_prior, st.log_q_forward, st.log_q_reverse, st.temperature,
+                                       new.grammar if self.keep_grammars else None, cur.log_posterior))
         chosen = occam_select([sc for sc, _ in visited.values()], self.occam_window)
         named = readable_names(chosen.grammar)
         return InductionResult(named, chosen.log_posterior, chosen.log_likelihood, chosen.log_prior,
                                visited[canonical_form(chosen.grammar)[0]][1], n_acc,
-                               total, history, initial, "mh",
+                               total, History(history), initial, "mh",
                                Score(readable_names(best.grammar), best.log_likelihood, best.log_prior), best_step,
                                self.occam_window)
 
@@ -422,8 +538,8 @@ class BeamSearch:
                 break
             candidates.sort(key=lambda s: -s.log_posterior)
             beam = candidates[:self.width]
-            history.append(StepRecord(it, "beam", True, beam[0].log_posterior, beam[0].log_likelihood,
-                                      beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
+            history.append(step_record(it, "beam", True, beam[0].log_posterior, beam[0].log_likelihood,
+                                       beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
             top = GrammarMH._pruned(scorer, beam[0])
             if top.log_posterior > best.log_posterior:
                 best, best_it, stale = top, it, 0
@@ -434,7 +550,7 @@ class BeamSearch:
             if scorer.evaluations >= self.max_evaluations:
                 break
         return InductionResult(readable_names(best.grammar), best.log_posterior, best.log_likelihood,
-                               best.log_prior, best_it, len(history), it, history, s0, "beam",
+                               best.log_prior, best_it, len(history), it, History(history), s0, "beam",
                                Score(readable_names(best.grammar), best.log_likelihood, best.log_prior), best_it)
 
 

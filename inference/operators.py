@@ -41,6 +41,7 @@ in the first part, which removes the two-fold redundancy of the thesis' count ex
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -410,7 +411,9 @@ class Move:
     grammar: Grammar
     created: tuple[str, ...] = ()   # new nonterminal names in ``grammar``
     removed: tuple[str, ...] = ()   # nonterminals of the old grammar that are gone
-    exact_inverse: bool = True      # False when identical productions were joined
+    exact_inverse: bool = True      # False when the inverse operator cannot give the input back
+                                    # (identical productions were joined; an insert whose body
+                                    # occurs elsewhere too)
     raw: dict = field(default_factory=dict, compare=False)
 
 
@@ -487,9 +490,20 @@ def proposal_program(grammar: Grammar, space: ProposalSpace):
         i = int(pyro.sample("insert.nonterminal", _uniform(d.size("insert"))))
         a = d.insert[i]
         g2, dedup = insert(grammar, a)
-        return Move("insert", a, g2, (), (a,), not dedup, {"body": grammar.rules[a][0].rhs})
+        body = grammar.rules[a][0].rhs
+        return Move("insert", a, g2, (), (a,), not dedup and _chunk_restores(g2, body, a, grammar), {"body": body})
 
     return program
+
+
+def _chunk_restores(new: Grammar, body: Rhs, name: str, old: Grammar) -> bool:
+    """Whether chunking ``body`` back into ``name`` turns ``new`` into ``old`` exactly: an insert
+    has no exact inverse when its body also occurs elsewhere in ``new`` (chunk replaces every
+    occurrence) or is a single symbol (chunk needs two)."""
+    if len(body) < 2:
+        return False
+    back = chunk(new, body, name)
+    return back.start == old.start and {p.key for p in back.productions} == {p.key for p in old.productions}
 
 
 class UniformChoice(dist.TorchDistribution):
@@ -521,11 +535,46 @@ def _uniform(n: int) -> UniformChoice:
 
 def propose(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None, float]:
     """Run the proposal program once: ``(move, log q(G', op | G))`` from its trace."""
+    move, lq, _ = propose_traced(grammar, space)
+    return move, lq
+
+
+def propose_traced(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None, float, dict]:
+    """:func:`propose` plus the trace's choices ``{site: value}`` (which, passed to
+    :func:`log_prob_of_choice`, replay the same move).
+
+    Pyro's sample statements draw from torch's global random state; callers that own a
+    ``torch.Generator`` run this under :func:`generator_as_global_rng`."""
     tr = poutine.trace(proposal_program(grammar, space)).get_trace()
     move = tr.nodes["_RETURN"]["value"]
     if move is None:
-        return None, -math.inf
-    return move, float(tr.log_prob_sum())
+        return None, -math.inf, {}
+    choices = {name: site["value"] for name, site in tr.nodes.items() if site["type"] == "sample"}
+    return move, float(tr.log_prob_sum()), choices
+
+
+@contextmanager
+def generator_as_global_rng(generator: torch.Generator | None):
+    """Run a block that samples through Pyro with ``generator``'s random stream.
+
+    ``pyro.sample`` calls ``distribution.sample()`` without a generator argument, so the draws of
+    a traced program come from torch's global random state.  Inside this block the global state
+    is ``generator``'s; on leaving, the generator takes the advanced state (so the next block
+    continues its stream) and the global state is restored to what it was — nothing outside sees
+    or disturbs the block's randomness.  ``None`` (or torch's default generator) runs the block
+    on the global state unchanged."""
+    if generator is None or generator is torch.default_generator:
+        yield
+        return
+    if generator.device.type != "cpu":
+        raise ConfigError("the proposal programs need a CPU torch.Generator")
+    saved = torch.get_rng_state()
+    torch.set_rng_state(generator.get_state())
+    try:
+        yield
+    finally:
+        generator.set_state(torch.get_rng_state())
+        torch.set_rng_state(saved)
 
 
 def log_prob_of_choice(grammar: Grammar, space: ProposalSpace, data: Mapping[str, torch.Tensor]) -> tuple[float, Move | None]:
@@ -603,7 +652,8 @@ def _renamed_occurrence_labels(old: Grammar, a: str, b: str, name: str) -> dict:
     return out
 
 
-def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: bool = True) -> float:
+def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: bool = True,
+                     inverse=None) -> float:
     """log q(G, op̄ | G'): the inverse operator's program on G' conditioned to undo ``move``.
 
     With ``exact=True`` a move that has no exact inverse (a merge or insert that joined identical
@@ -612,8 +662,9 @@ def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: b
     the way the thesis evaluates the reverse operator at G': a merge that joined productions is
     charged the closed form (4.12) with the counts of the un-joined union, and an insert whose
     production also occurs elsewhere is charged the chunk program's probability of that production.
+    ``inverse`` replaces :func:`inverse_choice` (same signature).
     """
-    data = inverse_choice(old, move, space)
+    data = (inverse or inverse_choice)(old, move, space)
     if data is not None:
         lp, back = log_prob_of_choice(move.grammar, space, data)
         if back is not None and canonical_form(back.grammar)[0] == canonical_form(old)[0]:

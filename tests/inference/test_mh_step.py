@@ -1,0 +1,138 @@
+"""One Metropolis-Hastings move (pgm.inference.mh_step): GrammarMH.fit is a loop over it, the
+run-time round-trip check passes on the real operators and catches a broken inverse, and a
+torch.Generator (or a seed) makes a chain reproducible whatever ran before."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+import torch
+
+from pgm.grammar import least_general_grammar
+from pgm.inference import GrammarMH, mh_step
+from pgm.inference.induction import GrammarScorer, InvolutionCheckError, geometric_schedule
+from pgm.inference.operators import OPERATORS, ProposalSpace, inverse_choice
+from pgm.models.grammar_prior import GrammarPoissonPrior
+
+SEQS = [("a", "b", "c", "d"), ("a", "b", "c", "d"), ("a", "c", "b", "d"), ("b", "a", "c", "d"),
+        ("a", "b", "d"), ("a", "b", "c", "c", "d")]
+PRIOR = GrammarPoissonPrior(5, 2, 3)
+
+
+def _columns(history):
+    cols = history.as_columns()
+    cols.pop("grammar")
+    return cols
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_fit_is_a_loop_over_mh_step(exact):
+    steps = 40
+    mh = GrammarMH(PRIOR, steps=steps, exact=exact, progress_bar=False)
+    res = mh.fit(SEQS, seed=4)
+
+    scorer = GrammarScorer(SEQS, PRIOR)
+    space = ProposalSpace({op: 1.0 for op in OPERATORS})
+    gen = torch.Generator().manual_seed(4)
+    state = scorer.score(least_general_grammar(SEQS))
+    schedule = geometric_schedule(0.3, 0.02, steps)
+    ops, accepted, current, proposed = [], [], [], []
+    for i in range(steps):
+        new_state, st = mh_step(state, scorer, space, gen, temperature=schedule(i), exact=exact)
+        assert (new_state is st.proposed) == st.accepted or st.move is None
+        assert st.accepted or new_state is state
+        ops.append(st.op)
+        accepted.append(st.accepted)
+        proposed.append(st.proposed.log_posterior if st.proposed else state.log_posterior)
+        state = new_state
+        current.append(state.log_posterior)
+    cols = _columns(res.history)
+    assert cols["op"] == ops and cols["accepted"] == accepted
+    assert cols["current_log_posterior"] == current and cols["log_posterior"] == proposed
+    assert res.accepted == sum(accepted)
+
+
+def _perturbed_inverse(old, move, space):
+    """The real inverse choice with its operator's argument moved to the next element of the
+    domain: the inverse program then undoes a different move."""
+    data = inverse_choice(old, move, space)
+    if data is None:
+        return None
+    data = dict(data)
+    for site in ("merge.pair", "split.nonterminal", "chunk.sequence", "insert.nonterminal"):
+        if site in data:
+            n = space.domains(move.grammar).size(site.split(".")[0])
+            data[site] = torch.tensor((int(data[site]) + 1) % n)
+    return data
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_check_passes_on_many_random_moves(exact):
+    rnd = random.Random(7)
+    gen = torch.Generator().manual_seed(7)
+    space = ProposalSpace({op: 1.0 for op in OPERATORS})
+    moves = 0
+    for trial in range(4):
+        seqs = [tuple(rnd.choice("abcd") for _ in range(rnd.randint(2, 5))) for _ in range(rnd.randint(3, 6))]
+        scorer = GrammarScorer(seqs, PRIOR, likelihood=False, parameters="uniform")
+        state = scorer.score(least_general_grammar(seqs))
+        for _ in range(120):
+            state, st = mh_step(state, scorer, space, gen, temperature=2.0, exact=exact, check=True)
+            moves += st.move is not None
+    assert moves >= 400
+
+
+def test_check_passes_with_inside_outside_scores():
+    res = GrammarMH(PRIOR, steps=60, progress_bar=False).fit(SEQS, seed=1, check=True)
+    assert res.accepted > 0 and len(res.history) == 60
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_check_raises_on_a_broken_inverse(exact):
+    gen = torch.Generator().manual_seed(0)
+    space = ProposalSpace({op: 1.0 for op in OPERATORS})
+    scorer = GrammarScorer(SEQS, PRIOR, likelihood=False, parameters="uniform")
+    state = scorer.score(least_general_grammar(SEQS))
+    # Without the check the broken inverse goes unnoticed: the chain just runs.
+    s = state
+    for _ in range(30):
+        s, _ = mh_step(s, scorer, space, torch.Generator().manual_seed(1), temperature=2.0, exact=exact,
+                       inverse=_perturbed_inverse)
+    with pytest.raises(InvolutionCheckError):
+        for _ in range(200):
+            state, _ = mh_step(state, scorer, space, gen, temperature=2.0, exact=exact, check=True,
+                               inverse=_perturbed_inverse)
+
+
+def _summary(res):
+    return res.grammar.to_text(), res.log_posterior, res.accepted, _columns(res.history)
+
+
+def test_a_seed_gives_the_same_chain_whatever_ran_before():
+    mh = GrammarMH(PRIOR, steps=30, progress_bar=False)
+    torch.manual_seed(123)
+    a = _summary(mh.fit(SEQS, seed=5))
+    torch.rand(1000)  # consume the global stream
+    before = torch.get_rng_state()
+    b = _summary(mh.fit(SEQS, seed=5))
+    assert torch.equal(torch.get_rng_state(), before)  # the run leaves the global state alone
+    assert a == b
+    c = _summary(mh.fit(SEQS, generator=torch.Generator().manual_seed(5)))
+    assert c == a
+    # One generator is one stream: a second run continues it (and differs).
+    gen = torch.Generator().manual_seed(5)
+    first = _summary(mh.fit(SEQS, generator=gen))
+    second = _summary(mh.fit(SEQS, generator=gen))
+    assert first == a and second[3]["op"] != first[3]["op"]
+
+
+def test_mh_step_without_applicable_operator_keeps_the_state():
+    # Only merge allowed, and the least-general grammar of one sequence has nothing to merge.
+    seqs = [("a", "b")]
+    scorer = GrammarScorer(seqs, PRIOR, likelihood=False, parameters="uniform")
+    space = ProposalSpace({"merge": 1.0})
+    state = scorer.score(least_general_grammar(seqs))
+    new, st = mh_step(state, scorer, space, torch.Generator().manual_seed(0), check=True)
+    assert new is state and st.move is None and not st.accepted and st.log_alpha == -math.inf
