@@ -1,8 +1,11 @@
 """Inference algorithms over the models: ProbS EM, weighted EM-GMM, G-means, inside-outside,
-grammar MH (and beam search), natural policy gradient (and REINFORCE).  Each takes a model and
-data and returns a result object with the fitted model and a per-iteration history::
+grammar MH (one step: :func:`mh_step`; and beam search), natural policy gradient (and
+REINFORCE).  Each takes a model and data and returns a result object with the fitted model and
+a per-iteration history.  Names are imported lazily, from this package or from ``pgm`` itself::
 
     from pgm.inference import ProbS, InsideOutside, GrammarMH, NPG
+
+Always import this package as ``pgm.inference`` (its folder is ``inference/`` in the repository).
 """
 
 from pgm._lazy import lazy_exports
@@ -14,6 +17,7 @@ _EXPORTS = {
     "GrammarMH": "pgm.inference.induction",
     "BeamSearch": "pgm.inference.induction",
     "GrammarScorer": "pgm.inference.induction",
+    "mh_step": "pgm.inference.induction",
     "NPG": "pgm.inference.npg",
     "Reinforce": "pgm.inference.npg",
     "curriculum": "pgm.inference.npg",

@@ -1,7 +1,14 @@
-"""Pyro models: ProMP mixture, segmented-trajectory distribution, grammar programs, attribute
-grammars and the concrete task grammars.  Names are imported lazily::
+"""Pyro models: ProMP mixture, segmented-trajectory distribution, sentence distribution, grammar
+programs, grammar priors and the tasks of chapter 5 (each task's rules, grammar, reward and
+rollout, following the :class:`Task` / :class:`Rollout` protocol of :mod:`pgm.models.task`).
+
+Names are imported lazily, from this package or from ``pgm`` itself::
 
     from pgm.models import grammar_program, promp_mixture_model, SegmentedTrajectory
+    from pgm.models import SentenceDistribution, TicTacToeTask, Rollout
+    from pgm.models.tictactoe import canonical, evaluate_policy   # a task's rules
+
+Always import this package as ``pgm.models`` (its folder is ``models/`` in the repository).
 """
 
 from pgm._lazy import lazy_exports
@@ -15,9 +22,15 @@ _EXPORTS = {
     "promp_mixture_model": "pgm.models.promp_mixture",
     "mixture_params": "pgm.models.promp_mixture",
     "SegmentedTrajectory": "pgm.models.segmentation",
+    "SentenceDistribution": "pgm.models.sentence",
+    # the task protocol and the tasks of chapter 5
+    "Task": "pgm.models.task",
+    "Rollout": "pgm.models.task",
+    "discounted_return": "pgm.models.task",
     "AnbnTask": "pgm.models.anbn",
     "TicTacToeTask": "pgm.models.tictactoe",
     "CleaningTask": "pgm.models.cleaning",
+    # priors over grammars
     "GrammarPoissonPrior": "pgm.models.grammar_prior",
     "MDLPrior": "pgm.models.grammar_prior",
     "PoissonMDLPrior": "pgm.models.grammar_prior",

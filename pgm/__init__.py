@@ -1,9 +1,20 @@
 """pgm — parsing motion and composing behaviour.
 
-Core types and exact math: ProMPs, segment graphs, grammars, parsing, parse trees, I/O,
-errors and statistical test helpers.  Names are imported lazily, so ``import pgm`` is cheap::
+``import pgm`` gives the whole public API, imported lazily (``import pgm`` itself loads neither
+torch nor any submodule; a name's module is imported on first use)::
 
-    from pgm import ProMP, Grammar, SegmentGraph, Tree
+    from pgm import ProMP, Grammar, SegmentGraph, Tree          # core types and exact math
+    from pgm import grammar_program, SentenceDistribution, TicTacToeTask  # models
+    from pgm import ProbS, InsideOutside, GrammarMH, NPG         # inference
+    from pgm import make_demos, collision_map                    # simulation
+    import pgm; pgm.models.grammar_program                      # subpackages load on first use
+
+The core modules of ``pgm`` (ProMPs, segment graphs, grammars, parsing, parse trees, I/O,
+errors, statistical test helpers) depend on none of the subpackages ``pgm.models``,
+``pgm.inference`` and ``pgm.sim``; the names of those are listed below by the subpackage that
+exports them and resolved through its own lazy table, so each name's module is written down
+once.  The subpackages' folders are ``models/``, ``inference/`` and ``sim/`` in the repository;
+always import them as ``pgm.models``, ``pgm.inference``, ``pgm.sim``.
 """
 
 from ._lazy import lazy_exports
@@ -63,5 +74,27 @@ _EXPORTS = {
     "set_progress": "pgm.progress",
 }
 
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+#: names of the subpackages, resolved through the subpackage's own table (``pgm.models`` etc.)
+_SUBPACKAGE_EXPORTS = {
+    "pgm.models": (
+        "grammar_program", "GrammarProgram", "trace_to_tree", "tree_to_trace_data", "tree_log_prob",
+        "promp_mixture_model", "mixture_params", "SegmentedTrajectory", "SentenceDistribution",
+        "Task", "Rollout", "discounted_return", "AnbnTask", "TicTacToeTask", "CleaningTask",
+        "GrammarPoissonPrior", "MDLPrior", "PoissonMDLPrior", "AvgPoissonPrior", "make_prior",
+    ),
+    "pgm.inference": (
+        "InsideOutside", "InsideOutsideResult", "ProbS", "GrammarMH", "BeamSearch", "GrammarScorer",
+        "mh_step", "NPG", "Reinforce", "curriculum",
+        "segment", "induce", "learn", "posterior_traces", "recover_probabilities", "sample_trees",
+    ),
+    "pgm.sim": ("make_demos", "make_scene", "collision_map", "Robot", "panda", "kuka", "render_task"),
+}
+for _package, _names in _SUBPACKAGE_EXPORTS.items():
+    for _name in _names:
+        if _name in _EXPORTS:
+            raise RuntimeError(f"pgm exports {_name!r} twice ({_EXPORTS[_name]} and {_package})")
+        _EXPORTS[_name] = _package
+del _package, _names, _name
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, submodules=("models", "inference", "sim"))
 __all__ = sorted(_EXPORTS)

@@ -5,10 +5,17 @@ from __future__ import annotations
 import importlib
 
 
-def lazy_exports(package: str, exports: dict[str, str]):
-    """Return ``(__getattr__, __dir__)`` resolving ``name`` from ``exports[name]`` on first use."""
+def lazy_exports(package: str, exports: dict[str, str], submodules: tuple[str, ...] = ()):
+    """Return ``(__getattr__, __dir__)`` for the package ``package``.
+
+    ``__getattr__(name)`` resolves ``name`` on first use as the attribute ``name`` of the module
+    ``exports[name]`` (a module path, e.g. ``"pgm.models.program"``, or a package with its own
+    lazy table, e.g. ``"pgm.models"``), and a name in ``submodules`` as the submodule
+    ``package.name`` itself; the value is then cached in the package's namespace."""
 
     def __getattr__(name: str):
+        if name in submodules:
+            return importlib.import_module(f"{package}.{name}")
         try:
             module = exports[name]
         except KeyError:
@@ -19,6 +26,6 @@ def lazy_exports(package: str, exports: dict[str, str]):
         return value
 
     def __dir__():
-        return sorted(set(exports) | set(importlib.import_module(package).__dict__))
+        return sorted(set(exports) | set(submodules) | set(importlib.import_module(package).__dict__))
 
     return __getattr__, __dir__

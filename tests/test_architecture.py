@@ -11,11 +11,24 @@ installed name; ``importlib.import_module("...")`` with a literal name counted a
 * ``sim`` imports ``pgm`` and ``models``;
 * nothing imports the generic top-level names ``models``, ``inference``, ``sim`` or ``tests``,
   which a user's own modules of the same name would shadow.
+
+Then the same property at run time: ``import pgm`` is cheap and gives the whole public API
+lazily, and pgm works — every module, the documented imports and the CLI — from a directory that
+holds a user's own ``models.py``, ``inference/`` package and ``sim.py`` (each raising on import),
+from the editable install and from a non-editable wheel.
 """
 
 from __future__ import annotations
 
 import ast
+import importlib
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -91,15 +104,16 @@ def source_files():
 
 def scan():
     """(direction violations, bare-name imports, number of files read)."""
-    wrong, bare, n = [], [], 0
+    wrong, bare, n, seen = [], [], 0, set()
     for folder, path, module, is_pkg in source_files():
         n += 1
         cli = folder == "pgm" and path.relative_to(ROOT).parts[:2] == ("pgm", "cli")
         for line, name in imported_names(path.read_text(encoding="utf-8"), module, is_pkg):
             where = f"{path.relative_to(ROOT)}:{line}: {name}"
             target = package_of(name)
-            if target is None:
+            if target is None or (path, line, target) in seen:
                 continue
+            seen.add((path, line, target))
             if target.startswith("bare:"):
                 bare.append(where)
             elif not cli and target not in ALLOWED[folder]:
@@ -154,3 +168,159 @@ def test_lazy_export_tables_name_installed_modules(folder):
             assert isinstance(value, ast.Constant) and value.value.startswith("pgm."), \
                 f"{folder}/__init__.py exports {ast.literal_eval(key)!r} from {ast.unparse(value)}"
             assert package_of(value.value) in ALLOWED[folder] or folder == "pgm", value.value
+
+
+# ---------------------------------------------------------------------------------------------
+# the public API of ``import pgm``
+# ---------------------------------------------------------------------------------------------
+def test_import_pgm_is_cheap():
+    """``import pgm`` loads no submodule but the lazy table, and neither torch nor numpy nor pyro."""
+    code = ("import json, sys, pgm; print(json.dumps(sorted(m for m in sys.modules "
+            "if m.split('.')[0] in ('pgm', 'torch', 'numpy', 'pyro'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=ROOT.parent)
+    assert json.loads(out.stdout) == ["pgm", "pgm._lazy"]
+
+
+def test_every_public_name_resolves():
+    """Every name in the export tables of pgm and its subpackages resolves; pgm exports every
+    name of the subpackages, as the same object."""
+    import pgm
+
+    missing = []
+    for package in ("pgm", "pgm.models", "pgm.inference", "pgm.sim"):
+        mod = importlib.import_module(package)
+        for name in mod.__all__:
+            try:
+                getattr(mod, name)
+            except AttributeError as e:
+                missing.append(f"{package}.{name}: {e}")
+    assert not missing, "names exported but not defined:\n" + "\n".join(missing)
+    for package in ("pgm.models", "pgm.inference", "pgm.sim"):
+        mod = importlib.import_module(package)
+        assert set(mod.__all__) <= set(pgm.__all__), f"pgm lacks {sorted(set(mod.__all__) - set(pgm.__all__))} of {package}"
+        for name in mod.__all__:
+            assert getattr(pgm, name) is getattr(mod, name), name
+    assert pgm.models is importlib.import_module("pgm.models")
+    assert set(dir(pgm)) >= set(pgm.__all__) | {"models", "inference", "sim"}
+    with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
+        pgm.no_such_name
+
+
+# ---------------------------------------------------------------------------------------------
+# imports that cannot be shadowed
+# ---------------------------------------------------------------------------------------------
+GRAMMAR = "START -> A [1.0]\nA -> a b [0.7]\n  | a A b [0.3]\n"
+
+#: run in a subprocess from the shadowing directory: the documented imports, every module of
+#: pgm and its subpackages, one computation; prints where things came from
+API_SCRIPT = textwrap.dedent("""
+    import importlib, json, pkgutil, sys
+    import pgm
+    from pgm import Grammar, ProbS, grammar_program, NPG, TicTacToeTask, log_probability
+    from pgm.models import grammar_program as grammar_program_2
+    from pgm.inference import ProbS as ProbS_2
+    import pgm.models, pgm.inference, pgm.sim
+    assert grammar_program is grammar_program_2 and ProbS is ProbS_2
+    names = set()
+    for package in (pgm, pgm.models, pgm.inference, pgm.sim):
+        names |= {m.name for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")}
+    names.discard("pgm.__main__")   # running it would start the command line
+    for name in sorted(names):
+        importlib.import_module(name)
+    g = Grammar.from_text(open("g.txt").read())
+    print(json.dumps({
+        "files": {m: sys.modules[m].__file__ for m in ("pgm", "pgm.models", "pgm.inference", "pgm.sim")},
+        "modules": sorted(names),
+        "log_probability": float(log_probability(g, [["a", "a", "b", "b"]])[0]),
+        "bare": sorted(m for m in ("models", "inference", "sim") if m in sys.modules),
+    }))
+""")
+
+
+@pytest.fixture
+def shadowing_dir(tmp_path):
+    """A directory like a user's ML project: its own models.py, inference/ and sim.py, each of
+    which leaves a marker file and raises when imported; and a grammar file."""
+    d = tmp_path / "project"
+    (d / "inference").mkdir(parents=True)
+    for name, path in (("models", d / "models.py"), ("inference", d / "inference" / "__init__.py"),
+                       ("sim", d / "sim.py")):
+        path.write_text(f"import pathlib\npathlib.Path({str(d)!r}, 'IMPORTED-{name}').touch()\n"
+                        f"raise ImportError('the user\\'s own {name} was imported')\n")
+    (d / "g.txt").write_text(GRAMMAR)
+    return d
+
+
+def _run(argv, cwd, env=None):
+    res = subprocess.run(argv, cwd=cwd, capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, f"{argv} failed in {cwd}:\n{res.stderr[-3000:]}"
+    return res.stdout
+
+
+def _env(pythonpath=None):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.setdefault("MPLBACKEND", "Agg")
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    return env
+
+
+def _check_shadowed_run(d, env, cli):
+    """Run the API script and the CLI (``parse`` and ``sample`` with ``--json``, through the
+    first command of ``cli``; ``parse`` through the others) in ``d``; return the API's report."""
+    # the trap is armed: in this directory the bare names are the user's modules
+    res = subprocess.run([sys.executable, "-c", "import models"], cwd=d, capture_output=True, text=True, env=env)
+    assert res.returncode != 0 and "the user's own models was imported" in res.stderr
+    (d / "IMPORTED-models").unlink()
+
+    api = json.loads(_run([sys.executable, "-c", API_SCRIPT], d, env))
+    assert api["bare"] == []
+    assert {"pgm.models.tictactoe", "pgm.models.task", "pgm.inference.npg", "pgm.sim.collision",
+            "pgm.cli.parse"} <= set(api["modules"])
+    g_prob = 1.0 * 0.3 * 0.7  # START -> A, A -> a A b, A -> a b
+    assert api["log_probability"] == pytest.approx(math.log(g_prob), rel=1e-12)
+    for i, argv in enumerate(cli):
+        parsed = json.loads(_run([*argv, "parse", "g.txt", "a", "a", "b", "b", "--json"], d, env))
+        assert parsed["probability"] == pytest.approx(g_prob, rel=1e-12)
+        assert parsed["n_trees"] == 1
+        if i:
+            continue  # one command is enough for the second way of starting the CLI
+        sampled = json.loads(_run([*argv, "sample", "g.txt", "-n", "5", "--seed", "1", "--json"], d, env))
+        assert len(sampled["samples"]) == 5
+        for smp in sampled["samples"]:
+            n = len(smp["sentence"]) // 2
+            assert smp["sentence"] == ["a"] * n + ["b"] * n
+    assert sorted(p.name for p in d.glob("IMPORTED-*")) == []
+    return api
+
+
+def test_pgm_runs_from_a_directory_with_its_own_models_inference_and_sim(shadowing_dir):
+    """Editable install: the API (every module imported) and the CLI, both as ``python -m pgm``
+    (the current directory first on sys.path) and as the ``pgm`` console script."""
+    script = Path(sys.executable).with_name("pgm")
+    cli = [[sys.executable, "-m", "pgm"]] + ([[str(script)]] if script.exists() else [])
+    api = _check_shadowed_run(shadowing_dir, _env(), cli)
+    for name, file in api["files"].items():
+        assert not Path(file).is_relative_to(shadowing_dir), (name, file)
+
+
+@pytest.mark.slow
+def test_pgm_from_a_non_editable_wheel_cannot_be_shadowed(shadowing_dir, tmp_path):
+    """Build a wheel from a copy of the sources, install it with ``pip --target`` and run the same
+    checks with only that directory on PYTHONPATH: pgm and its subpackages come from the wheel."""
+    src = tmp_path / "src"
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for folder in INSTALLED:
+        shutil.copytree(ROOT / folder, src / folder, ignore=ignore)
+    for f in ("pyproject.toml", "README.md", "LICENSE"):
+        if (ROOT / f).exists():
+            shutil.copy(ROOT / f, src / f)
+    dist, site = tmp_path / "dist", tmp_path / "site"
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    _run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(dist), str(src)], tmp_path, _env())
+    (wheel,) = dist.glob("pgm-*.whl")
+    _run([*pip, "install", "--no-deps", "--target", str(site), str(wheel)], tmp_path, _env())
+    api = _check_shadowed_run(shadowing_dir, _env(site), [[sys.executable, "-m", "pgm"]])
+    for name, file in api["files"].items():
+        assert Path(file).resolve().is_relative_to(site.resolve()), (name, file)
