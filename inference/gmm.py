@@ -24,21 +24,15 @@ from dataclasses import dataclass, field
 import torch
 
 from pgm.errors import DataError
+from pgm.linalg import cholesky
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
 def _chol(cov: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor of (a batch of) SPD matrices, adding jitter if needed."""
-    eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
-    scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(1e-300)[..., None, None]
-    jitter = 0.0
-    for _ in range(8):
-        L, info = torch.linalg.cholesky_ex(cov + jitter * scale * eye)
-        if not bool((info != 0).any()):
-            return L
-        jitter = 1e-12 if jitter == 0.0 else jitter * 100.0
-    raise DataError("covariance matrix is not positive definite even with jitter")
+    """Cholesky factors of the mixture's covariances (:func:`pgm.linalg.cholesky`, jitter from
+    1e-12 up to 1 times the mean diagonal where one is not numerically PD)."""
+    return cholesky(cov, "covariance matrix", jitter=1e-12, max_jitter=1.0)
 
 
 def gaussian_log_prob(x: torch.Tensor, means: torch.Tensor, covs: torch.Tensor) -> torch.Tensor:

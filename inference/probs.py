@@ -183,30 +183,26 @@ def _residuals(x, starts, ends, W, basis, offsets=None, chunk: int = 1 << 21) ->
     """Mean squared residual per DoF of each segment's ridge fit, (N, D); batched in chunks.
 
     ``offsets`` (N, D): subtracted from each segment's samples first (translation invariance)."""
+    from pgm.promp import pair_chunks, pair_phase, segment_pairs
+
     D = x.shape[1]
     B = basis.n_basis
     lengths = ends - starts + 1
     Wr = W.reshape(-1, D, B)
     out = torch.empty(starts.shape[0], D, dtype=DTYPE)
-    cum = torch.cumsum(lengths, 0)
-    a0 = 0
-    N = starts.shape[0]
-    while a0 < N:
-        base = int(cum[a0 - 1]) if a0 > 0 else 0
-        a1 = int(torch.searchsorted(cum, torch.tensor(base + max(1, chunk // (B + D)))), )
-        a1 = min(N, max(a1, a0 + 1))
+    if starts.shape[0] == 0:
+        return out
+    cuts = pair_chunks(lengths, max(1, chunk // (B + D)))
+    for a0, a1 in zip(cuts[:-1], cuts[1:]):
         lens = lengths[a0:a1]
-        sid = torch.repeat_interleave(torch.arange(a1 - a0), lens)
-        within = torch.arange(int(lens.sum())) - (torch.cumsum(lens, 0) - lens)[sid]
-        z = within.to(DTYPE) / (lens[sid] - 1).to(DTYPE)
-        phi = basis.basis(z)  # (n, B)
+        sid, within = segment_pairs(lens)
+        phi = basis.basis(pair_phase(within, lens[sid] - 1))  # (n, B)
         fit = torch.einsum("ndb,nb->nd", Wr[a0:a1][sid], phi)
         xs = x[starts[a0:a1][sid] + within]
         if offsets is not None:
             xs = xs - offsets[a0:a1][sid]
         r2 = (xs - fit) ** 2
         out[a0:a1] = torch.zeros(a1 - a0, D, dtype=DTYPE).index_add_(0, sid, r2) / lens[:, None].to(DTYPE)
-        a0 = a1
     return out
 
 
@@ -669,12 +665,13 @@ class ProbS:
         from pyro.infer import SVI, Trace_ELBO
 
         from pgm.models.segmentation import SegmentedTrajectory
+        from pgm.linalg import cholesky
         from pgm.promp import Library, ProMP
 
         basis = library[0].basis
         K = len(library)
         mu0 = torch.stack([p.mean_w for p in library.promps])
-        L0 = torch.linalg.cholesky(torch.stack([p.cov_w for p in library.promps]))
+        L0 = cholesky(torch.stack([p.cov_w for p in library.promps]), "cov_w")
         obs0 = torch.stack([p.obs_cov.diagonal() for p in library.promps])
         lam0 = library.weights
         ti = self._ti_mode()

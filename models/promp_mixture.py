@@ -30,6 +30,7 @@ from pyro.infer import TraceEnum_ELBO, config_enumerate, infer_discrete
 from pyro.ops.indexing import Vindex
 
 from pgm.errors import DataError
+from pgm.likelihood import step_log_likelihood
 from pgm.promp import DTYPE, Basis, Library, ProMP, _as_traj_list, _concat, _layout
 
 __all__ = ["SegmentBatch", "mixture_params", "segment_log_likelihoods", "promp_mixture_model",
@@ -96,8 +97,10 @@ def segment_log_likelihoods(segments, means, covs, obs_cov, basis: Basis, likeli
 
     ``means`` (K, D*B), ``covs`` (K, D*B, D*B), ``obs_cov`` (D, D) shared or (K, D, D).
     ``likelihood``: "joint" (exact marginal of vec(s), eq. 2.5; Woodbury, batched over
-    segments) or "steps" (independent time steps, eq. 3.1-3.2).  Differentiable in the
-    parameters.  One batched evaluation per component (K is small; segments are not looped).
+    segments) or "steps" (independent time steps, eq. 3.1-3.2, by
+    :func:`pgm.likelihood.step_log_likelihood`).  Differentiable in the parameters.  "joint":
+    one batched evaluation per component (K is small; segments are not looped); "steps": one
+    evaluation for all components.
     """
     batch = _batch(segments, basis)
     means = torch.as_tensor(means, dtype=DTYPE)
@@ -112,17 +115,12 @@ def segment_log_likelihoods(segments, means, covs, obs_cov, basis: Basis, likeli
     if means.shape[1] != batch.n_dof * basis.n_basis:
         raise DataError(f"segments have D={batch.n_dof}, the means have {means.shape[1]} = D*B entries "
                         f"with B={basis.n_basis}")
-    cols = []
-    if likelihood == "steps":
+    promps = [ProMP(basis, means[j], covs[j], obs[j]) for j in range(k)]
+    if likelihood == "steps":  # the per-step likelihood of every sample under every component at once
         _, z = batch.layout.samples()
-    for j in range(k):
-        p = ProMP(basis, means[j], covs[j], obs[j])
-        if likelihood == "joint":
-            cols.append(p._joint_log_prob(batch.x, batch.layout))
-        else:
-            steps = p.step_log_prob(batch.x, z)
-            cols.append(torch.segment_reduce(steps, "sum", lengths=batch.lengths))
-    return torch.stack(cols, -1)
+        steps = step_log_likelihood(batch.x, z, promps)                  # (sum T_n, K)
+        return torch.segment_reduce(steps, "sum", lengths=batch.lengths, axis=0)
+    return torch.stack([p._joint_log_prob(batch.x, batch.layout) for p in promps], -1)
 
 
 def promp_mixture_model(segments, weights, means, covs, obs_cov, basis: Basis, likelihood: str = "joint"):

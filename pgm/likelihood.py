@@ -21,9 +21,11 @@ import math
 import torch
 
 from .errors import ConfigError, DataError
+from .linalg import cholesky, cholesky_entries
+from .promp import pair_chunks, pair_phase, segment_pairs
 from .segments import SegmentGraph
 
-__all__ = ["segment_log_likelihood"]
+__all__ = ["segment_log_likelihood", "step_log_likelihood"]
 
 DTYPE = torch.float64
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -34,55 +36,15 @@ _TRANSLATION_MODES = {False: None, None: None, "none": None, True: "offset", "of
 # segment likelihoods for a ProMP library, all segments at once
 # --------------------------------------------------------------------------------------------
 
-def _cholesky_entries(c: dict, D: int):
-    """Cholesky of a batch of small matrices given by their lower entries ``c[(i, j)]``
-    (``j <= i``, tensors of one batch shape), vectorised over the batch with loops over the
-    D(D+1)/2 entries.  Returns ``(L, ok)``: the entries ``L[(i, j)]`` of the factor and a mask
-    that is False where a matrix is not positive definite (its entries are then meaningless)."""
-    L: dict = {}
-    ok = None
-    for j in range(D):
-        d = c[(j, j)]
-        for k in range(j):
-            d = d - L[(j, k)] ** 2
-        ok = (d > 0) if ok is None else ok & (d > 0)
-        L[(j, j)] = torch.sqrt(torch.clamp(d, min=torch.finfo(d.dtype).tiny))
-        for i in range(j + 1, D):
-            v = c[(i, j)]
-            for k in range(j):
-                v = v - L[(i, k)] * L[(j, k)]
-            L[(i, j)] = v / L[(j, j)]
-    return L, ok
-
-
-def _small_cholesky(cov: torch.Tensor):
-    """Cholesky of a batch of small ``(..., D, D)`` matrices (:func:`_cholesky_entries`);
-    returns ``(L, ok)`` with ``ok`` False where not positive definite."""
-    D = cov.shape[-1]
-    entries, ok = _cholesky_entries({(i, j): cov[..., i, j] for i in range(D) for j in range(i + 1)}, D)
-    zero = torch.zeros(cov.shape[:-2], dtype=cov.dtype)
-    L = torch.stack([torch.stack([entries[(i, j)] if j <= i else zero for j in range(D)], -1)
-                     for i in range(D)], -2)
-    return L, ok
+#: first relative jitter of a per-step covariance that is not numerically PD (grows tenfold to 1e-2)
+_STEP_JITTER = 1e-10
 
 
 def _chol(cov: torch.Tensor) -> torch.Tensor:
-    """Cholesky factor with jitter added only where a matrix is not numerically PD."""
-    if cov.shape[-1] <= 4:
-        L, ok = _small_cholesky(cov)
-        if bool(ok.all()):
-            return L
-    L, info = torch.linalg.cholesky_ex(cov)
-    if bool((info > 0).any()):
-        eye = torch.eye(cov.shape[-1], dtype=cov.dtype)
-        scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp(min=1e-12)[..., None, None]
-        jitter = 1e-10
-        while bool((info > 0).any()):
-            if jitter > 1e-2:
-                raise DataError("a per-step covariance of the library is not positive definite")
-            L, info = torch.linalg.cholesky_ex(cov + (jitter * scale).detach() * eye)
-            jitter *= 10
-    return L
+    """Cholesky factors of per-step covariances (and offset precisions) of the library:
+    :func:`pgm.linalg.cholesky` with jitter from ``1e-10`` to ``1e-2`` times the mean diagonal
+    where a matrix is not numerically PD."""
+    return cholesky(cov, "a per-step covariance of the library", jitter=_STEP_JITTER, max_jitter=1e-2)
 
 
 def _library_parts(library):
@@ -194,7 +156,7 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     if len(pack) > 1:  # several bases: back to library order
         mean, cov = torch.stack(means), torch.stack(covs)             # (K, D, P), (K, E, P)
     c = {e: cov[:, n] for n, e in enumerate(ent)}
-    L, ok = _cholesky_entries(c, D)  # closed form, one entry at a time
+    L, ok = cholesky_entries(c, D)  # closed form, one entry at a time
     if not bool(ok.all()):  # not numerically positive definite somewhere: jitter
         full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
         Lf = _chol(full)                                              # (K, P, D, D)
@@ -213,6 +175,65 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
         for i, j in ent:
             rows.append(sum(U[(m, i)] * U[(m, j)] for m in range(i, D)))
     return torch.stack(rows).permute(2, 0, 1).reshape(P, -1)
+
+
+def _step_terms(col: list, xt: torch.Tensor, D: int):
+    """The per-step likelihood of eq. 3.1-3.2 from gathered per-phase statistics.
+
+    ``col``: the fields of :func:`_phase_stats` for each of ``n`` samples, ``(n, K)`` each (a
+    sample's phase row, gathered); ``xt`` ``(n, D)`` the samples.  Returns ``(nlp, y)``:
+    ``nlp = -log N(x_t | mu_k(z_t), C_k(z_t))`` ``(n, K)`` and the whitened residuals
+    ``y = L^{-1} (x_t - mu_k(z_t))`` (D tensors ``(n, K)``)."""
+    ent = _tril_entries(D)
+    E = len(ent)
+    r = [xt[:, d, None] - col[d] for d in range(D)]                 # x - mu, (n, K) each
+    y = []                                                           # L^{-1} r
+    for i in range(D):
+        v = col[D + ent.index((i, 0))] * r[0]
+        for j in range(1, i + 1):
+            v = torch.addcmul(v, col[D + ent.index((i, j))], r[j])
+        y.append(v)
+    nlp = col[D + E]
+    for i in range(D):
+        nlp = torch.addcmul(nlp, y[i], y[i], value=0.5)
+    return nlp, y
+
+
+_STEP_PHASES = 1 << 13  # phases per block of per-phase statistics (bounded memory)
+
+
+def step_log_likelihood(x: torch.Tensor, z: torch.Tensor, library) -> torch.Tensor:
+    """Per-step log-likelihoods ``log N(x_t | Phi_t mu_k, Phi_t Sigma_k Phi_t^T + Sigma_obs,k)``
+    (eq. 3.1-3.2) of samples at given phases, under every primitive of ``library``.
+
+    The one implementation of the per-step likelihood: :meth:`pgm.promp.ProMP.step_log_prob`,
+    the segment table (:func:`segment_log_likelihood`, which gathers the same statistics once
+    per distinct phase) and the ProMP mixture's ``likelihood="steps"`` all evaluate it.
+
+    Args:
+        x: ``(..., D)`` samples (float64).
+        z: ``(...)`` their phases.
+        library: a ``pgm.promp.Library`` or a sequence of ProMPs with ``D`` DoFs.
+
+    Returns:
+        ``(..., K)`` float64 tensor, differentiable in the library's tensors and in ``x``.
+    """
+    promps, _ = _library_parts(library)
+    D = promps[0].n_dof
+    K = len(promps)
+    shape = z.shape
+    zf = z.reshape(-1).to(DTYPE)
+    xf = x.reshape(-1, D)
+    pack = _library_pack(promps)
+    out = []
+    for a in range(0, zf.numel(), _STEP_PHASES):
+        tab = _phase_stats(pack, D, zf[a:a + _STEP_PHASES])           # (n, F K): one row per sample
+        F = tab.shape[1] // K
+        col = [tab[:, f * K:(f + 1) * K] for f in range(F)]
+        nlp, _ = _step_terms(col, xf[a:a + _STEP_PHASES], D)
+        out.append(nlp.neg())
+    ll = torch.cat(out, 0) if out else torch.zeros(0, K, dtype=DTYPE)
+    return ll.reshape(shape + (K,))
 
 
 class _Chunk:
@@ -251,11 +272,11 @@ def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False)
     uden, dinv = torch.unique(den, return_inverse=True)
     longest = torch.zeros_like(uden).scatter_reduce(0, dinv, lengths, "amax", include_self=False)
     off = torch.cumsum(longest, 0) - longest
-    m = torch.arange(int(longest.sum())) - torch.repeat_interleave(off, longest)
-    dd = torch.repeat_interleave(uden, longest)
+    row_den, m = segment_pairs(longest)  # the samples of the longest segment of each denominator
+    dd = uden[row_den]
     plan = _PairPlan()
     if differences:  # phase pairs (m/d, (m+1)/d) are distinct for distinct (m, d)
-        plan.z, plan.z_next = m.to(DTYPE) / dd.to(DTYPE), (m + 1).to(DTYPE) / dd.to(DTYPE)
+        plan.z, plan.z_next = pair_phase(m, dd), pair_phase(m + 1, dd)
         plan.phase_index = None
     else:
         g = torch.gcd(m, dd)
@@ -265,10 +286,8 @@ def _pair_plan(graph: SegmentGraph, chunk_pairs: int, differences: bool = False)
     plan.seg_phase = off[dinv]          # first table row of each segment's denominator
     plan.starts, plan.lengths = graph.starts, lengths
     # chunks: consecutive segments with about chunk_pairs pairs in all
-    cum = torch.cumsum(lengths, 0)
-    cuts = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_pairs + 1) * chunk_pairs, right=True)
-    cuts = torch.unique(torch.cat([torch.tensor([0]), cuts, torch.tensor([graph.n_segments])])).tolist()
-    keep = int(cum[-1]) <= _PLAN_CACHE_PAIRS
+    cuts = pair_chunks(lengths, chunk_pairs)
+    keep = int(lengths.sum()) <= _PLAN_CACHE_PAIRS
     plan.chunks = []
     for lo, hi in zip(cuts[:-1], cuts[1:]):
         ch = _Chunk()
@@ -286,9 +305,7 @@ def _chunk_indices(plan: _PairPlan, ch: _Chunk):
     """Per (segment, sample) pair of a chunk: its sample ``t``, phase-table row and segment."""
     if ch.t is not None:
         return ch.t, ch.ph, ch.sid
-    lens = ch.lengths
-    sid = torch.repeat_interleave(torch.arange(ch.hi - ch.lo), lens)
-    within = torch.arange(sid.numel()) - (torch.cumsum(lens, 0) - lens)[sid]
+    sid, within = segment_pairs(ch.lengths)
     t = plan.starts[ch.lo:ch.hi][sid] + within
     return t, plan.seg_phase[ch.lo:ch.hi][sid] + within, sid
 
@@ -360,16 +377,7 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
         xt = source.index_select(0, t)                               # (n, D)
         if mode in ("offset", "first-sample"):  # per-segment reference: the naive method, or (offset) less cancellation
             xt = xt - x.index_select(0, plan.starts[ch.lo:ch.hi]).index_select(0, sid)
-        r = [xt[:, d, None] - col[d] for d in range(D)]             # x - mu, (n, K) each
-        y = []                                                       # L^{-1} r
-        for i in range(D):
-            v = col[D + ent.index((i, 0))] * r[0]
-            for j in range(1, i + 1):
-                v = torch.addcmul(v, col[D + ent.index((i, j))], r[j])
-            y.append(v)
-        nlp = col[D + E]                                             # -log N(x_t | mu, C)
-        for i in range(D):
-            nlp = torch.addcmul(nlp, y[i], y[i], value=0.5)
+        nlp, y = _step_terms(col, xt, D)                             # -log N(x_t | mu, C), L^{-1} r
         if not offset:
             pieces.append(torch.zeros(n_seg, K, dtype=DTYPE).index_add_(0, sid, nlp).neg())
             continue

@@ -33,6 +33,7 @@ from typing import Sequence
 import torch
 
 from .errors import DataError
+from .linalg import cholesky
 
 DTYPE = torch.float64
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -53,25 +54,6 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 # small numerical helpers
 # --------------------------------------------------------------------------------------------
-
-def _cholesky(a: torch.Tensor, what: str = "matrix") -> torch.Tensor:
-    """Cholesky factor of a (batch of) symmetric PSD matrices, adding jitter when needed.
-
-    Jitter grows from 1e-12 to 1e-4 times the mean diagonal until every factorisation succeeds.
-    """
-    a = 0.5 * (a + a.transpose(-1, -2))
-    chol, info = torch.linalg.cholesky_ex(a)
-    if not bool(info.any()):
-        return chol
-    n = a.shape[-1]
-    scale = a.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(1e-300)[..., None, None]
-    eye = torch.eye(n, dtype=a.dtype)
-    for jitter in (1e-12, 1e-10, 1e-8, 1e-6, 1e-4):
-        chol, info = torch.linalg.cholesky_ex(a + jitter * scale * eye)
-        if not bool(info.any()):
-            return chol
-    raise DataError(f"{what} is not positive semi-definite (Cholesky failed even with jitter)")
-
 
 def _as_tensor(x, name: str) -> torch.Tensor:
     try:
@@ -271,6 +253,35 @@ def make_basis(basis, n_basis: int | None = None) -> Basis:
 # batched sufficient statistics and ridge projection (eq. 2.3)
 # --------------------------------------------------------------------------------------------
 
+def segment_pairs(lengths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (segment, sample) pairs of segments with ``lengths`` (N,) samples each.
+
+    The one phase layout of the project: the pairs of all segments in segment order, the
+    samples of a segment consecutive.  Returns ``(seg, m)``, both ``(sum lengths,)`` long:
+    each pair's segment index and its position ``m = 0 .. L - 1`` within the segment.  A
+    segment starting at sample ``b`` has the pair's sample at ``b + m`` and phase
+    ``m / (L - 1)`` (:func:`pair_phase`); no Python loop over segments.
+    """
+    seg = torch.repeat_interleave(torch.arange(lengths.shape[0]), lengths)
+    m = torch.arange(seg.shape[0]) - (torch.cumsum(lengths, 0) - lengths)[seg]
+    return seg, m
+
+
+def pair_phase(m: torch.Tensor, denominators: torch.Tensor) -> torch.Tensor:
+    """Phase ``z = m / d`` (float64) of the pairs of :func:`segment_pairs`, ``d`` the segment's
+    ``end - start`` (its length minus one) per pair."""
+    return m.to(DTYPE) / denominators.to(DTYPE)
+
+
+def pair_chunks(lengths: torch.Tensor, chunk_pairs: int) -> list[int]:
+    """Cut consecutive segments with ``lengths`` (N,) into chunks of about ``chunk_pairs``
+    (segment, sample) pairs each (a segment is never split): the chunk boundaries
+    ``[0, ..., N]`` (chunk ``c`` holds segments ``cuts[c] .. cuts[c + 1] - 1``)."""
+    cum = torch.cumsum(lengths, 0)
+    cuts = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_pairs + 1) * chunk_pairs, right=True)
+    return torch.unique(torch.cat([torch.tensor([0]), cuts, torch.tensor([lengths.shape[0]])])).tolist()
+
+
 _CHUNK_ELEMENTS = 250_000  # padded samples x basis functions per chunk in _Layout.phi_sum (cache-sized)
 _GROUP_MIN = 16  # a length shared by at least this many segments gets exact-length chunks
 
@@ -332,9 +343,8 @@ class _Layout:
 
     def samples(self):
         """(seg, z) for the concatenated samples of all segments: segment id and phase, (sum L,)."""
-        seg = torch.repeat_interleave(torch.arange(self.lengths.shape[0]), self.lengths)
-        local = torch.arange(seg.shape[0]) - (torch.cumsum(self.lengths, 0) - self.lengths)[seg]
-        return seg, local.to(DTYPE) / (self.lengths[seg] - 1).to(DTYPE)
+        seg, m = segment_pairs(self.lengths)
+        return seg, pair_phase(m, self.lengths[seg] - 1)
 
 
 def _cut(order: torch.Tensor, sorted_lengths: torch.Tensor, b: int, exact: bool) -> list:
@@ -359,9 +369,8 @@ def _layout(starts: torch.Tensor, lengths: torch.Tensor, n_samples: int, basis: 
     b = basis.n_basis
     uniq, inv, counts = torch.unique(lengths, return_inverse=True, return_counts=True)
     u_off = torch.cumsum(uniq, 0) - uniq
-    u_id = torch.repeat_interleave(torch.arange(uniq.shape[0]), uniq)
-    u_t = torch.arange(int(uniq.sum())) - u_off[u_id]
-    phi_u = basis.basis(u_t.to(DTYPE) / (uniq[u_id] - 1).to(DTYPE))  # (sum_u L_u, B)
+    u_id, u_t = segment_pairs(uniq)  # the samples of one segment of each distinct length
+    phi_u = basis.basis(pair_phase(u_t, uniq[u_id] - 1))  # (sum_u L_u, B)
     gram_u = torch.segment_reduce(phi_u[:, :, None] * phi_u[:, None, :], "sum", lengths=uniq, axis=0)
     order = torch.argsort(lengths, stable=True)
     common = (counts >= _GROUP_MIN)[inv][order]
@@ -382,7 +391,7 @@ def _ridge_solve(x: torch.Tensor, lay: _Layout, ridge: float) -> torch.Tensor:
     if not (math.isfinite(ridge) and ridge >= 0):
         raise DataError(f"ridge must be a non-negative number, got {ridge!r}")
     b = lay.gram_unique.shape[-1]
-    chol_u = _cholesky(lay.gram_unique + ridge * torch.eye(b, dtype=DTYPE), "ridge Gram matrix")
+    chol_u = cholesky(lay.gram_unique + ridge * torch.eye(b, dtype=DTYPE), "ridge Gram matrix")
     inv_u = torch.cholesky_inverse(chol_u)  # one small inverse per distinct length
     w = torch.bmm(inv_u[lay.gram_index], lay.phi_sum(x))  # (N, B, D)
     return w.transpose(1, 2).reshape(w.shape[0], -1)
@@ -617,7 +626,7 @@ class ProMP:
 
     def sample_weights(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n weight vectors w ~ N(mean_w, cov_w): (n, D*B)."""
-        L = _cholesky(self.cov_w, "cov_w")
+        L = cholesky(self.cov_w, "cov_w")
         eps = torch.randn(int(n), L.shape[0], dtype=DTYPE, generator=generator)
         return self.mean_w + eps @ L.T
 
@@ -632,7 +641,7 @@ class ProMP:
         w = self.sample_weights(n, generator).reshape(int(n), self.n_dof, self.n_basis)
         x = torch.einsum("tb,ndb->ntd", self.basis.basis(z), w)
         if observation_noise:
-            Lo = _cholesky(self.obs_cov, "obs_cov") if bool((self.obs_cov != 0).any()) else None
+            Lo = cholesky(self.obs_cov, "obs_cov") if bool((self.obs_cov != 0).any()) else None
             if Lo is not None:
                 x = x + torch.randn(x.shape, dtype=DTYPE, generator=generator) @ Lo.T
         return x
@@ -654,7 +663,7 @@ class ProMP:
             raise DataError("log_prob needs a positive-definite obs_cov (the joint Gaussian is degenerate)")
         P = torch.cholesky_inverse(Lo)
         logdet_obs = 2.0 * Lo.diagonal().log().sum()
-        Lw = _cholesky(self.cov_w, "cov_w")
+        Lw = cholesky(self.cov_w, "cov_w")
         n = lay.lengths.shape[0]
         T = lay.lengths.to(DTYPE)
         # residuals of every sample (x is the concatenation of the segments, in order)
@@ -665,7 +674,8 @@ class ProMP:
         u = (P @ R).reshape(n, d * b)  # Phi^T (I (x) P) r, DoF-major
         G = lay.gram_unique[lay.gram_index]
         K = torch.einsum("de,nbc->ndbec", P, G).reshape(n, d * b, d * b)
-        LM = _cholesky(torch.eye(d * b, dtype=DTYPE) + Lw.T @ K @ Lw, "Woodbury capacitance matrix")
+        M = torch.eye(d * b, dtype=DTYPE) + Lw.T @ K @ Lw
+        LM = cholesky(0.5 * (M + M.transpose(1, 2)), "Woodbury capacitance matrix")
         a = torch.linalg.solve_triangular(LM, (u @ Lw)[:, :, None], upper=False).squeeze(-1)
         quad = q - (a * a).sum(-1)
         logdet = T * logdet_obs + 2.0 * LM.diagonal(dim1=-2, dim2=-1).log().sum(-1)
@@ -695,8 +705,9 @@ class ProMP:
     def step_log_prob(self, trajectory, z=None) -> torch.Tensor:
         """Per-time-step log-likelihoods, time steps independent (eq. 3.1-3.2): (T,).
 
-        log N(x_t | Phi_t mu_w, Phi_t Sigma_w Phi_t^T + obs_cov).  ``z`` defaults to
-        linspace(0, 1, T).  With an explicit ``z`` of shape (...), ``trajectory`` may have any
+        log N(x_t | Phi_t mu_w, Phi_t Sigma_w Phi_t^T + obs_cov), evaluated by
+        :func:`pgm.likelihood.step_log_likelihood` (the kernel of the segment table).  ``z``
+        defaults to linspace(0, 1, T).  With an explicit ``z`` of shape (...), ``trajectory`` may have any
         shape (..., D) -- e.g. the samples of many segments concatenated, each with its phase.
         """
         if z is None:
@@ -709,10 +720,9 @@ class ProMP:
                 raise DataError(f"trajectory must have shape {tuple(z.shape) + (self.n_dof,)} for z of shape "
                                 f"{tuple(z.shape)}, got {tuple(x.shape)}")
             _check_finite(x, "trajectory")
-        L = _cholesky(self.cov_at(z), "per-step covariance")
-        r = (x - self.mean_at(z))[..., None]
-        a = torch.linalg.solve_triangular(L, r, upper=False).squeeze(-1)
-        return -0.5 * (self.n_dof * _LOG_2PI + (a * a).sum(-1)) - L.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        from .likelihood import step_log_likelihood  # the one per-step likelihood (imports this module)
+
+        return step_log_likelihood(x, z, (self,))[..., 0]
 
     # ---- velocities (eq. 4.1, 4.2) -----------------------------------------------------------
 
@@ -771,7 +781,7 @@ class ProMP:
         phi = self.basis.basis(t)  # (M, B)
         H = torch.einsum("de,mb->mdeb", torch.eye(d, dtype=DTYPE), phi).reshape(m * d, d * b)
         S = H @ self.cov_w @ H.T + torch.block_diag(*cov_y)
-        LS = _cholesky(S, "via-point covariance")
+        LS = cholesky(0.5 * (S + S.T), "via-point covariance")
         V = torch.linalg.solve_triangular(LS, H @ self.cov_w, upper=False)  # (MD, DB)
         innov = torch.linalg.solve_triangular(LS, (y.reshape(-1) - H @ self.mean_w)[:, None], upper=False)
         mean = self.mean_w + (V.T @ innov).squeeze(-1)
