@@ -258,7 +258,10 @@ class SentenceDistribution(TorchDistribution):
             raise DataError(f"a sentence is a sequence of terminals, not a string: use {value!r}.split() "
                             f"or a LongTensor of terminal indices")
         if not torch.is_tensor(value):
-            value = _encode(self.grammar, value, None)
+            if hasattr(value, "__array__") and not isinstance(value, (list, tuple)):
+                value = torch.as_tensor(value)   # a NumPy array of indices
+            else:
+                value = _encode(self.grammar, value, None)
         if value.is_floating_point() or value.is_complex() or value.dtype == torch.bool:
             raise DataError(f"a sentence tensor must hold integer terminal indices, got dtype {value.dtype}")
         if value.dim() < 1:
@@ -380,15 +383,16 @@ def _encode(grammar: Grammar, sentences, width: int | None) -> torch.Tensor:
 def _corpus(grammar: Grammar, value: torch.Tensor):
     """The compiled forests of ``value``'s distinct sentences (cached on the grammar) and, for
     each row of ``value``, the index of its sentence."""
-    flat = value.reshape(-1, value.shape[-1]) if value.shape[-1] else value.reshape(-1, 0)
+    flat = value.reshape(value.shape[:-1].numel(), value.shape[-1])
     key = (tuple(flat.shape), flat.contiguous().numpy().tobytes())
     cache = grammar.__dict__.setdefault("_sentence_corpora", OrderedDict())
     hit = cache.get(key)
     if hit is not None:
         cache.move_to_end(key)
         return hit
-    if flat.shape[0] == 0:
-        uniq, inverse = flat, torch.zeros(0, dtype=torch.long)
+    if flat.shape[0] == 0 or flat.shape[1] == 0:   # no sentence, or only empty ones
+        uniq = flat[:1]
+        inverse = torch.zeros(flat.shape[0], dtype=torch.long)
     else:
         uniq, inverse = torch.unique(flat, dim=0, return_inverse=True)
     terms = grammar.terminals

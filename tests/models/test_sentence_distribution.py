@@ -157,6 +157,11 @@ def test_batches_paddings_and_list_inputs_agree():
     torch.testing.assert_close(e.log_prob(tight), single.expand(5, 4))
     assert d.decode(tight) == sentences
     assert d.decode(tight[2]) == sentences[2]
+    torch.testing.assert_close(d.log_prob(tight.numpy()), single)      # a NumPy array of indices
+    # degenerate batches: no sentence at all, and zero-width (empty) sentences
+    assert d.log_prob(torch.zeros(0, 3, dtype=torch.long)).shape == (0,)
+    lenient = SentenceDistribution(MIXED, validate_args=False)
+    assert lenient.log_prob(torch.zeros(2, 0, dtype=torch.long)).tolist() == [-math.inf, -math.inf]
 
 
 def test_batched_probs_score_each_row_with_its_own_grammar():
@@ -234,6 +239,13 @@ def test_an_inconsistent_grammar_still_samples():
 # ----------------------------------------------------------------------------------------------
 # validation
 # ----------------------------------------------------------------------------------------------
+def test_exported_from_pgm():
+    import pgm
+    import pgm.models
+
+    assert pgm.SentenceDistribution is SentenceDistribution is pgm.models.SentenceDistribution
+
+
 def test_bad_values_are_named():
     d = SentenceDistribution(MIXED)
     with pytest.raises(UnknownTerminalError, match="'z'"):
