@@ -46,8 +46,9 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from pgm.errors import ConfigError, DataError
-from pgm.grammar import Grammar
+from pgm.errors import ConfigError
+from pgm.grammar import Grammar, production_probs
+from pgm.history import History, Record
 from pgm.progress import progress
 # The task protocol lives with the task models; re-exported here for existing importers.
 from pgm.models.task import Rollout, Task, counts_from_derivations, discounted_return  # noqa: F401
@@ -67,6 +68,10 @@ DTYPE = torch.float64
 class Parametrisation:
     """Index structure of the §5.1 parametrisation of a grammar's production probabilities.
 
+    The probabilities themselves are the shared form of :mod:`pgm.grammar` (float64 ``(..., P)``
+    in ``grammar.productions`` order); θ is the thesis' different coordinate system on them, and
+    its index tensors are derived from the grammar's :class:`~pgm.grammar.GrammarIndex`.
+
     Attributes (all long tensors):
 
     * ``free (Q,)`` — production index of each free parameter θ_q (every production except the
@@ -80,42 +85,32 @@ class Parametrisation:
 
     def __init__(self, grammar: Grammar):
         self.grammar = grammar
-        nts = grammar.nonterminals
-        P = len(grammar.productions)
-        free, last, param_nt, blocks, block_nt, nt_prods = [], [], [], [], [], []
-        for a, lhs in enumerate(nts):
-            idx = [grammar.production_index[p.key] for p in grammar.rules[lhs]]
-            nt_prods.append(idx)
-            last.append(idx[-1])
-            if len(idx) >= 2:
-                block_nt.append(a)
-                blocks.append(list(range(len(free), len(free) + len(idx) - 1)))
-            for j in idx[:-1]:
-                free.append(j)
-                param_nt.append(a)
-        m = max((len(b) for b in blocks), default=1)
-        M = max(len(x) for x in nt_prods)
-        self.n_productions = P
-        self.n_params = len(free)
-        self.free = torch.tensor(free, dtype=torch.long)
-        self.last = torch.tensor(last, dtype=torch.long)
-        self.param_nt = torch.tensor(param_nt, dtype=torch.long)
-        self.param_last = self.last[self.param_nt] if free else torch.zeros(0, dtype=torch.long)
-        self.blocks = torch.tensor([b + [-1] * (m - len(b)) for b in blocks] or [[-1]], dtype=torch.long)
-        if not blocks:
-            self.blocks = self.blocks[:0]
-        self.block_nt = torch.tensor(block_nt, dtype=torch.long)
-        self.nt_prods = torch.tensor([x + [-1] * (M - len(x)) for x in nt_prods], dtype=torch.long)
-        multi = [x for x in nt_prods if len(x) >= 2]
-        Mm = max((len(x) for x in multi), default=1)
+        ix = grammar.index  # the grammar's shared layout (pgm.grammar.GrammarIndex)
+        count, first = ix.count, ix.first
+        last = first + count - 1
+        free = (ix.position < (count - 1)[ix.lhs]).nonzero().squeeze(1)  # all but each nonterminal's last
+        Q = int(free.numel())
+        self.n_productions = ix.n_productions
+        self.n_params = Q
+        self.free = free
+        self.last = last
+        self.param_nt = ix.lhs[free]
+        self.param_last = last[self.param_nt]
+        multi = count >= 2
+        self.block_nt = multi.nonzero().squeeze(1)
+        width = count[self.block_nt] - 1
+        m = int(width.max()) if width.numel() else 1
+        offset = torch.cumsum(count - 1, 0) - (count - 1)  # θ index of each nonterminal's first parameter
+        k = torch.arange(m)
+        self.blocks = torch.where(k < width[:, None], offset[self.block_nt][:, None] + k, torch.full((), -1))
+        self.nt_prods = ix.prods
         # production indices of the nonterminals with a choice (the only ones projected)
-        self.choice_prods = torch.tensor([x + [-1] * (Mm - len(x)) for x in multi] or [[-1]], dtype=torch.long)
-        if not multi:
-            self.choice_prods = self.choice_prods[:0]
-        self.production_nt = grammar.lhs_tensor()
+        mm = int(count[multi].max()) if bool(multi.any()) else 1
+        self.choice_prods = ix.prods[multi][:, :mm]
+        self.production_nt = ix.lhs
         # θ index of every production (−1 for implicit ones)
-        pp = torch.full((P,), -1, dtype=torch.long)
-        pp[self.free] = torch.arange(len(free))
+        pp = torch.full((ix.n_productions,), -1, dtype=torch.long)
+        pp[free] = torch.arange(Q)
         self.production_param = pp
 
     # -- maps ----------------------------------------------------------------------------------
@@ -344,13 +339,15 @@ def _kl_clip(par: Parametrisation, probs: torch.Tensor, delta: torch.Tensor, max
 
 @dataclass(frozen=True)
 class NPGResult:
-    """Learned probabilities ``probs (K, P)`` (one row per trial) and the per-iteration history:
-    ``history[key]`` is a list (iterations) of lists (trials); keys ``return`` (mean return),
-    ``return_std`` and every rollout stat; ``params`` (iterations × K × P) when recorded."""
+    """Learned probabilities ``probs (K, P)`` (one row per trial) and the per-iteration history
+    (a :class:`pgm.history.History`, one record per iteration whose figures are lists over the
+    trials): the column ``history[key]`` is a list (iterations) of lists (trials); keys ``return`` (mean return),
+    ``return_std`` and every rollout stat; ``params`` when recorded: the probabilities at the
+    start of every iteration and, from ``history.final``, the learned ones ((iterations + 1) × K × P)."""
 
     grammar: Grammar
     probs: torch.Tensor
-    history: dict
+    history: History
 
     def grammars(self) -> list[Grammar]:
         """One learned grammar per trial."""
@@ -364,7 +361,7 @@ class NPG:
     ``fit(task)`` runs ``iterations`` updates, each from ``samples`` paths per trial; ``trials``
     independent learners run as one batch.  ``damping``: relative Fisher damping; ``min_prob``:
     the simplex interior kept after each step; ``record_params``: store the probabilities of
-    every iteration in ``history["params"]`` (for small grammars).
+    every iteration (and the final ones) in ``history["params"]`` (for small grammars).
 
     ``prior_visits`` κ ≥ 0 regularises the sample Fisher with κ/n pseudo-visits of every
     nonterminal at the current probabilities, F_A + (κ/n)·F_cat(θ_A) (= the count formula at
@@ -423,23 +420,21 @@ class NPG:
         if generator is None:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         K = self.trials
-        p0 = grammar.prob_tensor() if probs is None else torch.as_tensor(probs, dtype=DTYPE)
-        if p0.shape[-1] != par.n_productions:
-            raise DataError(f"probs has {p0.shape[-1]} entries, the grammar has {par.n_productions} productions")
+        # checked (shape (P,) or (K, P), finite, non-negative); the projection below normalises
+        p0 = production_probs(grammar, probs, batch=K, normalize=False)
         p = project_to_simplex(par, p0.expand(K, -1).clone(), self.min_prob)
         state = self.rprop.init(par.theta(p))
-        history: dict = {"return": [], "return_std": []}
-        if self.record_params:
-            history["params"] = []
+        records = []
         for _ in progress(range(self.iterations), total=self.iterations, desc=desc or type(self).__name__):
             ro = task.rollout(p, self.samples, generator)
             R = ro.returns.to(DTYPE)
-            history["return"].append(R.mean(-1).tolist())
-            history["return_std"].append(R.std(-1).tolist() if R.shape[-1] > 1 else [0.0] * K)
-            for key, v in ro.stats.items():
-                history.setdefault(key, []).append(v.to(DTYPE).mean(-1).tolist())
+            rec = {"return": R.mean(-1).tolist(),
+                   "return_std": R.std(-1).tolist() if R.shape[-1] > 1 else [0.0] * K}
             if self.record_params:
-                history["params"].append(p.tolist())
+                rec["params"] = p.tolist()
+            for key, v in ro.stats.items():
+                rec[key] = v.to(DTYPE).mean(-1).tolist()
+            records.append(Record(rec))
             d = self.direction(par, p, ro)
             if self.learning_rate is not None:
                 delta = self.learning_rate * d
@@ -449,8 +444,7 @@ class NPG:
                 delta = _kl_clip(par, p, delta, self.max_kl)
             theta = par.theta(p) + delta
             p = project_to_simplex(par, par.probs(theta), self.min_prob)
-        if self.record_params:
-            history["params"].append(p.tolist())
+        history = History(records, final={"params": p.tolist()} if self.record_params else None)
         return NPGResult(grammar, p, history)
 
 
