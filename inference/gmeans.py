@@ -74,9 +74,10 @@ def kmeans(x: torch.Tensor, k: int | torch.Tensor, *, sample_weight: torch.Tenso
            max_iter: int = 100, generator: torch.Generator | None = None):
     """Weighted Lloyd k-means.
 
-    ``k`` is the number of clusters (k-means++ seeding with ``generator``) or a (K, P) tensor of
-    initial centres.  Returns ``(centres (K, P), labels (N,))``; a centre that loses all its
-    points keeps its position.
+    ``k`` is the number of clusters (k-means++ seeding with ``generator``; ``None``: a fresh
+    generator seeded 0, so the result never depends on torch's global random state) or a
+    (K, P) tensor of initial centres.  Returns ``(centres (K, P), labels (N,))``; a centre
+    that loses all its points keeps its position.
     """
     x = torch.as_tensor(x, dtype=torch.float64)
     w = torch.ones(x.shape[0], dtype=torch.float64) if sample_weight is None else \
@@ -86,6 +87,8 @@ def kmeans(x: torch.Tensor, k: int | torch.Tensor, *, sample_weight: torch.Tenso
     else:
         if k < 1:
             raise DataError("k-means needs k >= 1")
+        if generator is None:
+            generator = torch.Generator().manual_seed(0)
         centres = _kmeanspp(x, w, min(int(k), x.shape[0]), generator)
     labels = None
     for _ in range(max_iter):
@@ -256,7 +259,9 @@ def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha:
     ``init_labels`` (N,) warm-starts from existing clusters (labels < 0 ignored; empty labels
     dropped) instead of a single centre, which keeps K stable when ProbS calls it again after a
     small change of the data.  ``max_k`` caps the number of clusters.  Returns a
-    :class:`GMeansResult` with labels 0..K-1.
+    :class:`GMeansResult` with labels 0..K-1.  Deterministic: every split starts its two
+    children along the cluster's principal direction, so ``generator`` (accepted for a common
+    signature with :func:`kmeans`) draws nothing.
     """
     x = torch.as_tensor(x, dtype=torch.float64)
     if x.ndim != 2 or x.shape[0] == 0:

@@ -170,7 +170,8 @@ def fit_weighted_gmm(
     labels: (N,) initial hard labels (e.g. from G-means); the first step is an M-step on them.
         Labels < 0 mark samples without a label (they get no weight in that first M-step).
     init: an initial mixture (the first step is then an E-step).  One of ``labels``, ``init``,
-        ``n_components`` must be given; ``n_components`` initialises with k-means++ seeds.
+        ``n_components`` must be given; ``n_components`` initialises with k-means++ seeds drawn
+        from ``generator`` (``None``: a fresh generator seeded 0, never torch's global state).
     cov_reg: covariance regularisation, relative to the average per-dimension variance of x.
     max_iter, tol: stop when the relative change of the penalised objective is below ``tol``.
 

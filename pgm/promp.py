@@ -275,7 +275,9 @@ def pair_phase(m: torch.Tensor, denominators: torch.Tensor) -> torch.Tensor:
 
 def pair_chunks(lengths: torch.Tensor, chunk_pairs: int) -> list[int]:
     """Cut consecutive segments with ``lengths`` (N,) into chunks of about ``chunk_pairs``
-    (segment, sample) pairs each (a segment is never split): the chunk boundaries
+    (segment, sample) pairs each, never splitting a segment: a chunk holds the segments whose
+    last pair falls in one window ``(c n, (c + 1) n]`` of the running pair count, so fewer than
+    ``n = chunk_pairs`` pairs besides its first segment.  Returns the chunk boundaries
     ``[0, ..., N]`` (chunk ``c`` holds segments ``cuts[c] .. cuts[c + 1] - 1``)."""
     cum = torch.cumsum(lengths, 0)
     cuts = torch.searchsorted(cum, torch.arange(1, int(cum[-1]) // chunk_pairs + 1) * chunk_pairs, right=True)

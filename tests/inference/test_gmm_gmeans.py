@@ -195,3 +195,37 @@ def test_gmm_rejects_bad_input():
         fit_weighted_gmm(x, labels=truth[:3])
     with pytest.raises(DataError):
         fit_weighted_gmm(x)
+
+
+def _after_global_draws(seed, fn):
+    """``fn()`` after something else seeded and drew from torch's global generator (restored after)."""
+    state = torch.get_rng_state()
+    try:
+        torch.manual_seed(seed)
+        torch.rand(1000)
+        return fn()
+    finally:
+        torch.set_rng_state(state)
+
+
+def test_kmeans_plus_plus_does_not_depend_on_the_global_rng():
+    # structureless data: the k-means++ seeds decide the local optimum, so different seeds differ
+    x = torch.randn(300, 2, generator=torch.Generator().manual_seed(8), dtype=F64)
+    a = _after_global_draws(1, lambda: kmeans(x, 6, max_iter=1))
+    b = _after_global_draws(2, lambda: kmeans(x, 6, max_iter=1))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    # an explicit generator: its seed alone decides the result
+    c = _after_global_draws(1, lambda: kmeans(x, 6, max_iter=1, generator=torch.Generator().manual_seed(5)))
+    d = _after_global_draws(2, lambda: kmeans(x, 6, max_iter=1, generator=torch.Generator().manual_seed(5)))
+    e = kmeans(x, 6, max_iter=1, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(c[0], d[0]) and torch.equal(c[1], d[1])
+    assert not torch.equal(c[0], e[0])  # the check can fail: another seed gives other centres
+
+
+def test_gmm_from_n_components_does_not_depend_on_the_global_rng():
+    x = torch.randn(300, 2, generator=torch.Generator().manual_seed(9), dtype=F64)
+    a = _after_global_draws(1, lambda: fit_weighted_gmm(x, n_components=4, max_iter=2))
+    b = _after_global_draws(2, lambda: fit_weighted_gmm(x, n_components=4, max_iter=2))
+    assert torch.equal(a.mixture.means, b.mixture.means) and torch.equal(a.mixture.covs, b.mixture.covs)
+    c = fit_weighted_gmm(x, n_components=4, max_iter=2, generator=torch.Generator().manual_seed(3))
+    assert not torch.equal(a.mixture.means, c.mixture.means)

@@ -310,3 +310,24 @@ def test_bad_input():
         ProbS().fit(bad, graphs)
     with pytest.raises(DataError):
         ProbS().fit(demos, graphs[1:] + graphs[:1])  # graphs of the wrong lengths
+
+
+def test_fit_does_not_depend_on_the_global_rng():
+    """ProbS draws its randomness from a generator made from ``seed``: the same seed gives the
+    same result whatever seeded or drew from torch's global generator before."""
+    demos, cands, _ = _toy(seed=3)
+    graphs = _graphs(demos, cands)
+    state = torch.get_rng_state()
+    try:
+        runs = []
+        for s in (1, 2):
+            torch.manual_seed(s)
+            torch.rand(1000)
+            runs.append(ProbS("probs", n_basis=6, max_iter=4, init="prior", seed=0).fit(demos, graphs))
+    finally:
+        torch.set_rng_state(state)
+    a, b = runs
+    assert a.segmentations == b.segmentations
+    assert a.log_likelihood == b.log_likelihood and a.objective == b.objective
+    for p, q in zip(a.library.promps, b.library.promps):
+        assert torch.equal(p.mean_w, q.mean_w) and torch.equal(p.cov_w, q.cov_w)

@@ -353,3 +353,78 @@ def test_batched_paths_with_many_chunks_match_per_segment_results(monkeypatch, g
     p = _random_promp(d=2, b=4, seed=4)
     segs = [x[s:e + 1] for s, e in zip(starts.tolist(), ends.tolist())]
     assert torch.allclose(p.log_prob_many(segs), torch.stack([p.log_prob(s) for s in segs]), atol=1e-10)
+
+
+# ---- the shared helpers: one Cholesky, one phase layout, one per-step likelihood ----------------
+
+def test_cholesky_closed_form_and_lapack_agree():
+    from pgm.linalg import cholesky
+
+    g = torch.Generator().manual_seed(40)
+    for n in (1, 2, 3, 4, 6):
+        a = torch.randn(7, 5, n, n + 2, dtype=F64, generator=g)
+        spd = a @ a.transpose(-1, -2) + 0.1 * torch.eye(n, dtype=F64)
+        L = cholesky(spd)  # n <= 4: entry-wise closed form, else LAPACK
+        torch.testing.assert_close(L, torch.linalg.cholesky(spd), rtol=1e-12, atol=1e-12)
+        assert torch.equal(L, L.tril())
+        assert torch.equal(cholesky(spd[0, 0]), torch.linalg.cholesky(spd[0, 0]))  # one matrix: LAPACK
+
+
+def test_cholesky_jitter_is_the_smallest_level_that_works_and_errors_name_the_matrix():
+    from pgm.linalg import cholesky
+
+    v = torch.tensor([[1.0], [2.0], [-1.0]], dtype=F64)
+    sing = v @ v.T                                   # rank 1: needs jitter
+    good = torch.eye(3, dtype=F64) * 2.0
+    scale = sing.diagonal().abs().mean()
+    for batch in (sing, torch.stack([good, sing])):  # one matrix (LAPACK) and a batch of small ones
+        L = cholesky(batch, jitter=1e-12, max_jitter=1e-4)
+        rec = L @ L.transpose(-1, -2)
+        s = sing if batch.ndim == 2 else batch
+        used = ((rec - s).diagonal(dim1=-2, dim2=-1).mean(-1) / s.diagonal(dim1=-2, dim2=-1).abs().mean(-1))
+        # every matrix of a batch gets the same relative jitter, the first of 1e-12, 1e-11, ... that works
+        levels = torch.tensor([10.0 ** -k for k in range(12, 3, -1)], dtype=F64)
+        for u in used.reshape(-1):
+            j = levels[(levels - u).abs().argmin()]
+            assert abs(float(u - j)) < 1e-3 * float(j)
+            below = j / 10
+            if below >= 1e-12:  # the level below fails
+                ok = torch.linalg.cholesky_ex(sing + below * scale * torch.eye(3, dtype=F64)).info == 0
+                assert not bool(ok)
+    indefinite = torch.diag(torch.tensor([1.0, -1.0], dtype=F64))
+    with pytest.raises(DataError, match="via-point covariance"):
+        cholesky(indefinite, "via-point covariance")
+    with pytest.raises(DataError, match="per-step"):
+        cholesky(indefinite.expand(3, 2, 2), "per-step covariance", jitter=1e-10, max_jitter=1e-2)
+
+
+def test_segment_pairs_phases_and_chunks_against_a_loop():
+    from pgm.promp import pair_chunks, pair_phase, segment_pairs
+
+    lengths = torch.tensor([3, 1, 5, 2, 2, 7], dtype=torch.long)
+    seg, m = segment_pairs(lengths)
+    ref = [(s, i) for s, L in enumerate(lengths.tolist()) for i in range(L)]
+    assert list(zip(seg.tolist(), m.tolist())) == ref
+    keep = lengths[seg] > 1
+    z = pair_phase(m[keep], lengths[seg][keep] - 1)
+    assert z.tolist() == [i / (L - 1) for s, i in ref for L in [int(lengths[s])] if L > 1]
+    for chunk in (1, 4, 6, 100):
+        cuts = pair_chunks(lengths, chunk)
+        assert cuts[0] == 0 and cuts[-1] == len(lengths) and cuts == sorted(set(cuts))
+        for lo, hi in zip(cuts[:-1], cuts[1:]):  # fewer than `chunk` pairs besides the first segment
+            assert int(lengths[lo + 1:hi].sum()) < chunk
+
+
+def test_step_log_likelihood_of_a_library_equals_per_step_normals():
+    from pgm.likelihood import step_log_likelihood
+
+    promps = [_random_promp(d=3, b=5, seed=41), _random_promp(d=3, b=7, seed=42),
+              _random_promp(d=3, b=6, seed=43, basis=VonMisesBasis(6))]
+    z = torch.rand(4, 6, dtype=F64, generator=torch.Generator().manual_seed(2))
+    x = torch.randn(4, 6, 3, dtype=F64, generator=torch.Generator().manual_seed(3))
+    ll = step_log_likelihood(x, z, Library(tuple(promps)))
+    assert ll.shape == (4, 6, 3)
+    for k, p in enumerate(promps):
+        ref = torch.distributions.MultivariateNormal(p.mean_at(z), covariance_matrix=p.cov_at(z)).log_prob(x)
+        torch.testing.assert_close(ll[..., k], ref, rtol=1e-12, atol=1e-10)
+        assert torch.equal(p.step_log_prob(x, z), ll[..., k])  # the method is this function
