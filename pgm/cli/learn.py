@@ -12,14 +12,12 @@ work is :func:`pgm.inference.tasks.learn`, the figure :func:`pgm.plots.plot_lear
 
 from __future__ import annotations
 
-from . import add_output_options
+from . import add_output_options, add_task_argument
 
 
 def register(sub):
-    from pgm.sim.tasks import names
-
     p = sub.add_parser("learn", help="learn grammar parameters for a reward (natural policy gradient)")
-    p.add_argument("--task", required=True, help=", ".join(names("rl")))
+    add_task_argument(p, "rl", required=True, help="reward task")
     p.add_argument("--iterations", type=int, default=None, help="iterations (cleaning: per curriculum stage)")
     p.add_argument("--samples", type=int, default=None, help="paths per iteration (cleaning: per board)")
     p.add_argument("--trials", type=int, default=None, help="independent trials, run as one batch")

@@ -119,7 +119,7 @@ def _task_choices(argv_prefix):
 
 
 @pytest.mark.parametrize("argv, kind", [(["segment"], "segmentation"), (["induce"], "induction"),
-                                        (["sim", "demos"], "demos")])
+                                        (["learn"], "rl"), (["sim", "demos"], "demos")])
 def test_task_choices_come_from_the_registry(argv, kind):
     from pgm.sim import tasks
 

@@ -106,3 +106,68 @@ def test_leave_one_out_averages_held_out_scores():
     assert leave_one_out(4, fit, score) == pytest.approx(expected)
     with pytest.raises(DataError):
         leave_one_out(1, fit, score)
+
+
+# --- scores against a task's ground truth, and of a ProMP ------------------------------------
+class _Result:
+    def __init__(self, segmentations):
+        self.segmentations = segmentations
+
+    def boundaries(self):
+        return [boundaries(s) for s in self.segmentations]
+
+
+class _Task:
+    def __init__(self, demos, true_boundaries, true_labels, tolerance=2):
+        self.demos, self.true_boundaries, self.true_labels, self.tolerance = demos, true_boundaries, true_labels, tolerance
+
+
+def _truth():
+    demos = [torch.zeros(30, 2), torch.zeros(20, 2)]
+    bounds = [torch.tensor([10, 20]), torch.tensor([8])]
+    labels = [["a", "b", "a"], ["b", "a"]]
+    return _Task(demos, bounds, labels)
+
+
+def test_ground_truth_scores_of_the_truth_itself_are_perfect():
+    from pgm.metrics import ground_truth_scores
+
+    task = _truth()
+    exact = _Result([[(0, 10, 3), (10, 20, 5), (20, 30, 3)], [(0, 8, 5), (8, 20, 3)]])
+    sc = ground_truth_scores(exact, task)
+    assert sc["boundary_f1"] == sc["boundary_precision"] == sc["boundary_recall"] == 1.0
+    assert sc["ari"] == pytest.approx(1.0) and sc["boundary_tolerance"] == 2
+
+
+def test_ground_truth_scores_match_their_definitions():
+    from pgm.metrics import ground_truth_scores
+
+    task = _truth()
+    # one boundary 3 samples off (outside tolerance 2), one missing, one label swapped
+    res = _Result([[(0, 13, 0), (13, 30, 1)], [(0, 8, 1), (8, 20, 1)]])
+    sc = ground_truth_scores(res, task)
+    ref = boundary_scores([[13], [8]], [[10, 20], [8]], 2)
+    assert (sc["boundary_precision"], sc["boundary_recall"], sc["boundary_f1"]) == (
+        ref["precision"], ref["recall"], ref["f1"])
+    truth = ["a"] * 10 + ["b"] * 10 + ["a"] * 10 + ["b"] * 8 + ["a"] * 12
+    pred = [0] * 13 + [1] * 17 + [1] * 20
+    assert sc["ari"] == pytest.approx(adjusted_rand_index(truth, pred))
+    assert ground_truth_scores(res, task, tolerance=3)["boundary_precision"] == 1.0  # 13 is within 3 of 10
+    assert ground_truth_scores(res, None) == {}
+
+
+def test_promp_scores_tell_forwards_from_reversed():
+    from pgm.metrics import promp_scores
+    from pgm.promp import ProMP
+
+    g = torch.Generator().manual_seed(0)
+    z = torch.linspace(0, 1, 40, dtype=torch.float64)[:, None]
+    demos = [torch.cat([z ** 2, torch.sin(3 * z)], 1) + 0.01 * torch.randn(40, 2, generator=g, dtype=torch.float64)
+             for _ in range(6)]
+    p = ProMP.fit(demos, n_basis=8)
+    sc = promp_scores(demos, p, 8)
+    assert 0.0 <= sc["coverage_2std"] <= 1.0
+    assert sc["loo_loglik_per_sample"] > sc["loo_loglik_per_sample_reversed"]
+    assert sc["loo_forward_beats_reverse"] == "6/6"
+    with pytest.raises(DataError):
+        promp_scores(demos[:1], p, 8)
