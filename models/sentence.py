@@ -32,8 +32,9 @@ draws).  A draw whose sentence would be longer than ``max_length`` terminals (or
 would be deeper than ``max_depth``) is never cut short: by default (``on_limit="mark"``) its row
 is all ``-1``, the empty sentence, which no grammar derives (there are no ε-productions), so it
 cannot be mistaken for a sentence; ``log_prob`` rejects it (or gives ``-inf``, see below).  So
-``sample`` draws exactly from the sentence distribution with every sentence longer than
-``max_length`` — and, for an inconsistent grammar (e.g. ``S -> S S`` with probability above
+``sample`` draws exactly from the sentence distribution with every draw beyond the guards
+(sentences longer than ``max_length``, trees deeper than ``max_depth``) — and, for an
+inconsistent grammar (e.g. ``S -> S S`` with probability above
 1/2), the mass of the infinite trees — lumped into that one marker outcome.  ``on_limit="raise"``
 raises :class:`~pgm.errors.RecursionLimitError` instead.  Marking is the default because Pyro
 samples from the prior where one does not expect it: ``Predictive`` first runs the model once
