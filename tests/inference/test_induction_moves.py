@@ -144,6 +144,24 @@ def test_every_move_followed_by_its_inverse_gives_back_the_grammar():
     assert all(n_checked[op] >= 5 for op in OPERATORS), n_checked
 
 
+def test_insert_whose_body_occurs_elsewhere_has_no_exact_inverse():
+    # Inserting A puts "a b" into S's first production; S's second already holds "a b", so the
+    # inverse chunk would replace both occurrences and cannot give the grammar back.
+    g = Grammar.from_text("S -> A c [0.5] | a b d [0.5]\nA -> a b")
+    space = ProposalSpace({"insert": 1.0, "chunk": 1.0})
+    data = {"op": torch.tensor(OPERATORS.index("insert")), "insert.nonterminal": torch.tensor(0)}
+    _, move = log_prob_of_choice(g, space, data)
+    assert move.op == "insert" and not move.exact_inverse
+    back = log_prob_of_choice(move.grammar, space, inverse_choice(g, move, space))[1]
+    assert not structure(back.grammar).isomorphic(structure(g))
+    assert reverse_log_prob(g, move, space, exact=True) == -math.inf
+    assert reverse_log_prob(g, move, space, exact=False) > -math.inf
+    # Without the second occurrence the same insert is undone exactly.
+    h = Grammar.from_text("S -> A c [0.5] | a d [0.5]\nA -> a b")
+    _, move = log_prob_of_choice(h, space, data)
+    assert move.exact_inverse and reverse_log_prob(h, move, space, exact=True) > -math.inf
+
+
 def test_merge_joins_identical_productions_and_adds_probabilities():
     g = Grammar.from_text("S -> X c [0.3] | Y c [0.7]\nX -> a [1.0]\nY -> a [0.5] | b [0.5]")
     g2, dedup = merge(g, "X", "Y", "Z")

@@ -201,3 +201,34 @@ def test_kl_clip_bounds_the_per_nonterminal_step(g):
         assert kl2 <= 0.01 + 1e-12
     small = delta * 1e-3
     assert torch.equal(_kl_clip(par, p, small, 0.01), small)
+
+
+def test_parametrisation_follows_the_grammar_index(g):
+    par = Parametrisation(g)
+    ix = g.index
+    free = [i for a in g.nonterminals for i in [g.production_index[p.key] for p in g.rules[a]][:-1]]
+    assert par.free.tolist() == free
+    assert par.last.tolist() == [g.production_index[g.rules[a][-1].key] for a in g.nonterminals]
+    assert torch.equal(par.nt_prods, ix.prods) and torch.equal(par.production_nt, ix.lhs)
+    assert par.param_nt.tolist() == [g.nonterminal_index[g.productions[i].lhs] for i in free]
+    # each block lists the θ indices of one nonterminal with a choice, in order
+    for b, a in zip(par.blocks.tolist(), par.block_nt.tolist()):
+        ids = [q for q in b if q >= 0]
+        assert [int(par.free[q]) for q in ids] == ix.prods[a, : int(ix.count[a]) - 1].tolist()
+    assert [row[row >= 0].tolist() for row in par.choice_prods] == [
+        [g.production_index[p.key] for p in g.rules[a]] for a in g.nonterminals if len(g.rules[a]) >= 2]
+
+
+def test_npg_history_has_one_record_per_iteration_and_the_final_params():
+    from pgm.history import History
+    from pgm.models.anbn import AnbnTask
+
+    task = AnbnTask(desired_length=6.0)
+    res = NPG(iterations=4, samples=50, trials=2, record_params=True).fit(task, seed=1)
+    h = res.history
+    assert isinstance(h, History) and len(h) == 4
+    assert len(h["return"]) == 4 and all(len(r) == 2 for r in h["return"])
+    assert len(h["params"]) == 5 and h.final["params"] == res.probs.tolist()
+    assert h[0]["params"] == NPG(iterations=1, samples=50, trials=2, record_params=True).fit(task, seed=1).history[0]["params"]
+    again = NPG(iterations=4, samples=50, trials=2, record_params=True).fit(task, seed=1)
+    assert again.history == h

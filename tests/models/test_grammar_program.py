@@ -164,3 +164,22 @@ def test_bad_trees_are_rejected():
         grammar_program(GR_5_1, probs=torch.ones(3))
     with pytest.raises(DataError, match="on_limit"):
         grammar_program(GR_5_1, on_limit="skip")
+
+
+def test_program_probs_are_the_shared_parameter_form():
+    from pgm.grammar import production_probs
+
+    P = len(GR_5_1.productions)
+    given = [2.0] * P
+    program = grammar_program(GR_5_1, probs=given)
+    assert program.probs.dtype == torch.float64 and program.probs.tolist() == given  # Categorical normalises
+    assert torch.equal(program.probs, production_probs(GR_5_1, given, normalize=False))
+    assert torch.equal(grammar_program(GR_5_1).probs, GR_5_1.prob_tensor())
+    bad = torch.ones(P)
+    bad[0] = -1.0
+    with pytest.raises(DataError, match="non-negative"):
+        grammar_program(GR_5_1, probs=bad)
+    # the program's rows are the index's production lists
+    ix = GR_5_1.index
+    for i, a in enumerate(GR_5_1.nonterminals):
+        assert program._rule_idx[a].tolist() == ix.prods[i, : int(ix.count[i])].tolist()

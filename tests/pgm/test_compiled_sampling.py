@@ -212,3 +212,15 @@ def test_thread_setting_is_restored():
     a = sample(GR_5_1, 300, generator=torch.Generator().manual_seed(14))
     b = sample(GR_5_1, 300, generator=torch.Generator().manual_seed(14), num_threads=None)
     assert torch.equal(a.derivations, b.derivations)
+
+
+def test_sampler_reads_the_shared_parameter_form():
+    from pgm.compiled import _tables
+    from pgm.grammar import production_probs
+
+    raw = torch.tensor([2.0, 1.0, 3.0, 4.0, 1.0, 1.0, 5.0, 2.0][: len(MIXED.productions)], dtype=torch.float64)
+    raw = torch.cat([raw, torch.ones(len(MIXED.productions) - raw.numel(), dtype=torch.float64)])
+    batch = sample(MIXED, 200, probs=raw, generator=torch.Generator().manual_seed(2), on_limit="truncate")
+    assert torch.allclose(batch.log_prob, log_prob_counts(production_probs(MIXED, raw), batch.counts), atol=1e-12)
+    tab = _tables(MIXED)
+    assert torch.equal(tab.prod_of, MIXED.index.prods) and torch.equal(tab.lhs, MIXED.index.lhs)

@@ -10,8 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pgm.errors import DataError, GrammarError, UnknownTerminalError
-from pgm.grammar import (Grammar, Production, derivation_from_tree, least_general_grammar,
-                         tree_from_derivation)
+import torch
+
+from pgm.grammar import (Grammar, Production, canonical_form, derivation_from_tree, least_general_grammar,
+                         production_probs, tree_from_derivation)
 from pgm.tree import Tree
 
 GR_4_7 = """
@@ -114,6 +116,79 @@ def test_isomorphism_needs_backtracking_on_symmetric_grammars():
     assert g.isomorphic(h)
     bad = Grammar.from_text("S -> A B [0.5] | B A [0.5]\nA -> a B [0.5] | a [0.5]\nB -> a A [0.5] | a [0.5]")
     assert not g.isomorphic(bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(grammars(), st.randoms(use_true_random=False))
+def test_canonical_form_is_invariant_under_renaming_and_gives_the_renaming(g, rnd):
+    others = [a for a in g.nonterminals if a != g.start]
+    new_names = [f"R{i}" for i in range(len(others))]
+    rnd.shuffle(new_names)
+    h = rename(g, dict(zip(others, new_names)))
+    (kg, lg), (kh, lh) = canonical_form(g), canonical_form(h)
+    assert kg == kh and canonical_form(g, with_probs=True)[0] == canonical_form(h, with_probs=True)[0]
+    assert g.canonical_form() == canonical_form(g)
+    assert lg[g.start] == 0 and lh[h.start] == 0
+    # Injective labels name the renaming: it maps g onto h's rule structure.
+    if len(set(lg.values())) == len(lg):
+        inv = {v: b for b, v in lh.items()}
+        phi = {a: inv[lg[a]] for a in g.nonterminals}
+        renamed = rename(g, phi)
+        assert {p.key for p in renamed.productions} == {p.key for p in h.productions}
+
+
+def test_canonical_form_separates_structure_and_probabilities():
+    g = Grammar.from_text("S -> A [0.5] | B [0.5]\nA -> a b [0.3] | b [0.7]\nB -> b")
+    h = g.with_probs([0.5, 0.5, 0.6, 0.4, 1.0])
+    assert canonical_form(g)[0] == canonical_form(h)[0]
+    assert canonical_form(g, with_probs=True)[0] != canonical_form(h, with_probs=True)[0]
+    wired = Grammar.from_text("S -> A [0.5] | B [0.5]\nA -> b a [0.3] | b [0.7]\nB -> b")
+    assert canonical_form(g)[0] != canonical_form(wired)[0]
+
+
+# -- the shared parameter form -------------------------------------------------------------------
+
+@settings(max_examples=60, deadline=None)
+@given(grammars())
+def test_index_matches_the_productions(g):
+    ix = g.index
+    assert ix is g.index  # built once
+    T = len(g.terminals)
+    code = {t: i for i, t in enumerate(g.terminals)} | {a: T + i for i, a in enumerate(g.nonterminals)}
+    assert (ix.n_terminals, ix.n_nonterminals, ix.n_productions) == (T, len(g.nonterminals), len(g.productions))
+    for i, p in enumerate(g.productions):
+        a = g.nonterminal_index[p.lhs]
+        assert int(ix.lhs[i]) == a
+        assert g.rules[p.lhs][int(ix.position[i])] is p
+        assert int(ix.first[a]) + int(ix.position[i]) == i
+        assert ix.rhs[i, : int(ix.rhs_len[i])].tolist() == [code[s] for s in p.rhs]
+        assert bool((ix.rhs[i, int(ix.rhs_len[i]):] == -1).all())
+        assert int(ix.n_rhs_terminals[i]) == sum(g.is_terminal(s) for s in p.rhs)
+    for a, lhs in enumerate(g.nonterminals):
+        row = ix.prods[a]
+        want = [g.production_index[p.key] for p in g.rules[lhs]]
+        assert row[row >= 0].tolist() == want and int(ix.count[a]) == len(want)
+    assert torch.equal(g.lhs_tensor(), ix.lhs)
+
+
+def test_production_probs_normalises_per_left_side_and_checks():
+    g = Grammar.from_text("S -> A [0.5] | B [0.5]\nA -> a [0.3] | b [0.7]\nB -> b")
+    assert torch.equal(production_probs(g), g.prob_tensor())
+    out = production_probs(g, [2, 6, 1, 3, 5])
+    assert out.dtype == torch.float64
+    assert out.tolist() == [0.25, 0.75, 0.25, 0.75, 1.0]
+    rows = production_probs(g, torch.tensor([[1.0, 1, 1, 1, 2], [1, 3, 3, 1, 1]]), batch=2)
+    assert rows.tolist() == [[0.5, 0.5, 0.5, 0.5, 1.0], [0.25, 0.75, 0.75, 0.25, 1.0]]
+    assert production_probs(g, [2, 6, 1, 3, 5], normalize=False).tolist() == [2, 6, 1, 3, 5]
+    x = torch.tensor([1.0, 1, 1, 3, 1], dtype=torch.float64, requires_grad=True)
+    production_probs(g, x)[3].backward()  # 3 / (1 + 3): d/dx3 = 1/16
+    assert x.grad.tolist() == [0.0, 0.0, -3 / 16, 1 / 16, 0.0]
+    for bad, match in (([1, 1, 1, 1], "shape"), (torch.ones(3, 5), "shape"), ([1, -1, 1, 1, 1], "non-negative"),
+                       ([1, float("nan"), 1, 1, 1], "non-negative"), ([1, 1, 0, 0, 1], "positive")):
+        with pytest.raises(DataError, match=match):
+            production_probs(g, bad, batch=2)
+    with pytest.raises(DataError, match="shape"):
+        production_probs(g, torch.ones(2, 5))  # a batch only when asked for
 
 
 # -- thesis notation -------------------------------------------------------------------------------
