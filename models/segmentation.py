@@ -13,7 +13,9 @@ where ``p(s | theta_k)`` treats time steps as independent given the primitive (e
 recursion over the boundaries of the graph (eq. 3.18-3.21) in log space; the backward
 recursion gives the segment marginals ``alpha_s`` (eq. 3.15), which also equal the gradient of
 ``log Z`` with respect to the per-segment log-factors.  The max semiring gives the MAP
-segmentation and forward-filter backward-sample draws exact posterior samples.
+segmentation and forward-filter backward-sample draws exact posterior samples.  All of them are
+passes of the one semiring core, :mod:`pgm.semiring` (the graph compiles to a hypergraph whose
+nodes are the boundaries and whose unary edges are the segments).
 
 :class:`SegmentedTrajectory` wraps this as a Pyro ``TorchDistribution`` whose ``log_prob`` is
 ``log p(x | library)``, differentiable in the library's tensors, so it can be used as
@@ -37,15 +39,14 @@ compares the segments' sample differences instead.
 
 from __future__ import annotations
 
-import math
 
-import numpy as np
 import torch
 from pyro.distributions import TorchDistribution, constraints
 
 from pgm.errors import ConfigError, DataError
 from pgm.likelihood import _chol, _library_parts, _translation_mode, segment_log_likelihood
 from pgm.segments import SegmentGraph
+from pgm.semiring import LOG, MAX, Hypergraph
 
 __all__ = [
     "SegmentedTrajectory",
@@ -73,32 +74,21 @@ def _check_factors(graph: SegmentGraph, log_factors: torch.Tensor) -> torch.Tens
     return log_factors
 
 
-def _np_logsumexp(v: np.ndarray) -> float:
-    """``log sum exp(v)`` of a short float array (``-inf`` when empty or all ``-inf``)."""
-    if v.size == 0:
-        return -math.inf
-    m = v.max()
-    if not math.isfinite(m):
-        return float(m)
-    return float(m + math.log(np.exp(v - m).sum()))
+# The dynamic programs are the semiring core's passes over the graph's hypergraph
+# (pgm.semiring.Hypergraph.from_segment_graph: boundaries are nodes, segment s_ij the unary edge
+# j <- i weighted by log f(s_ij)); these functions are thin wrappers naming the thesis' messages.
 
 
-def _np_max(v: np.ndarray) -> float:
-    return float(v.max()) if v.size else -math.inf
-
-
-# The recursions below run over the boundaries, vectorised over each boundary's predecessors
-# (or successors).  Without autograd they run on NumPy views of the same float64 buffers, whose
-# per-call overhead is several times smaller than torch's for these short slices; with autograd
-# they build the messages out of place with torch.
+def _graph(graph: SegmentGraph) -> Hypergraph:
+    return Hypergraph.from_segment_graph(graph)
 
 
 def log_partition(graph: SegmentGraph, log_factors: torch.Tensor, semiring: str = "log") -> torch.Tensor:
     """Forward messages over the boundaries (eq. 3.20-3.21), log space.
 
     ``beta[j] = log sum_{S in D_{->j}} prod_{s in S} f(s)`` over all segmentations of the part
-    before boundary ``j`` (``beta[0] = 0``), computed as ``beta[j] = logsumexp_i (beta[i] +
-    log f(s_ij))`` vectorised over the predecessors ``i``; ``beta[M]`` is ``log Z``
+    before boundary ``j`` (``beta[0] = 0``), i.e. ``beta[j] = logsumexp_i (beta[i] + log
+    f(s_ij))``: the LOG semiring pass of :mod:`pgm.semiring`; ``beta[M]`` is ``log Z``
     (eq. 3.14, without the prior constant).  ``semiring="max"`` gives Viterbi scores instead.
     Differentiable in ``log_factors``.
 
@@ -108,124 +98,85 @@ def log_partition(graph: SegmentGraph, log_factors: torch.Tensor, semiring: str 
     logf = _check_factors(graph, log_factors)
     if semiring not in ("log", "max"):
         raise ConfigError(f"semiring must be 'log' or 'max', got {semiring!r}")
-    ptr = graph.end_ptr.tolist()
-    lo = graph.pred_lo.tolist()
-    if not (logf.requires_grad and torch.is_grad_enabled()):
-        reduce = _np_logsumexp if semiring == "log" else _np_max
-        lf = logf.detach().numpy()
-        beta = np.zeros(graph.n_boundaries, dtype=lf.dtype)        # filled in place
-        for j in range(1, graph.n_boundaries):
-            beta[j] = reduce(beta[lo[j]:j] + lf[ptr[j]:ptr[j + 1]])
-        return torch.from_numpy(beta)
-    reduce = (lambda v: torch.logsumexp(v, 0)) if semiring == "log" else (lambda v: v.max())
-    beta = torch.zeros(1, dtype=logf.dtype)  # autograd-friendly: grow out of place
-    for j in range(1, graph.n_boundaries):
-        new = reduce(beta[lo[j]:j] + logf[ptr[j]:ptr[j + 1]])
-        beta = torch.cat([beta, new.reshape(1)])
-    return beta
+    if semiring == "max":
+        return _graph(graph).forward(MAX, logf)[0]
+    return _graph(graph).forward(LOG, logf)
 
 
 def backward_messages(graph: SegmentGraph, log_factors: torch.Tensor) -> torch.Tensor:
     """Backward messages (eq. 3.18-3.19): ``gamma[i] = log sum_{S in D_{i->}} prod f(s)``.
 
-    ``gamma[M] = 0`` and ``gamma[0] = log Z``.  Vectorised over the successors of each boundary.
+    ``gamma[M] = 0`` and ``gamma[0] = log Z``: the outside values of the core's LOG pass
+    (no gradient).
 
     Returns:
         ``gamma`` of shape ``(M + 1,)``.
     """
-    logf = _check_factors(graph, log_factors)
-    by_start = logf[graph.start_order]
-    sptr = graph.start_ptr.tolist()
-    hi = graph.succ_hi.tolist()
-    M = graph.n_boundaries - 1
-    if not (logf.requires_grad and torch.is_grad_enabled()):
-        bs = by_start.detach().numpy()
-        gamma = np.zeros(M + 1, dtype=bs.dtype)        # filled in place
-        for i in range(M - 1, -1, -1):
-            gamma[i] = _np_logsumexp(bs[sptr[i]:sptr[i + 1]] + gamma[i + 1:hi[i] + 1])
-        return torch.from_numpy(gamma)
-    gamma = torch.zeros(1, dtype=logf.dtype)  # gamma[k] holds boundary i + k after prepending
-    for i in range(M - 1, -1, -1):
-        # successors of boundary i end at i+1 .. hi[i], i.e. gamma positions 0 .. hi[i]-i-1
-        scores = by_start[sptr[i]:sptr[i + 1]] + gamma[:hi[i] - i]
-        gamma = torch.cat([torch.logsumexp(scores, 0).reshape(1), gamma])
-    return gamma
+    logf = _check_factors(graph, log_factors).detach().to(DTYPE).numpy()
+    hg = _graph(graph)
+    ins = hg.inside(logf)
+    gamma = hg.outside(logf, ins)
+    gamma[0] = ins[-1]
+    return torch.from_numpy(gamma)
 
 
 def segment_marginals(graph: SegmentGraph, log_factors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Posterior probability ``alpha_s`` that each segment is part of the segmentation (eq. 3.15).
 
-    ``alpha_s = exp(beta[i] + log f(s) + gamma[j] - log Z)``.
+    ``alpha_s = exp(beta[i] + log f(s) + gamma[j] - log Z)``, which is also the gradient of
+    ``log Z`` with respect to ``log f(s)`` (:meth:`pgm.semiring.Hypergraph.marginals`:
+    autograd when ``log_factors`` requires grad — then ``alpha`` is differentiable too —, the
+    outside pass otherwise).
 
     Returns:
         ``(alpha (|A|,), log Z)``.
     """
     logf = _check_factors(graph, log_factors)
-    beta = log_partition(graph, logf)
-    gamma = backward_messages(graph, logf)
-    log_z = beta[-1]
-    alpha = torch.exp(beta[graph.start_boundary] + logf + gamma[graph.end_boundary] - log_z)
-    return alpha, log_z
+    hg = _graph(graph)
+    if logf.requires_grad and torch.is_grad_enabled():
+        log_z = hg.log_z(logf)[0]
+        (alpha,) = torch.autograd.grad(log_z, logf, create_graph=True)
+        return alpha, log_z
+    lf = logf.detach().to(DTYPE).numpy()
+    ins = hg.inside(lf)
+    alpha = hg._posterior(lf, ins, hg.outside(lf, ins))
+    return torch.from_numpy(alpha), torch.tensor(ins[-1], dtype=DTYPE)
 
 
 def map_segmentation(graph: SegmentGraph, log_factors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Most probable segmentation (max-product forward pass with back pointers).
+    """Most probable segmentation: the core's MAX pass with back pointers.
 
     Returns:
         ``(segments, score)``: the segment indices of the MAP segmentation in time order (long)
         and its ``sum log f(s)``.
     """
     logf = _check_factors(graph, log_factors).detach()
-    ptr = graph.end_ptr.tolist()
-    lo = graph.pred_lo.tolist()
-    M = graph.n_boundaries - 1
-    lf = logf.numpy()
-    beta = np.zeros(M + 1, dtype=lf.dtype)
-    back = [0] * (M + 1)
-    for j in range(1, M + 1):
-        scores = beta[lo[j]:j] + lf[ptr[j]:ptr[j + 1]]
-        best = int(np.argmax(scores))
-        beta[j] = scores[best]
-        back[j] = best
+    best, arg = _graph(graph).forward(MAX, logf)
+    arg = arg.tolist()
+    start = graph.start_boundary.tolist()
     segs = []
-    j = M
+    j = graph.n_boundaries - 1
     while j > 0:
-        s = ptr[j] + back[j]
+        s = arg[j]
         segs.append(s)
-        j = lo[j] + back[j]
-    return torch.tensor(segs[::-1], dtype=torch.long), torch.from_numpy(beta)[M]
+        j = start[s]
+    return torch.tensor(segs[::-1], dtype=torch.long), best[-1]
 
 
 def sample_segmentations(graph: SegmentGraph, log_factors: torch.Tensor, n: int,
                          generator: torch.Generator | None = None) -> torch.Tensor:
-    """Exact posterior samples of segmentations by forward-filter backward-sample.
-
-    From the last boundary backwards, the predecessor ``i`` of boundary ``j`` is drawn with
-    probability ``exp(beta[i] + log f(s_ij) - beta[j])``; all ``n`` samples move together.
+    """Exact posterior samples of segmentations (forward-filter backward-sample): the core's
+    SAMPLE semiring, drawing from the last boundary backwards the segment that ends there
+    (predecessor ``i`` of boundary ``j`` with probability ``exp(beta[i] + log f(s_ij) -
+    beta[j])``); all ``n`` samples move together.
 
     Returns:
         Bool tensor ``(n, |C|)``: which candidates are transitions in each sample.
     """
     logf = _check_factors(graph, log_factors).detach()
-    beta = log_partition(graph, logf).detach()
     M = graph.n_boundaries - 1
-    ib, jb = graph.start_boundary, graph.end_boundary
-    col = ib - graph.pred_lo[jb]
-    width = int(col.max()) + 1 if col.numel() else 1
-    table = torch.full((M + 1, width), -math.inf, dtype=logf.dtype)
-    table[jb, col] = beta[ib] + logf
-    table[0, 0] = 0.0  # finished samples stay at boundary 0
-    cur = torch.full((n,), M, dtype=torch.long)
-    active = torch.zeros(n, M + 1, dtype=torch.bool)
-    rows = torch.arange(n)
-    while bool((cur > 0).any()):
-        logits = table[cur]
-        u = torch.rand(logits.shape, dtype=logits.dtype, generator=generator).clamp_(min=1e-300)
-        r = torch.argmax(logits - torch.log(-torch.log(u)), dim=1)  # Gumbel-max
-        prev = torch.where(cur > 0, graph.pred_lo[cur] + r, cur)
-        active[rows, prev] = True
-        cur = prev
-    return active[:, 1:M]
+    choice = _graph(graph).sample(logf, n, generator, root=M)
+    return choice[:, 1:M] >= 0
 
 
 def segment_log_factors(graph: SegmentGraph, seg_ll: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:

@@ -81,6 +81,10 @@ class Semiring:
     def plus(self, values: torch.Tensor, group: torch.Tensor, n: int) -> torch.Tensor:
         raise NotImplementedError
 
+    def plus_all(self, values: torch.Tensor) -> torch.Tensor:
+        """``plus`` over all of ``values`` (a level with one head)."""
+        return self.plus(values, torch.zeros(values.shape[0], dtype=torch.long), 1)[0]
+
     def cycle(self, b: torch.Tensor, hl, cl, w: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
@@ -106,6 +110,12 @@ class LogSemiring(Semiring):
         pos = s > 0
         return torch.where(pos, torch.log(torch.where(pos, s, torch.ones_like(s))) + safe,
                            torch.full_like(s, NEG_INF))
+
+    def plus_all(self, values):
+        m = values.detach().max()
+        if not m > NEG_INF:
+            return m
+        return torch.log(torch.exp(values - m).sum()) + m
 
     def cycle(self, b, hl, cl, w):
         k = b.shape[0]
@@ -143,6 +153,9 @@ class MaxSemiring(Semiring):
         return torch.full((n,), NEG_INF, dtype=values.dtype).scatter_reduce(
             0, group, values, "amax", include_self=True)
 
+    def plus_all(self, values):
+        return values.max()
+
 
 class CountingSemiring(Semiring):
     """The number of derivations: ``plus = +``, ``times = ×`` (float64 in the torch pass, exact
@@ -157,6 +170,9 @@ class CountingSemiring(Semiring):
 
     def plus(self, values, group, n):
         return torch.zeros(n, dtype=values.dtype).index_add(0, group, values)
+
+    def plus_all(self, values):
+        return values.sum()
 
     def cycle(self, b, hl, cl, w):
         return torch.where(b > 0, torch.full_like(b, math.inf), b)
@@ -217,6 +233,7 @@ class _Level:
     slot_single: bool
     sccs: tuple           # cyclic components on this level: (members, heads_local, child_local, edges)
     index: int            # position in Hypergraph.levels
+    unary: bool           # no edge of the level has a second child
 
 
 def _segment_logsumexp(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -447,7 +464,8 @@ class Hypergraph:
             sstarts = _run_starts(cs)
             levels.append(_Level(slice(a, b), hs[starts] if b > a else hs, starts, starts.shape[0] == b - a,
                                  slice(sa, sb), cs[sstarts] if sb > sa else cs, sstarts,
-                                 sstarts.shape[0] == sb - sa, tuple(scc_by_level.get(lv, ())), lv - 1))
+                                 sstarts.shape[0] == sb - sa, tuple(scc_by_level.get(lv, ())), lv - 1,
+                                 not bool(self.c2[a:b].any())))
         self.levels = tuple(levels)
         by_level: dict[int, set] = {}
         for r, lv in zip(self.roots.tolist(), level[self.roots].tolist()):
@@ -519,17 +537,23 @@ class Hypergraph:
         return self.forward(LOG, w)[torch.from_numpy(self.roots)]
 
     def _plan_torch(self):
+        """Per level: the edge slice, the children (a slice when contiguous, else an index; None
+        for an absent second child), the heads (an int for a level with one head), the edges'
+        head group, and the cyclic components."""
         if self._torch_plan is None:
             self._compile()
             plan = []
             for L in self.levels:
-                n_e = L.edges.stop - L.edges.start
-                grp = np.repeat(np.arange(L.heads.shape[0]), np.diff(np.append(L.starts, n_e))) if n_e else None
+                a, b = L.edges.start, L.edges.stop
+                nh = int(L.heads.shape[0])
+                grp = (torch.from_numpy(np.repeat(np.arange(nh), np.diff(np.append(L.starts, b - a))))
+                       if b > a and nh > 1 and not L.single else None)
                 sccs = tuple((torch.from_numpy(m), torch.from_numpy(hl), torch.from_numpy(cl), torch.from_numpy(es))
                              for m, hl, cl, es in L.sccs)
-                plan.append((L.edges, torch.from_numpy(self.c1[L.edges]), torch.from_numpy(self.c2[L.edges]),
-                             torch.from_numpy(L.heads), None if grp is None else torch.from_numpy(grp),
-                             int(L.heads.shape[0]), L.single, sccs))
+                c1 = _slice_or_index(self.c1[a:b])
+                c2 = None if L.unary else _slice_or_index(self.c2[a:b])
+                heads = int(L.heads[0]) if nh == 1 else _slice_or_index(L.heads)
+                plan.append((L.edges, c1, c2, heads, grp, nh, L.single, sccs))
             self._torch_plan = plan
         return self._torch_plan
 
@@ -543,27 +567,25 @@ class Hypergraph:
             arg = torch.full((self.n_nodes,), -1, dtype=torch.long)
         for edges, c1, c2, heads, grp, nh, single, sccs in plan:
             if nh:
-                vals = sem.times(wc[edges], sem.times(x[c1], x[c2]))
-                new = vals if single else sem.plus(vals, grp, nh)
-                x = x.index_put((heads,), new)
+                vals = x[c1] if c2 is None else sem.times(x[c1], x[c2])
+                vals = sem.times(wc[edges], vals)
+                if single:
+                    new = vals
+                elif nh == 1:
+                    new = sem.plus_all(vals)
+                else:
+                    new = sem.plus(vals, grp, nh)
+                x[heads] = new  # in place: autograd records it (the reads above saved nothing of x)
                 if is_max:
-                    idx = torch.arange(edges.start, edges.stop)
-                    if single:
-                        a = idx
-                    else:
-                        hit = vals.detach() == new.detach()[grp]
-                        big = torch.iinfo(torch.long).max
-                        a = torch.full((nh,), big, dtype=torch.long).scatter_reduce(
-                            0, grp, torch.where(hit, idx, torch.full_like(idx, big)), "amin", include_self=True)
-                    arg[heads] = torch.where(torch.isfinite(new.detach()), a, torch.full_like(a, -1))
+                    _record_argmax(arg, vals.detach(), new.detach(), edges, heads, grp, nh, single)
             for members, hl, cl, es in sccs:
                 if is_max:  # Bellman-Ford on detached values (no gradient through cycles)
                     xs, bp = _bellman_ford(x.detach().numpy()[members.numpy()], arg.numpy()[members.numpy()],
                                            hl.numpy(), cl.numpy(), wc.detach().numpy()[es.numpy()], es.numpy())
-                    x = x.index_put((members,), torch.from_numpy(xs))
+                    x[members] = torch.from_numpy(xs)
                     arg[members] = torch.from_numpy(bp)
                 else:
-                    x = x.index_put((members,), sem.cycle(x[members], hl, cl, wc[es]))
+                    x[members] = sem.cycle(x[members], hl, cl, wc[es])
         if is_max:
             if not self._identity:
                 perm = torch.from_numpy(self.permutation)
@@ -581,11 +603,19 @@ class Hypergraph:
         w = self._to_compiled(np.asarray(w, dtype=np.float64))
         ins = np.full(self.n_nodes, NEG_INF)
         ins[0] = 0.0
+        c1, c2 = self.c1, self.c2
         for L in self.levels:
-            if L.heads.shape[0]:
+            nh = L.heads.shape[0]
+            if nh:
                 e = L.edges
-                sc = w[e] + ins[self.c1[e]] + ins[self.c2[e]]
-                ins[L.heads] = sc if L.single else _segment_logsumexp(sc, L.starts)
+                sc = w[e] + ins[c1[e]] if L.unary else w[e] + ins[c1[e]] + ins[c2[e]]
+                if L.single:
+                    ins[L.heads] = sc
+                elif nh == 1:  # one head (a segment graph's boundary): a plain logsumexp
+                    m = sc.max()
+                    ins[L.heads] = m + math.log(np.exp(sc - m).sum()) if m > NEG_INF else NEG_INF
+                else:
+                    ins[L.heads] = _segment_logsumexp(sc, L.starts)
             for members, hl, cl, es in L.sccs:
                 ins[members] = _solve_log(ins[members], hl, cl, w[es], transpose=False)
         return ins
@@ -597,11 +627,18 @@ class Hypergraph:
         w = self._to_compiled(np.asarray(w, dtype=np.float64))
         out = np.full(self.n_nodes, NEG_INF)
         for L in reversed(self.levels):
-            if L.slot_nodes.shape[0]:
+            ns = L.slot_nodes.shape[0]
+            if ns:
                 s = L.slots
                 ed = self.slot_edge[s]
                 sc = out[self.head[ed]] + w[ed] + ins[self.slot_other[s]]
-                out[L.slot_nodes] = sc if L.slot_single else _segment_logsumexp(sc, L.slot_starts)
+                if L.slot_single:
+                    out[L.slot_nodes] = sc
+                elif ns == 1:
+                    m = sc.max()
+                    out[L.slot_nodes] = m + math.log(np.exp(sc - m).sum()) if m > NEG_INF else NEG_INF
+                else:
+                    out[L.slot_nodes] = _segment_logsumexp(sc, L.slot_starts)
             r = self._roots_by_level[L.index]
             if r.shape[0]:
                 out[r] = np.logaddexp(out[r], 0.0)
@@ -678,12 +715,16 @@ class Hypergraph:
         for L in self.levels:
             if L.heads.shape[0]:
                 e = L.edges
-                sc = w[e] + best[self.c1[e]] + best[self.c2[e]]
-                idx = np.arange(e.start, e.stop)
+                sc = w[e] + best[self.c1[e]] if L.unary else w[e] + best[self.c1[e]] + best[self.c2[e]]
                 if L.single:
                     best[L.heads] = sc
-                    arg[L.heads] = idx
+                    arg[L.heads] = np.arange(e.start, e.stop)
+                elif L.heads.shape[0] == 1:
+                    k = int(sc.argmax())
+                    best[L.heads] = sc[k]
+                    arg[L.heads] = e.start + k if sc[k] > NEG_INF else -1
                 else:
+                    idx = np.arange(e.start, e.stop)
                     m = np.maximum.reduceat(sc, L.starts)
                     counts = np.diff(np.append(L.starts, sc.shape[0]))
                     hit = sc == np.repeat(m, counts)
@@ -881,21 +922,28 @@ class Hypergraph:
         used[:, root] = True
         c1 = torch.from_numpy(self.c1)
         c2 = torch.from_numpy(self.c2)
-        perm = torch.from_numpy(self.permutation)
-        for heads, cum, start, lo, hi in reversed(plan):
-            rows, cols = torch.nonzero(used[:, heads], as_tuple=True)
-            if not rows.numel():
-                continue
-            u = torch.rand(rows.shape[0], dtype=DTYPE, generator=generator)
-            # inverse CDF inside each head's run of the level's cumulative probabilities
-            key = u + cols.to(DTYPE)
-            pos = torch.searchsorted(cum, key, right=True) + start
-            e = torch.minimum(torch.maximum(pos, lo[cols]), hi[cols] - 1)
-            v = heads[cols]
-            choice[rows, v] = perm[e]
-            a, b = c1[e], c2[e]
-            used[rows, a] = True
-            used[rows, b] = True
+        perm = None if self._identity else torch.from_numpy(self.permutation)
+        for heads, cum, start, lo, hi, unary in reversed(plan):
+            if isinstance(heads, int):  # one head: its samples draw among its edges
+                rows = torch.nonzero(used[:, heads]).squeeze(1)
+                if not rows.numel():
+                    continue
+                u = torch.rand(rows.shape[0], dtype=DTYPE, generator=generator)
+                e = (torch.searchsorted(cum, u, right=True) + start).clamp_(max=hi - 1)
+                v = heads
+            else:
+                rows, cols = torch.nonzero(used[:, heads], as_tuple=True)
+                if not rows.numel():
+                    continue
+                u = torch.rand(rows.shape[0], dtype=DTYPE, generator=generator)
+                # inverse CDF inside each head's run of the level's cumulative probabilities
+                pos = torch.searchsorted(cum, u + cols.to(DTYPE), right=True) + start
+                e = torch.minimum(torch.maximum(pos, lo[cols]), hi[cols] - 1)
+                v = heads[cols]
+            choice[rows, v] = e if perm is None else perm[e]
+            used[rows, c1[e]] = True
+            if not unary:
+                used[rows, c2[e]] = True
         return choice
 
     def _sample_plan(self, wn, ins):
@@ -915,9 +963,12 @@ class Hypergraph:
             tot = np.add.reduceat(p, L.starts)
             cum = np.cumsum(p) - np.repeat(np.cumsum(tot) - tot, counts)
             cum = cum / np.repeat(np.where(tot > 0, tot, 1.0), counts) + grp
-            lo = torch.from_numpy(a + L.starts)
-            hi = torch.from_numpy(a + L.starts + counts)
-            plan.append((torch.from_numpy(L.heads), torch.from_numpy(cum), a, lo, hi))
+            if n_h == 1:
+                plan.append((int(L.heads[0]), torch.from_numpy(cum), a, None, b, L.unary))
+            else:
+                lo = torch.from_numpy(a + L.starts)
+                hi = torch.from_numpy(a + L.starts + counts)
+                plan.append((torch.from_numpy(L.heads), torch.from_numpy(cum), a, lo, hi, L.unary))
         return plan
 
     def chooser(self, w, generator: torch.Generator | None = None, ins=None):
@@ -949,6 +1000,29 @@ class Hypergraph:
             return es[min(int(np.searchsorted(cum, uniform(), side="right")), len(es) - 1)]
 
         return choose
+
+
+def _slice_or_index(idx: np.ndarray):
+    """A slice when ``idx`` is a contiguous increasing run (a view, no gather), else a tensor."""
+    n = idx.shape[0]
+    if n and int(idx[-1]) - int(idx[0]) == n - 1 and (n == 1 or bool(np.all(np.diff(idx) == 1))):
+        return slice(int(idx[0]), int(idx[0]) + n)
+    return torch.from_numpy(idx)
+
+
+def _record_argmax(arg, vals, new, edges, heads, grp, nh, single):
+    """Back-pointers of a MAX level: the first edge attaining each head's maximum."""
+    idx = torch.arange(edges.start, edges.stop)
+    if single:
+        a = idx
+    elif nh == 1:
+        a = idx[torch.argmax(vals)].reshape(())
+    else:
+        hit = vals == new[grp]
+        big = torch.iinfo(torch.long).max
+        a = torch.full((nh,), big, dtype=torch.long).scatter_reduce(
+            0, grp, torch.where(hit, idx, torch.full_like(idx, big)), "amin", include_self=True)
+    arg[heads] = torch.where(torch.isfinite(new), a, torch.full_like(a, -1))
 
 
 def _bellman_ford(x, bp, hl, cl, we, es):
