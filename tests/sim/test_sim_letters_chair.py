@@ -199,3 +199,53 @@ def test_tasks_find_their_own_candidates():
         c.tolist() for c in load_task("letters", seed=3, words=["auy", "yua"]).candidates]
     with pytest.raises(ConfigError, match="no candidate heuristic"):
         SegmentationTask(name="plain", demos=bare.demos).with_candidates()
+
+
+# --- the task registry ------------------------------------------------------------------------
+def test_registry_loads_what_the_generators_make():
+    from pgm.sim import tasks
+    from pgm.sim.demos import make_demos, sequences
+    from pgm.sim.letters import make_task
+
+    a = tasks.load("letters", "segmentation", seed=3, words=["ayu"])
+    b = make_task(seed=3, words=["ayu"])
+    assert all(torch.equal(x, y) for x, y in zip(a.demos, b.demos)) and a.true_labels == b.true_labels
+    ind = tasks.load_induction_task("toolbox", seed=0, connectivity=False)
+    assert ind.sequences == sequences(make_demos("toolbox", seed=0)) and ind.primitive_connectivity is None
+    settings = tasks.get("toolbox", "induction").settings
+    assert (ind.eta_rules, ind.steps, ind.init, ind.weights) == (settings["eta_rules"], settings["steps"],
+                                                                 settings["init"], settings["weights"])
+    ind.weights["merge"] = 99.0  # a loaded task's settings are its own copy
+    assert tasks.get("toolbox", "induction").settings["weights"]["merge"] == 1.0
+    demo = tasks.load_demo_task("tictactoe", seed=1, n=2)
+    assert len(demo.demos) == 2 and demo.name == "tictactoe"
+
+
+def test_registry_names_kinds_and_errors():
+    from pgm.sim import tasks
+
+    assert set(tasks.names()) == {n for k in tasks.KINDS for n in tasks.names(k)}
+    assert tasks.task_names() == sorted(tasks.names("segmentation"))
+    for kind in tasks.KINDS:
+        for name in tasks.names(kind):
+            spec = tasks.get(name, kind)
+            assert spec.kind == kind and spec.description
+    with pytest.raises(ConfigError, match="unknown induction task 'chess'"):
+        tasks.get("chess", "induction")
+    with pytest.raises(ConfigError, match="unknown task kind"):
+        tasks.names("games")
+    with pytest.raises(ConfigError, match="name the kind"):
+        tasks.get("table-tennis")
+    data = tasks.induction_task([("a", "b")])
+    assert data.name == "data" and data.steps == 400 and data.chains == 1 and data.init == "lgg"
+
+
+def test_rl_tasks_are_models_with_settings():
+    from pgm.models.anbn import AnbnTask
+    from pgm.sim import tasks
+
+    t = tasks.load("anbn", "rl", desired_length=6.0)
+    assert isinstance(t.stages[0], AnbnTask) and t.stages[0].desired_length == 6.0
+    assert t.settings is tasks.get("anbn", "rl").settings
+    with pytest.raises(ConfigError, match="desired-length"):
+        tasks.load("anbn", "rl", desired_length=-1.0)
