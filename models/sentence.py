@@ -71,9 +71,7 @@ probabilities, as SVI does at every step, reuses them.
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
-from typing import Sequence
 
 import torch
 from pyro.distributions import TorchDistribution, constraints

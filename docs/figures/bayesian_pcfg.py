@@ -47,7 +47,7 @@ A -> a [0.5] | b [0.2] | c A [0.3]
 def model(grammar, n, data=None):
     probs = torch.cat([
         pyro.sample(f"probs_{a}", dist.Dirichlet(torch.ones(len(grammar.rules[a]), dtype=torch.float64)))
-        for a in grammar.nonterminals])
+        for a in grammar.nonterminals], -1)
     with pyro.plate("sentences", n):
         return pyro.sample("obs", SentenceDistribution(grammar, probs, max_length=64), obs=data)
 

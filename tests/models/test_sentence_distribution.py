@@ -309,7 +309,7 @@ def bayesian_pcfg(grammar, n, data=None):
     """Dirichlet(1) priors on each nonterminal's production probabilities; n sentences."""
     probs = torch.cat([
         pyro.sample(f"probs_{a}", dist.Dirichlet(torch.ones(len(grammar.rules[a]), dtype=torch.float64)))
-        for a in grammar.nonterminals])        # grammar.productions is grouped in this order
+        for a in grammar.nonterminals], -1)    # grammar.productions is grouped in this order
     with pyro.plate("sentences", n):
         return pyro.sample("obs", SentenceDistribution(grammar, probs, max_length=64), obs=data)
 
@@ -345,10 +345,15 @@ def test_predictive_draws_posterior_predictive_sentences(svi_fit):
     d = SentenceDistribution(TRUTH)
     assert torch.isfinite(d.log_prob(pred["obs"])).all()     # every draw is a sentence of the grammar
     # Posterior samples given as a dict (e.g. from MCMC): one predictive batch per draw.
-    draws = {f"probs_{a}": recovered[[TRUTH.production_index[r.key] for r in TRUTH.rules[a]]].expand(3, -1)
+    # (draw, 1, k): the layout Predictive itself returns, with a dimension for the plate
+    draws = {f"probs_{a}": recovered[[TRUTH.production_index[r.key] for r in TRUTH.rules[a]]].expand(3, 1, -1)
              for a in TRUTH.nonterminals}
     pred = Predictive(bayesian_pcfg, posterior_samples=draws)(TRUTH, 25)
     assert set(pred) == {"obs"} and pred["obs"].shape == (3, 25, 64)
+    assert torch.isfinite(d.log_prob(pred["obs"])).all()
+    # Vectorised: the draws become a batch of probability vectors (batch_shape (3, 1)).
+    pred = Predictive(bayesian_pcfg, posterior_samples=draws, parallel=True)(TRUTH, 25)
+    assert pred["obs"].shape == (3, 25, 64)
     assert torch.isfinite(d.log_prob(pred["obs"])).all()
 
 
