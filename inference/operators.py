@@ -502,8 +502,8 @@ def _chunk_restores(new: Grammar, body: Rhs, name: str, old: Grammar) -> bool:
     occurrence) or is a single symbol (chunk needs two)."""
     if len(body) < 2:
         return False
-    back = chunk(new, body, name)
-    return back.start == old.start and {p.key for p in back.productions} == {p.key for p in old.productions}
+    back = [(p.lhs, _replace_seq(p.rhs, body, name)) for p in new.productions] + [(name, body)]
+    return len(back) == len(old.productions) and set(back) == {p.key for p in old.productions}
 
 
 class UniformChoice(dist.TorchDistribution):
