@@ -100,17 +100,14 @@ class _Tables:
         self.lead_max = max(1, max(len(x) for x in leads))
         self.rest_max = max(1, max(len(x) for x in rests))
         kmax_nt = max(1, max(sum(c >= T for c in x) for x in rests))
-        lead = torch.zeros(P, self.lead_max, dtype=torch.long)
-        rest = torch.zeros(P, self.rest_max, dtype=torch.long)
-        nt_rel = torch.zeros(P, kmax_nt, dtype=torch.long)
-        for i, (ld, rs) in enumerate(zip(leads, rests)):
-            if ld:
-                lead[i, : len(ld)] = torch.tensor(ld)
-            if rs:
-                rest[i, : len(rs)] = torch.tensor(rs)
-            rel = [j for j, c in enumerate(rs) if c >= T]
-            if rel:
-                nt_rel[i, : len(rel)] = torch.tensor(rel)
+        rels = [[j for j, c in enumerate(rs) if c >= T] for rs in rests]
+
+        def padded(rows, width):
+            return torch.tensor([r + [0] * (width - len(r)) for r in rows], dtype=torch.long)
+
+        lead = padded(leads, self.lead_max)
+        rest = padded(rests, self.rest_max)
+        nt_rel = padded(rels, kmax_nt)
         self.T, self.V, self.P = T, V, P
         self.kmax_nt = kmax_nt
         self.lead, self.rest, self.nt_rel = lead, rest, nt_rel

@@ -121,9 +121,9 @@ class GrammarIndex:
         k = torch.arange(K)
         self.prods = torch.where(k < self.count[:, None], self.first[:, None] + k, torch.full((), -1))
         L = max(len(p.rhs) for p in grammar.productions)
-        rhs = torch.full((P, L), -1, dtype=torch.long)
-        for i, p in enumerate(grammar.productions):
-            rhs[i, : len(p.rhs)] = torch.tensor([code[s] for s in p.rhs], dtype=torch.long)
+        pad = [-1] * L
+        rhs = torch.tensor([[code[s] for s in p.rhs] + pad[len(p.rhs):] for p in grammar.productions],
+                           dtype=torch.long)
         self.rhs = rhs
         self.rhs_len = torch.tensor([len(p.rhs) for p in grammar.productions], dtype=torch.long)
         self.n_rhs_terminals = ((rhs >= 0) & (rhs < T)).sum(1)
