@@ -12,6 +12,12 @@ comments that name it::
 leaves everything else of the page untouched; the page is rewritten atomically
 (:func:`pgm.io.atomic_write_text`), so a reader never sees half a page.  A page or a section
 that does not exist yet is created (the section is appended at the end).
+
+``docs/results.md`` has two such sections: ``benchmarks`` (written by
+``benchmarks/run_all.py``) and ``demo`` (for ``pgm demo``'s headline figures)::
+
+    from pgm.report import replace_section
+    replace_section("docs/results.md", "demo", markdown_table)
 """
 
 from __future__ import annotations
