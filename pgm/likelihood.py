@@ -4,7 +4,9 @@
 ``prod_t N(x_t | Phi_t mu_k, Phi_t Sigma_k Phi_t^T + Sigma_obs)`` with the segment phase
 ``z_t = (t - b_i) / (b_j - b_i)``.  :func:`segment_log_likelihood` returns the ``(|A|, K)``
 table of these log-likelihoods for every segment of a :class:`pgm.segments.SegmentGraph` and
-every primitive, vectorised over (segment, sample) pairs in cache-sized chunks.
+every primitive, vectorised over (segment, sample) pairs in cache-sized chunks;
+:func:`step_log_likelihood` is the same per-step density at given phases (what
+``ProMP.step_log_prob`` and the ProMP mixture evaluate).
 
 Translation invariance (``translation_invariant``): ``"offset"`` (or ``True``) gives each
 segment an unknown constant offset ``o ~ N(0, diag(offset_scale^2))`` added to every sample,
@@ -221,7 +223,11 @@ def step_log_likelihood(x: torch.Tensor, z: torch.Tensor, library) -> torch.Tens
     promps, _ = _library_parts(library)
     D = promps[0].n_dof
     K = len(promps)
+    z, x = torch.as_tensor(z), torch.as_tensor(x)
     shape = z.shape
+    if x.shape != shape + (D,):
+        raise DataError(f"samples must have shape {tuple(shape) + (D,)} for phases of shape {tuple(shape)} "
+                        f"and a library with D={D}, got {tuple(x.shape)}")
     zf = z.reshape(-1).to(DTYPE)
     xf = x.reshape(-1, D)
     pack = _library_pack(promps)

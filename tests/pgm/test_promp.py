@@ -428,3 +428,5 @@ def test_step_log_likelihood_of_a_library_equals_per_step_normals():
         ref = torch.distributions.MultivariateNormal(p.mean_at(z), covariance_matrix=p.cov_at(z)).log_prob(x)
         torch.testing.assert_close(ll[..., k], ref, rtol=1e-12, atol=1e-10)
         assert torch.equal(p.step_log_prob(x, z), ll[..., k])  # the method is this function
+    with pytest.raises(DataError, match="D=3"):
+        step_log_likelihood(x[..., :2], z, promps)
