@@ -86,8 +86,10 @@ def run(args) -> dict:
             "figures": ctx.figures[first_figure:],
         })
     summary = {"report": str(out), "stages": stages}
-    (out / "summary.json").write_text(dumps(summary) + "\n")
-    (out / "summary.md").write_text(_markdown(summary))
+    from ..io import atomic_write_text
+
+    atomic_write_text(out / "summary.json", dumps(summary) + "\n")
+    atomic_write_text(out / "summary.md", _markdown(summary))
     return summary
 
 
