@@ -110,3 +110,35 @@ def test_benchmark_script_quick_smoke():
     obj = json.loads(out)
     assert obj["benchmark"] == "npg" and len(obj["cases"]) == 3
     assert all(c["ours"]["value"] > 0 and c["ratio"] > 0 for c in obj["cases"])
+
+
+def test_learner_follows_the_registry_settings():
+    from pgm.errors import ConfigError
+    from pgm.inference.tasks import learner
+    from pgm.sim import tasks
+
+    st = tasks.get("tictactoe", "rl").settings
+    m = learner("npg", st, iterations=3, samples=7, trials=2)
+    assert isinstance(m, NPG) and (m.iterations, m.samples, m.trials) == (3, 7, 2)
+    assert m.rprop == Rprop(rate_init=st["npg"]["rate_init"], rate_max=st["npg"]["rate_max"])
+    assert (m.min_prob, m.max_kl) == (st["npg"]["min_prob"], st["npg"]["max_kl"])
+    r = learner("reinforce", tasks.get("anbn", "rl").settings, iterations=2, samples=5, trials=1, record_params=True)
+    assert isinstance(r, Reinforce) and r.learning_rate == tasks.get("anbn", "rl").settings["reinforce"]["learning_rate"]
+    with pytest.raises(ConfigError, match="unknown method"):
+        learner("sgd", st, iterations=1, samples=1, trials=1)
+
+
+def test_learn_reports_the_anbn_optimum_and_the_same_run_as_npg_fit():
+    from pgm.inference.tasks import learn
+    from pgm.sim import tasks
+
+    task = tasks.load("anbn", "rl", desired_length=6.0)
+    out, extra = learn(task, iterations=4, samples=60, trials=2, seed=3)
+    ref = NPG(iterations=4, samples=60, trials=2, record_params=True,
+              rprop=Rprop(rate_init=0.2, rate_max=1.0)).fit(task.stages[0], seed=3)
+    assert out["history"]["return"] == ref.history["return"]
+    assert [p for _, _, p in out["parameters"]] == pytest.approx(ref.probs.mean(0).tolist(), abs=0)
+    opt = anbn.optimum(6.0)
+    assert out["reference"]["expected_reward"] == opt.expected_reward
+    assert out["learned"]["expected_reward"] <= opt.expected_reward + 1e-12  # the optimum bounds every policy
+    assert extra["params"].shape == (5, 2, len(task.stages[0].grammar.productions))  # the start and 4 steps
