@@ -281,3 +281,22 @@ def test_toolbox_abstracts_both_turns_and_beats_gr48():
         assert res.map.log_posterior >= ref.log_posterior
         assert res.log_posterior >= res.map.log_posterior - 1.0 - 1e-12
         assert BOARD in ys and SCREW in ys
+
+
+def test_posterior_traces_rescore_the_accepted_grammars():
+    """Under the run's own prior the trace is the chain's recorded log posterior; every prior's
+    trace is log-likelihood + that prior's log p(G)."""
+    from pgm.connectivity import UNRESTRICTED
+    from pgm.inference.tasks import induce, posterior_traces
+    from pgm.models.grammar_prior import PRIOR_NAMES, make_prior
+    from pgm.sim.tasks import induction_task
+
+    task = induction_task(TTT)
+    res, _ = induce(task, UNRESTRICTED, steps=25, seed=2, chains=1)
+    tr = posterior_traces(res, task)
+    acc = [r for r in res.history if r.accepted and r.grammar is not None]
+    assert tr["step"] == [r.step for r in acc] and len(acc) > 0
+    assert tr["grammar-poisson"] == pytest.approx([r.log_posterior for r in acc])
+    for name in PRIOR_NAMES:
+        p = make_prior(name, eta_rules=5.0, eta_productions=2.0, eta_length=3.0)
+        assert tr[name] == pytest.approx([r.log_likelihood + p.log_prob(r.grammar) for r in acc])
