@@ -409,15 +409,14 @@ class Forest:
             b.node(("N", cg.start, 0, n))
             b.run()
         self._keys = b.keys
-        # Raw child references keep the terminal positions -(1 + k) for building trees; the
-        # hypergraph sees every terminal (and a missing child) as the unit node 0.
+        # Child references keep the terminal positions -(1 + k) for building trees; the
+        # hypergraph sees every terminal (and a missing child) as the unit node.
         self._raw1, self._raw2, self._prod = b.c1, b.c2, b.prod
         self._head = b.head
         lp = cg.log_probs_list
         self._w = [lp[p] if p >= 0 else 0.0 for p in b.prod]
         # A topological order, children first, as a list of components.
-        c1 = [x if x > 0 else 0 for x in b.c1]
-        c2 = [x if x > 0 else 0 for x in b.c2]
+        c1, c2 = b.c1, b.c2  # a terminal -(1 + k) is the unit node for the hypergraph
         if cg.unit_cycles:
             kids: list[list[int]] = [[] for _ in self._keys]
             for h, a, c in zip(b.head, c1, c2):
@@ -435,8 +434,11 @@ class Forest:
                   for k in self._keys[1:]]
             comps = [[v + 1] for v in sorted(range(len(ks)), key=ks.__getitem__)]
             cyclic = [False] * len(comps)
+        inc: list = [()] * len(self._keys)
+        for v, (lo, hi) in b.ranges.items():
+            inc[v] = range(lo, hi)
         self._hg = Hypergraph(len(self._keys), b.head, c1, c2, b.prod, [1] if self.recognized else [], None,
-                              acyclic=not cg.unit_cycles, components=(comps, cyclic))
+                              acyclic=not cg.unit_cycles, components=(comps, cyclic), incoming=inc, pad=n + 1)
         self._cache: dict = {}
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -468,15 +470,16 @@ class Forest:
         return _edge_weights(self.hypergraph, log_probs, self._cg.n_prods)
 
     # -- inside / outside ----------------------------------------------------------------------
-    def _inside(self) -> np.ndarray:
+    def _inside(self) -> list:
         if "inside" not in self._cache:
-            self._cache["inside"] = self.hypergraph.inside(self._w)
+            ins = self.hypergraph.inside(self._w)
+            self._cache["inside"] = ins if isinstance(ins, list) else ins.tolist()
         return self._cache["inside"]
 
     def _outside(self) -> np.ndarray:
         if "outside" not in self._cache:
             hg = self.hypergraph
-            self._cache["outside"] = hg.outside(np.asarray(self._w), self._inside())
+            self._cache["outside"] = hg.outside(np.asarray(self._w), np.asarray(self._inside()))
         return self._cache["outside"]
 
     def log_inside(self, log_probs=None):
@@ -500,7 +503,7 @@ class Forest:
 
     def inside(self) -> dict[tuple[str, int, int], float]:
         """Log inside value of every nonterminal span ``(A, i, j)`` in the forest."""
-        ins = self._inside().tolist()
+        ins = self._inside()
         nts = self.grammar.nonterminals
         return {(nts[k[1]], k[2], k[3]): float(ins[v]) for v, k in enumerate(self._keys) if k and k[0] == "N"}
 
@@ -522,7 +525,7 @@ class Forest:
         if not self.recognized or not math.isfinite(self.log_inside()):
             return torch.zeros(P, dtype=torch.float64)
         hg = self.hypergraph
-        c = hg.expected_counts(np.asarray(self._w), self._inside(), self._outside(), P)
+        c = hg.expected_counts(np.asarray(self._w), np.asarray(self._inside()), self._outside(), P)
         return torch.as_tensor(c, dtype=torch.float64)
 
     # -- trees ---------------------------------------------------------------------------------
@@ -560,7 +563,7 @@ class Forest:
     def _viterbi(self):
         if "viterbi" not in self._cache:
             best, arg = self.hypergraph.viterbi(self._w)
-            self._cache["viterbi"] = (best.tolist(), arg.tolist())
+            self._cache["viterbi"] = (best, arg) if isinstance(best, list) else (best.tolist(), arg.tolist())
         return self._cache["viterbi"]
 
     def viterbi(self) -> tuple[Tree, float] | None:
@@ -607,7 +610,7 @@ class Forest:
         a fresh draw at every node visit, so unit cycles are sampled exactly too)."""
         if not self.recognized or not math.isfinite(self.log_inside()):
             raise InfeasibleError(f"the sentence {' '.join(self.sentence)!r} has no parse tree")
-        choose = self.hypergraph.chooser(self._w, generator, ins=self._inside().tolist())
+        choose = self.hypergraph.chooser(self._w, generator, ins=self._inside())
         return [self._tree(choose) for _ in range(n)]
 
 

@@ -301,7 +301,7 @@ class Hypergraph:
     n_nodes:
         Number of nodes including the unit node 0.
     head, c1, c2:
-        (E,) int arrays; children ``0`` mean "none" (or a terminal).
+        (E,) int arrays or lists; children ``<= 0`` mean "none" (or a terminal): the unit node.
     prod:
         (E,) int array, the parameter index weighting each edge (``-1`` for none); only
         :meth:`edge_weights` uses it.  ``None``: edge ``e`` has parameter ``e``.
@@ -317,6 +317,10 @@ class Hypergraph:
     components:
         Optional ``(comps, cyclic)`` topological order for the scalar pass (lists of nodes,
         children first, with a flag per component telling whether it is a cycle).
+    incoming:
+        Optional list, for each node, of the edges whose head it is (for the scalar pass).
+    pad:
+        Optional bound on ``-min(child)`` (negative child references, e.g. terminal positions).
     scalar:
         Use the scalar topological pass (Python floats) for the no-grad LOG/MAX/COUNT passes:
         cheapest for small single forests, where the fixed cost of the vectorised passes
@@ -326,23 +330,41 @@ class Hypergraph:
     """
 
     def __init__(self, n_nodes, head, c1, c2, prod=None, roots=(), forest_of_node=None, *,
-                 acyclic: bool = False, level=None, components=None, scalar: bool = False):
+                 acyclic: bool = False, level=None, components=None, incoming=None, pad=None, scalar: bool = False):
         self.n_nodes = int(n_nodes)
         self._head_in = head
         self._c1_in = c1
         self._c2_in = c2
         self._prod_in = prod
         self.n_edges = len(head)
-        self.roots = np.asarray(roots, dtype=np.int64)
-        self.forest_of_node = (np.zeros(self.n_nodes, dtype=np.int64) if forest_of_node is None
-                               else np.asarray(forest_of_node, dtype=np.int64))
+        self._roots = roots
+        self._forest_of_node = forest_of_node
         self.acyclic = bool(acyclic)
         self._level_in = level
         self._components = components
+        self._incoming = incoming
+        self._pad = pad
         self.scalar = bool(scalar)
         self._compiled = False
         self._torch_plan = None
         self._scalar_plan = None
+
+    @property
+    def roots(self) -> np.ndarray:
+        """(R,) the root nodes, one per compiled structure."""
+        r = self._roots
+        if not isinstance(r, np.ndarray):
+            r = self._roots = np.asarray(r, dtype=np.int64)
+        return r
+
+    @property
+    def forest_of_node(self) -> np.ndarray:
+        """(n_nodes,) the root each node belongs to."""
+        f = self._forest_of_node
+        if not isinstance(f, np.ndarray):
+            f = self._forest_of_node = (np.zeros(self.n_nodes, dtype=np.int64) if f is None
+                                        else np.asarray(f, dtype=np.int64))
+        return f
 
     # -- constructors --------------------------------------------------------------------------
     @classmethod
@@ -368,8 +390,8 @@ class Hypergraph:
         if self._compiled:
             return
         head = np.asarray(self._head_in, dtype=np.int64)
-        c1 = np.asarray(self._c1_in, dtype=np.int64)
-        c2 = np.asarray(self._c2_in, dtype=np.int64)
+        c1 = np.maximum(np.asarray(self._c1_in, dtype=np.int64), 0)
+        c2 = np.maximum(np.asarray(self._c2_in, dtype=np.int64), 0)
         prod = (np.arange(head.shape[0], dtype=np.int64) if self._prod_in is None
                 else np.asarray(self._prod_in, dtype=np.int64))
         cyclic: list[list[int]] = []
@@ -595,10 +617,10 @@ class Hypergraph:
 
     # -- no-grad fast path: NumPy level passes -----------------------------------------------
     def inside(self, w: np.ndarray) -> np.ndarray:
-        """(n_nodes,) log inside values, no-grad fast path (NumPy in, NumPy out; ``w`` in
-        input order).  Same values as ``forward(LOG, w)``."""
-        if self.scalar:
-            return np.array(self.scalar_pass(LOG, w.tolist() if isinstance(w, np.ndarray) else list(w))[0])
+        """(n_nodes,) log inside values, no-grad fast path (NumPy in, NumPy out — a list from
+        the scalar pass; ``w`` in input order).  Same values as ``forward(LOG, w)``."""
+        if self.scalar:  # a list
+            return self.scalar_pass(LOG, w.tolist() if isinstance(w, np.ndarray) else w)[0]
         self._compile()
         w = self._to_compiled(np.asarray(w, dtype=np.float64))
         ins = np.full(self.n_nodes, NEG_INF)
@@ -703,10 +725,9 @@ class Hypergraph:
 
     def viterbi(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """No-grad MAX pass: ((n_nodes,) best log score, (n_nodes,) best edge (input order),
-        ``-1`` for none)."""
-        if self.scalar:
-            best, arg = self.scalar_pass(MAX, w.tolist() if isinstance(w, np.ndarray) else list(w))
-            return np.array(best), np.array(arg, dtype=np.int64)
+        ``-1`` for none); NumPy arrays (lists from the scalar pass)."""
+        if self.scalar:  # lists
+            return self.scalar_pass(MAX, w.tolist() if isinstance(w, np.ndarray) else w)
         self._compile()
         w = self._to_compiled(np.asarray(w, dtype=np.float64))
         best = np.full(self.n_nodes, NEG_INF)
@@ -740,24 +761,29 @@ class Hypergraph:
     # -- no-grad fast path: the scalar topological pass ----------------------------------------
     def _plan_scalar(self):
         if self._scalar_plan is None:
-            head = list(self._head_in)
-            c1 = [int(x) for x in self._c1_in]
-            c2 = [int(x) for x in self._c2_in]
-            inc: list[list[int]] = [[] for _ in range(self.n_nodes)]
-            for e, h in enumerate(head):
-                inc[h].append(e)
+            head = _int_list(self._head_in)
+            c1 = _int_list(self._c1_in)
+            c2 = _int_list(self._c2_in)
+            inc = self._incoming
+            if inc is None:
+                inc = [[] for _ in range(self.n_nodes)]
+                for e, h in enumerate(head):
+                    inc[h].append(e)
             if self._components is not None:
                 comps, cyc = self._components
             else:
                 kids: list[list[int]] = [[] for _ in range(self.n_nodes)]
                 for h, a, b in zip(head, c1, c2):
-                    if a:
+                    if a > 0:
                         kids[h].append(a)
-                    if b:
+                    if b > 0:
                         kids[h].append(b)
                 comps = [c for c in _tarjan(self.n_nodes, kids) if c != [0]]
                 cyc = [len(c) > 1 or c[0] in kids[c[0]] for c in comps]
-            self._scalar_plan = (inc, c1, c2, comps, cyc)
+            # A negative child reference -k reads the k-th last entry of a node-value list: the
+            # scalar passes append ``pad`` unit values so that it means the unit node.
+            pad = self._pad if self._pad is not None else -min(min(c1) if c1 else 0, min(c2) if c2 else 0, 0)
+            self._scalar_plan = (inc, c1, c2, comps, cyc, pad)
         return self._scalar_plan
 
     def incoming(self) -> list[list[int]]:
@@ -775,11 +801,11 @@ class Hypergraph:
         """The no-grad pass as a scalar loop over the nodes in topological order (Python floats;
         :data:`COUNT` in exact Python integers).  ``w``: (E,) list of edge weights (input
         order; ignored by COUNT).  Returns ``(values, arg)`` (``arg`` only for MAX)."""
-        inc, c1, c2, comps, cyc = self._plan_scalar()
+        inc, c1, c2, comps, cyc, pad = self._plan_scalar()
         n = self.n_nodes
         arg = [-1] * n
         if semiring is COUNT:
-            x = [0] * n
+            x = [0] * n + [1] * pad
             x[0] = 1
             for comp, cy in zip(comps, cyc):
                 if cy:
@@ -788,8 +814,8 @@ class Hypergraph:
                     continue
                 v = comp[0]
                 x[v] = sum(x[c1[e]] * x[c2[e]] for e in inc[v])
-            return x, arg
-        x = [NEG_INF] * n
+            return (x[:n] if pad else x), arg
+        x = [NEG_INF] * n + [0.0] * pad
         x[0] = 0.0
         if isinstance(semiring, MaxSemiring):
             for comp, cy in zip(comps, cyc):
@@ -808,7 +834,7 @@ class Hypergraph:
                                     x[v], arg[v], changed = s, e, True
                         if not changed:
                             break
-            return x, arg
+            return (x[:n] if pad else x), arg
         exp, log = math.exp, math.log
         for comp, cy in zip(comps, cyc):
             if not cy:
@@ -842,7 +868,7 @@ class Hypergraph:
                              transpose=False)
             for v, val in zip(members, sol.tolist()):
                 x[v] = val
-        return x, arg
+        return (x[:n] if pad else x), arg
 
     def n_derivations(self, root: int) -> int | float:
         """Exact number of derivations of ``root`` (COUNT semiring in Python integers;
@@ -863,7 +889,8 @@ class Hypergraph:
             best = self.scalar_pass(MAX, w)[0]
         if not math.isfinite(best[root]):
             return []
-        inc, c1, c2, _, _ = self._plan_scalar()
+        inc, c1, c2, _, _, pad = self._plan_scalar()
+        best = list(best) + [0.0] * pad
         tie = itertools.count()
         # Entry: (-f, tiebreak, g, open stack (tuple, top last), choices (linked list)).
         heap = [(-best[root], next(tie), 0.0, (root,), None)]
@@ -894,8 +921,8 @@ class Hypergraph:
     def _choice_logits(self, w: np.ndarray, ins: np.ndarray) -> np.ndarray:
         """(E,) log p(edge | its head) in the posterior (input order)."""
         head = self._head_input()
-        c1 = np.asarray(self._c1_in, dtype=np.int64)
-        c2 = np.asarray(self._c2_in, dtype=np.int64)
+        c1 = np.maximum(np.asarray(self._c1_in, dtype=np.int64), 0)
+        c2 = np.maximum(np.asarray(self._c2_in, dtype=np.int64), 0)
         with np.errstate(invalid="ignore"):
             lg = w + ins[c1] + ins[c2] - ins[head]
         return np.where(np.isnan(lg), NEG_INF, lg)
@@ -978,7 +1005,10 @@ class Hypergraph:
         wl = w.detach().tolist() if isinstance(w, torch.Tensor) else list(np.asarray(w, dtype=np.float64).tolist())
         if ins is None:
             ins = self.scalar_pass(LOG, wl)[0] if self.scalar else self._inside_vec(np.asarray(wl)).tolist()
-        inc, c1, c2, _, _ = self._plan_scalar()
+        elif not isinstance(ins, list):
+            ins = np.asarray(ins).tolist()
+        inc, c1, c2, _, _, pad = self._plan_scalar()
+        ins = ins + [0.0] * pad
         table: dict[int, tuple] = {}
         buf: list[float] = []
         exp = math.exp
@@ -1000,6 +1030,10 @@ class Hypergraph:
             return es[min(int(np.searchsorted(cum, uniform(), side="right")), len(es) - 1)]
 
         return choose
+
+
+def _int_list(a) -> list:
+    return a if isinstance(a, list) else np.asarray(a, dtype=np.int64).tolist()
 
 
 def _slice_or_index(idx: np.ndarray):
