@@ -83,7 +83,7 @@ def markdown(results: list[dict], quick: bool) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="run every benchmark and write its table into docs/results.md")
     p.add_argument("--quick", action="store_true", help="pass --quick to every benchmark (smoke run)")
-    p.add_argument("--only", nargs="*", default=None, metavar="NAME", help="only these benchmark names")
+    p.add_argument("--only", nargs="*", default=None, metavar="NAME", help="only these benchmark names (the section then lists only these)")
     p.add_argument("--out", default=str(HERE.parent / "docs" / "results.md"),
                    help=f"Markdown page whose section '{SECTION}' is replaced (default docs/results.md)")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per benchmark")
