@@ -1,7 +1,9 @@
 """Inside-outside: EM re-estimation of a PCFG's production probabilities from a corpus.
 
 Works for grammars in any form (no CNF): the E-step takes expected production counts from the
-packed Earley forests (:mod:`pgm.parse`), the M-step normalises them per left-hand side,
+semiring core (:mod:`pgm.semiring`) over the packed Earley forests (:mod:`pgm.parse`) — the
+gradient of the corpus log-likelihood with respect to the production log-probabilities, computed
+on the core's no-grad path by its outside pass —, the M-step normalises them per left-hand side,
 
     θ_{A→β} ← (E[c(A→β)] + α) / Σ_{β'} (E[c(A→β')] + α),
 
@@ -13,7 +15,7 @@ corpus (eq. 4.5, duplicates counted) never decreases from one iteration to the n
 Example::
 
     >>> from pgm import Grammar
-    >>> from inference import InsideOutside
+    >>> from pgm.inference import InsideOutside
     >>> g = Grammar.from_text("S -> S S [0.5] | a [0.5]")
     >>> res = InsideOutside().fit(g, [["a"], ["a", "a"], ["a"]])
     >>> res.grammar.prob("S", ("a",))  # 4 uses of S -> a, 1 of S -> S S

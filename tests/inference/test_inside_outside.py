@@ -169,3 +169,20 @@ def test_expected_counts_match_sampled_posterior_counts():
         for key in t.productions():
             mean[idx[key]] += 1.0 / len(trees)
     torch.testing.assert_close(mean, f.expected_counts(), atol=0.05, rtol=0.0)
+
+
+@pytest.mark.parametrize("grammar", [AMBIGUOUS, LONG], ids=["ambiguous", "long"])
+def test_e_step_counts_are_the_gradient_of_the_corpus_log_likelihood(grammar):
+    """The E-step's expected counts (outside pass) = d/d log θ of Σ_s c_s log P(s) (autograd
+    through the semiring core's differentiable pass)."""
+    from pgm.parse import compile_forests
+
+    batch = sample(grammar, 40, generator=torch.Generator().manual_seed(8), max_length=8, on_limit="truncate")
+    corpus = [list(batch.sentence(i)) for i in range(40) if not bool(batch.truncated[i])]
+    compiled = compile_forests(grammar, corpus)
+    log_theta = torch.log(grammar.prob_tensor()).requires_grad_()
+    ll, counts = compiled.e_step(log_theta.detach().numpy())
+    total = (compiled.log_likelihoods(log_theta) * torch.as_tensor(compiled.counts)).sum()
+    total.backward()
+    assert total.item() == pytest.approx(ll, rel=1e-12)
+    torch.testing.assert_close(log_theta.grad, torch.as_tensor(counts), rtol=1e-10, atol=1e-10)
