@@ -232,3 +232,17 @@ def test_npg_history_has_one_record_per_iteration_and_the_final_params():
     assert h[0]["params"] == NPG(iterations=1, samples=50, trials=2, record_params=True).fit(task, seed=1).history[0]["params"]
     again = NPG(iterations=4, samples=50, trials=2, record_params=True).fit(task, seed=1)
     assert again.history == h
+
+
+def test_npg_seed_gives_the_same_run_whatever_ran_before():
+    from pgm.models.anbn import AnbnTask
+
+    task = AnbnTask(desired_length=6.0)
+    m = NPG(iterations=3, samples=40, trials=2)
+    torch.manual_seed(0)
+    a = m.fit(task, seed=9)
+    torch.rand(1000)  # consume the global stream
+    before = torch.get_rng_state()
+    b = m.fit(task, seed=9)
+    assert torch.equal(torch.get_rng_state(), before)
+    assert torch.equal(a.probs, b.probs) and a.history == b.history
