@@ -351,3 +351,29 @@ def test_forest_random_grammars(g, data):
     v.backward()
     want = sum(math.exp(l - z) * tree_counts(g, t) for t, l in ts)
     torch.testing.assert_close(lp.grad, want, rtol=1e-9, atol=1e-12)
+
+
+def test_differentiable_max_pass_matches_fast_path():
+    """MAX through the torch pass (weights that require grad) = the no-grad pass; the gradient
+    of the Viterbi score counts the productions of the Viterbi tree."""
+    cyc = Grammar.from_text("S -> A B [0.4] | A [0.3] | a [0.3]\nA -> B [0.3] | S [0.2] | a A [0.2] | a [0.3]\n"
+                            "B -> S [0.25] | b [0.5] | A b [0.25]")
+    graph = SegmentGraph(**GRAPHS[1])
+    cases = [(Hypergraph.from_segment_graph(graph), _factors(graph, 7), graph.n_boundaries - 1, None)]
+    for g, s in ((AMBIG, ["a", "a", "b", "a"]), (cyc, ["a", "a", "b"])):
+        f = earley(g, s)
+        cases.append((f.hypergraph, f.hypergraph.edge_weights(torch.log(g.prob_tensor())), 1, (g, f)))
+    for hg, w, root, gf in cases:
+        best0, arg0 = hg.forward(MAX, w)
+        x = w.clone().requires_grad_()
+        best, arg = hg.forward(MAX, x)
+        torch.testing.assert_close(best.detach(), best0, rtol=0, atol=1e-12)
+        assert torch.equal(arg, arg0)
+        if gf is None:
+            continue
+        g, f = gf
+        lp = torch.log(g.prob_tensor()).requires_grad_()
+        hg.forward(MAX, hg.edge_weights(lp))[0][root].backward()
+        tree, _ = f.viterbi()
+        if g is AMBIG:  # no unit cycle: the gradient flows along the best tree
+            torch.testing.assert_close(lp.grad, tree_counts(g, tree))
