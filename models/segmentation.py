@@ -132,15 +132,8 @@ def segment_marginals(graph: SegmentGraph, log_factors: torch.Tensor) -> tuple[t
         ``(alpha (|A|,), log Z)``.
     """
     logf = _check_factors(graph, log_factors)
-    hg = _graph(graph)
-    if logf.requires_grad and torch.is_grad_enabled():
-        log_z = hg.log_z(logf)[0]
-        (alpha,) = torch.autograd.grad(log_z, logf, create_graph=True)
-        return alpha, log_z
-    lf = logf.detach().to(DTYPE).numpy()
-    ins = hg.inside(lf)
-    alpha = hg._posterior(lf, ins, hg.outside(lf, ins))
-    return torch.from_numpy(alpha), torch.tensor(ins[-1], dtype=DTYPE)
+    alpha, log_z = _graph(graph).marginals(logf, return_log_z=True)
+    return alpha, log_z[0]
 
 
 def map_segmentation(graph: SegmentGraph, log_factors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

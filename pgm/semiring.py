@@ -346,6 +346,7 @@ class Hypergraph:
         self._pad = pad
         self.scalar = bool(scalar)
         self._compiled = False
+        self._last_w = self._last_wc = None
         self._torch_plan = None
         self._scalar_plan = None
 
@@ -498,8 +499,13 @@ class Hypergraph:
         self._compiled = True
 
     def _to_compiled(self, w):
-        """Input-order edge weights -> compiled order."""
-        return w if self._identity else w[self.permutation]
+        """Input-order edge weights -> compiled order (the last conversion is remembered: the
+        passes of one E-step share their weights)."""
+        if self._identity:
+            return w
+        if w is not self._last_w:
+            self._last_w, self._last_wc = w, w[self.permutation]
+        return self._last_wc
 
     def _to_input(self, v, fill):
         """Compiled-order per-edge values -> input order."""
@@ -670,26 +676,31 @@ class Hypergraph:
 
     def edge_log_marginals(self, w: np.ndarray, ins: np.ndarray, out: np.ndarray) -> np.ndarray:
         """(E,) log of outside(head) · weight · inside(children), un-normalised (input order)."""
+        return self._to_input(self._edge_log_marginals(w, ins, out), NEG_INF)
+
+    def _edge_log_marginals(self, w, ins, out) -> np.ndarray:
+        """:meth:`edge_log_marginals` in compiled edge order."""
         self._compile()
         wc = self._to_compiled(np.asarray(w, dtype=np.float64))
         with np.errstate(invalid="ignore"):
             m = out[self.head] + wc + ins[self.c1] + ins[self.c2]
-        m = np.where(np.isnan(m), NEG_INF, m)
-        return self._to_input(m, NEG_INF)
+        return np.where(np.isnan(m), NEG_INF, m)
 
-    def marginals(self, w) -> torch.Tensor:
+    def marginals(self, w, *, return_log_z: bool = False):
         """(E,) posterior probability of every edge (input order) given its root: the gradient
-        of ``Σ_r log Z_r`` with respect to ``w`` (autograd when ``w`` requires grad, else the
-        outside pass).  Zero for edges of roots with ``log Z = -inf``."""
+        of ``Σ_r log Z_r`` with respect to ``w`` (autograd when ``w`` requires grad — the result
+        is then differentiable too —, else the outside pass).  Zero for edges of roots with
+        ``log Z = -inf``.  ``return_log_z``: also return the (R,) log Z of the roots."""
         if isinstance(w, torch.Tensor) and w.requires_grad and torch.is_grad_enabled():
             lz = self.log_z(w)
-            lz = torch.where(torch.isfinite(lz), lz, torch.zeros_like(lz))
-            (g,) = torch.autograd.grad(lz.sum(), w, create_graph=True)
-            return g
+            finite = torch.where(torch.isfinite(lz), lz, torch.zeros_like(lz))
+            (g,) = torch.autograd.grad(finite.sum(), w, create_graph=True)
+            return (g, lz) if return_log_z else g
         wn = w.detach().numpy() if isinstance(w, torch.Tensor) else np.asarray(w, dtype=np.float64)
         ins = self._inside_vec(wn)
         out = self.outside(wn, ins)
-        return torch.as_tensor(self._posterior(wn, ins, out))
+        g = torch.as_tensor(self._to_input(self._posterior(wn, ins, out), 0.0))
+        return (g, torch.as_tensor(np.asarray(ins)[self.roots])) if return_log_z else g
 
     def _inside_vec(self, w):
         scalar, self.scalar = self.scalar, False
@@ -699,14 +710,16 @@ class Hypergraph:
             self.scalar = scalar
 
     def _posterior(self, w, ins, out, forest_weights=None) -> np.ndarray:
+        """(E,) edge posteriors given their roots, compiled edge order."""
         log_z = ins[self.roots]
-        m = self.edge_log_marginals(w, ins, out)
-        fz = log_z[self.forest_of_node[self._head_input()]]
+        m = self._edge_log_marginals(w, ins, out)
+        owner = self.forest_of_node[self.head]
+        fz = log_z[owner]
         with np.errstate(invalid="ignore"):
             post = np.exp(m - fz)
         post = np.where(np.isfinite(fz), post, 0.0)
         if forest_weights is not None:
-            post = post * np.asarray(forest_weights, dtype=np.float64)[self.forest_of_node[self._head_input()]]
+            post = post * np.asarray(forest_weights, dtype=np.float64)[owner]
         return post
 
     def _head_input(self) -> np.ndarray:
@@ -719,9 +732,8 @@ class Hypergraph:
         """(P,) expected parameter counts (edge marginals summed per ``prod``), summed over the
         roots weighted by ``forest_weights`` (no-grad path; the gradient of log Z otherwise)."""
         post = self._posterior(w, ins, out, forest_weights)
-        prod = self._prod_input_array()
-        sel = prod >= 0
-        return np.bincount(prod[sel], weights=post[sel], minlength=n_prods)
+        sel = self.prod >= 0
+        return np.bincount(self.prod[sel], weights=post[sel], minlength=n_prods)
 
     def viterbi(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """No-grad MAX pass: ((n_nodes,) best log score, (n_nodes,) best edge (input order),
