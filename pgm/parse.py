@@ -432,13 +432,14 @@ class Forest:
             rank = cg.unit_rank
             ks = [(k[3] - k[2], 1, rank[k[1]]) if k[0] == "N" else (k[4] - k[3], 2, 0)
                   for k in self._keys[1:]]
-            comps = [[v + 1] for v in sorted(range(len(ks)), key=ks.__getitem__)]
-            cyclic = [False] * len(comps)
+            comps = [v + 1 for v in sorted(range(len(ks)), key=ks.__getitem__)]
+            cyclic = None  # a flat order
         inc: list = [()] * len(self._keys)
         for v, (lo, hi) in b.ranges.items():
             inc[v] = range(lo, hi)
         self._hg = Hypergraph(len(self._keys), b.head, c1, c2, b.prod, [1] if self.recognized else [], None,
-                              acyclic=not cg.unit_cycles, components=(comps, cyclic), incoming=inc, pad=n + 1)
+                              acyclic=not cg.unit_cycles, components=(comps, cyclic), incoming=inc, pad=n + 1,
+                              scalar=len(b.head) <= self.VECTORISE_ABOVE)
         self._cache: dict = {}
 
     # -- sizes ---------------------------------------------------------------------------------
@@ -472,7 +473,7 @@ class Forest:
     # -- inside / outside ----------------------------------------------------------------------
     def _inside(self) -> list:
         if "inside" not in self._cache:
-            ins = self.hypergraph.inside(self._w)
+            ins = self._hg.inside(self._w)
             self._cache["inside"] = ins if isinstance(ins, list) else ins.tolist()
         return self._cache["inside"]
 
@@ -561,10 +562,11 @@ class Forest:
                     stack.append((nts[keys[c][1]], [], [raw2[e], raw1[e]]))
 
     def _viterbi(self):
-        if "viterbi" not in self._cache:
-            best, arg = self.hypergraph.viterbi(self._w)
-            self._cache["viterbi"] = (best, arg) if isinstance(best, list) else (best.tolist(), arg.tolist())
-        return self._cache["viterbi"]
+        hit = self._cache.get("viterbi")
+        if hit is None:
+            best, arg = self._hg.viterbi(self._w)
+            hit = self._cache["viterbi"] = (best, arg) if isinstance(best, list) else (best.tolist(), arg.tolist())
+        return hit
 
     def viterbi(self) -> tuple[Tree, float] | None:
         """The most probable parse tree and its log-probability, or ``None`` if there is none

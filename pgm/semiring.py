@@ -316,7 +316,8 @@ class Hypergraph:
         Optional (n_nodes,) node levels given by the caller (acyclic graphs only).
     components:
         Optional ``(comps, cyclic)`` topological order for the scalar pass (lists of nodes,
-        children first, with a flag per component telling whether it is a cycle).
+        children first, with a flag per component telling whether it is a cycle), or
+        ``(order, None)`` for an acyclic graph: the nodes (without 0) children first.
     incoming:
         Optional list, for each node, of the edges whose head it is (for the scalar pass).
     pad:
@@ -626,7 +627,7 @@ class Hypergraph:
         """(n_nodes,) log inside values, no-grad fast path (NumPy in, NumPy out — a list from
         the scalar pass; ``w`` in input order).  Same values as ``forward(LOG, w)``."""
         if self.scalar:  # a list
-            return self.scalar_pass(LOG, w.tolist() if isinstance(w, np.ndarray) else w)[0]
+            return self.scalar_pass(LOG, w if isinstance(w, list) else np.asarray(w).tolist())[0]
         self._compile()
         w = self._to_compiled(np.asarray(w, dtype=np.float64))
         ins = np.full(self.n_nodes, NEG_INF)
@@ -739,7 +740,7 @@ class Hypergraph:
         """No-grad MAX pass: ((n_nodes,) best log score, (n_nodes,) best edge (input order),
         ``-1`` for none); NumPy arrays (lists from the scalar pass)."""
         if self.scalar:  # lists
-            return self.scalar_pass(MAX, w.tolist() if isinstance(w, np.ndarray) else w)
+            return self.scalar_pass(MAX, w if isinstance(w, list) else np.asarray(w).tolist())
         self._compile()
         w = self._to_compiled(np.asarray(w, dtype=np.float64))
         best = np.full(self.n_nodes, NEG_INF)
@@ -773,16 +774,19 @@ class Hypergraph:
     # -- no-grad fast path: the scalar topological pass ----------------------------------------
     def _plan_scalar(self):
         if self._scalar_plan is None:
-            head = _int_list(self._head_in)
             c1 = _int_list(self._c1_in)
             c2 = _int_list(self._c2_in)
             inc = self._incoming
+            if inc is None or self._components is None:
+                head = _int_list(self._head_in)
             if inc is None:
                 inc = [[] for _ in range(self.n_nodes)]
                 for e, h in enumerate(head):
                     inc[h].append(e)
             if self._components is not None:
                 comps, cyc = self._components
+                if cyc is None:  # acyclic: a flat order
+                    cyc = None
             else:
                 kids: list[list[int]] = [[] for _ in range(self.n_nodes)]
                 for h, a, b in zip(head, c1, c2):
@@ -792,6 +796,8 @@ class Hypergraph:
                         kids[h].append(b)
                 comps = [c for c in _tarjan(self.n_nodes, kids) if c != [0]]
                 cyc = [len(c) > 1 or c[0] in kids[c[0]] for c in comps]
+                if not any(cyc):
+                    comps, cyc = [c[0] for c in comps], None
             # A negative child reference -k reads the k-th last entry of a node-value list: the
             # scalar passes append ``pad`` unit values so that it means the unit node.
             pad = self._pad if self._pad is not None else -min(min(c1) if c1 else 0, min(c2) if c2 else 0, 0)
@@ -807,15 +813,18 @@ class Hypergraph:
         """Whether some component is a cycle (of unit edges)."""
         if self.acyclic:
             return False
-        return any(self._plan_scalar()[4])
+        cyc = self._plan_scalar()[4]
+        return cyc is not None and any(cyc)
 
     def scalar_pass(self, semiring: Semiring, w: list) -> tuple[list, list]:
         """The no-grad pass as a scalar loop over the nodes in topological order (Python floats;
         :data:`COUNT` in exact Python integers).  ``w``: (E,) list of edge weights (input
         order; ignored by COUNT).  Returns ``(values, arg)`` (``arg`` only for MAX)."""
-        inc, c1, c2, comps, cyc, pad = self._plan_scalar()
+        inc, c1, c2, comps, cyc, pad = self._scalar_plan or self._plan_scalar()
         n = self.n_nodes
         arg = [-1] * n
+        if cyc is None:
+            return self._scalar_acyclic(semiring, w, inc, c1, c2, comps, pad, arg)
         if semiring is COUNT:
             x = [0] * n + [1] * pad
             x[0] = 1
@@ -880,6 +889,37 @@ class Hypergraph:
                              transpose=False)
             for v, val in zip(members, sol.tolist()):
                 x[v] = val
+        return (x[:n] if pad else x), arg
+
+    def _scalar_acyclic(self, semiring, w, inc, c1, c2, order, pad, arg):
+        """:meth:`scalar_pass` over a flat topological order (no cycles)."""
+        n = self.n_nodes
+        if semiring is COUNT:
+            x = [0] * n + [1] * pad
+            x[0] = 1
+            for v in order:
+                x[v] = sum(x[c1[e]] * x[c2[e]] for e in inc[v])
+            return (x[:n] if pad else x), arg
+        x = [NEG_INF] * n + [0.0] * pad
+        x[0] = 0.0
+        if isinstance(semiring, MaxSemiring):
+            for v in order:
+                for e in inc[v]:
+                    t = w[e] + x[c1[e]] + x[c2[e]]
+                    if t > x[v]:
+                        x[v] = t
+                        arg[v] = e
+            return (x[:n] if pad else x), arg
+        exp, log = math.exp, math.log
+        for v in order:
+            es = inc[v]
+            if len(es) == 1:
+                e = es[0]
+                x[v] = w[e] + x[c1[e]] + x[c2[e]]
+            elif es:
+                vals = [w[e] + x[c1[e]] + x[c2[e]] for e in es]
+                m = max(vals)
+                x[v] = m + log(sum(exp(t - m) for t in vals)) if m > NEG_INF else NEG_INF
         return (x[:n] if pad else x), arg
 
     def n_derivations(self, root: int) -> int | float:
