@@ -348,6 +348,7 @@ class Hypergraph:
         self.scalar = bool(scalar)
         self._compiled = False
         self._last_w = self._last_wc = None
+        self._owner = self._prod_sel = None
         self._torch_plan = None
         self._scalar_plan = None
 
@@ -714,7 +715,9 @@ class Hypergraph:
         """(E,) edge posteriors given their roots, compiled edge order."""
         log_z = ins[self.roots]
         m = self._edge_log_marginals(w, ins, out)
-        owner = self.forest_of_node[self.head]
+        owner = self._owner
+        if owner is None:
+            owner = self._owner = self.forest_of_node[self.head]
         fz = log_z[owner]
         with np.errstate(invalid="ignore"):
             post = np.exp(m - fz)
@@ -733,8 +736,11 @@ class Hypergraph:
         """(P,) expected parameter counts (edge marginals summed per ``prod``), summed over the
         roots weighted by ``forest_weights`` (no-grad path; the gradient of log Z otherwise)."""
         post = self._posterior(w, ins, out, forest_weights)
-        sel = self.prod >= 0
-        return np.bincount(self.prod[sel], weights=post[sel], minlength=n_prods)
+        if self._prod_sel is None:
+            sel = self.prod >= 0
+            self._prod_sel = (None if sel.all() else sel, self.prod[sel])
+        sel, used = self._prod_sel
+        return np.bincount(used, weights=post if sel is None else post[sel], minlength=n_prods)
 
     def viterbi(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """No-grad MAX pass: ((n_nodes,) best log score, (n_nodes,) best edge (input order),
