@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import torch
 
 from pgm.errors import DataError
+from pgm.history import History
 
 
 # ---------------------------------------------------------------------------------------------
@@ -197,11 +198,12 @@ def ad_critical_value(alpha: float) -> float:
 
 @dataclass(frozen=True)
 class GMeansResult:
-    """``centres (K, P)``, ``labels (N,)``, ``k``; ``history``: K after each round of split tests."""
+    """``centres (K, P)``, ``labels (N,)``, ``k``; ``history``: a :class:`pgm.history.History`
+    with ``round`` and ``n_components`` (K after that round of split tests)."""
 
     centres: torch.Tensor
     labels: torch.Tensor
-    history: list = field(default_factory=list)
+    history: History = field(default_factory=History)
 
     @property
     def k(self) -> int:
@@ -306,7 +308,7 @@ def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha:
         remap = torch.full((centres.shape[0],), -1, dtype=torch.long)
         remap[used] = torch.arange(used.numel())
         centres, labels = centres[used], remap[labels]
-        history.append(int(centres.shape[0]))
+        history.append({"round": len(history) + 1, "n_components": int(centres.shape[0])})
         if not split:
             break
-    return GMeansResult(centres, labels, history)
+    return GMeansResult(centres, labels, History(history))

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import torch
 
 from pgm.errors import DataError
+from pgm.history import History
 from pgm.linalg import cholesky
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -82,14 +83,15 @@ class GMMResult:
 
     ``mixture``: the fitted :class:`GaussianMixture`; ``responsibilities`` (N, K);
     ``log_likelihood``: the final weighted log-likelihood ``Σ_w α_w log p(w | Θ)``;
-    ``history``: per iteration the penalised weighted log-likelihood (non-decreasing);
+    ``history``: a :class:`pgm.history.History`, per iteration ``iteration`` and
+    ``log_likelihood``, the penalised weighted log-likelihood (non-decreasing);
     ``n_iter``; ``converged``; ``kept``: indices (into the initial components) that survived.
     """
 
     mixture: GaussianMixture
     responsibilities: torch.Tensor
     log_likelihood: float
-    history: list = field(default_factory=list)
+    history: History = field(default_factory=History)
     n_iter: int = 0
     converged: bool = False
     kept: torch.Tensor | None = None
@@ -212,10 +214,10 @@ def fit_weighted_gmm(
         mix, keep = m_step(x, w, resp, rho)
         kept = kept[keep]
         _, pen = _penalised(mix, x, w, rho)
-        history.append(pen)
+        history.append({"iteration": it, "log_likelihood": pen})
         if math.isfinite(prev) and abs(pen - prev) <= tol * max(1.0, abs(pen)):
             converged = True
             break
         prev = pen
     ll, _ = _penalised(mix, x, w, rho)
-    return GMMResult(mix, mix.responsibilities(x), ll, history, it, converged, kept)
+    return GMMResult(mix, mix.responsibilities(x), ll, History(history), it, converged, kept)

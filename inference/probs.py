@@ -96,6 +96,7 @@ from dataclasses import dataclass, field
 import torch
 
 from pgm.errors import ConfigError, DataError
+from pgm.history import History
 from pgm.progress import progress
 
 from .gmeans import gmeans
@@ -124,7 +125,8 @@ class ProbSResult:
         library: the fitted :class:`pgm.promp.Library` (K ProMPs, mixing weights λ).
         segmentations: per demonstration ``[(start, stop, k), ...]``, half-open time ranges
             tiling ``[0, T)`` (the last stop is T) with primitive indices into ``library``.
-        history: one dict per iteration: ``iteration``, ``n_primitives``, ``log_likelihood``
+        history: a :class:`pgm.history.History`, one record per iteration: ``iteration``,
+            ``n_primitives``, ``log_likelihood``
             (Σ_τ log p(τ | Θ) of the E-step), ``active_transitions`` (mean per demo),
             ``changed`` (whether any MAP segmentation changed).
         log_likelihood: Σ_τ log p(τ | Θ) for the returned library (exact, all segmentations).
@@ -141,7 +143,7 @@ class ProbSResult:
 
     library: object
     segmentations: list
-    history: list = field(default_factory=list)
+    history: History = field(default_factory=History)
     log_likelihood: float = float("nan")
     alphas: list = field(default_factory=list)
     method: str = "probs"
@@ -164,6 +166,10 @@ class ProbSResult:
     def boundaries(self) -> list[list[int]]:
         """Interior transitions used by each demonstration's segmentation."""
         return [[int(s[0]) for s in seg[1:]] for seg in self.segmentations]
+
+    def __post_init__(self):
+        if not isinstance(self.history, History):
+            object.__setattr__(self, "history", History(self.history))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -153,10 +153,6 @@ class History(Sequence):
         """The columns with JSON-ready values (grammars as text, tensors as lists)."""
         return {k: jsonable(v) for k, v in self.items()}
 
-    # Generic converters (e.g. pgm's CLI JSON output) serialise arrays and tensors through
-    # ``tolist()``; a History serialises to its columns the same way.
-    tolist = to_dict
-
     def __repr__(self) -> str:
         return f"History({len(self._records)} records: {', '.join(self.keys())})"
 

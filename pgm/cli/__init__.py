@@ -101,6 +101,8 @@ def _jsonable(obj):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
+    if hasattr(obj, "to_dict"):      # pgm.history.History / Record
+        return _jsonable(obj.to_dict())
     if hasattr(obj, "tolist"):
         return _jsonable(obj.tolist())
     return obj

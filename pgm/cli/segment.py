@@ -153,7 +153,7 @@ def run(args) -> dict:
         "translation_invariant": ti,
         "active_transitions": [len(seg) - 1 for seg in result.segmentations],
         "n_candidates": [int(c.numel()) for c in candidates],
-        "history": result.history,
+        "history": [r.to_dict() for r in result.history],
     }
     if task is not None:
         out["task"] = task.name

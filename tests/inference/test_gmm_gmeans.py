@@ -175,7 +175,7 @@ def test_penalised_objective_never_decreases():
     x, _ = _blobs(4, n=40, k=3, sep=3.0)
     w = torch.rand(x.shape[0], generator=torch.Generator().manual_seed(4), dtype=F64)
     res = fit_weighted_gmm(x, w, n_components=4, cov_reg=1e-2, generator=torch.Generator().manual_seed(0))
-    h = torch.tensor(res.history)
+    h = torch.tensor(res.history["log_likelihood"])
     assert bool((h[1:] - h[:-1] >= -1e-8 * h.abs().max()).all())
 
 

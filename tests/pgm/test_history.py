@@ -45,5 +45,7 @@ def test_to_dict_is_json_ready():
     d = h.to_dict()
     assert d == {"step": [1], "grammar": [g.to_text()], "value": [[1.5, 2.5]], "lp": [-math.inf]}
     json.dumps(d)
-    assert h.tolist() == d  # generic converters that call .tolist() get the same
+    from pgm.cli import dumps
+
+    assert json.loads(dumps(h)) == json.loads(json.dumps(d, allow_nan=True).replace("-Infinity", "null"))
     assert h[0].to_dict()["grammar"] == g.to_text()
