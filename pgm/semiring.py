@@ -330,9 +330,16 @@ class Hypergraph:
     Every method takes and returns edges in the input order.
     """
 
+    # Lazily built state (class defaults, so that a tiny forest's constructor stays cheap).
+    _compiled = False
+    _last_w = _last_wc = None
+    _owner = _prod_sel = None
+    _torch_plan = None
+    _scalar_plan = None
+
     def __init__(self, n_nodes, head, c1, c2, prod=None, roots=(), forest_of_node=None, *,
                  acyclic: bool = False, level=None, components=None, incoming=None, pad=None, scalar: bool = False):
-        self.n_nodes = int(n_nodes)
+        self.n_nodes = n_nodes
         self._head_in = head
         self._c1_in = c1
         self._c2_in = c2
@@ -340,17 +347,12 @@ class Hypergraph:
         self.n_edges = len(head)
         self._roots = roots
         self._forest_of_node = forest_of_node
-        self.acyclic = bool(acyclic)
+        self.acyclic = acyclic
         self._level_in = level
         self._components = components
         self._incoming = incoming
         self._pad = pad
-        self.scalar = bool(scalar)
-        self._compiled = False
-        self._last_w = self._last_wc = None
-        self._owner = self._prod_sel = None
-        self._torch_plan = None
-        self._scalar_plan = None
+        self.scalar = scalar
 
     @property
     def roots(self) -> np.ndarray:
