@@ -32,16 +32,22 @@ import numpy as np
 
 from pgm.errors import ConfigError
 from pgm.grammar import Grammar
+from pgm.history import History
 from pgm.parse import compile_forests
 from pgm.progress import progress
+
+
+def _history(lls) -> History:
+    return History({"iteration": t, "log_likelihood": float(ll)} for t, ll in enumerate(lls))
 
 
 @dataclass(frozen=True)
 class InsideOutsideResult:
     """The re-estimated grammar, its corpus log-likelihood and the per-iteration history.
 
-    ``history[t]`` is the log-likelihood of the parameters after ``t`` EM updates
-    (``history[0]``: the input grammar; ``history[-1] == log_likelihood``).  ``converged``
+    ``history`` is a :class:`pgm.history.History` with one record per parameter set:
+    ``iteration`` t and ``log_likelihood`` after t EM updates (record 0: the input grammar;
+    ``history["log_likelihood"][-1] == log_likelihood``).  ``converged``
     tells whether the improvement fell below the tolerance before ``max_iterations``.
     ``log_likelihood`` is ``-inf`` (and the grammar returned unchanged) when some sentence has
     no parse tree.
@@ -49,7 +55,7 @@ class InsideOutsideResult:
 
     grammar: Grammar
     log_likelihood: float
-    history: list = field(default_factory=list)
+    history: History = field(default_factory=History)
     iterations: int = 0
     converged: bool = False
 
@@ -96,7 +102,7 @@ class InsideOutside:
         ll, counts = compiled.e_step(log_theta)
         history = [ll]
         if not math.isfinite(ll):
-            return InsideOutsideResult(grammar, ll, history, 0, False)
+            return InsideOutsideResult(grammar, ll, _history(history), 0, False)
         converged = False
         it = 0
         steps = range(self.max_iterations)
@@ -120,4 +126,4 @@ class InsideOutside:
         else:
             it = self.max_iterations
         new_grammar = grammar.with_probs(theta.tolist(), normalize=True) if it else grammar
-        return InsideOutsideResult(new_grammar, float(ll), [float(h) for h in history], it, converged)
+        return InsideOutsideResult(new_grammar, float(ll), _history(history), it, converged)

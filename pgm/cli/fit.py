@@ -42,14 +42,14 @@ def run(args) -> dict:
     res = reestimate(grammar, seqs, max_iterations=args.iterations, tol=args.tol,
                      pseudocount=args.pseudocount)
     out = {"grammar": res.grammar.to_text(), "log_likelihood": res.log_likelihood,
-           "history": res.history, "iterations": res.iterations, "converged": res.converged,
+           "history": res.history["log_likelihood"], "iterations": res.iterations, "converged": res.converged,
            "n_sequences": len(seqs)}
     if hasattr(res.grammar, "pretty"):
         out["pretty"] = res.grammar.pretty()
     if args.plot:
         from ..treeplot import plot_em_history
 
-        plot_em_history({"inside-outside": res.history}, path=args.plot)
+        plot_em_history({"inside-outside": res.history["log_likelihood"]}, path=args.plot)
         out["plot"] = args.plot
     return out
 

@@ -125,6 +125,6 @@ def demo_stage(ctx) -> dict:
     tree, _ = forest.viterbi()
     results["P(pick_far close place_left open home | GR 4.7) (thesis 0.282)"] = round(math.exp(forest.log_inside()), 6)
     plot_tree(tree, g47, path=ctx.path("parsing-tree.png"), title="GR 4.7: Viterbi parse")
-    plot_em_history({k: r.history for k, r in fits.items()}, path=ctx.path("parsing-em.png"), reference=refs)
+    plot_em_history({k: r.history["log_likelihood"] for k, r in fits.items()}, path=ctx.path("parsing-em.png"), reference=refs)
     ctx.shared["gr47"] = g47
     return results

@@ -64,7 +64,7 @@ def test_likelihood_never_decreases_on_random_grammars():
         corpus, _ = sampled_corpus(g, 40, seed=trial, max_length=8)
         start = perturbed(g, rng)
         res = InsideOutside(max_iterations=30, tol=0.0).fit(start, corpus)
-        h = res.history
+        h = res.history["log_likelihood"]
         assert all(math.isfinite(x) for x in h)
         for a, b in zip(h, h[1:]):
             assert b >= a - 1e-9 * abs(a)
@@ -92,7 +92,7 @@ def test_one_em_step_equals_normalised_expected_counts(truth):
     want = counts / totals[lhs]
     res = InsideOutside(max_iterations=1).fit(start, corpus)
     torch.testing.assert_close(res.grammar.prob_tensor(), want, rtol=1e-12, atol=1e-14)
-    assert res.history[0] == pytest.approx(float(log_probability(start, corpus).sum()), rel=1e-12)
+    assert res.history[0].log_likelihood == pytest.approx(float(log_probability(start, corpus).sum()), rel=1e-12)
 
 
 def test_unambiguous_grammar_gives_relative_frequencies():
@@ -131,7 +131,7 @@ def test_unit_cycles_and_pseudocount():
     g = Grammar.from_text("S -> A (0.3) | S a (0.3) | a (0.4)\nA -> S (0.5) | b (0.5)")
     corpus = [("a", "a"), ("b",), ("b", "a"), ("a",)]
     res = InsideOutside(max_iterations=50, tol=0.0).fit(g, corpus)
-    for a, b in zip(res.history, res.history[1:]):
+    for a, b in zip(res.history["log_likelihood"], res.history["log_likelihood"][1:]):
         assert b >= a - 1e-9 * abs(a)
     # a corpus the grammar cannot produce has likelihood zero: nothing to re-estimate
     z = g.with_probs([0.3, 0.7, 0.0, 0.5, 0.5])
