@@ -50,7 +50,7 @@ objective, and cuts its words wherever those segments fit (measured on letters: 
 primitives used by 1–2 segments each, boundary F1 0.90).  ``min_support`` (default 3) removes
 primitives that fewer MAP segments use before G-means (K = 3 on the same data, F1 0.94).
 
-Two departures from a literal reading, both measured (README):
+Two departures from a literal reading, both measured (docs/deviations.md):
 
 * **Start.**  Started from the over-segmentation alone (THESIS-NOTES' reading), the library
   holds only primitives for the short pieces between candidates; a longer segment then has a
@@ -789,7 +789,7 @@ def auto_temperature(graphs) -> float:
     the segment log-likelihoods by this length counts every other inter-candidate stretch about
     once, which keeps the segment priors and mixing weights from being swamped.  (Factor 2:
     measured on the letters and LASA words, 1× still leaves a letter split in two, 2–2.5× finds
-    the letters on both; see the README section.)
+    the letters on both; see docs/segmentation.md.)
     """
     lengths = [g.n_samples / (g.n_candidates + 1) for g in graphs]
     return max(1.0, 2.0 * sum(lengths) / len(lengths))

@@ -2,7 +2,7 @@
 
 A primitive is a :class:`pgm.promp.ProMP` over joint space.  :func:`conditioned_mean` conditions
 it on where it must start (the previous primitive's end, phase 0) and, optionally, where it must
-end (a target configuration, phase 1) and returns the mean trajectory (eq. 2.10–2.12 via
+end (a target configuration, phase 1) and returns the mean trajectory (Gaussian conditioning of the weights,
 :meth:`ProMP.condition`).  :func:`sequence_trajectory` chains several; :func:`execute` plays a
 joint trajectory with pybullet's position controller and reports the tracking error, contacts of
 the arm with other bodies, the final object poses and optional PNG frames (TinyRenderer).

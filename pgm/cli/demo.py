@@ -57,6 +57,9 @@ def register(sub):
     p.add_argument("--quick", action="store_true", help="smaller problem sizes (used by the tests)")
     p.add_argument("--only", action="append", default=None, metavar="MODULE",
                    help="run only the stage(s) whose module name ends with this (repeatable)")
+    p.add_argument("--results", default=None, metavar="PAGE.md",
+                   help="also write the headline figures into the 'demo' section of this Markdown "
+                        "page (make demo: docs/results.md)")
     add_output_options(p)
     p.set_defaults(run=run, human=human)
     return p
@@ -90,6 +93,10 @@ def run(args) -> dict:
 
     atomic_write_text(out / "summary.json", dumps(summary) + "\n")
     atomic_write_text(out / "summary.md", _markdown(summary))
+    if args.results:
+        from ..report import demo_section, replace_section
+
+        replace_section(args.results, "demo", demo_section(summary), title="Results")
     return summary
 
 

@@ -59,9 +59,14 @@ def _check_report(out: Path, stdout: str, expected_modules):
 
 def test_demo_promp_stage_end_to_end(tmp_path):
     out = tmp_path / "report"
-    r = _pgm("demo", "--quick", "--only", "demo_promp", "--out", str(out), "--json")
+    page = tmp_path / "results.md"
+    page.write_text("# Results\n\nTyped by hand.\n\n<!-- demo:begin -->\nold\n<!-- demo:end -->\n\nAfter.\n")
+    r = _pgm("demo", "--quick", "--only", "demo_promp", "--out", str(out), "--results", str(page), "--json")
     assert r.returncode == 0, r.stderr
     summary = _check_report(out, r.stdout, ["pgm.cli.demo_promp"])
+    text = page.read_text()
+    assert text.startswith("# Results\n\nTyped by hand.\n") and text.endswith("<!-- demo:end -->\n\nAfter.\n")
+    assert "old" not in text and f"### {summary['stages'][0]['title']}" in text
     res = summary["stages"][0]["results"]
     assert res["shapes"] and set(res["per_shape"]) == set(res["shapes"])
     for fig in res["per_shape"].values():

@@ -90,3 +90,18 @@ def test_bad_names_and_bodies_are_refused():
 def test_a_directory_is_not_overwritten(tmp_path):
     with pytest.raises(FileFormatError, match="regular file"):
         replace_section(tmp_path, "demo", "x")
+
+
+def test_demo_section_lists_each_stage_and_its_scalar_figures():
+    from pgm.report import demo_section
+
+    summary = {"stages": [
+        {"title": "Stage A", "seconds": 1.5, "figures": ["a.png"],
+         "results": {"f1": 0.93612, "k": 3, "ok": True, "name": "letters", "per_demo": [1, 2], "nested": {"x": 1}}},
+        {"title": "Stage B", "seconds": 0.2, "figures": [], "results": {"text": "line one\nline two"}},
+    ]}
+    body = demo_section(summary)
+    assert "### Stage A" in body and "### Stage B" in body
+    assert "| f1 | 0.9361 |" in body and "| k | 3 |" in body and "| ok | true |" in body and "| name | letters |" in body
+    assert "per_demo" not in body and "nested" not in body and "line one" not in body
+    assert body.index("### Stage A") < body.index("### Stage B")
