@@ -99,9 +99,10 @@ class GrammarScorer:
     def fitted(self, grammar: Grammar) -> tuple[Grammar, float]:
         """``(grammar with estimated parameters, log p(D | G))``, cached up to renaming.
 
-        The cache holds, per canonical structure, the estimated production probabilities as a
-        float64 tensor in canonical production order (the shared parameter form, permuted) and
-        the log-likelihood; a grammar of that structure reads its probabilities through its own
+        The cache holds, per canonical structure, the estimated production probabilities in
+        canonical production order (the shared parameter vector, permuted; kept as a tuple of
+        floats, since a cache hit is on the MH hot path and these vectors are short) and the
+        log-likelihood; a grammar of that structure reads its probabilities through its own
         canonical order."""
         key, colour = canonical_form(grammar)
         order = _canonical_order(grammar, colour)
@@ -112,12 +113,13 @@ class GrammarScorer:
             probs = g.prob_tensor()
             if [p.key for p in g.productions] != [p.key for p in grammar.productions]:
                 probs = probs[[g.production_index[p.key] for p in grammar.productions]]
-            hit = (probs[order], ll)
+            hit = (tuple(probs[order].tolist()), ll)
             if self.cache:
                 self._cache[key] = hit
         canonical_probs, ll = hit
-        probs = torch.empty_like(canonical_probs)
-        probs[order] = canonical_probs
+        probs = [0.0] * len(order)
+        for position, index in enumerate(order):
+            probs[index] = canonical_probs[position]
         return grammar.with_probs(probs, normalize=True), ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
@@ -183,11 +185,11 @@ def _canon_prod(colour, p: Production):
     return (colour[p.lhs], tuple(("N", colour[s]) if s in colour else ("T", s) for s in p.rhs))
 
 
-def _canonical_order(grammar: Grammar, colour) -> torch.Tensor:
+def _canonical_order(grammar: Grammar, colour) -> list[int]:
     """The production indices of ``grammar`` sorted by their canonical form (``colour``: the
     labels of :func:`pgm.grammar.canonical_form`)."""
     keys = [_canon_prod(colour, p) for p in grammar.productions]
-    return torch.tensor(sorted(range(len(keys)), key=keys.__getitem__), dtype=torch.long)
+    return sorted(range(len(keys)), key=keys.__getitem__)
 
 
 # ---------------------------------------------------------------------------------------------
