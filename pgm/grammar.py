@@ -329,9 +329,14 @@ class Grammar:
         return torch.tensor([p.prob for p in self._productions], dtype=dtype)
 
     def lhs_tensor(self) -> torch.Tensor:
-        """For each production, the index of its left side in ``nonterminals`` (a copy of
-        ``index.lhs``)."""
-        return self.index.lhs.clone()
+        """For each production, the index of its left side in ``nonterminals`` (equal to
+        ``index.lhs``; read from it when the index exists, else without building the whole index,
+        since the inside-outside fits of an MH chain need only this column)."""
+        idx = self.__dict__.get("_index")
+        if idx is not None:
+            return idx.lhs.clone()
+        nt = self.nonterminal_index
+        return torch.tensor([nt[p.lhs] for p in self._productions], dtype=torch.long)
 
     @property
     def index(self) -> "GrammarIndex":

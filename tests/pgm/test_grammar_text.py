@@ -357,3 +357,13 @@ def test_nltk_start_directive_sets_the_start_symbol_and_matches_nltk():
 def test_bad_directives_name_the_line(text, problem):
     with pytest.raises(GrammarError, match=problem):
         Grammar.from_text(text)
+
+
+def test_lhs_tensor_equals_the_index_column_before_and_after_the_index_is_built():
+    text = "S -> A B [0.5] | B [0.5]\nB -> b [0.3] | A S [0.7]\nA -> a [1.0]"
+    fresh = Grammar.from_text(text)
+    before = fresh.lhs_tensor()          # built without the index
+    assert "_index" not in fresh.__dict__
+    indexed = Grammar.from_text(text)
+    assert torch.equal(before, indexed.index.lhs) and torch.equal(indexed.lhs_tensor(), indexed.index.lhs)
+    assert before.tolist() == [fresh.nonterminal_index[p.lhs] for p in fresh.productions]
