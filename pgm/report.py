@@ -131,8 +131,9 @@ def _headline(value) -> str | None:
 def demo_section(summary: dict) -> str:
     """The Markdown body of the ``demo`` section of ``docs/results.md`` for a ``pgm demo``
     summary (``{"stages": [{"title", "seconds", "results", "figures"}, ...]}``): one table per
-    stage with its scalar figures (lists, dicts and long text stay in the report's
-    ``summary.md``)."""
+    stage with its scalar figures, those of one level of named sub-results and short lists of
+    scalars (longer lists, deeper dicts and long text stay in the report's ``summary.md``);
+    a ``|`` in a name or value is escaped."""
     import platform
     import time
 
@@ -141,8 +142,18 @@ def demo_section(summary: dict) -> str:
              "every value) is `report/summary.md`.", ""]
     for stage in summary.get("stages", []):
         lines += [f"### {stage['title']}", "", f"{stage['seconds']} s, {len(stage.get('figures', []))} figure(s)", ""]
-        rows = [(k, _headline(v)) for k, v in stage.get("results", {}).items()]
-        rows = [(k, v) for k, v in rows if v is not None]
+        rows = []
+        for key, value in stage.get("results", {}).items():
+            # one level of named sub-results (e.g. per method), and short lists of scalars
+            items = value.items() if isinstance(value, dict) else [("", value)]
+            for sub, v in items:
+                if isinstance(v, list) and 0 < len(v) <= 4 and all(_headline(x) for x in v):
+                    text = " / ".join(_headline(x) for x in v)
+                else:
+                    text = _headline(v)
+                if text is not None:
+                    rows.append((f"{key} {sub}".strip(), text))
         if rows:
-            lines += ["| figure | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows] + [""]
+            cell = lambda t: str(t).replace("|", "\\|")  # noqa: E731  (a pipe would end the cell)
+            lines += ["| figure | value |", "|---|---|"] + [f"| {cell(k)} | {cell(v)} |" for k, v in rows] + [""]
     return "\n".join(lines)

@@ -103,5 +103,13 @@ def test_demo_section_lists_each_stage_and_its_scalar_figures():
     body = demo_section(summary)
     assert "### Stage A" in body and "### Stage B" in body
     assert "| f1 | 0.9361 |" in body and "| k | 3 |" in body and "| ok | true |" in body and "| name | letters |" in body
-    assert "per_demo" not in body and "nested" not in body and "line one" not in body
+    assert "| per_demo | 1 / 2 |" in body and "| nested x | 1 |" in body and "line one" not in body
     assert body.index("### Stage A") < body.index("### Stage B")
+
+
+def test_demo_section_escapes_pipes_in_names_and_values():
+    from pgm.report import demo_section
+
+    body = demo_section({"stages": [{"title": "S", "seconds": 1, "figures": [],
+                                     "results": {"max |p - q|": 0.5, "pair": "a|b"}}]})
+    assert "| max \\|p - q\\| | 0.5 |" in body and "| pair | a\\|b |" in body
