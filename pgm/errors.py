@@ -55,3 +55,17 @@ class InfeasibleError(PgmError, ValueError):
 
 class ConfigError(PgmError, ValueError):
     """Invalid options: unknown task, method, prior or heuristic; inconsistent arguments."""
+
+
+class OutputPathError(PgmError, ValueError):
+    """An output path cannot be written safely: a directory, a FIFO, a device node, a socket,
+    a folder that is not a folder, or a figure name without a known format; the message names it."""
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class BudgetError(PgmError, ValueError):
+    """A request would need more memory than the budget allows (see :mod:`pgm.budget`)."""

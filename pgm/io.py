@@ -25,18 +25,21 @@ import io
 import json
 import os
 import re
-import tempfile
+import secrets
+import stat
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 import torch
 
-from .errors import DataError, FileFormatError, GrammarError
+from .errors import DataError, FileFormatError, GrammarError, OutputPathError
 
 __all__ = ["load_demos", "save_demos", "load_sequences", "save_sequences", "load_library", "save_library",
-           "load_grammar", "save_grammar", "atomic_write_bytes", "atomic_write_text"]
+           "load_grammar", "save_grammar", "atomic_write_bytes", "atomic_write_text", "atomic_write_figure",
+           "check_output_path", "check_figure_path", "FIGURE_FORMATS"]
 
 _DEMO = re.compile(r"^demo_(\d+)$")
 _CAND = re.compile(r"^candidates_(\d+)$")
@@ -47,29 +50,150 @@ LIBRARY_VERSION = 1
 # --------------------------------------------------------------------------------------------
 # atomic writes
 # --------------------------------------------------------------------------------------------
+# The rules (docs/reliability.md): a write goes to the file the path names after following
+# symlinks; it may create a new regular file or replace an existing regular file, nothing else
+# (a directory, FIFO, device node or socket is refused with OutputPathError before anything is
+# written); the data go to an unnamed or hidden temporary file in the target's folder, are
+# flushed to disk, and replace the target in one rename, so a reader or a crash sees the old
+# file or the new one, never a truncated one; the temporary file is removed on every error; a
+# new file gets the mode 0666 minus the umask, a replaced file keeps its mode.
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder + os.replace)."""
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg", "eps", "ps", "tif", "tiff")
+"""File extensions a figure may be written as (``--plot`` validates against them)."""
+
+
+def check_output_path(path) -> Path:
+    """The regular file an atomic write to ``path`` would replace or create (symlinks followed).
+
+    Raises :class:`pgm.errors.OutputPathError` when the path (or what a symlink points to) is a
+    directory, FIFO, device node or socket, or when a folder on the way is a file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if str(path) == "" or path.name in ("", ".", ".."):
+        raise OutputPathError(path, "is not a file name")
+    real = Path(os.path.realpath(path))
     try:
-        with os.fdopen(fd, "wb") as f:
+        st = os.stat(real)
+    except FileNotFoundError:
+        st = None
+    except NotADirectoryError:
+        raise OutputPathError(path, "a folder on the way is a file, not a folder") from None
+    if st is not None:
+        for test, kind in _KINDS:
+            if test(st.st_mode):
+                raise OutputPathError(path, f"is {kind}; pgm writes only regular files (give a file name)")
+    parent = real.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputPathError(path, f"{parent} is a file, not a folder")
+    return real
+
+
+def check_figure_path(path) -> Path:
+    """:func:`check_output_path` plus a figure format: the extension must be one of
+    :data:`FIGURE_FORMATS` (a name without one is refused rather than silently given ``.png``)."""
+    ext = Path(path).suffix.lstrip(".").lower()
+    if not ext:
+        raise OutputPathError(path, f"has no file extension; name the format ({', '.join('.' + f for f in FIGURE_FORMATS[:3])}, ...)")
+    if ext not in FIGURE_FORMATS:
+        raise OutputPathError(path, f"unknown figure format .{ext} (known: {', '.join('.' + f for f in FIGURE_FORMATS)})")
+    return check_output_path(path)
+
+
+_TMPFILE = [hasattr(os, "O_TMPFILE")]  # switched off after the first failure to link one
+
+
+def _open_temp(folder: Path, name: str):
+    """(fd, temp path or None): an unnamed O_TMPFILE inode where the file system has them (a
+    kill leaves nothing behind), else a hidden exclusive-created file.  Mode 0666 minus umask."""
+    if _TMPFILE[0]:
+        try:
+            return os.open(folder, os.O_TMPFILE | os.O_WRONLY | os.O_CLOEXEC, 0o666), None
+        except OSError:
+            pass
+    for _ in range(100):
+        tmp = folder / f".{name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+        except FileExistsError:
+            continue
+    raise OutputPathError(folder / name, "cannot create a temporary file next to it")  # pragma: no cover
+
+
+def _link_temp(fd: int, folder: Path, name: str):
+    """Give an O_TMPFILE inode a hidden name in ``folder`` (through /proc/self/fd); None if
+    this system cannot (then named temporary files are used from now on)."""
+    for _ in range(100):
+        tmp = folder / f".{name}.{secrets.token_hex(6)}.tmp"
+        try:
+            os.link(f"/proc/self/fd/{fd}", tmp, follow_symlinks=True)
+            return tmp
+        except FileExistsError:
+            continue
+        except OSError:
+            _TMPFILE[0] = False
+            return None
+    raise OutputPathError(folder / name, "cannot name a temporary file next to it")  # pragma: no cover
+
+
+def _write_via_temp(target: Path, data: bytes, old_mode) -> bool:
+    """One attempt; False when an O_TMPFILE could not be linked (the caller retries)."""
+    fd, tmp = _open_temp(target.parent, target.name)
+    try:
+        with os.fdopen(fd, "wb", closefd=False) as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+        if old_mode is not None:
+            os.fchmod(fd, old_mode)
+        if tmp is None:
+            tmp = _link_temp(fd, target.parent, target.name)
+            if tmp is None:
+                return False
+        check_output_path(target)  # the target may have changed kind while we wrote
+        os.replace(tmp, target)
+        tmp = None
+        return True
+    finally:
+        os.close(fd)
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically, following the rules above (symlinks followed;
+    only regular files replaced or created; no temporary file left; umask honoured)."""
+    target = check_output_path(path)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise OutputPathError(path, "a folder on the way is a file, not a folder") from None
+    try:
+        old_mode = stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        old_mode = None
+    if not _write_via_temp(target, bytes(data), old_mode):
+        _write_via_temp(target, bytes(data), old_mode)
 
 
 def atomic_write_text(path, text: str) -> None:
-    """Write UTF-8 ``text`` to ``path`` atomically."""
+    """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_write_bytes`)."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_figure(fig, path, **savefig_kwargs) -> None:
+    """Render a matplotlib figure in memory (format from the extension, checked by
+    :func:`check_figure_path`) and write it with :func:`atomic_write_bytes`."""
+    check_figure_path(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".").lower(), **savefig_kwargs)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _npz_bytes(arrays: dict) -> bytes:
@@ -78,24 +202,63 @@ def _npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
+def _npz_members(path: Path) -> None:
+    """Check an .npz archive before numpy reads it: a zip file whose members are ``.npy``
+    arrays with readable headers, no object dtype (pickle), a declared uncompressed size that
+    matches the header's shape, and a total within the memory budget (a zip bomb or a header
+    claiming 10^10 rows is refused without allocating)."""
+    from .budget import check
+
+    try:
+        zf = zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        raise FileFormatError(path, "not an .npz archive (not a zip file)") from None
+    total = 0
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > 100_000:
+            raise FileFormatError(path, f"has {len(infos)} members; an .npz of pgm data has far fewer")
+        for info in infos:
+            if not info.filename.endswith(".npy"):
+                raise FileFormatError(path, f"member {info.filename!r} is not a .npy array")
+            try:
+                with zf.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    reader = {(1, 0): np.lib.format.read_array_header_1_0,
+                              (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                    if reader is None:
+                        raise ValueError(f"unsupported .npy version {version}")
+                    shape, _, dtype = reader(f)
+                    header_len = f.tell()
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError) as exc:
+                raise FileFormatError(path, f"member {info.filename!r} has no readable .npy header ({exc})") from None
+            name = info.filename[:-4]
+            if dtype.hasobject:
+                raise FileFormatError(path, f"{name} holds pickled or object data, which would need pickle (refused)")
+            nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if nbytes != info.file_size - header_len:
+                raise FileFormatError(path, f"{name}: its header claims shape {shape} of {dtype} ({nbytes} bytes) but the "
+                                            f"archive stores {max(info.file_size - header_len, 0)} bytes (truncated or forged)")
+            total += info.file_size
+    check(total, f"loading {path}", "the archive's arrays are that large when decompressed")
+
+
 def _load_npz(path) -> dict:
-    """All arrays of an .npz file (no pickle), or FileFormatError."""
+    """All arrays of an .npz file (no pickle, sizes checked first), or FileFormatError."""
     path = Path(path)
     if not path.exists():
         raise FileFormatError(path, "file not found")
+    if not path.is_file():
+        raise FileFormatError(path, "is not a regular file")
+    _npz_members(path)
     try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise FileFormatError(path, "not an .npz archive (a single .npy array?)")
-        with data:
+        with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
-    except FileFormatError:
-        raise
     except ValueError as exc:
         if "pickle" in str(exc):
             raise FileFormatError(path, "holds pickled or object data, which would need pickle (refused)") from None
         raise FileFormatError(path, f"not a readable .npz archive ({exc})") from None
-    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+    except (OSError, zipfile.BadZipFile, EOFError, zlib.error, NotImplementedError, RuntimeError) as exc:
         raise FileFormatError(path, f"not a readable .npz archive ({exc})") from None
 
 
@@ -123,12 +286,14 @@ def load_demos(path):
     """
     arrays = _load_npz(path)
     demo_keys, cand_keys = {}, {}
-    for k in arrays:
+    for k in sorted(arrays):
         m, c = _DEMO.match(k), _CAND.match(k)
-        if m:
-            demo_keys[int(m.group(1))] = k
-        elif c:
-            cand_keys[int(c.group(1))] = k
+        if m or c:
+            keys = demo_keys if m else cand_keys
+            i = int((m or c).group(1))
+            if i in keys:  # demo_0 and demo_000 would both be demonstration 0: refuse, never drop one
+                raise FileFormatError(path, f"{keys[i]} and {k} both name number {i}; keep one of them")
+            keys[i] = k
     if not demo_keys:
         raise FileFormatError(path, "no demo_000, demo_001, ... arrays")
     names = _check_numbering(path, demo_keys, "demo")
@@ -226,26 +391,60 @@ def save_demos(path, demos: Sequence, candidates: Sequence | None = None, **extr
 # sequences
 # --------------------------------------------------------------------------------------------
 
-def _read_text(path) -> str:
-    path = Path(path)
+def _read_limited(path: Path, what: str = "file") -> bytes:
+    """The bytes of ``path``, refusing (FileFormatError) past the budget's read limit, so that
+    ``/dev/zero`` or a huge file cannot exhaust memory."""
+    from .budget import format_size, read_limit
+
+    limit = read_limit()
     try:
-        return path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
     except FileNotFoundError:
         raise FileFormatError(path, "file not found") from None
-    except UnicodeDecodeError as exc:
-        raise FileFormatError(path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except IsADirectoryError:
         raise FileFormatError(path, "is a directory, not a file") from None
+    except PermissionError:
+        raise FileFormatError(path, "permission denied") from None
+    if len(data) > limit:
+        raise FileFormatError(path, f"{what} larger than the read limit of {format_size(limit)} "
+                                    f"(the memory budget / 16; raise PGM_MEMORY_BUDGET to read it)")
+    return data
+
+
+def _read_text(path) -> str:
+    """UTF-8 text of ``path`` (a leading byte-order mark dropped), size-limited."""
+    path = Path(path)
+    data = _read_limited(path, "text file")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return text[1:] if text.startswith("\ufeff") else text
+
+
+def _text_lines(path, text: str):
+    """(line number, line) pairs split on newlines only (``\\n``, ``\\r\\n``, ``\\r``); a line with a
+    control character other than tab -- a vertical tab, form feed, NUL, ... -- is an error
+    rather than being split or kept silently."""
+    for no, line in enumerate(text.replace("\r\n", "\n").replace("\r", "\n").split("\n"), 1):
+        bad = next((ch for ch in line if (ord(ch) < 32 and ch != "\t") or ch in "\x7f\x85\u2028\u2029"), None)
+        if bad is not None:
+            raise FileFormatError(path, f"line {no}: control character {bad!r} (only spaces and tabs separate symbols)")
+        yield no, line
 
 
 def load_sequences(path) -> list[tuple[str, ...]]:
-    """Read symbol sequences: one per line, terminals separated by white space, ``#`` comments."""
+    """Read symbol sequences: one per line, terminals separated by white space, ``#``
+    comments.  Lines end at newlines only; other control characters (a vertical tab, a form
+    feed, NUL, ...) are an error, and a leading UTF-8 byte-order mark is dropped."""
     text = _read_text(path)
     out = []
-    for line in text.splitlines():
-        line = line.split("#", 1)[0].strip()
-        if line:
-            out.append(tuple(line.split()))
+    for _, line in _text_lines(path, text):
+        line = line.split("#", 1)[0]
+        symbols = tuple(line.split())
+        if symbols:
+            out.append(symbols)
     if not out:
         raise FileFormatError(path, "no sequences (only blank or comment lines)")
     return out
@@ -264,8 +463,8 @@ def save_sequences(path, sequences: Iterable[Sequence[str]], header: str | None 
         if not seq:
             raise DataError(f"save_sequences: sequence {i} is empty (cannot be written as a line)")
         for s in seq:
-            if not s or any(ch.isspace() for ch in s) or "#" in s:
-                raise DataError(f"save_sequences: symbol {s!r} of sequence {i} contains white space or '#'")
+            if not s or "#" in s or any(ch.isspace() or ord(ch) < 32 or ch in "\x7f\ufeff" for ch in s):
+                raise DataError(f"save_sequences: symbol {s!r} of sequence {i} contains white space, a control character or '#'")
         lines.append(" ".join(seq))
         n += 1
     if n == 0:
@@ -333,11 +532,14 @@ def load_library(path):
     entries = meta["promps"]
     if not isinstance(entries, list) or not entries:
         raise FileFormatError(path, "\"promps\" must be a non-empty list")
-    npz_path = path.parent / str(meta["arrays"])
-    if not npz_path.exists():
+    name = meta["arrays"]
+    if not isinstance(name, str) or name in ("", ".", "..") or Path(name).name != name:
+        raise FileFormatError(path, "\"arrays\" must be the file name of the sibling .npz (no folders)")
+    npz_path = path.parent / name
+    if not npz_path.is_file():
         raise FileFormatError(path, f"its arrays file {npz_path.name} is missing")
     digest = meta.get("arrays_sha256")
-    if digest is not None and hashlib.sha256(npz_path.read_bytes()).hexdigest() != digest:
+    if digest is not None and hashlib.sha256(_read_limited(npz_path, ".npz file")).hexdigest() != digest:
         raise FileFormatError(npz_path, f"does not match {path.name} (SHA-256 differs; written by another save?)")
     arrays = _load_npz(npz_path)
 
@@ -366,8 +568,11 @@ def load_library(path):
             promps.append(ProMP(basis, mean_w, cov_w, obs_cov))
         except DataError as exc:
             raise FileFormatError(npz_path, f"primitive {k}: {exc}") from None
+    names = meta.get("names")
+    if names is not None and (not isinstance(names, list) or not all(isinstance(n, str) for n in names)):
+        raise FileFormatError(path, f"\"names\" must be a list of strings or null, got {json.dumps(names)[:60]}")
     try:
-        return Library(tuple(promps), get("weights"), meta.get("names"))
+        return Library(tuple(promps), get("weights"), names)
     except DataError as exc:
         raise FileFormatError(path, str(exc)) from None
 
@@ -386,6 +591,8 @@ def load_grammar(path):
     from .grammar import Grammar
 
     text = _read_text(path)
+    for _ in _text_lines(path, text):  # no vertical tabs, form feeds, NULs ... splitting lines
+        pass
     try:
         return Grammar.from_text(text, source=str(path))
     except GrammarError:
