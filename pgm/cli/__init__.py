@@ -45,14 +45,53 @@ class _Parser(argparse.ArgumentParser):
         raise CliError(f"{self.prog}: {message}")
 
 
+SEED_MAX = 2 ** 32 - 1
+
+
+def seed_value(text: str) -> int:
+    """The one seed rule of every command: an integer 0 <= seed <= 2**32 - 1 (what numpy,
+    torch and Pyro all accept unchanged); anything else is a usage error (exit 2)."""
+    try:
+        seed = int(str(text).strip(), 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seed must be an integer, got {text!r}") from None
+    if not 0 <= seed <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"--seed must be between 0 and 2**32 - 1 = {SEED_MAX}, got {seed}")
+    return seed
+
+
+def plot_path(text: str) -> str:
+    """A ``--plot`` file name: a known figure extension and a writable regular-file target
+    (checked before any work is done)."""
+    from ..io import check_figure_path
+
+    try:
+        check_figure_path(text)
+    except PgmError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def output_path(text: str) -> str:
+    """An ``--out`` file name whose target is a regular file or does not exist yet."""
+    from ..io import check_output_path
+
+    try:
+        check_output_path(text)
+    except PgmError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def add_output_options(parser: argparse.ArgumentParser, *, seed: bool = True, plot: bool = False) -> None:
     """The options every subcommand shares: ``--json``, ``--progress`` and optionally ``--seed``/``--plot``."""
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--progress", action="store_true", help="show progress bars on stderr even with --json")
     if seed:
-        parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+        parser.add_argument("--seed", type=seed_value, default=0, help=f"random seed, 0 to {SEED_MAX} (default 0)")
     if plot:
-        parser.add_argument("--plot", metavar="P.png", default=None, help="write a figure to this PNG file")
+        parser.add_argument("--plot", metavar="P.png", type=plot_path, default=None,
+                            help="write a figure to this file (.png, .pdf, .svg, ...)")
 
 
 def add_task_argument(parser, kind: str, *, required: bool = False, help: str = "built-in task"):
@@ -85,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = _Parser(prog="pgm", description="Parsing motion and composing behaviour (ProMPs, grammars, RL).")
     parser.add_argument("--version", action="version", version=f"pgm {__version__}")
+    parser.add_argument("--memory-budget", metavar="SIZE", default=None,
+                        help="refuse requests estimated to need more memory (default 2G or $PGM_MEMORY_BUDGET)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
         module = _import_optional(name)
@@ -115,28 +156,21 @@ def dumps(obj) -> str:
 def main(argv=None) -> int:
     from ..progress import set_progress
 
+    from ..budget import set_budget
+
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
         parser = build_parser()
+        if "--json" in argv and any(a in ("-h", "--help", "--version") for a in argv):
+            return _json_help(parser, argv)
         args = parser.parse_args(argv)
+        set_budget(args.memory_budget)
         if getattr(args, "command", None) is None:
             parser.print_help(sys.stderr)
             return 2
         as_json = getattr(args, "json", False)
         set_progress(True if getattr(args, "progress", False) else (False if as_json else None))
-        result = args.run(args)
-        if as_json:
-            sys.stdout.write(dumps(result if result is not None else {}) + "\n")
-        else:
-            human = getattr(args, "human", None)
-            if human is not None and result is not None:
-                text = human(result)
-            elif result is not None:
-                text = json.dumps(_jsonable(result), indent=2)
-            else:
-                text = ""
-            if text:
-                sys.stdout.write(text.rstrip("\n") + "\n")
-        sys.stdout.flush()
+        _print_result(args, args.run(args), as_json)
         return 0
     except PgmError as exc:
         sys.stderr.write(f"pgm: error: {_one_line(str(exc))}\n")
@@ -144,9 +178,47 @@ def main(argv=None) -> int:
     except (OSError, json.JSONDecodeError) as exc:
         sys.stderr.write(f"pgm: error: {_one_line(str(exc))}\n")
         return 2
+    except MemoryError:
+        sys.stderr.write("pgm: error: out of memory (lower the request's sizes; see PGM_MEMORY_BUDGET)\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write("pgm: interrupted\n")
         return 130
+    finally:
+        set_budget(None)
+
+
+def _print_result(args, result, as_json: bool) -> None:
+    if as_json:
+        sys.stdout.write(dumps(result if result is not None else {}) + "\n")
+    else:
+        human = getattr(args, "human", None)
+        if human is not None and result is not None:
+            text = human(result)
+        elif result is not None:
+            text = json.dumps(_jsonable(result), indent=2)
+        else:
+            text = ""
+        if text:
+            sys.stdout.write(text.rstrip("\n") + "\n")
+    sys.stdout.flush()
+
+
+def _json_help(parser, argv) -> int:
+    """``--help --json`` / ``--version --json``: the text as one JSON object on stdout."""
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        try:
+            parser.parse_args(argv)
+        except SystemExit:
+            pass
+    key = "version" if "--version" in argv and not any(a in ("-h", "--help") for a in argv) else "help"
+    sys.stdout.write(dumps({key: buf.getvalue()}) + "\n")
+    sys.stdout.flush()
+    return 0
 
 
 def _one_line(text: str) -> str:
