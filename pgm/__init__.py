@@ -19,7 +19,17 @@ always import them as ``pgm.models``, ``pgm.inference``, ``pgm.sim``.
 
 from ._lazy import lazy_exports
 
-__version__ = "0.1.0"
+def _package_version() -> str:
+    """The installed distribution's version (pyproject.toml), so ``pgm --version`` cannot drift."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("pgm")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
+__version__ = _package_version()
 
 _EXPORTS = {
     # errors

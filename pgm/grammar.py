@@ -506,11 +506,30 @@ class Grammar:
 
     @classmethod
     def from_nltk(cls, pcfg) -> "Grammar":
-        prods = []
+        """The same PCFG from an ``nltk.PCFG``; never a different language.
+
+        NLTK tells terminals (``str``) from nonterminals (``Nonterminal``) by type, pgm by name,
+        so what NLTK allows and pgm cannot say is refused with :class:`GrammarError`, with the
+        message :meth:`from_text` gives for the same string: a terminal named like a nonterminal
+        (``S -> A 'A'`` with rules for ``A``), an epsilon production; and a nonterminal without
+        productions (pgm would read that name as a terminal).
+        """
+        prods, quoted, used = [], set(), {}
         for p in pcfg.productions():
-            rhs = tuple(str(s) for s in p.rhs())
-            prods.append(Production(str(p.lhs()), rhs, p.prob()))
-        return cls(prods, str(pcfg.start()), normalize=False)
+            lhs = str(p.lhs())
+            if not p.rhs():
+                raise GrammarError(f"empty right-hand side for {lhs!r}: epsilon productions are not supported")
+            for s in p.rhs():
+                if isinstance(s, str):
+                    quoted.add(s)
+                else:
+                    used.setdefault(str(s), lhs)
+            prods.append(Production(lhs, tuple(str(s) for s in p.rhs()), p.prob()))
+        lhs_names = {p.lhs for p in prods}
+        dead = [n for n in used if n not in lhs_names]
+        if dead:
+            raise GrammarError(f"nonterminal {dead[0]!r} (used by {used[dead[0]]!r}) has no production")
+        return cls(prods, str(pcfg.start()), normalize=False, terminal_hint=quoted)
 
     # -- comparisons -----------------------------------------------------------------------
     def isomorphic(self, other: "Grammar", tol: float = 1e-9) -> bool:
