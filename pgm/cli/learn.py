@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from . import add_output_options, add_task_argument
 
+LEARN_METHODS = ("npg", "reinforce")  # the learners of pgm.inference.tasks.learner
+
 
 def register(sub):
     p = sub.add_parser("learn", help="learn grammar parameters for a reward (natural policy gradient)")
@@ -21,7 +23,7 @@ def register(sub):
     p.add_argument("--iterations", type=int, default=None, help="iterations (cleaning: per curriculum stage)")
     p.add_argument("--samples", type=int, default=None, help="paths per iteration (cleaning: per board)")
     p.add_argument("--trials", type=int, default=None, help="independent trials, run as one batch")
-    p.add_argument("--method", default="npg", help="npg (default) or reinforce")
+    p.add_argument("--method", default="npg", choices=LEARN_METHODS, help="npg (default) or reinforce")
     p.add_argument("--desired-length", type=float, default=10.0, help="anbn: desired sentence length d (default 10)")
     add_output_options(p, seed=True, plot=True)
     p.set_defaults(run=run, human=human)
