@@ -20,12 +20,45 @@ Child = Union["Tree", str]
 _PLAIN = re.compile(r"^[^\s()'\"]+$")
 
 
+_CLOSE = object()
+
+
+def _short(obj, limit: int = 80) -> str:
+    """``repr(obj)`` cut to ``limit`` characters (error messages for huge inputs stay one line)."""
+    r = repr(obj)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
 def _quote(symbol: str) -> str:
     return symbol if _PLAIN.match(symbol) else "'" + symbol.replace("'", "\\'") + "'"
 
 
-@dataclass(frozen=True)
+def _fold(root: "Tree", leaf, node):
+    """Evaluate ``root`` bottom-up without recursion: ``leaf(str)`` for a terminal and
+    ``node(tree, [values of its children])`` for a nonterminal node (post-order)."""
+    stack: list = [(root, [])]
+    while True:
+        t, vals = stack[-1]
+        i = len(vals)
+        if i < len(t.children):
+            c = t.children[i]
+            if isinstance(c, Tree):
+                stack.append((c, []))
+            else:
+                vals.append(leaf(c))
+            continue
+        stack.pop()
+        v = node(t, vals)
+        if not stack:
+            return v
+        stack[-1][1].append(v)
+
+
+@dataclass(frozen=True, eq=False, repr=False)
 class Tree:
+    """A parse-tree node.  Every method is iterative (no recursion), so trees of any depth
+    print, compare, hash and convert (a 2,000-word right-recursive parse is 2,000 levels)."""
+
     label: str
     children: tuple[Child, ...]
 
@@ -80,7 +113,43 @@ class Tree:
 
     @property
     def height(self) -> int:
-        return 1 + max((c.height for c in self.children if isinstance(c, Tree)), default=0)
+        """Number of nonterminal levels (a node whose children are all terminals has height 1)."""
+        return _fold(self, lambda s: 0, lambda t, hs: 1 + max(hs))
+
+    # -- identity (iterative; the dataclass versions would recurse) -----------------------
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Tree):
+            return NotImplemented
+        stack = [(self, other)]
+        while stack:
+            a, b = stack.pop()
+            if a is b:
+                continue
+            if a.label != b.label or len(a.children) != len(b.children):
+                return False
+            for x, y in zip(a.children, b.children):
+                if isinstance(x, Tree):
+                    if not isinstance(y, Tree):
+                        return False
+                    stack.append((x, y))
+                elif isinstance(y, Tree) or x != y:
+                    return False
+        return True
+
+    def __hash__(self) -> int:
+        h = self.__dict__.get("_hash")
+        if h is None:
+            def node(t, hs):
+                v = t.__dict__.get("_hash")
+                if v is None:
+                    v = hash((t.label, tuple(hs)))
+                    object.__setattr__(t, "_hash", v)
+                return v
+            h = _fold(self, lambda s: hash(("", s)), node)
+        return h
+
+    def __repr__(self) -> str:
+        return "Tree.from_string(" + repr(str(self)) + ")"
 
     def __len__(self) -> int:
         """Number of nonterminal nodes (= number of productions applied)."""
@@ -98,21 +167,50 @@ class Tree:
 
     # -- text and JSON ---------------------------------------------------------------------
     def __str__(self) -> str:
-        parts = [str(c) if isinstance(c, Tree) else _quote(c) for c in self.children]
-        return "(" + _quote(self.label) + " " + " ".join(parts) + ")"
+        # Pieces in order, joined once: linear in the output length at any depth.
+        out: list[str] = []
+        stack: list = [self]
+        while stack:
+            x = stack.pop()
+            if x is _CLOSE:
+                out.append(")")
+            elif isinstance(x, Tree):
+                out.append(("(" if x is self else " (") + _quote(x.label))
+                stack.append(_CLOSE)
+                stack.extend(reversed(x.children))
+            else:
+                out.append(" " + _quote(x))
+        return "".join(out)
 
     def to_json(self) -> list:
-        return [self.label] + [c.to_json() if isinstance(c, Tree) else c for c in self.children]
+        return _fold(self, lambda s: s, lambda t, vals: [t.label] + vals)
 
     @classmethod
     def from_json(cls, obj) -> "Tree":
-        if not isinstance(obj, list) or len(obj) < 2 or not isinstance(obj[0], str):
-            raise DataError(f"not a JSON tree: {obj!r}")
-        kids = tuple(cls.from_json(c) if isinstance(c, list) else c for c in obj[1:])
-        for k in kids:
-            if not isinstance(k, (Tree, str)):
-                raise DataError(f"not a JSON tree leaf: {k!r}")
-        return cls(obj[0], kids)
+        def check(o):
+            if not isinstance(o, list) or len(o) < 2 or not isinstance(o[0], str):
+                raise DataError(f"not a JSON tree: {_short(o)}")
+            return o
+
+        root = check(obj)
+        stack: list = [(root, [])]
+        while True:
+            o, kids = stack[-1]
+            i = len(kids) + 1
+            if i < len(o):
+                c = o[i]
+                if isinstance(c, list):
+                    stack.append((check(c), []))
+                elif isinstance(c, str):
+                    kids.append(c)
+                else:
+                    raise DataError(f"not a JSON tree leaf: {_short(c)}")
+                continue
+            stack.pop()
+            t = cls(o[0], tuple(kids))
+            if not stack:
+                return t
+            stack[-1][1].append(t)
 
     @classmethod
     def from_string(cls, text: str) -> "Tree":
@@ -125,35 +223,57 @@ class Tree:
                 return tok[1:-1].replace("\\" + tok[0], tok[0])
             return tok
 
-        def node() -> Tree:
-            nonlocal pos
-            if pos >= len(tokens) or tokens[pos] != "(":
-                raise DataError(f"malformed tree {text!r}: expected '(' at token {pos}")
+        if not tokens or tokens[0] != "(":
+            raise DataError(f"malformed tree {_short(text)}: expected '(' at token 0")
+        stack: list[tuple[str, list]] = []
+        pos = 0
+        tree = None
+        while pos < len(tokens):
+            tok = tokens[pos]
+            if tok == "(":
+                if tree is not None:
+                    raise DataError(f"malformed tree {_short(text)}: trailing tokens")
+                pos += 1
+                if pos >= len(tokens) or tokens[pos] in "()":
+                    raise DataError(f"malformed tree {_short(text)}: missing label")
+                stack.append((atom(tokens[pos]), []))
+            elif tok == ")":
+                if not stack:
+                    raise DataError(f"malformed tree {_short(text)}: trailing tokens")
+                label, kids = stack.pop()
+                t = cls(label, tuple(kids))
+                if stack:
+                    stack[-1][1].append(t)
+                else:
+                    tree = t
+            else:
+                if not stack:
+                    raise DataError(f"malformed tree {_short(text)}: trailing tokens")
+                stack[-1][1].append(atom(tok))
             pos += 1
-            if pos >= len(tokens) or tokens[pos] in "()":
-                raise DataError(f"malformed tree {text!r}: missing label")
-            label = atom(tokens[pos])
-            pos += 1
-            kids: list[Child] = []
-            while pos < len(tokens) and tokens[pos] != ")":
-                kids.append(node() if tokens[pos] == "(" else atom(tokens[pos]))
-                if not isinstance(kids[-1], Tree):
-                    pos += 1
-            if pos >= len(tokens):
-                raise DataError(f"malformed tree {text!r}: unbalanced parentheses")
-            pos += 1
-            return cls(label, tuple(kids))
-
-        tree = node()
-        if pos != len(tokens):
-            raise DataError(f"malformed tree {text!r}: trailing tokens")
+        if stack or tree is None:
+            raise DataError(f"malformed tree {_short(text)}: unbalanced parentheses")
         return tree
 
     def to_nltk(self):
         import nltk
 
-        return nltk.Tree(self.label, [c.to_nltk() if isinstance(c, Tree) else c for c in self.children])
+        return _fold(self, lambda s: s, lambda t, vals: nltk.Tree(t.label, vals))
 
     @classmethod
     def from_nltk(cls, t) -> "Tree":
-        return cls(str(t.label()), tuple(cls.from_nltk(c) if hasattr(c, "label") else str(c) for c in t))
+        stack: list = [(t, [])]
+        while True:
+            o, kids = stack[-1]
+            if len(kids) < len(o):
+                c = o[len(kids)]
+                if hasattr(c, "label"):
+                    stack.append((c, []))
+                else:
+                    kids.append(str(c))
+                continue
+            stack.pop()
+            out = cls(str(o.label()), tuple(kids))
+            if not stack:
+                return out
+            stack[-1][1].append(out)
