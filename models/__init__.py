@@ -36,6 +36,11 @@ _EXPORTS = {
     "PoissonMDLPrior": "pgm.models.grammar_prior",
     "AvgPoissonPrior": "pgm.models.grammar_prior",
     "make_prior": "pgm.models.grammar_prior",
+    # attribute grammars (§2.2) and the movement-primitive scheme (§4.6)
+    "AttributeGrammar": "pgm.models.attributes",
+    "Semantics": "pgm.models.attributes",
+    "movement_grammar": "pgm.models.attributes",
+    "MovementGrammar": "pgm.models.attributes",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

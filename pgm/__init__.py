@@ -91,13 +91,15 @@ _SUBPACKAGE_EXPORTS = {
         "promp_mixture_model", "mixture_params", "SegmentedTrajectory", "SentenceDistribution",
         "Task", "Rollout", "discounted_return", "AnbnTask", "TicTacToeTask", "CleaningTask",
         "GrammarPoissonPrior", "MDLPrior", "PoissonMDLPrior", "AvgPoissonPrior", "make_prior",
+        "AttributeGrammar", "Semantics", "movement_grammar", "MovementGrammar",
     ),
     "pgm.inference": (
         "InsideOutside", "InsideOutsideResult", "ProbS", "GrammarMH", "BeamSearch", "GrammarScorer",
         "mh_step", "NPG", "Reinforce", "curriculum",
         "segment", "induce", "learn", "posterior_traces", "recover_probabilities", "sample_trees",
     ),
-    "pgm.sim": ("make_demos", "make_scene", "collision_map", "Robot", "panda", "kuka", "render_task"),
+    "pgm.sim": ("make_demos", "make_scene", "collision_map", "Robot", "panda", "kuka", "render_task",
+                "produce_turn", "place_stone"),
 }
 for _package, _names in _SUBPACKAGE_EXPORTS.items():
     for _name in _names:

@@ -19,6 +19,8 @@ _EXPORTS = {
     "panda": "pgm.sim.robots",
     "kuka": "pgm.sim.robots",
     "render_task": "pgm.sim.render",
+    "produce_turn": "pgm.sim.placement",
+    "place_stone": "pgm.sim.placement",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
