@@ -22,7 +22,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import xml.etree.ElementTree as ET
 from functools import lru_cache
 from pathlib import Path
@@ -290,17 +289,60 @@ def _cache_key(params: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _atomic_write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+def _digest(params: dict, out: dict) -> str:
+    text = json.dumps({"params": params, **out}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _valid_entry(data, params: dict):
+    """The cached result in ``data`` if it is a well-formed, self-consistent entry for exactly
+    ``params`` (9x9 booleans equal to ``distances < margin``, finite distances, matching counts
+    and a matching SHA-256 of the content), else None (the caller recomputes)."""
+    if not isinstance(data, dict) or data.get("params") != params or not isinstance(data.get("sha256"), str):
+        return None
+    out = {k: v for k, v in data.items() if k not in ("params", "sha256")}
+    cmap, dist = out.get("collision_map"), out.get("distances")
+
+    def grid(x, kind):
+        return (isinstance(x, list) and len(x) == 9 and all(isinstance(row, list) and len(row) == 9 for row in x)
+                and all(isinstance(v, kind) and not (kind is bool) ^ isinstance(v, bool) for row in x for v in row))
+
+    if not grid(cmap, bool) or not grid(dist, (int, float)):
+        return None
+    if not all(math.isfinite(v) for row in dist for v in row):
+        return None
+    margin = params["margin"]
+    if any(cmap[l][r] != (dist[l][r] < margin) for l in range(9) for r in range(9)):
+        return None
+    if (out.get("n_collisions") != sum(v for row in cmap for v in row) or out.get("margin") != margin
+            or out.get("method") != params["method"] or out.get("n_steps") != params["n_steps"]
+            or not isinstance(out.get("pybullet_checks"), int) or not 0 <= out["pybullet_checks"] <= 81):
+        return None
+    if _digest(params, out) != data["sha256"]:
+        return None
+    return out
+
+
+def _load_cache(path: Path, params: dict):
+    """A valid cached result for ``params`` at ``path`` or None (missing, unreadable, not
+    JSON, malformed, inconsistent, for other inputs, or edited: all mean recompute)."""
     try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        if not path.is_file() or path.stat().st_size > 1_000_000:
+            return None
+        return _valid_entry(json.loads(path.read_text(encoding="utf-8")), params)
+    except (OSError, ValueError, UnicodeDecodeError, RecursionError):
+        return None
+
+
+def _save_cache(path: Path, params: dict, out: dict) -> None:
+    """Write the entry atomically (pgm.io); a read-only or odd cache folder is not an error."""
+    from pgm.errors import PgmError
+    from pgm.io import atomic_write_text
+
+    try:
+        atomic_write_text(path, json.dumps({"params": params, **out, "sha256": _digest(params, out)}))
+    except (OSError, PgmError):
+        pass
 
 
 def collision_data(margin: float = DEFAULT_MARGIN, cache: bool = True, method: str = "exact",
@@ -331,15 +373,13 @@ def collision_data(margin: float = DEFAULT_MARGIN, cache: bool = True, method: s
               "gripper_yaw": GRIPPER_YAW}
     params = json.loads(json.dumps(params))
     path = cache_dir() / f"collision-{_cache_key(params)}.json"
-    if cache and path.exists():
-        try:
-            data = json.loads(path.read_text())
-            if data.get("params") == params:
-                out = {k: v for k, v in data.items() if k != "params"}
-                out["cached"] = True
-                return out
-        except (OSError, ValueError, KeyError):
-            pass  # unreadable cache entry: recompute and overwrite
+    if method != "pybullet":  # the capsule pass batches all 81 pairs x n_steps (~100 kB each, measured)
+        from pgm.budget import check
+
+        check(81 * int(n_steps) * 100_000, f"the capsule collision check with {int(n_steps)} steps", "lower --steps")
+    out = _load_cache(path, params) if cache else None
+    if out is not None:
+        return {**out, "cached": True}
     if method == "pybullet":
         d = pair_distances("pybullet", n_steps)
         checks = 81
@@ -357,10 +397,7 @@ def collision_data(margin: float = DEFAULT_MARGIN, cache: bool = True, method: s
     out = {"collision_map": cmap.tolist(), "distances": d.tolist(), "n_collisions": int(cmap.sum()),
            "margin": float(margin), "method": method, "n_steps": int(n_steps), "pybullet_checks": checks}
     if cache:
-        try:
-            _atomic_write_json(path, {"params": params, **out})
-        except OSError:
-            pass  # a read-only cache folder must not break the computation
+        _save_cache(path, params, out)
     out["cached"] = False
     return out
 
@@ -405,8 +442,6 @@ def plot_collision_map(cmap: torch.Tensor, path, title: str | None = None) -> No
 
 
 def _save_fig(fig, path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    os.replace(tmp, path)
+    from pgm.io import atomic_write_figure
+
+    atomic_write_figure(fig, path, dpi=120)
