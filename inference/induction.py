@@ -81,10 +81,15 @@ class GrammarScorer:
         self._cache: dict = {}
         self.cache = cache
         self.evaluations = 0
+        self._terminals = frozenset(t for s in self.corpus for t in s)
 
     def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:
         uniform = Grammar([Production(p.lhs, p.rhs, 1.0) for p in grammar.productions], grammar.start,
                           normalize=True)
+        if self.likelihood and not self._terminals <= grammar.terminal_index.keys():
+            # a grammar without some observed terminal (e.g. a pruned proposal that could not
+            # parse the data) gives the corpus probability 0; no parse is attempted
+            return uniform, -math.inf
         if self.parameters == "uniform":
             if not self.likelihood:
                 return uniform, 0.0
@@ -431,6 +436,11 @@ class GrammarMH:
 
     @staticmethod
     def _pruned(scorer: GrammarScorer, sc: Score) -> Score:
+        """``sc`` with its unused productions dropped (:func:`prune_unused`) and re-scored.  A
+        grammar of posterior −inf is returned as it is: its zero-probability productions may be
+        the ones some sequence needs, so pruning means nothing there."""
+        if not sc.log_posterior > -math.inf:
+            return sc
         g = prune_unused(sc.grammar)
         return sc if g is sc.grammar else scorer.score(g)
 
@@ -472,7 +482,8 @@ class GrammarMH:
                 continue
             new = st.proposed
             cand = self._pruned(scorer, new)
-            visited.setdefault(canonical_form(cand.grammar)[0], (cand, j + 1))
+            if cand.log_posterior > -math.inf:
+                visited.setdefault(canonical_form(cand.grammar)[0], (cand, j + 1))
             if cand.log_posterior > best.log_posterior:
                 best, best_step = cand, j + 1
             n_acc += st.accepted

@@ -39,17 +39,20 @@ LEARN_METHODS = ("npg", "reinforce")
 # segmentation
 # ---------------------------------------------------------------------------------------------
 def segment(demos, candidates, *, method="probs", translation_invariant=False, seed=0, n_basis=None,
-            temperature=None, transition_prob=0.2, max_iter=30, init="auto"):
+            temperature=None, transition_prob=0.2, max_iter=30, init="auto", max_span=None, max_skip=None):
     """Run ProbS (``method="probs"``) or a baseline (``"em-gmm"``, ``"svi"``) on demonstrations
     (``(T_i, D)`` tensors) with their candidate transition points; returns ``(result, graphs)``:
     the :class:`~pgm.inference.probs.ProbS` result and the :class:`pgm.SegmentGraph` per demo
-    (``transition_prob`` is eq. 3.8's p_c).  ``n_basis`` and ``temperature`` default to ProbS's.
-    The global torch generator is seeded with ``seed`` inside the fit and restored after it."""
+    (``transition_prob`` is eq. 3.8's p_c; ``max_span`` samples / ``max_skip`` candidates bound
+    the segments, see :class:`pgm.SegmentGraph`).  ``n_basis`` and ``temperature`` default to
+    ProbS's.  The global torch generator is seeded with ``seed`` inside the fit and restored
+    after it."""
     from pgm.segments import SegmentGraph
 
     from .probs import ProbS
 
-    graphs = [SegmentGraph(x.shape[0], c, transition_prob=transition_prob) for x, c in zip(demos, candidates)]
+    graphs = [SegmentGraph(x.shape[0], c, transition_prob=transition_prob, max_span=max_span, max_skip=max_skip)
+              for x, c in zip(demos, candidates)]
     kw = {}
     if n_basis is not None:
         kw["n_basis"] = n_basis
@@ -316,6 +319,22 @@ def reestimate(grammar, sequences, *, max_iterations: int = 100, tol: float = 1e
             raise InfeasibleError(f"the grammar cannot produce {len(bad)} sequence(s), e.g. {bad[0]!r}")
         raise InfeasibleError("the sequences have probability zero under the grammar")
     return res
+
+
+def prior_score(grammar, log_likelihood: float, prior: str, *, eta_rules: float = 5.0,
+                eta_productions: float = 2.0, eta_length: float = 3.0) -> dict:
+    """``{"prior", "log_prior", "log_likelihood", "log_posterior"}`` of a grammar (with its
+    estimated parameters and corpus log-likelihood) under the induction prior named ``prior``
+    (:func:`pgm.models.grammar_prior.make_prior`): the score grammar induction maximises."""
+    from pgm.models.grammar_prior import make_prior
+
+    for name, v in (("eta-rules", eta_rules), ("eta-productions", eta_productions), ("eta-length", eta_length)):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name} must be positive, got {v!r}")
+    lp = float(make_prior(prior, eta_rules=eta_rules, eta_productions=eta_productions,
+                          eta_length=eta_length).log_prob(grammar))
+    ll = float(log_likelihood)
+    return {"prior": prior, "log_prior": lp, "log_likelihood": ll, "log_posterior": lp + ll}
 
 
 def recover_probabilities(truth, n: int, *, generator: torch.Generator, rng, max_iterations: int = 300,

@@ -159,3 +159,38 @@ def test_demo_stage_quick(tmp_path):
     from pgm.sim.demos import make_demos, sequences
 
     assert bool((log_probability(g, sequences(make_demos("tictactoe", seed=0))) > float("-inf")).all())
+
+
+# --- pgm fit --prior: the score induction maximises, for any grammar ---------------------------
+def test_fit_prior_reports_the_mdl_score_by_hand(capsys, tmp_path):
+    g = tmp_path / "g.txt"
+    g.write_text("START -> a b [0.5] | a [0.5]\n")
+    s = tmp_path / "s.txt"
+    s.write_text("a b\na\na\n")
+    code, out, err = run_cli(capsys, "fit", str(g), str(s), "--prior", "mdl", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    # 2 terminals + 1 nonterminal, productions of lengths 2 and 1: (1+2 + 1+1) log2(3) bits;
+    # the Dirichlet(1) density of a two-production rule is log(1!) = 0
+    import math
+    assert res["log_prior"] == pytest.approx(-5 * math.log2(3), abs=1e-12)
+    assert res["log_likelihood"] == pytest.approx(math.log(1 / 3) + 2 * math.log(2 / 3), abs=1e-9)
+    assert res["log_posterior"] == pytest.approx(res["log_prior"] + res["log_likelihood"], abs=1e-12)
+
+
+def test_fit_prior_holds_a_grammar_against_the_induced_one(capsys, turns, tmp_path):
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--prior", "mdl", "--steps", "30",
+                             "--seed", "1", "--json")
+    assert code == 0, err
+    ind = json.loads(out)
+    g = tmp_path / "induced.txt"
+    g.write_text(ind["grammar"])
+    code, out, err = run_cli(capsys, "fit", str(g), str(turns), "--prior", "mdl", "--json")
+    assert code == 0, err
+    fit = json.loads(out)
+    # the MDL prior depends on the structure only; EM from induction's estimate cannot lose likelihood
+    assert fit["log_prior"] == pytest.approx(ind["log_prior"], abs=1e-9)
+    assert fit["log_likelihood"] >= ind["log_likelihood"] - 1e-6
+    assert fit["log_likelihood"] == pytest.approx(ind["log_likelihood"], abs=1e-3)
+    code, out, err = run_cli(capsys, "fit", str(g), str(turns), "--prior", "mdl", "--eta-length", "-1", "--json")
+    assert code == 2 and "eta-length" in err and out == ""
