@@ -38,6 +38,7 @@ def run(args) -> dict:
         raise ConfigError(f"--kbest must be >= 0, got {args.kbest}")
     grammar = load_grammar(args.grammar)
     words = list(args.words)
+    _check_budget(grammar, len(words), args.kbest)
     forest = earley(grammar, words)
     lp = forest.log_inside()
     n = forest.n_trees()
@@ -63,6 +64,16 @@ def run(args) -> dict:
         plot_tree(vit[0], grammar, path=args.plot, title=f"P = {out['probability']:.4g}")
         out["plot"] = args.plot
     return out
+
+
+def _check_budget(grammar, n_words: int, kbest: int) -> None:
+    """An Earley chart holds up to (n + 1)^2 items per dotted rule (~200 bytes each)."""
+    from ..budget import check
+
+    dotted = sum(len(p.rhs) + 1 for p in grammar.productions)
+    check((n_words + 1) ** 2 * dotted * 200, f"parsing {n_words} words with {len(grammar.productions)} productions",
+          "parse a shorter sentence")
+    check(kbest * (n_words + 1) * 200, f"listing {kbest} trees", "lower --kbest")
 
 
 def human(result: dict) -> str:

@@ -42,6 +42,10 @@ def run(args) -> dict:
         raise ConfigError(f"-n must be >= 0, got {args.n}")
     if args.max_depth < 1 or args.max_length < 1:
         raise ConfigError("--max-depth and --max-length must be at least 1")
+    from ..budget import check
+
+    # about 1 kB per sampled tree (sentence, tree string, JSON), measured for small trees
+    check(args.n * 1024, f"sampling {args.n} trees", "lower -n")
     from ..errors import RecursionLimitError
 
     from pgm.inference.tasks import sample_trees
