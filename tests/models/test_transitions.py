@@ -1,0 +1,115 @@
+"""§3.5 first-order transition tables over primitives, and continuity by conditioning."""
+
+import itertools
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pgm.errors import DataError
+from pgm.models.transitions import STOP, TransitionTable, continuous_trajectory
+from pgm.promp import Library, ProMP
+from pgm.testing import assert_discrete_gof
+
+F64 = torch.float64
+DEMOS = [("a", "b"), ("a", "b", "a", "b"), ("b", "a", "b"), ("a", "b")]
+
+
+def _brute_force(table, max_len):
+    """Probability of every sequence up to ``max_len`` by the chain rule on raw counts."""
+    out = {}
+    C = table.counts
+    idx = {n: i + 1 for i, n in enumerate(table.names)}
+    for L in range(1, max_len + 1):
+        for seq in itertools.product(table.names, repeat=L):
+            ids = [0] + [idx[s] for s in seq] + [0]
+            p = 1.0
+            for a, b in zip(ids[:-1], ids[1:]):
+                row = float(C[a].sum())
+                p *= float(C[a, b]) / row if row else 0.0
+            if p > 0:
+                out[seq] = p
+    return out
+
+
+def test_counts_are_the_demonstrated_transitions():
+    t = TransitionTable.fit(DEMOS)
+    assert t.names == ("a", "b")
+    # start: a three times, b once; a -> b always; b -> stop 4 of 6, b -> a 2 of 6
+    assert t.counts.tolist() == [[0, 3, 1], [0, 0, 5], [4, 2, 0]]
+    assert t.successors("a") == {"b": 1.0}
+    assert t.successors("b") == pytest.approx({STOP: 4 / 6, "a": 2 / 6})
+
+
+def test_log_prob_matches_brute_force_and_sums_to_one():
+    t = TransitionTable.fit(DEMOS)
+    exact = _brute_force(t, 9)
+    for seq, p in exact.items():
+        assert math.isclose(t.log_prob(seq), math.log(p), rel_tol=1e-12)
+    assert t.log_prob(("b", "b")) == float("-inf")
+    # the geometric tail beyond length 9 is small: the listed mass is almost all of it
+    assert 0.97 < sum(exact.values()) <= 1.0 + 1e-12
+
+
+def test_samples_follow_the_chain_and_include_new_orders():
+    t = TransitionTable.fit(DEMOS)
+    samples = t.sample(4000, torch.Generator().manual_seed(0))
+    assert_discrete_gof(samples, _brute_force(t, 9))
+    new = {s for s in samples} - set(DEMOS)
+    assert ("b", "a", "b", "a", "b") in new  # never demonstrated, but the table allows it
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.lists(st.sampled_from("xyz"), min_size=1, max_size=5), min_size=1, max_size=6))
+def test_rows_are_distributions(seqs):
+    t = TransitionTable.fit(seqs)
+    P = t.probs
+    seen = t.counts.sum(1) > 0
+    assert torch.allclose(P[seen].sum(1), torch.ones(int(seen.sum()), dtype=F64))
+    for s in seqs:  # every demonstrated sequence is possible
+        assert t.log_prob(s) > float("-inf")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.text(alphabet="xyz#", min_size=1, max_size=4))
+def test_unknown_primitives_are_refused_by_name(name):
+    t = TransitionTable.fit([("a", "b")])
+    with pytest.raises(DataError, match="not a primitive"):
+        t.log_prob((name,))
+    with pytest.raises(DataError, match="not a primitive"):
+        TransitionTable.fit([("a", name)], names=("a", "b"))
+
+
+def _library():
+    """Two primitives whose demonstrations start anywhere near their mean start and blend in."""
+    g = torch.Generator().manual_seed(1)
+    s = torch.linspace(0, 1, 40, dtype=F64).unsqueeze(-1)
+
+    def demo(base):
+        offset = 0.3 * torch.randn(1, 2, generator=g, dtype=F64)
+        return base + offset * (1 - s) ** 2 + 0.005 * torch.randn(40, 2, generator=g, dtype=F64)
+
+    up = [demo(torch.cat([s, s ** 2], 1)) for _ in range(20)]
+    down = [demo(torch.cat([1 - s, 0.4 + 0.6 * (1 - s)], 1)) for _ in range(20)]  # ends 0.4 above up's start
+    return Library((ProMP.fit(up, n_basis=6), ProMP.fit(down, n_basis=6)), names=("up", "down"))
+
+
+def test_continuous_trajectory_has_no_jumps():
+    lib = _library()
+    seq = ("up", "down", "up")
+    start = lib["up"].mean(30)[0] + torch.tensor([0.01, -0.01], dtype=F64)
+    x, b = continuous_trajectory(lib, seq, 30, start=start)
+    assert x.shape == (3 * 29 + 1, 2) and b.tolist() == [29, 58]
+    assert torch.allclose(x[0], start, atol=1e-4)
+    step = (x[1:] - x[:-1]).norm(dim=-1)
+    # the largest step anywhere is that of a smooth movement, not a jump at a boundary ...
+    assert float(step.max()) < 0.15
+    # ... while the unconditioned means jump where "down" ends and "up" begins
+    assert float((lib["down"].mean(30)[-1] - lib["up"].mean(30)[0]).norm()) > 0.15
+
+
+def test_continuous_trajectory_refuses_unknown_names():
+    with pytest.raises(DataError, match="'left' is not in the library"):
+        continuous_trajectory(_library(), ("up", "left"), 10)
