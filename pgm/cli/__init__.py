@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "pgm.cli.learn",
     "pgm.cli.sim",
     "pgm.cli.demo",
+    "pgm.cli.sweep",
 )
 
 
