@@ -37,13 +37,13 @@ def _parse_categories(text: str | None, n_dof: int) -> dict:
         dofs = []
         for item in spec.split("+"):
             try:
-                if "-" in item:
-                    a, b = item.split("-", 1)
-                    dofs.extend(range(int(a), int(b) + 1))
-                else:
-                    dofs.append(int(item))
+                lo, _, hi = item.partition("-")
+                a, b = int(lo), int(hi or lo)
             except ValueError:
                 raise ConfigError(f"--categories: cannot read DoFs {spec!r}") from None
+            if not 0 <= a <= b < n_dof:  # checked before expanding (0-1000000000 exhausted memory)
+                raise ConfigError(f"--categories: DoFs {item!r} are not within 0..{n_dof - 1}")
+            dofs.extend(range(a, b + 1))
         out[name.strip()] = dofs
     return out
 
@@ -124,8 +124,8 @@ def _check(args) -> None:
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ConfigError(f"--{name.replace('_', '-')} must be positive")
-    if args.t0 <= 0 or args.t_end <= 0:
-        raise ConfigError("temperatures must be positive")
+    if not (math.isfinite(args.t0) and math.isfinite(args.t_end) and args.t0 > 0 and args.t_end > 0):
+        raise ConfigError(f"--t0 and --t-end must be positive finite temperatures, got {args.t0} and {args.t_end}")
     if args.steps is not None and args.steps < 0:
         raise ConfigError("--steps must be >= 0")
     if args.beam_width < 1:
