@@ -22,7 +22,10 @@ probability zero for the productions whose conditions fail, so the site's distri
 PCFG restricted to those alternatives.  When an alternative fails later (a synthesized assert
 or an unproducible child), the next one is drawn from the remaining alternatives (site
 ``"<address>#<attempt>"``): the alternatives are tried in a random order weighted by their
-probabilities, the thesis' parallel attribute sets (§4.6.3).  When producibility is decided by
+probabilities, the thesis' parallel attribute sets (§4.6.3).  A nonterminal hands its
+attribute sets to the production that uses it one at a time, in that order: when a later
+symbol of that production fails, the nonterminal's next attribute set is tried (a
+backtracking search whose first success is the sample).  When producibility is decided by
 the conditions (a failing alternative fails whatever is drawn below it; GR 2.2 and aⁿbⁿcⁿ
 below), the production that finally succeeds is distributed as ``p_k / Σ_{j producible} p_j``:
 the PCFG restricted to the producible alternatives.  :meth:`AttributeGrammar.derivations` and
@@ -245,42 +248,61 @@ class AttributeGrammar:
             raise RecursionLimitError(f"attribute evaluation exceeded max_depth={self.max_depth} "
                                       f"(the grammar may recurse forever); raise max_depth")
 
-    # ---- sampling (Pyro or a torch.Generator) --------------------------------------------
+    # ---- evaluation: one backtracking search, in a random or a fixed order -----------------
 
-    def _sample(self, symbol, attrs, path, choose) -> AttrNode | None:
+    def _gen(self, symbol, attrs, path, choose, budget):
+        """The successful evaluations of ``symbol`` from ``attrs``, lazily: yields ``(node,
+        n_terminals)``.  With ``choose`` the alternatives are taken in the order it draws
+        (a weighted random order; the first yield is the sample), without it in grammar order
+        (enumeration).  The sets of a child are consumed one after the other: when a later
+        symbol of the production fails, the next attribute set of the earlier one is tried
+        (§4.6.3).  ``budget`` bounds the terminals (``None``: no bound)."""
         if not self.grammar.is_nonterminal(symbol):
-            return self._terminal(symbol, attrs)
-        self._check_depth(path)
+            if budget is None or budget >= 1:
+                node = self._terminal(symbol, attrs)
+                if node is not None:
+                    yield node, 1
+            return
+        if len(path) + 1 > self.max_depth:
+            if choose is not None:
+                self._check_depth(path)
+            return
         remaining = self._allowed(symbol, attrs)
         probs = self._probs[symbol]
         attempt = 0
         while remaining:
-            total = sum(probs[k] for k in remaining)
-            k = choose(symbol, path, attempt, remaining, probs)
-            node = self._expand(symbol, k, attrs, path, choose, probs[k] / total, attempt + 1)
-            if node is not None:
-                return node
+            if choose is None:
+                k, prob = remaining[0], 1.0
+            else:
+                k = choose(symbol, path, attempt, remaining, probs)
+                prob = probs[k] / sum(probs[j] for j in remaining)
             remaining = [j for j in remaining if j != k]
             attempt += 1
-        return None
+            i_prod = self._first[symbol] + k
+            sem = self.semantics[i_prod]
+            rhs = self.grammar.productions[i_prod].rhs
+            if budget is not None and len(rhs) > budget:
+                continue
+            for cur, children, used in self._gen_rhs(sem, rhs, 0, attrs, (), 0, path, choose, budget):
+                out = cur if sem.finish is None else sem.finish(cur)
+                if out is None or (not path and self.accept is not None and not self.accept(out)):
+                    continue
+                yield AttrNode(symbol, i_prod, attrs, out, children, prob, attempt), used
 
-    def _expand(self, symbol, k, attrs, path, choose, prob, attempts) -> AttrNode | None:
-        i_prod = self._first[symbol] + k
-        sem = self.semantics[i_prod]
+    def _gen_rhs(self, sem, rhs, i, cur, children, used, path, choose, budget):
+        if i == len(rhs):
+            yield cur, children, used
+            return
         inherit, receive = sem.inherit or _pass, sem.receive or _pass
-        cur, children = attrs, []
-        for i, child in enumerate(self.grammar.productions[i_prod].rhs):
-            node = self._sample(child, inherit(cur, i), path + (i,), choose)
-            if node is None:
-                return None
-            cur = receive(cur, i, node.synthesized)
-            if cur is None:
-                return None
-            children.append(node)
-        out = cur if sem.finish is None else sem.finish(cur)
-        if out is None or (not path and self.accept is not None and not self.accept(out)):
-            return None
-        return AttrNode(symbol, i_prod, attrs, out, tuple(children), prob, attempts)
+        room = None if budget is None else budget - used - (len(rhs) - i - 1)
+        for node, n in self._gen(rhs[i], inherit(cur, i), path + (i,), choose, room):
+            nxt = receive(cur, i, node.synthesized)
+            if nxt is not None:
+                yield from self._gen_rhs(sem, rhs, i + 1, nxt, children + (node,), used + n, path, choose, budget)
+
+    def _first_success(self, symbol, attrs, choose):
+        found = next(self._gen(symbol, attrs, (), choose, None), None)
+        return None if found is None else found[0]
 
     def program(self, attrs: Mapping | None = None) -> Callable[[], AttrNode | None]:
         """The Pyro program: a callable returning the attributed tree (``None``: the start symbol
@@ -296,7 +318,7 @@ class AttributeGrammar:
             return int(pyro.sample(_site(symbol, path, attempt), dist.Categorical(probs=p / p.sum())))
 
         start = dict(attrs or {})
-        return lambda: self._sample(self.grammar.start, start, (), choose)
+        return lambda: self._first_success(self.grammar.start, start, choose)
 
     def sample(self, n: int, attrs: Mapping | None = None, generator: torch.Generator | None = None,
                symbol: str | None = None) -> list[AttrNode | None]:
@@ -317,48 +339,14 @@ class AttributeGrammar:
 
         start = dict(attrs or {})
         root = symbol or self.grammar.start
-        return [self._sample(root, start, (), choose) for _ in range(int(n))]
+        return [self._first_success(root, start, choose) for _ in range(int(n))]
 
     # ---- exact distribution (enumeration) ------------------------------------------------
-
-    def _derive(self, symbol, attrs, path, budget):
-        """Every successful derivation of ``symbol`` from ``attrs`` with at most ``budget``
-        terminals, lazily, in a fixed order: yields ``(node, n_terminals)`` (``prob`` unset)."""
-        if not self.grammar.is_nonterminal(symbol):
-            if budget >= 1:
-                node = self._terminal(symbol, attrs)
-                if node is not None:
-                    yield node, 1
-            return
-        if len(path) + 1 > self.max_depth:
-            return
-        for k in self._allowed(symbol, attrs):
-            i_prod = self._first[symbol] + k
-            sem = self.semantics[i_prod]
-            rhs = self.grammar.productions[i_prod].rhs
-            if len(rhs) > budget:
-                continue
-            for cur, children, used in self._derive_rhs(sem, rhs, 0, attrs, [], 0, path, budget):
-                out = cur if sem.finish is None else sem.finish(cur)
-                if out is None or (not path and self.accept is not None and not self.accept(out)):
-                    continue
-                yield AttrNode(symbol, i_prod, attrs, out, tuple(children)), used
-
-    def _derive_rhs(self, sem, rhs, i, cur, children, used, path, budget):
-        if i == len(rhs):
-            yield cur, children, used
-            return
-        inherit, receive = sem.inherit or _pass, sem.receive or _pass
-        room = budget - used - (len(rhs) - i - 1)
-        for node, n in self._derive(rhs[i], inherit(cur, i), path + (i,), room):
-            nxt = receive(cur, i, node.synthesized)
-            if nxt is not None:
-                yield from self._derive_rhs(sem, rhs, i + 1, nxt, children + [node], used + n, path, budget)
 
     def producible(self, symbol: str, attrs: Mapping | None = None, budget: int = 10_000) -> bool:
         """Whether ``symbol`` has a successful derivation from ``attrs`` (depth-first search,
         within ``max_depth`` levels and ``budget`` terminals)."""
-        return next(self._derive(symbol, dict(attrs or {}), (), budget), None) is not None
+        return next(self._gen(symbol, dict(attrs or {}), (), None, budget), None) is not None
 
     def _producible_alts(self, node: AttrNode, path) -> list[int]:
         first = self._first[node.symbol]
@@ -367,7 +355,7 @@ class AttributeGrammar:
         for k in self._allowed(node.symbol, node.inherited):
             sem = self.semantics[first + k]
             rhs = prods[first + k].rhs
-            for cur, _, _ in self._derive_rhs(sem, rhs, 0, node.inherited, [], 0, path, 10_000):
+            for cur, _, _ in self._gen_rhs(sem, rhs, 0, node.inherited, (), 0, path, None, 10_000):
                 out_attrs = cur if sem.finish is None else sem.finish(cur)
                 if out_attrs is not None and (path or self.accept is None or self.accept(out_attrs)):
                     out.append(k)
@@ -394,7 +382,7 @@ class AttributeGrammar:
         terminals and its restricted-PCFG probability (brute-force enumeration)."""
         start = dict(attrs or {})
         return [(node, math.exp(self.log_prob(node)))
-                for node, _ in self._derive(self.grammar.start, start, (), int(max_terminals))]
+                for node, _ in self._gen(self.grammar.start, start, (), None, int(max_terminals))]
 
     def sentence_probability(self, words: Sequence[str], attrs: Mapping | None = None) -> float:
         """Probability of a sentence: the sum over its successful derivations (0 for a sentence
