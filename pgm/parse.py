@@ -30,6 +30,8 @@ Example::
 
 from __future__ import annotations
 
+import functools
+import gc
 import math
 import weakref
 from typing import Iterable, Sequence
@@ -73,36 +75,48 @@ class _Compiled:
         self.by_lhs: list[list[int]] = [[] for _ in range(V)]
         for i in active:
             self.by_lhs[self.lhs[i]].append(i)
-        # Left-corner closure: the nonterminals (and their productions) predicted from each one.
+        # Left corners and FIRST sets: ``first[A]`` holds the terminals that can begin a string
+        # derived from A (there are no ε-productions, so a string begins with a terminal of a
+        # left corner chain).  Prediction at position j only adds what can begin with word j:
+        # an item whose first symbol cannot would never advance (issue 15: a start symbol with
+        # 1,000 alternatives predicted all of them at every position).
         left = [set() for _ in range(V)]
+        parents = [set() for _ in range(V)]
+        first: list[set] = [set() for _ in range(V)]
         for i in active:
-            first = self.rhs[i][0]
-            if first < V:
-                left[self.lhs[i]].add(first)
-        self.closure_nts: list[frozenset] = []
-        self.closure_prods: list[tuple[int, ...]] = []
-        for a in range(V):
-            seen = {a}
-            todo = [a]
-            while todo:
-                b = todo.pop()
-                for c in left[b]:
-                    if c not in seen:
-                        seen.add(c)
-                        todo.append(c)
-            self.closure_nts.append(frozenset(seen))
-            self.closure_prods.append(tuple(p for b in sorted(seen) for p in self.by_lhs[b]))
-        # Each nonterminal's productions split by their first symbol, so that prediction adds
-        # only those starting with a nonterminal or with the next word (scanned at once).
-        self.nt_first: list[tuple[int, ...]] = []
+            x = self.rhs[i][0]
+            if x < V:
+                left[self.lhs[i]].add(x)
+                parents[x].add(self.lhs[i])
+            else:
+                first[self.lhs[i]].add(x)
+        todo = [a for a in range(V) if first[a]]
+        while todo:  # propagate FIRST up the left-corner edges to the fixed point
+            b = todo.pop()
+            for a in parents[b]:
+                if not first[b] <= first[a]:
+                    first[a] |= first[b]
+                    todo.append(a)
+        self.left = [tuple(x) for x in left]
+        self.first = [frozenset(x) for x in first]
+        self._closure: dict[tuple[int, int], tuple[int, ...]] = {}
+        # Each nonterminal's productions by their first symbol: ``t_first[A][t]`` those starting
+        # with terminal t (scanned at once), ``nt_first[A][t]`` those starting with a
+        # nonterminal that can begin with t.
+        self.nt_first: list[dict[int, tuple[int, ...]]] = []
         self.t_first: list[dict[int, tuple[int, ...]]] = []
         for a in range(V):
-            self.nt_first.append(tuple(p for p in self.by_lhs[a] if self.rhs[p][0] < V))
             tf: dict[int, list[int]] = {}
+            nf: dict[int, list[int]] = {}
             for p in self.by_lhs[a]:
-                if self.rhs[p][0] >= V:
-                    tf.setdefault(self.rhs[p][0], []).append(p)
+                x = self.rhs[p][0]
+                if x >= V:
+                    tf.setdefault(x, []).append(p)
+                else:
+                    for t in first[x]:
+                        nf.setdefault(t, []).append(p)
             self.t_first.append({t: tuple(ps) for t, ps in tf.items()})
+            self.nt_first.append({t: tuple(ps) for t, ps in nf.items()})
         self.n_prods = len(grammar.productions)
         self._log_z = None
         # Unit productions A -> B: a rank with B before A, unless they form a cycle.
@@ -135,6 +149,25 @@ class _Compiled:
                     stack.append((nxt, iter(unit[nxt])))
         self.unit_rank = rank
 
+    def closure(self, a: int, tok: int) -> tuple[int, ...]:
+        """The nonterminals predicted from ``a`` before word ``tok``: ``a``'s left-corner
+        closure restricted to those that can begin with ``tok`` (cached; a nonterminal that
+        cannot begin with ``tok`` has no left corner that can, so the search stops there)."""
+        key = (a, tok)
+        out = self._closure.get(key)
+        if out is None:
+            first, left = self.first, self.left
+            seen = {a} if tok in first[a] else set()
+            todo = list(seen)
+            while todo:
+                b = todo.pop()
+                for c in left[b]:
+                    if c not in seen and tok in first[c]:
+                        seen.add(c)
+                        todo.append(c)
+            out = self._closure[key] = tuple(seen)
+        return out
+
     def codes(self, sentence: Sequence[str]) -> list[int]:
         sentence = self.grammar.check_sentence(sentence)
         ti = self.grammar.terminal_index
@@ -149,6 +182,26 @@ class _Compiled:
 
 
 _CACHE: dict[tuple[int, bool], _Compiled] = {}
+
+
+def _without_gc(fn):
+    """Run ``fn`` with the cyclic garbage collector paused (restored afterwards).
+
+    Chart and forest construction allocate millions of small tuples and lists and no reference
+    cycles; left on, the collector rescans them again and again (its generation thresholds
+    count allocations), which doubles the time of a long sentence's chart."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not gc.isenabled():
+            return fn(*args, **kwargs)
+        gc.disable()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            gc.enable()
+
+    return wrapper
 
 
 def _compiled(grammar: Grammar, keep_zero: bool = False) -> _Compiled:
@@ -225,11 +278,13 @@ class _Chart:
     ``items[j][(p, d, i)]`` lists the split points ``k`` of item ``p`` with ``d`` symbols matched
     over ``[i, j)``: the first ``d-1`` symbols over ``[i, k)`` and symbol ``d`` over ``[k, j)``.
     ``done[j][(A, i)]`` lists the productions of ``A`` complete over ``[i, j)``;
-    ``predicted[j]`` is the set of nonterminals predicted at ``j``.
+    ``predicted[j]`` is the set of nonterminals predicted at ``j`` that can begin with word ``j``
+    (empty at the end: nothing predicted there can match).
     """
 
     __slots__ = ("cg", "tokens", "items", "done", "predicted")
 
+    @_without_gc
     def __init__(self, cg: _Compiled, tokens: list[int]):
         self.cg = cg
         self.tokens = tokens
@@ -240,7 +295,7 @@ class _Chart:
         done: list[dict] = [dict() for _ in range(n + 1)]
         waiting: list[dict] = [dict() for _ in range(n + 1)]
         predicted: list[set] = [set() for _ in range(n + 1)]
-        nt_first, t_first = cg.nt_first, cg.t_first
+        nt_first, t_first, closure = cg.nt_first, cg.t_first, cg.closure
         for j in range(n + 1):
             S = items[j]
             agenda: list = list(S.keys())
@@ -250,21 +305,30 @@ class _Chart:
             pred_j = predicted[j]
 
             def predict(new):
-                # (r, 0, j) for productions starting with a nonterminal; those starting with
-                # the next word go straight to set j + 1 as (r, 1, j); the others are dead.
+                # (r, 0, j) for the productions starting with a nonterminal that can begin
+                # with the next word; those starting with the next word itself go straight to
+                # set j + 1 as (r, 1, j); no other production can match there.
                 for b in new:
-                    for r2 in nt_first[b]:
+                    for r2 in nt_first[b].get(tok, ()):
                         k2 = (r2, 0, j)
                         if k2 not in S:
                             S[k2] = []
                             agenda.append(k2)
-                    if nxt is not None:
-                        for r2 in t_first[b].get(tok, ()):
-                            nxt.setdefault((r2, 1, j), []).append(j)
+                    for r2 in t_first[b].get(tok, ()):
+                        nxt.setdefault((r2, 1, j), []).append(j)
+
+            asked: set = set()  # nonterminals whose prediction at j was done
+
+            def ask(x):
+                asked.add(x)
+                if nxt is None:  # nothing can begin at the end of the sentence
+                    return
+                new = [b for b in closure(x, tok) if b not in pred_j]
+                pred_j.update(new)
+                predict(new)
 
             if j == 0:
-                pred_j.update(cg.closure_nts[cg.start])
-                predict(cg.closure_nts[cg.start])
+                ask(cg.start)
             while agenda:
                 key = agenda.pop()
                 p, d, i = key
@@ -293,10 +357,8 @@ class _Chart:
                         wait_j[x] = [key]
                     else:
                         wl.append(key)
-                    if x not in pred_j:
-                        new = cg.closure_nts[x] - pred_j
-                        pred_j.update(new)
-                        predict(new)
+                    if x not in asked and x not in pred_j:
+                        ask(x)
                 elif x == tok:
                     k2 = (p, d + 1, i)
                     bp = nxt.get(k2)
@@ -332,6 +394,7 @@ class _Builder:
             self.todo.append(key)
         return v
 
+    @_without_gc
     def run(self) -> None:
         """Expand every pending node into its edges.
 
@@ -772,14 +835,21 @@ def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
         return float(log_z[cg.start])
     V = cg.V
     chart = _Chart(cg, tokens)
-    # Inside values of every chart item.
+    # Inside values of the left parts of the incomplete items (p, d >= 1, i) in sets j < n (the
+    # only inside values the recursion below reads), and of what they are built from.  Complete
+    # items are not enumerated: a right-recursive grammar has O(n^2) of them, but only those
+    # below an incomplete item's left part matter.
     b = _Builder(chart)
-    for j in range(n + 1):
-        for (a, i) in chart.done[j]:
-            b.node(("N", a, i, j))
+    by_origin: list[list[tuple[int, int, int]]] = [[] for _ in range(n)]
+    for j in range(1, n):
         for (p, d, i) in chart.items[j]:
-            if 2 <= d < len(cg.rhs[p]):
-                b.node(("I", p, d, i, j))
+            r = cg.rhs[p]
+            if 1 <= d < len(r):
+                by_origin[i].append((p, d, j))
+                if d >= 2:
+                    b.node(("I", p, d, i, j))
+                elif r[0] < V:
+                    b.node(("N", r[0], i, j))
     b.run()
     hg = Hypergraph(len(b.keys), b.head, np.maximum(b.c1, 0), np.maximum(b.c2, 0), b.prod, [],
                     np.zeros(len(b.keys), dtype=np.int64), acyclic=not cg.unit_cycles)
@@ -791,12 +861,6 @@ def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
         return sum(float(log_z[s]) for s in cg.rhs[p][k + 1:] if s < V)
 
     last = tokens[-1]
-    # Incomplete items (p, d >= 1, i) in set j < n, grouped by origin i.
-    by_origin: list[list[tuple[int, int, int]]] = [[] for _ in range(n)]
-    for j in range(1, n):
-        for (p, d, i) in chart.items[j]:
-            if 1 <= d < len(cg.rhs[p]):
-                by_origin[i].append((p, d, j))
     pre = [dict() for _ in range(n + 1)]  # pre[i][A] = log value
     for i in range(n - 1, -1, -1):
         nts = sorted(chart.predicted[i])
@@ -807,7 +871,8 @@ def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
             for p in cg.by_lhs[a]:
                 x = cg.rhs[p][0]
                 if x < V:
-                    L[loc[a], loc[x]] += math.exp(lp[p] + tail(p, 0))
+                    if x in loc:  # a left corner that cannot begin with word i adds nothing
+                        L[loc[a], loc[x]] += math.exp(lp[p] + tail(p, 0))
                 elif i == n - 1 and x == last:
                     bvec[loc[a]] = np.logaddexp(bvec[loc[a]], lp[p] + tail(p, 0))
         for (p, d, j) in by_origin[i]:

@@ -1,0 +1,77 @@
+"""Earley at scale: prediction filtered by FIRST sets (a start symbol with many alternatives),
+long left-/right-recursive sentences (prefix probability in closed form), the batch corpus
+parse.  Oracles are closed forms and the unfiltered definitions, never stored numbers."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+
+from pgm import Grammar
+from pgm.grammar import least_general_grammar
+from pgm.parse import _Chart, _compiled, compile_forests, earley, log_probability, prefix_log_probability
+
+
+def _corpus(n_distinct: int, seed: int = 0):
+    rng = random.Random(seed)
+    out: dict[tuple, int] = {}
+    while len(out) < n_distinct:
+        s = tuple(rng.choice("abcd") for _ in range(rng.randint(2, 6)))
+        out[s] = out.get(s, 0) + rng.randint(1, 3)
+    return [s for s, c in out.items() for _ in range(c)], out
+
+
+def test_many_start_alternatives_predict_only_what_can_begin_with_the_next_word():
+    seqs, counts = _corpus(300)
+    g = least_general_grammar(seqs)
+    cg = _compiled(g)
+    total = sum(counts.values())
+    # Exact probabilities: the least-general grammar gives each sequence its relative frequency.
+    ll = log_probability(g, list(counts))
+    np.testing.assert_allclose(ll.numpy(), [math.log(c / total) for c in counts.values()], rtol=1e-12)
+    for s in list(counts)[:20]:
+        chart = _Chart(cg, cg.codes(s))
+        # Set 0 holds one START -> DEMOi item per sequence that begins with s[0], no others.
+        begins = sum(1 for t in counts if t[0] == s[0])
+        assert len(chart.items[0]) == begins
+        assert len(chart.predicted[0]) == begins + 1
+        assert not chart.predicted[len(s)]
+
+
+def test_first_sets_match_their_definition():
+    g = Grammar.from_text("""S -> A b [0.5] | B [0.5]
+                             A -> A a [0.3] | c [0.7]
+                             B -> S d [0.2] | C [0.8]
+                             C -> e [1.0]""")
+    cg = _compiled(g)
+    name = {cg.V + i: t for t, i in g.terminal_index.items()}
+    first = {g.nonterminals[a]: {name[t] for t in cg.first[a]} for a in range(cg.V)}
+    assert first == {"S": {"c", "e"}, "A": {"c"}, "B": {"c", "e"}, "C": {"e"}}
+    # and the parser still agrees with NLTK-free brute force: P("c b") = .5*.7, P("e") = .5*.8
+    assert math.isclose(earley(g, ["c", "b"]).log_inside(), math.log(0.5 * 0.7), rel_tol=1e-12)
+    assert math.isclose(earley(g, ["e"]).log_inside(), math.log(0.5 * 0.8), rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("text", ["S -> a S [0.4] | a [0.6]", "S -> S a [0.4] | a [0.6]"])
+def test_long_recursive_sentence_prefix_probability_closed_form(text):
+    """P(a^n is a prefix) = P(the sentence has at least n a's) = 0.4^(n-1) for both grammars."""
+    g = Grammar.from_text(text)
+    n = 600
+    lp = prefix_log_probability(g, ["a"] * n)
+    assert math.isclose(lp, (n - 1) * math.log(0.4), rel_tol=1e-10)
+    f = earley(g, ["a"] * n)
+    assert math.isclose(f.log_inside(), (n - 1) * math.log(0.4) + math.log(0.6), rel_tol=1e-10)
+
+
+def test_corpus_compile_equals_one_forest_per_sentence():
+    seqs, counts = _corpus(40, seed=3)
+    g = Grammar.from_text("""S -> S S [0.3] | A [0.4] | B [0.3]
+                             A -> a [0.5] | c [0.25] | A b [0.25]
+                             B -> b [0.4] | d [0.3] | B A [0.3]""")
+    corpus = compile_forests(g, seqs)
+    ll = corpus.log_likelihoods(_compiled(g).log_probs)
+    single = [earley(g, s).log_inside() for s in corpus.sentences]
+    np.testing.assert_allclose(ll, single, rtol=1e-10)
