@@ -608,11 +608,16 @@ class MovementGrammar:
     # ---- GR 4.5 --------------------------------------------------------------------------
 
     def _terminal(self, a: str, attrs: dict) -> dict | None:
+        # Every condition is checked against the primitive's own (learned) distribution, then
+        # the primitive is conditioned on all the points at once (in sequence, which for a
+        # Gaussian is the same).  Checking a target against the distribution already conditioned
+        # on the start would judge it by correlations a few demonstrations cannot pin down.
         log = attrs["_log"]
-        promp = self._promps[a]
+        own = self._promps[a]
+        promp = own
         transition = attrs["transition"]
         if transition is not None:  # assert: reachable(a, A.transition), then start there
-            ok, _, d = reachable(promp, transition, 0.0, self.n_std)
+            ok, _, d = reachable(own, transition, 0.0, self.n_std)
             if not ok:
                 log.append({"kind": "transition", "primitive": a, "std": d})
                 return None
@@ -623,7 +628,7 @@ class MovementGrammar:
             if not points:  # assert: key in A.targets
                 log.append({"kind": "missing", "primitive": a, "key": key})
                 return None
-            ok, z, d = reachable(promp, points[0], phase, self.n_std, self.target_dofs)
+            ok, z, d = reachable(own, points[0], phase, self.n_std, self.target_dofs)
             if not ok:  # assert: traverse(a, A.targets[key][0])
                 log.append({"kind": "target", "primitive": a, "key": key, "point": points[0], "std": d})
                 return None
@@ -632,7 +637,7 @@ class MovementGrammar:
             targets = {**targets, key: points[1:]}
         viapoints = attrs["viapoints"]
         if viapoints:  # traverse(a, A.viapoints)
-            ok, z, d = reachable(promp, viapoints[0], None, self.n_std)
+            ok, z, d = reachable(own, viapoints[0], None, self.n_std)
             if ok:
                 promp = _condition(promp, z, viapoints[0], None)
                 viapoints = viapoints[1:]

@@ -77,15 +77,15 @@ def joint_target(position) -> torch.Tensor:
 
 def placement_demos(seed: int = 0, n_per_turn: int = 12, noise: float = _demos.NOISE_STD):
     """Simulated turns ``pick_* close place_* open home`` (``n_per_turn`` of each of the 4
-    sequences of GR 4.6) with true labels: they pick the supply's 4 stones in turn (±5 mm) and
-    place them on the fields of the place primitive's columns in turn (±5 mm)."""
+    sequences of GR 4.6) with true labels: each picks one of the supply's 4 stones at random
+    (±5 mm) and places it on the fields of the place primitive's columns in turn (±5 mm)."""
     g = _demos._Generator(seed, _demos.DT, noise)
     plan, targets, info = [], [], []
     for seq, _ in _demos.TICTACTOE_TURNS:
         fields = [3 * row + col for row in range(3) for col in _COLUMNS[seq[2]]]
-        for i in range(int(n_per_turn)):  # every stone and every field of the columns in turn
+        for i in range(int(n_per_turn)):  # a random stone, every field of the columns in turn
             supply = "near" if seq[0] == "pick_near" else "far"
-            k, field = i % 4, fields[i % len(fields)]
+            k, field = int(torch.randint(0, 4, (), generator=g.g)), fields[i % len(fields)]
             targets += [_demos._jitter(g, stone_position(supply, k), 0.005),
                         _demos._jitter(g, _scenes.field_positions()[field], 0.005)]
             plan.append(seq)
