@@ -21,6 +21,12 @@ How a step works (shapes for the ``m`` samples still running):
 
 The number of steps is the largest number of nonterminal nodes in the batch; finished samples
 are dropped from the working set, so the cost follows the total number of nodes.
+
+Randomness does not depend on ``n``: one 63-bit seed is drawn from the caller's generator, and
+samples ``bB .. bB + B - 1`` (``B =`` :data:`BLOCK`) read their uniforms from block ``b``'s own
+generator, ``B`` per step while the block has a sample running; sample ``i``'s ``k``-th
+expansion happens at step ``k`` and reads entry ``i mod B`` of that step's draw.  So the same
+generator state gives the same first samples whatever ``n`` (``-n 1`` and ``-n 3`` agree).
 """
 
 from __future__ import annotations
@@ -34,6 +40,17 @@ from .grammar import Grammar, production_probs, tree_from_derivation
 
 DEFAULT_MAX_DEPTH = 200
 DEFAULT_MAX_LENGTH = 10_000
+#: samples per random stream: sample ``i`` reads its uniforms from stream ``i // BLOCK``
+BLOCK = 4096
+_MASK64 = (1 << 64) - 1
+
+
+def _mix(x: int) -> int:
+    """splitmix64's finaliser: well-spread 64-bit seeds for consecutive block numbers."""
+    x = (x + 0x9E3779B97F4A7C15) & _MASK64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return x ^ (x >> 31)
 
 __all__ = ["SampleBatch", "sample", "log_prob_counts", "DEFAULT_MAX_DEPTH", "DEFAULT_MAX_LENGTH"]
 
@@ -171,7 +188,8 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
         use :func:`log_prob_counts` on ``counts`` for differentiable scores.
     generator:
         A ``torch.Generator`` for reproducible draws (default: torch's global generator, which
-        ``pyro.set_rng_seed`` seeds).
+        ``pyro.set_rng_seed`` seeds).  Exactly one number is drawn from it; sample ``i`` depends
+        only on that number and ``i`` (the first samples are the same whatever ``n``).
     max_depth, max_length:
         The guard: a tree higher than ``max_depth`` nonterminal levels, or a sentence longer than
         ``max_length`` terminals, hits the limit.  The depth check happens before a node is
@@ -296,6 +314,21 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         H = torch.where(over, 1, H)
         top2 = torch.where(over, 1, top2)
 
+    # One seed from the caller's generator; block b's stream is seeded from (seed, b).
+    seed = int(torch.randint(0, 2**63 - 1, (1,), generator=generator))
+    streams = [torch.Generator().manual_seed(_mix(seed ^ _mix(b)) >> 1) for b in range(-(-n // BLOCK))]
+
+    def uniforms() -> torch.Tensor:
+        """(m,) uniforms on [0, 1) for the rows in ``ids`` (ascending): BLOCK from the stream of
+        each block that still has rows, entry ``i mod BLOCK`` for sample ``i``."""
+        blk = torch.div(ids, BLOCK, rounding_mode="floor")
+        b0, b1 = int(blk[0]), int(blk[-1])
+        if b0 == b1:
+            return torch.rand(BLOCK, dtype=torch.float64, generator=streams[b0])[ids - b0 * BLOCK]
+        present, inverse = torch.unique_consecutive(blk, return_inverse=True)
+        u = torch.stack([torch.rand(BLOCK, dtype=torch.float64, generator=streams[b]) for b in present.tolist()])
+        return u[inverse, ids - blk * BLOCK]
+
     step = 0
     while True:
         slot = top2 - 1
@@ -341,7 +374,7 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         # Pop the nonterminal and draw its production by inverse CDF.
         A = sym.gather(1, q[:, None]).squeeze(1).long() - T
         at = ids * V1 + A if per_sample else A
-        v = 1.0 - torch.rand(A.shape[0], dtype=torch.float64, generator=generator)
+        v = 1.0 - uniforms()
         k = A * K
         for col in cum_cols:
             k += col[at] < v

@@ -144,6 +144,37 @@ def test_reproducible_with_a_generator():
     assert torch.equal(a.derivations, b.derivations) and torch.equal(a.sentences, b.sentences)
 
 
+def test_the_first_samples_do_not_depend_on_n():
+    """Issue 17's convention: the same generator state gives the same first samples whatever
+    ``n``, across a block boundary (samples of the second block too) and with per-sample
+    probabilities; the caller's generator advances by the same amount for every ``n``."""
+    from pgm.compiled import BLOCK
+
+    def run(n, probs=None):
+        gen = torch.Generator().manual_seed(11)
+        out = sample(MIXED, n, probs=probs, generator=gen)
+        return out, torch.rand(1, generator=gen)
+
+    small, after_small = run(3)
+    big, after_big = run(BLOCK + 40)
+    assert torch.equal(after_small, after_big)
+    for i in range(3):
+        assert small.tree(i) == big.tree(i)
+    second, _ = run(BLOCK + 5)
+    for i in range(BLOCK, BLOCK + 5):
+        assert second.tree(i) == big.tree(i)
+        assert second.sentence(i) == big.sentence(i)
+    rows = MIXED.prob_tensor(torch.float64).clone().repeat(BLOCK + 40, 1)
+    rows[:, 0] = 0.9  # START -> x B y C z favoured in every row
+    a, _ = run(7, rows[:7])
+    b, _ = run(BLOCK + 40, rows)
+    assert all(a.tree(i) == b.tree(i) for i in range(7))
+    torch.testing.assert_close(a.log_prob, b.log_prob[:7])
+    # a different seed does give different samples (the streams are really seeded)
+    other = sample(MIXED, 50, generator=torch.Generator().manual_seed(12))
+    assert any(other.tree(i) != big.tree(i) for i in range(50))
+
+
 # -- the depth guard ---------------------------------------------------------------------------------
 
 SUPERCRITICAL = Grammar.from_text("S -> S S [0.6] | a [0.4]")  # P(finite tree) = 2/3
