@@ -114,3 +114,40 @@ def read_limit() -> int:
     """The most bytes an input text file may have (the memory budget / 16: parsed text takes
     many times its size in Python objects)."""
     return max(1, budget_bytes() // 16)
+
+
+# --------------------------------------------------------------------------------------------
+# estimates of the big allocations (constants measured with peak RSS on small cases; see
+# docs/reliability.md).  They are meant to catch requests that are orders of magnitude too big.
+# --------------------------------------------------------------------------------------------
+
+def segmentation_bytes(demos, candidates, max_span=None, max_skip=None) -> float:
+    """Memory of segmenting ``demos`` (T_i x D) with ``candidates`` (one index list per demo):
+    about 80 bytes per (segment, sample, DoF) of the segment graphs, counted exactly with the
+    ``max_span`` / ``max_skip`` limits (``O(|C|)`` work per demonstration)."""
+    import torch
+
+    total = 0.0
+    for x, c in zip(demos, candidates):
+        T, D = int(x.shape[0]), int(x.shape[1]) if len(x.shape) > 1 else 1
+        b = torch.cat([torch.zeros(1), torch.as_tensor(c, dtype=torch.float64).reshape(-1), torch.tensor([T - 1.0])])
+        b = b.to(torch.float64)
+        M = b.shape[0] - 1
+        j = torch.arange(1, M + 1)
+        lo = torch.zeros(M, dtype=torch.long)
+        if max_span is not None:
+            lo = torch.searchsorted(b, b[1:] - float(max_span), right=False)
+        if max_skip is not None:
+            lo = torch.maximum(lo, j - (int(max_skip) + 1))
+        lo = torch.minimum(lo.clamp(min=0), j - 1)  # adjacent boundaries always stay
+        prefix = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(b, 0)])
+        count = (j - lo).to(torch.float64)
+        length = count * b[1:] - (prefix[j] - prefix[lo])  # sum of b_j - b_i over the allowed i
+        total += float(length.sum()) * D * 80 + float(count.sum()) * 2000
+    return total
+
+
+def induction_bytes(sequences) -> float:
+    """Memory of grammar induction on ``sequences``: about 5 bytes per (length^3) of each
+    sequence (its parse charts), measured as peak RSS at lengths 100, 300 and 600."""
+    return float(sum(5.0 * len(s) ** 3 for s in sequences))
