@@ -46,6 +46,10 @@ def register(sub):
     p.add_argument("--transition-prob", type=float, default=0.2, metavar="P",
                    help="prior probability p_c that a candidate is a transition (eq. 3.8)")
     p.add_argument("--max-iter", type=int, default=30, metavar="N", help="maximum ProbS iterations")
+    p.add_argument("--max-span", type=int, default=None, metavar="N",
+                   help="longest segment in samples (bounds the E-step's cost and memory)")
+    p.add_argument("--max-skip", type=int, default=None, metavar="N",
+                   help="most candidates one segment may skip (0: the over-segmentation only)")
     p.add_argument("--init", default=None, choices=("auto", "prior", "annealed", "over-segmentation", "rests"),
                    help="ProbS start (default: the task's, else auto = the best of the prior, annealed and "
                         "over-segmentation runs by the tempered evidence; rests for one fixed sequence of phases)")
@@ -127,6 +131,10 @@ def _check(args) -> None:
         raise ConfigError("--temperature must be >= 1")
     if args.tolerance is not None and args.tolerance < 0:
         raise ConfigError("--tolerance must be a non-negative number of samples")
+    if args.max_span is not None and args.max_span < 1:
+        raise ConfigError("--max-span must be a positive number of samples")
+    if args.max_skip is not None and args.max_skip < 0:
+        raise ConfigError("--max-skip must be a non-negative number of candidates")
 
 
 def run(args) -> dict:
@@ -136,9 +144,14 @@ def run(args) -> dict:
 
     _check(args)
     demos, candidates, ti, task = _inputs(args)
+    from ..budget import check, segmentation_bytes
+
+    check(segmentation_bytes(demos, candidates, args.max_span, args.max_skip),
+          f"segmenting with {sum(len(c) for c in candidates)} candidates", "use fewer candidates, --max-span or --max-skip")
     result, _ = segment(demos, candidates, method=args.method, translation_invariant=ti, seed=args.seed,
                         n_basis=args.n_basis, temperature=args.temperature, transition_prob=args.transition_prob,
-                        max_iter=args.max_iter, init=args.init or (task.init if task is not None else "auto"))
+                        max_iter=args.max_iter, init=args.init or (task.init if task is not None else "auto"),
+                        max_span=args.max_span, max_skip=args.max_skip)
     out = {
         "n_primitives": result.n_primitives,
         "demos": [{"segments": [[int(s), int(e), int(k)] for s, e, k in seg]} for seg in result.segmentations],
