@@ -146,6 +146,10 @@ def run(args) -> dict:
 
         ProposalSpace(weights)  # validates the operator names and weights
     task, conn = _setup(args)
+    from ..budget import check, induction_bytes
+
+    check(induction_bytes(task.sequences), f"inducing a grammar from sequences of up to {max(map(len, task.sequences))} symbols",
+          "split long sequences")
     task = dataclasses.replace(task, **{name: getattr(args, name) for name in ("eta_rules", "eta_productions",
                                                                               "eta_length")
                                         if getattr(args, name) is not None})
