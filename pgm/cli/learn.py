@@ -41,6 +41,9 @@ def learn_task(name: str, *, iterations=None, samples=None, trials=None, method=
     for opt, v in (("iterations", iterations), ("samples", samples), ("trials", trials)):
         if v is not None and v < 1:
             raise ConfigError(f"--{opt} must be positive, got {v}")
+    from pgm.budget import check
+
+    check((samples or 0) * 4096, f"learning with {samples} samples per iteration", "lower --samples")  # ~4 kB per path
     task = spec.load(seed=seed, **({"desired_length": desired_length} if name == "anbn" else {}))
     return learn(task, iterations=iterations, samples=samples, trials=trials, method=method, seed=seed)
 
