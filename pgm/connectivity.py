@@ -253,5 +253,7 @@ def plot_connectivity(pc: PrimitiveConnectivity, path, category: str | None = No
     ax.set_title("maximum velocity per DoF and assigned categories", fontsize=9)
     ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from .io import atomic_write_figure
+
+    atomic_write_figure(fig, path, dpi=110)  # temp + rename: never a truncated PNG
     plt.close(fig)
