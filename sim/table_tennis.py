@@ -149,11 +149,7 @@ def plot_cartesian(segments_by_label: dict[str, list[torch.Tensor]], path, demos
         ax.set_zlabel("z [m]", fontsize=7)
         ax.tick_params(labelsize=6)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    import os
+    from pgm.io import atomic_write_figure
 
-    os.replace(tmp, path)
+    atomic_write_figure(fig, path, dpi=110)  # no .tmp.png left behind, only regular files replaced
+    plt.close(fig)
