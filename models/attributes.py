@@ -66,7 +66,7 @@ _FREE_VARIANCE = 1e8
 __all__ = [
     "Semantics", "AttrNode", "AttributeGrammar", "depth_grammar", "anbncn_grammar", "builtin",
     "BUILTINS", "in_anbncn", "MovementGrammar", "Production", "movement_grammar", "reachable",
-    "JUMP_TOLERANCE",
+    "JUMP_TOLERANCE", "sample_builtin",
 ]
 
 
@@ -632,6 +632,7 @@ class MovementGrammar:
             if not ok:  # assert: traverse(a, A.targets[key][0])
                 log.append({"kind": "target", "primitive": a, "key": key, "point": points[0], "std": d})
                 return None
+            log.append({"kind": "reached", "primitive": a, "key": key})
             promp = _condition(promp, z, points[0], self.target_dofs)
             used[key] = {"point": points[0].tolist(), "phase": z, "std": d}
             targets = {**targets, key: points[1:]}
@@ -723,6 +724,9 @@ class MovementGrammar:
         for e in log:
             if e["kind"] == "target":
                 by_key.setdefault(e["key"], {"point": e["point"], "tries": {}})["tries"].setdefault(e["primitive"], e["std"])
+        reached = {e["key"] for e in log if e["kind"] == "reached"}
+        if set(by_key) - reached:  # name the targets no primitive reached at all
+            by_key = {k: v for k, v in by_key.items() if k not in reached}
         if by_key:
             parts = [f"target {k!r} = {_fmt(v['point'])} is not reachable by "
                      + ", ".join(f"{p} ({d:.1f} std)" for p, d in v["tries"].items()) for k, v in by_key.items()]
@@ -756,3 +760,18 @@ def movement_grammar(grammar: Grammar, library, keywords: Mapping | None = None,
     """
     return MovementGrammar(grammar, library, keywords, n_std=n_std, target_dofs=target_dofs,
                            n_samples=n_samples, max_depth=max_depth)
+
+
+def sample_builtin(name: str, n: int, seed: int = 0, attrs: Mapping | None = None) -> dict:
+    """``n`` samples of a built-in attribute grammar (:func:`builtin`) from a seed:
+    ``{"builtin", "attributes", "samples": [{"sentence", "tree", "log_probability"}], "seed"}``
+    with the exact restricted-PCFG log-probability of each tree; also ``"trees"`` (the
+    :class:`AttrNode` objects, not JSON)."""
+    ag, start = builtin(name)
+    start.update(attrs or {})
+    if isinstance(n, bool) or int(n) != n or n < 0:
+        raise ConfigError(f"-n must be a non-negative integer, got {n!r}")
+    trees = ag.sample(int(n), start, torch.Generator().manual_seed(int(seed)))
+    samples = [None if t is None else {"sentence": list(t.sentence()), "tree": str(t.to_tree()),
+                                       "log_probability": ag.log_prob(t)} for t in trees]
+    return {"builtin": name, "attributes": start, "samples": samples, "seed": int(seed), "trees": trees}

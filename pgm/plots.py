@@ -14,6 +14,9 @@ default).
 * :func:`plot_learning` — learning curves, mean ± 2 std over trials (Figures 5.2, 5.6, 5.9).
 * :func:`plot_promp_shapes` — ProMPs fitted to handwriting shapes: demonstrations, samples, a
   via-point and the mean ± 2 std band.
+* :func:`plot_attributed_tree` — an attributed parse tree with keywords and targets (Fig. 4.7).
+* :func:`plot_segmentation_comparison` — several methods' segmentations of the same demonstrations
+  as coloured bars, one panel per method (Fig. 3.9).
 """
 
 from __future__ import annotations
@@ -271,3 +274,87 @@ def plot_promp_shapes(fits: dict, path, dpi: int = 110, generator: torch.Generat
                 ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     save_figure(fig, path, dpi=dpi)
+
+
+def plot_attributed_tree(tree, path, *, notes: dict | None = None, title: str = "", dpi: int = 110) -> None:
+    """An attributed parse tree like thesis Fig. 4.7: nonterminals as squares, terminals as
+    circles, each chosen production in a dashed box with its probability beside the arrow
+    from its parent, ``notes[path]`` (text, e.g. a terminal's keywords and target values) under
+    the node at that path, and the produced sequence below a solid line.
+
+    ``tree`` is a node with ``symbol``, ``children``, ``prob`` and ``is_terminal`` (e.g. a
+    :class:`pgm.models.attributes.AttrNode`); it must provide ``nodes()`` yielding
+    ``(path, node)`` in pre-order.  Laid out without recursion."""
+    from matplotlib.patches import Rectangle
+
+    notes = notes or {}
+    items = list(tree.nodes())
+    depth = {p: len(p) for p, _ in items}
+    x: dict = {}
+    leaves = [p for p, n in items if n.is_terminal]
+    for i, p in enumerate(leaves):
+        x[p] = float(i)
+    for p, n in reversed(items):  # children come after their parent in pre-order
+        if not n.is_terminal:
+            x[p] = sum(x[p + (i,)] for i in range(len(n.children))) / len(n.children)
+    height = max(depth.values()) + 1
+    fig = _figure(figsize=(max(6.0, 1.7 * len(leaves)), 1.15 * (height + 2)))
+    ax = fig.add_subplot(1, 1, 1)
+    for p, n in items:
+        yy = -depth[p]
+        if not n.is_terminal:
+            xs = [x[p + (i,)] for i in range(len(n.children))]
+            ax.add_patch(Rectangle((min(xs) - 0.38, yy - 1.3), max(xs) - min(xs) + 0.76, 0.6, fill=False,
+                                   ls="--", lw=0.8, ec="0.45"))
+            ax.annotate("", xy=(sum(xs) / len(xs), yy - 0.7), xytext=(x[p], yy - 0.18),
+                        arrowprops=dict(arrowstyle="->", lw=0.9, color="0.3"))
+            ax.text(x[p] + 0.06, yy - 0.48, f"{n.prob:.2f}", fontsize=8, color="tab:blue")
+        marker = "o" if n.is_terminal else "s"
+        ax.plot([x[p]], [yy], marker, ms=34 if not n.is_terminal else 36, mfc="white",
+                mec="tab:green" if n.is_terminal else "black", mew=1.4)
+        ax.text(x[p], yy, n.symbol, ha="center", va="center", fontsize=7)
+        if p in notes:
+            ax.text(x[p], yy - 0.3, notes[p], ha="center", va="top", fontsize=7, color="tab:red")
+    base = -height - 0.6
+    ax.axhline(base + 0.35, color="black", lw=1.2)
+    by_path = dict(items)
+    for i, p in enumerate(leaves):
+        ax.text(float(i), base - 0.1, by_path[p].symbol, ha="center", va="center", fontsize=8,
+                bbox=dict(boxstyle="round", fc="0.93", ec="0.5"))
+    ax.set_xlim(-0.8, len(leaves) - 0.2)
+    ax.set_ylim(base - 0.6, 0.6)
+    ax.axis("off")
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=dpi)
+
+
+def plot_segmentation_comparison(segmentations: dict, path, *, n_samples=None, n_demos: int = 6,
+                                 title: str | None = None) -> None:
+    """Several methods' segmentations of the same demonstrations side by side (Fig. 3.9): one
+    panel per method (``segmentations``: name -> per demo ``[(start, stop, k), ...]``), one row
+    per demonstration (the first ``n_demos``), each segment a bar coloured by its primitive
+    (colours are per panel: the same colour within a panel is the same primitive)."""
+    names = list(segmentations)
+    fig = _figure(figsize=(3.2 * len(names), 0.45 * n_demos + 1.2))
+    axes = fig.subplots(1, len(names), squeeze=False)[0]
+    for ax, name in zip(axes, names):
+        segs = list(segmentations[name])[:n_demos]
+        K = 1 + max((int(k) for seg in segs for _, _, k in seg), default=0)
+        colours = _colours(K)
+        for row, seg in enumerate(segs):
+            for s, e, k in seg:
+                ax.barh(row, int(e) - int(s), left=int(s), height=0.8, color=colours(int(k) % colours.N),
+                        edgecolor="white", linewidth=0.4)
+        ax.set_yticks(range(len(segs)))
+        ax.set_yticklabels([f"demo {i}" for i in range(len(segs))], fontsize=7)
+        ax.invert_yaxis()
+        ax.set_xlabel("time step", fontsize=8)
+        ax.set_title(f"{name} (K={K})", fontsize=9)
+        if n_samples is not None:
+            ax.set_xlim(0, max(int(n) for n in list(n_samples)[:n_demos]))
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=90)

@@ -18,6 +18,7 @@ simulated Panda: where does the stone land?
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import torch
@@ -44,7 +45,7 @@ _COLUMNS = {"place_left": (0, 1), "place_right": (1, 2)}
 
 __all__ = ["placement_demos", "turn_library", "turn_grammar", "produce_turn", "place_stone",
            "stone_position", "field_position", "joint_target", "turn_samples", "TURN_KEYWORDS",
-           "PLACEMENT_TOLERANCE"]
+           "PLACEMENT_TOLERANCE", "produce_tictactoe", "produce_from_files", "save_production", "turn_notes"]
 
 
 def stone_position(supply: str, k: int = 0) -> torch.Tensor:
@@ -197,3 +198,111 @@ def place_stone(production, target_field_pos=None, board: str = ".........") -> 
             "stone_position": pos.tolist(), "collisions": res.collisions,
             "max_tracking_error": res.max_tracking_error}
 
+
+
+# --------------------------------------------------------------------------------------------
+# entry points of `pgm produce`
+# --------------------------------------------------------------------------------------------
+
+def turn_notes(production, cartesian: dict | None = None) -> dict:
+    """Notes for :func:`pgm.plots.plot_attributed_tree`: per terminal with keywords, its
+    targets as the board names them (``field = 4``, ``stone = near 0``; else the position)."""
+    notes = {}
+    for path, node in production.tree.nodes():
+        used = node.synthesized.get("used") if node.is_terminal else None
+        if not used:
+            continue
+        lines = []
+        for key in used:
+            pos = torch.tensor((cartesian or {}).get(key, [math.nan] * 3), dtype=DTYPE)
+            lines.append(f"{key} = {_board_name(key, pos)}")
+        notes[path] = "\n".join(lines)
+    return notes
+
+
+def _board_name(key: str, pos: torch.Tensor) -> str:
+    if key == "field":
+        d = (_scenes.field_positions() - pos).norm(dim=-1)
+        if float(d.min()) < 1e-3:
+            return str(int(d.argmin()))
+    if key == "stone":
+        for supply in SUPPLIES:
+            for k in range(4):
+                if float((stone_position(supply, k) - pos).norm()) < 1e-3:
+                    return f"{supply} {k}"
+    return "(" + ", ".join(f"{v:.2f}" for v in pos.tolist()) + ")"
+
+
+def save_production(path, production) -> None:
+    """Write a produced trajectory as a demonstrations ``.npz`` (:func:`pgm.io.save_demos`):
+    ``demo_000`` the trajectory, ``candidates_000`` the primitive boundaries,
+    ``sequence_json`` the primitive names."""
+    import json
+
+    from pgm.io import save_demos
+
+    save_demos(path, [production.trajectory], [production.boundaries],
+               sequence_json=json.dumps(list(production.sequence)))
+
+
+def _finish(prod, result: dict, *, out=None, plot=None, notes=None, title="") -> dict:
+    from pgm.models.attributes import JUMP_TOLERANCE
+    from pgm.plots import plot_attributed_tree
+
+    result.update(prod.to_dict())
+    result["jump_tolerance"] = JUMP_TOLERANCE
+    result["out"] = None
+    if out is not None and prod.producible:
+        save_production(out, prod)
+        result["out"] = str(out)
+    if plot is not None and prod.producible:
+        plot_attributed_tree(prod.tree, plot, notes=notes, title=title)
+    return result
+
+
+def produce_tictactoe(field=None, targets: dict | None = None, stone=None, *, seed: int = 0, execute: bool = False,
+                      out=None, plot=None) -> dict:
+    """``pgm produce --task tictactoe``: a turn for a field index or ``targets["field"]``
+    (x, y, z) and a supply (``stone``) or ``targets["stone"]``; with ``execute`` the turn runs
+    in pybullet and ``placed_field`` / ``placement_error_m`` report where the stone lies."""
+    from pgm.io import check_figure_path, check_output_path
+
+    targets = dict(targets or {})
+    unknown = sorted(set(targets) - {"field", "stone"})
+    if unknown:
+        raise ConfigError(f"unknown keyword {unknown[0]!r} for tictactoe (keywords: field, stone)")
+    if stone is not None and "stone" in targets:
+        raise ConfigError("give the stone either as --stone or as --target stone=x,y,z")
+    if out is not None:
+        check_output_path(out)
+    if plot is not None:
+        check_figure_path(plot)
+    prod, cart = produce_turn(field, stone or "near", field_pos=targets.get("field"), stone_pos=targets.get("stone"),
+                              seed=seed)
+    result = _finish(prod, {"task": "tictactoe", "targets": cart, "seed": int(seed)}, out=out, plot=plot,
+                     notes=turn_notes(prod, cart) if prod.producible else None,
+                     title="GR 4.1: " + ", ".join(f"{k} = {_board_name(k, torch.tensor(v, dtype=DTYPE))}"
+                                                  for k, v in cart.items()))
+    if execute:
+        placed = place_stone(prod, cart["field"]) if prod.producible else {}
+        for key in ("placed_field", "placement_error_m", "stone", "collisions"):
+            result["executed_stone" if key == "stone" else key] = placed.get(key)
+    return result
+
+
+def produce_from_files(grammar_path, library_path, keywords: dict, targets: dict, *, start=None, seed: int = 0,
+                       target_dofs=None, out=None, plot=None) -> dict:
+    """``pgm produce --grammar G.txt --library L.json --keywords NAME=KEY,... --target KEY=...``:
+    any grammar and named library with keywords per terminal; targets in the primitives' state
+    space (or ``target_dofs``); ``start`` the current state (default: none)."""
+    from pgm.io import check_figure_path, check_output_path, load_grammar, load_library
+    from pgm.models.attributes import movement_grammar
+
+    if out is not None:
+        check_output_path(out)
+    if plot is not None:
+        check_figure_path(plot)
+    mg = movement_grammar(load_grammar(grammar_path), load_library(library_path), keywords, target_dofs=target_dofs)
+    prod = mg.produce(targets, start=start, generator=torch.Generator().manual_seed(int(seed)))
+    return _finish(prod, {"grammar": str(grammar_path), "library": str(library_path), "seed": int(seed)},
+                   out=out, plot=plot)

@@ -32,6 +32,7 @@ COMMAND_MODULES = (
     "pgm.cli.induce",
     "pgm.cli.learn",
     "pgm.cli.sim",
+    "pgm.cli.produce",
     "pgm.cli.demo",
     "pgm.cli.sweep",
 )
