@@ -56,6 +56,8 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 
 def _as_tensor(x, name: str) -> torch.Tensor:
+    if isinstance(x, complex) or getattr(x, "is_complex", lambda: False)() or getattr(getattr(x, "dtype", None), "kind", "") == "c":
+        raise DataError(f"{name} is complex; ProMPs need real numbers")  # never cast silently
     try:
         t = torch.as_tensor(x, dtype=DTYPE)
     except (TypeError, ValueError, RuntimeError) as exc:
@@ -77,6 +79,8 @@ def _as_traj(x, name: str = "trajectory", n_dof: int | None = None) -> torch.Ten
     if t.ndim != 2:
         raise DataError(f"{name} must have shape (T, D), got {tuple(t.shape)}")
     _check_finite(t, name)
+    if t.numel() and float(t.abs().max()) > 1e150:  # squares would overflow float64 (log_prob was NaN)
+        raise DataError(f"{name} has values beyond 1e150 in magnitude")
     if t.shape[0] < 2:
         raise DataError(f"{name} has {t.shape[0]} sample(s); at least 2 are needed for a phase in [0, 1]")
     if n_dof is not None and t.shape[1] != n_dof:
@@ -571,6 +575,8 @@ class ProMP:
             obs = torch.diag(var.clamp_min(float(1e-12 * scale ** 2)))
         else:
             obs = _as_cov(obs_noise, d, "obs_noise")
+            if int(torch.linalg.cholesky_ex(obs)[1]) != 0:
+                raise DataError("obs_noise must be a positive-definite covariance")
         return cls.from_weights(W, bas, weights=weights, cov_reg=cov_reg, obs_cov=obs)
 
     # ---- basic properties --------------------------------------------------------------------
@@ -717,6 +723,8 @@ class ProMP:
             z = self._grid(x.shape[0])
         else:
             z = _phase(z)
+            if bool(((z < 0) | (z > 1)).any()):
+                raise DataError("phase z must lie in [0, 1]")
             x = _as_tensor(trajectory, "trajectory")
             if x.shape != z.shape + (self.n_dof,):
                 raise DataError(f"trajectory must have shape {tuple(z.shape) + (self.n_dof,)} for z of shape "
