@@ -69,7 +69,10 @@ class Production:
     def __post_init__(self):
         if not isinstance(self.rhs, tuple):
             object.__setattr__(self, "rhs", tuple(self.rhs))
-        object.__setattr__(self, "prob", float(self.prob))
+        try:
+            object.__setattr__(self, "prob", float(self.prob))
+        except (TypeError, ValueError):
+            raise GrammarError(f"production {self.lhs} -> {' '.join(map(str, self.rhs))}: probability {self.prob!r} is not a number") from None
 
     @property
     def key(self) -> tuple[str, tuple[str, ...]]:
