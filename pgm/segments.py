@@ -420,6 +420,8 @@ class SegmentGraph:
 
     def __init__(self, n_samples: int, candidates=(), max_span: int | None = None,
                  max_skip: int | None = None, transition_prob: float = 0.5):
+        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, torch.Tensor)) and int(n_samples) != n_samples:
+            raise DataError(f"n_samples must be an integer number of samples, got {n_samples!r}")  # 2.5 was read as 2
         T = int(n_samples)
         if T < 2:
             raise DataError(f"trajectory too short for segmentation: {T} samples, need at least 2")
