@@ -87,19 +87,95 @@ class IKResult:
     iterations: int
 
 
+#: intra-op threads for kinematics and the collision model.  Their work is many small,
+#: memory-bound tensor operations, which one thread runs fastest: extra threads cost more in
+#: hand-offs than they gain, and on a machine shared with other jobs they wait for cores (batched
+#: FK of 4,096 Panda configurations ran 4x slower with 2 threads than with 1 under load).  The
+#: setting is chosen here, not inherited from the caller.
+THREADS = 1
+
+
 @contextlib.contextmanager
-def _few_threads(batch: int):
-    """Run small batched kinematics on one thread: for a few dozen configurations the intra-op
-    thread pool costs more than it saves (a lot more on a loaded machine).  Restores the setting."""
+def _few_threads(batch: int = 0):
+    """Run kinematics with :data:`THREADS` intra-op threads (whatever the caller's setting;
+    restored afterwards).  ``batch`` is accepted for compatibility and ignored."""
     old = torch.get_num_threads()
-    if batch > 256 or old == 1:
+    if old == THREADS:
         yield
         return
-    torch.set_num_threads(1)
+    torch.set_num_threads(THREADS)
     try:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+class _FK:
+    """Forward kinematics of a chain as a few tensor operations per frame.
+
+    For frame ``f`` with parent ``p``: ``T_f = T_p · S_f · J_f(q)``, with ``S_f`` the frame's
+    constant offset (from the URDF) and ``J_f`` its joint's motion.  Rotations ``(B, 3, 3)`` and
+    translations ``(B, 3)`` are kept apart; the product of a batch of rotations with a constant
+    3x3 matrix is one ``(3B, 3) @ (3, 3)`` matrix product (batched 4x4 products are far slower on
+    a CPU, one tiny kernel per matrix), and a revolute joint about the unit axis ``a`` is
+    Rodrigues' formula ``M (cI + s[a]x + (1 - c) a aᵀ)`` with ``M = R_p S_f``: three constant
+    products and a weighted sum."""
+
+    def __init__(self, chain):
+        S = chain._static_offsets.to(DTYPE)
+        self.n_frames = S.shape[0]
+        self.names = [chain.idx_to_frame[i] for i in range(self.n_frames)]
+        self.index = {n: i for i, n in enumerate(self.names)}
+        parent = chain._direct_parent_idx.tolist()
+        kind = chain.joint_type_indices.tolist()
+        dof = chain._joint_indices_clamped.tolist()
+        axes = chain.axes.to(DTYPE)
+        order = [int(i) for lvl in chain._bfs_levels for i in lvl.tolist()]
+        self.steps = []
+        for f in order:
+            R0, t0 = S[f, :3, :3].contiguous(), S[f, :3, 3].contiguous()
+            k = ("fixed", "revolute", "prismatic")[kind[f]]
+            step = {"f": f, "parent": parent[f], "kind": k, "R0": R0, "t0": t0, "dof": dof[f]}
+            if k != "fixed":
+                a = axes[dof[f]]
+                a = a / a.norm()
+                K = torch.tensor([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]], dtype=DTYPE)
+                step.update(a=a, K=R0 @ K, A=R0 @ torch.outer(a, a), Ra=R0 @ a)
+            self.steps.append(step)
+
+    def __call__(self, q: torch.Tensor, base: torch.Tensor, frames) -> torch.Tensor:
+        """``(B, len(frames), 4, 4)`` world poses for ``q (B, n)`` and base pose ``(4, 4)``."""
+        B = q.shape[0]
+        want = set(frames)
+        R: dict[int, torch.Tensor] = {}
+        t: dict[int, torch.Tensor] = {}
+        Rb = base[:3, :3].to(DTYPE).expand(B, 3, 3)
+        tb = base[:3, 3].to(DTYPE).expand(B, 3)
+        for st in self.steps:
+            f, par = st["f"], st["parent"]
+            Rp, tp = (Rb, tb) if par < 0 else (R[par], t[par])
+            flat = Rp.reshape(B * 3, 3)
+            tf = tp + (flat @ st["t0"]).reshape(B, 3)
+            k = st["kind"]
+            if k == "revolute":
+                th = q[:, st["dof"]]
+                c = torch.cos(th)[:, None, None]
+                s = torch.sin(th)[:, None, None]
+                M = (flat @ st["R0"]).reshape(B, 3, 3)
+                MK = (flat @ st["K"]).reshape(B, 3, 3)
+                MA = (flat @ st["A"]).reshape(B, 3, 3)
+                Rf = c * M + s * MK + (1.0 - c) * MA
+            else:
+                Rf = (flat @ st["R0"]).reshape(B, 3, 3)
+                if k == "prismatic":
+                    tf = tf + q[:, st["dof"], None] * (flat @ st["Ra"]).reshape(B, 3)
+            R[f], t[f] = Rf, tf
+        out = torch.zeros(B, len(frames), 4, 4, dtype=DTYPE)
+        idx = [self.index[n] for n in frames]
+        out[:, :, :3, :3] = torch.stack([R[i] for i in idx], 1)
+        out[:, :, :3, 3] = torch.stack([t[i] for i in idx], 1)
+        out[:, :, 3, 3] = 1.0
+        return out
 
 
 def _build_chain(path: str):
@@ -147,6 +223,7 @@ class Robot:
     base: torch.Tensor = field(repr=False)
     _joints: tuple[_Joint, ...] = field(repr=False)
     _ancestors: dict = field(repr=False)  # link -> tuple of dof indices on its path from the root
+    _fk: object = field(repr=False, default=None)  # the chain's _FK (built by _make)
 
     # ------------------------------------------------------------------ basics
     @property
@@ -176,14 +253,15 @@ class Robot:
         ``links`` is a sequence of link names (default: all of :attr:`link_names`).  One batched
         forward pass of the whole tree.
         """
-        q = self._check_q(q)
         links = self.link_names if links is None else tuple(links)
-        batch = q.shape[:-1]
-        flat = q.reshape(-1, self.n_dof)
-        frames = self.chain.forward_kinematics(flat)
-        mats = torch.stack([frames[name].get_matrix() for name in links], dim=1)  # (N, L, 4, 4)
-        mats = self.base @ mats
-        return mats.reshape(*batch, len(links), 4, 4)
+        bad = [name for name in links if name not in self._fk.index]
+        if bad:
+            raise DataError(f"{self.name}: unknown link(s) {bad}; links are {list(self.link_names)}")
+        with _few_threads():
+            q = self._check_q(q)
+            batch = q.shape[:-1]
+            mats = self._fk(q.reshape(-1, self.n_dof), self.base, links)  # (N, L, 4, 4)
+            return mats.reshape(*batch, len(links), 4, 4)
 
     def fk(self, q, link: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Forward kinematics of one link (default the end effector).
@@ -351,7 +429,7 @@ def _make(name, urdf_rel, ee_link, arm_dofs, hand_dofs, rest):
         link_names=tuple(chain.get_link_names()), ee_link=ee_link,
         arm_dofs=tuple(arm_dofs), hand_dofs=tuple(hand_dofs),
         rest=torch.tensor(rest, dtype=DTYPE), base=torch.eye(4, dtype=DTYPE),
-        _joints=tuple(joints), _ancestors=ancestors,
+        _joints=tuple(joints), _ancestors=ancestors, _fk=_FK(chain),
     )
 
 
