@@ -401,6 +401,8 @@ class ProbS:
         self.gmeans_alpha = float(gmeans_alpha)
         self.max_primitives = max_primitives
         self.max_iter = int(max_iter)
+        if self.max_iter < 1 or self.max_iter != max_iter:
+            raise ConfigError(f"max_iter must be a positive integer, got {max_iter!r}")  # 0 gave NaN, no segments
         self.tol = float(tol)
         self.gmm_iter = int(gmm_iter)
         if temperature != "auto":
