@@ -39,7 +39,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from .errors import DataError, GrammarError, InfeasibleError
+from .errors import ConfigError, DataError, GrammarError, InfeasibleError
 from .grammar import Grammar
 from .semiring import LOG, NEG_INF, Hypergraph, _tarjan
 from .tree import Tree
@@ -645,7 +645,9 @@ class Forest:
         """The ``k`` most probable trees (fewer if the forest has fewer), most probable first
         (ties in an unspecified order); works with unit cycles too.  The core's k-best
         derivations (:meth:`pgm.semiring.Hypergraph.kbest`)."""
-        if k <= 0 or not self.recognized:
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ConfigError(f"kbest needs an integer k >= 0, got {k!r}")  # kbest(-1) returned []
+        if k == 0 or not self.recognized:
             return []
         best, _ = self._viterbi()
         out = []
