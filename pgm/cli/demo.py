@@ -66,6 +66,11 @@ def register(sub):
 
 
 def run(args) -> dict:
+    unknown = [o for o in args.only or () if not any(m.endswith(o) for _, m in STAGES)]
+    if unknown:
+        from ..errors import ConfigError
+
+        raise ConfigError(f"--only {unknown[0]!r} names no stage (stages: {', '.join(m.rsplit('.', 1)[-1] for _, m in STAGES)})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ctx = DemoContext(out=out, seed=args.seed, quick=args.quick)
