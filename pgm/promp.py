@@ -634,6 +634,8 @@ class ProMP:
 
     def sample_weights(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n weight vectors w ~ N(mean_w, cov_w): (n, D*B)."""
+        if isinstance(n, bool) or not hasattr(n, "__index__") or int(n) < 0:
+            raise DataError(f"n must be an integer >= 0, got {n!r}")  # n=-1 was a raw RuntimeError
         L = cholesky(self.cov_w, "cov_w")
         eps = torch.randn(int(n), L.shape[0], dtype=DTYPE, generator=generator)
         return self.mean_w + eps @ L.T
