@@ -166,6 +166,8 @@ def sample_segmentations(graph: SegmentGraph, log_factors: torch.Tensor, n: int,
     Returns:
         Bool tensor ``(n, |C|)``: which candidates are transitions in each sample.
     """
+    if isinstance(n, bool) or not hasattr(n, "__index__") or int(n) < 0:
+        raise DataError(f"n must be an integer >= 0, got {n!r}")  # n=-1 was a raw RuntimeError
     logf = _check_factors(graph, log_factors).detach()
     M = graph.n_boundaries - 1
     choice = _graph(graph).sample(logf, n, generator, root=M)
@@ -296,6 +298,8 @@ class SegmentedTrajectory(TorchDistribution):
         self.translation_invariant = _translation_mode(translation_invariant)
         self.offset_scale = offset_scale
         promps, weights = _library_parts(library)
+        if not all(hasattr(p, "n_dof") and hasattr(p, "basis") for p in promps):
+            raise ConfigError("library must be a pgm.promp.Library or a sequence of ProMPs")  # [1, 2]: AttributeError
         self._promps = promps
         self.n_dof = promps[0].n_dof
         self._log_weights = torch.log(weights)
