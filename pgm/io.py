@@ -39,7 +39,8 @@ from .errors import DataError, FileFormatError, GrammarError, OutputPathError
 
 __all__ = ["load_demos", "save_demos", "load_sequences", "save_sequences", "load_library", "save_library",
            "load_grammar", "save_grammar", "atomic_write_bytes", "atomic_write_text", "atomic_write_figure",
-           "check_output_path", "check_figure_path", "FIGURE_FORMATS"]
+           "check_output_path", "check_figure_path", "FIGURE_FORMATS",
+           "load_library_categories", "save_json", "load_json"]
 
 _DEMO = re.compile(r"^demo_(\d+)$")
 _CAND = re.compile(r"^candidates_(\d+)$")
@@ -114,8 +115,9 @@ def _open_temp(folder: Path, name: str):
             return os.open(folder, os.O_TMPFILE | os.O_WRONLY | os.O_CLOEXEC, 0o666), None
         except OSError:
             pass
+    _remove_stale_temps(folder, name)
     for _ in range(100):
-        tmp = folder / f".{name}.{secrets.token_hex(6)}.tmp"
+        tmp = folder / f".{name}.{os.getpid()}-{secrets.token_hex(6)}.tmp"
         try:
             return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
         except FileExistsError:
@@ -123,11 +125,37 @@ def _open_temp(folder: Path, name: str):
     raise OutputPathError(folder / name, "cannot create a temporary file next to it")  # pragma: no cover
 
 
+def _remove_stale_temps(folder: Path, name: str) -> None:
+    """Remove the hidden temporary files of earlier writes to ``name`` whose process is gone
+    (a write killed with SIGKILL cannot clean up after itself; the next write does)."""
+    pattern = re.compile(r"^\." + re.escape(name) + r"\.(\d+)-[0-9a-f]{12}\.tmp$")
+    try:
+        entries = [e for e in os.listdir(folder) if e.startswith("." + name + ".") and e.endswith(".tmp")]
+    except OSError:
+        return
+    for entry in entries:
+        m = pattern.match(entry)
+        if not m:
+            continue
+        pid = int(m.group(1))
+        try:
+            os.kill(pid, 0)
+            continue  # still running (or not ours to judge): leave it
+        except ProcessLookupError:
+            pass
+        except (PermissionError, OverflowError):
+            continue
+        try:
+            os.unlink(folder / entry)
+        except OSError:
+            pass
+
+
 def _link_temp(fd: int, folder: Path, name: str):
     """Give an O_TMPFILE inode a hidden name in ``folder`` (through /proc/self/fd); None if
     this system cannot (then named temporary files are used from now on)."""
     for _ in range(100):
-        tmp = folder / f".{name}.{secrets.token_hex(6)}.tmp"
+        tmp = folder / f".{name}.{os.getpid()}-{secrets.token_hex(6)}.tmp"
         try:
             os.link(f"/proc/self/fd/{fd}", tmp, follow_symlinks=True)
             return tmp
@@ -482,8 +510,10 @@ def _sibling(path: Path) -> Path:
     return path.with_suffix(".npz") if path.suffix else path.with_name(path.name + ".npz")
 
 
-def save_library(path, library) -> None:
-    """Write a :class:`pgm.promp.Library` as JSON (``path``) plus a sibling ``.npz`` of arrays."""
+def save_library(path, library, categories=None) -> None:
+    """Write a :class:`pgm.promp.Library` as JSON (``path``) plus a sibling ``.npz`` of arrays.
+    ``categories`` (optional ``{name: [DoF, ...]}``, the primitive categories' DoF sets of §4.3)
+    is stored in the JSON and read by :func:`load_library_categories`."""
     from .promp import Library
 
     if not isinstance(library, Library):
@@ -508,6 +538,8 @@ def save_library(path, library) -> None:
         "arrays_sha256": hashlib.sha256(data).hexdigest(),
         "promps": entries,
     }
+    if categories is not None:
+        meta["categories"] = _check_categories(path, categories, library.n_dof)
     atomic_write_bytes(npz_path, data)
     atomic_write_text(path, json.dumps(meta, indent=2) + "\n")
 
@@ -599,3 +631,49 @@ def load_grammar(path):
         raise
     except DataError as exc:  # pragma: no cover - defensive
         raise FileFormatError(path, str(exc)) from None
+
+
+# --------------------------------------------------------------------------------------------
+# pipeline files: library categories, JSON documents (policies)
+# --------------------------------------------------------------------------------------------
+
+def _check_categories(path, categories, n_dof: int) -> dict:
+    if not isinstance(categories, dict) or not categories:
+        raise FileFormatError(path, "categories must be a non-empty object {name: [DoF, ...]}")
+    out = {}
+    for name, dofs in categories.items():
+        if not isinstance(name, str) or not isinstance(dofs, (list, tuple)) or not dofs:
+            raise FileFormatError(path, f"category {name!r} needs a non-empty list of DoF indices")
+        for d in dofs:
+            if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d < n_dof:
+                raise FileFormatError(path, f"category {name!r}: DoF {d!r} is not an index below {n_dof}")
+        out[name] = [int(d) for d in dofs]
+    return out
+
+
+def load_library_categories(path):
+    """The ``categories`` stored with a library by :func:`save_library` (``{name: [DoF, ...]}``),
+    or ``None`` when it was saved without them."""
+    path = Path(path)
+    meta = load_json(path, "library")
+    if not isinstance(meta, dict) or meta.get("categories") is None:
+        return None
+    return _check_categories(path, meta["categories"], int(meta.get("n_dof") or 0))
+
+
+def save_json(path, obj) -> None:
+    """Write a JSON document atomically (strict JSON: NaN and infinity refused)."""
+    try:
+        text = json.dumps(obj, indent=1, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"cannot write {path} as JSON: {exc}") from None
+    atomic_write_text(path, text + "\n")
+
+
+def load_json(path, what: str = "JSON"):
+    """Read a JSON document; a missing file or bad JSON is a FileFormatError naming it."""
+    text = _read_text(path)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(path, f"bad {what} file: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
