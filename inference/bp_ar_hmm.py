@@ -29,7 +29,8 @@ Sampler (blocked Gibbs, one sweep):
 
 The sample with the highest joint ``log p(y, z | F, η, θ)`` after burn-in is returned; its
 segmentation is where the state changes (the first ``r`` samples, which the autoregression
-conditions on, take the first modelled state).  The behaviours are started from the MNIW
+conditions on, take the first modelled state; a last run of a single sample joins the run
+before it, so that every boundary is an interior candidate ``0 < c < T-1``).  The behaviours are started from the MNIW
 posteriors of ``K`` random windows of the data (a data-driven start; every behaviour on in every
 demonstration).
 
@@ -403,6 +404,9 @@ class BPARHMM:
         feature_moves: random-scan feature updates per demonstration and sweep (default 1).
         window: length of the data windows that start the behaviours (default ``max(4 p, 20)``).
         prior, prior_strength: the MNIW prior (default :func:`default_prior` with that strength).
+        velocity: model the first differences instead of the positions (the thesis' setting for
+            letters, where a primitive recurs at different places); the first sample takes the
+            state of the first difference.
         n_basis: basis functions of the ProMP library fitted to the result's segments (``None``:
             none is fitted).
         seed: the sampler's seed.
@@ -411,7 +415,8 @@ class BPARHMM:
     def __init__(self, *, max_behaviours: int = 10, ar_order: int = 1, alpha: float = 1.0, gamma: float = 1.0,
                  kappa: float = 25.0, n_sweeps: int = 100, burn_in: int | None = None, feature_moves: int = 1,
                  window: int | None = None, prior: MNIWPrior | None = None, prior_strength: float = 0.01,
-                 n_basis: int | None = 15, translation_invariant: bool = False, seed: int = 0):
+                 n_basis: int | None = 15, translation_invariant: bool = False, velocity: bool = False,
+                 seed: int = 0):
         if int(max_behaviours) < 1:
             raise ConfigError("max_behaviours must be at least 1")
         if int(ar_order) < 1:
@@ -436,6 +441,7 @@ class BPARHMM:
         self.prior_strength = float(prior_strength)
         self.n_basis = n_basis
         self.translation_invariant = bool(translation_invariant)
+        self.velocity = bool(velocity)
         self.seed = int(seed)
 
     # ---- pieces -------------------------------------------------------------------------------
@@ -488,11 +494,12 @@ class BPARHMM:
     def fit(self, demos, graphs=None) -> BPARHMMResult:
         """Sample the model's posterior for ``demos`` (list of ``(T_i, D)``); ``graphs`` is
         accepted for a uniform interface and not used (the BP-AR-HMM has no candidates)."""
-        demos = _check_demos(demos, self.order)
+        demos = _check_demos(demos, self.order + int(self.velocity))
+        series = [torch.diff(x, dim=0) for x in demos] if self.velocity else demos
         gen = torch.Generator().manual_seed(self.seed)
         N, D, K, r = len(demos), demos[0].shape[1], self.K, self.order
-        prior = self.prior or default_prior(demos, r, self.prior_strength)
-        regs = [_regressors(y, r) for y in demos]
+        prior = self.prior or default_prior(series, r, self.prior_strength)
+        regs = [_regressors(y, r) for y in series]
         lengths = torch.tensor([x.shape[0] for x, _ in regs])
         n = int(lengths.max())
         p = regs[0][0].shape[1]
@@ -581,7 +588,7 @@ class BPARHMM:
 
     def _result(self, demos, best, lengths, history) -> BPARHMMResult:
         _, z, beh, feats, log_lik, log_trans = best
-        r = self.order
+        r = self.order + int(self.velocity)  # samples before the first modelled state
         order = []
         for i in range(len(demos)):
             for k in z[i, :int(lengths[i])].tolist():
@@ -593,6 +600,10 @@ class BPARHMM:
         for i in range(len(demos)):
             zi = remap[z[i, :int(lengths[i])]]
             zi = torch.cat([zi[:1].expand(r), zi])
+            if zi.shape[0] > 2 and zi[-1] != zi[-2]:
+                # a last run of one sample would put a boundary at T-1, which no segment graph
+                # (candidates 0 < c < T-1) can hold: it joins the run before it
+                zi = torch.cat([zi[:-1], zi[-2:-1]])
             states.append(zi)
             segs.append(runs_of(zi))
         idx = torch.tensor(order)
@@ -624,7 +635,7 @@ def _check_demos(demos, order: int):
         elif x.shape[1] != D:
             raise DataError(f"demonstration {i} has {x.shape[1]} DoFs, expected {D}")
         if x.shape[0] < order + 2:
-            raise DataError(f"demonstration {i} has {x.shape[0]} samples; an AR({order}) model needs at least {order + 2}")
+            raise DataError(f"demonstration {i} has {x.shape[0]} samples; the autoregression needs at least {order + 2}")
         out.append(x)
     return out
 

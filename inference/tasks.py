@@ -39,21 +39,35 @@ LEARN_METHODS = ("npg", "reinforce")
 # segmentation
 # ---------------------------------------------------------------------------------------------
 def segment(demos, candidates, *, method="probs", translation_invariant=False, seed=0, n_basis=None,
-            temperature=None, transition_prob=0.2, max_iter=30, init="auto", max_span=None, max_skip=None):
-    """Run ProbS (``method="probs"``) or a baseline (``"em-gmm"``, ``"svi"``) on demonstrations
-    (``(T_i, D)`` tensors) with their candidate transition points; returns ``(result, graphs)``:
+            temperature=None, transition_prob=0.2, max_iter=30, init="auto", max_span=None, max_skip=None,
+            svi_steps=None, sweeps=None):
+    """Run ProbS (``method="probs"``) or a baseline (``"em-gmm"``, ``"svi"``, ``"bp-ar-hmm"``) on
+    demonstrations (``(T_i, D)`` tensors) with their candidate transition points; returns ``(result, graphs)``:
     the :class:`~pgm.inference.probs.ProbS` result and the :class:`pgm.SegmentGraph` per demo
     (``transition_prob`` is eq. 3.8's p_c; ``max_span`` samples / ``max_skip`` candidates bound
     the segments, see :class:`pgm.SegmentGraph`).  ``n_basis`` and ``temperature`` default to
-    ProbS's.  The global torch generator is seeded with ``seed`` inside the fit and restored
-    after it."""
+    ProbS's.  ``svi_steps``: Adam steps per SVI phase (:mod:`pgm.inference.probs_svi`).
+    ``"bp-ar-hmm"`` (:mod:`pgm.inference.bp_ar_hmm`, result a ``BPARHMMResult``) uses no
+    candidates and no ``init``; ``sweeps`` Gibbs sweeps (default 100); it models the velocities
+    with AR order 2 when ``translation_invariant``, else the positions with order 1 (the
+    settings thesis §3.4 found best).  The global torch generator is seeded with ``seed`` inside
+    the fit and restored after it."""
     from pgm.segments import SegmentGraph
 
     from .probs import ProbS
 
     graphs = [SegmentGraph(x.shape[0], c, transition_prob=transition_prob, max_span=max_span, max_skip=max_skip)
               for x, c in zip(demos, candidates)]
+    if method == "bp-ar-hmm":
+        from .bp_ar_hmm import BPARHMM
+
+        bp = BPARHMM(n_sweeps=100 if sweeps is None else int(sweeps), n_basis=n_basis or 15, seed=seed,
+                     translation_invariant=translation_invariant, velocity=bool(translation_invariant),
+                     ar_order=2 if translation_invariant else 1)
+        return bp.fit(demos), graphs
     kw = {}
+    if svi_steps is not None:
+        kw["svi_steps"] = svi_steps
     if n_basis is not None:
         kw["n_basis"] = n_basis
     if temperature is not None:

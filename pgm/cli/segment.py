@@ -1,7 +1,7 @@
 """``pgm segment``: segment demonstrations into a primitive library (ProbS, thesis ch. 3).
 
     pgm segment (--data F.npz | --task NAME) [--translation-invariant] [--heuristic H]
-                [--method probs|em-gmm|svi] --seed S --json [--plot P.png]
+                [--method probs|em-gmm|svi|bp-ar-hmm] --seed S --json [--plot P.png]
 
 ``--data`` reads ``demo_000, ...`` (T×D) and optional ``candidates_000, ...``; without candidates
 the heuristic finds them (``--heuristic NAME[:key=value,...]``, e.g.
@@ -39,7 +39,10 @@ def register(sub):
     p.add_argument("--heuristic", metavar="H", default=None,
                    help=f"candidate heuristic NAME[:key=value,...] when no candidates are given "
                         f"(default {DEFAULT_HEURISTIC}); with --task it replaces the task's candidates")
-    p.add_argument("--method", default="probs", choices=("probs", "em-gmm", "svi"), help="inference algorithm")
+    p.add_argument("--method", default="probs", choices=("probs", "em-gmm", "svi", "bp-ar-hmm"),
+                   help="inference algorithm (bp-ar-hmm: the beta-process AR-HMM comparator, no candidates)")
+    p.add_argument("--svi-steps", type=int, default=None, metavar="N", help="svi: Adam steps per phase (default 150)")
+    p.add_argument("--sweeps", type=int, default=None, metavar="N", help="bp-ar-hmm: Gibbs sweeps (default 100)")
     p.add_argument("--n-basis", type=int, default=None, metavar="B", help="basis functions per segment (default 15)")
     p.add_argument("--temperature", type=float, default=None, metavar="K",
                    help="E-step likelihood temperature (default: derived from the data, see inference.probs)")
@@ -125,6 +128,9 @@ def _check(args) -> None:
 
     if args.max_iter < 1:
         raise ConfigError("--max-iter must be at least 1")
+    for flag, v in (("--svi-steps", args.svi_steps), ("--sweeps", args.sweeps)):
+        if v is not None and v < 1:
+            raise ConfigError(f"{flag} must be at least 1")
     if not 0.0 < args.transition_prob < 1.0:
         raise ConfigError("--transition-prob must lie strictly between 0 and 1")
     if args.temperature is not None and not args.temperature >= 1.0:
@@ -151,7 +157,7 @@ def run(args) -> dict:
     result, _ = segment(demos, candidates, method=args.method, translation_invariant=ti, seed=args.seed,
                         n_basis=args.n_basis, temperature=args.temperature, transition_prob=args.transition_prob,
                         max_iter=args.max_iter, init=args.init or (task.init if task is not None else "auto"),
-                        max_span=args.max_span, max_skip=args.max_skip)
+                        max_span=args.max_span, max_skip=args.max_skip, svi_steps=args.svi_steps, sweeps=args.sweeps)
     out = {
         "n_primitives": result.n_primitives,
         "demos": [{"segments": [[int(s), int(e), int(k)] for s, e, k in seg]} for seg in result.segmentations],
