@@ -35,7 +35,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from .errors import DataError, FileFormatError, GrammarError, OutputPathError
+from .errors import DataError, FileFormatError, GrammarError, OutputPathError, PgmError
 
 __all__ = ["load_demos", "save_demos", "load_sequences", "save_sequences", "load_library", "save_library",
            "load_grammar", "save_grammar", "atomic_write_bytes", "atomic_write_text", "atomic_write_figure",
@@ -504,10 +504,23 @@ def save_sequences(path, sequences: Iterable[Sequence[str]], header: str | None 
 # libraries
 # --------------------------------------------------------------------------------------------
 
-def _sibling(path: Path) -> Path:
+def _sibling(path: Path, digest: str) -> Path:
+    """The arrays file of library ``path``: ``STEM.<first 12 hex digits of its SHA-256>.npz``, so a
+    new save never overwrites the arrays the old JSON names (a kill between the two writes
+    leaves the old pair intact)."""
     if path.suffix == ".npz":
         raise DataError(f"{path}: a library is saved as JSON; choose a name ending in .json")
-    return path.with_suffix(".npz") if path.suffix else path.with_name(path.name + ".npz")
+    stem = path.stem if path.suffix else path.name
+    return path.with_name(f"{stem}.{digest[:12]}.npz")
+
+
+def _previous_arrays(path: Path):
+    """The arrays file named by the library JSON now at ``path`` (None if none or unreadable)."""
+    try:
+        name = json.loads(_read_limited(path)).get("arrays")
+    except (PgmError, OSError, ValueError, AttributeError, UnicodeDecodeError):
+        return None
+    return path.with_name(name) if isinstance(name, str) and name and Path(name).name == name else None
 
 
 def save_library(path, library, categories=None) -> None:
@@ -519,7 +532,7 @@ def save_library(path, library, categories=None) -> None:
     if not isinstance(library, Library):
         raise DataError("save_library needs a pgm.promp.Library")
     path = Path(path)
-    npz_path = _sibling(path)
+    _sibling(path, "")  # refuses an .npz name before any work
     arrays = {"weights": library.weights.numpy()}
     entries = []
     for k, p in enumerate(library.promps):
@@ -528,6 +541,8 @@ def save_library(path, library, categories=None) -> None:
         arrays[f"obs_cov_{k:03d}"] = p.obs_cov.numpy()
         entries.append({"basis": p.basis.to_dict(), "n_dof": p.n_dof})
     data = _npz_bytes(arrays)
+    digest = hashlib.sha256(data).hexdigest()
+    npz_path = _sibling(path, digest)
     meta = {
         "format": LIBRARY_FORMAT,
         "version": LIBRARY_VERSION,
@@ -535,13 +550,19 @@ def save_library(path, library, categories=None) -> None:
         "n_dof": library.n_dof,
         "names": list(library.names) if library.names is not None else None,
         "arrays": npz_path.name,
-        "arrays_sha256": hashlib.sha256(data).hexdigest(),
+        "arrays_sha256": digest,
         "promps": entries,
     }
     if categories is not None:
         meta["categories"] = _check_categories(path, categories, library.n_dof)
-    atomic_write_bytes(npz_path, data)
+    old = _previous_arrays(path) if path.is_file() else None
+    atomic_write_bytes(npz_path, data)  # first the arrays under a new name, then the JSON naming them
     atomic_write_text(path, json.dumps(meta, indent=2) + "\n")
+    if old is not None and old != npz_path and re.fullmatch(re.escape(npz_path.name[:-17]) + r"\.[0-9a-f]{12}\.npz", old.name):
+        try:
+            old.unlink()  # the previous save's arrays, no longer named by any JSON of this library
+        except OSError:
+            pass
 
 
 def load_library(path):

@@ -140,7 +140,7 @@ def test_library_round_trip_is_exact(tmp_path):
     lib = _library()
     p = tmp_path / "lib.json"
     save_library(p, lib)
-    assert (tmp_path / "lib.npz").exists()
+    assert [f.name for f in tmp_path.glob("*.npz")] == [json.loads(p.read_text())["arrays"]]
     back = load_library(p)
     assert back.names == lib.names and torch.equal(back.weights, lib.weights)
     for a, b in zip(lib, back):
@@ -149,7 +149,7 @@ def test_library_round_trip_is_exact(tmp_path):
     x = _demos()[0]
     assert torch.equal(lib[1].log_prob(x), back[1].log_prob(x))
     meta = json.loads(p.read_text())
-    assert meta["format"] == "pgm-library" and meta["arrays"] == "lib.npz"
+    assert meta["format"] == "pgm-library" and meta["arrays"] == f"lib.{meta['arrays_sha256'][:12]}.npz"
 
 
 def test_malformed_library_files(tmp_path):
@@ -170,9 +170,11 @@ def test_malformed_library_files(tmp_path):
         load_library(p)
     # arrays file replaced by one that does not match
     p.write_text(good)
-    arrays = dict(np.load(tmp_path / "lib.npz"))
+    npz = tmp_path / json.loads(good)["arrays"]
+    arrays = dict(np.load(npz))
     del arrays["cov_w_001"]
-    np.savez(tmp_path / "lib.npz", **arrays)
+    with open(npz, "wb") as f:
+        np.savez(f, **arrays)
     with pytest.raises(FileFormatError, match="SHA-256"):
         load_library(p)
     meta = json.loads(good)
@@ -180,7 +182,7 @@ def test_malformed_library_files(tmp_path):
     p.write_text(json.dumps(meta))
     with pytest.raises(FileFormatError, match="cov_w_001"):
         load_library(p)
-    os.remove(tmp_path / "lib.npz")
+    os.remove(npz)
     with pytest.raises(FileFormatError, match="missing"):
         load_library(p)
 
