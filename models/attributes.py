@@ -118,8 +118,9 @@ class AttrNode:
 
     ``symbol``; ``production`` (index into ``grammar.productions``; ``None`` for a terminal);
     ``inherited`` and ``synthesized`` attribute sets; ``children`` (``AttrNode``s); ``prob`` the
-    probability the sampler gave the chosen production at its last draw (1 for terminals);
-    ``attempts`` how many alternatives were tried (the last one succeeded).
+    probability the sampler gave the chosen production at its last draw, among the alternatives
+    still allowed (1 for terminals); ``attempts`` how many alternatives were tried (the last one
+    succeeded); ``grammar_prob`` the production's probability in the grammar.
     """
 
     symbol: str
@@ -129,6 +130,7 @@ class AttrNode:
     children: tuple = ()
     prob: float = 1.0
     attempts: int = 1
+    grammar_prob: float = 1.0
 
     @property
     def is_terminal(self) -> bool:
@@ -287,7 +289,7 @@ class AttributeGrammar:
                 out = cur if sem.finish is None else sem.finish(cur)
                 if out is None or (not path and self.accept is not None and not self.accept(out)):
                     continue
-                yield AttrNode(symbol, i_prod, attrs, out, children, prob, attempt), used
+                yield AttrNode(symbol, i_prod, attrs, out, children, prob, attempt, probs[k]), used
 
     def _gen_rhs(self, sem, rhs, i, cur, children, used, path, choose, budget):
         if i == len(rhs):

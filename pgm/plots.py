@@ -279,7 +279,8 @@ def plot_promp_shapes(fits: dict, path, dpi: int = 110, generator: torch.Generat
 def plot_attributed_tree(tree, path, *, notes: dict | None = None, title: str = "", dpi: int = 110) -> None:
     """An attributed parse tree like thesis Fig. 4.7: nonterminals as squares, terminals as
     circles, each chosen production in a dashed box with its probability beside the arrow
-    from its parent, ``notes[path]`` (text, e.g. a terminal's keywords and target values) under
+    from its parent (the grammar's, and in brackets the one among the alternatives the asserts
+    left, where they differ), ``notes[path]`` (text, e.g. a terminal's keywords and target values) under
     the node at that path, and the produced sequence below a solid line.
 
     ``tree`` is a node with ``symbol``, ``children``, ``prob`` and ``is_terminal`` (e.g. a
@@ -308,7 +309,10 @@ def plot_attributed_tree(tree, path, *, notes: dict | None = None, title: str = 
                                    ls="--", lw=0.8, ec="0.45"))
             ax.annotate("", xy=(sum(xs) / len(xs), yy - 0.7), xytext=(x[p], yy - 0.18),
                         arrowprops=dict(arrowstyle="->", lw=0.9, color="0.3"))
-            ax.text(x[p] + 0.06, yy - 0.48, f"{n.prob:.2f}", fontsize=8, color="tab:blue")
+            label = f"{getattr(n, 'grammar_prob', n.prob):.2f}"
+            if abs(getattr(n, "grammar_prob", n.prob) - n.prob) > 1e-9:
+                label += f" ({n.prob:.2f} given the asserts)"
+            ax.text(x[p] + 0.06, yy - 0.48, label, fontsize=8, color="tab:blue")
         marker = "o" if n.is_terminal else "s"
         ax.plot([x[p]], [yy], marker, ms=34 if not n.is_terminal else 36, mfc="white",
                 mec="tab:green" if n.is_terminal else "black", mew=1.4)

@@ -122,13 +122,17 @@ def turn_samples(dt: float = _demos.DT) -> dict[str, int]:
     return {name: int(round(_demos.DURATION[kind] / dt)) + 1 for name, kind in kinds.items()}
 
 
-def turn_grammar(library: Library | None = None, grammar: Grammar | None = None, seed: int = 0):
-    """GR 4.1: the turn grammar (default GR 4.7) enhanced with the §4.6 scheme."""
+def turn_grammar(library: Library | None = None, grammar: Grammar | None = None, seed: int = 0,
+                 keywords: dict | None = None):
+    """GR 4.1: the turn grammar (default GR 4.7; e.g. an induced one) and library (default
+    :func:`turn_library`) enhanced with the §4.6 scheme; ``keywords`` default
+    :data:`TURN_KEYWORDS` (pass others for a library whose primitives have other names)."""
     from pgm.models.attributes import movement_grammar
 
     grammar = Grammar.from_text(_demos.TICTACTOE_GRAMMAR) if grammar is None else grammar
     library = turn_library(seed) if library is None else library
-    return movement_grammar(grammar, library, TURN_KEYWORDS, target_dofs=ARM_DOFS, n_samples=turn_samples())
+    keywords = TURN_KEYWORDS if keywords is None else keywords
+    return movement_grammar(grammar, library, keywords, target_dofs=ARM_DOFS, n_samples=turn_samples())
 
 
 def home_configuration() -> torch.Tensor:

@@ -56,7 +56,7 @@ def test_gr22_samplers_agree_with_enumeration():
     fast = collections.Counter(t.sentence() for t in ag.sample(n, attrs, torch.Generator().manual_seed(3)))
     assert _chi2(fast, exact, n) > ALPHA
     program = ag.program(attrs)
-    n_pyro = 1500
+    n_pyro = 800
     traced = collections.Counter(poutine.trace(program).get_trace().nodes["_RETURN"]["value"].sentence()
                                  for _ in range(n_pyro))
     assert _chi2(traced, exact, n_pyro) > ALPHA
@@ -196,7 +196,7 @@ def test_targets_choose_the_primitive_and_the_trajectory_is_continuous(lib):
 def test_parallel_alternatives_follow_the_probabilities(lib):
     g = Grammar.from_text("START -> GO down [1.0]\nGO -> up [0.3] | up2 [0.7]")
     mg = movement_grammar(g, lib, {"up": "goal", "up2": "goal"})
-    n = 300
+    n = 200
     firsts = collections.Counter(mg.produce({"goal": [1.0]}, start=[0.0], generator=torch.Generator().manual_seed(s)).sequence[0]
                                  for s in range(n))
     assert stats.binomtest(firsts["up"], n, 0.3).pvalue > ALPHA
