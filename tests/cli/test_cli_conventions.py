@@ -80,3 +80,17 @@ def test_a_word_outside_the_vocabulary_is_one_line_and_exit_2(case, word, capsys
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and option in err
     assert "invalid choice" in err or "unknown" in err  # argparse's words or the task registry's
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 6), method=st.sampled_from(["compiled", "pyro"]))
+def test_the_same_seed_gives_the_same_first_samples_whatever_n(seed, n, method, tmp_path_factory, capsys):
+    import json
+
+    path = tmp_path_factory.mktemp("g") / "g.txt"
+    path.write_text("S -> a S [0.45] | b S [0.15] | c [0.4]\n")
+    runs = []
+    for k in (1, n):
+        assert main(["sample", str(path), "-n", str(k), "--seed", str(seed), "--method", method, "--json"]) == 0
+        runs.append(json.loads(capsys.readouterr().out)["samples"])
+    assert runs[1][:1] == runs[0]

@@ -175,3 +175,12 @@ def test_ray_sweep_with_two_workers_equals_the_commands_run_one_by_one(tmp_path,
         assert not run.failed and run.ran == len(run.records)
         for rec in run.records:
             assert rec["result"] == _one_by_one(rec["argv"])
+
+
+@pytest.mark.parametrize("name,cells", [("tictactoe", 25), ("induction", 200), ("segmentation", 20)])
+def test_the_thesis_protocols_are_valid_sweeps(name, cells):
+    from pathlib import Path
+
+    sw = Sweep.from_toml(Path(__file__).resolve().parents[2] / "sweeps" / f"{name}.toml")
+    assert len(sw.cells()) == cells
+    sw.check()  # every cell's argv parses with the command's own parser
