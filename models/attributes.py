@@ -303,7 +303,11 @@ class AttributeGrammar:
                 yield from self._gen_rhs(sem, rhs, i + 1, nxt, children + (node,), used + n, path, choose, budget)
 
     def _first_success(self, symbol, attrs, choose):
-        found = next(self._gen(symbol, attrs, (), choose, None), None)
+        try:
+            found = next(self._gen(symbol, attrs, (), choose, None), None)
+        except RecursionError:  # long right-hand sides nest deeper than max_depth suggests
+            raise RecursionLimitError("attribute evaluation exceeded Python's recursion limit (the "
+                                      "grammar may recurse forever); lower max_depth") from None
         return None if found is None else found[0]
 
     def program(self, attrs: Mapping | None = None) -> Callable[[], AttrNode | None]:

@@ -145,6 +145,11 @@ def test_unproducible_start_gives_none_and_the_depth_guard_raises():
                             {"A -> a": Semantics(condition=lambda a: False)}, max_depth=30)
     with pytest.raises(RecursionLimitError):
         loop.sample(1, {})
+    # long right-hand sides nest deeper than the node depth: still a RecursionLimitError
+    wide = AttributeGrammar(Grammar.from_text("START -> A [1.0]\nA -> a [0.5] | " + "a " * 12 + "A [0.5]"),
+                            {"A -> a": Semantics(condition=lambda a: False)}, max_depth=140)
+    with pytest.raises(RecursionLimitError):
+        wide.sample(1, {})
     with pytest.raises(ConfigError, match="not a production"):
         AttributeGrammar(g, {"X -> c": Semantics()})
 
