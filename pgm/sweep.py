@@ -432,11 +432,14 @@ def _fmt(x) -> str:
 
 def summary_markdown(sweep: Sweep, rows) -> str:
     """The summary as a Markdown table: one row per cell, ``mean ± std (n)`` per metric."""
+    def esc(text) -> str:
+        return str(text).replace("|", "\\|")
+
     names = list(rows[0]["metrics"]) if rows else []
     head = [*sweep.group_by, *names]
-    lines = ["| " + " | ".join(head or ["(all)"]) + " |", "|" + "---|" * max(len(head), 1)]
+    lines = ["| " + " | ".join(map(esc, head or ["(all)"])) + " |", "|" + "---|" * max(len(head), 1)]
     for row in rows:
-        cells = [str(row[g]) for g in sweep.group_by]
+        cells = [esc(row[g]) for g in sweep.group_by]
         for name in names:
             s = row["metrics"][name]
             cells.append(f"{_fmt(s['mean'])} ± {_fmt(s['std'])} (n={s['n']})")

@@ -184,3 +184,12 @@ def test_the_thesis_protocols_are_valid_sweeps(name, cells):
     sw = Sweep.from_toml(Path(__file__).resolve().parents[2] / "sweeps" / f"{name}.toml")
     assert len(sw.cells()) == cells
     sw.check()  # every cell's argv parses with the command's own parser
+
+
+def test_summary_table_escapes_pipes_in_names():
+    sw = Sweep.from_dict({"command": "sample", "positional": ["g.txt"], "grid": {"seed": [0], "method": ["a|b"]},
+                          "metrics": {"E|T|": "x"}})
+    rows = summarize(sw, [{"key": "k", "status": "ok", "cell": {"seed": 0, "method": "a|b"}, "result": {"x": 2.0}}])
+    head, rule, row = summary_markdown(sw, rows).splitlines()
+    assert head == "| method | E\\|T\\| |" and row == "| a\\|b | 2 ± – (n=1) |"
+    assert len(rule.split("|")) == len(head.replace("\\|", "").split("|"))
