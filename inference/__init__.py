@@ -17,6 +17,7 @@ _EXPORTS = {
     "GrammarMH": "pgm.inference.induction",
     "BeamSearch": "pgm.inference.induction",
     "GrammarScorer": "pgm.inference.induction",
+    "DataDrivenSearch": "pgm.inference.search",
     "mh_step": "pgm.inference.induction",
     "NPG": "pgm.inference.npg",
     "Reinforce": "pgm.inference.npg",

@@ -30,7 +30,7 @@ import torch
 
 from pgm.errors import ConfigError
 
-INDUCTION_METHODS = ("mh", "beam")
+INDUCTION_METHODS = ("mh", "beam", "search")
 INDUCTION_INITS = ("lgg", "beam")
 LEARN_METHODS = ("npg", "reinforce")
 
@@ -126,7 +126,9 @@ def induce(task, connectivity, *, prior: str = "grammar-poisson", steps: int | N
     score cache; ``result.initial`` is then the beam's grammar).  The temperature decays
     geometrically from ``t0`` to ``t_end``.  ``occam_window`` (nats) selects the reported grammar
     (:func:`pgm.inference.induction.occam_select`; 0 = the MAP grammar).  ``method="beam"`` runs
-    only the beam search (width ``beam_width``)."""
+    only the beam search (width ``beam_width``); ``method="search"`` runs the data-driven search
+    (:class:`pgm.inference.search.DataDrivenSearch`: compound rewrites, then ``steps`` MH polish
+    steps, default 60)."""
     from .induction import BeamSearch, GrammarMH, geometric_schedule
 
     pri = _prior(prior, task)
@@ -148,7 +150,32 @@ def induce(task, connectivity, *, prior: str = "grammar-poisson", steps: int | N
         return mh.fit(task.sequences, init=start, seed=seed, scorer=scorer), pri
     if method == "beam":
         return BeamSearch(pri, width=beam_width, connectivity=connectivity).fit(task.sequences, seed=seed), pri
+    if method == "search":
+        from .search import DataDrivenSearch
+
+        polish = 60 if steps is None else int(steps)
+        return DataDrivenSearch(pri, width=beam_width, polish_steps=polish, connectivity=connectivity,
+                                weights=weights or task.weights, occam_window=occam_window).fit(
+            task.sequences, seed=seed), pri
     raise ConfigError(f"unknown method {method!r} (choose from {', '.join(INDUCTION_METHODS)})")
+
+
+def held_out_scores(grammar, sequences) -> dict:
+    """How well ``grammar`` generalises to ``sequences`` left out of its corpus:
+    ``held_out_log_likelihood`` Σ log P(s | G) (``None`` when some sequence has probability 0),
+    ``held_out_log_probabilities`` per sequence (``None`` for probability 0, e.g. a sequence with
+    a terminal the grammar does not know), ``held_out_n`` and ``held_out_produced`` (how many
+    have a tree)."""
+    from pgm.parse import log_probability
+
+    seqs = [tuple(s) for s in sequences]
+    known = [s for s in seqs if all(grammar.is_terminal(t) for t in s)]
+    lp = dict(zip(known, log_probability(grammar, known).tolist())) if known else {}
+    per = [lp.get(s, -math.inf) for s in seqs]
+    finite = [v if math.isfinite(v) else None for v in per]
+    return {"held_out_log_likelihood": math.fsum(per) if all(v is not None for v in finite) else None,
+            "held_out_log_probabilities": finite, "held_out_n": len(seqs),
+            "held_out_produced": sum(v is not None for v in finite)}
 
 
 def posterior_traces(result, task) -> dict:

@@ -95,6 +95,7 @@ _SUBPACKAGE_EXPORTS = {
     ),
     "pgm.inference": (
         "InsideOutside", "InsideOutsideResult", "ProbS", "GrammarMH", "BeamSearch", "GrammarScorer",
+        "DataDrivenSearch",
         "mh_step", "NPG", "Reinforce", "curriculum",
         "segment", "induce", "learn", "posterior_traces", "recover_probabilities", "sample_trees",
     ),

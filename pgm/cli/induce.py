@@ -10,11 +10,10 @@ Tasks (:mod:`pgm.sim.tasks`, kind ``induction``): ``tictactoe`` (15 simulated tu
 sequences; η_R = 5, 2 productions per rule, η_r = 3; operator weights 1; 8 chains of 400 steps)
 and ``toolbox`` (3 simulated sequences of 40 primitives; 9, 2, 2; split/merge weight 1,
 chunk/insert 2; 400 steps from the beam-search grammar).  Their sequences are the true labels of
-the simulated demonstrations (:func:`pgm.sim.demos.make_demos`); one ProMP per label gives the
-categories and connectivity.  With ``--data`` connectivity is unrestricted unless ``--library``
-is given (primitive names must match the terminals).  The search is
-:func:`pgm.inference.tasks.induce`; ``--plot`` draws :func:`pgm.plots.plot_induction`.  How the
-settings were chosen, with the measurements: docs/induction.md.
+the simulated demonstrations; one ProMP per label gives the categories and connectivity.  With
+``--data`` connectivity is unrestricted unless ``--library`` names the terminals.  The search is
+:func:`pgm.inference.tasks.induce` (``--method search``: docs/induction-search.md); ``--plot``
+draws :func:`pgm.plots.plot_induction`.  Settings and measurements: docs/induction.md.
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ import math
 
 from ..errors import ConfigError, DataError
 from . import add_output_options, add_task_argument
+from .induce_json import human, result_dict  # noqa: F401 (the JSON shape and text of pgm induce)
 
 
 def _parse_categories(text: str | None, n_dof: int) -> dict:
@@ -71,9 +71,12 @@ def register(sub):
     p.add_argument("--prior", default="grammar-poisson",
                    choices=("grammar-poisson", "mdl", "poisson-mdl", "avg-poisson"))
     p.add_argument("--steps", type=int, default=None, help="MH steps (task default, else 400)")
-    p.add_argument("--method", default="mh", choices=INDUCTION_METHODS, help="mh (default) or beam (baseline)")
+    p.add_argument("--method", default="mh", choices=INDUCTION_METHODS, help="mh (default: the thesis chain), "
+                   "beam (baseline) or search (data-driven rewrites, then --steps MH polish steps, default 60)")
+    p.add_argument("--held-out", metavar="F.txt", help="left-out sequences: report their log-likelihood")
     p.add_argument("--library", metavar="L.json", default=None,
                    help="with --data: a primitive library (names = terminals) restricting connectivity")
+    p.add_argument("--out-grammar", metavar="G.txt", default=None, help="write the reported grammar (text format)")
     p.add_argument("--categories", default=None, metavar="arm=0-6,hand=7+8",
                    help="with --library: DoF sets of the primitive categories (default: one category)")
     p.add_argument("--eta-rules", type=float, default=None, help="η_R, desired number of rule sets")
@@ -115,7 +118,12 @@ def _setup(args):
     lib = load_library(args.library)
     if lib.names is None:
         raise DataError(f"{args.library}: the library has no primitive names to match the terminals")
-    pc = primitive_connectivity(lib, seqs, _parse_categories(args.categories, lib.promps[0].n_dof))
+    from pgm.inference.pipeline import check_sequences
+    from pgm.io import load_library_categories
+
+    check_sequences(seqs, lib, args.data)
+    cats = _parse_categories(args.categories, lib.n_dof) if args.categories else load_library_categories(args.library)
+    pc = primitive_connectivity(lib, seqs, cats or _parse_categories(None, lib.n_dof))
     return induction_task(seqs, pc), pc.connectivity
 
 
@@ -137,7 +145,8 @@ def _check(args) -> None:
 
 
 def run(args) -> dict:
-    from pgm.inference.tasks import induce
+    from pgm.inference.tasks import held_out_scores, induce
+    from pgm.io import load_sequences
 
     _check(args)
     weights = _parse_weights(args.weights)
@@ -146,6 +155,7 @@ def run(args) -> dict:
 
         ProposalSpace(weights)  # validates the operator names and weights
     task, conn = _setup(args)
+    held_out = load_sequences(args.held_out) if args.held_out else None  # a bad file fails before the search
     from ..budget import check, induction_bytes
 
     check(induction_bytes(task.sequences), f"inducing a grammar from sequences of up to {max(map(len, task.sequences))} symbols",
@@ -160,7 +170,12 @@ def run(args) -> dict:
         _plot(result, task, args.plot)
     out = result_dict(result, args.prior, task)
     out["init"] = (args.init or task.init) if args.method == "mh" else None
-    return out
+    if args.out_grammar:
+        from pgm.io import save_grammar
+
+        save_grammar(args.out_grammar, result.grammar)
+        out["files"] = {"grammar": args.out_grammar}
+    return out if held_out is None else {**out, **held_out_scores(result.grammar, held_out)}
 
 
 def _plot(result, task, path) -> None:
@@ -170,48 +185,6 @@ def _plot(result, task, path) -> None:
 
     plot_induction(posterior_traces(result, task), path, grammar_text=result.grammar.pretty(),
                    title=f"reported grammar ({task.name}, {result.method}, step {result.best_step})")
-
-
-def result_dict(result, prior_name: str, task) -> dict:
-    """The JSON shape of DESIGN.md plus extras."""
-    h = result.history
-    return {
-        "grammar": result.grammar.to_text(),
-        "pretty": result.grammar.pretty(),
-        "log_posterior": result.log_posterior,
-        "log_likelihood": result.log_likelihood,
-        "log_prior": result.log_prior,
-        "best_step": result.best_step,
-        "accepted": result.accepted,
-        "steps": result.steps,
-        "prior": prior_name,
-        "method": result.method,
-        "task": task.name,
-        "n_sequences": len(task.sequences),
-        "n_unique_sequences": len(set(task.sequences)),
-        "initial_log_posterior": result.initial.log_posterior if result.initial else None,
-        "occam_window": result.occam_window,
-        "map_grammar": result.map.grammar.to_text() if result.map else None,
-        "map_log_posterior": result.map.log_posterior if result.map else None,
-        "map_step": result.map_step,
-        "history": {
-            "op": [r.op for r in h],
-            "accepted": [r.accepted for r in h],
-            "log_posterior": [r.log_posterior for r in h],
-            "log_likelihood": [r.log_likelihood for r in h],
-            "log_prior": [r.log_prior for r in h],
-        },
-    }
-
-
-def human(res: dict) -> str:
-    sel = ""
-    if res.get("map_log_posterior") is not None and res["log_posterior"] < res["map_log_posterior"]:
-        unit = "nat" if res["occam_window"] == 1 else "nats"
-        sel = (f"; the smallest within {res['occam_window']:g} {unit} of the MAP grammar's "
-               f"{res['map_log_posterior']:.3f}")
-    return (f"best grammar (step {res['best_step']} of {res['steps']}, {res['accepted']} accepted, "
-            f"log posterior {res['log_posterior']:.3f}{sel}, prior {res['prior']}):\n{res['pretty']}")
 
 
 def demo_stage(ctx) -> dict:

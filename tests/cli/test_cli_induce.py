@@ -1,6 +1,7 @@
 """``pgm induce`` end to end on small data (in-process)."""
 
 import json
+import math
 
 import pytest
 
@@ -194,3 +195,22 @@ def test_fit_prior_holds_a_grammar_against_the_induced_one(capsys, turns, tmp_pa
     assert fit["log_likelihood"] == pytest.approx(ind["log_likelihood"], abs=1e-3)
     code, out, err = run_cli(capsys, "fit", str(g), str(turns), "--prior", "mdl", "--eta-length", "-1", "--json")
     assert code == 2 and "eta-length" in err and out == ""
+
+
+def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys, tmp_path):
+    data = tmp_path / "blocks.txt"
+    data.write_text("s a b e\ns a b a b e\ns a b a b e\ns a b a b a b e\n")
+    held = tmp_path / "held.txt"
+    held.write_text("s a b a b a b a b e\nq e\n")
+    code, out, err = run_cli(capsys, "induce", "--data", str(data), "--method", "search", "--prior", "mdl",
+                             "--steps", "0", "--held-out", str(held), "--seed", "0", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    g = Grammar.from_text(res["grammar"])
+    lp = float(log_probability(g, [("s", "a", "b", "a", "b", "a", "b", "a", "b", "e")])[0])
+    assert math.isfinite(lp)                        # the recursion produces one block more than shown
+    assert res["held_out_log_probabilities"] == [pytest.approx(lp, abs=1e-9), None]   # q is unknown
+    assert res["held_out_log_likelihood"] is None and res["held_out_produced"] == 1 and res["held_out_n"] == 2
+    code, out, err = run_cli(capsys, "induce", "--data", str(data), "--held-out", str(tmp_path / "missing.txt"),
+                             "--json")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1

@@ -1,0 +1,79 @@
+"""The data-driven search (inference/search.py) and the corpus families (pgm/corpora.py)."""
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pgm.corpora import FAMILY_NAMES, induction_families
+from pgm.grammar import Grammar, least_general_grammar
+from pgm.inference.induction import GrammarMH, GrammarScorer
+from pgm.inference.search import DataDrivenSearch, chunk_candidates, neighbours
+from pgm.inference.tasks import held_out_scores
+from pgm.models.grammar_prior import MDLPrior
+from pgm.parse import log_probability
+
+
+def produces_all(g, seqs):
+    return bool((log_probability(g, seqs) > -math.inf).all())
+
+
+def test_every_family_reference_produces_its_corpus_and_held_out_sequences():
+    fams = induction_families()
+    assert tuple(fams) == FAMILY_NAMES
+    for f in fams.values():
+        assert produces_all(f.reference, list(f.sequences)), f.name
+        assert not set(f.held_out) & set(f.sequences), f.name
+        if f.held_out:
+            assert produces_all(f.reference, list(f.held_out)), f.name
+            assert not produces_all(least_general_grammar(f.sequences), list(f.held_out))
+
+
+words = st.lists(st.lists(st.sampled_from("abc"), min_size=1, max_size=5).map(tuple), min_size=1, max_size=4)
+
+
+@settings(max_examples=25, deadline=None)
+@given(words)
+def test_every_compound_rewrite_keeps_every_sequence(seqs):
+    """The rewrites only generalise: each neighbour of the least-general grammar, and each
+    neighbour of those, still produces every sequence."""
+    g = least_general_grammar(seqs)
+    level1 = [h for _, h in neighbours(g)]
+    for h in level1:
+        assert produces_all(h, seqs), h.to_text()
+    for h in level1[:3]:
+        for _, h2 in neighbours(h):
+            assert produces_all(h2, seqs), h2.to_text()
+
+
+def test_chunk_candidates_are_repeated_and_bounded():
+    g = Grammar.from_text("S -> a b c a b | c a b d")
+    cands = chunk_candidates(g)
+    assert ("a", "b") in cands and ("c", "a", "b") in cands
+    assert all(len(c) >= 2 for c in cands)
+    long = Grammar.from_text("S -> " + " ".join(f"t{i % 7}" for i in range(300)))
+    assert all(len(c) <= 8 for c in chunk_candidates(long)) and len(chunk_candidates(long)) <= 40
+
+
+def test_search_reaches_the_recursive_grammar_the_thesis_chain_misses():
+    f = induction_families()["repeat"]
+    prior = MDLPrior()
+    scorer = GrammarScorer(f.sequences, prior)
+    ref = scorer.score(f.reference).log_posterior
+    res = DataDrivenSearch(prior, polish_steps=0, progress_bar=False).fit(f.sequences, scorer=scorer)
+    assert res.log_posterior >= ref - 1e-6
+    recursive = [a for a in res.grammar.nonterminals if any(a in p.rhs for p in res.grammar.rules[a])]
+    assert recursive
+    assert produces_all(res.grammar, list(f.held_out))     # one more repetition than shown
+    mh = GrammarMH(prior, steps=60, progress_bar=False).fit(f.sequences, seed=0, scorer=scorer)
+    assert mh.log_posterior < ref - 1.0
+
+
+def test_held_out_scores_match_the_parser_and_zero_probability_is_none():
+    g = Grammar.from_text("S -> a S [0.5] | a [0.5]")
+    out = held_out_scores(g, [("a", "a"), ("a",), ("b",), ("a", "b")])
+    assert out["held_out_log_probabilities"][:2] == pytest.approx([2 * math.log(0.5), math.log(0.5)])
+    assert out["held_out_log_probabilities"][2:] == [None, None]
+    assert out["held_out_log_likelihood"] is None and out["held_out_produced"] == 2 and out["held_out_n"] == 4
+    assert held_out_scores(g, [("a",)])["held_out_log_likelihood"] == pytest.approx(math.log(0.5))
