@@ -36,15 +36,30 @@ def _chol(cov: torch.Tensor) -> torch.Tensor:
     return cholesky(cov, "covariance matrix", jitter=1e-12, max_jitter=1.0)
 
 
-def gaussian_log_prob(x: torch.Tensor, means: torch.Tensor, covs: torch.Tensor) -> torch.Tensor:
-    """``log N(x_n | μ_k, Σ_k)`` for x (N, P), means (K, P), covs (K, P, P) -> (N, K)."""
-    L = _chol(covs)  # (K, P, P)
-    diff = x[None, :, :] - means[:, None, :]  # (K, N, P)
-    sol = torch.linalg.solve_triangular(L, diff.transpose(-1, -2), upper=False)  # (K, P, N)
-    maha = (sol * sol).sum(-2)  # (K, N)
+#: numbers of one (K, n, P) block of the batched computations: memory stays bounded for any N
+CHUNK_ELEMENTS = 1 << 22
+
+
+def _row_chunks(n: int, k: int, p: int):
+    step = max(1, CHUNK_ELEMENTS // max(1, k * p))
+    return [(a, min(n, a + step)) for a in range(0, n, step)] or [(0, 0)]
+
+
+def gaussian_log_prob(x: torch.Tensor, means: torch.Tensor, covs: torch.Tensor, chol=None) -> torch.Tensor:
+    """``log N(x_n | μ_k, Σ_k)`` for x (N, P), means (K, P), covs (K, P, P) -> (N, K).
+
+    Rows are processed in blocks of :data:`CHUNK_ELEMENTS` numbers per (K, n, P) block, so the
+    memory does not grow with K·N·P.  ``chol``: the covariances' Cholesky factors if known."""
+    L = _chol(covs) if chol is None else chol  # (K, P, P)
     logdet = 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)  # (K,)
     p = x.shape[-1]
-    return (-0.5 * (maha + logdet[:, None] + p * _LOG_2PI)).T
+    out = torch.empty(x.shape[0], means.shape[0], dtype=torch.promote_types(x.dtype, L.dtype))
+    for a, b in _row_chunks(x.shape[0], means.shape[0], p):
+        diff = x[None, a:b, :] - means[:, None, :]  # (K, n, P)
+        sol = torch.linalg.solve_triangular(L, diff.transpose(-1, -2), upper=False)  # (K, P, n)
+        maha = (sol * sol).sum(-2)  # (K, n)
+        out[a:b] = (-0.5 * (maha + logdet[:, None] + p * _LOG_2PI)).T
+    return out
 
 
 @dataclass(frozen=True)
@@ -135,8 +150,11 @@ def m_step(x: torch.Tensor, sample_weight: torch.Tensor, resp: torch.Tensor, rho
     keep = torch.nonzero(nk > min_weight * sample_weight.sum()).flatten()
     ab, nk = ab[:, keep], nk[keep]
     means = (ab.T @ x) / nk[:, None]
-    diff = x[None, :, :] - means[:, None, :]  # (K, N, P)
-    scatter = torch.einsum("kn,knp,knq->kpq", ab.T, diff, diff)
+    P = x.shape[1]
+    scatter = torch.zeros(means.shape[0], P, P, dtype=x.dtype)
+    for a, b in _row_chunks(x.shape[0], means.shape[0], P):  # bounded memory, see CHUNK_ELEMENTS
+        diff = x[None, a:b, :] - means[:, None, :]  # (K, n, P)
+        scatter += torch.einsum("kn,knp,knq->kpq", ab[a:b].T, diff, diff)
     eye = torch.eye(x.shape[1], dtype=x.dtype)
     covs = (scatter + rho * eye) / nk[:, None, None]
     covs = 0.5 * (covs + covs.transpose(-1, -2))
@@ -209,15 +227,27 @@ def fit_weighted_gmm(
     converged = False
     it = 0
     prev = -math.inf
+    # one Cholesky factorisation and one density evaluation per iteration: the log densities
+    # of the current mixture give both its (penalised) log-likelihood and the next E-step
+    lp, lse, _ = _evaluate(mix, x, w, rho)
     for it in range(1, max_iter + 1):
-        resp = mix.responsibilities(x)
+        resp = torch.exp(lp - lse[:, None])
         mix, keep = m_step(x, w, resp, rho)
         kept = kept[keep]
-        _, pen = _penalised(mix, x, w, rho)
+        lp, lse, pen = _evaluate(mix, x, w, rho)
         history.append({"iteration": it, "log_likelihood": pen})
         if math.isfinite(prev) and abs(pen - prev) <= tol * max(1.0, abs(pen)):
             converged = True
             break
         prev = pen
-    ll, _ = _penalised(mix, x, w, rho)
-    return GMMResult(mix, mix.responsibilities(x), ll, History(history), it, converged, kept)
+    ll = float((w * lse).sum())
+    return GMMResult(mix, torch.exp(lp - lse[:, None]), ll, History(history), it, converged, kept)
+
+
+def _evaluate(mix: GaussianMixture, x, w, rho):
+    """``(log λ_k N(x_n | θ_k) (N, K), their logsumexp (N,), penalised log-likelihood)``."""
+    L = _chol(mix.covs)
+    lp = torch.log(mix.weights)[None, :] + gaussian_log_prob(x, mix.means, mix.covs, chol=L)
+    lse = torch.logsumexp(lp, dim=-1)
+    inv_tr = torch.cholesky_inverse(L).diagonal(dim1=-2, dim2=-1).sum(-1)
+    return lp, lse, float((w * lse).sum()) - 0.5 * rho * float(inv_tr.sum())

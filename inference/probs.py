@@ -113,6 +113,8 @@ REST_SPEED = 0.1
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
 ANNEAL = (4.0, 3.0, 2.0, 1.5)
 DTYPE = torch.float64
+#: library size assumed by :meth:`ProbS.memory_estimate` when ``max_primitives`` is not set
+MEMORY_K = 16
 
 Segmentation = list  # list[tuple[int, int, int]]: half-open (start, stop, primitive)
 
@@ -138,6 +140,10 @@ class ProbSResult:
             ``"over-segmentation"`` or ``"given"``).
         alternatives: with ``init="auto"``, one dict per run (``start``, ``objective``,
             ``n_primitives``, ``n_iter``, ``converged``).
+        objective_trace: ``(name, values)``: the objective this method climbs, one value per
+            step — ProbS the tempered evidence per E-step, the EM-GMM baseline its penalised
+            weighted log-likelihood in weight space per EM iteration (each method's own
+            quantity, so each curve rises; :func:`pgm.plots.plot_segmentation_history`).
         method, converged, n_iter.
     """
 
@@ -152,6 +158,7 @@ class ProbSResult:
     objective: float = float("nan")
     start: str = ""
     alternatives: tuple = ()
+    objective_trace: tuple = ()
 
     @property
     def n_primitives(self) -> int:
@@ -480,12 +487,37 @@ class ProbS:
         lab_w[map_rows] = lab_w[map_rows].clamp_min(1e-3)  # MAP segments always seed their cluster
         fit = fit_weighted_gmm(data.W, lab_w, labels=labels, cov_reg=self.cov_reg, max_iter=self.gmm_iter)
         # the EM-GMM proper, on all segments weighted by alpha, from that initial fit
+        first = fit
         fit = fit_weighted_gmm(data.W, w, init=fit.mixture, cov_reg=self.cov_reg, max_iter=self.gmm_iter)
+        # what the weighted EM-GMM climbed (the EM-GMM baseline's objective trace)
+        self._gmm_trace = tuple(h["log_likelihood"] for h in fit.history) or (first.log_likelihood,)
         resp = fit.responsibilities
         ab = w[:, None] * resp
         obs = (ab.T @ data.resid) / ab.sum(0).clamp_min(1e-300)[:, None]
         obs = torch.maximum(obs, floor)
         return library_from_mixture(fit.mixture, obs, basis), fit
+
+    def memory_estimate(self, demos, graphs) -> int:
+        """Bytes a fit on these segment graphs needs, roughly: per segment its projection
+        (``D·B`` numbers, twice with translation invariance), residuals, marginals and the
+        EM-GMM's per-component responsibilities and densities (``K`` from ``max_primitives``,
+        else :data:`MEMORY_K`); the per-pair work is chunked and does not grow with the data."""
+        n = sum(g.n_segments for g in graphs)
+        D = int(torch.as_tensor(demos[0]).shape[-1]) if len(demos) else 1
+        P = D * self.n_basis * (2 if self.translation_invariant else 1)
+        K = self.max_primitives or MEMORY_K
+        return 8 * n * (2 * P + 3 * D + 8 + 6 * K)
+
+    def _check_memory(self, demos, graphs) -> None:
+        """Refuse, before allocating, a fit that would exceed the memory budget (pgm.budget)."""
+        from pgm.budget import check
+
+        n = sum(g.n_segments for g in graphs)
+        worst = max(range(len(graphs)), key=lambda i: graphs[i].n_segments)
+        check(self.memory_estimate(demos, graphs),
+              f"ProbS on {n} segments (demonstration {worst}: {graphs[worst].n_candidates} candidates, "
+              f"{graphs[worst].n_segments} segments)",
+              "bound the segments with SegmentGraph(max_span=..., max_skip=...) (pgm segment --max-span / --max-skip)")
 
     def _e_step(self, demos, graphs, library, offset_scale, kappa):
         """Segment marginals α, MAP segmentation, Σ log p(τ | Θ) and the objective for every
@@ -496,28 +528,30 @@ class ProbS:
         log-likelihood is always the untempered exact ``log p(τ | Θ)``; the objective is the
         tempered evidence ``Σ_τ log Z_κ(τ)`` (equal to the log-likelihood when κ = 1).
         """
+        from pgm.likelihood import segment_log_likelihoods
         from pgm.models.segmentation import (log_partition, map_segmentation, segment_log_factors,
-                                         segment_log_likelihood, segment_marginals)
+                                             segment_marginals)
 
         log_w = torch.log(library.weights)
         alphas, maps, ll, obj = [], [], 0.0, 0.0
-        for x, g in zip(demos, graphs):
+        with torch.no_grad():  # one per-phase table for all demonstrations (pgm.likelihood)
+            tables = segment_log_likelihoods(demos, graphs, library, translation_invariant=self._ti_mode(),
+                                             offset_scale=offset_scale)
+        for g, table in zip(graphs, tables):
             with torch.no_grad():
-                table = segment_log_likelihood(x, g, library, translation_invariant=self._ti_mode(),
-                                               offset_scale=offset_scale)
                 logf = segment_log_factors(g, table, log_w)
-                ll += float(log_partition(g, logf)[-1] + g.log_prior_constant)
                 if kappa != 1.0:
+                    ll += float(log_partition(g, logf)[-1] + g.log_prior_constant)
                     table = table / kappa
                     logf = segment_log_factors(g, table, log_w)
-                    obj += float(log_partition(g, logf)[-1] + g.log_prior_constant)
-                alpha, _ = segment_marginals(g, logf)
+                alpha, log_z = segment_marginals(g, logf)  # log Z of the (tempered) factors too
+                obj += float(log_z + g.log_prior_constant)
                 segs, _ = map_segmentation(g, logf)
                 ks = torch.argmax(table[segs] + log_w, dim=-1)
             alphas.append(alpha)
             maps.append((segs, [(int(g.starts[s]), int(g.stops[s]), int(k))
                                 for s, k in zip(segs.tolist(), ks.tolist())]))
-        return alphas, maps, ll, (ll if kappa == 1.0 else obj)
+        return alphas, maps, (obj if kappa == 1.0 else ll), obj
 
     # ---- fit ----------------------------------------------------------------------------------
     def fit(self, demos, graphs) -> ProbSResult:
@@ -528,6 +562,7 @@ class ProbS:
         tempered EM climbs) is returned; ``result.alternatives`` lists all runs.
         """
         demos = _check_inputs(demos, graphs)
+        self._check_memory(demos, graphs)
         kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
         basis = self.basis()
         ctx = _FitContext(demos, graphs, basis, _noise_floor(demos), self._offset_scale(demos),
@@ -644,7 +679,9 @@ class ProbS:
             labels = torch.cat([torch.tensor([k for (_, _, k) in m[1]], dtype=torch.long) for m in maps])
             library, _ = self._m_step(data, alpha, rows, labels, ctx.basis, ctx.floor, generator)
         library, segs = _relabel_library(library, [m[1] for m in maps])
-        return ProbSResult(library, segs, history, ll, alphas, "probs", converged, it, obj, name)
+        trace = ("tempered evidence Σ log Z_κ(τ)", tuple(h["objective"] for h in history))
+        return ProbSResult(library, segs, history, ll, alphas, "probs", converged, it, obj, name,
+                           objective_trace=trace)
 
     def _finish_fixed(self, demos, graphs, library, data, offset_scale, history):
         """The EM-GMM baseline: keep the over-segmentation, label each segment by the GMM."""
@@ -663,7 +700,8 @@ class ProbS:
         history.append({"iteration": 1, "n_primitives": len(library), "log_likelihood": ll,
                         "active_transitions": sum(len(s) - 1 for s in segs) / len(segs), "changed": True})
         library, segs = _relabel_library(library, segs)
-        return ProbSResult(library, segs, history, ll, alphas, "em-gmm", True, 1)
+        trace = ("penalised weighted EM-GMM log-likelihood (weight space)", getattr(self, "_gmm_trace", ()))
+        return ProbSResult(library, segs, history, ll, alphas, "em-gmm", True, 1, objective_trace=trace)
 
     # ---- SVI ----------------------------------------------------------------------------------
     def _svi(self, demos, graphs, library, offset_scale, history):

@@ -27,7 +27,7 @@ from .linalg import cholesky, cholesky_entries
 from .promp import pair_chunks, pair_phase, segment_pairs
 from .segments import SegmentGraph
 
-__all__ = ["segment_log_likelihood", "step_log_likelihood"]
+__all__ = ["segment_log_likelihood", "segment_log_likelihoods", "step_log_likelihood"]
 
 DTYPE = torch.float64
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -123,7 +123,7 @@ def _library_pack(promps, differences: bool = False) -> list:
 
 
 def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None = None,
-                 precision: bool = False) -> torch.Tensor:
+                 precision: bool = False, features: dict | None = None) -> torch.Tensor:
     """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as a
     table ``(P, F K)``: one row per phase, so that a sample gathers all it needs at once.
 
@@ -148,10 +148,14 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     means = [None] * K
     covs = [None] * K
     for basis, ks, mw, cb, obs in pack:
-        phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
-        B = phi.shape[0]
+        if features is not None and basis in features:  # phi and phi (x) phi of these phases, cached
+            phi, outer = features[basis]
+        else:
+            phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
+            outer = (phi[:, None] * phi[None, :]).reshape(phi.shape[0] ** 2, P)
+            if features is not None:
+                features[basis] = (phi, outer)
         mean = (mw @ phi).reshape(len(ks), D, P)
-        outer = (phi[:, None] * phi[None, :]).reshape(B * B, P)
         cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
         for a, k in enumerate(ks):
             means[k], covs[k] = mean[a], cov[a]
@@ -353,9 +357,57 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     Returns:
         ``(|A|, K)`` float64 tensor, differentiable in the library's tensors.
     """
+    return segment_log_likelihoods([x], [graph], library, translation_invariant=translation_invariant,
+                                   offset_scale=offset_scale, chunk_elements=chunk_elements)[0]
+
+
+#: at most this many bytes of basis features phi (x) phi are kept between E-steps per graph set
+_FEATURE_CACHE_BYTES = 64 << 20
+
+
+def _phase_table(pack, D: int, z: torch.Tensor, z_next, offset: bool, features: list | None = None) -> torch.Tensor:
+    """:func:`_phase_stats` of phases ``z`` in blocks of phases (bounded memory), ``(P, F K)``.
+
+    ``features``: a list with one dict per block (filled on the first call) that keeps each
+    basis' features of the block for later calls with the same phases."""
+    step = 1 << 13
+    blocks = range(0, z.numel(), step)
+    if features is not None and not features:
+        features.extend({} for _ in blocks)
+    return torch.cat([_phase_stats(pack, D, z[a:a + step], None if z_next is None else z_next[a:a + step],
+                                   precision=offset, features=None if features is None else features[n])
+                      for n, a in enumerate(blocks)], 0)
+
+
+def _phase_union(graphs, plans):
+    """The union of the graphs' distinct phases, the inverse index per graph and a feature
+    cache, kept on the first graph for the same list of graphs (EM calls again and again)."""
+    key = ("phase-union", len(graphs), plans[0].z.numel())
+    hit = graphs[0]._cache.get(key)
+    if hit is not None and len(hit[0]) == len(graphs) and all(a is b for a, b in zip(hit[0], graphs)):
+        return hit[1:]
+    z_all, inverse = torch.unique(torch.cat([p.z for p in plans]), return_inverse=True)
+    inverses = torch.split(inverse, [p.z.numel() for p in plans])
+    inverses = [inv[p.phase_index] for p, inv in zip(plans, inverses)]  # rows per denominator
+    entry = (tuple(graphs), z_all, inverses, [])
+    graphs[0]._cache[key] = entry
+    return entry[1:]
+
+
+def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=False, offset_scale=None,
+                            chunk_elements: int = 1 << 18) -> list:
+    """:func:`segment_log_likelihood` of several demonstrations (one graph each) under one
+    library: a list of ``(|A_i|, K)`` tables.
+
+    The per-phase statistics are computed once for the union of the graphs' distinct phases
+    (graphs of similar demonstrations share most fractions ``m / d``), so an E-step over many
+    demonstrations evaluates the library's per-step marginals once instead of once per graph.
+    Equal to calling :func:`segment_log_likelihood` per demonstration (tested)."""
     promps, _ = _library_parts(library)
     D = promps[0].n_dof
-    x = _check_x(x, graph, D)
+    if len(demos) != len(graphs):
+        raise DataError(f"{len(demos)} demonstrations but {len(graphs)} segment graphs")
+    xs = [_check_x(x, g, D) for x, g in zip(demos, graphs)]
     mode = _translation_mode(translation_invariant)
     offset = mode == "offset"
     K = len(promps)
@@ -363,16 +415,34 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
     E = len(ent)
     n_sum = 1 + (D + E if offset else 0)        # per-pair quantities summed into segments
     chunk_pairs = max(1, chunk_elements // (K * (D + E + 1 + n_sum + 2 * D) + D + 3))
-    plan = _pair_plan(graph, chunk_pairs, differences=mode == "velocity")
-    # per-phase statistics, computed in blocks of phases (bounded memory)
+    plans = [_pair_plan(g, chunk_pairs, differences=mode == "velocity") for g in graphs]
     pack = _library_pack(promps, differences=mode == "velocity")
-    step = 1 << 13
-    tab = torch.cat([_phase_stats(pack, D, plan.z[a:a + step],
-                                  None if plan.z_next is None else plan.z_next[a:a + step], precision=offset)
-                     for a in range(0, plan.z.numel(), step)], 0)       # (P, F K): one row per phase
+    if mode == "velocity" or len(plans) == 1:  # phase pairs: one table per graph
+        tabs = [_phase_table(pack, D, p.z, p.z_next, offset) for p in plans]
+    else:  # one table for the union of the graphs' distinct phases
+        z_all, inverses, features = _phase_union(graphs, plans)
+        B2 = sum(b.n_basis ** 2 + b.n_basis for b, *_ in pack)
+        tab = _phase_table(pack, D, z_all, None, offset,
+                           features if z_all.numel() * B2 * 8 <= _FEATURE_CACHE_BYTES else None)
+        # rows per denominator of each graph, straight from the shared table
+        return [_score_segments(x, p, tab.index_select(0, inv), mode, K, D, offset_scale)
+                for x, p, inv in zip(xs, plans, inverses)]
+    out = []
+    for x, plan, tab in zip(xs, plans, tabs):
+        if plan.phase_index is not None:  # distinct phases -> rows per denominator
+            tab = tab.index_select(0, plan.phase_index)
+        out.append(_score_segments(x, plan, tab, mode, K, D, offset_scale))
+    return out
+
+
+def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale) -> torch.Tensor:
+    """The ``(|A|, K)`` table of one graph from its phase rows ``tab`` (see
+    :func:`segment_log_likelihood`)."""
+    offset = mode == "offset"
+    ent = _tril_entries(D)
+    E = len(ent)
+    n_sum = 1 + (D + E if offset else 0)
     F = tab.shape[1] // K
-    if plan.phase_index is not None:  # distinct phases -> rows per denominator
-        tab = tab.index_select(0, plan.phase_index)
     source = x[1:] - x[:-1] if mode == "velocity" else x              # (T', D)
     pieces = []
     for ch in plan.chunks:

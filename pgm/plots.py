@@ -7,8 +7,8 @@ default).
 
 * :func:`plot_segmentation` — demonstrations coloured by primitive and each primitive's mean ± 2
   standard deviations (Figures 3.8–3.12).
-* :func:`plot_segmentation_history` — active transitions, K and the log-likelihood per iteration
-  of several segmentation runs.
+* :func:`plot_segmentation_history` — active transitions and K per iteration of several
+  segmentation runs, and the objective each run's method climbs.
 * :func:`plot_induction` — normalised posteriors of the grammars an MH chain traversed under the
   four priors, and the reported grammar (Figures 4.6 / 4.9).
 * :func:`plot_learning` — learning curves, mean ± 2 std over trials (Figures 5.2, 5.6, 5.9).
@@ -94,10 +94,10 @@ def plot_segmentation(demos, result, path, *, dof_names=(), n_demos: int = 4, ti
         sd = p.cov_at(z).diagonal(dim1=-2, dim2=-1).sqrt()
         c = colours(k % colours.N)
         if D == 2:
-            ax.plot(m[:, 0], m[:, 1], color=c, lw=2)
-            ax.fill_betweenx(m[:, 1], m[:, 0] - 2 * sd[:, 0], m[:, 0] + 2 * sd[:, 0], color=c, alpha=0.2)
-            ax.fill_between(m[:, 0], m[:, 1] - 2 * sd[:, 1], m[:, 1] + 2 * sd[:, 1], color=c, alpha=0.2)
-            ax.plot(m[0, 0], m[0, 1], "ko", ms=3)
+            zt = torch.linspace(0, 1, 300, dtype=torch.float64)
+            _tube(ax, p.mean_at(zt), p.cov_at(zt), c)
+            ax.plot(m[:, 0], m[:, 1], color=c, lw=2, zorder=3)
+            ax.plot(m[0, 0], m[0, 1], "ko", ms=3, zorder=4)
             ax.set_aspect("equal", adjustable="datalim")
         else:
             for d in dims:
@@ -111,17 +111,55 @@ def plot_segmentation(demos, result, path, *, dof_names=(), n_demos: int = 4, ti
     save_figure(fig, path, dpi=90)
 
 
+def _tube(ax, mean, cov, colour, n_std: float = 2.0) -> None:
+    """``n_std`` standard deviations around a 2-D mean path as one opaque tube: an ellipse of the
+    per-phase covariance at every phase and the quadrilateral joining consecutive phases'
+    offsets along the path's normal, all in one light shade of ``colour`` (opaque, so
+    overlapping pieces do not darken each other: no wedges where the path turns)."""
+    import numpy as np
+    from matplotlib.collections import PatchCollection, PolyCollection
+    from matplotlib.colors import to_rgb
+    from matplotlib.patches import Ellipse
+
+    shade = tuple(0.75 + 0.25 * v for v in to_rgb(colour))
+    m = mean.detach().numpy()
+    C = cov.detach()[:, :2, :2]
+    evals, evecs = torch.linalg.eigh(C)
+    evals = evals.clamp_min(0).numpy()
+    evecs = evecs.numpy()
+    ells = [Ellipse(tuple(m[i]), 2 * n_std * np.sqrt(evals[i, 1]), 2 * n_std * np.sqrt(evals[i, 0]),
+                    angle=float(np.degrees(np.arctan2(evecs[i, 1, 1], evecs[i, 0, 1]))))
+            for i in range(m.shape[0])]
+    ax.add_collection(PatchCollection(ells, facecolor=shade, edgecolor="none", zorder=1))
+    d = np.gradient(m, axis=0)
+    n = np.stack([-d[:, 1], d[:, 0]], 1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    half = n_std * np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", n, C.numpy(), n), 0))[:, None]
+    lo, hi = m - half * n, m + half * n
+    quads = np.stack([lo[:-1], lo[1:], hi[1:], hi[:-1]], 1)
+    ax.add_collection(PolyCollection(quads, facecolor=shade, edgecolor="none", zorder=1))
+    ax.update_datalim(np.concatenate([lo, hi]))
+    ax.autoscale_view()
+
+
 def plot_segmentation_history(results: dict, path) -> None:
-    """Active transitions per demo, K and Σ log p(τ | Θ) per iteration, one line per run
-    (``results``: name -> a result with a ``history`` list of per-iteration dicts)."""
-    fig = _figure(figsize=(12, 3))
-    axes = fig.subplots(1, 3)
-    for name, res in results.items():
+    """Active transitions per demo and K per iteration, one line per run, and for every run
+    the objective its method climbs (``result.objective_trace``: ProbS' tempered evidence, the
+    EM-GMM's weighted log-likelihood in weight space, ...) in a panel of its own — the methods'
+    objectives are different quantities, so each is drawn on its own scale.  A result without a
+    trace shows Σ log p(τ | Θ) per iteration.  ``results``: name -> a result with a ``history``."""
+    fig = _figure(figsize=(4 * (2 + len(results)), 3))
+    axes = fig.subplots(1, 2 + len(results), squeeze=False)[0]
+    for j, (name, res) in enumerate(results.items()):
         it = [h["iteration"] for h in res.history]
         axes[0].plot(it, [h["active_transitions"] for h in res.history], "o-", label=name)
         axes[1].plot(it, [h["n_primitives"] for h in res.history], "o-", label=name)
-        axes[2].plot(it, [h["log_likelihood"] for h in res.history], "o-", label=name)
-    for ax, title in zip(axes, ("active transitions per demo", "primitives K", "Σ log p(τ | Θ)")):
+        trace = getattr(res, "objective_trace", ())
+        label, values = trace if trace else ("Σ log p(τ | Θ)", [h["log_likelihood"] for h in res.history])
+        ax = axes[2 + j]
+        ax.plot(range(1, len(values) + 1), values, "o-", ms=3, color=f"C{j}")
+        ax.set_title(f"{name}: {label}", fontsize=8)
+        ax.set_xlabel("step")
+    for ax, title in zip(axes, ("active transitions per demo", "primitives K")):
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("iteration")
     axes[0].legend(fontsize=8)
