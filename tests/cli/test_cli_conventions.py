@@ -94,3 +94,27 @@ def test_the_same_seed_gives_the_same_first_samples_whatever_n(seed, n, method, 
         assert main(["sample", str(path), "-n", str(k), "--seed", str(seed), "--method", method, "--json"]) == 0
         runs.append(json.loads(capsys.readouterr().out)["samples"])
     assert runs[1][:1] == runs[0]
+
+
+def test_progress_reaches_a_non_terminal_stderr_as_lines(monkeypatch, capsys):
+    """``pgm learn`` with stderr captured (not a terminal): plain progress lines, none with
+    ``--json`` (unless ``--progress``), and stdout untouched by them."""
+    import json
+
+    from pgm.progress import progress_setting
+
+    monkeypatch.setenv("PGM_PROGRESS_INTERVAL", "1e-6")
+    argv = ["learn", "--task", "anbn", "--iterations", "3", "--samples", "10", "--trials", "1"]
+    with progress_setting(None):
+        assert main(argv) == 0
+        text = capsys.readouterr()
+        assert "\r" not in text.err
+        lines = text.err.splitlines()
+        assert lines and lines[-1].startswith("NPG: 3/3 (100%)") and lines[-1].endswith("(done)")
+        assert "NPG" not in text.out
+        assert main(argv + ["--json"]) == 0
+        quiet = capsys.readouterr()
+        assert quiet.err == "" and json.loads(quiet.out)["iterations"] == 3
+        assert main(argv + ["--json", "--progress"]) == 0
+        loud = capsys.readouterr()
+        assert "NPG: 3/3" in loud.err and json.loads(loud.out)["iterations"] == 3
