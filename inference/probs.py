@@ -75,8 +75,8 @@ Baselines, same model and data, one changed argument:
 * ``method="svi"`` — MAP of the same Pyro model by stochastic variational inference: the library
   (means, Cholesky factors, mixing weights, noise) are ``pyro.param`` s, each demonstration is
   ``pyro.sample(f"demo_{i}", SegmentedTrajectory(graph, library), obs=x)``, the guide is empty
-  (all unknowns are point estimates), and Adam climbs the exact marginal likelihood.  K and the
-  starting point come from the first M-step.
+  (all unknowns are point estimates), and Adam climbs the tempered evidence in phases with
+  G-means between them, so K adapts; ``init`` is honoured (:mod:`pgm.inference.probs_svi`).
 
 Translation invariance (``translation_invariant=True``): the E-step integrates a constant
 offset per segment out (SD's ``"offset"`` mode); consistently, segments are projected after
@@ -385,7 +385,8 @@ class ProbS:
             temperature joining two phases can score higher — measured on chair assembly).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative (default 1e-4), or after ``max_iter`` E-steps.
-        svi_steps, svi_lr: Adam steps and learning rate of ``method="svi"``.
+        svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
+            (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
         seed: seeds k-means++ where it is needed.
     """
 
@@ -567,6 +568,10 @@ class ProbS:
         basis = self.basis()
         ctx = _FitContext(demos, graphs, basis, _noise_floor(demos), self._offset_scale(demos),
                           self._segment_data(demos, graphs, basis), kappa)
+        if self.method == "svi":  # SVI phases with G-means between them, from the given start
+            from .probs_svi import fit_svi
+
+            return fit_svi(self, ctx)
         if self.method != "probs":  # the baselines start from the over-segmentation
             return self._fit_from(ctx, "over-segmentation" if isinstance(self.init, str) else self.init)
         if self.init != "auto":
@@ -645,11 +650,6 @@ class ProbS:
         history = []
         if self.method == "em-gmm":
             return self._finish_fixed(demos, graphs, library, data, ctx.offset_scale, history)
-        if self.method == "svi":
-            library = self._svi(demos, graphs, library, ctx.offset_scale, history)
-            alphas, maps, ll, obj = self._e_step(demos, graphs, library, ctx.offset_scale, ctx.kappa)
-            library, segs = _relabel_library(library, [m[1] for m in maps])
-            return ProbSResult(library, segs, history, ll, alphas, "svi", True, len(history), obj, name)
 
         kappa = ctx.kappa
         prev_keys, prev_ll, converged = None, None, False
@@ -702,53 +702,6 @@ class ProbS:
         library, segs = _relabel_library(library, segs)
         trace = ("penalised weighted EM-GMM log-likelihood (weight space)", getattr(self, "_gmm_trace", ()))
         return ProbSResult(library, segs, history, ll, alphas, "em-gmm", True, 1, objective_trace=trace)
-
-    # ---- SVI ----------------------------------------------------------------------------------
-    def _svi(self, demos, graphs, library, offset_scale, history):
-        import pyro
-        import pyro.optim
-        from pyro.distributions import constraints
-        from pyro.infer import SVI, Trace_ELBO
-
-        from pgm.models.segmentation import SegmentedTrajectory
-        from pgm.linalg import cholesky
-        from pgm.promp import Library, ProMP
-
-        basis = library[0].basis
-        K = len(library)
-        mu0 = torch.stack([p.mean_w for p in library.promps])
-        L0 = cholesky(torch.stack([p.cov_w for p in library.promps]), "cov_w")
-        obs0 = torch.stack([p.obs_cov.diagonal() for p in library.promps])
-        lam0 = library.weights
-        ti = self._ti_mode()
-        scale = sum(x.shape[0] for x in demos)
-
-        def model():
-            mu = pyro.param("probs_mu", mu0.clone())
-            L = pyro.param("probs_scale_tril", L0.clone(), constraint=constraints.lower_cholesky)
-            obs = pyro.param("probs_obs_var", obs0.clone(), constraint=constraints.positive)
-            lam = pyro.param("probs_weights", lam0.clone(), constraint=constraints.simplex)
-            lib = Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
-            with pyro.poutine.scale(scale=1.0 / scale):
-                for i, (x, g) in enumerate(zip(demos, graphs)):
-                    pyro.sample(f"demo_{i}", SegmentedTrajectory(g, lib, translation_invariant=ti,
-                                                                  offset_scale=offset_scale), obs=x)
-
-        def guide():
-            pass
-
-        pyro.clear_param_store()
-        svi = SVI(model, guide, pyro.optim.Adam({"lr": self.svi_lr}), loss=Trace_ELBO())
-        for step in progress(range(1, self.svi_steps + 1), desc="SVI"):
-            loss = svi.step()
-            history.append({"iteration": step, "n_primitives": K, "log_likelihood": -loss * scale,
-                            "active_transitions": float("nan"), "changed": True})
-        store = pyro.get_param_store()
-        mu = store["probs_mu"].detach()
-        L = store["probs_scale_tril"].detach()
-        obs = store["probs_obs_var"].detach()
-        lam = store["probs_weights"].detach()
-        return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
 
 
 def _rest_segmentations(demos, graphs, min_length: int):

@@ -280,6 +280,9 @@ class SegmentedTrajectory(TorchDistribution):
             ``"velocity"`` (sample differences) or ``"first-sample"`` (naive, for comparison) —
             see :func:`segment_log_likelihood`.
         offset_scale: prior scale of the offset in data units (see there).
+        temperature: κ ≥ 1; ``log_prob`` is then the tempered evidence ``log Z_κ`` with every
+            segment log-likelihood divided by κ (a power likelihood, unnormalised for κ > 1: the
+            objective of ProbS's tempered E-step, which ``ProbS("svi")`` climbs).  Default 1.
 
     ``sample()`` draws a segmentation from the prior, a primitive per segment from
     ``lambda`` and independent samples per time step (the generative model of eq. 3.1-3.5).
@@ -290,13 +293,16 @@ class SegmentedTrajectory(TorchDistribution):
     has_rsample = False
 
     def __init__(self, graph: SegmentGraph, library, translation_invariant=False, offset_scale=None,
-                 validate_args=None):
+                 validate_args=None, temperature: float = 1.0):
         if not isinstance(graph, SegmentGraph):
             raise ConfigError("graph must be a pgm.segments.SegmentGraph")
         self.graph = graph
         self.library = library
         self.translation_invariant = _translation_mode(translation_invariant)
         self.offset_scale = offset_scale
+        if not float(temperature) >= 1.0:
+            raise ConfigError(f"temperature must be >= 1, got {temperature!r}")
+        self.temperature = float(temperature)
         promps, weights = _library_parts(library)
         if not all(hasattr(p, "n_dof") and hasattr(p, "basis") for p in promps):
             raise ConfigError("library must be a pgm.promp.Library or a sequence of ProMPs")  # [1, 2]: AttributeError
@@ -331,7 +337,10 @@ class SegmentedTrajectory(TorchDistribution):
         if x.dim() > 2:
             flat = x.reshape(-1, *x.shape[-2:])
             return torch.stack([self.log_prob(xi) for xi in flat]).reshape(x.shape[:-2])
-        logf = segment_log_factors(self.graph, self.segment_log_likelihood(x), self._log_weights)
+        table = self.segment_log_likelihood(x)
+        if self.temperature != 1.0:
+            table = table / self.temperature
+        logf = segment_log_factors(self.graph, table, self._log_weights)
         return log_partition(self.graph, logf)[-1] + self.graph.log_prior_constant
 
     def marginals(self, x) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,123 @@
+"""ProbS("svi"): the library size adapts between SVI phases, init is honoured, the segmentation is
+right (boundary F1 and ARI against the truth), and the objective is ProbS's tempered evidence."""
+
+import pytest
+import torch
+
+from pgm.errors import ConfigError
+from pgm.inference.probs import ProbS, _default_offset_scale as _offset_scale
+from pgm.metrics import adjusted_rand_index, boundary_f1, sample_labels
+from pgm.models.segmentation import SegmentedTrajectory
+from pgm.segments import SegmentGraph
+
+F64 = torch.float64
+
+
+def _two_shapes(seed=0, n_demos=6):
+    """2-D demos chaining a bump and a ramp in random order; one false candidate inside every
+    bump; returns demos, candidates, true boundaries and per-sample true labels."""
+    g = torch.Generator().manual_seed(seed)
+    demos, cands, bounds, labels = [], [], [], []
+    for _ in range(n_demos):
+        pen = torch.zeros(2, dtype=F64)
+        parts, c, b, lab, n = [], [], [], [], 0
+        for kind in torch.randint(0, 2, (3,), generator=g).tolist():
+            L = int(torch.randint(18, 24, (), generator=g))
+            z = torch.linspace(0, 1, L, dtype=F64)[:, None]
+            if kind == 0:
+                shape = torch.cat([z, torch.sin(torch.pi * z)], 1) * torch.tensor([3.0, 2.0], dtype=F64)
+            else:
+                shape = torch.cat([0.5 * z, -z ** 2], 1) * torch.tensor([2.0, 3.0], dtype=F64)
+            piece = pen + shape + 0.01 * torch.randn(L, 2, generator=g, dtype=F64)
+            if n > 0:
+                piece = piece[1:]
+                c.append(n - 1)
+                b.append(n - 1)
+            if kind == 0:
+                c.append(n + piece.shape[0] // 2)
+            parts.append(piece)
+            lab += [kind] * piece.shape[0]
+            n += piece.shape[0]
+            pen = piece[-1].clone()
+        demos.append(torch.cat(parts))
+        cands.append(torch.tensor(sorted(set(c)), dtype=torch.long))
+        bounds.append(b)
+        labels.append(lab)
+    graphs = [SegmentGraph(x.shape[0], cc) for x, cc in zip(demos, cands)]
+    return demos, graphs, bounds, labels
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return _two_shapes(0)
+
+
+@pytest.fixture(scope="module")
+def prior_run(toy):
+    demos, graphs, _, _ = toy
+    return ProbS("svi", n_basis=6, init="prior", svi_steps=12, svi_lr=0.02, max_iter=6, temperature=4.0,
+                 translation_invariant=True).fit(demos, graphs)
+
+
+def test_svi_grows_the_library_and_finds_the_true_segmentation(toy, prior_run):
+    demos, graphs, bounds, labels = toy
+    res = prior_run
+    assert res.method == "svi" and res.start == "prior"
+    # the prior start is one primitive; G-means between the phases changes K
+    ks = [r["n_primitives"] for r in res.history]
+    assert ks[0] == 1 and res.n_primitives == 2 and len(set(ks)) >= 2
+    assert boundary_f1(res.boundaries(), bounds, tolerance=2) >= 0.85
+    truth = torch.tensor([k for lab in labels for k in lab])
+    pred = torch.cat([sample_labels(s, x.shape[0]) for s, x in zip(res.segmentations, demos)])
+    assert adjusted_rand_index(truth, pred) >= 0.85
+
+
+def test_svi_objective_is_the_tempered_evidence_of_the_returned_library(toy, prior_run):
+    demos, graphs, _, _ = toy
+    res = prior_run
+    kappa = res.history[-1]["temperature"]
+    scale = _offset_scale(demos)
+    ti = [SegmentedTrajectory(g, res.library, "offset", scale, temperature=kappa) for g in graphs]
+    tempered = sum(float(d.log_prob(x)) for d, x in zip(ti, demos))
+    assert res.objective == pytest.approx(tempered, rel=1e-9)
+    plain = sum(float(SegmentedTrajectory(g, res.library, "offset", scale).log_prob(x)) for g, x in zip(graphs, demos))
+    assert res.log_likelihood == pytest.approx(plain, rel=1e-9)
+    # within each phase Adam climbs it (full batch here: 6 demonstrations <= the batch size)
+    for phase in sorted({r["phase"] for r in res.history}):
+        obj = [r["objective"] for r in res.history if r["phase"] == phase]
+        assert obj[-1] >= obj[0] - 1e-6 * abs(obj[0])
+
+
+def test_svi_honours_init(toy):
+    demos, graphs, bounds, _ = toy
+    # a given labelled segmentation (the truth) is a warm start: the run keeps it
+    truth = [[(a, b, 0) for a, b in zip([0, *bd], [*bd, x.shape[0]])] for x, bd in zip(demos, bounds)]
+    res = ProbS("svi", n_basis=6, init=truth, svi_steps=5, max_iter=2).fit(demos, graphs)
+    assert res.start == "given" and res.method == "svi"
+    over = ProbS("svi", n_basis=6, init="over-segmentation", svi_steps=3, max_iter=1).fit(demos, graphs)
+    assert over.start == "over-segmentation"
+    with pytest.raises(ConfigError, match="init"):
+        ProbS("svi", init="nonsense")
+    with pytest.raises(ConfigError, match="svi_steps"):
+        ProbS("svi", n_basis=6, svi_steps=0).fit(demos, graphs)
+
+
+def test_svi_leaves_the_param_store_and_global_rng_alone(toy):
+    import pyro
+
+    demos, graphs, _, _ = toy
+    pyro.clear_param_store()
+    pyro.param("mine", torch.ones(2))
+    torch.manual_seed(5)
+    expect = torch.rand(1)
+    torch.manual_seed(5)
+    ProbS("svi", n_basis=6, init="over-segmentation", svi_steps=2, max_iter=1).fit(demos, graphs)
+    assert torch.equal(torch.rand(1), expect)
+    assert list(pyro.get_param_store().keys()) == ["mine"]
+
+
+def test_tempered_distribution_rejects_a_temperature_below_one(toy):
+    demos, graphs, _, _ = toy
+    lib = ProbS("em-gmm", n_basis=6).fit(demos, graphs).library
+    with pytest.raises(ConfigError, match="temperature"):
+        SegmentedTrajectory(graphs[0], lib, temperature=0.5)
