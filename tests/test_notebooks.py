@@ -28,12 +28,17 @@ def test_notebook_executes_and_shows_figures(path, monkeypatch, tmp_path):
     monkeypatch.setenv("PGM_CACHE_DIR", os.environ.get("PGM_CACHE_DIR", str(tmp_path / "cache")))
     # the kernel must import this checkout's packages
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # one core, as the time budget counts
     nb = nbformat.read(path, as_version=4)
+    # a last cell reports the kernel's CPU seconds (comparable across loaded and idle machines)
+    nb.cells.append(nbformat.v4.new_code_cell(
+        "import resource as _r; _u = _r.getrusage(_r.RUSAGE_SELF); print('cpu', _u.ru_utime + _u.ru_stime)"))
     client = nbclient.NotebookClient(nb, timeout=180, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     start = time.perf_counter()
     client.execute()  # raises CellExecutionError naming the failing cell
-    print(f"{path.name}: {time.perf_counter() - start:.1f} s")
+    cpu = nb.cells.pop().outputs[0]["text"].split()[-1]
+    print(f"{path.name}: {time.perf_counter() - start:.1f} s wall, {float(cpu):.1f} s kernel CPU")
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert not errors
     assert _images(nb) >= 1, f"{path.name} shows no figure"
