@@ -38,9 +38,9 @@ DTYPE = torch.float64
 DEFAULT_MARGIN = 0.01  # metres
 DEFAULT_STEPS = 24
 GRIPPER_YAW = math.pi / 2  # tool x along world y: the hand's long side points away from the robot
-_GEOMETRY_VERSION = 3  # bump when the cell, the motions or the capsule model change
+_GEOMETRY_VERSION = 4  # bump when the cell, the motions or the capsule model change
 
-__all__ = ["segment_distance", "panda_capsules", "capsule_points", "arm_distance", "reach_paths",
+__all__ = ["segment_distance", "panda_capsules", "capsule_points", "arm_distance", "cell_collisions", "reach_paths",
            "pair_distances", "collision_data", "collision_map", "plot_collision_map", "cache_dir"]
 
 
@@ -119,24 +119,53 @@ def _fit_capsule_axis(v: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor
 
 
 def _fit_capsules(v: torch.Tensor, parts: int) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
-    """Cover the points ``v`` by ``parts`` capsules: try each principal direction, cut the points
-    into equal-length slabs along it, fit one capsule per slab; keep the direction whose capsules
-    have the least total volume."""
+    """Cover the convex hull of the points ``v`` by ``parts`` capsules: try each principal
+    direction, cut the hull into equal-length slabs along it, fit one capsule per slab around the
+    slab's vertices (so it encloses that piece of the hull: pybullet collides the mesh's convex
+    hull, and capsules around the mesh vertices of each slab alone need not contain it); keep the
+    direction whose capsules have the least total volume."""
+    _, edges = _hull(v)
     _, _, vh = torch.linalg.svd(v - v.mean(0), full_matrices=False)
     best, best_volume = None, math.inf
     for axis in vh:
         t = v @ axis
-        edges = torch.linspace(float(t.min()), float(t.max()), parts + 1, dtype=DTYPE)
+        edges_t = torch.linspace(float(t.min()), float(t.max()), parts + 1, dtype=DTYPE)
         caps = []
         for k in range(parts):
-            sel = (t >= edges[k] - 1e-9) & (t <= edges[k + 1] + 1e-9)
-            if int(sel.sum()) == 0:
+            pts = _slab_points(v, edges, t, float(edges_t[k]), float(edges_t[k + 1]))
+            if pts.shape[0] == 0:
                 continue
-            caps.append(_fit_capsule_axis(v[sel], axis))
+            caps.append(_fit_capsule_axis(pts, axis))
         volume = sum(math.pi * r**2 * float((b - a).norm()) + 4 / 3 * math.pi * r**3 for a, b, r in caps)
         if volume < best_volume:
             best, best_volume = caps, volume
     return best
+
+
+def _hull(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Vertices ``(H, 3)`` and edges ``(E, 2)`` (indices into them) of the convex hull of ``v``."""
+    import numpy as np
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(v.numpy())
+    tri = hull.simplices
+    edges = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [0, 2]]]), axis=1), axis=0)
+    return v, torch.as_tensor(edges, dtype=torch.long)
+
+
+def _slab_points(v: torch.Tensor, edges: torch.Tensor, t: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """The vertices of (convex hull) ∩ {lo <= t <= hi}: hull vertices inside the slab plus the
+    points where hull edges cross its two planes (a convex set is the hull of these)."""
+    inside = v[(t >= lo) & (t <= hi)]
+    cuts = [inside]
+    ta, tb = t[edges[:, 0]], t[edges[:, 1]]
+    for plane in (lo, hi):
+        cross = (ta - plane) * (tb - plane) < 0
+        if bool(cross.any()):
+            e = edges[cross]
+            lam = ((plane - t[e[:, 0]]) / (t[e[:, 1]] - t[e[:, 0]])).unsqueeze(-1)
+            cuts.append(v[e[:, 0]] + lam * (v[e[:, 1]] - v[e[:, 0]]))
+    return torch.cat(cuts)
 
 
 # how many capsules cover each link's mesh (bent links need several)
@@ -184,19 +213,94 @@ def capsule_points(robot: _robots.Robot, q: torch.Tensor) -> tuple[torch.Tensor,
     t = poses[..., sel, :3, 3]
     a = torch.tensor([c[1] for c in caps], dtype=DTYPE)
     b = torch.tensor([c[2] for c in caps], dtype=DTYPE)
-    pa = (R @ a.unsqueeze(-1)).squeeze(-1) + t
-    pb = (R @ b.unsqueeze(-1)).squeeze(-1) + t
+    # R @ a as a broadcast multiply and a sum (batched 3x3 products are one tiny kernel each)
+    pa = (R * a.unsqueeze(-2)).sum(-1) + t
+    pb = (R * b.unsqueeze(-2)).sum(-1) + t
     return pa, pb, torch.tensor([c[3] for c in caps], dtype=DTYPE)
 
 
-def arm_distance(robot_a: _robots.Robot, qa: torch.Tensor, robot_b: _robots.Robot, qb: torch.Tensor) -> torch.Tensor:
+def arm_distance(robot_a: _robots.Robot, qa: torch.Tensor, robot_b: _robots.Robot, qb: torch.Tensor,
+                 upto: float | None = None) -> torch.Tensor:
     """Smallest surface distance between two arms' capsule models, ``(...)`` for ``qa, qb (..., n)``
-    (negative when capsules overlap)."""
-    a0, a1, ra = capsule_points(robot_a, qa)
-    b0, b1, rb = capsule_points(robot_b, qb)
-    d = segment_distance(a0.unsqueeze(-2), a1.unsqueeze(-2), b0.unsqueeze(-3), b1.unsqueeze(-3))  # (..., Ca, Cb)
-    d = d - ra.unsqueeze(-1) - rb
-    return d.flatten(-2).amin(-1)
+    (negative when capsules overlap).
+
+    ``upto``: only distances below it matter (a collision check with a margin): the result is
+    ``min(distance, upto)``, exact wherever the distance is below ``upto``.  A broad phase then
+    skips every capsule pair whose bounding spheres (centre the segment's midpoint, radius half
+    its length plus the capsule radius) are ``upto`` or more apart — a lower bound of their
+    distance, so no pair that could be closer is skipped — and the exact segment distance runs
+    only on the remaining pairs, gathered into one flat batch."""
+    with _robots._few_threads():  # small, memory-bound kernels: the thread count is chosen
+        a0, a1, ra = capsule_points(robot_a, qa)
+        b0, b1, rb = capsule_points(robot_b, qb)
+        if upto is None:
+            d = segment_distance(a0.unsqueeze(-2), a1.unsqueeze(-2), b0.unsqueeze(-3), b1.unsqueeze(-3))  # (..., Ca, Cb)
+            d = d - ra.unsqueeze(-1) - rb
+            return d.flatten(-2).amin(-1)
+        n, i, j, d = _close_pairs(a0, a1, ra, b0, b1, rb, upto)
+        out = torch.full((_n_configs(a0),), float(upto), dtype=DTYPE)
+        if n.numel():
+            out = out.scatter_reduce(0, n, d, reduce="amin")
+        return out.reshape(a0.shape[:-2])
+
+
+def _n_configs(points: torch.Tensor) -> int:
+    return math.prod(points.shape[:-2])
+
+
+def _close_pairs(a0, a1, ra, b0, b1, rb, upto: float):
+    """Capsule pairs closer than ``upto``: flat ``(config, capsule_a, capsule_b, distance)``
+    tensors, the broad phase of :func:`arm_distance` (bounding spheres) then exact distances."""
+    Ca, Cb = a0.shape[-2], b0.shape[-2]
+    a0, a1 = a0.reshape(-1, Ca, 3), a1.reshape(-1, Ca, 3)
+    b0, b1 = b0.reshape(-1, Cb, 3), b1.reshape(-1, Cb, 3)
+    ma, mb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    rho_a = 0.5 * (a1 - a0).norm(dim=-1) + ra  # (N, Ca)
+    rho_b = 0.5 * (b1 - b0).norm(dim=-1) + rb
+    gap = torch.cdist(ma, mb) - rho_a.unsqueeze(-1) - rho_b.unsqueeze(-2)  # (N, Ca, Cb) lower bounds
+    n, i, j = (gap < upto).nonzero(as_tuple=True)
+    d = segment_distance(a0[n, i], a1[n, i], b0[n, j], b1[n, j]) - ra[i] - rb[j]
+    keep = d < upto
+    return n[keep], i[keep], j[keep], d[keep]
+
+
+def cell_collisions(q_left: torch.Tensor, q_right: torch.Tensor, margin: float = DEFAULT_MARGIN, *,
+                    scene=None) -> torch.Tensor:
+    """Do the cleaning cell's arms come closer than ``margin`` at ``(q_left[i], q_right[i])``?
+    ``(N,)`` bool, pybullet's answer (``getClosestPoints(left, right, margin)`` non-empty).
+
+    The capsule model decides what it can: its capsules enclose the links' collision meshes,
+    so arms whose capsules stay ``margin`` apart (batched, with the broad phase of
+    :func:`arm_distance`) are not that close in pybullet either; pybullet is asked (one
+    whole-body ``getClosestPoints``) only about the configurations the capsules flag.  (Asking
+    per flagged link pair instead is not equivalent: pybullet attributes some contacts to a
+    neighbouring link of the one whose capsule is close.)  ``scene``: an open
+    ``scenes.cleaning_scene(objects=False)`` to reuse (one is opened and closed otherwise)."""
+    arms = _scenes.cleaning_robots()
+    q_left = torch.as_tensor(q_left, dtype=DTYPE).reshape(-1, arms["left"].n_dof)
+    q_right = torch.as_tensor(q_right, dtype=DTYPE).reshape(-1, arms["right"].n_dof)
+    if q_left.shape[0] != q_right.shape[0]:
+        raise ConfigError(f"q_left has {q_left.shape[0]} configurations but q_right has {q_right.shape[0]}")
+    with _robots._few_threads():
+        a0, a1, ra = capsule_points(arms["left"], q_left)
+        b0, b1, rb = capsule_points(arms["right"], q_right)
+        n, i, j, d = _close_pairs(a0, a1, ra, b0, b1, rb, margin)
+    out = torch.zeros(q_left.shape[0], dtype=torch.bool)
+    if n.numel() == 0:
+        return out
+    p = _scenes._bullet()
+    own = scene is None
+    scene = _scenes.cleaning_scene(objects=False) if own else scene
+    try:
+        left, right = scene.arms["left"], scene.arms["right"]
+        for k in torch.unique(n).tolist():
+            scene.set_q("left", q_left[k])
+            scene.set_q("right", q_right[k])
+            out[k] = bool(p.getClosestPoints(left.body, right.body, margin, physicsClientId=scene.client))
+    finally:
+        if own:
+            scene.close()
+    return out
 
 
 # ---------------------------------------------------------------------------- motions
