@@ -40,7 +40,7 @@ from .errors import DataError, FileFormatError, GrammarError, OutputPathError, P
 __all__ = ["load_demos", "save_demos", "load_sequences", "save_sequences", "load_library", "save_library",
            "load_grammar", "save_grammar", "atomic_write_bytes", "atomic_write_text", "atomic_write_figure",
            "check_output_path", "check_figure_path", "FIGURE_FORMATS",
-           "load_library_categories", "save_json", "load_json"]
+           "load_library_categories", "save_json", "load_json", "save_policy", "load_policy"]
 
 _DEMO = re.compile(r"^demo_(\d+)$")
 _CAND = re.compile(r"^candidates_(\d+)$")
@@ -698,3 +698,52 @@ def load_json(path, what: str = "JSON"):
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise FileFormatError(path, f"bad {what} file: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
+
+
+POLICY_FORMAT = "pgm-policy"
+POLICY_VERSION = 1
+POLICY_TASKS = ("tictactoe", "cleaning")
+
+
+def save_policy(path, result) -> None:
+    """Write the policy of a ``pgm learn`` result (tic-tac-toe: ``policy`` board → 9 field
+    probabilities and ``evaluation``; cleaning: ``plans``, ``collision_map``, ``evaluation``)."""
+    task = result.get("task")
+    if task not in POLICY_TASKS:
+        raise DataError(f"a policy file is written for {' and '.join(POLICY_TASKS)}, not {task!r}")
+    doc = {"format": POLICY_FORMAT, "version": POLICY_VERSION, "task": task, "method": result.get("method"),
+           "seed": result.get("seed"), "evaluation": result.get("evaluation")}
+    keys = ("policy",) if task == "tictactoe" else ("plans", "collision_map")
+    doc.update({k: result[k] for k in keys})
+    save_json(path, doc)
+
+
+def _check_ttt_policy(path, pol) -> None:
+    if not isinstance(pol, dict) or "." * 9 not in pol:
+        raise FileFormatError(path, "the tic-tac-toe policy needs a row for the empty board")
+    for board, row in pol.items():
+        ok = isinstance(board, str) and len(board) == 9 and not set(board) - set("xo.")
+        ok = ok and isinstance(row, list) and len(row) == 9
+        ok = ok and all(isinstance(p, (int, float)) and not isinstance(p, bool) and p >= 0 for p in row)
+        if not ok or abs(sum(row) - 1.0) > 1e-6:
+            raise FileFormatError(path, f"row {board!r} is not 9 probabilities summing to 1 on a board")
+        if any(p > 0 and s != "." for p, s in zip(row, board)):
+            raise FileFormatError(path, f"row {board!r} plays an occupied field")
+
+
+def load_policy(path, task: str) -> dict:
+    """Read a policy file for ``task``; a policy of another task, or a malformed one, is a
+    FileFormatError naming the problem."""
+    doc = load_json(path, "policy")
+    if not isinstance(doc, dict) or doc.get("format") != POLICY_FORMAT:
+        raise FileFormatError(path, f"not a pgm policy file (missing \"format\": \"{POLICY_FORMAT}\")")
+    if doc.get("task") != task:
+        raise FileFormatError(path, f"a policy for task {doc.get('task')!r}, not for {task!r}")
+    if task == "tictactoe":
+        _check_ttt_policy(path, doc.get("policy"))
+    else:
+        plans = doc.get("plans")
+        if not isinstance(plans, list) or not all(isinstance(p, dict) and isinstance(p.get("board"), str)
+                                                  and isinstance(p.get("steps"), list) for p in plans):
+            raise FileFormatError(path, "the cleaning policy needs a list of plans with board and steps")
+    return doc

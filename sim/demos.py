@@ -64,6 +64,23 @@ FINGER_OPEN = 0.04
 FINGER_CLOSED = {"stone": _scenes.STONE_RADIUS - 0.002, "board": 0.008, "screw": 0.004}
 NOISE_STD = 5e-4  # rad / m of additive sensor noise
 TASKS = ("tictactoe", "toolbox")
+#: columns a place primitive puts stones on: the thesis' GR 4.6 turns use the outer columns only;
+#: ``"board"`` lets ``place_left`` cover columns 0-1 and ``place_right`` 1-2, so that the learned
+#: place primitives reach every field (the middle column lies outside both otherwise), and picks
+#: the supplies' real stones in turn (the thesis layout jitters around each supply's centre)
+COLUMNS = {"thesis": {"place_left": (0,), "place_right": (2,)},
+           "board": {"place_left": (0, 1), "place_right": (1, 2)}}
+#: candidates: every primitive starts and ends at rest, so a transition is the middle of a run of
+#: samples where every DoF (smoothed over 40 ms) moves slower than 0.015 rad/s (or m/s)
+REST_HEURISTIC = ("low-velocity", {"threshold": 0.015, "smooth": 0.04, "mode": "center"})
+#: the ProbS settings of the demonstration tasks (pgm.inference.pipeline.learn_library): the
+#: over-segmentation start and the untempered E-step (the rests are the candidates, so every
+#: candidate is a likely transition), 5 basis functions per DoF (a 45-dimensional weight space
+#: for about 15 segments per primitive: G-means needs few dimensions per sample), segments
+#: compared up to translation (a grasp is a grasp wherever the stone lies; measured in
+#: docs/pipeline.md, absolute positions mix the labels of hand and arm segments)
+PROBS_SETTINGS = {"init": "over-segmentation", "temperature": 1.0, "transition_prob": 0.5, "n_basis": 5,
+                  "max_iter": 30}
 
 __all__ = ["make_demos", "blend", "min_jerk", "assemble", "TICTACTOE_TURNS", "TOOLBOX_ORDERS", "CATEGORIES"]
 
@@ -196,7 +213,15 @@ def _toolbox_demo(g: _Generator, order: str, grasp, above) -> tuple[torch.Tensor
     return x, b, labels
 
 
-def _tictactoe(seed: int, n: int | None, dt: float, noise: float) -> SegmentationTask:
+def _with_heuristic(task: SegmentationTask, dt: float) -> SegmentationTask:
+    import dataclasses
+
+    name, params = REST_HEURISTIC
+    return dataclasses.replace(task, heuristic=name, heuristic_params={**params, "dt": dt}, translation_invariant=True,
+                               meta={**task.meta, "probs": dict(PROBS_SETTINGS)})
+
+
+def _tictactoe(seed: int, n: int | None, dt: float, noise: float, columns: str = "thesis") -> SegmentationTask:
     g = _Generator(seed, dt, noise)
     full = [k for k, (_, count) in enumerate(TICTACTOE_TURNS) for _ in range(count)]
     if n is not None and n < 1:
@@ -210,8 +235,14 @@ def _tictactoe(seed: int, n: int | None, dt: float, noise: float) -> Segmentatio
     for k in plan:
         seq = TICTACTOE_TURNS[k][0]
         supply = "near" if seq[0] == "pick_near" else "far"
-        stone = _jitter(g, _scenes.site_position(supply))
-        column = 0 if seq[2] == "place_left" else 2
+        if columns == "thesis":
+            stone = _jitter(g, _scenes.site_position(supply))
+        else:  # the supply's real stones, in turn (±5 mm), as the scene holds them
+            used = sum(1 for t in info if t["supply"] == supply)
+            dx, dy = ((used % 2) - 0.5) * 0.05, ((used // 2 % 2) - 0.5) * 0.05
+            stone = _jitter(g, _scenes.site_position(supply) + torch.tensor([dx, dy, 0.0], dtype=DTYPE), 0.005)
+        cols = COLUMNS[columns][seq[2]]
+        column = cols[0] if len(cols) == 1 else cols[int(torch.randint(0, len(cols), (), generator=g.g))]
         field = 3 * int(torch.randint(0, 3, (), generator=g.g)) + column
         targets += [stone, fields[field]]
         info.append({"sequence": k, "supply": supply, "field": field, "stone": stone.tolist()})
@@ -222,12 +253,12 @@ def _tictactoe(seed: int, n: int | None, dt: float, noise: float) -> Segmentatio
         demos.append(x)
         bounds.append(b)
         labels.append(list(TICTACTOE_TURNS[k][0]))
-    return SegmentationTask(
+    return _with_heuristic(SegmentationTask(
         name="tictactoe", demos=demos, true_boundaries=bounds, true_labels=labels, dt=dt,
         dof_names=_robots.panda().joint_names,
         meta={"categories": {k: list(v) for k, v in CATEGORIES.items()}, "primitive_category": dict(PRIMITIVE_CATEGORY),
-              "turns": info, "sequence_ids": plan, "seed": seed, "robot": "panda"},
-    )
+              "turns": info, "sequence_ids": plan, "seed": seed, "robot": "panda", "columns": columns},
+    ), dt)
 
 
 def _toolbox(seed: int, n: int | None, dt: float, noise: float) -> SegmentationTask:
@@ -252,15 +283,16 @@ def _toolbox(seed: int, n: int | None, dt: float, noise: float) -> SegmentationT
         demos.append(x)
         bounds.append(b)
         labels.append(lab)
-    return SegmentationTask(
+    return _with_heuristic(SegmentationTask(
         name="toolbox", demos=demos, true_boundaries=bounds, true_labels=labels, dt=dt,
         dof_names=_robots.panda().joint_names,
         meta={"categories": {k: list(v) for k, v in CATEGORIES.items()}, "primitive_category": dict(PRIMITIVE_CATEGORY),
               "orders": orders, "seed": seed, "robot": "panda"},
-    )
+    ), dt)
 
 
-def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT, noise: float = NOISE_STD) -> SegmentationTask:
+def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT, noise: float = NOISE_STD,
+               columns: str = "thesis") -> SegmentationTask:
     """Simulated Panda demonstrations with ground truth.
 
     Parameters
@@ -271,13 +303,20 @@ def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT
     n: number of demonstrations (default 15 / 3); tic-tac-toe takes them from the shuffled 15
         observations (cyclically), toolbox cycles through the orders.
     dt: sampling interval (s); noise: standard deviation of the additive sensor noise.
+    columns: tic-tac-toe only, the board columns of ``place_left`` / ``place_right``
+        (:data:`COLUMNS`: ``"thesis"`` 0 / 2 and stones around the supply centres, ``"board"``
+        0-1 / 1-2 and the supplies' real stones).
 
     Returns a :class:`~sim.tasks.SegmentationTask` whose ``demos`` are ``(T_i, 9)`` float64,
     ``true_boundaries`` the interior primitive boundaries, ``true_labels`` the primitive names,
-    and ``meta["categories"] == {"arm": [0..6], "hand": [7, 8]}``.
+    and ``meta["categories"] == {"arm": [0..6], "hand": [7, 8]}``; the task names its candidate
+    heuristic (:data:`REST_HEURISTIC`, so ``with_candidates()`` works) and its ProbS settings
+    (``meta["probs"]``, :data:`PROBS_SETTINGS`).
     """
+    if columns not in COLUMNS:
+        raise ConfigError(f"unknown columns {columns!r} (known: {', '.join(COLUMNS)})")
     if task == "tictactoe":
-        return _tictactoe(seed, n, dt, noise)
+        return _tictactoe(seed, n, dt, noise, columns)
     if task == "toolbox":
         return _toolbox(seed, n, dt, noise)
     raise ConfigError(f"unknown demonstration task {task!r} (known: {', '.join(TASKS)})")

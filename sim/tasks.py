@@ -266,7 +266,56 @@ def save_task_npz(task: SegmentationTask, path) -> None:
     extra["labels_json"] = np.array(json.dumps(task.true_labels))
     extra["dof_names_json"] = np.array(json.dumps(list(task.dof_names)))
     extra["dt"] = np.array(task.dt)
+    # what the pipeline needs to segment the file like the task (candidate heuristic, ProbS
+    # settings, categories): read back by load_task_npz
+    extra["task_json"] = np.array(json.dumps({
+        "name": task.name, "heuristic": task.heuristic, "heuristic_params": task.heuristic_params,
+        "tolerance": task.tolerance, "translation_invariant": task.translation_invariant, "init": task.init,
+        "categories": task.meta.get("categories"), "probs": task.meta.get("probs")}))
     save_demos(path, task.demos, **extra)
+
+
+def load_data_task(path, find_candidates: bool = False) -> tuple:
+    """``(demos, candidates, task)`` of a demonstrations file (``pgm segment --data``): ``task``
+    is :func:`load_task_npz`'s (``None`` without ground truth), its demonstrations and candidates
+    then come from it."""
+    from pgm.io import load_demos
+
+    task = load_task_npz(path, find_candidates)
+    if task is None:
+        return (*load_demos(path), None)
+    return task.demos, task.candidates, task
+
+
+def load_task_npz(path, find_candidates: bool = False) -> SegmentationTask | None:
+    """The task written by :func:`save_task_npz` (demonstrations, ground truth, heuristic, ProbS
+    settings, categories), or ``None`` for an .npz without ground truth (plain demonstrations).
+    With ``find_candidates`` a file without candidates gets its heuristic's (``with_candidates``)."""
+    import numpy as np
+
+    from pgm.errors import FileFormatError
+    from pgm.io import _load_npz, load_demos
+
+    demos, candidates = load_demos(path)
+    arrays = _load_npz(path)
+    if "labels_json" not in arrays:
+        return None
+    try:
+        labels = json.loads(str(arrays["labels_json"][()]))
+        info = json.loads(str(arrays["task_json"][()])) if "task_json" in arrays else {}
+        bounds = [torch.as_tensor(np.asarray(arrays[f"boundaries_{i:03d}"]), dtype=torch.long) for i in range(len(demos))]
+    except (KeyError, ValueError, TypeError) as exc:
+        raise FileFormatError(path, f"bad ground truth ({exc})") from None
+    if len(labels) != len(demos) or any(len(l) != len(b) + 1 for l, b in zip(labels, bounds)):
+        raise FileFormatError(path, "labels_json does not match the demonstrations' boundaries")
+    meta = {k: info[k] for k in ("categories", "probs") if info.get(k) is not None}
+    task = SegmentationTask(name=info.get("name", "data"), demos=demos, candidates=candidates,
+                            heuristic=info.get("heuristic"), heuristic_params=dict(info.get("heuristic_params") or {}),
+                            true_boundaries=bounds, true_labels=[list(l) for l in labels],
+                            translation_invariant=bool(info.get("translation_invariant", False)),
+                            dt=float(arrays["dt"]) if "dt" in arrays else 0.01, tolerance=int(info.get("tolerance", 3)),
+                            init=info.get("init", "auto"), meta=meta)
+    return task.with_candidates() if find_candidates and candidates is None and task.heuristic else task
 
 
 def library_connectivity(segments: dict, sequences, categories, n_basis: int = 8):

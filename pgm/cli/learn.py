@@ -25,6 +25,8 @@ def register(sub):
     p.add_argument("--trials", type=int, default=None, help="independent trials, run as one batch")
     p.add_argument("--method", default="npg", choices=LEARN_METHODS, help="npg (default) or reinforce")
     p.add_argument("--desired-length", type=float, default=10.0, help="anbn: desired sentence length d (default 10)")
+    p.add_argument("--out-policy", metavar="P.json", default=None,
+                   help="tictactoe/cleaning: write the learned policy for pgm sim play")
     add_output_options(p, seed=True, plot=True)
     p.set_defaults(run=run, human=human)
     return p
@@ -51,8 +53,17 @@ def learn_task(name: str, *, iterations=None, samples=None, trials=None, method=
 def run(args) -> dict:
     from ..plots import plot_learning
 
+    if args.out_policy and args.task not in ("tictactoe", "cleaning"):
+        from pgm.errors import ConfigError
+
+        raise ConfigError(f"--out-policy is written for tictactoe and cleaning, not {args.task!r}")
     out, extra = learn_task(args.task, iterations=args.iterations, samples=args.samples, trials=args.trials,
                             method=args.method, seed=args.seed, desired_length=args.desired_length)
+    if args.out_policy:
+        from pgm.io import save_policy
+
+        save_policy(args.out_policy, out)
+        out["files"] = {"policy": args.out_policy}
     if args.plot:
         plot_learning(out, args.plot, extra)
     return out

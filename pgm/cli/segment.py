@@ -60,6 +60,8 @@ def register(sub):
     p.add_argument("--tolerance", type=int, default=None, metavar="N",
                    help="boundary tolerance in samples for boundary_f1 (default: the task's, 3 for "
                         "letters, chair and lasa, 10 for table-tennis)")
+    p.add_argument("--out-library", metavar="L.json", help="write the named library (JSON + sibling .npz)")
+    p.add_argument("--out-sequences", metavar="S.txt", help="write one line of primitive names per demonstration")
     add_output_options(p, seed=True, plot=True)
     p.set_defaults(run=run, human=human)
     return p
@@ -97,10 +99,10 @@ def _inputs(args):
 
     task = None
     if args.data:
-        from ..io import load_demos
+        from pgm.sim.tasks import load_data_task
 
-        demos, candidates = load_demos(args.data)
-        ti = bool(args.translation_invariant)
+        demos, candidates, task = load_data_task(args.data, find_candidates=args.heuristic is None)
+        ti = bool(args.translation_invariant or (task is not None and task.translation_invariant))
     else:
         from pgm.sim.tasks import load_task
 
@@ -144,12 +146,14 @@ def _check(args) -> None:
 
 
 def run(args) -> dict:
+    from pgm.inference.pipeline import task_probs_settings, write_segmentation_files
     from pgm.inference.tasks import segment
 
     from ..metrics import ground_truth_scores
 
     _check(args)
     demos, candidates, ti, task = _inputs(args)
+    vars(args).update(task_probs_settings(task, vars(args)))
     from ..budget import check, segmentation_bytes
 
     check(segmentation_bytes(demos, candidates, args.max_span, args.max_skip),
@@ -179,6 +183,7 @@ def run(args) -> dict:
         out.update(ground_truth_scores(result, task, args.tolerance))
     if args.plot:
         _plot(args.plot, demos, result, task)
+    out.update(write_segmentation_files(result, task, demos, ti, args.out_library, args.out_sequences))
     return out
 
 

@@ -3,6 +3,8 @@
     pgm sim render --task tictactoe|cleaning --out P.png [--width W] [--height H] [--board B]
     pgm sim collision-map [--margin M] [--steps N] [--method exact|pybullet|capsules] [--no-cache] --json [--plot P.png]
     pgm sim demos --task tictactoe|toolbox|table-tennis --out F.npz [-n N] --seed S --json
+    pgm sim play --task tictactoe --grammar G.txt --library L.json --policy P.json --games N --seed S --json [--record DIR]
+    pgm sim play --task cleaning --policy P.json --board BOARD --json [--record DIR]
 
 ``collision-map`` JSON: ``collision_map`` (9×9 bools, [left field][right field], true =
 collision), ``n_collisions``, ``margin`` (m), ``distances`` (9×9 m), ``method``, ``n_steps``,
@@ -10,7 +12,11 @@ collision), ``n_collisions``, ``margin`` (m), ``distances`` (9×9 m), ``method``
 plus ``boundaries_000``, ... (true interior boundaries), ``labels_json`` (a JSON string: one list
 of primitive names per demo), ``dof_names_json`` and ``dt`` (:func:`pgm.sim.tasks.save_task_npz`;
 the tasks are the registry's of kind ``demos``); it prints ``task``, ``out``,
-``n_demos``, ``lengths``, ``n_dof``, ``labels``.  This module also provides the simulation stage
+``n_demos``, ``lengths``, ``n_dof``, ``labels``.  ``play`` executes the pipeline's files
+(:func:`pgm.sim.play.tictactoe_from_files`: ``games``, ``counts`` win/draw/loss, ``exact``,
+``p_value``, ``boards_match``, ``max_placement_error_m``, ``moves``;
+:func:`pgm.sim.play.cleaning_from_files`: ``steps``, ``plan_steps``, ``contacts``,
+``min_distance_m``, ``all_in_basket``).  This module also provides the simulation stage
 of ``pgm demo``.
 """
 
@@ -47,7 +53,61 @@ def register(sub):
     d.add_argument("-n", type=int, default=None, metavar="N", help="number of demonstrations (default per task)")
     add_output_options(d, seed=True)
     d.set_defaults(run=run_demos, human=lambda res: f"wrote {res['n_demos']} demonstrations of {res['task']} to {res['out']}")
+    _register_play(actions)
     return p
+
+
+def _register_play(actions) -> None:
+    g = actions.add_parser("play", help="execute a learned strategy: tic-tac-toe games or a cleaning plan")
+    g.add_argument("--task", required=True, choices=("tictactoe", "cleaning"))
+    g.add_argument("--grammar", metavar="G.txt", help="tictactoe: the turn grammar (pgm induce --out-grammar)")
+    g.add_argument("--library", metavar="L.json", help="tictactoe: the primitive library (pgm segment --out-library)")
+    g.add_argument("--policy", metavar="P.json", required=True, help="the strategy (pgm learn --out-policy)")
+    g.add_argument("--keywords", default=None, metavar="NAME=KEY,...",
+                   help="tictactoe: keyword of each targeted primitive (stone or field; default by name)")
+    g.add_argument("--games", type=int, default=1, metavar="N", help="tictactoe: games to play (default 1)")
+    g.add_argument("--board", default=None, metavar="B", help="cleaning: the board to clear (9 characters x/o/.)")
+    g.add_argument("--record", default=None, metavar="DIR", help="write PNG frames of the run to DIR")
+    add_output_options(g, seed=True)
+    g.set_defaults(run=run_play, human=human_play)
+
+
+def _keywords(text):
+    if not text:
+        return None
+    from ..errors import ConfigError
+
+    out = {}
+    for part in filter(None, (t.strip() for t in text.split(","))):
+        name, eq, key = part.partition("=")
+        if not eq or not name.strip() or not key.strip():
+            raise ConfigError(f"--keywords expects NAME=KEY[,NAME=KEY], got {part!r}")
+        out[name.strip()] = key.strip()
+    return out
+
+
+def run_play(args) -> dict:
+    from ..errors import ConfigError
+    from pgm.sim import play
+
+    if args.task == "tictactoe":
+        if not (args.grammar and args.library):
+            raise ConfigError("--task tictactoe needs --grammar and --library")
+        return play.tictactoe_from_files(args.grammar, args.library, args.policy, games=args.games, seed=args.seed,
+                                         record=args.record, keywords=_keywords(args.keywords))
+    if not args.board:
+        raise ConfigError("--task cleaning needs --board")
+    return play.cleaning_from_files(args.policy, args.board, record=args.record)
+
+
+def human_play(res: dict) -> str:
+    if res["task"] == "tictactoe":
+        c = res["counts"]
+        return (f"{res['games']} game(s): {c['win']} won, {c['draw']} drawn, {c['loss']} lost (exact: {res['exact']}, "
+                f"p = {res['p_value']}); boards match: {res['boards_match']}, "
+                f"largest placement error {res['max_placement_error_m'] * 100:.2f} cm")
+    return (f"board {res['board']}: {res['steps']} steps (plan {res['plan_steps']}), {res['contacts']} arm-arm "
+            f"contacts, smallest distance {res['min_distance_m']} m, all markers in their baskets: {res['all_in_basket']}")
 
 
 def run_render(args) -> dict:
