@@ -44,7 +44,7 @@ from .grammar import Grammar
 from .semiring import LOG, NEG_INF, Hypergraph, _tarjan
 from .tree import Tree
 
-__all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests"]
+__all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests", "viterbi_corpus"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -598,31 +598,7 @@ class Forest:
 
         Nodes are chosen in pre-order, left child first (the order of the core's k-best
         derivations); iterative, so deep trees do not hit Python's recursion limit."""
-        nts = self.grammar.nonterminals
-        sent = self.sentence
-        keys = self._keys
-        raw1, raw2 = self._raw1, self._raw2
-        e = choose(1)
-        stack = [(nts[keys[1][1]], [], [raw2[e], raw1[e]])]
-        while True:
-            label, kids, todo = stack[-1]
-            if not todo:
-                stack.pop()
-                t = Tree(label, tuple(kids))
-                if not stack:
-                    return t
-                stack[-1][1].append(t)
-                continue
-            c = todo.pop()
-            if c < 0:
-                kids.append(sent[-c - 1])
-            elif c > 0:
-                e = choose(c)
-                if keys[c][0] == "I":
-                    todo.append(raw2[e])
-                    todo.append(raw1[e])
-                else:
-                    stack.append((nts[keys[c][1]], [], [raw2[e], raw1[e]]))
+        return _build_tree(self.grammar.nonterminals, self.sentence, self._keys, self._raw1, self._raw2, 1, choose)
 
     def _viterbi(self):
         hit = self._cache.get("viterbi")
@@ -681,6 +657,47 @@ class Forest:
         return [self._tree(choose) for _ in range(n)]
 
 
+def _build_tree(nts, sent, keys, raw1, raw2, root: int, choose) -> Tree:
+    """Build the tree below forest node ``root`` top-down, ``choose(node) -> edge`` picking each
+    node occurrence's edge; ``raw1/raw2`` are the edges' child references (a node id, ``0`` for
+    none, ``-(1 + k)`` for the terminal at position ``k``).  Nodes are chosen in pre-order, left
+    child first (the order of the core's k-best derivations); iterative (any depth)."""
+    e = choose(root)
+    stack = [(nts[keys[root][1]], [], [raw2[e], raw1[e]])]
+    while True:
+        label, kids, todo = stack[-1]
+        if not todo:
+            stack.pop()
+            t = Tree(label, tuple(kids))
+            if not stack:
+                return t
+            stack[-1][1].append(t)
+            continue
+        c = todo.pop()
+        if c < 0:
+            kids.append(sent[-c - 1])
+        elif c > 0:
+            e = choose(c)
+            if keys[c][0] == "I":
+                todo.append(raw2[e])
+                todo.append(raw1[e])
+            else:
+                stack.append((nts[keys[c][1]], [], [raw2[e], raw1[e]]))
+
+
+def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]]) -> list[tuple[Tree, float] | None]:
+    """The Viterbi tree and its log-probability of every sentence (``None`` where it has no
+    tree), in input order: each distinct sentence parsed once and all forests maximised in one
+    vectorised pass (:meth:`CompiledCorpus.viterbi`); the same trees as
+    ``earley(grammar, s).viterbi()`` one sentence at a time."""
+    sentences = [tuple(s) for s in sentences]
+    if not sentences:
+        return []
+    corpus = CompiledCorpus(grammar, sentences)
+    per = corpus.viterbi()
+    return [per[i] for i in corpus.inverse]
+
+
 def _edge_weights(hg: Hypergraph, log_probs, n_prods: int):
     """(E,) edge weights from (P,) production log-probabilities (torch or NumPy), shape checked."""
     shape = tuple(log_probs.shape) if hasattr(log_probs, "shape") else (len(log_probs),)
@@ -733,6 +750,7 @@ class CompiledCorpus:
         self.sentences = list(index)
         self.counts = np.bincount(np.asarray(self.inverse, dtype=np.int64), minlength=len(index)).astype(np.float64)
         heads, c1, c2, prod, roots, owner = [], [], [], [], [], [-1]
+        raw1, raw2, keys = [], [], [None]
         n_nodes = 1
         parsable = []
         for si, s in enumerate(self.sentences):
@@ -749,12 +767,17 @@ class CompiledCorpus:
             heads.extend(h + off for h in b.head)
             c1.extend(x + off if x > 0 else 0 for x in b.c1)
             c2.extend(x + off if x > 0 else 0 for x in b.c2)
+            # child references for building trees: terminal positions -(1 + k) kept
+            raw1.extend(x + off if x > 0 else x for x in b.c1)
+            raw2.extend(x + off if x > 0 else x for x in b.c2)
+            keys.extend(b.keys[1:])
             prod.extend(b.prod)
             roots.append(1 + off)
             owner.extend([len(roots) - 1] * (len(b.keys) - 1))
             n_nodes += len(b.keys) - 1
         self.parsable = np.array(parsable, dtype=bool)
         self._rows = np.flatnonzero(self.parsable)
+        self._raw1, self._raw2, self._keys, self._log_probs = raw1, raw2, keys, cg.log_probs
         self.hypergraph = Hypergraph(n_nodes, heads, c1, c2, prod, roots, owner, acyclic=not cg.unit_cycles)
 
     def log_likelihoods(self, log_probs):
@@ -773,6 +796,27 @@ class CompiledCorpus:
             return out
         out = np.full(len(self.sentences), NEG_INF)
         out[self._rows] = hg.inside(w)[hg.roots]
+        return out
+
+    def viterbi(self) -> list[tuple[Tree, float] | None]:
+        """The most probable tree of each distinct sentence and its log-probability (``None``
+        where there is none), under the grammar's own probabilities: one MAX pass over all the
+        corpus' forests at once (vectorised), then the trees from its back-pointers."""
+        hg = self.hypergraph
+        scalar = hg.scalar
+        hg.scalar = len(self._raw1) <= Forest.VECTORISE_ABOVE  # small corpora: the scalar pass
+        try:
+            best, arg = hg.viterbi(hg.edge_weights(self._log_probs))
+        finally:
+            hg.scalar = scalar
+        arg = arg if isinstance(arg, list) else arg.tolist()
+        nts = self.grammar.nonterminals
+        out: list = [None] * len(self.sentences)
+        for s, root in zip(self._rows.tolist(), hg.roots.tolist() if hasattr(hg.roots, "tolist") else hg.roots):
+            if math.isfinite(best[root]):
+                tree = _build_tree(nts, self.sentences[s], self._keys, self._raw1, self._raw2, root,
+                                   arg.__getitem__)
+                out[s] = (tree, float(best[root]))
         return out
 
     def e_step(self, log_probs: np.ndarray) -> tuple[float, np.ndarray]:

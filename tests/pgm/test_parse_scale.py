@@ -75,3 +75,26 @@ def test_corpus_compile_equals_one_forest_per_sentence():
     ll = corpus.log_likelihoods(_compiled(g).log_probs)
     single = [earley(g, s).log_inside() for s in corpus.sentences]
     np.testing.assert_allclose(ll, single, rtol=1e-10)
+
+
+def test_viterbi_corpus_equals_one_sentence_at_a_time():
+    import torch
+
+    from pgm.compiled import sample
+    from pgm.parse import viterbi_corpus
+
+    g = Grammar.from_text("""S -> S S [0.3] | A [0.4] | B [0.3]
+                             A -> a [0.5] | c [0.25] | A b [0.25]
+                             B -> b [0.4] | d [0.3] | B A [0.3]""")
+    batch = sample(g, 40, generator=torch.Generator().manual_seed(4), max_length=8, on_limit="truncate")
+    sents = [batch.sentence(i) for i in range(40) if not bool(batch.truncated[i])]
+    sents += [("d", "a"), ("a",) * 9, ("b", "b")] + sents[:5]  # duplicates; one without a tree? no: all parse
+    unparsable = Grammar.from_text("S -> a b [1.0]")
+    assert viterbi_corpus(unparsable, [("a", "b"), ("b", "a"), ("a", "b")])[1] is None
+    got = viterbi_corpus(g, sents)
+    assert len(got) == len(sents)
+    for s, res in zip(sents, got):
+        ref = earley(g, s).viterbi()
+        assert math.isclose(res[1], ref[1], rel_tol=1e-12)
+        assert res[0].leaves() == tuple(s)
+        assert math.isclose(res[0].log_prob(g), res[1], rel_tol=1e-12)  # the tree has that score
