@@ -14,6 +14,7 @@ _EXPORTS = {
     "InsideOutside": "pgm.inference.inside_outside",
     "InsideOutsideResult": "pgm.inference.inside_outside",
     "ProbS": "pgm.inference.probs",
+    "BPARHMM": "pgm.inference.bp_ar_hmm",
     "GrammarMH": "pgm.inference.induction",
     "BeamSearch": "pgm.inference.induction",
     "GrammarScorer": "pgm.inference.induction",

@@ -94,7 +94,7 @@ _SUBPACKAGE_EXPORTS = {
         "AttributeGrammar", "Semantics", "movement_grammar", "MovementGrammar",
     ),
     "pgm.inference": (
-        "InsideOutside", "InsideOutsideResult", "ProbS", "GrammarMH", "BeamSearch", "GrammarScorer",
+        "InsideOutside", "InsideOutsideResult", "ProbS", "BPARHMM", "GrammarMH", "BeamSearch", "GrammarScorer",
         "DataDrivenSearch",
         "mh_step", "NPG", "Reinforce", "curriculum",
         "segment", "induce", "learn", "posterior_traces", "recover_probabilities", "sample_trees",
