@@ -156,8 +156,6 @@ def dumps(obj) -> str:
 
 
 def main(argv=None) -> int:
-    from ..progress import set_progress
-
     from ..budget import set_budget
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -171,8 +169,8 @@ def main(argv=None) -> int:
             parser.print_help(sys.stderr)
             return 2
         as_json = getattr(args, "json", False)
-        set_progress(True if getattr(args, "progress", False) else (False if as_json else None))
-        _print_result(args, args.run(args), as_json)
+        with _progress_for(args, as_json):
+            _print_result(args, args.run(args), as_json)
         return 0
     except PgmError as exc:
         sys.stderr.write(f"pgm: error: {_one_line(str(exc))}\n")
@@ -188,6 +186,23 @@ def main(argv=None) -> int:
         return 130
     finally:
         set_budget(None)
+
+
+JSON_PROGRESS_INTERVAL = 60.0
+"""Under ``--json`` (without ``--progress``) a loop still reports, but only once a minute, so a
+long run is never silent (quick runs print nothing on stderr)."""
+
+
+def _progress_for(args, as_json: bool):
+    """The progress setting of one command (restored afterwards): on with ``--progress``,
+    automatic otherwise, and under ``--json`` automatic with a line at most once a minute."""
+    from ..progress import progress_setting
+
+    if getattr(args, "progress", False):
+        return progress_setting(True)
+    if as_json:
+        return progress_setting(None, interval=JSON_PROGRESS_INTERVAL)
+    return progress_setting(None)
 
 
 def _print_result(args, result, as_json: bool) -> None:
