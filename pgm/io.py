@@ -426,7 +426,11 @@ def _read_limited(path: Path, what: str = "file") -> bytes:
 
     limit = read_limit()
     try:
-        with open(path, "rb") as f:
+        # O_NONBLOCK only for the open: a FIFO without a writer then reads as empty instead of
+        # hanging; a pipe with a writer (``<(...)``) and regular files read normally
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb") as f:
             data = f.read(limit + 1)
     except FileNotFoundError:
         raise FileFormatError(path, "file not found") from None
