@@ -3,8 +3,12 @@
 16 demonstrations of the KUKA iiwa's 7 joints sampled at 100 Hz.  Each demonstration alternates
 waiting periods of random length (the racket almost still: the joints drift by at most
 :data:`WAIT_DRIFT` rad) with forehand or backhand swings in random order.  A swing goes from the
-ready posture back over a backswing point, through the hitting point, and returns to a ready
-posture; its shape, amplitude and duration vary from swing to swing.
+posture the arm waits in back over a backswing point, through the hitting point, and returns to
+the ready posture of its side: after a forehand the arm waits on the forehand side, after a
+backhand on the backhand side (:data:`WAIT_SIDE` apart), so the demonstrations hold the four
+primitives the thesis found — a forehand swing, a backhand swing and two waiting primitives
+(labels ``forehand``, ``backhand``, ``wait-forehand``, ``wait-backhand``; the first wait of a
+demonstration is on a random side).  Shape, amplitude and duration vary from swing to swing.
 
 Registered as the segmentation task ``table-tennis`` (:func:`make_task`) with the low-velocity
 candidate heuristic of the thesis (a transition wherever all joints move slower than a threshold).
@@ -30,6 +34,8 @@ N_DEMOS = 16
 WAIT_DRIFT = 0.02  # rad: largest joint drift during a waiting period
 NOISE_STD = 2e-4  # rad
 READY = (0.0, 0.55, 0.0, -1.25, 0.0, 0.75, 0.0)
+# joint offsets of the forehand side's waiting posture from READY (the backhand side: minus)
+WAIT_SIDE = (0.3, 0.0, 0.2, 0.0, -0.15, 0.0, 0.2)
 # joint offsets from the ready posture of the backswing and of the follow-through, per stroke
 STROKES = {
     "forehand": ((0.75, -0.15, 0.35, 0.30, -0.30, 0.25, 0.5), (-0.85, 0.25, -0.30, -0.25, 0.35, -0.20, -0.6)),
@@ -66,27 +72,30 @@ def make_task(seed: int = 0, n_demos: int = N_DEMOS, noise: float = NOISE_STD) -
     """The table-tennis segmentation task: ``n_demos`` demonstrations ``(T_i, 7)`` at 100 Hz.
 
     Each demonstration is ``wait (swing wait)+`` with 2–4 swings, each forehand or backhand at
-    random (about 20:26 as in the thesis).  ``true_labels`` use ``wait``, ``forehand`` and
-    ``backhand``; ``heuristic="low_velocity"`` with :data:`HEURISTIC_PARAMS`.
+    random (about 20:26 as in the thesis).  ``true_labels`` use ``forehand``, ``backhand`` and
+    the waits ``wait-forehand`` / ``wait-backhand`` (the side the arm waits on);
+    ``heuristic="low_velocity"`` with :data:`HEURISTIC_PARAMS`.
     """
     if n_demos < 1:
         raise ConfigError(f"n_demos must be positive, got {n_demos}")
     from .demos import assemble
 
     g = torch.Generator().manual_seed(int(seed))
-    ready = torch.tensor(READY, dtype=DTYPE)
+    side = torch.tensor(WAIT_SIDE, dtype=DTYPE)
+    ready = {"forehand": torch.tensor(READY, dtype=DTYPE) + side, "backhand": torch.tensor(READY, dtype=DTYPE) - side}
     robot = _robots.kuka()
     demos, bounds, labels = [], [], []
     for _ in range(n_demos):
         n_swings = int(torch.randint(2, 5, (), generator=g))
-        q = ready + 0.05 * (2 * torch.rand(7, generator=g, dtype=DTYPE) - 1)
+        first = "forehand" if float(torch.rand((), generator=g)) < 0.5 else "backhand"
+        q = ready[first] + 0.05 * (2 * torch.rand(7, generator=g, dtype=DTYPE) - 1)
         pieces = [_wait(g, q)]
-        lab = ["wait"]
+        lab = [f"wait-{first}"]
         for _ in range(n_swings):
             kind = "forehand" if float(torch.rand((), generator=g)) < 20 / 46 else "backhand"
-            pieces.append(_swing(g, pieces[-1][-1], kind, ready))
+            pieces.append(_swing(g, pieces[-1][-1], kind, ready[kind]))
             pieces.append(_wait(g, pieces[-1][-1]))
-            lab += [kind, "wait"]
+            lab += [kind, f"wait-{kind}"]
         x, b = assemble(pieces)
         x = robot.clamp(x + noise * torch.randn(x.shape, generator=g, dtype=DTYPE))
         demos.append(x)

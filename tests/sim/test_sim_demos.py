@@ -148,8 +148,10 @@ def test_table_tennis_task_shape_and_labels(tennis):
     swings = Counter()
     for x, b, lab in zip(tennis.demos, tennis.true_boundaries, tennis.true_labels):
         assert x.shape[1] == 7 and x.dtype == F64 and len(b) == len(lab) - 1
-        assert lab[0] == "wait" and lab[-1] == "wait"
-        assert all(l == "wait" for l in lab[::2]) and all(l in ("forehand", "backhand") for l in lab[1::2])
+        assert lab[0].startswith("wait") and lab[-1].startswith("wait")
+        assert all(l in ("wait-forehand", "wait-backhand") for l in lab[::2])
+        assert all(l in ("forehand", "backhand") for l in lab[1::2])
+        assert all(w == f"wait-{s}" for s, w in zip(lab[1::2], lab[2::2]))  # the arm waits on the swing's side
         swings.update(lab[1::2])
     assert swings["forehand"] > 5 and swings["backhand"] > 5
 
@@ -161,7 +163,7 @@ def test_table_tennis_waits_are_still_and_swings_move(tennis):
         for k, label in enumerate(tennis.true_labels[i]):
             seg = x[edges[k]: edges[k + 1] + 1]
             span = (seg - seg[0]).abs().amax()
-            if label == "wait":
+            if label.startswith("wait"):
                 assert span < 0.03 + 6 * 2e-4  # the thesis: waiting primitives move at most 0.03 rad
             else:
                 assert span > 0.3
