@@ -145,15 +145,16 @@ def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
         alive = {lhs for lhs, _ in keep}
         new = {(lhs, rhs) for lhs, rhs in keep
                if all(s in alive or s in grammar.terminal_index for s in rhs)}
+        by_lhs: dict[str, list[tuple]] = {}
+        for lhs, rhs in new:
+            by_lhs.setdefault(lhs, []).append(rhs)
         reach, stack = {grammar.start}, [grammar.start]
         while stack:
-            a = stack.pop()
-            for lhs, rhs in new:
-                if lhs == a:
-                    for s in rhs:
-                        if s in alive and s not in reach:
-                            reach.add(s)
-                            stack.append(s)
+            for rhs in by_lhs.get(stack.pop(), ()):
+                for s in rhs:
+                    if s in alive and s not in reach:
+                        reach.add(s)
+                        stack.append(s)
         new = {(lhs, rhs) for lhs, rhs in new if lhs in reach}
         if new == keep:
             break
@@ -262,14 +263,18 @@ class InductionResult:
 
 
 def _prepare(sequences) -> list[tuple[str, ...]]:
-    seqs = []
+    seqs, checked = [], set()
     for i, s in enumerate(sequences):
         s = tuple(s)
+        if s in checked:          # a repeated sequence is checked once
+            seqs.append(s)
+            continue
         if not s:
             raise DataError(f"sequence {i} is empty")
         for sym in s:
             if not isinstance(sym, str) or not sym.strip() or any(c.isspace() for c in sym):
                 raise DataError(f"sequence {i} contains {sym!r}, not a terminal name")
+        checked.add(s)
         seqs.append(s)
     if not seqs:
         raise DataError("grammar induction needs at least one sequence")

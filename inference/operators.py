@@ -224,6 +224,114 @@ class Domains:
         return len(getattr(self, op))
 
 
+ENUMERATED_SPANS = 20_000
+"""Above this many chunkable spans (Σ over productions of ~|r|²/2) Ω_chunk is not enumerated:
+the chunk program draws a span uniformly instead (:class:`SampledChunks`)."""
+
+
+class SampledChunks:
+    """Ω_chunk of a grammar with long right-hand sides, never enumerated (memory O(|G|)).
+
+    Enumerating every distinct subsequence of a production of n symbols stores O(n³) symbols
+    (400 symbols: 0.7 GB).  Instead the chunk program draws one *span* uniformly among all
+    chunkable spans (i, j) of all productions (j − i ≥ 2; not the whole right-hand side of a rule
+    set with one production) and chunks the subsequence it covers; the probability of chunking a
+    sequence is the fraction of spans that cover it, q = #spans(seq) / #spans.  This proposal
+    depends only on the current grammar, so MH stays valid (the reverse move is scored the same
+    way at G').  Used by :func:`domains` when the number of spans exceeds ``ENUMERATED_SPANS``;
+    small grammars keep the thesis' uniform choice over distinct subsequences (eq. 4.14).
+    """
+
+    def __init__(self, grammar: Grammar):
+        self.grammar = grammar
+        rows, counts = [], []
+        for a in grammar.nonterminals:
+            single = len(grammar.rules[a]) == 1
+            for p in grammar.rules[a]:
+                n = len(p.rhs)
+                c = n * (n - 1) // 2 - (1 if single and n >= 2 else 0)
+                if c > 0:
+                    rows.append((p.rhs, single))
+                    counts.append(c)
+        self.rows, self.counts = rows, counts
+        self.total = sum(counts)
+
+    def __len__(self) -> int:
+        return self.total
+
+    def span(self, k: int) -> Rhs:
+        """The subsequence of the k-th span (spans ordered by production, start, then end)."""
+        for (r, single), c in zip(self.rows, self.counts):
+            if k < c:
+                n = len(r)
+                for i in range(n - 1):
+                    m = n - i - 1 - (1 if single and i == 0 else 0)
+                    if k < m:
+                        return r[i:i + 2 + k]
+                    k -= m
+            k -= c
+        raise IndexError("span index out of range")
+
+    def n_spans(self, seq: Rhs) -> int:
+        """How many chunkable spans cover exactly ``seq``."""
+        seq, m, out = tuple(seq), len(seq), 0
+        if m < 2:
+            return 0
+        for r, single in self.rows:
+            for i in range(len(r) - m + 1):
+                if r[i:i + m] == seq and not (single and m == len(r)):
+                    out += 1
+        return out
+
+    def __contains__(self, seq) -> bool:
+        return self.n_spans(seq) > 0
+
+    def __iter__(self):
+        """Distinct subsequences of 2 to 8 symbols (a bounded sample of Ω_chunk, for the beam)."""
+        seen: dict[Rhs, None] = {}
+        for r, single in self.rows:
+            for m in range(2, min(len(r), 8) + 1):
+                for i in range(len(r) - m + 1):
+                    if not (single and m == len(r)):
+                        seen.setdefault(r[i:i + m], None)
+        return iter(seen)
+
+
+class SpanChoice(dist.TorchDistribution):
+    """The chunk site over a :class:`SampledChunks` domain: the value is a span index; its
+    log-probability is that of the *sequence* the span covers (all its spans together)."""
+
+    arg_constraints = {}
+    support = constraints.nonnegative_integer
+    has_enumerate_support = False
+
+    def __init__(self, chunks: SampledChunks, validate_args=None):
+        self.chunks = chunks
+        super().__init__(torch.Size(), torch.Size(), validate_args=False)
+
+    def sample(self, sample_shape=torch.Size()):
+        return torch.randint(self.chunks.total, tuple(sample_shape))
+
+    def log_prob(self, value):
+        k = int(value)
+        if not 0 <= k < self.chunks.total:
+            return torch.tensor(-math.inf, dtype=torch.float64)
+        n = self.chunks.n_spans(self.chunks.span(k))
+        return torch.tensor(math.log(n / self.chunks.total), dtype=torch.float64)
+
+    def index(self, seq: Rhs) -> int | None:
+        """A span index covering ``seq`` (``None`` if none does)."""
+        seq, m, offset = tuple(seq), len(seq), 0
+        for (r, single), c in zip(self.chunks.rows, self.chunks.counts):
+            n = len(r)
+            for i in range(n - m + 1):
+                if r[i:i + m] == seq and not (single and m == n):
+                    before = sum(n - x - 1 for x in range(i)) - (1 if single and i > 0 else 0)
+                    return offset + before + (m - 2)
+            offset += c
+        return None
+
+
 def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity) -> bool:
     """Whether ``a`` and ``b`` may be merged without breaking connectivity (intersection form, see module doc)."""
     if connectivity.successors is None:
@@ -246,17 +354,19 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
             if len(grammar.rules[a]) == 1 and len(p.rhs) == 1}
     insert = tuple(a for a in nts if len(grammar.rules[a]) == 1
                    and a not in grammar.rules[a][0].rhs and a not in sole)
-    seen: dict[Rhs, None] = {}
-    for a in grammar.nonterminals:
-        single = len(grammar.rules[a]) == 1
-        for p in grammar.rules[a]:
-            r = p.rhs
-            for i in range(len(r) - 1):
-                for j in range(i + 2, len(r) + 1):
-                    if single and i == 0 and j == len(r):
-                        continue
-                    seen.setdefault(r[i:j], None)
-    chunk = tuple(seen)
+    chunk: tuple[Rhs, ...] | SampledChunks = SampledChunks(grammar)
+    if chunk.total <= ENUMERATED_SPANS:
+        seen: dict[Rhs, None] = {}
+        for a in grammar.nonterminals:
+            single = len(grammar.rules[a]) == 1
+            for p in grammar.rules[a]:
+                r = p.rhs
+                for i in range(len(r) - 1):
+                    for j in range(i + 2, len(r) + 1):
+                        if single and i == 0 and j == len(r):
+                            continue
+                        seen.setdefault(r[i:j], None)
+        chunk = tuple(seen)
     units = _unit_graph(grammar)
     closure = {a: _unit_closure(units, a) for a in nts} if any(units.values()) else None
     if connectivity.successors is None:
@@ -436,7 +546,7 @@ class ProposalSpace:
     def domains(self, grammar: Grammar) -> Domains:
         d = self._cache.get(grammar)
         if d is None:
-            if len(self._cache) > 4096:
+            if len(self._cache) > 256:
                 self._cache.clear()
             d = self._cache[grammar] = domains(grammar, self.connectivity)
         return d
@@ -483,8 +593,10 @@ def proposal_program(grammar: Grammar, space: ProposalSpace):
             g2 = split(grammar, a, pm, [bool(x) for x in occ.tolist()], names)
             return Move("split", (a, tuple(pm), tuple(bool(x) for x in occ.tolist())), g2, names, (a,))
         if op == "chunk":
-            i = int(pyro.sample("chunk.sequence", _uniform(d.size("chunk"))))
-            seq = d.chunk[i]
+            if isinstance(d.chunk, SampledChunks):
+                seq = d.chunk.span(int(pyro.sample("chunk.sequence", SpanChoice(d.chunk))))
+            else:
+                seq = d.chunk[int(pyro.sample("chunk.sequence", _uniform(d.size("chunk"))))]
             name = fresh_name(grammar)
             return Move("chunk", seq, chunk(grammar, seq, name), (name,))
         i = int(pyro.sample("insert.nonterminal", _uniform(d.size("insert"))))
@@ -607,6 +719,9 @@ def inverse_choice(old: Grammar, move: Move, space: ProposalSpace) -> dict | Non
         return {"op": op_site, "insert.nonterminal": torch.tensor(d.insert.index(name))}
     if move.op == "insert":
         body = move.raw["body"]
+        if isinstance(d.chunk, SampledChunks):
+            k = SpanChoice(d.chunk).index(body)
+            return None if k is None else {"op": op_site, "chunk.sequence": torch.tensor(k)}
         if body not in d.chunk:
             return None
         return {"op": op_site, "chunk.sequence": torch.tensor(d.chunk.index(body))}
