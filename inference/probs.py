@@ -365,7 +365,8 @@ class ProbS:
         offset_scale: prior scale of that translation (default: the data range).
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
-        temperature: E-step temperature κ ≥ 1 or ``"auto"`` (module docstring).
+        temperature: E-step temperature κ ≥ 1, ``"auto"`` (from the candidates, module docstring)
+            or ``"signal"`` (from the speed profile alone, :func:`signal_temperature`).
         init: ``"auto"`` (default: the best of the ``"prior"``, ``"annealed"`` and
             ``"over-segmentation"`` runs by the tempered evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
             temperature lowered from 4κ to κ over the first iterations, :data:`ANNEAL`),
@@ -413,11 +414,11 @@ class ProbS:
             raise ConfigError(f"max_iter must be a positive integer, got {max_iter!r}")  # 0 gave NaN, no segments
         self.tol = float(tol)
         self.gmm_iter = int(gmm_iter)
-        if temperature != "auto":
+        if temperature not in ("auto", "signal"):
             try:
                 temperature = float(temperature)
             except (TypeError, ValueError):
-                raise ConfigError(f"temperature must be a number >= 1 or 'auto', got {temperature!r}") from None
+                raise ConfigError(f"temperature must be a number >= 1, 'auto' or 'signal', got {temperature!r}") from None
             if not temperature >= 1.0:
                 raise ConfigError("temperature must be >= 1 or 'auto'")
         self.temperature = temperature
@@ -564,7 +565,8 @@ class ProbS:
         """
         demos = _check_inputs(demos, graphs)
         self._check_memory(demos, graphs)
-        kappa = auto_temperature(graphs) if self.temperature == "auto" else self.temperature
+        kappa = auto_temperature(graphs) if self.temperature == "auto" else \
+            signal_temperature(demos) if self.temperature == "signal" else self.temperature
         basis = self.basis()
         ctx = _FitContext(demos, graphs, basis, _noise_floor(demos), self._offset_scale(demos),
                           self._segment_data(demos, graphs, basis), kappa)
@@ -786,6 +788,40 @@ def auto_temperature(graphs) -> float:
     """
     lengths = [g.n_samples / (g.n_candidates + 1) for g in graphs]
     return max(1.0, 2.0 * sum(lengths) / len(lengths))
+
+
+#: a speed minimum counts as a stroke boundary when it is below this fraction of the lower of its
+#: two neighbouring speed maxima (and those are above :data:`SIGNAL_FLOOR` of the peak speed)
+SIGNAL_DIP = 0.5
+SIGNAL_FLOOR = 0.05
+
+
+def signal_temperature(demos, smooth: float = 2.0) -> float:
+    """An E-step temperature from the demonstrations alone (``temperature="signal"``): twice the
+    mean number of samples per stroke, a stroke being what lies between two clear dips of the
+    speed (a local minimum below :data:`SIGNAL_DIP` of both neighbouring maxima; the speed of
+    the per-DoF standardised, Gaussian-smoothed trajectory, ``smooth`` samples).
+
+    Unlike :func:`auto_temperature` it does not depend on the candidates, so adding false
+    candidates does not lower it (on the letters it is close to the candidate-based value;
+    docs/segmentation-study.md measures both)."""
+    from pgm.segments import _local_extrema, _smooth
+
+    spans = []
+    for x in demos:
+        x = torch.as_tensor(x, dtype=DTYPE)
+        v = torch.gradient(_smooth(x, smooth, 1.0), dim=0)[0] / x.std(0).clamp_min(1e-12)
+        speed = v.norm(dim=-1)
+        mx, mn = _local_extrema(speed, "max"), _local_extrema(speed, "min")
+        n = 0
+        if mx.numel() >= 2 and mn.numel():
+            pos = torch.searchsorted(mx, mn)
+            inner = (pos > 0) & (pos < mx.numel())
+            m, left, right = mn[inner], mx[pos[inner] - 1], mx[pos[inner].clamp(max=mx.numel() - 1)]
+            lo = torch.minimum(speed[left], speed[right])
+            n = int(((lo > SIGNAL_FLOOR * speed.max()) & (speed[m] < SIGNAL_DIP * lo)).sum())
+        spans.append(x.shape[0] / (n + 1))
+    return max(1.0, 2.0 * sum(spans) / len(spans))
 
 
 def _mixture_of(library) -> GaussianMixture:

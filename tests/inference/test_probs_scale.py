@@ -134,3 +134,29 @@ def test_tube_has_no_darker_wedges():
     assert covered.mean() > 0.05  # the tube is drawn
     # every pixel is white, the shade or an antialiased mix of the two: never darker
     assert (img.sum(-1) >= shade.sum() - 0.02).all()
+
+
+def test_signal_temperature_counts_strokes_and_ignores_candidates():
+    from pgm.inference.probs import auto_temperature, signal_temperature
+
+    # n minimum-jerk strokes of L samples each, alternating directions: the speed dips to zero
+    # between strokes, so there are n strokes of L samples: kappa = 2 L
+    L, n = 40, 5
+    tau = torch.linspace(0, 1, L + 1, dtype=DT)[:-1]
+    s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
+    pieces, pos = [], torch.zeros(2, dtype=DT)
+    for k in range(n):
+        d = torch.tensor([1.0, (-1.0) ** k], dtype=DT)
+        pieces.append(pos + s[:, None] * d)
+        pos = pos + d
+    x = torch.cat(pieces)
+    assert abs(signal_temperature([x]) - 2 * L) < 1e-9
+    # candidates do not enter it; the candidate-based temperature halves with twice the candidates
+    few = SegmentGraph(x.shape[0], torch.arange(L, x.shape[0] - 1, L))
+    many = SegmentGraph(x.shape[0], torch.arange(L // 2, x.shape[0] - 1, L // 2))
+    assert auto_temperature([many]) < 0.6 * auto_temperature([few])
+    for graph in (few, many):
+        res = ProbS("probs", n_basis=5, init="prior", temperature="signal", max_iter=1).fit([x], [graph])
+        assert res.history[0]["temperature"] == signal_temperature([x])
+    with pytest.raises(Exception, match="signal"):
+        ProbS("probs", temperature="sig")

@@ -1,0 +1,97 @@
+"""Full ProbS on the letters task, before and after a change, measured in one run.
+
+The baseline is the library as it was at a git revision (``--baseline REV``, default the commit
+before the E-step / EM-GMM speed-ups): its files are extracted into a temporary folder laid out
+as the installed package (``pgm``, ``pgm.models``, ``pgm.inference``, ``pgm.sim``) and run in a
+child process with that folder first on the path; the current working tree runs in a second
+child process.  Both children fit the same task with the same defaults (``init="auto"``: all
+starts, merge moves), pinned to the same ``--threads`` torch threads, and report wall time, CPU
+time, K, iterations, boundary F1 and ARI, so a speed-up that changed the answer shows.
+
+    python benchmarks/probs_speed.py --json [--quick] [--baseline REV] [--threads 2]
+
+Run it on a quiet machine: the wall times of the two children compare only when nothing else
+competes for the cores (the CPU times are reported too, and ``uptime``'s load beside them).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from _common import ROOT, case, emit, parse_args
+
+BASELINE = "c13ed62~1"  # before the shared phase table and the one-evaluation EM-GMM
+
+CHILD = r"""
+import json, sys, time, torch
+torch.set_num_threads(int(sys.argv[1]))
+from pgm.inference.probs import ProbS
+from pgm.metrics import ground_truth_scores
+from pgm.segments import SegmentGraph
+from pgm.sim.letters import WORDS
+from pgm.sim.tasks import load_task
+words = WORDS[::3] if sys.argv[2] == "quick" else WORDS
+task = load_task("letters", seed=0, words=words)
+graphs = [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(task.demos, task.candidates)]
+t0, c0 = time.perf_counter(), time.process_time()
+res = ProbS("probs", translation_invariant=True).fit(task.demos, graphs)
+wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+sc = ground_truth_scores(res, task)
+print(json.dumps({"wall": wall, "cpu": cpu, "n_primitives": res.n_primitives,
+                  "iterations": sum(a["n_iter"] for a in res.alternatives) or res.n_iter,
+                  "boundary_f1": sc["boundary_f1"], "ari": sc["ari"], "import": __import__("pgm").__file__}))
+"""
+
+
+def _extract(rev: str, dest: Path) -> None:
+    """The package at ``rev`` laid out as installed: dest/pgm/{..., models, inference, sim}."""
+    layout = {"pgm": "pgm", "models": "pgm/models", "inference": "pgm/inference", "sim": "pgm/sim"}
+    for src, dst in layout.items():
+        target = dest / dst
+        target.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, src], check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(target), "--strip-components=1"], input=archive, check=True)
+
+
+def _run(path_first: str | None, threads: int, size: str) -> dict:
+    env = dict(os.environ)
+    if path_first:
+        env["PYTHONPATH"] = path_first + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", CHILD, str(threads), size], env=env, check=True,
+                         capture_output=True, text=True, cwd=tempfile.gettempdir()).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main():
+    argv = sys.argv[1:]
+    rev, threads = BASELINE, 2
+    for flag in ("--baseline", "--threads"):
+        if flag in argv:
+            i = argv.index(flag)
+            value = argv[i + 1]
+            del argv[i:i + 2]
+            rev, threads = (value, threads) if flag == "--baseline" else (rev, int(value))
+    sys.argv[1:] = argv
+    args = parse_args(__doc__.splitlines()[0])
+    size = "quick" if args.quick else "full"
+    with tempfile.TemporaryDirectory() as tmp:
+        _extract(rev, Path(tmp))
+        before = _run(tmp, threads, size)
+    after = _run(None, threads, size)
+    assert before["import"].startswith(tmp), before["import"]  # the baseline really ran the old code
+    load = os.getloadavg()[0]
+    words = 9 if args.quick else 27
+    cases = [case(f"letters ({words} words), full ProbS (init=auto), wall s", f"baseline {rev}", before["wall"],
+                  "current", after["wall"], threads=threads, load_1min=round(load, 2),
+                  before={k: v for k, v in before.items() if k != "import"},
+                  after={k: v for k, v in after.items() if k != "import"}),
+             case(f"letters ({words} words), full ProbS (init=auto), CPU s", f"baseline {rev}", before["cpu"],
+                  "current", after["cpu"], threads=threads)]
+    emit("probs_speed", "seconds", cases, args)
+
+
+if __name__ == "__main__":
+    main()
