@@ -104,7 +104,12 @@ def main():
     t_loop = median_time(lambda: [arm.ik(targets[i], down) for i in range(n_ik)], repeats)
     cases.append(case("ik_pose", "per-target loop", n_ik / t_loop, "batched", n_ik / t_batch,
                       higher_is_better=True, n=n_ik))
-    emit("kinematics", "per second", cases, args, torch_threads=torch.get_num_threads())
+    emit("kinematics", "per second", cases, args, torch_threads=torch.get_num_threads(),
+         kinematics_threads=robots.THREADS,
+         reasoning=("batched FK streams a few (B, 3, 3) arrays per frame through one core (memory-bound), the "
+                    "loop pays torch's per-operation dispatch ~150 times per configuration; the exact collision "
+                    "check is bounded by pybullet's cost on the configurations the capsules flag (the fraction "
+                    "flagged sets its ceiling: 1 / flagged share of the pybullet rate)"))
 
 
 if __name__ == "__main__":

@@ -77,7 +77,24 @@ def markdown(results: list[dict], quick: bool) -> str:
             b, o = c["baseline"], c["ours"]
             lines.append(f"| {res['benchmark']} | {c['case']} | {b['name']}: {_fmt(b['value'])} | "
                          f"{o['name']}: {_fmt(o['value'])} | {res.get('unit', '')} | {c['ratio']:.1f}x |")
+    notes = [r for r in results if "error" not in r and (r.get("reasoning") or r.get("ceiling"))]
+    if notes:
+        lines += ["", "What bounds each figure (the reasoning is in each script's docstring and in docs/speed.md):", ""]
+        for r in notes:
+            ceil = r.get("ceiling") or {}
+            extra = ", ".join(f"{k} {_fmt(v)}" for k, v in ceil.items())
+            lines.append(f"- **{r['benchmark']}**: {r.get('reasoning', '')}" + (f" (measured: {extra})" if extra else ""))
+    load = _load()
+    if load:
+        lines += ["", f"Machine load (1/5/15-minute averages) at the end of the run: {load}."]
     return "\n".join(lines) + "\n"
+
+
+def _load() -> str:
+    try:
+        return " / ".join(f"{x:.2f}" for x in os.getloadavg()) + f" on {os.cpu_count()} cores"
+    except OSError:
+        return ""
 
 
 def main(argv=None) -> int:

@@ -112,7 +112,24 @@ def main():
     base_sc = rates(pyro_score, n_pyro)
     ours_sc = rates(lambda: log_prob_counts(g, batch.counts), n)
     cases.append(cpu_case("GR 5.1, scoring given trees", "pyro_condition", base_sc, "log_prob_counts", ours_sc))
-    emit("sampling", "trees/s", cases, args, torch_threads=torch.get_num_threads())
+    # The ceiling: a tree of GR 5.1 needs one categorical draw per nonterminal node, so no
+    # sampler on one core beats (draws per second) / (nodes per tree).  Measure the draw alone —
+    # n uniforms and an inverse-CDF lookup against a 4-way cumulative table, as tensors — at the
+    # batch's size, in this process.
+    nodes = float(batch.counts.sum(1).double().mean())
+    cum = torch.tensor([0.25, 0.5, 0.75, 1.0], dtype=torch.float64)
+
+    def draws():
+        torch.searchsorted(cum, torch.rand(n, dtype=torch.float64, generator=gen))
+
+    draw_rate = n / median_time(draws, repeats=max(repeats, 5))
+    ceiling = draw_rate / nodes
+    emit("sampling", "trees/s", cases, args, torch_threads=torch.get_num_threads(),
+         ceiling={"draws_per_s_one_core": draw_rate, "nodes_per_tree": nodes, "trees_per_s": ceiling,
+                  "compiled_fraction_of_ceiling": ours[0] / ceiling},
+         reasoning=("one categorical draw per nonterminal node: the draw rate on one core divided by the "
+                    "mean number of nodes per tree bounds any sampler; the compiled sampler also moves each "
+                    "tree's symbols through its stack, so it reaches a fraction of that bound"))
 
 
 if __name__ == "__main__":

@@ -109,7 +109,10 @@ def main():
         res = fit.fit(start, corpus)
         t = median_time(lambda: fit.fit(start, corpus), repeats=5 if args.quick else 20)
         io[name] = {"ms": round(1000 * t, 3), "iterations": res.iterations, "log_likelihood": res.log_likelihood}
-    emit("viterbi", "seconds", cases, args, inside_outside_full_fit=io)
+    emit("viterbi", "seconds", cases, args, inside_outside_full_fit=io,
+         reasoning=("short sentences are bounded by building the Earley chart in Python (a few dict operations "
+                    "per item, tens of items per word), not by the MAX pass; NLTK's ViterbiParser fills a CKY-like "
+                    "table for every span, so the gap grows with sentence length"))
 
 
 if __name__ == "__main__":
