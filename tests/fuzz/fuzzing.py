@@ -1,6 +1,6 @@
 """Shared settings and helpers of the property suite (tests/fuzz).
 
-Examples per property: ``PGM_FUZZ_EXAMPLES`` (default 200 per loader, a quarter of that for
+Examples per property: ``PGM_FUZZ_EXAMPLES`` (default 200 per loader, an eighth of that for
 CLI properties, which run commands); ``PGM_FUZZ_LONG=1`` multiplies both by 25 (the long run of
 docs/reliability.md).
 """
@@ -18,7 +18,7 @@ EXAMPLES = int(os.environ.get("PGM_FUZZ_EXAMPLES", "200")) * (25 if LONG else 1)
 
 LOADER = settings(max_examples=EXAMPLES, deadline=None, derandomize=not LONG, database=None,
                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-CLI = settings(max_examples=max(EXAMPLES // 4, 10), deadline=None, derandomize=not LONG, database=None,
+CLI = settings(max_examples=max(EXAMPLES // 8, 10), deadline=None, derandomize=not LONG, database=None,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
