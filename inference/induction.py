@@ -504,6 +504,42 @@ class GrammarMH:
                                self.occam_window)
 
 
+def acceptance_summary(history) -> dict:
+    """Where a chain's proposals were accepted or rejected, per operator and overall.
+
+    ``history``: the records of :meth:`GrammarMH.fit`.  Each proposal falls in one class:
+    ``accepted``; ``no_move`` (no operator applied); ``zero_likelihood`` (the proposed grammar
+    cannot produce some sequence); ``no_reverse`` (log q(G | G') = −inf: the move has no inverse
+    at G'); ``uphill_rejected`` never happens (an uphill move with a finite reverse is always
+    accepted) and is counted to show it; ``downhill_rejected`` (a lower posterior, rejected by
+    the Metropolis draw).  Returns ``{"total": {...}, "by_op": {op: {...}}}``."""
+    classes = ("accepted", "no_move", "zero_likelihood", "no_reverse", "uphill_rejected", "downhill_rejected")
+
+    def empty():
+        return dict.fromkeys(("proposed",) + classes, 0)
+
+    total, by_op = empty(), {}
+    for r in history:
+        op = r.op or "none"
+        row = by_op.setdefault(op, empty())
+        if r.op is None:
+            kind = "no_move"
+        elif r.accepted:
+            kind = "accepted"
+        elif not r.log_posterior > -math.inf:
+            kind = "zero_likelihood"
+        elif not r.log_q_reverse > -math.inf:
+            kind = "no_reverse"
+        elif r.log_posterior >= r.current_log_posterior:
+            kind = "uphill_rejected"
+        else:
+            kind = "downhill_rejected"
+        for d in (total, row):
+            d["proposed"] += 1
+            d[kind] += 1
+    return {"total": total, "by_op": by_op}
+
+
 # ---------------------------------------------------------------------------------------------
 # Beam search baseline
 # ---------------------------------------------------------------------------------------------
@@ -598,16 +634,20 @@ def _word(t: str) -> str:
 
 
 def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
-    """Rename nonterminals after the terminals they produce (the start symbol keeps its name).
+    """Rename nonterminals after what they produce (the start symbol keeps its name).
 
-    A nonterminal producing exactly one sentence is named after it (``CLOSE_PLACE_LEFT_OPEN``;
-    long ones as ``TAKE_BOARD__HOME``, first and last terminal); one with alternatives after the
-    symbols in which its productions differ (``PICK_NEAR_OR_PICK_FAR``); anything longer than
-    ``max_len`` characters or ambiguous falls back to ``N1``, ``N2``, ….  Names are unique and
-    never clash with terminals.
-    """
+    * one sentence: its terminals (``CLOSE_PLACE_LEFT_OPEN``); longer than three terminals, the
+      first and last with ``ETC`` between (``TAKE_BOARD_ETC_HOME``: elided, not joined);
+    * a repeated block ``A -> X A | X`` (or ``A X | X``): ``X``'s description and ``REPEAT``
+      (``A_B_REPEAT``);
+    * alternatives that differ in one position only: the differing terminals joined by ``OR``
+      (``PICK_NEAR_OR_PICK_FAR``); other alternatives: each one's first terminal, ``ALT_X_OR_Y``;
+    * anything longer than ``max_len`` characters falls back to ``N1``, ``N2``, ….
+
+    Names are unique (``_2``, ``_3`` … on a clash) and never clash with terminals."""
     start = grammar.start
     yields: dict[str, tuple | None] = {}
+    nts = grammar.nonterminal_index
 
     def single_yield(a, stack=()):
         if a in yields:
@@ -616,7 +656,7 @@ def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
             return None
         out = []
         for s in grammar.rules[a][0].rhs:
-            if s in grammar.nonterminal_index:
+            if s in nts:
                 y = single_yield(s, stack + (a,))
                 if y is None:
                     yields[a] = None
@@ -627,31 +667,65 @@ def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
         yields[a] = tuple(out)
         return yields[a]
 
-    taken = set(grammar.terminals) | {start}
-    names: dict[str, str] = {start: start}
-
     def expanded(rhs):
         out = []
         for s in rhs:
-            y = single_yield(s) if s in grammar.nonterminal_index and s != start else None
+            y = single_yield(s) if s in nts and s != start else None
             out.extend(y if y is not None else (s,))
         return out
 
+    def words(seq):
+        w = [_word(t) for t in seq]
+        return "_".join(w) if len(w) <= 3 else f"{w[0]}_ETC_{w[-1]}"
+
+    def first_terminal(rhs, stack=()):
+        for s in rhs[:1]:
+            if s not in nts:
+                return s
+            if s in stack:
+                return None
+            return first_terminal(grammar.rules[s][0].rhs, stack + (s,))
+        return None
+
+    def part(sym, stack):
+        return _word(sym) if sym not in nts else describe(sym, stack)
+
+    def describe(a, stack=()):
+        if a in stack:
+            return None
+        stack = stack + (a,)
+        y = single_yield(a)
+        if y is not None:
+            return words(y)
+        alts = [p.rhs for p in grammar.rules[a]]
+        if len(alts) == 1:
+            parts = [part(s, stack) for s in alts[0]]
+            if None in parts:
+                return None
+            return "_".join(parts) if len(parts) <= 3 else f"{parts[0]}_ETC_{parts[-1]}"
+        if len(alts) == 2:
+            for rec, base in (alts, alts[::-1]):
+                if base and rec in (base + (a,), (a,) + base) and a not in base:
+                    parts = [part(s, stack) for s in base]
+                    if None not in parts:
+                        return "_".join(parts if len(parts) <= 3 else [parts[0], "ETC", parts[-1]]) + "_REPEAT"
+        rows = [expanded(r) for r in alts]
+        if len({len(r) for r in rows}) == 1:
+            diff = [j for j in range(len(rows[0])) if len({r[j] for r in rows}) > 1]
+            if len(diff) == 1 and all(r[diff[0]] in grammar.terminal_index for r in rows):
+                return "_OR_".join(_word(r[diff[0]]) for r in rows)
+        firsts = list(dict.fromkeys(first_terminal(r) for r in alts))
+        if None not in firsts and len(firsts) > 1:
+            return "ALT_" + "_OR_".join(_word(t) for t in firsts)
+        return None
+
+    taken = set(grammar.terminals) | {start}
+    names: dict[str, str] = {start: start}
     fallback = 1
     for a in grammar.nonterminals:
         if a == start:
             continue
-        y = single_yield(a)
-        cand = None
-        if y is not None:
-            words = [_word(t) for t in y]
-            cand = "_".join(words) if len(words) <= 3 else f"{words[0]}__{words[-1]}"
-        else:
-            rows = [expanded(p.rhs) for p in grammar.rules[a]]
-            if len({len(r) for r in rows}) == 1:
-                diff = [j for j in range(len(rows[0])) if len({r[j] for r in rows}) > 1]
-                if len(diff) == 1 and all(r[diff[0]] in grammar.terminal_index for r in rows):
-                    cand = "_OR_".join(_word(r[diff[0]]) for r in rows)
+        cand = describe(a)
         if cand and len(cand) <= max_len:
             if cand in taken:
                 k = 2
@@ -659,7 +733,7 @@ def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
                     k += 1
                 cand = f"{cand}_{k}"
         else:
-            while f"N{fallback}" in taken or f"N{fallback}" in grammar.nonterminal_index:
+            while f"N{fallback}" in taken or f"N{fallback}" in nts:
                 fallback += 1
             cand = f"N{fallback}"
         taken.add(cand)

@@ -77,3 +77,18 @@ def test_held_out_scores_match_the_parser_and_zero_probability_is_none():
     assert out["held_out_log_probabilities"][2:] == [None, None]
     assert out["held_out_log_likelihood"] is None and out["held_out_produced"] == 2 and out["held_out_n"] == 4
     assert held_out_scores(g, [("a",)])["held_out_log_likelihood"] == pytest.approx(math.log(0.5))
+
+
+def test_names_describe_what_a_nonterminal_produces():
+    from pgm.inference.induction import readable_names
+
+    fams = induction_families()
+    named = {name: readable_names(f.reference) for name, f in fams.items()}
+    for name, g in named.items():
+        assert Grammar.from_text(g.to_text()) == g
+        assert g.isomorphic(fams[name].reference)
+    assert "A_B_REPEAT" in named["repeat"].nonterminals                  # R -> a b R | a b
+    assert {"X1_OR_X2", "Y1_OR_Y2", "Z1_OR_Z2"} <= set(named["factor"].nonterminals)
+    assert {"P_OR_Q", "U_P_OR_Q_V", "U_P_OR_Q_V_REPEAT"} <= set(named["nested"].nonterminals)
+    long = readable_names(Grammar.from_text("S -> T T\nT -> take_board close_board give_board open_board home"))
+    assert "TAKE_BOARD_ETC_HOME" in long.nonterminals                    # elided, and says so
