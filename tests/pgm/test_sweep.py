@@ -155,26 +155,15 @@ def test_bad_toml_is_a_file_format_error(tmp_path):
 
 @pytest.mark.slow
 def test_ray_sweep_with_two_workers_equals_the_commands_run_one_by_one(tmp_path, monkeypatch):
-    pytest.importorskip("ray")
+    ray = pytest.importorskip("ray")
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "g.txt").write_text(GRAMMAR)
-    cells = [Sweep.from_dict({"command": "sample", "positional": ["g.txt"], "options": {"n": 4},
-                              "grid": {"seed": [0, 1], "method": ["compiled", "pyro"]}}),
-             Sweep.from_dict({"command": "learn", "options": {"task": "anbn", "iterations": 2, "samples": 10, "trials": 1},
-                              "grid": {"seed": [0, 1]}})]
-    # one Ray session for both sweeps (startup is the slow part)
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False,
-             object_store_memory=128 * 1024 ** 2)
-    try:
-        runs = [run_sweep(sw, tmp_path / f"r{i}.jsonl") for i, sw in enumerate(cells)]
-    finally:
-        ray.shutdown()
-    for run in runs:
-        assert not run.failed and run.ran == len(run.records)
-        for rec in run.records:
-            assert rec["result"] == _one_by_one(rec["argv"])
+    sw = Sweep.from_dict({"command": "learn", "options": {"task": "anbn", "iterations": 2, "samples": 10, "trials": 1},
+                          "grid": {"seed": [0, 1], "method": ["npg", "reinforce"]}})
+    run = run_sweep(sw, tmp_path / "r.jsonl", workers=2)  # starts and stops its own local Ray
+    assert not ray.is_initialized()
+    assert not run.failed and run.ran == len(run.records) == 4
+    for rec in run.records:
+        assert rec["result"] == _one_by_one(rec["argv"])
 
 
 @pytest.mark.parametrize("name,cells", [("tictactoe", 25), ("induction", 200), ("segmentation", 20)])
