@@ -494,11 +494,13 @@ class Grammar:
         return "\n".join(out) + "\n"
 
     def to_nltk_string(self) -> str:
-        """An NLTK PCFG string (terminals quoted)."""
+        """An NLTK PCFG string (terminals quoted).  NLTK's format has no escapes, so a terminal
+        with both quote characters or a line break, or a nonterminal name NLTK does not read as
+        one, raises :class:`GrammarError` rather than writing another grammar."""
         out = []
         for p in self._productions:
-            rhs = " ".join(("'" + s.replace("'", "\\'") + "'") if s in self.terminal_index else s for s in p.rhs)
-            out.append(f"{p.lhs} -> {rhs} [{p.prob!r}]")
+            rhs = " ".join(_nltk_terminal(s) if s in self.terminal_index else _nltk_nonterminal(s) for s in p.rhs)
+            out.append(f"{_nltk_nonterminal(p.lhs)} -> {rhs} [{p.prob!r}]")
         return "\n".join(out)
 
     def to_nltk(self):
@@ -582,6 +584,25 @@ class Grammar:
 
     def __str__(self) -> str:
         return self.to_text()
+
+
+_NLTK_NONTERMINAL = re.compile(r"^[\w/][\w/^<>-]*$")
+
+
+def _nltk_terminal(symbol: str) -> str:
+    if "\n" in symbol or "\r" in symbol:
+        raise GrammarError(f"terminal {symbol!r} contains a line break; NLTK's format cannot hold it")
+    if "'" not in symbol:
+        return f"'{symbol}'"
+    if '"' not in symbol:
+        return f'"{symbol}"'
+    raise GrammarError(f"terminal {symbol!r} contains both quote characters; NLTK's format cannot hold it")
+
+
+def _nltk_nonterminal(symbol: str) -> str:
+    if not _NLTK_NONTERMINAL.match(symbol):
+        raise GrammarError(f"nonterminal {symbol!r} is not a name NLTK reads as a nonterminal")
+    return symbol
 
 
 def _strip_comment(line: str) -> str:

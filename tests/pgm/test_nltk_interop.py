@@ -130,3 +130,22 @@ def test_an_epsilon_production_is_refused_identically(rules, data, weight):
     a, b = _both(_render(rules))
     assert isinstance(a, GrammarError) and isinstance(b, GrammarError)
     assert _message(a) == _message(b) == f"empty right-hand side for {rules[i][0]!r}: epsilon productions are not supported"
+
+
+@settings(max_examples=60, deadline=None)
+@given(terms=st.lists(st.text("ab '\"->[]|#()x", min_size=1, max_size=4).filter(lambda t: t.strip() == t and t),
+                      min_size=1, max_size=3, unique=True),
+       lhs=st.sampled_from(["S", "S1", "NP/VP", "a-b", "S S", "'S'", "[S]"]))
+def test_export_to_nltk_reads_back_to_the_same_grammar_or_refuses(terms, lhs):
+    """Any terminal strings and start names: to_nltk_string either round-trips exactly through
+    NLTK (and through from_text) or raises GrammarError; it never writes another grammar."""
+    p = 1.0 / len(terms)
+    g = Grammar([(lhs, (t,), p) for t in terms])
+    try:
+        text = g.to_nltk_string()
+    except GrammarError as exc:
+        assert ("both quote characters" in str(exc) and any("'" in t and '"' in t for t in terms)) \
+            or "not a name NLTK reads" in str(exc)
+        return
+    assert Grammar.from_nltk(nltk.PCFG.fromstring(text)) == g
+    assert Grammar.from_text(text) == g
