@@ -199,6 +199,7 @@ def run_cell(argv, cwd: str | None = None) -> dict:
     """Run ``pgm ARGV`` in this process, as the command line would; returns the record's status,
     result (the command's JSON) or error (its one-line message), and wall seconds."""
     from .cli import main
+    from .progress import progress_setting
 
     out, err = io.StringIO(), io.StringIO()
     old = os.getcwd()
@@ -206,7 +207,8 @@ def run_cell(argv, cwd: str | None = None) -> dict:
     try:
         if cwd and os.path.isdir(cwd):
             os.chdir(cwd)
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        # main() sets the process-wide progress switch for its --json; restore it afterwards
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), progress_setting(False):
             code = main(list(argv))
     except Exception as exc:  # a bug in the command: keep the sweep going, record it
         return {"status": "error", "error": f"{type(exc).__name__}: {exc}", "seconds": time.perf_counter() - start}

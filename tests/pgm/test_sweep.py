@@ -42,9 +42,13 @@ def test_cells_are_the_grid_in_order(tmp_path):
 
 
 def test_serial_sweep_equals_the_commands_run_one_by_one(tmp_path, monkeypatch):
+    from pgm.progress import progress_enabled, progress_setting
+
     monkeypatch.chdir(tmp_path)
     sw = _config(tmp_path)
-    done = run_sweep(sw, tmp_path / "r.jsonl", serial=True)
+    with progress_setting(True):
+        done = run_sweep(sw, tmp_path / "r.jsonl", serial=True)
+        assert progress_enabled()  # the cells' --json did not switch this process's progress off
     assert done.ran == 6 and done.skipped == 0 and not done.failed
     for rec in done.records:
         assert rec["result"] == _one_by_one(rec["argv"])
