@@ -46,10 +46,15 @@ __all__ = ["GameRecord", "PlayResult", "play_tictactoe", "run_cleaning", "outcom
            "TOLERANCE", "BASKETS"]
 
 
+class UnproducibleMove(DataError):
+    """The turn grammar cannot produce the strategy's move (no stone/field within its bands)."""
+
+
 @dataclass(frozen=True)
 class GameRecord:
     """One game: ``moves`` [{player, field, board_after, sequence?, placement_error_m?}],
-    ``outcome`` ("win" | "draw" | "loss" for x), ``boards_match`` (physical == logical after
+    ``outcome`` ("win" | "draw" | "loss" for x, or "unproducible": a move the turn grammar could
+    not produce, where the game stops), ``boards_match`` (physical == logical after
     every move), ``max_placement_error_m`` (over every stone after every move), ``collisions``."""
 
     moves: list
@@ -74,7 +79,8 @@ class PlayResult:
                 "collisions": sum(len(g.collisions) for g in self.games),
                 "moves": [[m for m in g.moves] for g in self.games],
                 "outcomes": [g.outcome for g in self.games],
-                "frames": sum(len(g.frames) for g in self.games)}
+                "frames": sum(len(g.frames) for g in self.games),
+                "frame_files": [f for g in self.games for f in g.frames]}
 
 
 def physical_board(scene, stones: dict) -> tuple[str, float]:
@@ -135,7 +141,7 @@ def _x_move(scene, movement, board, f, stone, g, record, tag):
             del stone[i]
             break
     if prod is None or not prod.producible:
-        raise DataError(f"the turn grammar cannot produce a move to field {f}: "
+        raise UnproducibleMove(f"the turn grammar cannot produce a move to field {f}: "
                         f"{prod.message if prod is not None else 'no stone left'}")
     kw = {}
     if record is not None:
@@ -152,8 +158,12 @@ def play_game(movement, policy, g: torch.Generator, record=None, game: int = 0) 
     with _scenes.tictactoe_scene(board=_ttt.EMPTY) as scene:
         while True:
             f = _draw(policy(board), board, g)
-            prod, res, body = _x_move(scene, movement, board, f, supply, g, record,
-                                      f"game_{game:03d}/move_{len(moves):02d}")
+            try:
+                prod, res, body = _x_move(scene, movement, board, f, supply, g, record,
+                                          f"game_{game:03d}/move_{len(moves):02d}")
+            except UnproducibleMove as exc:  # reported as such: the game stops there
+                moves.append({"player": "x", "field": f, "unproducible": str(exc)})
+                return GameRecord(moves, "unproducible", ok, worst, collisions, frames)
             collisions += res.collisions
             frames += res.frames
             board = _ttt.place(board, f, "x")
@@ -212,8 +222,9 @@ def play_tictactoe(movement, policy, games: int, *, seed: int = 0, record=None, 
 
     g = torch.Generator().manual_seed(int(seed))
     played = [play_game(movement, lookup, g, record, i) for i in range(int(games))]
-    counts = {k: sum(r.outcome == k for r in played) for k in ("win", "draw", "loss")}
-    p = outcome_test(counts, exact) if exact is not None else None
+    counts = {k: sum(r.outcome == k for r in played) for k in ("win", "draw", "loss", "unproducible")}
+    done = {k: counts[k] for k in ("win", "draw", "loss")}
+    p = outcome_test(done, exact) if exact is not None and sum(done.values()) else None
     return PlayResult(played, counts, exact, p)
 
 
@@ -383,14 +394,24 @@ def check_arm_library(library, robot=None) -> None:
                         f"({', '.join(robot.joint_names)})")
 
 
+def turn_movement_grammar(grammar, library, keywords: dict | None = None):
+    """GR 4.1 on a (learned) grammar and library: :func:`pgm.models.attributes.movement_grammar`
+    with the :func:`turn_keywords`, targets on the arm joints, the demonstrations' durations."""
+    from pgm.models.attributes import movement_grammar
+
+    from .placement import ARM_DOFS, turn_samples
+
+    check_arm_library(library)
+    samples = turn_samples()
+    n = {name: samples.get(name, samples.get(name.rsplit("_", 1)[0], 50)) for name in library.names}
+    return movement_grammar(grammar, library, turn_keywords(library.names, keywords), target_dofs=ARM_DOFS, n_samples=n)
+
+
 def tictactoe_from_files(grammar_path, library_path, policy_path, *, games: int, seed: int = 0, record=None,
                          keywords: dict | None = None) -> dict:
     """``pgm sim play --task tictactoe``: read the grammar, library and policy files, build the
     attributed turn grammar and play ``games`` games (:func:`play_tictactoe`)."""
     from pgm.io import load_grammar, load_library, load_policy
-    from pgm.models.attributes import movement_grammar
-
-    from .placement import ARM_DOFS, turn_samples
 
     if games < 1:
         raise ConfigError(f"--games must be positive, got {games}")
@@ -402,10 +423,7 @@ def tictactoe_from_files(grammar_path, library_path, policy_path, *, games: int,
     missing = sorted(set(grammar.terminals) - set(library.names))
     if missing:
         raise DataError(f"{grammar_path}: terminal {missing[0]!r} is not a primitive of {library_path}")
-    samples = turn_samples()
-    n = {name: samples.get(name, samples.get(name.rsplit("_", 1)[0], 50)) for name in library.names}
-    movement = movement_grammar(grammar, library, turn_keywords(library.names, keywords), target_dofs=ARM_DOFS,
-                                n_samples=n)
+    movement = turn_movement_grammar(grammar, library, keywords)
     ev = policy.get("evaluation") or {}
     exact = {k: float(ev[k]) for k in ("win", "draw", "loss")} if all(k in ev for k in ("win", "draw", "loss")) else None
     res = play_tictactoe(movement, policy["policy"], games, seed=seed, record=record, exact=exact)

@@ -1,10 +1,13 @@
-"""``pgm demo``: the whole pipeline on built-in data, written to a report folder.
+"""``pgm demo``: the pipeline on built-in simulated data, written to a report folder.
 
-Each capability contributes a *stage*: a function ``demo_stage(ctx)`` in its CLI module that
-runs on built-in (simulated or shipped) data, writes its figures with ``ctx.path(name)`` and
-returns a dict of headline figures.  Stages run in ``STAGES`` order and may pass results to
-later stages through ``ctx.shared``.  The report folder gets ``summary.json`` (every stage's
-figures) and ``summary.md`` (the same, readable, with the figures linked).
+The stages (:mod:`pgm.cli.demo_pipeline`) are the command line's own chain: simulated
+demonstrations → ``pgm segment --out-library --out-sequences`` → ``pgm induce --library
+--out-grammar`` → attributed turns → ``pgm learn --out-policy`` → ``pgm sim play``; each writes
+its real files into ``report/files/`` and the next reads them back.  Two side stages follow
+(ProMPs on LASA handwriting, grammar sampling/parsing/inside-outside).  Every stage prints one
+progress line on stderr (also when it is not a terminal).  The report folder gets
+``summary.json`` (every stage's figures) and ``summary.md`` (one table per stage, units in the
+row names, the figures and rendered frames shown).
 """
 
 from __future__ import annotations
@@ -17,14 +20,16 @@ from pathlib import Path
 
 from . import _import_optional, add_output_options, dumps
 
-# (title, module providing demo_stage)
+# (title, "module:function" of the stage)
 STAGES = (
-    ("ProMPs on handwriting", "pgm.cli.demo_promp"),
-    ("Simulation", "pgm.cli.sim"),
-    ("Segmentation (ProbS)", "pgm.cli.segment"),
-    ("Grammars: sampling, parsing, inside-outside", "pgm.cli.parse"),
-    ("Grammar induction", "pgm.cli.induce"),
-    ("Reinforcement learning for grammars", "pgm.cli.learn"),
+    ("1 Demonstrations (simulated Panda, tic-tac-toe turns)", "pgm.cli.demo_pipeline:stage_demos"),
+    ("2 Segmentation (ProbS) -> library.json, sequences.txt", "pgm.cli.demo_pipeline:stage_segment"),
+    ("3 Grammar induction -> grammar.txt", "pgm.cli.demo_pipeline:stage_induce"),
+    ("4 Attributes: turns of the learned grammar and library", "pgm.cli.demo_pipeline:stage_attributes"),
+    ("5 Strategies (NPG) -> policy files", "pgm.cli.demo_pipeline:stage_learn"),
+    ("6 Execution in pybullet (games, bimanual cleaning)", "pgm.cli.demo_pipeline:stage_play"),
+    ("ProMPs on handwriting", "pgm.cli.demo_promp:demo_stage"),
+    ("Grammars: sampling, parsing, inside-outside", "pgm.cli.parse:demo_stage"),
 )
 
 
@@ -65,8 +70,14 @@ def register(sub):
     return p
 
 
+def _matches(where: str, name: str) -> bool:
+    """``--only NAME``: the stage's ``module:function``, module or function ends with NAME."""
+    module, func = where.split(":")
+    return where.endswith(name) or module.endswith(name) or func.endswith(name)
+
+
 def run(args) -> dict:
-    unknown = [o for o in args.only or () if not any(m.endswith(o) for _, m in STAGES)]
+    unknown = [o for o in args.only or () if not any(_matches(m, o) for _, m in STAGES)]
     if unknown:
         from ..errors import ConfigError
 
@@ -75,24 +86,21 @@ def run(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     ctx = DemoContext(out=out, seed=args.seed, quick=args.quick)
     stages = []
-    for title, module_name in STAGES:
-        if args.only and not any(module_name.endswith(o) for o in args.only):
+    for title, where in STAGES:
+        module_name, func = where.split(":")
+        if args.only and not any(_matches(where, o) for o in args.only):
             continue
         module = _import_optional(module_name)
-        stage = getattr(module, "demo_stage", None) if module is not None else None
+        stage = getattr(module, func, None) if module is not None else None
         if stage is None:
             continue
         ctx.log(f"stage: {title}")
         first_figure = len(ctx.figures)
         t0 = time.perf_counter()
         result = stage(ctx) or {}
-        stages.append({
-            "title": title,
-            "module": module_name,
-            "seconds": round(time.perf_counter() - t0, 2),
-            "results": result,
-            "figures": ctx.figures[first_figure:],
-        })
+        stages.append({"title": title, "module": where, "seconds": round(time.perf_counter() - t0, 2),
+                       "results": result, "figures": ctx.figures[first_figure:]})
+        ctx.log(f"done: {title} ({stages[-1]['seconds']} s)")
     summary = {"report": str(out), "stages": stages}
     from ..io import atomic_write_text
 
@@ -105,16 +113,19 @@ def run(args) -> dict:
     return summary
 
 
+def _cell(value) -> str:
+    text = value if isinstance(value, str) else json.dumps(value)
+    return text.replace("|", "\\|").replace("\n", " / ")
+
+
 def _markdown(summary: dict) -> str:
-    lines = ["# pgm demo report", ""]
+    lines = ["# pgm demo report", "",
+             "The pipeline's files are in `files/`; every stage read the previous stage's files back.", ""]
     for st in summary["stages"]:
-        lines += [f"## {st['title']}", "", f"_{st['seconds']} s_", ""]
+        lines += [f"## {st['title']}", "", "| figure | value |", "|---|---|",
+                  f"| stage time (s) | {st['seconds']} |"]
         for key, value in st["results"].items():
-            text = json.dumps(value) if not isinstance(value, str) else value
-            if "\n" in text:
-                lines += [f"**{key}**", "", "```", text, "```", ""]
-            else:
-                lines.append(f"- **{key}**: {text}")
+            lines.append(f"| {_cell(key)} | {_cell(value)} |")
         lines.append("")
         for fig in st["figures"]:
             lines += [f"![{fig}]({fig})", ""]
