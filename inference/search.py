@@ -141,8 +141,20 @@ def _generalise(g: Grammar, limit: int = 60) -> Iterator[tuple[str, Grammar]]:
                     if b == a:
                         continue
                     new = {c: list(x) for c, x in rules.items()}
-                    new[a][k] = r[:i] + (b,) + r[i + 1:]
+                    r2 = r[:i] + (b,) + r[i + 1:]
+                    new[a][k] = r2
                     yield f"generalise {a}[{k}][{i}]->{b}", _make(new, g.start)
+                    # and at once abstract a group that the generalised production now joins
+                    # (a generalisation alone usually lowers the likelihood; the pair pays off)
+                    for j in range(len(r2)):
+                        grp = [x for x in new[a] if len(x) == len(r2) and x[:j] == r2[:j] and x[j + 1:] == r2[j + 1:]]
+                        syms = list(dict.fromkeys(x[j] for x in grp))
+                        if j == i or len(syms) < 2 or a in syms:
+                            continue
+                        both = {c: list(x) for c, x in new.items()}
+                        both, name = _with_new(g, both, [(t,) for t in syms])
+                        both[a] = [x for x in both[a] if x not in grp] + [r2[:j] + (name,) + r2[j + 1:]]
+                        yield f"generalise+abstract {a}[{k}][{i}]->{b} [{j}]", _make(both, g.start)
                     count += 1
                     if count >= limit:
                         return
