@@ -169,7 +169,9 @@ def main(argv=None) -> int:
             parser.print_help(sys.stderr)
             return 2
         as_json = getattr(args, "json", False)
-        with _progress_for(args, as_json):
+        from ..heartbeat import heartbeat
+
+        with _progress_for(args, as_json), heartbeat(f"pgm {args.command}", as_json and not args.progress):
             _print_result(args, args.run(args), as_json)
         return 0
     except PgmError as exc:
