@@ -88,3 +88,22 @@ def test_refit_library_fits_absolute_segments():
     assert lib.names == ("up", "down")
     assert torch.allclose(lib["up"].mean(21)[:, 0], (5 + t)[:, 0], atol=0.02)
     assert torch.allclose(lib["down"].mean(21)[[0, -1], 0], torch.tensor([6.0, 5.0], dtype=F64), atol=0.05)
+
+
+def test_demo_tasks_name_a_heuristic_that_finds_the_rests(tmp_path):
+    from pgm.sim.demos import make_demos
+    from pgm.sim.tasks import load_task_npz, save_task_npz
+
+    task = make_demos("tictactoe", seed=2, n=6).with_candidates()
+    hits = [int(((c[:, None] - b[None, :]).abs().min(0).values <= 3).sum()) for c, b in
+            zip(task.candidates, task.true_boundaries)]
+    assert sum(hits) >= 0.95 * sum(len(b) for b in task.true_boundaries)
+    task = make_demos("tictactoe", seed=2, n=3, columns="board")
+    save_task_npz(task, tmp_path / "d.npz")
+    back = load_task_npz(tmp_path / "d.npz", find_candidates=True)
+    assert back.true_labels == task.true_labels and back.heuristic == task.heuristic
+    assert back.meta["probs"] == task.meta["probs"] and back.translation_invariant
+    assert all(torch.equal(a, b) for a, b in zip(back.true_boundaries, task.true_boundaries))
+    assert back.candidates is not None and len(back.candidates) == 3
+    fields = [t["field"] % 3 for t in task.meta["turns"]]
+    assert all((f in (0, 1)) if t["sequence"] in (2, 3) else (f in (1, 2)) for f, t in zip(fields, task.meta["turns"]))
