@@ -68,7 +68,7 @@ def forged_npz(shape) -> bytes:
 def zip_bomb(path: Path, gib: int = 4) -> None:
     header = repr({"descr": "<f8", "fortran_order": False, "shape": (gib << 27, 1)}).encode("latin1")
     header += b" " * (63 - (len(header) + 10) % 64) + b"\n"
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as zf:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
         with zf.open("demo_000.npy", "w", force_zip64=True) as f:
             f.write(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header)
             zeros = bytes(1 << 24)
