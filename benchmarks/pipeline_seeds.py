@@ -68,7 +68,7 @@ def run_seed(seed: int, games: int, policy: dict, cleaning: dict, log) -> dict:
 
 def table(rows, policy_eval, board) -> str:
     lines = ["| seed | K (7 true) | boundary F1 (±3 samples) | sequences = truth up to names | language = 4 turns | "
-             "games W/D/L | chi-square p vs exact | physical = logical board | largest placement error (cm) | "
+             "games W/D/L | chi-square p vs exact | physical = logical board after every executed move | largest placement error (cm) | "
              "cleaning contacts | cleaning steps / plan |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
