@@ -12,7 +12,8 @@ Two measurements, each ProbS with its defaults except the named option:
    composition seeds 0–4): K, ARI and F1 under both temperatures, and the leave-one-out
    log-likelihood (both scores, §3.4.1) of ProbS against the EM-GMM baseline.
 
-    python benchmarks/k_selection.py [--quick] [--json] [--out docs/segmentation-study.md]
+    python benchmarks/k_selection.py [--quick] [--out docs/segmentation-study.md]
+    python benchmarks/k_selection.py --json [--quick]     # rows as JSON (run_all), no page
 """
 
 import json
@@ -149,8 +150,11 @@ def main():
     torch.set_num_threads(1)
     extra = extra_candidates(quick)
     lasa = lasa_k(quick)
-    if "--json" in sys.argv:
-        print(json.dumps({"extra_candidates": extra, "lasa": lasa}))
+    if "--json" in sys.argv:  # run_all's format; the rows ride along, the page is written only with --out
+        print(json.dumps({"benchmark": "k_selection", "unit": "scores", "cases": [],
+                          "extra_candidates": extra, "lasa": lasa}))
+        if "--out" not in sys.argv:
+            return
     from pgm.io import atomic_write_text
 
     text = (
