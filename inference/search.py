@@ -117,6 +117,8 @@ def _abstract(g: Grammar) -> Iterator[tuple[str, Grammar]]:
                     if len(syms) < 2 or a in syms:
                         continue
                     new, name = _with_new(g, new, [(s,) for s in syms])
+                    if name == a:          # the group is A's whole rule set: A -> A would remain
+                        continue
                     new[a] = [r for r in new[a] if r not in grp] + [key[:i] + (name,) + key[i + 1:]]
                     changed = True
                 if changed:
@@ -153,6 +155,8 @@ def _generalise(g: Grammar, limit: int = 60) -> Iterator[tuple[str, Grammar]]:
                             continue
                         both = {c: list(x) for c, x in new.items()}
                         both, name = _with_new(g, both, [(t,) for t in syms])
+                        if name == a:
+                            continue
                         both[a] = [x for x in both[a] if x not in grp] + [r2[:j] + (name,) + r2[j + 1:]]
                         yield f"generalise+abstract {a}[{k}][{i}]->{b} [{j}]", _make(both, g.start)
                     count += 1
