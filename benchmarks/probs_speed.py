@@ -8,7 +8,9 @@ child process.  Both children fit the same task with the same defaults (``init="
 starts, merge moves), pinned to the same ``--threads`` torch threads, and report wall time, CPU
 time, K, iterations, boundary F1 and ARI, so a speed-up that changed the answer shows.
 
-    python benchmarks/probs_speed.py --json [--quick] [--baseline REV] [--threads 2]
+    python benchmarks/probs_speed.py --json [--quick] [--every N] [--baseline REV] [--threads 2]
+
+(``--quick``: every 3rd word, 9 words; ``--every N``: every N-th of the 27 words.)
 
 Run it on a quiet machine: the wall times of the two children compare only when nothing else
 competes for the cores (the CPU times are reported too, and ``uptime``'s load beside them).
@@ -33,7 +35,7 @@ from pgm.metrics import ground_truth_scores
 from pgm.segments import SegmentGraph
 from pgm.sim.letters import WORDS
 from pgm.sim.tasks import load_task
-words = WORDS[::3] if sys.argv[2] == "quick" else WORDS
+words = WORDS[::int(sys.argv[2])]
 task = load_task("letters", seed=0, words=words)
 graphs = [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(task.demos, task.candidates)]
 t0, c0 = time.perf_counter(), time.process_time()
@@ -67,23 +69,23 @@ def _run(path_first: str | None, threads: int, size: str) -> dict:
 
 def main():
     argv = sys.argv[1:]
-    rev, threads = BASELINE, 2
-    for flag in ("--baseline", "--threads"):
+    opts = {"--baseline": BASELINE, "--threads": "2", "--every": None}
+    for flag in opts:
         if flag in argv:
             i = argv.index(flag)
-            value = argv[i + 1]
+            opts[flag] = argv[i + 1]
             del argv[i:i + 2]
-            rev, threads = (value, threads) if flag == "--baseline" else (rev, int(value))
+    rev, threads = opts["--baseline"], int(opts["--threads"])
     sys.argv[1:] = argv
     args = parse_args(__doc__.splitlines()[0])
-    size = "quick" if args.quick else "full"
+    every = int(opts["--every"] or (3 if args.quick else 1))  # every n-th of the 27 words
     with tempfile.TemporaryDirectory() as tmp:
         _extract(rev, Path(tmp))
-        before = _run(tmp, threads, size)
-    after = _run(None, threads, size)
+        before = _run(tmp, threads, str(every))
+    after = _run(None, threads, str(every))
     assert before["import"].startswith(tmp), before["import"]  # the baseline really ran the old code
     load = os.getloadavg()[0]
-    words = 9 if args.quick else 27
+    words = len(range(0, 27, every))
     cases = [case(f"letters ({words} words), full ProbS (init=auto), wall s", f"baseline {rev}", before["wall"],
                   "current", after["wall"], threads=threads, load_1min=round(load, 2),
                   before={k: v for k, v in before.items() if k != "import"},
