@@ -510,9 +510,9 @@ def acceptance_summary(history) -> dict:
     ``history``: the records of :meth:`GrammarMH.fit`.  Each proposal falls in one class:
     ``accepted``; ``no_move`` (no operator applied); ``zero_likelihood`` (the proposed grammar
     cannot produce some sequence); ``no_reverse`` (log q(G | G') = −inf: the move has no inverse
-    at G'); ``uphill_rejected`` never happens (an uphill move with a finite reverse is always
-    accepted) and is counted to show it; ``downhill_rejected`` (a lower posterior, rejected by
-    the Metropolis draw).  Returns ``{"total": {...}, "by_op": {op: {...}}}``."""
+    at G'); ``uphill_rejected`` (a posterior at least the current one, rejected because the
+    proposal ratio q(G | G') / q(G' | G) outweighs the gain); ``downhill_rejected`` (a lower
+    posterior, rejected by the Metropolis–Hastings draw).  Returns ``{"total": {...}, "by_op": {op: {...}}}``."""
     classes = ("accepted", "no_move", "zero_likelihood", "no_reverse", "uphill_rejected", "downhill_rejected")
 
     def empty():
