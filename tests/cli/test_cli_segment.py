@@ -85,6 +85,8 @@ def test_segment_task_with_ground_truth_and_plot(tmp_path, capsys):
     (["segment", "--task", "chair", "--words", "aa", "--json"], "--words"),
     (["segment", "--task", "letters", "--max-iter", "0", "--json"], "--max-iter"),
     (["segment", "--json"], "required"),
+    (["segment", "--task", "letters", "--max-span", "0", "--json"], "--max-span"),
+    (["segment", "--task", "letters", "--max-skip", "-1", "--json"], "--max-skip"),
 ])
 def test_segment_bad_input_is_one_line_exit_2(argv, needle, capsys):
     code, out, err = _run(capsys, argv)
@@ -97,3 +99,17 @@ def test_segment_nan_data(tmp_path, capsys):
     np.savez(f, demo_000=np.array([[0.0, 1.0], [np.nan, 2.0], [1.0, 2.0], [2.0, 3.0]]))
     code, out, err = _run(capsys, ["segment", "--data", str(f), "--json"])
     assert code == 2 and "NaN" in err and len(err.strip().splitlines()) == 1
+
+
+def test_segment_max_skip_bounds_the_segments(tmp_path, capsys):
+    """--max-skip 0 leaves only the over-segmentation: every candidate becomes a transition."""
+    f = tmp_path / "demos.npz"
+    demos, cands = _toy_npz(f)
+    code, out, err = _run(capsys, ["segment", "--data", str(f), "--translation-invariant", "--n-basis", "6",
+                                   "--max-iter", "2", "--max-skip", "0", "--init", "prior", "--json"])
+    assert code == 0, err
+    res = json.loads(out)
+    assert [[s[0] for s in d["segments"][1:]] for d in res["demos"]] == [c.tolist() for c in cands]
+    code, out, err = _run(capsys, ["segment", "--data", str(f), "--translation-invariant", "--n-basis", "6",
+                                   "--max-iter", "2", "--max-span", "1000", "--init", "prior", "--json"])
+    assert code == 0, err
