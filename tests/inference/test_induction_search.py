@@ -92,3 +92,20 @@ def test_names_describe_what_a_nonterminal_produces():
     assert {"P_OR_Q", "U_P_OR_Q_V", "U_P_OR_Q_V_REPEAT"} <= set(named["nested"].nonterminals)
     long = readable_names(Grammar.from_text("S -> T T\nT -> take_board close_board give_board open_board home"))
     assert "TAKE_BOARD_ETC_HOME" in long.nonterminals                    # elided, and says so
+
+
+def test_acceptance_summary_accounts_for_every_proposal():
+    from pgm.inference.induction import acceptance_summary
+    from pgm.models.grammar_prior import GrammarPoissonPrior
+    from pgm.sim.demos import TICTACTOE_TURNS
+
+    turns = [t for t, c in TICTACTOE_TURNS for _ in range(c)]
+    res = GrammarMH(GrammarPoissonPrior(5, 2, 3), steps=40, temperature=0.5, progress_bar=False).fit(turns, seed=3)
+    s = acceptance_summary(res.history)
+    kinds = ("accepted", "no_move", "zero_likelihood", "no_reverse", "uphill_rejected", "downhill_rejected")
+    assert s["total"]["proposed"] == 40 == sum(s["total"][k] for k in kinds)
+    assert s["total"]["accepted"] == res.accepted
+    assert sum(row["proposed"] for row in s["by_op"].values()) == 40
+    for r in res.history:   # an uphill move whose proposal ratio does not penalise it is always taken
+        if r.op and r.log_posterior >= r.current_log_posterior and r.log_q_reverse >= r.log_q_forward > -math.inf:
+            assert r.accepted
