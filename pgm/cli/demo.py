@@ -98,7 +98,8 @@ def run(args) -> dict:
         first_figure = len(ctx.figures)
         t0 = time.perf_counter()
         result = stage(ctx) or {}
-        stages.append({"title": title, "module": where, "seconds": round(time.perf_counter() - t0, 2),
+        stages.append({"title": title, "module": module_name if func == "demo_stage" else where,
+                       "seconds": round(time.perf_counter() - t0, 2),
                        "results": result, "figures": ctx.figures[first_figure:]})
         ctx.log(f"done: {title} ({stages[-1]['seconds']} s)")
     summary = {"report": str(out), "stages": stages}

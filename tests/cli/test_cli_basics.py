@@ -79,15 +79,16 @@ def _existing_stages():
     from pgm.cli.demo import STAGES
 
     mods = []
-    for _, name in STAGES:
+    for _, where in STAGES:  # "module:function"; a module's demo_stage is reported by its module name
+        name, _, func = where.partition(":")
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
             if exc.name == name:
                 continue
             raise
-        if hasattr(module, "demo_stage"):
-            mods.append(name)
+        if hasattr(module, func or "demo_stage"):
+            mods.append(name if func in ("", "demo_stage") else where)
     return mods
 
 
