@@ -160,3 +160,23 @@ def test_signal_temperature_counts_strokes_and_ignores_candidates():
         assert res.history[0]["temperature"] == signal_temperature([x])
     with pytest.raises(Exception, match="signal"):
         ProbS("probs", temperature="sig")
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.one_of(st.text(max_size=8).filter(lambda t: t not in ("auto", "signal")),
+                 st.floats(max_value=0.999), st.just(float("nan")), st.none()))
+def test_bad_temperatures_are_config_errors(value):
+    from pgm.errors import ConfigError
+
+    try:
+        float(value)
+        ok_number = float(value) >= 1.0
+    except (TypeError, ValueError):
+        ok_number = False
+    if ok_number:
+        return
+    with pytest.raises(ConfigError, match="temperature"):
+        ProbS("probs", temperature=value)
