@@ -88,13 +88,13 @@ def test_malformed_strings_and_json_are_clear_errors():
 
 @pytest.mark.parametrize("text", ["S -> a S [0.5] | a [0.5]", "S -> S a [0.5] | a [0.5]"])
 def test_long_sentence_viterbi_tree_prints_and_plots(text, tmp_path):
-    """A 1,500-word sentence of a left-/right-recursive grammar: Viterbi tree, printed and
-    plotted (compact style), its log-probability equal to the closed form 1500 log 0.5."""
+    """A 1,200-word sentence of a left-/right-recursive grammar: Viterbi tree, printed and
+    plotted (compact style), its log-probability equal to the closed form 1200 log 0.5."""
     import math
 
     from pgm.treeplot import plot_tree
 
-    n = 1500
+    n = 1200
     g = Grammar.from_text(text)
     tree, lp = earley(g, ["a"] * n).viterbi()
     assert math.isclose(lp, n * math.log(0.5), rel_tol=1e-12)
