@@ -141,3 +141,28 @@ def test_one_seed_rule(seed):
         if any(a.option_strings[-1] == "--seed" for a in actions) and cmd in BASES:
             rc, out, err = run_cli(list(BASES[cmd]) + ["--seed", seed])
             assert rc == 2 and "--seed must be" in err and out == ""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cmd", sorted(BASES))
+def test_base_invocations_succeed(cmd):
+    """The bases really run (so the flag property exercises the commands, not only their errors)."""
+    rc, out, err = run_cli(BASES[cmd])
+    if cmd == ("demo",):
+        assert rc == 2 and "names no stage" in err
+    else:
+        assert rc == 0, err
+        assert_clean_outcome(rc, out, err)
+
+
+@CLI
+@given(st.integers(1, 1200))
+def test_deep_trees_print(n):
+    """Left-recursive sentences deeper than the recursion limit parse and print (H18's iterative Tree)."""
+    g = INPUTS / "left.txt"
+    if not g.exists():
+        g.write_text("S -> S a [0.5] | a [0.5]\n")
+    rc, out, err = run_cli(["parse", g] + ["a"] * n + ["--json"])
+    assert rc == 0, err
+    tree = json.loads(out)["viterbi"]["tree"]
+    assert tree.count("(S") == n and tree.count("(") == tree.count(")")
