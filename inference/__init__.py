@@ -27,6 +27,7 @@ _EXPORTS = {
     "segment": "pgm.inference.tasks",
     "induce": "pgm.inference.tasks",
     "learn": "pgm.inference.tasks",
+    "learn_library": "pgm.inference.pipeline",
     "posterior_traces": "pgm.inference.tasks",
     "recover_probabilities": "pgm.inference.tasks",
     "sample_trees": "pgm.inference.tasks",

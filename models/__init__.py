@@ -41,6 +41,8 @@ _EXPORTS = {
     "Semantics": "pgm.models.attributes",
     "movement_grammar": "pgm.models.attributes",
     "MovementGrammar": "pgm.models.attributes",
+    # sequencing by a first-order transition table (§3.5)
+    "TransitionTable": "pgm.models.transitions",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

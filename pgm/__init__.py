@@ -91,16 +91,17 @@ _SUBPACKAGE_EXPORTS = {
         "promp_mixture_model", "mixture_params", "SegmentedTrajectory", "SentenceDistribution",
         "Task", "Rollout", "discounted_return", "AnbnTask", "TicTacToeTask", "CleaningTask",
         "GrammarPoissonPrior", "MDLPrior", "PoissonMDLPrior", "AvgPoissonPrior", "make_prior",
-        "AttributeGrammar", "Semantics", "movement_grammar", "MovementGrammar",
+        "AttributeGrammar", "Semantics", "movement_grammar", "MovementGrammar", "TransitionTable",
     ),
     "pgm.inference": (
         "InsideOutside", "InsideOutsideResult", "ProbS", "BPARHMM", "GrammarMH", "BeamSearch", "GrammarScorer",
         "DataDrivenSearch",
         "mh_step", "NPG", "Reinforce", "curriculum",
         "segment", "induce", "learn", "posterior_traces", "recover_probabilities", "sample_trees",
+        "learn_library",
     ),
     "pgm.sim": ("make_demos", "make_scene", "collision_map", "Robot", "panda", "kuka", "render_task",
-                "produce_turn", "place_stone"),
+                "produce_turn", "place_stone", "play_tictactoe", "run_cleaning"),
 }
 for _package, _names in _SUBPACKAGE_EXPORTS.items():
     for _name in _names:

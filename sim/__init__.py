@@ -21,6 +21,8 @@ _EXPORTS = {
     "render_task": "pgm.sim.render",
     "produce_turn": "pgm.sim.placement",
     "place_stone": "pgm.sim.placement",
+    "play_tictactoe": "pgm.sim.play",
+    "run_cleaning": "pgm.sim.play",
 }
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
