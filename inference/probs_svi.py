@@ -18,13 +18,15 @@ alternates E- and M-steps::
                 early when the objective has stopped rising
             E-step: MAP segmentations under the phase's library
             until the MAP segmentations and K repeat (converged) or ``max_iter`` phases
-            between phases: G-means on the projections of the MAP segments, warm-started from
-            the MAP labels (a primitive with fewer than ``min_support`` MAP segments is
-            dropped) decides K; each primitive restarts from the moments of its MAP segments
+            between phases: ProbS's M-step — G-means on the projections of the MAP segments,
+            warm-started from the MAP labels (a primitive with fewer than ``min_support`` MAP
+            segments is dropped), decides K, and the weighted EM-GMM from those labels gives
+            the next phase's start
 
 So K adapts between phases (G-means splits a primitive whose segments are not Gaussian and
-drops an unused one), while the parameters themselves are fitted by SVI, not by the weighted
-EM-GMM.  The ``"annealed"`` start lowers the temperature over the first phases (ProbS's
+drops an unused one), and within a phase SVI climbs the exact tempered evidence itself rather
+than its EM lower bound.  (Restarting each phase from the moments of the MAP segments alone,
+without the weighted EM-GMM, over-split the letters: K = 10, boundary F1 0.68.)  The ``"annealed"`` start lowers the temperature over the first phases (ProbS's
 schedule, one factor per phase).
 """
 
@@ -82,31 +84,22 @@ def _fit_from(algo, ctx, start):
             break
         prev = keys
         if phase < algo.max_iter:
-            library = _gmeans_library(algo, ctx, maps, generator)
+            library = _gmeans_library(algo, ctx, alphas, maps, generator)
     library, segs = _relabel_library(library, [m[1] for m in maps])
     return ProbSResult(library, segs, history, ll, alphas, "svi", converged, phase, obj, name)
 
 
-def _gmeans_library(algo, ctx, maps, generator):
-    """Between phases: K and a starting point from G-means on the MAP segments' projections."""
-    from .gmeans import gmeans
-    from .gmm import m_step, regularisation_scale
-    from .probs import library_from_mixture
-
+def _gmeans_library(algo, ctx, alphas, maps, generator):
+    """Between phases: ProbS's M-step from the phase's E-step — G-means on the MAP segments'
+    projections (warm-started from the MAP labels, primitives with fewer than ``min_support``
+    MAP segments dropped) decides K, and the weighted EM-GMM initialised from those labels gives
+    the next phase's starting point."""
     data = ctx.data
+    alpha = torch.cat(alphas)
     rows = torch.cat([data.offset[i] + m[0] for i, m in enumerate(maps)])
     labels = torch.cat([torch.tensor([k for (_, _, k) in m[1]], dtype=torch.long) for m in maps])
-    if algo.min_support > 1:
-        counts = torch.bincount(labels)
-        labels = torch.where(counts[labels] >= algo.min_support, labels, -1)
-    gm = gmeans(data.W[rows], alpha=algo.gmeans_alpha, init_labels=labels, max_k=algo.max_primitives,
-                generator=generator)
-    resp = torch.nn.functional.one_hot(gm.labels, int(gm.labels.max()) + 1).to(DTYPE)
-    rho = algo.cov_reg * regularisation_scale(data.W)
-    mix, keep = m_step(data.W[rows], torch.ones(rows.shape[0], dtype=DTYPE), resp, rho)
-    resp = resp[:, keep]
-    obs = (resp.T @ data.resid[rows]) / resp.sum(0)[:, None]
-    return library_from_mixture(mix, torch.maximum(obs, ctx.floor), ctx.basis)
+    library, _ = algo._m_step(data, alpha, rows, labels, ctx.basis, ctx.floor, generator)
+    return library
 
 
 def svi_phase(algo, ctx, library, kappa, history, phase):

@@ -384,6 +384,7 @@ def plot_segmentation_comparison(segmentations: dict, path, *, n_samples=None, n
     for ax, name in zip(axes, names):
         segs = list(segmentations[name])[:n_demos]
         K = 1 + max((int(k) for seg in segs for _, _, k in seg), default=0)
+        shown = len({int(k) for seg in segs for _, _, k in seg})
         colours = _colours(K)
         for row, seg in enumerate(segs):
             for s, e, k in seg:
@@ -393,7 +394,7 @@ def plot_segmentation_comparison(segmentations: dict, path, *, n_samples=None, n
         ax.set_yticklabels([f"demo {i}" for i in range(len(segs))], fontsize=7)
         ax.invert_yaxis()
         ax.set_xlabel("time step", fontsize=8)
-        ax.set_title(f"{name} (K={K})", fontsize=9)
+        ax.set_title(f"{name} ({shown} in these rows)", fontsize=9)
         if n_samples is not None:
             ax.set_xlim(0, max(int(n) for n in list(n_samples)[:n_demos]))
     if title:
