@@ -143,7 +143,8 @@ def test_induce_library_names_must_match(capsys, tmp_path, turns):
     path = tmp_path / "lib.json"
     save_library(path, lib)
     code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--library", str(path), "--json")
-    assert code == 2 and "not a primitive" in err
+    # one line naming the sequence's terminal that the library lacks
+    assert code == 2 and "'place_right'" in err and "library" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow
