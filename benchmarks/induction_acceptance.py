@@ -87,7 +87,7 @@ def main():
              "| reading of eq. 4.16 | " + " | ".join(classes) + " |", "|---" * (len(classes) + 1) + "|"]
     for r in rows:
         cells = [f"{statistics.median(s['total'][c] for s in r['summaries']):g}" for c in classes]
-        lines.append(f"| {r['reading']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['reading'].replace('|', chr(92) + '|')} | " + " | ".join(cells) + " |")
     ops = sorted({op for r in rows[:1] for s in r["summaries"] for op in s["by_op"]})
     lines += ["", "Per operator under pgm's reading (median over seeds: accepted / proposed):", "",
               "| operator | accepted / proposed | zero likelihood | no reverse | downhill rejected | uphill rejected |",
