@@ -11,8 +11,6 @@ lazily (Agg backend).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 from .tree import Tree
@@ -68,18 +66,11 @@ COMPACT_MAX_INCHES = 20.0
 
 
 def _save(fig, path) -> None:
-    """Write atomically (temp file + rename) so a failed write leaves no broken PNG."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=path.suffix or ".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=150, bbox_inches="tight")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a figure is an ordinary readable file
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Write through :func:`pgm.io.atomic_write_figure`: rendered in memory, then written
+    atomically to a regular file (FIFOs and devices refused, symlinks followed, umask kept)."""
+    from .io import atomic_write_figure
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_figure(fig, path, dpi=150, bbox_inches="tight")
 
 
 def plot_tree(tree: Tree, grammar=None, *, path=None, title: str | None = None, ax=None):
