@@ -214,6 +214,51 @@ def _compiled(grammar: Grammar, keep_zero: bool = False) -> _Compiled:
     return c
 
 
+def _spectral_radius(M: np.ndarray) -> float:
+    """Largest |eigenvalue| of a nonnegative square matrix, exactly, block by block.
+
+    The matrix is block triangular in its strongly connected components, so its spectrum is the
+    union of the diagonal blocks' spectra: a component of one node without a self-loop adds 0,
+    and only the (usually small) cyclic components need a dense eigen-solve.  A 10,000-rule unit
+    chain thus costs one graph pass instead of a 10,000 x 10,000 dense eigenproblem."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+    n_comp, labels = connected_components(csr_matrix(M != 0), directed=True, connection="strong")
+    rho = 0.0
+    sizes = np.bincount(labels, minlength=n_comp)
+    for c in np.flatnonzero(sizes > 1):
+        idx = np.flatnonzero(labels == c)
+        rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(M[np.ix_(idx, idx)])))))
+    single = np.flatnonzero(sizes[labels] == 1)
+    if len(single):
+        rho = max(rho, float(np.max(np.abs(M[single, single]))))
+    return rho
+
+
+def _solve_left_corner(n: int, rows: list, cols: list, vals: list, rhs: np.ndarray) -> np.ndarray:
+    """Solve (I - L) x = rhs for the left-corner matrix L given as triplets: dense when small,
+    a sparse LU otherwise (a long unit or left-corner chain predicts thousands of nonterminals
+    at one position, and a dense matrix would be quadratic in memory and cubic in time)."""
+    if n <= 256:
+        L = np.zeros((n, n))
+        np.add.at(L, (np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)), vals)
+        try:
+            x = np.linalg.solve(np.eye(n) - L, rhs)
+        except np.linalg.LinAlgError:
+            x = None
+    else:
+        from scipy.sparse import coo_matrix, identity
+        from scipy.sparse.linalg import splu
+        A = (identity(n, format="csc") - coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsc()).tocsc()
+        try:
+            x = splu(A).solve(rhs)
+        except RuntimeError:  # exactly singular
+            x = None
+    if x is None or not np.all(np.isfinite(x)):
+        raise GrammarError("left recursion with probability one: prefix probabilities are undefined")
+    return x
+
+
 def _partition(cg: _Compiled) -> np.ndarray:
     """Termination probabilities: the least fixed point of Z_A = Σ_p P(p) Π_{B in rhs} Z_B.
 
@@ -230,7 +275,7 @@ def _partition(cg: _Compiled) -> np.ndarray:
         for s in cg.rhs[p]:
             if s < V:
                 J1[cg.lhs[p], s] += P[p]
-    rho = np.max(np.abs(np.linalg.eigvals(J1))) if V else 0.0
+    rho = _spectral_radius(J1) if V else 0.0
     if rho < 1.0 - 1e-12:
         return np.ones(V)
 
@@ -912,13 +957,15 @@ def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
         nts = sorted(chart.predicted[i])
         loc = {a: k for k, a in enumerate(nts)}
         bvec = np.full(len(nts), NEG_INF)
-        L = np.zeros((len(nts), len(nts)))
+        rows, cols, vals = [], [], []
         for a in nts:
             for p in cg.by_lhs[a]:
                 x = cg.rhs[p][0]
                 if x < V:
                     if x in loc:  # a left corner that cannot begin with word i adds nothing
-                        L[loc[a], loc[x]] += math.exp(lp[p] + tail(p, 0))
+                        rows.append(loc[a])
+                        cols.append(loc[x])
+                        vals.append(math.exp(lp[p] + tail(p, 0)))
                 elif i == n - 1 and x == last:
                     bvec[loc[a]] = np.logaddexp(bvec[loc[a]], lp[p] + tail(p, 0))
         for (p, d, j) in by_origin[i]:
@@ -941,10 +988,7 @@ def prefix_log_probability(grammar: Grammar, prefix: Sequence[str]) -> float:
         if not math.isfinite(top):
             pre[i] = {a: NEG_INF for a in nts}
             continue
-        try:
-            x = np.linalg.solve(np.eye(len(nts)) - L, np.exp(bvec - top))
-        except np.linalg.LinAlgError:
-            raise GrammarError("left recursion with probability one: prefix probabilities are undefined") from None
+        x = _solve_left_corner(len(nts), rows, cols, vals, np.exp(bvec - top))
         with np.errstate(divide="ignore"):
             vals = np.log(np.maximum(x, 0.0)) + top
         pre[i] = {a: float(vals[loc[a]]) for a in nts}

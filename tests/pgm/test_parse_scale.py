@@ -98,3 +98,47 @@ def test_viterbi_corpus_equals_one_sentence_at_a_time():
         assert math.isclose(res[1], ref[1], rel_tol=1e-12)
         assert res[0].leaves() == tuple(s)
         assert math.isclose(res[0].log_prob(g), res[1], rel_tol=1e-12)  # the tree has that score
+
+
+# ---------------------------------------------------------------- long unit / left-corner chains
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from pgm.errors import GrammarError  # noqa: E402
+from pgm.parse import _solve_left_corner, _spectral_radius  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 12), density=st.floats(0.0, 0.6), seed=st.integers(0, 2**31 - 1))
+def test_spectral_radius_by_components_equals_dense(n, density, seed):
+    rng = np.random.default_rng(seed)
+    M = rng.random((n, n)) * (rng.random((n, n)) < density)
+    assert _spectral_radius(M) == pytest.approx(float(np.max(np.abs(np.linalg.eigvals(M)))), abs=1e-9)
+
+
+@pytest.mark.parametrize("n", [40, 300])  # dense and sparse branch
+def test_left_corner_solve_equals_dense_solve(n):
+    rng = np.random.default_rng(n)
+    rows, cols = np.nonzero(rng.random((n, n)) < 3.0 / n)
+    vals = rng.random(len(rows)) * 0.2
+    L = np.zeros((n, n))
+    np.add.at(L, (rows, cols), vals)
+    rhs = rng.random(n)
+    x = _solve_left_corner(n, list(rows), list(cols), list(vals), rhs)
+    np.testing.assert_allclose(x, np.linalg.solve(np.eye(n) - L, rhs), rtol=1e-10, atol=1e-12)
+
+
+def test_left_corner_solve_refuses_probability_one_left_recursion():
+    for n in (3, 300):
+        with pytest.raises(GrammarError):
+            _solve_left_corner(n, [0], [0], [1.0], np.ones(n))
+
+
+def test_long_unit_chain_prefix_and_parse():
+    """A 3,000-rule unit chain predicts 3,001 nonterminals at position 0; the left-corner system
+    and the termination check stay sparse, and the prefix probability is exactly 1."""
+    n = 3000
+    rules = "\n".join(f"N{i} -> N{i + 1} [1.0]" for i in range(n)) + f"\nN{n} -> a [0.5] | b [0.5]\n"
+    g = Grammar.from_text(rules)
+    assert prefix_log_probability(g, ["a"]) == pytest.approx(math.log(0.5), abs=1e-12)
+    assert prefix_log_probability(g, ["a", "a"]) == -math.inf
+    assert earley(g, ["b"]).log_inside() == pytest.approx(math.log(0.5), abs=1e-12)
