@@ -10,6 +10,15 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 torch.set_num_threads(1)
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+# Property tests draw the same examples on every run (CI included), so a run's result does not
+# depend on luck; HYPOTHESIS_PROFILE=explore draws fresh random examples (tests/fuzz also has
+# PGM_FUZZ_LONG for long runs).
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+_hypothesis_settings.register_profile("explore", derandomize=False)
+_hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
 
 @pytest.fixture(autouse=True)
 def _seed():

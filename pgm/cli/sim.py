@@ -31,7 +31,7 @@ def register(sub):
     actions.required = True
 
     r = actions.add_parser("render", help="render a scene to PNG (pybullet TinyRenderer)")
-    r.add_argument("--task", required=True, metavar="NAME", help="tictactoe or cleaning")
+    r.add_argument("--task", required=True, choices=("tictactoe", "cleaning"), help="scene to render")
     r.add_argument("--out", required=True, metavar="P.png", help="output PNG file")
     r.add_argument("--width", type=int, default=640)
     r.add_argument("--height", type=int, default=480)

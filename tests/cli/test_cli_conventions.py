@@ -73,9 +73,10 @@ def test_a_word_outside_the_vocabulary_is_one_line_and_exit_2(case, word, capsys
         return
     needs = {"learn": ["--task", "anbn"], "segment": ["--task", "letters"], "induce": ["--task", "tictactoe"],
              "sample": ["grammar.txt"]}[command]
-    argv = [command, *needs, option, word] if option != "--task" else [command, option, word]
+    value = f"{option}={word}"  # one token, so a word starting with '-' is a value, not an option
+    argv = [command, *needs, value] if option != "--task" else [command, value]
     if command == "sample":
-        argv = [command, "grammar.txt", option, word]
+        argv = [command, "grammar.txt", value]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and option in err
@@ -118,3 +119,11 @@ def test_progress_reaches_a_non_terminal_stderr_as_lines(monkeypatch, capsys):
         assert main(argv + ["--json", "--progress"]) == 0
         loud = capsys.readouterr()
         assert "NPG: 3/3" in loud.err and json.loads(loud.out)["iterations"] == 3
+
+
+def test_sim_subcommand_tasks_are_choices():
+    sim = _subparsers(build_parser())["sim"]
+    for name, sub in _subparsers(sim).items():
+        for action in sub._actions:
+            if "--task" in action.option_strings:
+                assert action.choices, f"pgm sim {name} --task takes free text"

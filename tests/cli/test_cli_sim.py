@@ -59,7 +59,7 @@ def test_demos_npz_round_trip(tmp_path, capsys):
 
 @pytest.mark.parametrize("args, needle", [
     (["sim", "demos", "--task", "chess", "--out", "x.npz"], "unknown demonstration task"),
-    (["sim", "render", "--task", "chess", "--out", "x.png"], "unknown scene"),
+    (["sim", "render", "--task", "chess", "--out", "x.png"], "invalid choice: 'chess'"),
     (["sim", "collision-map", "--margin", "-1"], "margin"),
     (["sim"], "required"),
 ])
