@@ -70,6 +70,6 @@ def test_bad_inputs_exit_2(capsys):
     assert main(["learn", "--task", "chess", "--json"]) == 2
     assert "unknown task" in capsys.readouterr().err
     assert main(["learn", "--task", "anbn", "--method", "sgd", "--iterations", "1", "--json"]) == 2
-    assert "unknown method" in capsys.readouterr().err
+    assert "invalid choice: 'sgd'" in capsys.readouterr().err
     assert main(["learn", "--task", "anbn", "--iterations", "0", "--json"]) == 2
     assert "--iterations" in capsys.readouterr().err

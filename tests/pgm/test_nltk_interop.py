@@ -114,8 +114,8 @@ def test_quoting_a_nonterminal_is_refused_identically(rules, data):
     j = data.draw(st.integers(0, len(rules[i][1]) - 1))
     rhs, w = rules[i][1][j]
     rules[i][1][j] = (rhs + (("t", victim),), w)
-    if len(set(r for r, _ in rules[i][1])) < len(rules[i][1]):
-        return  # the mutation duplicated a production; not this test's subject
+    if len(set(tuple(name for _, name in r) for r, _ in rules[i][1])) < len(rules[i][1]):
+        return  # the mutation duplicated a production once quotes are read away; not this test's subject
     a, b = _both(_render(rules))
     assert isinstance(a, GrammarError) and isinstance(b, GrammarError)
     assert _message(a) == _message(b)
