@@ -17,7 +17,7 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet $(TORCH_PIP_ARGS) "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet -e ".[dev,lasa,notebooks,sweep]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,lasa,notebooks]"
 	touch $(STAMP)
 
 install: $(STAMP)
