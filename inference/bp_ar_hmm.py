@@ -57,6 +57,8 @@ from pgm.errors import ConfigError, DataError
 from pgm.history import History
 from pgm.progress import progress
 
+from .probs import SegmentationResultMethods
+
 DTYPE = torch.float64
 NEG_INF = -math.inf
 
@@ -326,7 +328,7 @@ def default_prior(demos, order: int, prior_strength: float = 0.01) -> MNIWPrior:
 
 
 @dataclass(frozen=True)
-class BPARHMMResult:
+class BPARHMMResult(SegmentationResultMethods):
     """What :meth:`BPARHMM.fit` returns (the fields a :class:`pgm.inference.probs.ProbSResult`
     has, so scores, plots and the CLI take either).
 
@@ -362,19 +364,6 @@ class BPARHMMResult:
     @property
     def n_primitives(self) -> int:
         return int(self.behaviours.n_behaviours)
-
-    def encoding_bits(self) -> list[int]:
-        """Bits per demonstration, N_τ = |S_τ|·⌈log2 K⌉ (§3.4.1)."""
-        from pgm.metrics import encoding_bits
-
-        return [encoding_bits(s, self.n_primitives) for s in self.segmentations]
-
-    def boundaries(self) -> list[list[int]]:
-        return [[int(s[0]) for s in seg[1:]] for seg in self.segmentations]
-
-    def __post_init__(self):
-        if not isinstance(self.history, History):
-            object.__setattr__(self, "history", History(self.history))
 
 
 def runs_of(states: torch.Tensor) -> list[tuple[int, int, int]]:

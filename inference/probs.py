@@ -119,8 +119,27 @@ MEMORY_K = 16
 Segmentation = list  # list[tuple[int, int, int]]: half-open (start, stop, primitive)
 
 
+class SegmentationResultMethods:
+    """What every segmentation result derives from its ``segmentations``, ``n_primitives`` and
+    ``history`` fields (:class:`ProbSResult`, :class:`pgm.inference.bp_ar_hmm.BPARHMMResult`)."""
+
+    def encoding_bits(self) -> list[int]:
+        """Bits per demonstration, N_τ = |S_τ|·⌈log2 K⌉ (§3.4.1)."""
+        from pgm.metrics import encoding_bits
+
+        return [encoding_bits(s, self.n_primitives) for s in self.segmentations]
+
+    def boundaries(self) -> list[list[int]]:
+        """Interior transitions used by each demonstration's segmentation."""
+        return [[int(s[0]) for s in seg[1:]] for seg in self.segmentations]
+
+    def __post_init__(self):
+        if not isinstance(self.history, History):
+            object.__setattr__(self, "history", History(self.history))
+
+
 @dataclass(frozen=True)
-class ProbSResult:
+class ProbSResult(SegmentationResultMethods):
     """What :meth:`ProbS.fit` returns.
 
     Attributes:
@@ -164,19 +183,6 @@ class ProbSResult:
     def n_primitives(self) -> int:
         return len(self.library)
 
-    def encoding_bits(self) -> list[int]:
-        """Bits per demonstration, N_τ = |S_τ|·⌈log2 K⌉ (§3.4.1)."""
-        from pgm.metrics import encoding_bits
-
-        return [encoding_bits(s, self.n_primitives) for s in self.segmentations]
-
-    def boundaries(self) -> list[list[int]]:
-        """Interior transitions used by each demonstration's segmentation."""
-        return [[int(s[0]) for s in seg[1:]] for seg in self.segmentations]
-
-    def __post_init__(self):
-        if not isinstance(self.history, History):
-            object.__setattr__(self, "history", History(self.history))
 
 
 # ---------------------------------------------------------------------------------------------
