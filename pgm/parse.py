@@ -214,8 +214,9 @@ def _compiled(grammar: Grammar, keep_zero: bool = False) -> _Compiled:
     return c
 
 
-def _spectral_radius(M: np.ndarray) -> float:
-    """Largest |eigenvalue| of a nonnegative square matrix, exactly, block by block.
+def _spectral_radius(M) -> float:
+    """Largest |eigenvalue| of a nonnegative square matrix (dense or scipy sparse), exactly,
+    block by block.
 
     The matrix is block triangular in its strongly connected components, so its spectrum is the
     union of the diagonal blocks' spectra: a component of one node without a self-loop adds 0,
@@ -223,15 +224,18 @@ def _spectral_radius(M: np.ndarray) -> float:
     chain thus costs one graph pass instead of a 10,000 x 10,000 dense eigenproblem."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
-    n_comp, labels = connected_components(csr_matrix(M != 0), directed=True, connection="strong")
+    M = csr_matrix(M)
+    M.eliminate_zeros()
+    n_comp, labels = connected_components(M, directed=True, connection="strong")
     rho = 0.0
     sizes = np.bincount(labels, minlength=n_comp)
     for c in np.flatnonzero(sizes > 1):
         idx = np.flatnonzero(labels == c)
-        rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(M[np.ix_(idx, idx)])))))
+        block = M[idx][:, idx].toarray()
+        rho = max(rho, float(np.max(np.abs(np.linalg.eigvals(block)))))
     single = np.flatnonzero(sizes[labels] == 1)
     if len(single):
-        rho = max(rho, float(np.max(np.abs(M[single, single]))))
+        rho = max(rho, float(np.max(np.abs(M.diagonal()[single]))))
     return rho
 
 
@@ -270,11 +274,16 @@ def _partition(cg: _Compiled) -> np.ndarray:
     """
     V = cg.V
     P = np.exp(cg.log_probs)
-    J1 = np.zeros((V, V))
+    from scipy.sparse import coo_matrix
+
+    rows, cols, vals = [], [], []
     for p in range(cg.n_prods):
         for s in cg.rhs[p]:
             if s < V:
-                J1[cg.lhs[p], s] += P[p]
+                rows.append(cg.lhs[p])
+                cols.append(s)
+                vals.append(P[p])
+    J1 = coo_matrix((vals, (rows, cols)), shape=(V, V)).tocsr()  # duplicates summed
     rho = _spectral_radius(J1) if V else 0.0
     if rho < 1.0 - 1e-12:
         return np.ones(V)
