@@ -6,13 +6,17 @@ Cases (both sides measured in this process, median of a few repeats):
   trajectory, against a Python loop that projects one segment at a time (features + solve),
   and against a stronger loop that caches the projection matrix of each distinct length;
 * the exact marginal ``ProMP.log_prob`` (Woodbury) of a T = 300, D = 3 trajectory against a
-  dense ``torch.distributions.MultivariateNormal`` over the 900-dimensional vec(tau).
+  dense ``torch.distributions.MultivariateNormal`` over the 900-dimensional vec(tau), the two
+  sides timed alternately (:func:`_interleaved`).
 
 Both sides run on one thread.  ``python benchmarks/projection.py --json`` (``--quick``: 1,000
 segments, smaller T).
 """
 
 from __future__ import annotations
+
+import statistics
+import time
 
 from _common import case, emit, median_time, parse_args
 
@@ -21,6 +25,26 @@ import torch
 from pgm.promp import ProMP, RBFBasis, project_segments
 
 F64 = torch.float64
+
+
+def _interleaved(slow, fast, rounds: int, inner: int) -> tuple[float, float]:
+    """Median times of ``slow()`` and ``fast()``, measured alternately (``rounds`` rounds; in each,
+    one ``slow()`` and the mean of ``inner`` back-to-back ``fast()`` calls), so that a change of
+    the machine's load hits both sides alike.  The fast side is far below a millisecond: timed
+    one call at a time, a single scheduler tick or page fault moved its median by several times
+    (the ratio was 6.6x-53x between runs)."""
+    slow(), fast()
+    ts, tf = [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        slow()
+        t1 = time.perf_counter()
+        for _ in range(inner):
+            fast()
+        t2 = time.perf_counter()
+        ts.append(t1 - t0)
+        tf.append((t2 - t1) / inner)
+    return statistics.median(ts), statistics.median(tf)
 
 
 def main():
@@ -88,10 +112,9 @@ def main():
         return torch.distributions.MultivariateNormal(H @ p.mean_w, covariance_matrix=cov).log_prob(traj.reshape(-1))
 
     lp_err = abs(float(dense()) - float(p.log_prob(traj)))
+    t_dense, t_wood = _interleaved(dense, lambda: p.log_prob(traj), rounds=7, inner=20)
     cases.append(case(f"ProMP.log_prob, T={T}, D={dd}, B={bb} (TD={T * dd})", "dense MultivariateNormal",
-                      median_time(dense, repeats=repeats), "Woodbury log_prob", median_time(lambda: p.log_prob(traj),
-                                                                                           repeats=repeats),
-                      abs_diff=lp_err))
+                      t_dense, "Woodbury log_prob", t_wood, abs_diff=lp_err))
     emit("projection", "seconds", cases, args, threads=torch.get_num_threads())
 
 

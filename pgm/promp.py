@@ -700,8 +700,30 @@ class ProMP:
         Returns a 0-dim tensor.
         """
         x = _as_traj(trajectory, "trajectory", self.n_dof)
-        lay = _layout(torch.zeros(1, dtype=torch.long), torch.tensor([x.shape[0]]), x.shape[0], self.basis)
-        return self._joint_log_prob(x, lay)[0]
+        return self._single_log_prob(x)
+
+    def _single_log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`_joint_log_prob` of one whole trajectory (the same Woodbury algebra) in a
+        dozen dense ops: one features matrix, no segment layout.  For a single trajectory the
+        layout's bookkeeping (distinct lengths, chunks, padded windows) cost more than the
+        algebra itself (measured at T = 300, D = 3, B = 12: 10 ms against under 1 ms)."""
+        d, b = self.n_dof, self.n_basis
+        T = x.shape[0]
+        Lo, info = torch.linalg.cholesky_ex(self.obs_cov)
+        if bool(info):
+            raise DataError("log_prob needs a positive-definite obs_cov (the joint Gaussian is degenerate)")
+        P = torch.cholesky_inverse(Lo)
+        Lw = cholesky(self.cov_w, "cov_w")
+        phi = self.basis.basis(self._grid(T))  # (T, B)
+        r = x - phi @ self._mean_matrix().T  # (T, D) residuals
+        q = ((r @ P) * r).sum()
+        u = (P @ (r.T @ phi)).reshape(d * b)  # Phi^T (I (x) P) r, DoF-major
+        K = (P[:, None, :, None] * (phi.T @ phi)[None, :, None, :]).reshape(d * b, d * b)  # P (x) G, DoF-major
+        M = torch.eye(d * b, dtype=DTYPE) + Lw.T @ K @ Lw
+        LM = cholesky(0.5 * (M + M.T), "Woodbury capacitance matrix")
+        a = torch.linalg.solve_triangular(LM, (u @ Lw)[:, None], upper=False).squeeze(-1)
+        logdet = 2.0 * (T * Lo.diagonal().log().sum() + LM.diagonal().log().sum())
+        return -0.5 * (T * d * _LOG_2PI + logdet + q - (a * a).sum())
 
     def log_prob_many(self, trajectories) -> torch.Tensor:
         """:meth:`log_prob` of many trajectories of different lengths at once: (N,)."""
