@@ -192,6 +192,18 @@ def ad_critical_value(alpha: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def dip_pvalue(z: torch.Tensor) -> float:
+    """p-value of Hartigan & Hartigan's dip test of unimodality for samples z (N,) (the
+    ``diptest`` package's tabulated null distribution of the uniform, the least favourable
+    unimodal case); small values mean more than one mode."""
+    import diptest
+
+    z = torch.as_tensor(z, dtype=torch.float64).flatten()
+    if z.shape[0] < 4:
+        return 1.0
+    return float(diptest.diptest(z.numpy())[1])
+
+
 # ---------------------------------------------------------------------------------------------
 # G-means
 
@@ -210,7 +222,7 @@ class GMeansResult:
         return int(self.centres.shape[0])
 
 
-def _split_test(x, w, centre, alpha, min_size, n_directions):
+def _split_test(x, w, centre, alpha, min_size, n_directions, dip_alpha=None):
     """Try to split one cluster; return the two children or None if it looks Gaussian.
 
     Hamerly & Elkan initialise the two children along the principal direction only.  When the
@@ -220,6 +232,13 @@ def _split_test(x, w, centre, alpha, min_size, n_directions):
     variance), keep the one whose projection is least Gaussian, and control the family-wise
     false-split rate with a Bonferroni correction (each test at ``alpha / m``).  With
     ``n_directions=1`` this is exactly Hamerly & Elkan's test.
+
+    ``dip_alpha`` (the variant-invariant split, "dip-means" after Kalogeratos & Likas 2012):
+    a direction also has to be *multimodal*, by Hartigan's dip test of unimodality at
+    ``dip_alpha / m`` on the (unweighted) projection.  A continuous variation of one movement
+    (a larger or slower swing, a wider letter) spreads the projection into a non-Gaussian but
+    unimodal shape, which the normality test alone splits into variants; two different
+    movements leave a gap between them, which both tests see.
     """
     n_eff = effective_sample_size(w)
     if x.shape[0] < 3 or n_eff < min_size:
@@ -243,8 +262,11 @@ def _split_test(x, w, centre, alpha, min_size, n_directions):
         vv = float(v @ v)
         if vv <= 0:
             continue
-        a2 = anderson_darling((x @ v) / vv, w)
+        proj = (x @ v) / vv
+        a2 = anderson_darling(proj, w)
         stat = ad_corrected(a2, n_eff) if math.isfinite(a2) else math.inf
+        if dip_alpha is not None and stat > crit and dip_pvalue(proj) >= dip_alpha / m:
+            continue  # not Gaussian, but one mode: a continuous variant, not two clusters
         if stat > best_stat:
             best, best_stat = children, stat
     if best is not None and best_stat > crit:
@@ -254,13 +276,15 @@ def _split_test(x, w, centre, alpha, min_size, n_directions):
 
 def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha: float = 1e-4,
            init_labels: torch.Tensor | None = None, max_k: int | None = None, min_size: float = 8.0,
-           n_directions: int = 1,
+           n_directions: int = 1, dip_alpha: float | None = None,
            max_rounds: int = 50, generator: torch.Generator | None = None) -> GMeansResult:
     """G-means clustering of x (N, P) with optional weights (N,).
 
     ``init_labels`` (N,) warm-starts from existing clusters (labels < 0 ignored; empty labels
     dropped) instead of a single centre, which keeps K stable when ProbS calls it again after a
-    small change of the data.  ``max_k`` caps the number of clusters.  Returns a
+    small change of the data.  ``max_k`` caps the number of clusters.  ``dip_alpha``: a cluster splits only where its
+    projection is also multimodal by the dip test at that level (:func:`_split_test`; ``None``:
+    Hamerly & Elkan's normality test alone).  Returns a
     :class:`GMeansResult` with labels 0..K-1.  Deterministic: every split starts its two
     children along the cluster's principal direction, so ``generator`` (accepted for a common
     signature with :func:`kmeans`) draws nothing.
@@ -296,7 +320,8 @@ def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha:
                 continue
             children = None
             if len(new_centres) + (centres.shape[0] - j) < max_k:
-                children = _split_test(x[members], w[members], centres[j], alpha, min_size, n_directions)
+                children = _split_test(x[members], w[members], centres[j], alpha, min_size, n_directions,
+                                       dip_alpha)
             if children is None:
                 new_centres.append(centres[j])
             else:

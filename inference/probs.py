@@ -401,7 +401,7 @@ class ProbS:
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
                  gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
-                 merge_cooccurring: bool | None = None, svi_steps: int = 150, svi_lr: float = 0.01,
+                 merge_cooccurring: bool | None = None, dip_alpha: float | None = None, svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -438,6 +438,9 @@ class ProbS:
             raise ConfigError("min_support must be at least 1")
         self.min_support = int(min_support)
         self.merge_cooccurring = (init == "auto") if merge_cooccurring is None else bool(merge_cooccurring)
+        if dip_alpha is not None and not 0.0 < float(dip_alpha) < 1.0:
+            raise ConfigError(f"dip_alpha must lie in (0, 1) or be None, got {dip_alpha!r}")
+        self.dip_alpha = None if dip_alpha is None else float(dip_alpha)
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
@@ -489,7 +492,7 @@ class ProbS:
                 counts = torch.bincount(map_labels)
                 map_labels = torch.where(counts[map_labels] >= self.min_support, map_labels, -1)
             gm = gmeans(data.W[map_rows], alpha=self.gmeans_alpha, init_labels=map_labels,
-                        max_k=self.max_primitives, generator=generator)
+                        max_k=self.max_primitives, dip_alpha=self.dip_alpha, generator=generator)
             labels[map_rows] = gm.labels
         lab_w = w.clone()
         lab_w[map_rows] = lab_w[map_rows].clamp_min(1e-3)  # MAP segments always seed their cluster

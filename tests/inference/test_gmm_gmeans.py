@@ -106,6 +106,31 @@ def test_gmeans_splits_along_a_minor_direction_with_more_directions():
     assert gmeans(x, n_directions=2).k == 2
 
 
+def test_dip_split_keeps_a_continuous_variant_in_one_cluster():
+    # one shape at a uniformly varying scale (a continuum of variants) beside a clearly
+    # different shape: the normality test splits the continuum, the dip test does not, and
+    # both keep the two shapes apart
+    g = torch.Generator().manual_seed(3)
+    n = 300  # AD needs a few hundred points to reject a uniform at alpha = 1e-4
+    shape_a, shape_b = torch.tensor([1.0, 0.0, 0.5], dtype=F64), torch.tensor([-1.0, 1.0, 0.0], dtype=F64)
+    scale = 0.5 + torch.rand(n, 1, generator=g, dtype=F64)  # uniform on [0.5, 1.5]
+    a = 10.0 * scale * shape_a + 0.2 * torch.randn(n, 3, generator=g, dtype=F64)
+    b = 10.0 * shape_b + 0.2 * torch.randn(n, 3, generator=g, dtype=F64)
+    x, truth = torch.cat([a, b]), torch.arange(2).repeat_interleave(n)
+    assert gmeans(x).k > 2
+    r = gmeans(x, dip_alpha=0.05)
+    assert r.k == 2 and adjusted_rand_index(truth, r.labels) == pytest.approx(1.0)
+
+
+def test_dip_pvalue_separates_one_mode_from_two():
+    from pgm.inference.gmeans import dip_pvalue
+
+    g = torch.Generator().manual_seed(0)
+    one = torch.randn(200, generator=g, dtype=F64)
+    two = torch.cat([one[:100] - 4.0, one[100:] + 4.0])
+    assert dip_pvalue(one) > 0.05 > 1e-3 > dip_pvalue(two)
+
+
 def test_gmeans_warm_start_keeps_labels():
     x, truth = _blobs(7, k=3)
     r = gmeans(x, init_labels=truth)
