@@ -19,6 +19,7 @@ _EXPORTS = {
     "BeamSearch": "pgm.inference.induction",
     "GrammarScorer": "pgm.inference.induction",
     "DataDrivenSearch": "pgm.inference.search",
+    "MCTSearch": "pgm.inference.mcts",
     "mh_step": "pgm.inference.induction",
     "NPG": "pgm.inference.npg",
     "Reinforce": "pgm.inference.npg",

@@ -30,7 +30,7 @@ import torch
 
 from pgm.errors import ConfigError
 
-INDUCTION_METHODS = ("mh", "beam", "search")
+INDUCTION_METHODS = ("mh", "beam", "search", "mcts")
 INDUCTION_INITS = ("lgg", "beam")
 LEARN_METHODS = ("npg", "reinforce")
 
@@ -115,7 +115,8 @@ def _prior(name: str, task):
 
 def induce(task, connectivity, *, prior: str = "grammar-poisson", steps: int | None = None,
            method: str = "mh", seed: int = 0, t0: float = 0.3, t_end: float = 0.02, beam_width: int = 3,
-           weights=None, chains: int | None = None, occam_window: float = 1.0, init: str | None = None):
+           weights=None, chains: int | None = None, occam_window: float = 1.0, init: str | None = None,
+           time_limit: float | None = None):
     """Search grammar space for an induction task; returns ``(InductionResult, prior object)``.
 
     ``task`` provides ``sequences``, the prior's ``eta_rules``, ``eta_productions``,
@@ -128,7 +129,9 @@ def induce(task, connectivity, *, prior: str = "grammar-poisson", steps: int | N
     (:func:`pgm.inference.induction.occam_select`; 0 = the MAP grammar).  ``method="beam"`` runs
     only the beam search (width ``beam_width``); ``method="search"`` runs the data-driven search
     (:class:`pgm.inference.search.DataDrivenSearch`: compound rewrites, then ``steps`` MH polish
-    steps, default 60)."""
+    steps, default 60); ``method="mcts"`` runs Monte Carlo tree search
+    (:class:`pgm.inference.mcts.MCTSearch`: ``steps`` tree iterations, default 30 unless
+    ``time_limit`` seconds bound it alone)."""
     from .induction import BeamSearch, GrammarMH, geometric_schedule
 
     pri = _prior(prior, task)
@@ -157,6 +160,14 @@ def induce(task, connectivity, *, prior: str = "grammar-poisson", steps: int | N
         return DataDrivenSearch(pri, width=beam_width, polish_steps=polish, connectivity=connectivity,
                                 weights=weights or task.weights, occam_window=occam_window).fit(
             task.sequences, seed=seed), pri
+    if method == "mcts":
+        from .mcts import MCTSearch
+
+        if steps is not None and int(steps) < 1:
+            raise ConfigError("--steps (MCTS iterations) must be >= 1 with --method mcts")
+        its = int(steps) if steps is not None else (None if time_limit is not None else 30)
+        return MCTSearch(pri, iterations=its, time_limit=time_limit, connectivity=connectivity,
+                         occam_window=occam_window).fit(task.sequences, seed=seed), pri
     raise ConfigError(f"unknown method {method!r} (choose from {', '.join(INDUCTION_METHODS)})")
 
 

@@ -70,9 +70,13 @@ def register(sub):
     add_task_argument(src, "induction")
     p.add_argument("--prior", default="grammar-poisson",
                    choices=("grammar-poisson", "mdl", "poisson-mdl", "avg-poisson"))
-    p.add_argument("--steps", type=int, default=None, help="MH steps (task default, else 400)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="MH steps (task default, else 400); with --method mcts: tree iterations (default 30)")
     p.add_argument("--method", default="mh", choices=INDUCTION_METHODS, help="mh (default: the thesis chain), "
-                   "beam (baseline) or search (data-driven rewrites, then --steps MH polish steps, default 60)")
+                   "beam (baseline), search (data-driven rewrites, then --steps MH polish steps, default 60) "
+                   "or mcts (Monte Carlo tree search over the rewrites)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="with --method mcts: stop after this many seconds (alone: no iteration bound)")
     p.add_argument("--held-out", metavar="F.txt", help="left-out sequences: report their log-likelihood")
     p.add_argument("--library", metavar="L.json", default=None,
                    help="with --data: a primitive library (names = terminals) restricting connectivity")
@@ -134,14 +138,19 @@ def _check(args) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive")
     if not (math.isfinite(args.t0) and math.isfinite(args.t_end) and args.t0 > 0 and args.t_end > 0):
         raise ConfigError(f"--t0 and --t-end must be positive finite temperatures, got {args.t0} and {args.t_end}")
-    if args.steps is not None and args.steps < 0:
-        raise ConfigError("--steps must be >= 0")
+    if args.steps is not None and args.steps < (1 if args.method == "mcts" else 0):
+        raise ConfigError("--steps must be >= 1 with --method mcts (tree iterations)" if args.method == "mcts"
+                          else "--steps must be >= 0")
     if args.beam_width < 1:
         raise ConfigError("--beam-width must be >= 1")
     if args.chains is not None and args.chains < 1:
         raise ConfigError("--chains must be >= 1")
     if not (math.isfinite(args.occam_window) and args.occam_window >= 0):
         raise ConfigError("--occam-window must be >= 0")
+    if args.time_limit is not None and (args.method != "mcts" or not (math.isfinite(args.time_limit)
+                                                                        and args.time_limit > 0)):
+        raise ConfigError(f"--time-limit takes positive seconds and only goes with --method mcts, "
+                          f"got {args.time_limit} with --method {args.method}")
 
 
 def run(args) -> dict:
@@ -165,7 +174,8 @@ def run(args) -> dict:
                                         if getattr(args, name) is not None})
     result, _ = induce(task, conn, prior=args.prior, steps=args.steps, method=args.method, seed=args.seed,
                        t0=args.t0, t_end=args.t_end, beam_width=args.beam_width,
-                       weights=weights, chains=args.chains, occam_window=args.occam_window, init=args.init)
+                       weights=weights, chains=args.chains, occam_window=args.occam_window, init=args.init,
+                       time_limit=args.time_limit)
     if args.plot:
         _plot(result, task, args.plot)
     out = result_dict(result, args.prior, task)

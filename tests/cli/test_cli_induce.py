@@ -4,6 +4,8 @@ import json
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pgm.cli import main
 from pgm.grammar import Grammar
@@ -215,3 +217,40 @@ def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys
     code, out, err = run_cli(capsys, "induce", "--data", str(data), "--held-out", str(tmp_path / "missing.txt"),
                              "--json")
     assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+
+
+def test_induce_mcts_recovers_the_recursion_and_generalises(capsys, tmp_path):
+    data = tmp_path / "blocks.txt"
+    data.write_text("s a b e\ns a b a b e\ns a b a b e\ns a b a b a b e\n")
+    held = tmp_path / "held.txt"
+    held.write_text("s a b a b a b a b e\n")
+    code, out, err = run_cli(capsys, "induce", "--data", str(data), "--method", "mcts", "--prior", "mdl",
+                             "--steps", "4", "--held-out", str(held), "--seed", "0", "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["method"] == "mcts" and res["steps"] == 4 and len(res["history"]["op"]) == 4
+    assert res["map_log_posterior"] >= res["initial_log_posterior"]
+    assert res["held_out_produced"] == 1 and math.isfinite(res["held_out_log_likelihood"])
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.one_of(
+    st.tuples(st.just("--time-limit"), st.sampled_from(["0", "-2", "nan", "inf", "-inf", "1e-400"]),
+              st.sampled_from(["mcts"])),
+    st.tuples(st.just("--time-limit"), st.sampled_from(["1", "0.5"]), st.sampled_from(["mh", "beam", "search"])),
+    st.tuples(st.just("--steps"), st.sampled_from(["0", "-1", "-30"]), st.just("mcts")),
+    st.tuples(st.just("--time-limit"), st.sampled_from(["soon", "1s", ""]), st.just("mcts")),
+))
+def test_induce_mcts_bad_budget_exits_2_with_one_line(flag_value_method):
+    """A bad MCTS budget (or --time-limit without --method mcts) is one line on stderr, exit 2."""
+    import contextlib
+    import io
+
+    flag, value, method = flag_value_method
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()) as out:
+        code = main(["induce", "--data", "/nonexistent/never-read.txt", "--method", method, f"{flag}={value}",
+                     "--json"])
+    assert code == 2 and out.getvalue() == ""
+    assert len(err.getvalue().strip().splitlines()) == 1
+    assert flag.lstrip("-") in err.getvalue() or "argument" in err.getvalue()
