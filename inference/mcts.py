@@ -8,15 +8,18 @@ node's grammar — the compound rewrites of :func:`pgm.inference.search.neighbou
 insert, abstract, generalise, prefix/suffix factoring, repeat; the thesis' merge, chunk and
 insert among them).  Each iteration
 
-1. *selects* a path from the root by UCT (Kocsis & Szepesvári 2006): at a node whose moves have
-   all been tried, the child maximising ``Q + c · sqrt(ln N / n)``, where ``Q`` is the child's
-   mean return rescaled to [0, 1] by the lowest and highest return seen so far (log posteriors
-   differ by hundreds of nats under the MDL priors, so a fixed scale would not do);
-2. *expands* one untried move of the node it stopped at, chosen at random (the seed's stream);
-   a move to a grammar already in the tree, or to one that loses an observed sequence, is
-   dropped and the next one tried;
-3. *rolls out* ``rollout_depth`` random moves from the new node;
-4. *backs up* the return — the highest log posterior on the new node and its rollout — to every
+1. *selects* a path from the root by UCT (Kocsis & Szepesvári 2006): at an expanded node, the
+   child maximising ``Q + c · sqrt(ln N / n)``, where ``Q`` is the child's mean return rescaled
+   to [0, 1] by the lowest and highest return seen so far (log posteriors differ by hundreds of
+   nats under the MDL priors, so a fixed scale would not do), ``n`` its visits and ``N`` those
+   of its siblings together; a subtree with nothing left to expand is skipped;
+2. *expands* the unexpanded node it reached: every move of its grammar is scored and becomes a
+   child with one visit worth its own log posterior (a move to a grammar already in the tree, or
+   to one that loses an observed sequence, is dropped) — scoring all moves at once, rather than
+   one random move per iteration, is what let the search find the repeat family's recursion in
+   a few iterations instead of not at all in 40;
+3. *rolls out* ``rollout_depth`` random moves (the seed's stream) from the best new child;
+4. *backs up* the return — the highest log posterior on that child and its rollout — to every
    node on the path.
 
 Grammars are scored like the chain's proposals (inside–outside parameters, the prior, one shared
@@ -34,7 +37,7 @@ same search every time.  Progress goes to stderr (:mod:`pgm.progress`).
     from pgm.models.grammar_prior import MDLPrior
 
     fam = induction_families()["repeat"]
-    res = MCTSearch(MDLPrior(), iterations=40, progress_bar=False).fit(fam.sequences, seed=0)
+    res = MCTSearch(MDLPrior(), iterations=5, progress_bar=False).fit(fam.sequences, seed=0)
     print(res.grammar.pretty(), res.map.log_posterior)
 """
 
