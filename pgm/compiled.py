@@ -1,37 +1,35 @@
 """The compiled path: many parse trees at once.
 
-:func:`sample` draws ``n`` trees from a grammar with a *batched stack machine* in torch: every
-sample holds a stack of pending symbols, and at each step every unfinished sample expands its
-leftmost nonterminal — one categorical draw per sample, no Python loop over samples.  It is the
-vectorised twin of the Pyro program :func:`models.grammar_program` (which stays the definition):
-the same distribution over trees (eq. 5.2), the same depth guard, the same truncation rule.
-:func:`log_prob_counts` scores trees from their production counts, log π(T) = Σ_r c_r log p_r.
+:func:`sample` draws ``n`` trees from a grammar *level by level*: every open nonterminal of
+every tree at the current depth is expanded in one batched categorical draw (inverse CDF on
+uniforms), and the next level's open nonterminals are laid out with index arithmetic (a
+repeat by the number of nonterminals on each right-hand side) — a few tensor operations per
+level, none per tree.  It is the vectorised twin of the Pyro program
+:func:`models.grammar_program` (which stays the definition): the same distribution over trees
+(eq. 5.2), the same depth guard, the same truncation rule.  :func:`log_prob_counts` scores
+trees from their production counts, log π(T) = Σ_r c_r log p_r.
 
-How a step works (shapes for the ``m`` samples still running):
+After the last level two passes over the levels turn the drawn productions into the outputs:
+bottom-up, every node's subtree size and yield length (sums over its children); top-down, its
+pre-order position and the position of its first terminal in the sentence (the parent's plus
+the sizes of the earlier siblings).  Derivations, sentences and counts are then written with
+one scatter each.
 
-* ``sym (m, S)`` is the symbol stack (terminals ``0..T-1``, nonterminal ``A`` as ``T + A``),
-  ``H (m,)`` its height; ``nts (m, S2)`` lists the stack positions (and depths) of the pending
-  nonterminals, so the leftmost one is ``sym[nts[top2 - 1]]``.
-* The terminals above that nonterminal are the next words of the sentence: they are released in
-  one gather, then the nonterminal is popped, a production drawn by inverse CDF from its row of
-  cumulative probabilities, the production's leading terminals written to the sentence and the
-  rest of its right-hand side pushed in reverse.
-* A sentinel nonterminal at the bottom of every stack, with the production ``DEAD -> DEAD``,
-  keeps finished samples inert without masks.
-
-The number of steps is the largest number of nonterminal nodes in the batch; finished samples
-are dropped from the working set, so the cost follows the total number of nodes.
-
-Randomness does not depend on ``n``: one 63-bit seed is drawn from the caller's generator, and
-samples ``bB .. bB + B - 1`` (``B =`` :data:`BLOCK`) read their uniforms from block ``b``'s own
-generator, ``B`` per step while the block has a sample running; sample ``i``'s ``k``-th
-expansion happens at step ``k`` and reads entry ``i mod B`` of that step's draw.  So the same
-generator state gives the same first samples whatever ``n`` (``-n 1`` and ``-n 3`` agree).
+**Randomness is keyed by the node, not by the order of work.**  Tree ``i``'s root has the key
+``seed + i·γ`` (γ the splitmix64 increment, ``seed`` one 63-bit number drawn from the caller's
+generator); a node's uniform comes from splitmix64 of its key and its ``r``-th nonterminal child
+(left to right) has the key ``hash + (r + 1)·γ``.  So a tree depends only on ``seed`` and ``i``
+(the first samples are the same whatever ``n``), and any sampler that follows these keys draws
+the same tree.  The depth-first *stack machine* :func:`_stack_sample` (the previous sampler,
+which expands each tree's leftmost open nonterminal per step) follows them too: the trees that
+hit the depth or length guard — or grow past :data:`NODE_CAP` nodes, whose level frontier would
+be large — are handed to it and redrawn identically, so the guard semantics (the prefix drawn in
+leftmost order) are exactly those of the Pyro program.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -40,17 +38,28 @@ from .grammar import Grammar, production_probs, tree_from_derivation
 
 DEFAULT_MAX_DEPTH = 200
 DEFAULT_MAX_LENGTH = 10_000
-#: samples per random stream: sample ``i`` reads its uniforms from stream ``i // BLOCK``
-BLOCK = 4096
-_MASK64 = (1 << 64) - 1
+#: a tree with more nodes than this (drawn level by level) is finished by the stack machine,
+#: whose memory is bounded by the tree's height rather than its width
+NODE_CAP = 100_000
+_G = 0x9E3779B97F4A7C15 - (1 << 64)   # splitmix64's increment γ, as a signed 64-bit integer
+_C1 = 0xBF58476D1CE4E5B9 - (1 << 64)
+_C2 = 0x94D049BB133111EB - (1 << 64)
+_M53 = (1 << 53) - 1
 
 
-def _mix(x: int) -> int:
-    """splitmix64's finaliser: well-spread 64-bit seeds for consecutive block numbers."""
-    x = (x + 0x9E3779B97F4A7C15) & _MASK64
-    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
-    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
-    return x ^ (x >> 31)
+def _tmix(x: torch.Tensor) -> torch.Tensor:
+    """splitmix64 elementwise on int64 tensors (add γ, then the finaliser); the products wrap
+    modulo 2**64 and the masks make the right shifts logical."""
+    x = x + _G
+    x = (x ^ ((x >> 30) & ((1 << 34) - 1))) * _C1
+    x = (x ^ ((x >> 27) & ((1 << 37) - 1))) * _C2
+    return x ^ ((x >> 31) & ((1 << 33) - 1))
+
+
+def _node_uniforms(h: torch.Tensor) -> torch.Tensor:
+    """A draw v in (0, 1] per node: 1 - (the top 53 bits of its hash) / 2**53."""
+    return 1.0 - ((h >> 11) & _M53).to(torch.float64) * (2.0 ** -53)
+
 
 __all__ = ["SampleBatch", "sample", "log_prob_counts", "DEFAULT_MAX_DEPTH", "DEFAULT_MAX_LENGTH"]
 
@@ -66,15 +75,33 @@ class SampleBatch:
     (n,) bool`` samples stopped by the depth/length guard (their derivation is the prefix that
     was drawn, their sentence the terminals produced so far and their log_prob that of the
     prefix).
+
+    ``counts``, ``lengths``, ``log_prob`` and ``truncated`` are computed while sampling; the
+    padded matrices ``derivations`` and ``sentences`` are laid out from the drawn trees on first
+    access (two passes over the tree levels and one scatter each) and then kept.
     """
 
     grammar: Grammar
     counts: torch.Tensor
-    sentences: torch.Tensor
     lengths: torch.Tensor
     log_prob: torch.Tensor
-    derivations: torch.Tensor
     truncated: torch.Tensor
+    _layout: object = field(repr=False, compare=False)
+
+    def _padded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        cached = self.__dict__.get("_padded_cache")
+        if cached is None:
+            cached = self._layout()
+            self.__dict__["_padded_cache"] = cached
+        return cached
+
+    @property
+    def derivations(self) -> torch.Tensor:
+        return self._padded()[0]
+
+    @property
+    def sentences(self) -> torch.Tensor:
+        return self._padded()[1]
 
     def __len__(self) -> int:
         return int(self.lengths.shape[0])
@@ -155,6 +182,34 @@ class _Tables:
         self.packed_sym = self.packed[:, sym_cols].to(torch.int32)
         self.prod_of_ext = torch.cat([prod_of, torch.full((1, kmax), -1, dtype=torch.long)])
         self.prod_of_ext[V, 0] = P
+        # Level-by-level tables: per production its nonterminals left to right (``nt_sym``, as
+        # nonterminal indices), the number of terminals before each of them (``tb_nt``), its
+        # terminals left to right (``term_code``) and the number of nonterminals before each.
+        tmax_t = max(1, int(self.term_cnt.max()))
+        nt_sym, tb_nt, term_code, nb_term = [], [], [], []
+        for codes, n in zip(ix.rhs.tolist(), ix.rhs_len.tolist()):
+            ns, tb, tc, nb = [], [], [], []
+            for c in codes[:n]:
+                if c >= T:
+                    ns.append(c - T)
+                    tb.append(len(tc))
+                else:
+                    tc.append(c)
+                    nb.append(len(ns))
+            nt_sym.append(ns)
+            tb_nt.append(tb)
+            term_code.append(tc)
+            nb_term.append(nb)
+        self.tmax = tmax_t
+        self.nt_sym = padded(nt_sym, kmax_nt).reshape(-1)
+        self.tb_nt = padded(tb_nt, kmax_nt).reshape(-1)
+        self.term_code = padded(term_code, tmax_t)
+        self.nb_term = padded(nb_term, tmax_t)
+        # With at most one nonterminal per right-hand side: the terminals before it ("leading",
+        # all of them when there is none) and after it ("trailing").
+        self.chain_lead = torch.tensor([tb[0] if tb else len(tc) for tb, tc in zip(tb_nt, term_code)],
+                                       dtype=torch.long)
+        self.chain_trail = self.term_cnt - self.chain_lead
 
 
 def _tables(grammar: Grammar) -> _Tables:
@@ -189,7 +244,8 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
     generator:
         A ``torch.Generator`` for reproducible draws (default: torch's global generator, which
         ``pyro.set_rng_seed`` seeds).  Exactly one number is drawn from it; sample ``i`` depends
-        only on that number and ``i`` (the first samples are the same whatever ``n``).
+        only on that number and ``i`` (the first samples are the same whatever ``n``; see the
+        module docstring for the keys).
     max_depth, max_length:
         The guard: a tree higher than ``max_depth`` nonterminal levels, or a sentence longer than
         ``max_length`` terminals, hits the limit.  The depth check happens before a node is
@@ -215,6 +271,20 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
         torch.set_num_threads(previous)
 
 
+def _cum_columns(tab: _Tables, pr: torch.Tensor) -> tuple[list[torch.Tensor], int]:
+    """Cumulative probabilities per nonterminal row, ``(V+1, K)`` or ``(n, V+1, K)`` flattened to
+    rows, as the list of their first ``K - 1`` columns (a draw v in (0, 1] never exceeds the last,
+    1.0): the draw is ``k = #{j : cum[j] < v}``, computed column by column.  Padding repeats the
+    row total; the extra row V (the stack machine's finished samples) always picks row P."""
+    pad = tab.prod_of < 0
+    cum = pr[..., tab.prod_of.clamp(min=0)].masked_fill(pad, 0.0).cumsum(-1)
+    cum = cum / cum[..., -1:]  # the last entry (and the padding) is exactly 1.0
+    cum = torch.cat([cum, torch.ones(cum.shape[:-2] + (1, cum.shape[-1]), dtype=torch.float64)], -2)
+    K = cum.shape[-1]
+    flat = cum.reshape(-1, K)
+    return [flat[:, j].contiguous() for j in range(K - 1)], K
+
+
 def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> SampleBatch:
     if on_limit not in ("raise", "truncate"):
         raise DataError(f"on_limit must be 'raise' or 'truncate', not {on_limit!r}")
@@ -226,18 +296,259 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     tab = _tables(grammar)
     pr = production_probs(grammar, None if probs is None else torch.as_tensor(probs).detach(), batch=n)
     per_sample = pr.dim() == 2
+    # One seed from the caller's generator; tree i's root key is seed + i * γ (wrapping).
+    seed = int(torch.randint(0, 2**63 - 1, (1,), generator=generator))
+    keys = torch.arange(n, dtype=torch.long) * _G + seed
+    start = grammar.nonterminal_index[grammar.start]
+    cols, K = _cum_columns(tab, pr)
+    levels, flagged = _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_length)
+    P = tab.P
+    counts = torch.zeros(n * P, dtype=torch.long)
+    lengths = torch.zeros(n, dtype=torch.long)
+    if levels:
+        tree = torch.cat([lv[0] for lv in levels])
+        prod = torch.cat([lv[1] for lv in levels])
+        counts.index_add_(0, tree * P + prod, torch.ones_like(prod))
+        lengths.index_add_(0, tree, tab.term_cnt.index_select(0, prod))
+    counts = counts.view(n, P)
+    trunc = torch.zeros(n, dtype=torch.bool)
+    fallback = None
+    if flagged is not None:  # finished by the stack machine, with the same keys
+        rows = flagged.nonzero().squeeze(1)
+        sub_cols, _ = _cum_columns(tab, pr[rows]) if per_sample else (cols, K)
+        fder, fsent, flen, ftr = _stack_sample(tab, rows.numel(), start, keys[rows], sub_cols, K, per_sample,
+                                               max_depth, max_length, on_limit)
+        lengths[rows] = flen
+        trunc[rows] = ftr
+        fcounts = torch.zeros(rows.numel(), P + 1, dtype=torch.long)
+        fcounts.scatter_add_(1, fder + 1, torch.ones((), dtype=torch.long).expand(fder.shape))
+        counts[rows] = fcounts[:, 1:]
+        fallback = (rows, fder, fsent)
+
+    def layout():
+        der, sent = _assemble(tab, n, levels)
+        if fallback is None:
+            return der, sent
+        rows, fder, fsent = fallback
+        good = torch.ones(n, dtype=torch.bool)
+        good[rows] = False
+        dw = max(int((der[good] >= 0).sum(1).max()) if bool(good.any()) else 0, fder.shape[1], 1)
+        lw = max(int(lengths[good].max()) if bool(good.any()) else 0, fsent.shape[1])
+        der, sent = _fit(der, dw), _fit(sent, lw)
+        der[rows] = _fit(fder, dw)
+        sent[rows] = _fit(fsent, lw)
+        return der, sent
+
+    log_prob = log_prob_counts(pr, counts)
+    return SampleBatch(grammar=grammar, counts=counts, lengths=lengths, log_prob=log_prob,
+                       truncated=trunc, _layout=layout)
+
+
+def _fit(t: torch.Tensor, width: int) -> torch.Tensor:
+    """``t`` cut or padded with -1 to ``width`` columns."""
+    if t.shape[1] >= width:
+        return t[:, :width].contiguous()
+    out = torch.full((t.shape[0], width), -1, dtype=t.dtype)
+    out[:, : t.shape[1]] = t
+    return out
+
+
+def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_length):
+    """Draw all trees level by level.  Returns ``(levels, flagged)``: per depth the tensors
+    ``(tree, production, parent, rank)`` of its nodes (parent: index into the previous depth's
+    nodes; rank: among the parent's nonterminal children), and ``flagged`` (bool (n,), or None),
+    the trees that hit a guard or grew past :data:`NODE_CAP` nodes — unfinished here and left to
+    the stack machine."""
     T, V, P = tab.T, tab.V, tab.P
-    # Cumulative probabilities per nonterminal row, (V+1, K) or (n, V+1, K); padding repeats the
-    # row total, and the extra row V (finished samples) always picks the do-nothing row P.
-    pad = tab.prod_of < 0
-    cum = pr[..., tab.prod_of.clamp(min=0)].masked_fill(pad, 0.0).cumsum(-1)
-    cum = cum / cum[..., -1:]  # the last entry (and the padding) is exactly 1.0
-    cum = torch.cat([cum, torch.ones(cum.shape[:-2] + (1, cum.shape[-1]), dtype=torch.float64)], -2)
-    K = cum.shape[-1]
     V1 = V + 1
-    # Column-major, without the last column (a draw v in (0, 1] never exceeds it): the draw is
-    # k = #{j : cum[j] < v}, computed column by column (much faster than an (m, K) compare).
-    cum_cols = [cum.reshape(-1, K)[:, j].contiguous() for j in range(K - 1)]
+    kmax, tmax = tab.kmax_nt, tab.tmax
+    prod_flat = tab.prod_of_ext.reshape(-1)
+    nt_cnt, term_cnt, nt_sym, tb_nt = tab.nt_cnt, tab.term_cnt, tab.nt_sym, tab.tb_nt
+    tree = torch.arange(n)
+    A = torch.full((n,), start, dtype=torch.long)
+    key = keys
+    par = rank = None
+    levels = []            # per level: (tree, production, parent index, rank among siblings)
+    flagged = None
+    counting = False       # per-tree terminal and node counts, once a guard could fire
+    tcount = ncount = None
+    bound_t = bound_n = 0  # upper bounds on any tree's terminals and nodes so far
+    width = 1              # upper bound on any tree's number of nodes at this level
+    depth = 0
+    while tree.numel():
+        depth += 1
+        if depth > max_depth:  # these trees have a node below the depth limit
+            flagged = _flag(flagged, n, tree)
+            break
+        h = _tmix(key)
+        v = _node_uniforms(h)
+        at = tree * V1 + A if per_sample else A
+        k = A * K
+        for col in cols:
+            k += col.index_select(0, at) < v
+        p = prod_flat.index_select(0, k)
+        levels.append((tree, p, par, rank))
+        m = tree.numel()
+        width = min(width, m)
+        bound_t += tmax * width
+        bound_n += width
+        if counting or bound_t > max_length or bound_n > NODE_CAP:
+            if not counting:
+                counting = True
+                tcount = torch.zeros(n, dtype=torch.long)
+                ncount = torch.zeros(n, dtype=torch.long)
+                for lt, lp, _, _ in levels:
+                    tcount.index_add_(0, lt, term_cnt[lp])
+                    ncount.index_add_(0, lt, torch.ones_like(lt))
+            else:
+                tcount.index_add_(0, tree, term_cnt[p])
+                ncount.index_add_(0, tree, torch.ones_like(tree))
+            bad = (tcount > max_length) | (ncount > NODE_CAP)
+            if flagged is not None:
+                bad &= ~flagged
+            if not bool(bad.any()):
+                bad = None
+        else:
+            bad = None
+        # The next level: the nonterminals of the drawn right-hand sides, in order.
+        c = nt_cnt.index_select(0, p)
+        if kmax == 1:
+            par = c.nonzero().squeeze(1)
+            rank = torch.zeros_like(par)
+            A = nt_sym.index_select(0, p.index_select(0, par))
+            key = h.index_select(0, par) + _G
+        else:
+            par = torch.repeat_interleave(torch.arange(m), c)
+            rank = torch.arange(par.numel()) - (c.cumsum(0) - c).index_select(0, par)
+            A = nt_sym.index_select(0, p.index_select(0, par) * kmax + rank)
+            key = h.index_select(0, par) + (rank + 1) * _G
+        tree = tree.index_select(0, par)
+        width *= kmax
+        if bad is not None:  # stop expanding those trees
+            flagged = bad if flagged is None else flagged | bad
+            keep = (~flagged[tree]).nonzero().squeeze(1)
+            par, rank, A, key, tree = par[keep], rank[keep], A[keep], key[keep], tree[keep]
+    return levels, flagged
+
+
+def _flag(flagged, n, tree):
+    f = torch.zeros(n, dtype=torch.bool) if flagged is None else flagged.clone()
+    f[tree] = True
+    return f
+
+
+def _assemble(tab, n, levels):
+    """The padded derivations (pre-order) and sentences of the drawn levels."""
+    if tab.kmax_nt == 1:
+        return _assemble_chain(tab, n, levels)
+    P, kmax, tmax = tab.P, tab.kmax_nt, tab.tmax
+    W = kmax + 1
+    term_cnt = tab.term_cnt
+    L = len(levels)
+    tb_any = bool(tab.tb_nt.any())
+    # Bottom-up: per node the running sums over its children (by rank) of [size, yield].
+    Z = [None] * L
+    below = None
+    for l in range(L - 1, -1, -1):
+        _, p, _, _ = levels[l]
+        m = p.numel()
+        z = torch.zeros(m * W, 2, dtype=torch.long)
+        if below is not None and below.numel():
+            _, _, cpar, crank = levels[l + 1]
+            z.index_add_(0, cpar * W + crank + 1, below)
+        z = z.view(m, W, 2)
+        if W > 2:  # running sums over the ranks (with one nonterminal child, z[:, 1] is the sum)
+            z = z.cumsum(1)
+        Z[l] = z
+        below = z[:, -1] + torch.stack([torch.ones_like(p), term_cnt.index_select(0, p)], 1)
+    totals = below if L else torch.zeros(n, 2, dtype=torch.long)  # roots: [size, length] per tree
+    # Top-down: pre-order index and first sentence position of every node.
+    pos = [torch.zeros(n, 2, dtype=torch.long)] if L else []
+    one_zero = torch.tensor([1, 0])
+    for l in range(1, L):
+        _, _, cpar, crank = levels[l]
+        slot = cpar * W + crank
+        local = Z[l - 1].view(-1, 2).index_select(0, slot)
+        local += one_zero
+        if tb_any:  # terminals before the child in its parent's right-hand side
+            pp = levels[l - 1][1].index_select(0, cpar)
+            local[:, 1] += tab.tb_nt.index_select(0, pp * kmax + crank)
+        pos.append(pos[-1].index_select(0, cpar) + local)
+    dw = max(int(totals[:, 0].max()) if n else 0, 1)
+    lw = int(totals[:, 1].max()) if n else 0
+    der = torch.empty(n * dw, dtype=torch.long).fill_(-1)
+    sent = torch.empty(n * lw + 1, dtype=torch.long).fill_(-1)  # the last entry is a write-off slot
+    if L:
+        tree = torch.cat([lv[0] for lv in levels])
+        p = torch.cat([lv[1] for lv in levels])
+        ps = torch.cat(pos)
+        der.scatter_(0, tree * dw + ps[:, 0], p)
+        if lw:
+            zy = torch.cat([z[:, :, 1] for z in Z])
+            tp = (ps[:, 1] + tree * lw)[:, None] + torch.arange(tmax) + zy.gather(1, tab.nb_term.index_select(0, p))
+            ok = torch.arange(tmax) < term_cnt.index_select(0, p)[:, None]
+            tp = torch.where(ok, tp, n * lw)
+            sent.scatter_(0, tp.view(-1), tab.term_code.index_select(0, p).view(-1))
+    return der.view(n, dw), sent[:-1].view(n, lw)
+
+
+def _assemble_chain(tab, n, levels):
+    """:func:`_assemble` for grammars whose right-hand sides hold at most one nonterminal: every
+    tree is a chain, node ``d`` of it is its ``d``-th derivation entry, and its terminals are
+    the leading ones of all levels, top-down, followed by the trailing ones, bottom-up.  So a
+    terminal's position follows from the leading and trailing counts of the levels above it and
+    the sentence length (one top-down pass)."""
+    L = len(levels)
+    dw = max(L, 1)
+    lead_t, trail_t, term_cnt = tab.chain_lead, tab.chain_trail, tab.term_cnt
+    tree = torch.cat([lv[0] for lv in levels]) if L else torch.zeros(0, dtype=torch.long)
+    p = torch.cat([lv[1] for lv in levels]) if L else torch.zeros(0, dtype=torch.long)
+    sizes = torch.tensor([lv[0].numel() for lv in levels], dtype=torch.long)
+    depth = torch.repeat_interleave(torch.arange(L), sizes)
+    der = torch.empty(n * dw, dtype=torch.long).fill_(-1)
+    der.scatter_(0, tree * dw + depth, p)
+    lengths = torch.zeros(n, dtype=torch.long).index_add_(0, tree, term_cnt.index_select(0, p))
+    lw = int(lengths.max()) if n else 0
+    sent = torch.empty(n * lw + 1, dtype=torch.long).fill_(-1)  # the last entry is a write-off slot
+    if L and lw:
+        # Leading and trailing terminals of the strict ancestors, top-down.
+        lt = torch.stack([lead_t.index_select(0, p), trail_t.index_select(0, p)], 1)
+        before = [torch.zeros(levels[0][0].numel(), 2, dtype=torch.long)]
+        off = 0
+        for l in range(1, L):
+            m_prev = levels[l - 1][0].numel()
+            par = levels[l][2]
+            before.append(before[-1].index_select(0, par) + lt[off: off + m_prev].index_select(0, par))
+            off += m_prev
+        before = torch.cat(before)
+        q = torch.arange(tab.tmax)
+        lead = lt[:, :1]
+        is_lead = q < lead
+        tail_start = (lengths.index_select(0, tree) - before[:, 1] - lt[:, 1])[:, None] + (q - lead)
+        pos = torch.where(is_lead, before[:, :1] + q, tail_start) + (tree * lw)[:, None]
+        pos = torch.where(q < term_cnt.index_select(0, p)[:, None], pos, n * lw)
+        sent.scatter_(0, pos.view(-1), tab.term_code.index_select(0, p).view(-1))
+    return der.view(n, dw), sent[:-1].view(n, lw)
+
+
+def _stack_sample(tab, n, start, root_keys, cum_cols, K, per_sample, max_depth, max_length, on_limit):
+    """The depth-first stack machine: per step every unfinished tree expands its leftmost open
+    nonterminal (one draw per tree, keyed as in :func:`_level_sample`, so it draws the same
+    trees).  It finishes the trees the level sampler hands over: its memory follows the trees'
+    height, and it stops a tree exactly where the guard fires in leftmost order.
+
+    How a step works (shapes for the ``m`` trees still running): ``sym (m, S)`` is the symbol
+    stack (terminals ``0..T-1``, nonterminal ``A`` as ``T + A``), ``H (m,)`` its height; ``nts
+    (m, S2)`` lists the stack positions (and depths) of the pending nonterminals and ``kst`` their
+    keys, so the leftmost one is ``sym[nts[top2 - 1]]``.  The terminals above it are released to
+    the sentence in one gather, then it is popped, its production drawn by inverse CDF, the
+    production's leading terminals written to the sentence and the rest of its right-hand side
+    pushed in reverse.  A sentinel nonterminal at the bottom of every stack, with the production
+    ``DEAD -> DEAD``, keeps finished trees inert without masks.
+
+    Returns ``(derivations, sentences, lengths, truncated)`` for the ``n`` trees."""
+    T, V, P = tab.T, tab.V, tab.P
+    V1 = V + 1
     prod_flat = tab.prod_of_ext.reshape(-1).to(torch.int32)
     kmax_nt, lead_max, rest_max = tab.kmax_nt, tab.lead_max, tab.rest_max
     packed, packed_sym = tab.packed_idx, tab.packed_sym
@@ -255,11 +566,13 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     ids = torch.arange(n)
     sym = torch.zeros(n, 8 + rest_max, dtype=I32)     # symbol stacks (top at H - 1)
     sym[:, 0] = T + V
-    sym[:, 1] = T + grammar.nonterminal_index[grammar.start]
+    sym[:, 1] = T + start
     H = torch.full((n,), 2, dtype=torch.long)
     # Pending nonterminals, innermost last: stack position | depth << 32 (the root has depth 1).
     nts = torch.zeros(n, 8 + kmax_nt, dtype=torch.long)
     nts[:, 1] = 1 | (1 << SHIFT)
+    kst = torch.zeros(n, 8 + kmax_nt, dtype=torch.long)  # keys of the pending nonterminals
+    kst[:, 1] = root_keys
     top2 = torch.full((n,), 2, dtype=torch.long)
     emitted = torch.zeros(n, dtype=torch.long)
     n_terms = None  # tracked only once the length guard can fire
@@ -314,21 +627,6 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         H = torch.where(over, 1, H)
         top2 = torch.where(over, 1, top2)
 
-    # One seed from the caller's generator; block b's stream is seeded from (seed, b).
-    seed = int(torch.randint(0, 2**63 - 1, (1,), generator=generator))
-    streams = [torch.Generator().manual_seed(_mix(seed ^ _mix(b)) >> 1) for b in range(-(-n // BLOCK))]
-
-    def uniforms() -> torch.Tensor:
-        """(m,) uniforms on [0, 1) for the rows in ``ids`` (ascending): BLOCK from the stream of
-        each block that still has rows, entry ``i mod BLOCK`` for sample ``i``."""
-        blk = torch.div(ids, BLOCK, rounding_mode="floor")
-        b0, b1 = int(blk[0]), int(blk[-1])
-        if b0 == b1:
-            return torch.rand(BLOCK, dtype=torch.float64, generator=streams[b0])[ids - b0 * BLOCK]
-        present, inverse = torch.unique_consecutive(blk, return_inverse=True)
-        u = torch.stack([torch.rand(BLOCK, dtype=torch.float64, generator=streams[b]) for b in present.tolist()])
-        return u[inverse, ids - blk * BLOCK]
-
     step = 0
     while True:
         slot = top2 - 1
@@ -366,15 +664,16 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
             if n_live == 0:
                 break
             keep = live.nonzero().squeeze(1)
-            ids, sym, H, nts, top2, emitted, trunc, sent, der, slot, q, depth = (
+            ids, sym, H, nts, kst, top2, emitted, trunc, sent, der, slot, q, depth = (
                 x.index_select(0, keep) for x in
-                (ids, sym, H, nts, top2, emitted, trunc, sent, der, slot, q, depth))
+                (ids, sym, H, nts, kst, top2, emitted, trunc, sent, der, slot, q, depth))
             if n_terms is not None:
                 n_terms = n_terms.index_select(0, keep)
         # Pop the nonterminal and draw its production by inverse CDF.
         A = sym.gather(1, q[:, None]).squeeze(1).long() - T
         at = ids * V1 + A if per_sample else A
-        v = 1.0 - uniforms()
+        h = _tmix(kst.gather(1, slot[:, None]).squeeze(1))
+        v = _node_uniforms(h)
         k = A * K
         for col in cum_cols:
             k += col[at] < v
@@ -403,7 +702,10 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         bound_nt += kmax_nt - 1
         if bound_nt + 1 > nts.shape[1] and int(slot.max()) + kmax_nt + 1 > nts.shape[1]:
             nts = grow(nts, 2 * nts.shape[1] + kmax_nt, 0)
+            kst = grow(kst, nts.shape[1], 0)
         nts.scatter_(1, slot[:, None] + ar_k, (q + ((depth + 1) << SHIFT))[:, None] + row[:, c_rel:])
+        # Entry i of the pushed nonterminals is the (nt_cnt - 1 - i)-th from the left.
+        kst.scatter_(1, slot[:, None] + ar_k, h[:, None] + (row[:, 2:3] - ar_k) * _G)
         top2 = slot + row[:, 2]
         # Length guard (after the production that overflows), once it can fire.
         bound_terms += tmax
@@ -433,12 +735,7 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         out_len[cid] = clen
         out_trunc[cid] = ctr
     out_der = out_der[:, : max(step, 1)]
-    counts = torch.zeros(n, P + 1, dtype=torch.long)
-    counts.scatter_add_(1, out_der + 1, torch.ones((), dtype=torch.long).expand(out_der.shape))
-    counts = counts[:, 1:].contiguous()
-    log_prob = log_prob_counts(pr, counts)
-    return SampleBatch(grammar=grammar, counts=counts, sentences=out_sent, lengths=out_len,
-                       log_prob=log_prob, derivations=out_der, truncated=out_trunc)
+    return out_der, out_sent, out_len, out_trunc
 
 
 def log_prob_counts(grammar_or_probs, counts: torch.Tensor) -> torch.Tensor:

@@ -146,9 +146,9 @@ def test_reproducible_with_a_generator():
 
 def test_the_first_samples_do_not_depend_on_n():
     """Issue 17's convention: the same generator state gives the same first samples whatever
-    ``n``, across a block boundary (samples of the second block too) and with per-sample
-    probabilities; the caller's generator advances by the same amount for every ``n``."""
-    from pgm.compiled import BLOCK
+    ``n`` (also later samples of a big batch, and with per-sample probabilities); the caller's
+    generator advances by the same amount for every ``n``."""
+    BLOCK = 4096  # any batch size: a tree depends only on the seed and its index
 
     def run(n, probs=None):
         gen = torch.Generator().manual_seed(11)
@@ -255,3 +255,65 @@ def test_sampler_reads_the_shared_parameter_form():
     assert torch.allclose(batch.log_prob, log_prob_counts(production_probs(MIXED, raw), batch.counts), atol=1e-12)
     tab = _tables(MIXED)
     assert torch.equal(tab.prod_of, MIXED.index.prods) and torch.equal(tab.lhs, MIXED.index.lhs)
+
+
+# -- level-by-level sampling against the stack machine ------------------------------------------
+
+def stack_machine(grammar, n, seed_gen, probs=None, **kw):
+    """All ``n`` trees drawn by the depth-first stack machine with the sampler's node keys."""
+    from pgm.compiled import _G, _cum_columns, _stack_sample, _tables
+    from pgm.grammar import production_probs
+
+    tab = _tables(grammar)
+    seed = int(torch.randint(0, 2**63 - 1, (1,), generator=seed_gen))
+    pr = production_probs(grammar, probs, batch=n)
+    cols, K = _cum_columns(tab, pr)
+    keys = torch.arange(n) * _G + seed
+    opts = {"max_depth": 200, "max_length": 10_000, "on_limit": "truncate"} | kw
+    return _stack_sample(tab, n, grammar.nonterminal_index[grammar.start], keys, cols, K, pr.dim() == 2,
+                         opts["max_depth"], opts["max_length"], opts["on_limit"])
+
+
+def same_as_stack_machine(batch, ref):
+    der, sent, lengths, trunc = ref
+
+    def fit(t, w):
+        return torch.nn.functional.pad(t, (0, w - t.shape[1]), value=-1)
+
+    w = max(der.shape[1], batch.derivations.shape[1])
+    assert torch.equal(fit(batch.derivations, w), fit(der, w))
+    w = max(sent.shape[1], batch.sentences.shape[1])
+    assert torch.equal(fit(batch.sentences, w), fit(sent, w))
+    assert torch.equal(batch.lengths, lengths) and torch.equal(batch.truncated, trunc)
+    counts = torch.zeros(len(batch), batch.counts.shape[1] + 1, dtype=torch.long)
+    counts.scatter_add_(1, der + 1, torch.ones_like(der))
+    assert torch.equal(batch.counts, counts[:, 1:])
+
+
+@pytest.mark.parametrize("grammar", [GR_5_1, AMBIGUOUS, MIXED, GR_2_1])
+def test_level_sampler_draws_the_stack_machines_trees(grammar):
+    """Both samplers follow the same node keys, so they draw the same trees: the level-by-level
+    layout (pre-order derivations, sentence positions) is checked against depth-first order."""
+    batch = sample(grammar, 3000, generator=torch.Generator().manual_seed(21))
+    same_as_stack_machine(batch, stack_machine(grammar, 3000, torch.Generator().manual_seed(21)))
+    rows = grammar.prob_tensor(torch.float64).repeat(500, 1)
+    rows[:250] = torch.rand(250, rows.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    batch = sample(grammar, 500, probs=rows, generator=torch.Generator().manual_seed(22), on_limit="truncate")
+    same_as_stack_machine(batch, stack_machine(grammar, 500, torch.Generator().manual_seed(22), probs=rows))
+
+
+def test_guarded_and_oversized_trees_are_finished_identically(monkeypatch):
+    """Trees that hit a guard, or grow past NODE_CAP nodes, are handed to the stack machine:
+    the result is the same batch as the stack machine's own (truncated prefixes included)."""
+    import pgm.compiled as compiled
+
+    for kw in ({"max_depth": 5}, {"max_length": 7}):
+        batch = sample(SUPERCRITICAL, 1500, on_limit="truncate", generator=torch.Generator().manual_seed(23), **kw)
+        assert batch.truncated.any() and not batch.truncated.all()
+        same_as_stack_machine(batch, stack_machine(SUPERCRITICAL, 1500, torch.Generator().manual_seed(23), **kw))
+    full = sample(AMBIGUOUS, 1500, generator=torch.Generator().manual_seed(24))
+    monkeypatch.setattr(compiled, "NODE_CAP", 4)
+    capped = sample(AMBIGUOUS, 1500, generator=torch.Generator().manual_seed(24))
+    assert (full.counts.sum(1) > 4).any()
+    for name in ("derivations", "sentences", "lengths", "counts", "log_prob"):
+        assert torch.equal(getattr(full, name), getattr(capped, name)), name
