@@ -43,6 +43,8 @@ from .errors import ConfigError, DataError, GrammarError, InfeasibleError
 from .grammar import Grammar
 from .semiring import LOG, NEG_INF, Hypergraph, _tarjan
 from .tree import Tree
+from . import cky as _cky
+from .cky import Binarized, batch_forests, bucket_of
 
 __all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests", "viterbi_corpus"]
 
@@ -202,6 +204,14 @@ def _without_gc(fn):
             gc.enable()
 
     return wrapper
+
+
+def _binarized(cg: _Compiled) -> Binarized:
+    """The binarised form of a compiled grammar for the batched charts (cached on it)."""
+    bz = getattr(cg, "_bin", None)
+    if bz is None:
+        bz = cg._bin = Binarized(cg)
+    return bz
 
 
 def _compiled(grammar: Grammar, keep_zero: bool = False) -> _Compiled:
@@ -739,15 +749,17 @@ def _build_tree(nts, sent, keys, raw1, raw2, root: int, choose) -> Tree:
                 stack.append((nts[keys[c][1]], [], [raw2[e], raw1[e]]))
 
 
-def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]]) -> list[tuple[Tree, float] | None]:
+def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
+                   batch_min: float | None = None) -> list[tuple[Tree, float] | None]:
     """The Viterbi tree and its log-probability of every sentence (``None`` where it has no
-    tree), in input order: each distinct sentence parsed once and all forests maximised in one
-    vectorised pass (:meth:`CompiledCorpus.viterbi`); the same trees as
-    ``earley(grammar, s).viterbi()`` one sentence at a time."""
+    tree), in input order: each distinct sentence parsed once (short sentences in batched
+    charts, see :class:`CompiledCorpus`) and all forests maximised in one pass
+    (:meth:`CompiledCorpus.viterbi`); the same scores as ``earley(grammar, s).viterbi()`` one
+    sentence at a time."""
     sentences = [tuple(s) for s in sentences]
     if not sentences:
         return []
-    corpus = CompiledCorpus(grammar, sentences)
+    corpus = CompiledCorpus(grammar, sentences, batch_min=batch_min)
     per = corpus.viterbi()
     return [per[i] for i in corpus.inverse]
 
@@ -790,8 +802,15 @@ class CompiledCorpus:
     each inside-outside iteration cheap.
     """
 
-    def __init__(self, grammar: Grammar, sentences: Iterable[Sequence[str]], *, keep_zero: bool = False):
+    #: a length bucket is charted in one batch when it holds at least this many sentences per
+    #: word of its padded length (``pgm.cky.MIN_BATCH_PER_WORD``; 0 batches every bucket)
+    batch_min = _cky.MIN_BATCH_PER_WORD
+
+    def __init__(self, grammar: Grammar, sentences: Iterable[Sequence[str]], *, keep_zero: bool = False,
+                 batch_min: float | None = None):
         cg = _compiled(grammar, keep_zero)
+        if batch_min is not None:
+            self.batch_min = batch_min
         self.grammar = grammar
         self.n_prods = cg.n_prods
         index: dict[tuple, int] = {}
@@ -803,36 +822,85 @@ class CompiledCorpus:
             self.inverse.append(index[s])
         self.sentences = list(index)
         self.counts = np.bincount(np.asarray(self.inverse, dtype=np.int64), minlength=len(index)).astype(np.float64)
-        heads, c1, c2, prod, roots, owner = [], [], [], [], [], [-1]
-        raw1, raw2, keys = [], [], [None]
+        toks = [cg.codes(s) for s in self.sentences]  # checks every symbol first
+        bz = _binarized(cg)
+        groups: dict[int, list[int]] = {}
+        long: list[int] = []
+        for si, t in enumerate(toks):
+            L = bucket_of(len(t)) if (bz.usable and t) else 0
+            if L and (L + 1) ** 2 * bz.S <= _cky.MAX_CELLS and bz.work(L) <= _cky.MAX_WORK:
+                groups.setdefault(L, []).append(si)
+            else:
+                long.append(si)
+        for L in list(groups):  # a bucket of few sentences: Earley is cheaper
+            if len(groups[L]) < self.batch_min * L:
+                long.extend(groups.pop(L))
+        long.sort()
+        heads, r1, r2, prods, levels, sent_of = [], [], [], [], [], []
+        keys: list = [None]
+        root_of = np.zeros(len(toks), dtype=np.int64)
         n_nodes = 1
-        parsable = []
-        for si, s in enumerate(self.sentences):
-            tokens = cg.codes(s)
-            chart = _Chart(cg, tokens)
-            ok = len(s) > 0 and (cg.start, 0) in chart.done[len(s)]
-            parsable.append(ok)
-            if not ok:
+        for L, idx in sorted(groups.items()):  # many short sentences: one batched chart each
+            chunk = max(1, _cky.MAX_CELLS // ((L + 1) ** 2 * bz.S))
+            for a in range(0, len(idx), chunk):
+                sub = np.asarray(idx[a:a + chunk], dtype=np.int64)
+                out = batch_forests(bz, cg.start, [toks[i] for i in sub.tolist()], L)
+                off = n_nodes - 1
+                heads.append(out["head"] + off)
+                r1.append(np.where(out["c1"] > 0, out["c1"] + off, out["c1"]))
+                r2.append(np.where(out["c2"] > 0, out["c2"] + off, out["c2"]))
+                prods.append(out["prod"])
+                levels.append(out["level"])
+                sent_of.append(sub[out["sentence"]])
+                keys.extend(out["keys"])
+                root_of[sub] = np.where(out["root"] > 0, out["root"] + off, 0)
+                n_nodes += len(out["keys"])
+        e_head, e_r1, e_r2, e_prod, e_keys, e_sent = [], [], [], [], [], []
+        for si in long:  # long (or unusual) sentences: one Earley chart each
+            s = self.sentences[si]
+            chart = _Chart(cg, toks[si])
+            if not (len(s) > 0 and (cg.start, 0) in chart.done[len(s)]):
                 continue
             b = _Builder(chart)
             b.node(("N", cg.start, 0, len(s)))
             b.run()
             off = n_nodes - 1
-            heads.extend(h + off for h in b.head)
-            c1.extend(x + off if x > 0 else 0 for x in b.c1)
-            c2.extend(x + off if x > 0 else 0 for x in b.c2)
-            # child references for building trees: terminal positions -(1 + k) kept
-            raw1.extend(x + off if x > 0 else x for x in b.c1)
-            raw2.extend(x + off if x > 0 else x for x in b.c2)
-            keys.extend(b.keys[1:])
-            prod.extend(b.prod)
-            roots.append(1 + off)
-            owner.extend([len(roots) - 1] * (len(b.keys) - 1))
-            n_nodes += len(b.keys) - 1
-        self.parsable = np.array(parsable, dtype=bool)
+            e_head.extend(h + off for h in b.head)
+            e_r1.extend(x + off if x > 0 else x for x in b.c1)
+            e_r2.extend(x + off if x > 0 else x for x in b.c2)
+            e_prod.extend(b.prod)
+            k = b.keys[1:]
+            e_keys.extend(k)
+            e_sent.extend([si] * len(k))
+            root_of[si] = 1 + off
+            n_nodes += len(k)
+        if e_head:
+            heads.append(np.asarray(e_head, dtype=np.int64))
+            r1.append(np.asarray(e_r1, dtype=np.int64))
+            r2.append(np.asarray(e_r2, dtype=np.int64))
+            prods.append(np.asarray(e_prod, dtype=np.int64))
+            depth, stride = bz.depth, bz.stride
+            levels.append(np.array([1 + (x[-1] - x[-2] - 1) * stride + (int(depth[x[1]]) if x[0] == "N" else 0)
+                                    for x in e_keys], dtype=np.int64))
+            sent_of.append(np.asarray(e_sent, dtype=np.int64))
+            keys.extend(e_keys)
+
+        def cat(xs):
+            return np.concatenate(xs) if xs else np.zeros(0, dtype=np.int64)
+
+        raw1, raw2 = cat(r1), cat(r2)
+        self.parsable = root_of > 0
         self._rows = np.flatnonzero(self.parsable)
-        self._raw1, self._raw2, self._keys, self._log_probs = raw1, raw2, keys, cg.log_probs
-        self.hypergraph = Hypergraph(n_nodes, heads, c1, c2, prod, roots, owner, acyclic=not cg.unit_cycles)
+        roots = root_of[self.parsable]
+        rank = np.cumsum(self.parsable) - 1
+        owner = np.concatenate([[-1], rank[cat(sent_of)]]).astype(np.int64)
+        self._raw1, self._raw2, self._keys, self._log_probs = raw1.tolist(), raw2.tolist(), keys, cg.log_probs
+        extra = {}
+        if bz.acyclic:
+            level = np.concatenate([[0], cat(levels)]).astype(np.int64)
+            extra = {"level": level, "components": ((np.argsort(level[1:], kind="stable") + 1).tolist(), None)}
+        self.hypergraph = Hypergraph(n_nodes, cat(heads), np.maximum(raw1, 0), np.maximum(raw2, 0), cat(prods),
+                                     roots, owner, acyclic=bz.acyclic, **extra)
 
     def log_likelihoods(self, log_probs):
         """(S,) log P(s) of each distinct sentence (``-inf`` where unparsable).
@@ -888,11 +956,15 @@ class CompiledCorpus:
         return ll, hg.expected_counts(w, ins, out, self.n_prods, self.counts)
 
 
-def compile_forests(grammar: Grammar, sentences: Iterable[Sequence[str]], *, keep_zero: bool = False) -> CompiledCorpus:
+def compile_forests(grammar: Grammar, sentences: Iterable[Sequence[str]], *, keep_zero: bool = False,
+                    batch_min: float | None = None) -> CompiledCorpus:
     """Parse every distinct sentence once and compile the forests together (see
     :class:`CompiledCorpus`).  ``keep_zero`` keeps zero-probability productions in the forests
-    (needed when their probabilities may later become positive, e.g. with a pseudocount)."""
-    return CompiledCorpus(grammar, sentences, keep_zero=keep_zero)
+    (needed when their probabilities may later become positive, e.g. with a pseudocount).
+    ``batch_min``: sentences per word a length bucket needs to be charted in one batch
+    (default :data:`pgm.cky.MIN_BATCH_PER_WORD`; ``0`` batches all short sentences,
+    ``math.inf`` none)."""
+    return CompiledCorpus(grammar, sentences, keep_zero=keep_zero, batch_min=batch_min)
 
 
 def log_probability(grammar: Grammar, sentences: Iterable[Sequence[str]]) -> torch.Tensor:
