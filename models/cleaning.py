@@ -150,10 +150,14 @@ def legal_boards() -> tuple[str, ...]:
     return tuple(out)
 
 
-@lru_cache(maxsize=1)
-def cleaning_boards() -> tuple[str, ...]:
+@lru_cache(maxsize=4)
+def cleaning_boards(max_markers: int = 9) -> tuple[str, ...]:
     """Every non-empty board met while cleaning a legal board: the legal boards closed under
-    removing markers, ordered by number of markers (then lexicographically)."""
+    removing markers, ordered by number of markers (then lexicographically).  With
+    ``max_markers`` < 9 only the boards with at most that many markers (a prefix of the full
+    tuple: cleaning never adds a marker, so they are closed under cleaning too)."""
+    if max_markers < 9:
+        return tuple(b for b in cleaning_boards() if 9 - b.count(".") <= max_markers)
     clo = set(legal_boards())
     stack = list(clo)
     while stack:
@@ -177,12 +181,14 @@ LEFT = tuple(f"l{i}" for i in range(9))
 RIGHT = tuple(f"r{i}" for i in range(9))
 
 
-@lru_cache(maxsize=1)
-def cleaning_grammar() -> Grammar:
+@lru_cache(maxsize=2)
+def cleaning_grammar(max_markers: int = 9) -> Grammar:
     """The cleaning grammar with uniform probabilities (≈15 000 nonterminals, ≈198 000 productions).
-    The start symbol is the first board; trees are rooted at the board to be cleaned."""
+    The start symbol is the first board; trees are rooted at the board to be cleaned.  With
+    ``max_markers`` < 9: the sub-grammar of the boards with at most that many markers (its
+    productions are the first ones of the full grammar, in the same order)."""
     prods = []
-    for b in cleaning_boards():
+    for b in cleaning_boards(max_markers):
         steps = legal_steps(b)
         p = 1.0 / len(steps)
         for l, r in steps:
@@ -205,11 +211,11 @@ class _Tables:
     both: torch.Tensor   # (N,) bool: holds x and o
 
 
-@lru_cache(maxsize=1)
-def tables() -> _Tables:
+@lru_cache(maxsize=2)
+def tables(max_markers: int = 9) -> _Tables:
     """Lookup tables for vectorised cleaning (built once): per board its productions, the
-    fields each step clears and the board it leads to."""
-    g = cleaning_grammar()
+    fields each step clears and the board it leads to (of ``cleaning_grammar(max_markers)``)."""
+    g = cleaning_grammar(max_markers)
     boards = g.nonterminals
     bid = {b: i for i, b in enumerate(boards)}
     rules = [g.rules[b] for b in boards]
@@ -227,16 +233,24 @@ def tables() -> _Tables:
     return _Tables(tuple(boards), prods, left, right, nxt, size, both)
 
 
-def greedy_plan(probs: torch.Tensor, board: str, collision_map=None) -> list[tuple[int | None, int | None]]:
+@lru_cache(maxsize=2)
+def _board_ids(max_markers: int = 9) -> dict:
+    """``{board: row of tables()}``, built once (greedy_plan runs once per board)."""
+    return {b: i for i, b in enumerate(tables(max_markers).boards)}
+
+
+def greedy_plan(probs: torch.Tensor, board: str, collision_map=None,
+                max_markers: int = 9) -> list[tuple[int | None, int | None]]:
     """The most probable plan from ``board`` under ``probs (P,)``: the argmax production at
     every node, as steps [(left field | None, right field | None), ...].
 
     With ``collision_map`` the argmax skips colliding steps (a safety layer at execution time:
-    the robot knows its collision map; a non-colliding step always exists)."""
-    t = tables()
+    the robot knows its collision map; a non-colliding step always exists).  ``max_markers``:
+    the grammar ``probs`` belongs to (:func:`cleaning_grammar`)."""
+    t = tables(max_markers)
     if board == EMPTY:
         return []
-    bid = {b: i for i, b in enumerate(t.boards)}
+    bid = _board_ids(max_markers)
     cm = None if collision_map is None else torch.as_tensor(collision_map, dtype=torch.bool)
     s = bid[board]
     steps = []
@@ -262,14 +276,22 @@ class CleaningTask:
     collision_map: torch.Tensor
     markers: int = 2
     collision_penalty: float = 5.0
+    #: the grammar of the boards with at most this many markers (< 9: a smaller curriculum's
+    #: sub-grammar, see :func:`cleaning_grammar`)
+    max_markers: int = 9
+
+    def __post_init__(self):
+        if not 2 <= self.markers <= self.max_markers <= 9:
+            raise DataError(f"a cleaning stage needs 2 <= markers <= max_markers <= 9, "
+                            f"got markers={self.markers}, max_markers={self.max_markers}")
 
     @property
     def grammar(self) -> Grammar:
-        return cleaning_grammar()
+        return cleaning_grammar(self.max_markers)
 
     def start_boards(self) -> torch.Tensor:
         """The ids (in :func:`tables` order) of this stage's boards: ``markers`` markers, both kinds."""
-        t = tables()
+        t = tables(self.max_markers)
         return ((t.size == self.markers) & t.both).nonzero()[:, 0]
 
     def rollout(self, probs: torch.Tensor, n: int, generator: torch.Generator):
@@ -277,7 +299,7 @@ class CleaningTask:
         reward-to-go credit, per-board groups and stats ``steps``, ``collisions``."""
         from pgm.models.task import Rollout
 
-        t = tables()
+        t = tables(self.max_markers)
         cmap = torch.as_tensor(self.collision_map, dtype=torch.bool)
         K = probs.shape[0]
         starts = self.start_boards().repeat(n)
