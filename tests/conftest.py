@@ -27,3 +27,10 @@ def _seed():
     pyro.set_rng_seed(0)
     pyro.clear_param_store()
     yield
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the tests marked slow first: under pytest-xdist a long test that starts last keeps one
+    core busy while the other has nothing left to do, so starting them early shortens the run.
+    The order within each group is unchanged (a stable sort), so it is the same on every worker."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -2,7 +2,10 @@
 
 Each ```python block runs in a fresh Python process, and each ```bash block with ``bash -e``,
 both in an empty temporary directory with this environment's ``bin`` folder first on PATH (so
-``pgm`` and ``python`` are the installed ones).  A block therefore cannot lean on an earlier
+``pgm`` and ``python`` are the installed ones).  To spare each process the 4 s of importing torch
+and Pyro, the Python blocks and the ``pgm`` lines of the bash blocks run in processes forked from
+one warm interpreter that has imported them (``tests/warm.py``; each run still gets its own
+process, directory and environment).  ``PGM_TEST_COLD=1`` runs every block in a new interpreter.  A block therefore cannot lean on an earlier
 block or on files of the checkout: whatever it reads, it (or its own block) creates first.
 A block directly preceded by the line ``<!-- no-test -->`` is skipped; the docs use that only
 for the set-up commands (``make demo``, ``make test``, ``pip install``).  Blocks fenced as
@@ -75,22 +78,46 @@ def _env() -> dict:
     return env
 
 
+@pytest.fixture(scope="module")
+def warm(tmp_path_factory):
+    """The warm server and the environment that routes ``pgm`` to it (None when cold)."""
+    if os.environ.get("PGM_TEST_COLD") == "1":
+        yield None, _env()
+        return
+    from warm import WarmServer, shim_dir
+
+    base = tmp_path_factory.mktemp("warm")
+    server = WarmServer(base, _env())
+    env = _env()
+    env["PATH"] = os.pathsep.join([str(shim_dir(base)), env["PATH"]])
+    env["PGM_WARM_SOCKET"] = server.socket_path
+    yield server, env
+    server.close()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("snippet", RUNNABLE, ids=[s.id for s in RUNNABLE])
-def test_snippet_runs_on_its_own(snippet, tmp_path):
+def test_snippet_runs_on_its_own(snippet, tmp_path, warm):
+    server, env = warm
+    work = tmp_path / "work"
+    work.mkdir()
     if snippet.lang == "python":
         script = tmp_path / "snippet.py"
         script.write_text(snippet.code)
-        cmd = [sys.executable, str(script)]
+        if server is not None and server.alive():
+            code, out, err = server.run([script], cwd=work, env=_env(), timeout=TIMEOUT)
+        else:
+            r = subprocess.run([sys.executable, str(script)], cwd=work, env=env, capture_output=True,
+                               text=True, timeout=TIMEOUT)
+            code, out, err = r.returncode, r.stdout, r.stderr
     else:
         script = tmp_path / "snippet.sh"
         script.write_text(snippet.code)
-        cmd = ["bash", "-e", str(script)]
-    work = tmp_path / "work"
-    work.mkdir()
-    r = subprocess.run(cmd, cwd=work, env=_env(), capture_output=True, text=True, timeout=TIMEOUT)
-    assert r.returncode == 0, (f"{snippet.id} ({snippet.lang}) exited {r.returncode}\n"
-                               f"--- stdout\n{r.stdout[-3000:]}\n--- stderr\n{r.stderr[-3000:]}")
+        r = subprocess.run(["bash", "-e", str(script)], cwd=work, env=env, capture_output=True, text=True,
+                           timeout=TIMEOUT)
+        code, out, err = r.returncode, r.stdout, r.stderr
+    assert code == 0, (f"{snippet.id} ({snippet.lang}) exited {code}\n"
+                       f"--- stdout\n{out[-3000:]}\n--- stderr\n{err[-3000:]}")
 
 
 def test_the_docs_have_many_runnable_snippets_and_skip_only_set_up_lines(capsys):
