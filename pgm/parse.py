@@ -252,7 +252,15 @@ def _spectral_radius(M) -> float:
 def _solve_left_corner(n: int, rows: list, cols: list, vals: list, rhs: np.ndarray) -> np.ndarray:
     """Solve (I - L) x = rhs for the left-corner matrix L given as triplets: dense when small,
     a sparse LU otherwise (a long unit or left-corner chain predicts thousands of nonterminals
-    at one position, and a dense matrix would be quadratic in memory and cubic in time)."""
+    at one position, and a dense matrix would be quadratic in memory and cubic in time).
+    Without left corners x = rhs; a single nonterminal is one division."""
+    if not rows:
+        return np.array(rhs, dtype=np.float64)
+    if n == 1:
+        one = 1.0 - math.fsum(vals)
+        if not one > 0.0:
+            raise GrammarError("left recursion with probability one: prefix probabilities are undefined")
+        return np.asarray(rhs, dtype=np.float64) / one
     if n <= 256:
         L = np.zeros((n, n))
         np.add.at(L, (np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)), vals)
@@ -344,9 +352,16 @@ class _Chart:
     ``done[j][(A, i)]`` lists the productions of ``A`` complete over ``[i, j)``;
     ``predicted[j]`` is the set of nonterminals predicted at ``j`` that can begin with word ``j``
     (empty at the end: nothing predicted there can match).
+
+    Right recursion stays linear (Leo 1991): when the only item of set ``i`` waiting for ``X``
+    is ``A -> α . X`` (its last symbol), completing ``X`` over ``[i, j)`` jumps straight to the
+    topmost item of that deterministic chain instead of completing every item on the way
+    (``S -> a S`` would otherwise complete ``S`` over every span: n^2/2 items).  The skipped
+    spans are recorded once per set (``leo_hits``) and rebuilt on demand by :meth:`leo_edges`
+    when the forest needs them.  Off for grammars with unit cycles.
     """
 
-    __slots__ = ("cg", "tokens", "items", "done", "predicted")
+    __slots__ = ("cg", "tokens", "items", "done", "predicted", "waiting", "leo_memo", "leo_hits", "_leo_edges")
 
     @_without_gc
     def __init__(self, cg: _Compiled, tokens: list[int]):
@@ -360,7 +375,34 @@ class _Chart:
         waiting: list[dict] = [dict() for _ in range(n + 1)]
         predicted: list[set] = [set() for _ in range(n + 1)]
         nt_first, t_first, closure = cg.nt_first, cg.t_first, cg.closure
+        memo: dict = {}
+        use_leo = not cg.unit_cycles
+        leo_hits: list[list] = [[] for _ in range(n + 1)]
+
+        def leo(x, i):
+            """(topmost item, its split) of the deterministic chain above ``x`` completed from
+            ``i``, or None (iterative, memoised; sets before the current one are final)."""
+            cur = (x, i)
+            path = []
+            while True:
+                if cur in memo:
+                    res = memo[cur]
+                    break
+                wl = waiting[cur[1]].get(cur[0])
+                if wl is None or len(wl) != 1 or wl[0][1] + 1 != len(rhs[wl[0][0]]):
+                    res = memo[cur] = None
+                    break
+                path.append((cur, wl[0]))
+                cur = (lhs[wl[0][0]], wl[0][2])
+            for el, (q, e, h) in reversed(path):
+                if res is None:
+                    res = ((q, e + 1, h), el[1])
+                memo[el] = res
+            return res
+
         for j in range(n + 1):
+            fired: set = set()
+            hits_j = leo_hits[j]
             S = items[j]
             agenda: list = list(S.keys())
             tok = tokens[j] if j < n else -1
@@ -405,6 +447,20 @@ class _Chart:
                         lst.append(p)
                         continue
                     comp[(a, i)] = [p]
+                    if use_leo:
+                        top = leo(a, i)
+                        if top is not None:
+                            hits_j.append((a, i))
+                            if top not in fired:  # one chain, one split of its top item
+                                fired.add(top)
+                                k2, split = top
+                                bp = S.get(k2)
+                                if bp is None:
+                                    S[k2] = [split]
+                                    agenda.append(k2)
+                                else:
+                                    bp.append(split)
+                            continue
                     for (q, e, h) in waiting[i].get(a, ()):
                         k2 = (q, e + 1, h)
                         bp = S.get(k2)
@@ -433,6 +489,31 @@ class _Chart:
         self.items = items
         self.done = done
         self.predicted = predicted
+        self.waiting = waiting
+        self.leo_memo = memo
+        self.leo_hits = leo_hits
+        self._leo_edges: dict = {}
+
+    def leo_edges(self, j: int) -> dict:
+        """``{(A, i): [(p, k), ...]}``: the spans ``A`` over ``[i, j)`` completed inside Leo
+        chains at set ``j`` (not in ``done[j]``), each with its production ``p`` and the split
+        ``k`` of its last child (built on first use)."""
+        E = self._leo_edges.get(j)
+        if E is None:
+            E = self._leo_edges[j] = {}
+            waiting, memo, lhs = self.waiting, self.leo_memo, self.cg.lhs
+            for cur in self.leo_hits[j]:
+                while True:
+                    q, _, h = waiting[cur[1]][cur[0]][0]
+                    parent = (lhs[q], h)
+                    if memo.get(parent) is None:  # the chain's top: a real item of set j
+                        break
+                    lst = E.setdefault(parent, [])
+                    if (q, cur[1]) in lst:  # the rest of the chain is recorded already
+                        break
+                    lst.append((q, cur[1]))
+                    cur = parent
+        return E
 
 
 class _Builder:
@@ -486,15 +567,17 @@ class _Builder:
             v = ids[key]
             if key[0] == "N":
                 _, a, i, j = key
-                jobs = [(p, len(rhs[p]), p) for p in done[j][(a, i)]]
+                jobs = [(p, len(rhs[p]), p, items[j][(p, len(rhs[p]), i)]) for p in done[j].get((a, i), ())]
+                if self.chart.leo_hits[j]:
+                    jobs += [(p, len(rhs[p]), p, (k,)) for p, k in self.chart.leo_edges(j).get((a, i), ())]
             else:
                 _, p0, d0, i, j = key
-                jobs = [(p0, d0, -1)]
+                jobs = [(p0, d0, -1, items[j][(p0, d0, i)])]
             first = len(head)
-            for p, d, weight in jobs:
+            for p, d, weight, splits in jobs:
                 r = rhs[p]
                 x = r[d - 1]
-                for k in items[j][(p, d, i)]:
+                for k in splits:
                     # left part: the first d-1 symbols over [i, k)
                     if d == 1:
                         left = 0

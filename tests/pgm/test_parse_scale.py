@@ -55,15 +55,29 @@ def test_first_sets_match_their_definition():
     assert math.isclose(earley(g, ["e"]).log_inside(), math.log(0.5 * 0.8), rel_tol=1e-12)
 
 
-@pytest.mark.parametrize("text", ["S -> a S [0.4] | a [0.6]", "S -> S a [0.4] | a [0.6]"])
-def test_long_recursive_sentence_prefix_probability_closed_form(text):
-    """P(a^n is a prefix) = P(the sentence has at least n a's) = 0.4^(n-1) for both grammars."""
+@pytest.mark.parametrize("text", ["S -> a S [0.4] | a [0.6]", "S -> S a [0.4] | a [0.6]",
+                                  "S -> a B [0.4] | a [0.6]\nB -> b S [1.0]"])
+def test_2000_word_recursive_sentence_parses_prints_and_prefix_scores_in_a_linear_chart(text):
+    """P(w_1..w_n is a prefix) = 0.4^(#S - 1): the sentence holds at least that many S's, for
+    left and right recursion (and a right-recursive chain through two nonterminals).  The chart
+    stays linear in n (Leo's deterministic right-recursion chains: without them the
+    right-recursive chart holds every span, n^2/2 = 2,000,000 complete items)."""
+    n = 2000
     g = Grammar.from_text(text)
-    n = 600
-    lp = prefix_log_probability(g, ["a"] * n)
-    assert math.isclose(lp, (n - 1) * math.log(0.4), rel_tol=1e-10)
-    f = earley(g, ["a"] * n)
-    assert math.isclose(f.log_inside(), (n - 1) * math.log(0.4) + math.log(0.6), rel_tol=1e-10)
+    words = (["a"] * n) if "B" not in text else (["a", "b"] * (n // 2))[:n - 1]
+    n_s = sum(w == "a" for w in words)
+    assert words[-1] == "a"
+    lp = prefix_log_probability(g, words)
+    assert math.isclose(lp, (n_s - 1) * math.log(0.4), rel_tol=1e-10)
+    cg = _compiled(g)
+    chart = _Chart(cg, cg.codes(words))
+    size = sum(len(x) for x in chart.items) + sum(len(x) for x in chart.done)
+    assert size <= 8 * len(words)
+    f = earley(g, words)
+    tree, vlp = f.viterbi()
+    assert math.isclose(f.log_inside(), vlp, rel_tol=1e-12)  # unambiguous: one tree
+    assert math.isclose(vlp, (n_s - 1) * math.log(0.4) + math.log(0.6), rel_tol=1e-10)
+    assert tree.leaves() == tuple(words) and str(tree).count("(") == f.n_nodes
 
 
 def test_corpus_compile_equals_one_forest_per_sentence():
