@@ -315,19 +315,20 @@ def _report_tictactoe(head, stages, results):
 
 
 def _report_cleaning(head, stages, results):
-    from pgm.models.cleaning import check_plan, greedy_plan, legal_boards, min_steps
+    from pgm.models.cleaning import check_plan, greedy_plans, legal_boards, min_steps
 
     cmap = stages[-1].collision_map
     probs = results[-1].probs
     k = 0 if probs.shape[0] == 1 else _best_trial(results[-1].history)
     plans = []
     n_free = n_min = raw_free = raw_min = 0
-    for b in legal_boards():
+    boards = legal_boards()
+    raw_plans, safe_plans = greedy_plans(probs[k], boards), greedy_plans(probs[k], boards, cmap)
+    for b, raw_plan, steps in zip(boards, raw_plans, safe_plans):
         ms = min_steps(b, cmap)
-        raw_steps, raw_coll = check_plan(b, greedy_plan(probs[k], b), cmap)
+        raw_steps, raw_coll = check_plan(b, raw_plan, cmap)
         raw_free += raw_coll == 0
         raw_min += raw_coll == 0 and raw_steps == ms
-        steps = greedy_plan(probs[k], b, cmap)
         ns, nc = check_plan(b, steps, cmap)
         n_free += nc == 0
         n_min += nc == 0 and ns == ms

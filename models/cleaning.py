@@ -268,6 +268,32 @@ def greedy_plan(probs: torch.Tensor, board: str, collision_map=None,
     return steps
 
 
+def greedy_plans(probs: torch.Tensor, boards, collision_map=None,
+                 max_markers: int = 9) -> list[list[tuple[int | None, int | None]]]:
+    """:func:`greedy_plan` for many ``boards`` at once: the argmax step of every board of
+    :func:`tables` is one batched argmax (the greedy choice depends on the board only, ties to the
+    first production as there), then each plan follows the chosen boards' successors."""
+    t = tables(max_markers)
+    bid = _board_ids(max_markers)
+    p = torch.where(t.prods >= 0, probs[t.prods.clamp(min=0)], torch.full(t.prods.shape, -1.0, dtype=DTYPE))
+    if collision_map is not None:
+        cm = torch.as_tensor(collision_map, dtype=torch.bool)
+        coll = (t.left >= 0) & (t.right >= 0) & cm[t.left.clamp(min=0), t.right.clamp(min=0)]
+        p = torch.where(coll, torch.full_like(p, -1.0), p)
+    j = p.argmax(1, keepdim=True)
+    left, right = t.left.gather(1, j)[:, 0].tolist(), t.right.gather(1, j)[:, 0].tolist()
+    nxt = t.nxt.gather(1, j)[:, 0].tolist()
+    out = []
+    for board in boards:
+        s = -1 if board == EMPTY else bid[board]
+        steps = []
+        while s >= 0:
+            steps.append((None if left[s] < 0 else left[s], None if right[s] < 0 else right[s]))
+            s = nxt[s]
+        out.append(steps)
+    return out
+
+
 @dataclass(frozen=True)
 class CleaningTask:
     """One curriculum stage: every board with ``markers`` markers of both kinds, sampled
