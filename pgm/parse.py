@@ -46,7 +46,8 @@ from .tree import Tree
 from . import cky as _cky
 from .cky import Binarized, batch_forests, bucket_of
 
-__all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests", "viterbi_corpus"]
+__all__ = ["earley", "Forest", "log_probability", "prefix_log_probability", "compile_forests", "viterbi_corpus",
+           "parse_corpus"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -845,6 +846,29 @@ def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
     corpus = CompiledCorpus(grammar, sentences, batch_min=batch_min)
     per = corpus.viterbi()
     return [per[i] for i in corpus.inverse]
+
+
+def parse_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
+                 batch_min: float | None = None) -> list[dict]:
+    """Score and Viterbi-parse many sentences in one go (what ``pgm parse --sentences`` prints).
+
+    One :class:`CompiledCorpus` (distinct sentences parsed once, short ones in batched charts),
+    one inside pass and one MAX pass over all forests.  Returns, in input order, one dict per
+    sentence: ``sentence`` (list), ``probability``, ``log_probability`` (``None`` when 0) and
+    ``viterbi`` (``{"tree": str, "probability": p}`` or ``None``)."""
+    sentences = [tuple(s) for s in sentences]
+    if not sentences:
+        return []
+    corpus = CompiledCorpus(grammar, sentences, batch_min=batch_min)
+    ll = corpus.log_likelihoods(corpus._log_probs).tolist()
+    vit = corpus.viterbi()
+    per = []
+    for s, lp, v in zip(corpus.sentences, ll, vit):
+        fin = math.isfinite(lp)
+        per.append({"sentence": list(s), "probability": math.exp(lp) if fin else 0.0,
+                    "log_probability": lp if fin else None,
+                    "viterbi": None if v is None else {"tree": str(v[0]), "probability": math.exp(v[1])}})
+    return [dict(per[i], sentence=list(per[i]["sentence"])) for i in corpus.inverse]
 
 
 def _edge_weights(hg: Hypergraph, log_probs, n_prods: int):

@@ -8,6 +8,12 @@ JSON (``--json``)::
      "prefix_probability": P(a sentence starts with WORD...),
      "kbest": [{"tree", "probability"}, ...]   (only with --kbest K)}
 
+``--sentences FILE`` parses every line of FILE (one sentence per line, terminals separated by
+spaces, ``#`` comments) in one batch (:func:`pgm.parse.parse_corpus`)::
+
+    {"n_sentences": N, "sentences": [{"sentence", "probability", "log_probability",
+     "viterbi"}, ...]}
+
 ``--plot P.png`` draws the Viterbi tree like thesis Figure 4.7.  This module also provides the
 grammar stage of ``pgm demo`` (sample from a thesis grammar, parse, re-estimate).
 """
@@ -24,6 +30,8 @@ def register(sub):
     p.add_argument("grammar", metavar="GRAMMAR", help="grammar file (pgm text format or NLTK PCFG string)")
     p.add_argument("words", metavar="WORD", nargs="*", help="the sentence, one terminal per argument")
     p.add_argument("--kbest", type=int, default=0, metavar="K", help="also list the K most probable trees")
+    p.add_argument("--sentences", metavar="FILE", default=None,
+                   help="parse every line of FILE (one sentence per line) in one batch instead of WORD...")
     add_output_options(p, seed=False, plot=True)
     p.set_defaults(run=run, human=human)
     return p
@@ -36,6 +44,8 @@ def run(args) -> dict:
 
     if args.kbest < 0:
         raise ConfigError(f"--kbest must be >= 0, got {args.kbest}")
+    if args.sentences is not None:
+        return _run_many(args)
     grammar = load_grammar(args.grammar)
     words = list(args.words)
     _check_budget(grammar, len(words), args.kbest)
@@ -66,6 +76,21 @@ def run(args) -> dict:
     return out
 
 
+def _run_many(args) -> dict:
+    from ..errors import ConfigError
+    from ..io import load_grammar, load_sequences
+    from ..parse import parse_corpus
+
+    if args.words or args.kbest or args.plot:
+        raise ConfigError("--sentences parses a file: give no WORD, --kbest or --plot with it")
+    grammar = load_grammar(args.grammar)
+    sentences = load_sequences(args.sentences)
+    for s in sentences:
+        _check_budget(grammar, len(s), 0)
+    per = parse_corpus(grammar, sentences)
+    return {"n_sentences": len(per), "sentences": per}
+
+
 def _check_budget(grammar, n_words: int, kbest: int) -> None:
     """An Earley chart holds up to (n + 1)^2 items per dotted rule (~200 bytes each)."""
     from ..budget import check
@@ -77,6 +102,9 @@ def _check_budget(grammar, n_words: int, kbest: int) -> None:
 
 
 def human(result: dict) -> str:
+    if "sentences" in result:
+        return "\n".join(f"{r['probability']:.6g}  {' '.join(r['sentence'])}  "
+                         f"{r['viterbi']['tree'] if r['viterbi'] else '(no parse)'}" for r in result["sentences"])
     n = "infinitely many" if result["infinite_trees"] else str(result["n_trees"])
     lines = [f"sentence:    {' '.join(result['sentence'])}",
              f"probability: {result['probability']:.6g}",

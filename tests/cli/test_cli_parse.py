@@ -84,6 +84,54 @@ def test_parse_bad_input_one_line(capsys, gr47, argv, needle):
     assert err.count("\n") == 1 and needle in err
 
 
+def test_parse_sentences_file_in_one_batch(capsys, gr47, tmp_path):
+    """``--sentences``: every line scored and Viterbi-parsed, equal to one sentence at a time."""
+    from pgm.parse import earley
+
+    lines = ["pick_far close place_left open home", "pick_near close place_right open home",
+             "pick_far home", "pick_far close place_left open home"]
+    f = tmp_path / "s.txt"
+    f.write_text("# turns\n" + "\n".join(lines) + "\n")
+    rc, out, err = run(capsys, "parse", gr47, "--sentences", f, "--json")
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["n_sentences"] == 4 and [" ".join(r["sentence"]) for r in res["sentences"]] == lines
+    g = Grammar.from_text(GR47)
+    for line, r in zip(lines, res["sentences"]):
+        forest = earley(g, line.split())
+        ref = forest.viterbi()
+        if ref is None:
+            assert r["viterbi"] is None and r["probability"] == 0.0 and r["log_probability"] is None
+            continue
+        assert r["log_probability"] == pytest.approx(forest.log_inside(), rel=1e-12)
+        assert Tree.from_string(r["viterbi"]["tree"]) == ref[0]
+    rc, out, _ = run(capsys, "parse", gr47, "--sentences", f)
+    assert rc == 0 and "(no parse)" in out and out.count("\n") == 4
+
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=20, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # capsys is read out each call
+@given(st.lists(st.lists(st.sampled_from(["pick_far", "home", "zz", "open"]), min_size=1, max_size=4),
+                min_size=1, max_size=5), st.booleans())
+def test_parse_sentences_bad_input_is_one_line(tmp_path_factory, capsys, sents, with_word):
+    d = tmp_path_factory.mktemp("s")
+    g = d / "g.txt"
+    g.write_text(GR47)
+    f = d / "s.txt"
+    f.write_text("\n".join(" ".join(s) for s in sents) + "\n")
+    argv = ["parse", g] + (["home"] if with_word else []) + ["--sentences", f]
+    rc, out, err = run(capsys, *argv)
+    if with_word:
+        assert rc == 2 and "--sentences" in err and err.count("\n") == 1
+    elif any("zz" in s for s in sents):
+        assert rc == 2 and "'zz'" in err and err.count("\n") == 1
+    else:
+        assert rc == 0 and err == ""
+
+
 def test_bad_grammar_files_one_line(capsys, tmp_path):
     bad = tmp_path / "bad.txt"
     bad.write_text("S -> a [0.5] | b [0.2]\n")
