@@ -237,14 +237,27 @@ def natural_gradient_counts(par: Parametrisation, probs: torch.Tensor, mean_coun
     return a - b * coef[..., par.param_nt]
 
 
-def project_to_simplex(par: Parametrisation, probs: torch.Tensor, min_prob: float = 1e-6) -> torch.Tensor:
+def _parametrisation(grammar: Grammar) -> Parametrisation:
+    """The grammar's :class:`Parametrisation`, built once per grammar (a curriculum fits the
+    same grammar once per stage)."""
+    cached = grammar.__dict__.get("_npg_parametrisation")
+    if cached is None:
+        cached = Parametrisation(grammar)
+        grammar.__dict__["_npg_parametrisation"] = cached
+    return cached
+
+
+def project_to_simplex(par: Parametrisation, probs: torch.Tensor, min_prob: float = 1e-6,
+                       rows: torch.Tensor | None = None) -> torch.Tensor:
     """Euclidean projection of each nonterminal's probabilities onto {p ≥ min_prob, Σp = 1}.
 
     ``probs (..., P)`` → (..., P).  Nonterminals with a single production get probability 1.
-    Vectorised over nonterminals (sort-based simplex projection)."""
+    Vectorised over nonterminals (sort-based simplex projection).  ``rows``: bool over the
+    nonterminals with a choice (``par.block_nt`` order) — only those are projected, the others
+    are copied (for entries already in the set, e.g. the ones a step did not move)."""
     out = probs.to(DTYPE).clone()
     out[..., par.last[(par.nt_prods >= 0).sum(-1) == 1]] = 1.0  # single-production nonterminals
-    idx = par.choice_prods
+    idx = par.choice_prods if rows is None else par.choice_prods[rows]
     if idx.numel() == 0:
         return out
     mask = idx >= 0
@@ -416,7 +429,7 @@ class NPG:
         ``probs``: start (P,) or (K, P); default the grammar's own probabilities."""
         self._check()
         grammar = task.grammar
-        par = Parametrisation(grammar)
+        par = _parametrisation(grammar)
         if generator is None:
             generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
         K = self.trials
@@ -443,7 +456,11 @@ class NPG:
             if self.max_kl is not None:
                 delta = _kl_clip(par, p, delta, self.max_kl)
             theta = par.theta(p) + delta
-            p = project_to_simplex(par, par.probs(theta), self.min_prob)
+            # Only the nonterminals this step moved can leave the simplex (e.g. a cleaning stage
+            # visits a few hundred of the grammar's 15,000 boards).
+            moved = (delta != 0).reshape(-1, delta.shape[-1]).any(0)
+            rows = (moved[par.blocks.clamp(min=0)] & (par.blocks >= 0)).any(-1)
+            p = project_to_simplex(par, par.probs(theta), self.min_prob, rows=rows)
         history = History(records, final={"params": p.tolist()} if self.record_params else None)
         return NPGResult(grammar, p, history)
 

@@ -12,7 +12,7 @@ enters here as data).
 The minimum number of collision-free steps for a board with o-fields O and x-fields X is
 |O| + |X| − ν, where ν is the size of a maximum matching between O and X in the bipartite
 graph of collision-free pairs (each paired step removes two markers, every other step one);
-:func:`min_steps` computes ν with :func:`scipy.optimize.linear_sum_assignment`.
+:func:`min_steps` computes ν with augmenting paths (Kuhn's algorithm).
 
 **Grammar.**  One nonterminal per board met while cleaning (named by its board string, see
 :func:`cleaning_boards`); terminals ``l0..l8`` (the left arm removes the o on that field),
@@ -111,16 +111,22 @@ def check_plan(board: str, steps: Sequence[Step], cmap) -> tuple[int, int]:
 
 
 def max_matching(board: str, cmap) -> int:
-    """Size of a maximum matching of o-fields to x-fields over collision-free pairs."""
-    from scipy.optimize import linear_sum_assignment
-
-    cm = check_collision_map(cmap)
+    """Size of a maximum matching of o-fields to x-fields over collision-free pairs (Kuhn's
+    augmenting paths on at most 5 x 5 fields, in plain Python: called once per board)."""
+    cm = check_collision_map(cmap).tolist()
     O, X = o_fields(board), x_fields(board)
-    if not O or not X:
-        return 0
-    ok = (~cm[O][:, X]).to(torch.float64).numpy()
-    rows, cols = linear_sum_assignment(-ok)
-    return int(ok[rows, cols].sum())
+    owner: dict[int, int] = {}  # x-field -> the o-field matched to it
+
+    def augment(o: int, seen: set) -> bool:
+        for x in X:
+            if not cm[o][x] and x not in seen:
+                seen.add(x)
+                if x not in owner or augment(owner[x], seen):
+                    owner[x] = o
+                    return True
+        return False
+
+    return sum(augment(o, set()) for o in O)
 
 
 def min_steps(board: str, cmap) -> int:

@@ -82,17 +82,20 @@ def test_cleaning_curriculum_learns_collision_free_minimum_plans():
     from pgm.models.cleaning import CleaningTask, greedy_plan, tables
     from pgm.models.cleaning import check_plan, min_steps
 
+    # The sub-grammar of the boards with at most 4 markers: cleaning never adds a marker, so
+    # these stages visit exactly the same nonterminals as with the full grammar.
     cmap = torch.rand(9, 9, generator=torch.Generator().manual_seed(8)) < 0.6
-    tasks = [CleaningTask(cmap, markers=m, collision_penalty=5.0) for m in range(2, 5)]
+    tasks = [CleaningTask(cmap, markers=m, collision_penalty=5.0, max_markers=4) for m in range(2, 5)]
     stages = curriculum(NPG(iterations=15, samples=4, rprop=Rprop(rate_init=0.5, rate_max=1.0)), tasks, seed=0)
     p = stages[-1].probs[0]
-    boards = [b for b in tables().boards if 9 - b.count(".") <= 4]
+    boards = tables(4).boards
+    assert {9 - b.count(".") for b in boards} == {1, 2, 3, 4}
     n_free = n_min = 0
     for b in boards:
-        ns, nc = check_plan(b, greedy_plan(p, b), cmap)  # the learned greedy plan, no safety mask
+        ns, nc = check_plan(b, greedy_plan(p, b, max_markers=4), cmap)  # the learned greedy plan, no mask
         n_free += nc == 0
         n_min += nc == 0 and ns == min_steps(b, cmap)
-        ns, nc = check_plan(b, greedy_plan(p, b, cmap), cmap)  # with the collision-map mask
+        ns, nc = check_plan(b, greedy_plan(p, b, cmap, max_markers=4), cmap)  # with the collision-map mask
         assert nc == 0
     assert n_free >= 0.995 * len(boards)
     assert n_min >= 0.97 * len(boards)
