@@ -1,19 +1,32 @@
-"""Segmentation study: the E-step temperature and the library size K (writes docs/segmentation-study.md).
+"""Segmentation study: the E-step temperature, the library size K and the default start
+(writes docs/segmentation-study.md).
 
-Two measurements, each ProbS with its defaults except the named option:
+Every row is ProbS with its defaults except the options it names; each part measures the
+options that matter for one question:
 
-1. **Extra candidates.**  The letters task (27 words) with 10 extra candidate transitions per
-   word drawn uniformly at random among the interior samples (seeded): the candidate-based
-   temperature (``temperature="auto"``, twice the mean spacing of the candidates) falls with
-   every false candidate, the signal-based one (``"signal"``, twice the mean stroke length of
-   the speed profile) does not.  Reported: κ, K, boundary F1, ARI; the figure
-   docs/img/seg-extra-candidates.png shows two words' cuts under each.
-2. **Library size on real handwriting.**  LASA words (3 shapes, 12 words of 3 letters, word
-   composition seeds 0–4): K, ARI and F1 under both temperatures, and the leave-one-out
-   log-likelihood (both scores, §3.4.1) of ProbS against the EM-GMM baseline.
+* ``extra`` — **extra candidates.**  The letters task with 10 extra candidate transitions per
+  word drawn uniformly at random among the interior samples (seeded): the candidate-based
+  temperature (``temperature="auto"``, twice the mean spacing of the candidates) falls with
+  every false candidate, the signal-based one (``"signal"``, twice the mean stroke length of
+  the speed profile) does not.  Figure docs/img/seg-extra-candidates.png: two words' cuts.
+* ``lasa`` — **library size on real handwriting.**  LASA words (3 shapes, 12 words of 3
+  letters, word composition seeds): K, ARI, F1 and the leave-one-out log-likelihood (both
+  scores, §3.4.1) against the EM-GMM baseline, under both temperatures and both G-means split
+  tests (Hamerly & Elkan's normality test; ``dip_alpha``: also a multimodal projection).
+* ``chair`` — **one default start.**  Chair assembly with the three automatic starts against
+  the same plus the ``"rests"`` start, each chosen by the objective.
+* ``table-tennis`` — **variants of one swing.**  The split tests on table tennis (thesis: 4
+  primitives) with F1 at ±10 samples; the Cartesian figure docs/img/table-tennis-primitives.png.
+* ``tictactoe`` — **genuinely different primitives.**  The pipeline's tic-tac-toe demos
+  (sim.demos, its ProbS settings): the split test must not merge its 7 primitives.
 
-    python benchmarks/k_selection.py [--quick] [--out docs/segmentation-study.md]
+    python benchmarks/k_selection.py [--quick] [--parts extra,lasa,...] [--seeds 0,1,2,3,4]
+        [--rows-out ROWS.json] [--from-rows A.json B.json ...] [--out docs/segmentation-study.md]
     python benchmarks/k_selection.py --json [--quick]     # rows as JSON (run_all), no page
+
+``--rows-out`` saves the rows after every fit (a long run can be cut short or split over
+processes, e.g. one per part and seed); ``--from-rows`` writes the page from the rows of all
+the files given, without fitting.
 """
 
 import json
@@ -23,13 +36,28 @@ from _common import ROOT
 
 PAGE = ROOT / "docs" / "segmentation-study.md"
 FIGURE = ROOT / "docs" / "img" / "seg-extra-candidates.png"
+TT_FIGURE = ROOT / "docs" / "img" / "table-tennis-primitives.png"
+PARTS = ("extra", "lasa", "chair", "table-tennis", "tictactoe")
+DIP = 0.05  # the dip test's level in the rows that use it
+THREE_STARTS = ("prior", "annealed", "over-segmentation")
+REST_STARTS = (*THREE_STARTS, "rests")
+#: ProbS's defaults before this study, and the ones it chose (each row spells its options out)
+OLD = {"temperature": "auto", "dip_alpha": None, "auto_starts": THREE_STARTS}
+NEW = {"temperature": "signal", "dip_alpha": DIP, "auto_starts": REST_STARTS}
 
 
-def _graphs(task, candidates=None):
+def _variants(*extra):
+    """The option sets a part measures: the chosen defaults, the old ones (unless ``--variants new``)
+    and ``extra``."""
+    out = [NEW] + ([] if _arg("--variants") == "new" else [OLD, *extra])
+    return out
+
+
+def _graphs(task, candidates=None, transition_prob=0.2):
     from pgm.segments import SegmentGraph
 
     cands = task.candidates if candidates is None else candidates
-    return [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(task.demos, cands)]
+    return [SegmentGraph(x.shape[0], c, transition_prob=transition_prob) for x, c in zip(task.demos, cands)]
 
 
 def _extra(task, n, seed):
@@ -48,26 +76,57 @@ def _extra(task, n, seed):
     return out
 
 
+def _options(kw):
+    """The row's options in words (each spelled out, so a row does not change meaning when a
+    default does; ProbS's defaults are marked with *)."""
+    from pgm.inference.probs import ProbS
+
+    default = ProbS()
+    parts = []
+    for key, value in kw.items():
+        mark = "*" if getattr(default, key, None) == (tuple(value) if key == "auto_starts" else value) else ""
+        parts.append(("starts " + "+".join(value) if key == "auto_starts" else f"{key}={value}") + mark)
+    return ", ".join(parts) or "defaults"
+
+
 def _fit(task, graphs, method="probs", **kw):
     import time
 
     import torch
 
-    from pgm.inference.probs import ProbS, auto_temperature, signal_temperature
+    from pgm.inference.probs import ProbS
     from pgm.metrics import ground_truth_scores
 
     t0 = time.perf_counter()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        res = ProbS(method, translation_invariant=task.translation_invariant, **kw).fit(task.demos, graphs)
+        algo = ProbS(method, translation_invariant=task.translation_invariant, **kw)
+        res = algo.fit(task.demos, graphs)
     sc = ground_truth_scores(res, task)
-    temp = kw.get("temperature", "auto")
-    kappa = auto_temperature(graphs) if temp == "auto" else signal_temperature(task.demos)
-    return res, {"K": res.n_primitives, "F1": round(sc["boundary_f1"], 3), "ARI": round(sc["ari"], 3),
-                 "kappa": round(kappa, 1), "seconds": round(time.perf_counter() - t0, 1)}
+    kappa = next((h["temperature"] for h in res.history if "temperature" in h), None)
+    row = {"options": _options(kw) if method == "probs" else method, "K": res.n_primitives,
+           "F1": round(sc["boundary_f1"], 3), "ARI": round(sc.get("ari", float("nan")), 3),
+           "kappa": None if kappa is None else round(kappa, 1), "start": res.start or method,
+           "seconds": round(time.perf_counter() - t0, 1)}
+    return res, row
 
 
-def extra_candidates(quick):
+class Rows:
+    """Rows of the study by part, saved after every fit when ``path`` is given."""
+
+    def __init__(self, path=None, rows=None):
+        self.path, self.rows = path, rows or {p: [] for p in PARTS}
+
+    def add(self, part, row):
+        print(json.dumps({"part": part, **row}), file=sys.stderr, flush=True)
+        self.rows.setdefault(part, []).append(row)
+        if self.path:
+            from pgm.io import atomic_write_text
+
+            atomic_write_text(self.path, json.dumps(self.rows))
+
+
+def extra_candidates(rows, quick, seeds):
     import dataclasses
 
     from pgm.sim.letters import WORDS
@@ -75,14 +134,15 @@ def extra_candidates(quick):
 
     task = load_task("letters", seed=0, words=WORDS[::3] if quick else WORDS)
     noisy = dataclasses.replace(task, candidates=_extra(task, 10, seed=1))
-    rows, results = [], {}
-    for label, t, temp in (("letters", task, "auto"), ("letters + 10 random candidates", noisy, "auto"),
-                           ("letters + 10 random candidates", noisy, "signal")):
-        res, row = _fit(t, _graphs(t), temperature=temp)
-        rows.append({"data": label, "temperature": temp, **row})
-        results[(label, temp)] = (t, res)
-    _figure(results)
-    return rows
+    results = {}
+    for label, t in (("letters", task), ("letters + 10 random candidates", noisy)):
+        for kw in _variants(dict(NEW, temperature="auto")) if label != "letters" else _variants():
+            res, row = _fit(t, _graphs(t), **kw)
+            rows.add("extra", {"data": label, **row})
+            if label != "letters" and kw.get("dip_alpha") == DIP:
+                results[(label, kw["temperature"])] = (t, res)
+    if results:
+        _figure(results)
 
 
 def _figure(results):
@@ -110,66 +170,162 @@ def _figure(results):
     save_figure(fig, FIGURE, dpi=80)
 
 
-def lasa_k(quick):
+def lasa_k(rows, quick, seeds):
     from pgm.inference.probs import leave_one_out_log_likelihood
     from pgm.sim.tasks import load_task
 
-    rows = []
-    for seed in ([0, 1] if quick else range(5)):
+    variants = _variants(dict(NEW, dip_alpha=None), dict(NEW, temperature="auto"))
+    for seed in seeds:
         task = load_task("lasa", seed=seed, n_words=12)
         graphs = _graphs(task)
         base, brow = _fit(task, graphs, "em-gmm")
-        for temp in ("auto", "signal"):
-            res, row = _fit(task, graphs, temperature=temp)
+        base_loo = {score: leave_one_out_log_likelihood(task.demos, graphs, base.segmentations,
+                                                        translation_invariant=True, score=score)
+                    for score in ("segments", "evidence")}
+        for kw in variants[:2] if quick else variants:
+            res, row = _fit(task, graphs, **kw)
             loo = {}
             for score in ("segments", "evidence"):
-                ours, theirs = (leave_one_out_log_likelihood(task.demos, graphs, r.segmentations,
-                                                             translation_invariant=True, score=score)
-                                for r in (res, base))
-                loo[f"LOO {score}: ProbS − EM-GMM"] = round(ours - theirs, 1)
-            rows.append({"seed": seed, "temperature": temp, **row, "EM-GMM K": brow["K"], **loo})
-    return rows
+                ours = leave_one_out_log_likelihood(task.demos, graphs, res.segmentations,
+                                                    translation_invariant=True, score=score)
+                loo[f"LOO {score}: ProbS − EM-GMM"] = round(ours - base_loo[score], 1)
+            rows.add("lasa", {"seed": seed, **row, "EM-GMM K": brow["K"], **loo})
+
+
+def chair(rows, quick, seeds):
+    from pgm.sim.tasks import load_task
+
+    for seed in seeds:
+        task = load_task("chair", seed=seed)
+        graphs = _graphs(task)
+        for kw in _variants(dict(NEW, auto_starts=THREE_STARTS)):
+            _, row = _fit(task, graphs, **kw)
+            rows.add("chair", {"seed": seed, **row})
+
+
+def table_tennis(rows, quick, seeds):
+    from pgm.sim.tasks import load_task
+
+    for seed in seeds:
+        task = load_task("table-tennis", seed=seed).with_candidates()
+        graphs = _graphs(task)
+        for kw in _variants(dict(NEW, dip_alpha=None)):
+            res, row = _fit(task, graphs, **kw)
+            rows.add("table-tennis", {"seed": seed, **row})
+            if seed == seeds[0] and kw is NEW:
+                _tt_figure(task, res)
+
+
+def _tt_figure(task, res):
+    """Each found primitive's segments in Cartesian space, named by its most frequent true label
+    (Figure 3.18)."""
+    from collections import Counter
+
+    from pgm.sim.table_tennis import plot_cartesian
+
+    by = {}
+    for x, seg, bounds, labels in zip(task.demos, res.segmentations, task.true_boundaries, task.true_labels):
+        edges = [0, *[int(b) for b in bounds], x.shape[0]]
+        for s, e, k in seg:
+            mid = (s + e) // 2
+            true = next(lab for lab, a, b in zip(labels, edges, edges[1:]) if a <= mid < b)
+            by.setdefault(k, ([], Counter()))
+            by[k][0].append(x[s:e])
+            by[k][1][true] += 1
+    named = {f"primitive {k}: {c.most_common(1)[0][0]}": segs for k, (segs, c) in sorted(by.items())}
+    plot_cartesian(named, TT_FIGURE, demos=task.demos[:3])
+
+
+def tictactoe(rows, quick, seeds):
+    from pgm.sim.demos import make_demos
+
+    for seed in seeds[:3]:
+        task = make_demos("tictactoe", seed=seed).with_candidates()
+        st = dict(task.meta["probs"])
+        graphs = _graphs(task, transition_prob=st.pop("transition_prob"))
+        for dip in (DIP, None):
+            _, row = _fit(task, graphs, **st, dip_alpha=dip)
+            rows.add("tictactoe", {"seed": seed, "true K": len({lab for labs in task.true_labels for lab in labs}),
+                                   **row})
 
 
 def _table(rows):
-    keys = list(rows[0])
+    if not rows:
+        return "(not run)"
+    keys = list(dict.fromkeys(k for r in rows for k in r))
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    lines += ["| " + " | ".join(str(r.get(k, "")) for k in keys) + " |" for r in rows]
     return "\n".join(lines)
 
 
-def main():
-    quick = "--quick" in sys.argv
-    out = PAGE
-    if "--out" in sys.argv:
-        from pathlib import Path
-
-        out = Path(sys.argv[sys.argv.index("--out") + 1])
-    import torch
-
-    torch.set_num_threads(1)
-    extra = extra_candidates(quick)
-    lasa = lasa_k(quick)
-    if "--json" in sys.argv:  # run_all's format; the rows ride along, the page is written only with --out
-        print(json.dumps({"benchmark": "k_selection", "unit": "scores", "cases": [],
-                          "extra_candidates": extra, "lasa": lasa}))
-        if "--out" not in sys.argv:
-            return
+def _page(rows, quick, load):
     from pgm.io import atomic_write_text
 
     text = (
-        "# Segmentation study: temperature and library size\n\n"
+        "# Segmentation study: temperature, library size and the default start\n\n"
         "*Generated by `python benchmarks/k_selection.py`" + (" --quick" if quick else "") + "; do not edit.  "
-        "ProbS with its defaults except the named option; κ is the E-step temperature; F1 is the boundary F1 "
-        "(±3 samples), ARI the adjusted Rand index of the per-sample labels.  What the options are: "
-        "[segmentation](segmentation.md#temperature).*\n\n"
+        "Each row is ProbS with its defaults except the options it names; κ is the E-step temperature; "
+        "F1 is the boundary F1 (±3 samples; table tennis ±10), ARI the adjusted Rand index of the per-sample "
+        "labels; `dip_alpha` is the level of G-means' dip test (a cluster splits only where its projection "
+        f"is multimodal too).  Load at the start: {load}; times are wall seconds on one thread of a shared "
+        "machine, rough.  What the options are: [segmentation](segmentation.md#temperature).*\n\n"
         "## Extra random candidates on the letters\n\n"
         "10 extra candidate transitions per word, uniformly at random (seed 1).\n\n"
-        + _table(extra) + "\n\n![cuts of two words under each temperature](img/seg-extra-candidates.png)\n\n"
+        + _table(rows.get("extra")) + "\n\n![cuts of two words under each temperature](img/seg-extra-candidates.png)\n\n"
         "## Library size on LASA words (12 words, 3 shapes, composition seeds)\n\n"
         "The LOO columns are ProbS's leave-one-out log-likelihood minus the EM-GMM baseline's "
-        "(positive: ProbS ahead).\n\n" + _table(lasa) + "\n")
-    atomic_write_text(out, text)
+        "(positive: ProbS ahead).\n\n" + _table(rows.get("lasa")) + "\n\n"
+        "## Chair assembly: the rests start among the automatic ones\n\n" + _table(rows.get("chair")) + "\n\n"
+        "## Table tennis: variants of one swing (4 true primitives)\n\n" + _table(rows.get("table-tennis")) + "\n\n"
+        + ("![found primitives in Cartesian space](img/table-tennis-primitives.png)\n\n" if TT_FIGURE.exists() else "")
+        + "## Tic-tac-toe demonstrations (the pipeline's settings): no genuine primitive merged\n\n"
+        + _table(rows.get("tictactoe")) + "\n")
+    return text, atomic_write_text
+
+
+def _arg(name, default=None):
+    return sys.argv[sys.argv.index(name) + 1] if name in sys.argv else default
+
+
+def main():
+    import os
+
+    quick = "--quick" in sys.argv
+    load = f"{os.getloadavg()[0]:.1f}"
+    if "--from-rows" in sys.argv:
+        i = sys.argv.index("--from-rows") + 1
+        rows = {p: [] for p in PARTS}
+        while i < len(sys.argv) and not sys.argv[i].startswith("--"):
+            with open(sys.argv[i]) as f:
+                for part, r in json.load(f).items():
+                    rows.setdefault(part, []).extend(r)
+            i += 1
+        for part in rows:  # files of one part split by seed: in seed order; a repeated row: the later file's
+            last = {(r.get("seed"), r.get("data"), r["options"]): r for r in rows[part]}
+            rows[part] = sorted(last.values(), key=lambda r: r.get("seed", 0))
+        load = _arg("--load", load)
+    else:
+        import torch
+
+        torch.set_num_threads(1)
+        parts = _arg("--parts", ",".join(PARTS)).split(",")
+        seeds = [int(s) for s in _arg("--seeds", "0,1" if quick else "0,1,2,3,4").split(",")]
+        collected = Rows(_arg("--rows-out"))
+        run = {"extra": extra_candidates, "lasa": lasa_k, "chair": chair, "table-tennis": table_tennis,
+               "tictactoe": tictactoe}
+        for part in parts:
+            run[part](collected, quick, seeds)
+        rows = collected.rows
+    if "--json" in sys.argv:  # run_all's format; the rows ride along, the page is written only with --out
+        print(json.dumps({"benchmark": "k_selection", "unit": "scores", "cases": [], **rows}))
+        if "--out" not in sys.argv:
+            return
+    if "--rows-out" in sys.argv and "--out" not in sys.argv:
+        return
+    from pathlib import Path
+
+    text, write = _page(rows, quick, load)
+    write(Path(_arg("--out", PAGE)), text)
 
 
 if __name__ == "__main__":

@@ -35,14 +35,14 @@ up split into two primitives, and on table tennis one primitive swallows whole
 demonstrations; from the over-segmentation start most false candidates of the letters stay
 active.  The ``"annealed"`` start is the prior start with the E-step temperature lowered from
 4κ to κ over the first four E-steps (:data:`ANNEAL`: fewer cuts while the library is still
-coarse).  ``"auto"`` runs all three (:data:`AUTO_STARTS`) and returns the one with the highest
+coarse).  The ``"rests"`` start cuts each demonstration where it (nearly) stops and starts
+primitive k from the k-th movement of every demonstration, for tasks whose demonstrations
+repeat one sequence of phases: on chair assembly (six demonstrations) every other start locks
+into its first labelling, because a ProMP fitted to six segments explains them almost exactly.
+``"auto"`` runs all four (:data:`DEFAULT_STARTS`) and returns the one with the highest
 *objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM increases —
-as one keeps the best of several EM restarts of a mixture model.  The opt-in ``"rests"`` start
-cuts each demonstration where it (nearly) stops and starts primitive k from the k-th movement
-of every demonstration, for tasks whose demonstrations repeat one sequence of phases: on chair
-assembly (six demonstrations) every other start locks into its first labelling, because a
-ProMP fitted to six segments explains them almost exactly.  It assumes that structure, so it
-is not one of :data:`AUTO_STARTS`.
+as one keeps the best of several EM restarts of a mixture model; where the rests start does
+not suit the data its objective is lower and another start wins (docs/segmentation-study.md).
 
 Degenerate primitives.  Like any EM for mixtures, the weighted EM-GMM can let a component
 collapse onto one or two segments; such a primitive explains them very well, raises the
@@ -62,8 +62,9 @@ Two departures from a literal reading, both measured (docs/deviations.md):
   from re-aligned time steps; the segment prior and the mixing weights cannot compete with
   ``n`` counted samples.  The E-step therefore uses ``log p(s | θ_k) / κ`` for α and the MAP
   (a power likelihood), with the temperature κ derived from the data
-  (``temperature="auto"``: twice the mean number of samples between consecutive candidates, see
-  :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
+  (``temperature="signal"``, the default: twice the mean number of samples per stroke of the
+  speed profile, :func:`signal_temperature`; ``"auto"``: twice the mean number of samples
+  between consecutive candidates, :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
   log-likelihoods are always the untempered exact ``log p(τ | Θ)``.  The segment graphs'
   transition prior ``p_c`` matters with tempering; 0.2 (the CLI default) prefers fewer
   transitions (eq. 3.8).
@@ -106,8 +107,12 @@ METHODS = ("probs", "em-gmm", "svi")
 STARTS = ("auto", "prior", "annealed", "over-segmentation", "rests")
 #: a merge move is tried for primitives that follow each other in at least this share of their uses
 MERGE_COOCCURRENCE = 0.75
-#: the starts of ``init="auto"``, in this order (the first of equal objectives wins)
+#: the data-agnostic starts (``init="auto"`` of ``method="svi"``), in this order
 AUTO_STARTS = ("prior", "annealed", "over-segmentation")
+#: the starts of ProbS's ``init="auto"``, in this order (the first of equal objectives wins)
+DEFAULT_STARTS = (*AUTO_STARTS, "rests")
+#: the default level of G-means' dip test of unimodality (ProbS ``dip_alpha``)
+DIP_ALPHA = 0.05
 #: the ``"rests"`` start cuts at candidates slower than this fraction of the demo's peak speed
 REST_SPEED = 0.1
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
@@ -371,10 +376,12 @@ class ProbS:
         offset_scale: prior scale of that translation (default: the data range).
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
-        temperature: E-step temperature κ ≥ 1, ``"auto"`` (from the candidates, module docstring)
-            or ``"signal"`` (from the speed profile alone, :func:`signal_temperature`).
-        init: ``"auto"`` (default: the best of the ``"prior"``, ``"annealed"`` and
-            ``"over-segmentation"`` runs by the tempered evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
+        temperature: E-step temperature κ ≥ 1, ``"signal"`` (default: from the speed profile
+            alone, :func:`signal_temperature`) or ``"auto"`` (from the candidates, module
+            docstring; every false candidate lowers it).
+        init: ``"auto"`` (default: the best of the ``auto_starts`` runs — ``"prior"``,
+            ``"annealed"``, ``"over-segmentation"`` and ``"rests"`` — by the tempered
+            evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
             temperature lowered from 4κ to κ over the first iterations, :data:`ANNEAL`),
             ``"over-segmentation"`` (the literal start), ``"rests"`` (cut where the movement
             nearly stops, the k-th movement of every demonstration starts as primitive k:
@@ -390,6 +397,12 @@ class ProbS:
             for an explicitly chosen start.  Off for demonstrations of one fixed sequence of
             phases (every pair of phases always follows each other, and at the auto
             temperature joining two phases can score higher — measured on chair assembly).
+        dip_alpha: G-means splits a cluster only where its projection is also multimodal by
+            Hartigan's dip test at this level (default :data:`DIP_ALPHA`; :func:`pgm.inference.gmeans.gmeans`): a
+            continuous variant of one movement (a larger or slower swing) then stays one
+            primitive; ``None``: the normality test alone (docs/segmentation-study.md).
+        auto_starts: the starts ``init="auto"`` runs and chooses among by the objective
+            (default :data:`DEFAULT_STARTS`).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative (default 1e-4), or after ``max_iter`` E-steps.
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
@@ -400,8 +413,9 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
-                 gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
-                 merge_cooccurring: bool | None = None, dip_alpha: float | None = None, svi_steps: int = 150, svi_lr: float = 0.01,
+                 gmm_iter: int = 100, temperature="signal", init="auto", min_support: int = 3,
+                 merge_cooccurring: bool | None = None, dip_alpha: float | None = DIP_ALPHA,
+                 auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
@@ -438,9 +452,14 @@ class ProbS:
             raise ConfigError("min_support must be at least 1")
         self.min_support = int(min_support)
         self.merge_cooccurring = (init == "auto") if merge_cooccurring is None else bool(merge_cooccurring)
-        if dip_alpha is not None and not 0.0 < float(dip_alpha) < 1.0:
-            raise ConfigError(f"dip_alpha must lie in (0, 1) or be None, got {dip_alpha!r}")
+        if dip_alpha is not None and (isinstance(dip_alpha, (str, bool)) or not isinstance(dip_alpha, (int, float))
+                                      or not 0.0 < float(dip_alpha) < 1.0):
+            raise ConfigError(f"dip_alpha must be a number in (0, 1) or None, got {dip_alpha!r}")
         self.dip_alpha = None if dip_alpha is None else float(dip_alpha)
+        auto_starts = (auto_starts,) if isinstance(auto_starts, str) else tuple(auto_starts)
+        if not auto_starts or any(not isinstance(s, str) or s not in STARTS[1:] for s in auto_starts):
+            raise ConfigError(f"auto_starts must name starts among {', '.join(STARTS[1:])}, got {auto_starts!r}")
+        self.auto_starts = auto_starts
         self.svi_steps = int(svi_steps)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
@@ -568,7 +587,7 @@ class ProbS:
     def fit(self, demos, graphs) -> ProbSResult:
         """Segment ``demos`` (list of (T_i, D) tensors) over their ``graphs`` (SegmentGraphs).
 
-        With ``init="auto"`` (method ``"probs"``) EM runs from each of :data:`AUTO_STARTS` and
+        With ``init="auto"`` (method ``"probs"``) EM runs from each of ``auto_starts`` and
         the run with the highest objective (the tempered evidence Σ_τ log Z_κ(τ) that the
         tempered EM climbs) is returned; ``result.alternatives`` lists all runs.
         """
@@ -588,7 +607,7 @@ class ProbS:
         if self.init != "auto":
             runs = [self._fit_from(ctx, self.init)]
         else:
-            runs = [self._fit_from(ctx, start) for start in AUTO_STARTS]
+            runs = [self._fit_from(ctx, start) for start in self.auto_starts]
         best = max(runs, key=lambda r: r.objective)
         if self.merge_cooccurring:
             best, merged = self._merge_refine(ctx, best)
@@ -607,11 +626,15 @@ class ProbS:
         segments under a new label), and the result is kept if its objective is higher.
         Repeated until no pair qualifies or nothing improves.  Pairs that do not always occur
         together (different letters, different phases) are never tried, so a good solution
-        costs nothing extra.
+        costs nothing extra.  Nor are pairs that meet where the movement (nearly) stops
+        (:func:`_joined_at_rest`): two phases with a rest between them are two movements, even
+        where the tempered evidence would rather join them (measured on chair assembly: from
+        the rests start the merges join true phases, K 4 → 2, F1 0.5).
         """
         tried = []
         while True:  # the objective rises strictly every round, so no state is visited twice
             pairs = _cooccurring_pairs(best.segmentations, MERGE_COOCCURRENCE, self.min_support)
+            pairs = [p for p in pairs if not _joined_at_rest(ctx.demos, best.segmentations, p)]
             if not pairs:
                 return best, tried
             improved = None
@@ -715,6 +738,25 @@ class ProbS:
         return ProbSResult(library, segs, history, ll, alphas, "em-gmm", True, 1, objective_trace=trace)
 
 
+def _rest_speed(x) -> torch.Tensor:
+    """Speed of the per-DoF standardised trajectory (T,), the scale of :data:`REST_SPEED`."""
+    return (torch.gradient(x, dim=0)[0] / x.std(0).clamp_min(1e-12)).norm(dim=-1)
+
+
+def _joined_at_rest(demos, segmentations, pair) -> bool:
+    """Whether most junctions of primitive ``a`` followed by ``b`` lie at a rest (speed below
+    :data:`REST_SPEED` of the demonstration's peak)."""
+    at_rest = total = 0
+    for x, seg in zip(demos, segmentations):
+        speed = None
+        for (_, _, a), (cut, _, b) in zip(seg, seg[1:]):  # a handful of segments per demo
+            if (a, b) == tuple(pair):
+                speed = _rest_speed(x) if speed is None else speed
+                at_rest += bool(speed[cut] < REST_SPEED * speed.max())
+                total += 1
+    return total > 0 and 2 * at_rest > total
+
+
 def _rest_segmentations(demos, graphs, min_length: int):
     """The ``"rests"`` start: per demo, cut at the candidates where the speed of the per-DoF
     standardised trajectory is below :data:`REST_SPEED` of its peak (the movement nearly stops),
@@ -722,7 +764,7 @@ def _rest_segmentations(demos, graphs, min_length: int):
     out = []
     for x, g in zip(demos, graphs):
         T = x.shape[0]
-        speed = (torch.gradient(x, dim=0)[0] / x.std(0).clamp_min(1e-12)).norm(dim=-1)
+        speed = _rest_speed(x)
         cuts = []
         for c in g.candidates.tolist():  # a handful of candidates per demo, not a hot path
             if speed[c] < REST_SPEED * speed.max() and c - (cuts[-1] if cuts else 0) >= min_length \

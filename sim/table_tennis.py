@@ -2,13 +2,23 @@
 
 16 demonstrations of the KUKA iiwa's 7 joints sampled at 100 Hz.  Each demonstration alternates
 waiting periods of random length (the racket almost still: the joints drift by at most
-:data:`WAIT_DRIFT` rad) with forehand or backhand swings in random order.  A swing goes from the
+:data:`WAIT_DRIFT` rad) with forehand and backhand swings, alternating as in a drill where the
+ball comes to the forehand and the backhand side in turn.  A swing goes from the
 posture the arm waits in back over a backswing point, through the hitting point, and returns to
 the ready posture of its side: after a forehand the arm waits on the forehand side, after a
 backhand on the backhand side (:data:`WAIT_SIDE` apart), so the demonstrations hold the four
 primitives the thesis found — a forehand swing, a backhand swing and two waiting primitives
-(labels ``forehand``, ``backhand``, ``wait-forehand``, ``wait-backhand``; the first wait of a
-demonstration is on a random side).  Shape, amplitude and duration vary from swing to swing.
+(labels ``forehand``, ``backhand``, ``wait-forehand``, ``wait-backhand``; the first stroke of a
+demonstration is random, the first wait on the other side).  Shape, amplitude and duration vary
+from swing to swing.
+
+Why alternating: the model is not translation invariant, so a swing that starts on the
+forehand side and the same swing started on the backhand side are two different movements.
+With strokes in random order (the previous generator) every swing came from both sides, and
+G-means rightly found two clusters per swing (seed 0: the 122 true segments of the exact
+over-segmentation fall into 6 clusters, each swing split 14/13 and 14/12 by the side it started
+from; the dip test of unimodality agrees).  Alternating strokes make the four primitives the
+only ones in the data.
 
 Registered as the segmentation task ``table-tennis`` (:func:`make_task`) with the low-velocity
 candidate heuristic of the thesis (a transition wherever all joints move slower than a threshold).
@@ -46,6 +56,7 @@ HEURISTIC_PARAMS = {"threshold": 0.5, "dt": DT, "smooth": 0.02, "min_duration": 
 # samples: every true transition lies within 0.1 s of a low-velocity candidate (a swing leaves
 # the ready posture slowly), so found transitions are scored with this tolerance
 CANDIDATE_PRECISION = 10
+OTHER = {"forehand": "backhand", "backhand": "forehand"}
 
 __all__ = ["make_task", "plot_cartesian", "HEURISTIC_PARAMS"]
 
@@ -71,8 +82,8 @@ def _wait(g: torch.Generator, start: torch.Tensor) -> torch.Tensor:
 def make_task(seed: int = 0, n_demos: int = N_DEMOS, noise: float = NOISE_STD) -> SegmentationTask:
     """The table-tennis segmentation task: ``n_demos`` demonstrations ``(T_i, 7)`` at 100 Hz.
 
-    Each demonstration is ``wait (swing wait)+`` with 2–4 swings, each forehand or backhand at
-    random (about 20:26 as in the thesis).  ``true_labels`` use ``forehand``, ``backhand`` and
+    Each demonstration is ``wait (swing wait)+`` with 2–4 swings, forehand and backhand in
+    turn from a random first stroke (forehand with probability 20/46, the thesis' ratio).  ``true_labels`` use ``forehand``, ``backhand`` and
     the waits ``wait-forehand`` / ``wait-backhand`` (the side the arm waits on);
     ``heuristic="low_velocity"`` with :data:`HEURISTIC_PARAMS`.
     """
@@ -87,15 +98,15 @@ def make_task(seed: int = 0, n_demos: int = N_DEMOS, noise: float = NOISE_STD) -
     demos, bounds, labels = [], [], []
     for _ in range(n_demos):
         n_swings = int(torch.randint(2, 5, (), generator=g))
-        first = "forehand" if float(torch.rand((), generator=g)) < 0.5 else "backhand"
-        q = ready[first] + 0.05 * (2 * torch.rand(7, generator=g, dtype=DTYPE) - 1)
+        kind = "forehand" if float(torch.rand((), generator=g)) < 20 / 46 else "backhand"
+        q = ready[OTHER[kind]] + 0.05 * (2 * torch.rand(7, generator=g, dtype=DTYPE) - 1)
         pieces = [_wait(g, q)]
-        lab = [f"wait-{first}"]
+        lab = [f"wait-{OTHER[kind]}"]
         for _ in range(n_swings):
-            kind = "forehand" if float(torch.rand((), generator=g)) < 20 / 46 else "backhand"
             pieces.append(_swing(g, pieces[-1][-1], kind, ready[kind]))
             pieces.append(_wait(g, pieces[-1][-1]))
             lab += [kind, f"wait-{kind}"]
+            kind = OTHER[kind]
         x, b = assemble(pieces)
         x = robot.clamp(x + noise * torch.randn(x.shape, generator=g, dtype=DTYPE))
         demos.append(x)

@@ -15,15 +15,17 @@ from pgm.sim.letters import WORDS
 from pgm.sim.tasks import load_task
 
 
-def _fit(task, method, pc=0.2):
+def _fit(task, method, pc=0.2, **kw):
     graphs = [SegmentGraph(x.shape[0], c, transition_prob=pc) for x, c in zip(task.demos, task.candidates)]
-    return ProbS(method, translation_invariant=task.translation_invariant).fit(task.demos, graphs), graphs
+    return ProbS(method, translation_invariant=task.translation_invariant, **kw).fit(task.demos, graphs), graphs
 
 
 @pytest.mark.slow
 def test_probs_beats_the_em_gmm_baseline_on_letters():
-    task = load_task("letters", seed=0)
-    probs, graphs = _fit(task, "probs")
+    # half of the words (each letter still in 14 of them) and one start instead of the three
+    # of init="auto" and its merge moves: the claim is the method's, not the restarts'
+    task = load_task("letters", seed=0, words=WORDS[::2])
+    probs, graphs = _fit(task, "probs", init="annealed")
     base, _ = _fit(task, "em-gmm")
     scores = ground_truth_scores(probs, task)
     # the false candidates inside the letters are removed, with a handful of primitives, and

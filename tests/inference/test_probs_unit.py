@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from hypothesis import assume, given, settings, strategies as st
 
 from pgm.inference.probs import ProbS, leave_one_out_log_likelihood, library_from_segments, project_graph_segments
 from pgm.models.segmentation import SegmentedTrajectory
@@ -97,8 +98,9 @@ def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
     graphs = _graphs(demos, cands)
     kw = dict(n_basis=6, max_iter=8, temperature=4.0, merge_cooccurring=False)
     res = ProbS("probs", **kw).fit(demos, graphs)
-    assert [a["start"] for a in res.alternatives] == ["prior", "annealed", "over-segmentation"]
-    single = {s: ProbS("probs", init=s, **kw).fit(demos, graphs) for s in ("prior", "annealed", "over-segmentation")}
+    starts = ["prior", "annealed", "over-segmentation", "rests"]
+    assert [a["start"] for a in res.alternatives] == starts
+    single = {s: ProbS("probs", init=s, **kw).fit(demos, graphs) for s in starts}
     for alt in res.alternatives:
         assert alt["objective"] == pytest.approx(single[alt["start"]].objective, rel=1e-12)
     best = max(single.values(), key=lambda r: r.objective)  # max keeps the first of equals, as fit does
@@ -296,6 +298,40 @@ def test_leave_one_out_matches_a_by_hand_refit_without_the_held_out_demo(score):
             ll = segment_log_likelihood(demos[i], g, lib, translation_invariant="offset", offset_scale=scale)
             total += float(torch.logsumexp(ll + torch.log(lib.weights), -1).sum())
     assert got == pytest.approx(total / len(demos), rel=1e-10, abs=1e-8)
+
+
+def test_merge_moves_skip_pairs_that_meet_at_a_rest():
+    from pgm.inference.probs import _joined_at_rest
+
+    # a ramp, a rest (the pen stops for 10 samples), another ramp
+    ramp = torch.linspace(0, 1, 20, dtype=F64)
+    x = torch.cat([ramp, torch.ones(10, dtype=F64), 1 + ramp])[:, None] * torch.tensor([[1.0, 0.5]], dtype=F64)
+    at_rest = [(0, 25, 0), (25, 50, 1)]  # cut inside the rest
+    moving = [(0, 10, 0), (10, 50, 1)]  # cut in the middle of the first ramp
+    assert _joined_at_rest([x, x], [at_rest, at_rest], (0, 1))
+    assert not _joined_at_rest([x, x], [moving, moving], (0, 1))
+    assert not _joined_at_rest([x, x], [at_rest, moving], (0, 1))  # half at rest is not most
+    assert not _joined_at_rest([x], [at_rest], (1, 0))  # the pair never occurs
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.one_of(st.floats(allow_nan=True), st.text(max_size=3), st.integers()))
+def test_bad_dip_alpha_is_a_config_error(value):
+    assume(not (isinstance(value, float) and 0.0 < value < 1.0))
+    with pytest.raises(ConfigError, match="dip_alpha"):
+        ProbS(dip_alpha=value)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.sampled_from(["prior", "annealed", "over-segmentation", "rests", "auto", "nope", ""]),
+                max_size=4))
+def test_auto_starts_must_name_known_starts(starts):
+    ok = bool(starts) and all(s in ("prior", "annealed", "over-segmentation", "rests") for s in starts)
+    if ok:
+        assert ProbS(auto_starts=starts).auto_starts == tuple(starts)
+    else:
+        with pytest.raises(ConfigError, match="auto_starts"):
+            ProbS(auto_starts=starts)
 
 
 def test_bad_input():
