@@ -1,7 +1,8 @@
 """Grammar induction benchmark: MH steps per second with and without the per-structure score
 cache, the thesis' step budgets (tictactoe 400 steps, toolbox 400 steps), and MH against the
 beam-search baseline on the best posterior reached, and the toolbox task default (MH started from the
-beam grammar) against the plain chain.
+beam grammar) against the plain chain.  Every measurement starts with no inside-outside fits shared
+from an earlier one (``clear_shared_fits``).
 
     python benchmarks/induction.py --json [--quick]
 """
@@ -15,8 +16,10 @@ from _common import case, emit, parse_args
 
 
 def _mh(task, steps, seed, cache=True):
-    from pgm.inference.induction import GrammarMH, GrammarScorer, geometric_schedule
+    from pgm.inference.induction import GrammarMH, GrammarScorer, clear_shared_fits, geometric_schedule
     from pgm.models.grammar_prior import make_prior
+
+    clear_shared_fits()          # cold: no fits left over from an earlier measurement
 
     prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
                        eta_length=task.eta_length)
@@ -30,7 +33,7 @@ def _mh(task, steps, seed, cache=True):
 
 def main():
     args = parse_args(__doc__)
-    from pgm.inference.induction import BeamSearch
+    from pgm.inference.induction import BeamSearch, clear_shared_fits
     from pgm.models.grammar_prior import make_prior
     from pgm.sim.tasks import load_induction_task
     from pgm.progress import set_progress
@@ -49,6 +52,7 @@ def main():
         limit = 20.0 if name == "tictactoe" else 120.0
         prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
                            eta_length=task.eta_length)
+        clear_shared_fits()
         t1 = time.perf_counter()
         beam = BeamSearch(prior, width=3, connectivity=task.primitive_connectivity.connectivity,
                           max_evaluations=full).fit(task.sequences)
@@ -63,9 +67,11 @@ def main():
     from pgm.inference.tasks import induce
 
     task = load_induction_task("toolbox", seed=0)
+    clear_shared_fits()
     t1 = time.perf_counter()
     res_b, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0, init="beam")
     t_b = time.perf_counter() - t1
+    clear_shared_fits()
     t1 = time.perf_counter()
     res_p, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0, init="lgg")
     t_p = time.perf_counter() - t1
@@ -74,9 +80,11 @@ def main():
                       math.exp(res_b.map.log_posterior), higher_is_better=True, seconds_lgg=t_p, seconds_beam_mh=t_b,
                       within_time_budget=t_b < 120.0, time_budget_s=120.0))
     task = load_induction_task("tictactoe", seed=0)
+    clear_shared_fits()
     t1 = time.perf_counter()
     res_1, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0, chains=1)
     t_1 = time.perf_counter() - t1
+    clear_shared_fits()
     t1 = time.perf_counter()
     res_8, _ = induce(task, task.primitive_connectivity.connectivity, steps=full, seed=0)
     t_8 = time.perf_counter() - t1

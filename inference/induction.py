@@ -59,13 +59,32 @@ class Score:
         return self.log_likelihood + self.log_prior
 
 
+_SHARED_FITS: dict[tuple, dict] = {}
+"""Fitted structures shared by every :class:`GrammarScorer` of one corpus and fit setting:
+``(corpus, likelihood, parameters, io_iterations, io_tol) -> {canonical key: (probs, ll)}``.
+The fit of a structure does not depend on the prior, the seed or the search, so chains, seeds
+and searches over the same corpus in one process reuse each other's inside-outside fits.
+Bounded: at most :data:`SHARED_CORPORA` corpora and :data:`SHARED_ENTRIES` structures each
+(the oldest corpus, or a full table, is dropped)."""
+SHARED_CORPORA = 8
+SHARED_ENTRIES = 50_000
+
+
+def clear_shared_fits() -> None:
+    """Forget every shared inside-outside fit (a benchmark measuring cold fits calls this)."""
+    _SHARED_FITS.clear()
+
+
 class GrammarScorer:
     """log p(D | G) + log p(G) with inside-outside parameters, cached per structure.
 
     ``corpus``: the observed sequences (duplicates count).  ``parameters``: ``"inside-outside"``
     (re-estimate, eq. 4.5 likelihood) or ``"uniform"`` (uniform parameters; no data needed).
     ``likelihood=False`` drops the likelihood term (the chain then targets the prior).
-    ``cache=False`` re-estimates every time (the benchmark's baseline).
+    ``cache=False`` re-estimates every time (the benchmark's baseline).  With the cache on, fits
+    are also shared with the other scorers of the same corpus in this process
+    (:data:`_SHARED_FITS`); ``evaluations`` still counts the structures *this* scorer has not
+    seen before (a search budget), whether or not another scorer had fitted them.
     """
 
     def __init__(self, corpus: Sequence[Sequence[str]], prior, *, likelihood: bool = True,
@@ -82,6 +101,16 @@ class GrammarScorer:
         self.cache = cache
         self.evaluations = 0
         self._terminals = frozenset(t for s in self.corpus for t in s)
+        self._shared = self._shared_table() if cache else None
+
+    def _shared_table(self) -> dict:
+        key = (tuple(self.corpus), self.likelihood, self.parameters, self.io_iterations, self.io_tol)
+        table = _SHARED_FITS.get(key)
+        if table is None:
+            while len(_SHARED_FITS) >= SHARED_CORPORA:
+                del _SHARED_FITS[next(iter(_SHARED_FITS))]
+            table = _SHARED_FITS[key] = {}
+        return table
 
     def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:
         uniform = Grammar([Production(p.lhs, p.rhs, 1.0) for p in grammar.productions], grammar.start,
@@ -114,18 +143,28 @@ class GrammarScorer:
         hit = self._cache.get(key)
         if hit is None:
             self.evaluations += 1
-            g, ll = self._fit(grammar)
-            probs = g.prob_tensor()
-            if [p.key for p in g.productions] != [p.key for p in grammar.productions]:
-                probs = probs[[g.production_index[p.key] for p in grammar.productions]]
-            hit = (tuple(probs[order].tolist()), ll)
+            hit = self._shared.get(key) if self._shared is not None else None
+            if hit is None:
+                g, ll = self._fit(grammar)
+                probs = g.prob_tensor()
+                if [p.key for p in g.productions] != [p.key for p in grammar.productions]:
+                    probs = probs[[g.production_index[p.key] for p in grammar.productions]]
+                hit = (tuple(probs[order].tolist()), ll)
+                if self._shared is not None:
+                    if len(self._shared) >= SHARED_ENTRIES:
+                        self._shared.clear()
+                    self._shared[key] = hit
             if self.cache:
                 self._cache[key] = hit
         canonical_probs, ll = hit
         probs = [0.0] * len(order)
         for position, index in enumerate(order):
             probs[index] = canonical_probs[position]
-        return grammar.with_probs(probs, normalize=True), ll
+        fitted = grammar.with_probs(probs, normalize=True)
+        # same productions in the same order: the structural canonical form carries over
+        # (pgm.grammar.canonical_form keeps it on the grammar object)
+        fitted.__dict__["_canonical_form"] = grammar.__dict__["_canonical_form"]
+        return fitted, ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
         g, ll = self.fitted(grammar)

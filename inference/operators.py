@@ -662,7 +662,19 @@ def propose_traced(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None,
     if move is None:
         return None, -math.inf, {}
     choices = {name: site["value"] for name, site in tr.nodes.items() if site["type"] == "sample"}
-    return move, float(tr.log_prob_sum()), choices
+    return move, _log_prob_sum(tr), choices
+
+
+def _log_prob_sum(trace) -> float:
+    """``trace.log_prob_sum()`` for the proposal programs' traces: the same site log-probabilities
+    added in the same order (the programs use no scale, mask or plate, so Pyro's scale-and-mask
+    step is the identity), without Pyro's per-site bookkeeping and validation calls, which cost
+    as much as the rest of an MH step on small grammars."""
+    total = 0.0
+    for site in trace.nodes.values():
+        if site["type"] == "sample":
+            total = total + site["fn"].log_prob(site["value"])
+    return float(total)
 
 
 @contextmanager
@@ -699,7 +711,7 @@ def log_prob_of_choice(grammar: Grammar, space: ProposalSpace, data: Mapping[str
     if float(w[k]) <= 0:
         return -math.inf, None
     tr = poutine.trace(poutine.condition(proposal_program(grammar, space), data=dict(data))).get_trace()
-    return float(tr.log_prob_sum()), tr.nodes["_RETURN"]["value"]
+    return _log_prob_sum(tr), tr.nodes["_RETURN"]["value"]
 
 
 def _op_of(data):
@@ -782,7 +794,9 @@ def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: b
     data = (inverse or inverse_choice)(old, move, space)
     if data is not None:
         lp, back = log_prob_of_choice(move.grammar, space, data)
-        if back is not None and canonical_form(back.grammar)[0] == canonical_form(old)[0]:
+        # without ``exact`` a conditioned inverse counts whether or not it gives ``old`` back,
+        # so the (costly) comparison of canonical forms is made only with ``exact``
+        if back is not None and (not exact or canonical_form(back.grammar)[0] == canonical_form(old)[0]):
             return lp
         if exact:
             return -math.inf

@@ -682,7 +682,20 @@ def canonical_form(grammar: "Grammar", *, with_probs: bool = False):
     for the small grammars of an induction run; the search stops individualising below depth 6,
     where the key stays an invariant of the grammar).  Equal keys with injective labels give the
     renaming ``labels_h⁻¹ ∘ labels_g``.
+
+    The structural form (``with_probs=False``) is computed once per grammar object and kept on it
+    (grammars are immutable; an MH step asks for the same grammar's form several times); each
+    call returns a fresh copy of ``labels``.
     """
+    if not with_probs:
+        memo = grammar.__dict__.get("_canonical_form")
+        if memo is None:
+            memo = grammar.__dict__["_canonical_form"] = _canonical_form(grammar, False)
+        return memo[0], dict(memo[1])
+    return _canonical_form(grammar, True)
+
+
+def _canonical_form(grammar: "Grammar", with_probs: bool):
     start = grammar.start
     nts = [a for a in grammar.nonterminals if a != start]
     rules = {a: [(p.rhs, round(p.prob, 9)) for p in grammar.rules[a]] for a in grammar.nonterminals}
@@ -734,8 +747,8 @@ def _refine(nts, start, rules, colour, with_probs) -> dict[str, int]:
         for a in nts:
             alts = sorted((tuple(lab(s) for s in rhs), p if with_probs else 0.0) for rhs, p in rules[a])
             sigs[a] = (colour[a], tuple(alts))
-        order = sorted(set(sigs.values()))
-        new = {a: order.index(sigs[a]) + 1 for a in nts}
+        rank = {sig: i + 1 for i, sig in enumerate(sorted(set(sigs.values())))}
+        new = {a: rank[sigs[a]] for a in nts}
         new[start] = 0
         if len(set(new.values())) == len(set(colour.values())):
             return new

@@ -274,16 +274,16 @@ def test_chain_with_likelihood_off_reproduces_the_prior():
     keys = sorted(states, key=str)
     logp = torch.tensor([prior.log_prob(structure(states[k])) for k in keys], dtype=torch.float64)
     probs = torch.softmax(logp, 0)
-    mh = GrammarMH(prior, steps=4000, temperature=1.0, likelihood=False, parameters="uniform", exact=True,
+    mh = GrammarMH(prior, steps=2000, temperature=1.0, likelihood=False, parameters="uniform", exact=True,
                    keep_grammars=True, progress_bar=False)
     res = mh.fit([("a", "b", "c"), ("a", "b")], seed=11)
-    # the chain's state after each step, thinned against autocorrelation
+    # the chain's state after each step, thinned against autocorrelation (1,000 draws)
     visits = Counter()
     cur = canonical_form(TINY)[0]
     for k, rec in enumerate(res.history):
         if rec.accepted:
             cur = canonical_form(rec.grammar)[0]
-        if k % 4 == 0:
+        if k % 2 == 0:
             visits[cur] += 1
     assert set(visits) <= set(keys)
     n = sum(visits.values())

@@ -136,3 +136,38 @@ def test_mh_step_without_applicable_operator_keeps_the_state():
     state = scorer.score(least_general_grammar(seqs))
     new, st = mh_step(state, scorer, space, torch.Generator().manual_seed(0), check=True)
     assert new is state and st.move is None and not st.accepted and st.log_alpha == -math.inf
+
+
+def test_fits_shared_between_scorers_leave_the_chain_and_its_budget_unchanged():
+    """Scorers of one corpus share their inside-outside fits (pgm.inference.induction._SHARED_FITS):
+    a chain run after another one on the same corpus makes the same moves with the same scores,
+    counts the same evaluations (a per-scorer search budget), and every shared score equals a
+    fit made from scratch (cache off)."""
+    from pgm.inference.induction import clear_shared_fits
+
+    clear_shared_fits()
+    mh = GrammarMH(PRIOR, steps=25, progress_bar=False)
+    first_scorer, second_scorer = GrammarScorer(SEQS, PRIOR), GrammarScorer(SEQS, PRIOR)
+    first = mh.fit(SEQS, seed=7, scorer=first_scorer)
+    second = mh.fit(SEQS, seed=7, scorer=second_scorer)      # every fit comes from the first run
+    assert _columns(first.history) == _columns(second.history)
+    assert first_scorer.evaluations == second_scorer.evaluations > 1
+    fresh = GrammarScorer(SEQS, PRIOR, cache=False)
+    for rec in second.history:
+        if rec.grammar is not None:
+            assert fresh.score(rec.grammar).log_likelihood == pytest.approx(rec.log_likelihood, abs=1e-9)
+    other = GrammarScorer(SEQS[:-1], PRIOR)                   # another corpus shares nothing
+    other.score(least_general_grammar(SEQS[:-1]))
+    assert other.evaluations == 1 and other._shared is not first_scorer._shared
+
+
+def test_canonical_form_is_kept_on_the_grammar_and_returns_fresh_labels():
+    from pgm.grammar import Grammar, canonical_form
+
+    g = Grammar.from_text("S -> A B | B A\nA -> a\nB -> b")
+    key, labels = canonical_form(g)
+    labels["A"] = 99
+    again = canonical_form(g)
+    assert again[0] == key and again[1]["A"] != 99
+    renamed = Grammar.from_text("S -> Y X | X Y\nY -> a\nX -> b")
+    assert canonical_form(renamed)[0] == key
