@@ -185,6 +185,8 @@ def main():
     ap.add_argument("--rows", default=None, help="also write every run's row here (JSON), after each case")
     ap.add_argument("--from-rows", default=None, metavar="F",
                     help="write the page and the held-out figure from rows saved by --rows, running nothing")
+    ap.add_argument("--rerun-mcts", action="store_true",
+                    help="with --from-rows: run MCTS again (at each saved search run's wall time)")
     args = ap.parse_args()
     from pgm.connectivity import UNRESTRICTED  # noqa: F401
     from pgm.corpora import induction_families
@@ -227,6 +229,15 @@ def main():
             found = [ref]
             if saved is not None:
                 mine = [r for r in saved["rows"] if r["family"] == fam.name and r["prior"] == p]
+                if not mine:
+                    continue
+                if args.rerun_mcts:          # MCTS again, at each saved search run's wall time
+                    mine = [r for r in mine if r["method"] != "mcts"]
+                    for r in [r for r in mine if r["method"] == "search"]:
+                        row = _run("mcts", fam, p, r["seed"], None, time_limit=r["wall_s"])[1]
+                        mine.append(row)
+                        print(f"{fam.name} {p} seed {r['seed']} mcts: log posterior {row['log_posterior']:.2f}, "
+                              f"{row['wall_s']:.1f} s", file=sys.stderr, flush=True)
                 rows += mine
                 found += [x for r in mine for x in (r["log_posterior"], r["map_log_posterior"])]
             for seed in (seeds if saved is None else ()):
@@ -245,7 +256,7 @@ def main():
                                        img / f"induction-{fam.name}.png", grammar_text=res.grammar.pretty(),
                                        title=f"{fam.name}: thesis chain, Grammar Poisson prior, seed 0")
             best[(fam.name, p)] = max(found)
-            if args.rows and saved is None:
+            if args.rows and (saved is None or args.rerun_mcts):
                 atomic_write_text(args.rows, json.dumps({"load": load, "seeds": len(seeds), "rows": rows}))
     for r in rows:
         r["gap"] = best[(r["family"], r["prior"])] - r["log_posterior"]
@@ -253,9 +264,11 @@ def main():
         for p in priors:
             b = [r for r in rows if r["family"] == fam.name and r["prior"] == p and r["method"] == "mh"]
             a = [r for r in rows if r["family"] == fam.name and r["prior"] == p and r["method"] == "search"]
+            c = [r for r in rows if r["family"] == fam.name and r["prior"] == p and r["method"] == "mcts"]
+            if not (a and b and c):
+                continue
             tb = statistics.median(r["wall_s"] for r in b)
             ta = statistics.median(r["wall_s"] for r in a)
-            c = [r for r in rows if r["family"] == fam.name and r["prior"] == p and r["method"] == "mcts"]
             cases.append({"case": f"{fam.name}/{p}", "baseline": {"name": "mh 400 steps: median gap (nats)",
                                                                   "value": statistics.median(r["gap"] for r in b)},
                           "ours": {"name": "search: median gap (nats)", "value": statistics.median(r["gap"] for r in a)},

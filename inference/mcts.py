@@ -9,10 +9,11 @@ insert, abstract, generalise, prefix/suffix factoring, repeat; the thesis' merge
 insert among them).  Each iteration
 
 1. *selects* a path from the root by UCT (Kocsis & Szepesvári 2006): at an expanded node, the
-   child maximising ``Q + c · sqrt(ln N / n)``, where ``Q`` is the child's mean return rescaled
-   to [0, 1] by the lowest and highest return seen so far (log posteriors differ by hundreds of
-   nats under the MDL priors, so a fixed scale would not do), ``n`` its visits and ``N`` those
-   of its siblings together; a subtree with nothing left to expand is skipped;
+   child maximising ``Q + c · sqrt(ln N / n)``, where ``Q`` is the child's best (``backup="max"``)
+   or mean return rescaled to [0, 1] between the start grammar's log posterior (returns below it
+   count as it) and the highest return so far (log posteriors differ by hundreds of nats under
+   the MDL priors, so a fixed scale would not do), ``n`` its visits and ``N`` those of its
+   siblings together; a subtree with nothing left to expand is skipped;
 2. *expands* the unexpanded node it reached: every move of its grammar is scored and becomes a
    child with one visit worth its own log posterior (a move to a grammar already in the tree, or
    to one that loses an observed sequence, is dropped) — scoring all moves at once, rather than
@@ -71,6 +72,7 @@ class _Node:
     done: bool = False                   # nothing left to expand in this subtree
     visits: int = 0
     total: float = 0.0                   # sum of the returns backed up through this node
+    best: float = -math.inf              # the highest return backed up through it
 
 
 def _positive_int(name: str, value) -> int:
@@ -85,14 +87,23 @@ class MCTSearch:
     ``iterations``: most tree iterations (``None``: only ``time_limit`` bounds the search);
     ``time_limit``: seconds (``None``: none); at least one of them must be given.
     ``rollout_depth``: random moves per rollout (0: none, the return is the new node's own
-    posterior); ``exploration``: the UCT constant ``c``; ``occam_window``: as in
+    posterior); ``exploration``: the UCT constant ``c``; ``backup``: ``"max"`` (a child's ``Q`` is
+    the best return below it, as suits a search for one best grammar) or ``"mean"`` (textbook
+    UCT).  The defaults (``c = 0.1``, ``"max"``) were chosen on three family cases (factor under
+    MDL and Grammar Poisson, nested under MDL; seed 0, 8 iterations): ``c = 0.7`` with either
+    backup stalled 40 nats below the factor grammar under MDL, expanding the symmetric
+    one-position abstractions side by side instead of going deeper; ``occam_window``: as in
     :class:`pgm.inference.induction.GrammarMH`; ``chunk_limit``: chunk candidates per grammar
     (:func:`pgm.inference.search.chunk_candidates`).
     """
 
     def __init__(self, prior, *, iterations: int | None = 200, time_limit: float | None = None,
-                 rollout_depth: int = 3, exploration: float = 0.7, connectivity: Connectivity = UNRESTRICTED,
-                 occam_window: float = 1.0, chunk_limit: int = 40, progress_bar: bool = True):
+                 rollout_depth: int = 3, exploration: float = 0.1, connectivity: Connectivity = UNRESTRICTED,
+                 occam_window: float = 1.0, chunk_limit: int = 40, progress_bar: bool = True,
+                 backup: str = "max"):
+        if backup not in ("max", "mean"):
+            raise ConfigError(f"backup must be 'max' or 'mean', got {backup!r}")
+        self.backup = backup
         if iterations is None and time_limit is None:
             raise ConfigError("MCTS needs a budget: iterations, a time limit in seconds, or both")
         self.iterations = None if iterations is None else _positive_int("iterations", iterations)
@@ -127,7 +138,8 @@ class MCTSearch:
         log_n = math.log(max(sum(c.visits for c in live), 1))
 
         def value(c: _Node) -> float:
-            return (c.total / c.visits - lo) / span + self.exploration * math.sqrt(log_n / c.visits)
+            q = c.best if self.backup == "max" else c.total / c.visits
+            return (q - lo) / span + self.exploration * math.sqrt(log_n / c.visits)
         return max(live, key=value)
 
     def _select(self, root: _Node, lo: float, hi: float) -> _Node | None:
@@ -170,8 +182,8 @@ class MCTSearch:
         scored(start, s0)
         scored(root.score.grammar, root.score)
         in_tree = {canonical_form(root.score.grammar)[0]}
-        lo = hi = root.score.log_posterior
-        root.visits, root.total = 1, root.score.log_posterior
+        lo = hi = root.score.log_posterior   # returns below the start count as the start's
+        root.visits, root.total = 1, lo
         history = []
         deadline = None if self.time_limit is None else time.perf_counter() + self.time_limit
 
@@ -194,7 +206,8 @@ class MCTSearch:
                     sc = scored(g)
                     if sc.log_posterior > -math.inf:
                         in_tree.add(canonical_form(sc.grammar)[0])
-                        node.children.append(_Node(sc, node, label, visits=1, total=sc.log_posterior))
+                        v = max(sc.log_posterior, lo)
+                        node.children.append(_Node(sc, node, label, visits=1, total=v, best=v))
                     if out_of_time():
                         break
                 if not node.children:
@@ -211,12 +224,13 @@ class MCTSearch:
                         if sc.log_posterior == -math.inf:
                             break
                         ret, g = max(ret, sc.log_posterior), sc.grammar
-                    lead.total += ret - lead.score.log_posterior
-                lo, hi = min(lo, ret, *(c.score.log_posterior for c in node.children)), max(hi, ret)
+                    lead.total = lead.best = max(ret, lo)
+                hi = max(hi, ret)
                 n = node
                 while n is not None:                     # back-up
                     n.visits += 1
-                    n.total += ret
+                    n.total += max(ret, lo)
+                    n.best = max(n.best, ret)
                     n = n.parent
                 history.append(step_record(state["it"], lead.move.split(" ", 1)[0], lead is not node,
                                            lead.score.log_posterior, lead.score.log_likelihood,

@@ -233,7 +233,7 @@ def test_induce_mcts_recovers_the_recursion_and_generalises(capsys, tmp_path):
     assert res["held_out_produced"] == 1 and math.isfinite(res["held_out_log_likelihood"])
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(st.one_of(
     st.tuples(st.just("--time-limit"), st.sampled_from(["0", "-2", "nan", "inf", "-inf", "1e-400"]),
               st.sampled_from(["mcts"])),

@@ -48,6 +48,16 @@ def test_best_grammar_is_never_below_the_start_and_keeps_every_sequence(seqs, se
         assert rec.current_log_posterior >= start - 1e-9
 
 
+def test_mcts_factorises_three_independent_choices():
+    """The factor family (go X m Y n Z stop, seven of the eight combinations shown): under MDL
+    the reference (three two-way nonterminals) is the best known grammar; it takes three
+    abstractions after inserting the demonstrations."""
+    fam = induction_families()["factor"]
+    scorer = GrammarScorer(fam.sequences, MDLPrior())
+    res = MCTSearch(MDLPrior(), iterations=8, progress_bar=False).fit(fam.sequences, seed=0, scorer=scorer)
+    assert canonical_form(res.map.grammar)[0] == canonical_form(fam.reference)[0]
+
+
 def test_a_time_limit_alone_bounds_the_search():
     fam = induction_families()["repeat"]
     res = MCTSearch(MDLPrior(), iterations=None, time_limit=0.05, progress_bar=False).fit(fam.sequences, seed=1)
@@ -61,6 +71,7 @@ bad = st.one_of(
     st.fixed_dictionaries({"rollout_depth": st.one_of(st.integers(max_value=-1), st.floats())}),
     st.fixed_dictionaries({"exploration": st.one_of(st.floats(max_value=-1e-9), st.just(math.inf))}),
     st.fixed_dictionaries({"iterations": st.none()}),               # and no time limit: no budget
+    st.fixed_dictionaries({"backup": st.text(max_size=4).filter(lambda t: t not in ("max", "mean"))}),
 )
 
 
