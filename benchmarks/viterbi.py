@@ -3,8 +3,11 @@ sentences, same process), plus the inside-outside timings the grammar-induction 
 
     python benchmarks/viterbi.py --json
 
-Cases: GR 5.1 (sampled sentences), GR 4.7 (tic-tac-toe turns) and GR 4.8 (toolbox assembly,
-40-terminal sentences).  Every Viterbi probability is checked against NLTK's before timing.
+Cases: GR 5.1 (sampled sentences, 60 and 600), GR 4.7 (tic-tac-toe turns: the 4 distinct ones and
+the 15 of the corpus) and GR 4.8 (toolbox assembly, 40-terminal sentences), pgm's corpus API
+(``viterbi_corpus``) against NLTK, with Earley one sentence at a time in the same run.  Every
+Viterbi probability is checked against NLTK's before timing.  ``long_inputs``: 2,000-word left-
+and right-recursive sentences (no baseline: NLTK's tables are cubic in the length).
 The ``inside_outside`` field reports full fits to convergence (milliseconds, median).
 """
 
@@ -65,6 +68,32 @@ def interleaved(a, b, repeats):
     return statistics.median(ta), statistics.median(tb)
 
 
+def long_inputs(n=2000):
+    """Seconds for a ``n``-word sentence of a right- and a left-recursive grammar: Earley chart
+    and forest, Viterbi tree printed, prefix probability; and the chart's entries per word."""
+    from pgm.grammar import Grammar
+    from pgm.parse import _Chart, _compiled, earley, prefix_log_probability
+
+    out = {}
+    for name, text in (("right-recursive S -> a S | a", "S -> a S [0.5] | a [0.5]"),
+                       ("left-recursive S -> S a | a", "S -> S a [0.5] | a [0.5]")):
+        g = Grammar.from_text(text)
+        words = ["a"] * n
+        prefix_log_probability(g, words[:3])  # imports (scipy) outside the timing
+        t0 = time.perf_counter()
+        tree, lp = earley(g, words).viterbi()
+        text_tree = str(tree)
+        t1 = time.perf_counter()
+        prefix_log_probability(g, words)
+        t2 = time.perf_counter()
+        cg = _compiled(g)
+        chart = _Chart(cg, cg.codes(words))
+        entries = sum(len(x) for x in chart.items) + sum(len(x) for x in chart.done)
+        out[name] = {"words": n, "parse_viterbi_print_s": round(t1 - t0, 3), "prefix_probability_s": round(t2 - t1, 3),
+                     "chart_entries_per_word": round(entries / n, 2), "tree_chars": len(text_tree)}
+    return out
+
+
 def main():
     args = parse_args(__doc__)
     import nltk
@@ -73,24 +102,34 @@ def main():
     from pgm.inference.inside_outside import InsideOutside
     from pgm.compiled import sample
     from pgm.grammar import Grammar
-    from pgm.parse import earley
+    from pgm.parse import earley, viterbi_corpus
 
     g51, g46, g47, g48 = (Grammar.from_text(t) for t in (GR51, GR46, GR47, GR48))
     n = 10 if args.quick else 60
-    batch = sample(g51, n, generator=torch.Generator().manual_seed(0), max_length=30, on_limit="truncate")
-    s51 = [list(batch.sentence(i)) for i in range(n) if not bool(batch.truncated[i])]
-    suites = [("GR 5.1, %d sampled sentences (mean length %.1f)" % (len(s51), sum(map(len, s51)) / len(s51)), g51, s51),
-              ("GR 4.7, 4 tic-tac-toe turns", g47, [list(s) for s in dict.fromkeys(map(tuple, TICTACTOE))]),
-              ("GR 4.8, 3 toolbox sequences of 40 terminals", g48, TOOLBOX)]
-    repeats = 1 if args.quick else 15
+    big = 40 if args.quick else 600
+
+    def sentences51(count, seed):
+        batch = sample(g51, count, generator=torch.Generator().manual_seed(seed), max_length=30, on_limit="truncate")
+        return [list(batch.sentence(i)) for i in range(count) if not bool(batch.truncated[i])]
+
+    s51, s51_big = sentences51(n, 0), sentences51(big, 1)
+    suites = [("GR 5.1, %d sampled sentences (mean length %.1f)" % (len(s51), sum(map(len, s51)) / len(s51)), g51, s51, 15),
+              ("GR 4.7, 4 tic-tac-toe turns", g47, [list(s) for s in dict.fromkeys(map(tuple, TICTACTOE))], 15),
+              ("GR 4.7, the 15 tic-tac-toe turns (4 distinct)", g47, [list(s) for s in TICTACTOE], 15),
+              ("GR 4.8, 3 toolbox sequences of 40 terminals", g48, TOOLBOX, 15),
+              ("GR 5.1, %d sampled sentences (%d distinct)" % (len(s51_big), len(set(map(tuple, s51_big)))), g51, s51_big, 3)]
     cases = []
-    for name, g, sents in suites:
+    for name, g, sents, repeats in suites:
+        repeats = 1 if args.quick else repeats
         parser = nltk.ViterbiParser(g.to_nltk())
 
         def theirs():
             return [next(iter(parser.parse(s)), None) for s in sents]
 
         def ours():
+            return viterbi_corpus(g, sents)
+
+        def one_by_one():
             return [earley(g, s).viterbi() for s in sents]
 
         for a, b in zip(theirs(), ours()):  # same answers before timing
@@ -98,8 +137,10 @@ def main():
             if a is not None:
                 assert math.isclose(a.prob(), math.exp(b[1]), rel_tol=1e-9), (a.prob(), b[1])
         t_nltk, t_ours = interleaved(theirs, ours, repeats)
-        cases.append(case(name, "nltk.ViterbiParser", t_nltk, "pgm.parse.earley().viterbi()", t_ours,
-                          n_sentences=len(sents)))
+        _, t_one = interleaved(theirs, one_by_one, repeats)
+        cases.append(case(name, "nltk.ViterbiParser", t_nltk, "pgm.parse.viterbi_corpus()", t_ours,
+                          n_sentences=len(sents), earley_one_sentence_at_a_time_s=t_one,
+                          ratio_one_sentence_at_a_time=t_nltk / t_one))
     io = {}
     for name, g, corpus in (("tictactoe GR 4.6, 15 sentences", g46, TICTACTOE),
                             ("tictactoe GR 4.7, 15 sentences", g47, TICTACTOE),
@@ -110,9 +151,17 @@ def main():
         t = median_time(lambda: fit.fit(start, corpus), repeats=5 if args.quick else 20)
         io[name] = {"ms": round(1000 * t, 3), "iterations": res.iterations, "log_likelihood": res.log_likelihood}
     emit("viterbi", "seconds", cases, args, inside_outside_full_fit=io,
-         reasoning=("short sentences are bounded by building the Earley chart in Python (a few dict operations "
-                    "per item, tens of items per word), not by the MAX pass; NLTK's ViterbiParser fills a CKY-like "
-                    "table for every span, so the gap grows with sentence length"))
+         long_inputs=long_inputs(300 if args.quick else 2000),
+         reasoning=("viterbi_corpus parses each distinct sentence once (the 15 tic-tac-toe turns are 4 sentences) and "
+                    "charts a length bucket in one batched boolean CKY pass once it holds >= 4 sentences per word "
+                    "(a fixed ~25 NumPy calls per span length against a few dictionary operations per Earley item "
+                    "and sentence: batching pays only for many sentences of similar length, as in the 600-sentence "
+                    "case); the rest is one Earley chart per sentence in Python, the bound for a few short "
+                    "sentences.  NLTK's ViterbiParser fills a table over every span and nonterminal (cubic in the "
+                    "length), so the gap grows with the length (40-word toolbox sequences).  Long inputs: with "
+                    "Leo's right-recursion chains the chart holds a few entries per word for left and right "
+                    "recursion alike, so a 2,000-word sentence costs about as much per word as a short one; the "
+                    "prefix probability adds one small linear solve per position"))
 
 
 if __name__ == "__main__":
