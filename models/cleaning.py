@@ -33,7 +33,7 @@ the reward-to-go from its node and baselines it by the average reward-to-go of t
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, wraps
 from typing import Sequence
 
 import torch
@@ -135,6 +135,22 @@ def min_steps(board: str, cmap) -> int:
     return board.count("o") + board.count("x") - max_matching(board, cmap)
 
 
+def _per_max_markers(fn):
+    """Cache ``fn(max_markers)`` once per value however it is passed (``f()``, ``f(9)`` and
+    ``f(max_markers=9)`` are one entry, where ``functools.lru_cache`` would build three)."""
+    cache: dict = {}
+
+    @wraps(fn)
+    def cached(max_markers: int = 9):
+        k = int(max_markers)
+        if k not in cache:
+            cache[k] = fn(k)
+        return cache[k]
+
+    cached.cache_clear = cache.clear
+    return cached
+
+
 @lru_cache(maxsize=1)
 def legal_boards() -> tuple[str, ...]:
     """Every board reachable in legal play (x first, alternating, no move after a win), the
@@ -156,7 +172,7 @@ def legal_boards() -> tuple[str, ...]:
     return tuple(out)
 
 
-@lru_cache(maxsize=4)
+@_per_max_markers
 def cleaning_boards(max_markers: int = 9) -> tuple[str, ...]:
     """Every non-empty board met while cleaning a legal board: the legal boards closed under
     removing markers, ordered by number of markers (then lexicographically).  With
@@ -187,7 +203,7 @@ LEFT = tuple(f"l{i}" for i in range(9))
 RIGHT = tuple(f"r{i}" for i in range(9))
 
 
-@lru_cache(maxsize=2)
+@_per_max_markers
 def cleaning_grammar(max_markers: int = 9) -> Grammar:
     """The cleaning grammar with uniform probabilities (≈15 000 nonterminals, ≈198 000 productions).
     The start symbol is the first board; trees are rooted at the board to be cleaned.  With
@@ -217,29 +233,28 @@ class _Tables:
     both: torch.Tensor   # (N,) bool: holds x and o
 
 
-@lru_cache(maxsize=2)
+@_per_max_markers
 def tables(max_markers: int = 9) -> _Tables:
     """Lookup tables for vectorised cleaning (built once): per board its productions, the
     fields each step clears and the board it leads to (of ``cleaning_grammar(max_markers)``)."""
     g = cleaning_grammar(max_markers)
     boards = g.nonterminals
     bid = {b: i for i, b in enumerate(boards)}
-    rules = [g.rules[b] for b in boards]
-    M = max(len(r) for r in rules)
-    pad = lambda rows: torch.tensor([row + [-1] * (M - len(row)) for row in rows], dtype=torch.long)
-    P, Lf, Rf, Nx = [], [], [], []
-    for rule in rules:
-        P.append([g.production_index[p.key] for p in rule])
-        Lf.append([-1 if p.rhs[0] == IDLE else int(p.rhs[0][1:]) for p in rule])
-        Rf.append([-1 if p.rhs[-1] == IDLE else int(p.rhs[-1][1:]) for p in rule])
-        Nx.append([bid[p.rhs[1]] if len(p.rhs) == 3 else -1 for p in rule])
-    prods, left, right, nxt = pad(P), pad(Lf), pad(Rf), pad(Nx)
+    field_of = {IDLE: -1, **{s: i for i, s in enumerate(LEFT)}, **{s: i for i, s in enumerate(RIGHT)}}
+    # Per production (flat, grammar order), then laid out per board by the grammar's own
+    # (board, k) -> production table.
+    flat = [(field_of[p.rhs[0]], field_of[p.rhs[-1]], bid[p.rhs[1]] if len(p.rhs) == 3 else -1)
+            for p in g.productions]
+    prods = g.index.prods
+    missing = prods < 0
+    left, right, nxt = (torch.tensor(col, dtype=torch.long)[prods.clamp(min=0)].masked_fill(missing, -1)
+                        for col in zip(*flat))
     size = torch.tensor([9 - b.count(".") for b in boards])
     both = torch.tensor(["x" in b and "o" in b for b in boards])
     return _Tables(tuple(boards), prods, left, right, nxt, size, both)
 
 
-@lru_cache(maxsize=2)
+@_per_max_markers
 def _board_ids(max_markers: int = 9) -> dict:
     """``{board: row of tables()}``, built once (greedy_plan runs once per board)."""
     return {b: i for i, b in enumerate(tables(max_markers).boards)}
