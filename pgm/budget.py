@@ -149,5 +149,8 @@ def segmentation_bytes(demos, candidates, max_span=None, max_skip=None) -> float
 
 def induction_bytes(sequences) -> float:
     """Memory of grammar induction on ``sequences``: about 5 bytes per (length^3) of each
-    sequence (its parse charts), measured as peak RSS at lengths 100, 300 and 600."""
-    return float(sum(5.0 * len(s) ** 3 for s in sequences))
+    distinct sequence (its parse charts; a repeated sequence is parsed once), measured as peak
+    RSS at lengths 100, 300 and 600.  A worst-case bound: an ambiguous proposal (``S -> S S``)
+    has a packed forest of ~L^3/6 edges, while the chains measured on random 150-600 symbol
+    sequences stay within ~20 MB above the interpreter."""
+    return float(sum(5.0 * len(s) ** 3 for s in {tuple(s) for s in sequences}))

@@ -52,3 +52,11 @@ def test_prune_unused_drops_unreachable_and_zero_rules():
     assert {p.lhs for p in prune_unused(g).productions} == {"S", "A"}
     g0 = g.with_probs([1.0, 0.0, 1.0, 1.0], normalize=True)
     assert {p.key for p in prune_unused(g0).productions} == {("S", ("A",)), ("A", ("a",))}
+
+
+def test_the_induction_memory_estimate_counts_each_distinct_sequence_once():
+    from pgm.budget import induction_bytes
+
+    a, b = tuple("abc" * 100), tuple("ab" * 10)
+    assert induction_bytes([a] * 10 + [b]) == induction_bytes([a, b]) == induction_bytes([b, a, a])
+    assert induction_bytes([a, b]) > induction_bytes([a]) > 0
