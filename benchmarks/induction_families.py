@@ -60,6 +60,21 @@ def _held_out_cell(values, n):
     return f"{_fmt(statistics.median(v))} ({len(v)}/{n} produce it)" if v else f"– (0/{n})"
 
 
+def _head_to_head(rows) -> str:
+    """How often MCTS reported a grammar more than 1 nat better / worse than the data-driven search's
+    on the same family, prior and seed."""
+    search = {(r["family"], r["prior"], r["seed"]): r["log_posterior"] for r in _sel(rows, "search")}
+    diffs = [r["log_posterior"] - search[k] for r in _sel(rows, "mcts")
+             if (k := (r["family"], r["prior"], r["seed"])) in search]
+    if not diffs:
+        return ""
+    better = [f"{r['family']}/{r['prior']}/seed {r['seed']}" for r in _sel(rows, "mcts")
+              if r["log_posterior"] - search.get((r["family"], r["prior"], r["seed"]), math.inf) > 1.0]
+    return (f"Case by case, MCTS reported a grammar more than 1 nat better than the data-driven search's in "
+            f"{len(better)} of {len(diffs)} cases ({', '.join(better) or 'none'}) and more than 1 nat worse "
+            f"in {sum(d < -1.0 for d in diffs)}.")
+
+
 def _page(rows, best, refs, args, load) -> str:
     from pgm.models.grammar_prior import PRIOR_NAMES
 
@@ -75,7 +90,13 @@ def _page(rows, best, refs, args, load) -> str:
              "took on the same family, prior and seed (Monte Carlo tree search over the same rewrites; "
              "[below](#monte-carlo-tree-search)). The gap is the best known log posterior for the family and "
              "prior (the reference grammar or anything any method found) minus the reported grammar's; "
-             "*within 1 nat* counts corpus × seed cases with gap ≤ 1.", "",
+             "*within 1 nat* counts corpus × seed cases with gap ≤ 1.", ""]
+    from pgm.corpora import FAMILY_NAMES
+
+    missing = [f"{f}/{p}" for f in FAMILY_NAMES for p in PRIOR_NAMES if (f, p) not in best]
+    if missing:
+        lines += [f"Not run in this generation: {', '.join(missing)}.", ""]
+    lines += [
              "| prior | method | within 1 nat | median / max gap (nats) | wall time / thesis chain's (median) |",
              "|---|---|---|---|---|"]
     for p in priors + ["all"]:
@@ -120,6 +141,7 @@ def _page(rows, best, refs, args, load) -> str:
               "UCT over the same compound rewrites, each expansion scoring every move of a node, a short random "
               "rollout from the best new child, the best grammar seen reported (through the Occam window). "
               "Given the data-driven search's time on each case, the rows above compare the two. "
+              + _head_to_head(rows) + " "
               "The acceptance rate of the thesis chain (why it accepts far fewer than the thesis' 324 of 400 "
               "proposals, and where proposals are rejected per operator) is measured in "
               "[induction.md](induction.md#the-acceptance-rate).", "",
@@ -168,9 +190,13 @@ def _plot_held_out(rows, refs, families, priors, path) -> None:
         ax.set_title(fam, fontsize=9)
         ax.set_ylim(floor * 1.05, 0)
     axes[0][0].set_ylabel("held-out log-likelihood (nats)")
-    axes[0][-1].legend(fontsize=7, loc="lower right")
+    handles = {}
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=len(handles), fontsize=7)
     fig.suptitle("held-out sequences: median over seeds (× = probability 0 in every seed)", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     atomic_write_figure(fig, path, dpi=110)
     plt.close(fig)
 
@@ -185,6 +211,7 @@ def main():
     ap.add_argument("--rows", default=None, help="also write every run's row here (JSON), after each case")
     ap.add_argument("--from-rows", default=None, metavar="F",
                     help="write the page and the held-out figure from rows saved by --rows, running nothing")
+    ap.add_argument("--families", default=None, help="comma-separated family names (default: all)")
     ap.add_argument("--rerun-mcts", action="store_true",
                     help="with --from-rows: run MCTS again (at each saved search run's wall time)")
     args = ap.parse_args()
@@ -203,6 +230,8 @@ def main():
     page = Path(args.page) if args.page else root / "docs" / "induction-search.md"
     img = Path(args.img) if args.img else root / "docs" / "img"
     families = list(induction_families().values())
+    if args.families:
+        families = [f for f in families if f.name in args.families.split(",")]
     priors = PRIOR_NAMES
     seeds = range(args.seeds)
     steps = None
