@@ -871,6 +871,33 @@ def parse_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
     return [dict(per[i], sentence=list(per[i]["sentence"])) for i in corpus.inverse]
 
 
+#: bytes per Earley chart entry (a dict slot, its key tuple and a split in its list), measured
+CHART_ENTRY_BYTES = 200
+
+
+def chart_bytes_estimate(grammar: Grammar, sentence: Sequence[str], probe: int = 64) -> float:
+    """Roughly how many bytes parsing ``sentence`` needs, from the chart of its first words.
+
+    Earley charts are built left to right, so the chart of a prefix is the start of the
+    sentence's chart.  Up to ``probe`` words the chart is simply built and counted; beyond, the
+    entries (items and their split points) of the first ``probe / 2`` and ``probe`` words give
+    the growth exponent (1 for left and, with Leo's chains, right recursion; 2 or 3 for
+    ambiguous grammars such as ``S -> S S``), clipped to [1, 3], and the count is extrapolated."""
+    cg = _compiled(grammar)
+    toks = cg.codes(sentence)
+
+    def entries(t):
+        chart = _Chart(cg, t)
+        return 1 + sum(len(bp) for S in chart.items for bp in S.values()) + sum(len(d) for d in chart.done)
+
+    n = len(toks)
+    if n <= probe:
+        return float(entries(toks) * CHART_ENTRY_BYTES)
+    e1, e2 = entries(toks[:probe // 2]), entries(toks[:probe])
+    power = min(3.0, max(1.0, math.log2(e2 / e1)))
+    return e2 * (n / probe) ** power * CHART_ENTRY_BYTES
+
+
 def _edge_weights(hg: Hypergraph, log_probs, n_prods: int):
     """(E,) edge weights from (P,) production log-probabilities (torch or NumPy), shape checked."""
     shape = tuple(log_probs.shape) if hasattr(log_probs, "shape") else (len(log_probs),)

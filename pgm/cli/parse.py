@@ -48,7 +48,7 @@ def run(args) -> dict:
         return _run_many(args)
     grammar = load_grammar(args.grammar)
     words = list(args.words)
-    _check_budget(grammar, len(words), args.kbest)
+    _check_budget(grammar, words, args.kbest)
     forest = earley(grammar, words)
     lp = forest.log_inside()
     n = forest.n_trees()
@@ -86,19 +86,20 @@ def _run_many(args) -> dict:
     grammar = load_grammar(args.grammar)
     sentences = load_sequences(args.sentences)
     for s in sentences:
-        _check_budget(grammar, len(s), 0)
+        _check_budget(grammar, s, 0)
     per = parse_corpus(grammar, sentences)
     return {"n_sentences": len(per), "sentences": per}
 
 
-def _check_budget(grammar, n_words: int, kbest: int) -> None:
-    """An Earley chart holds up to (n + 1)^2 items per dotted rule (~200 bytes each)."""
+def _check_budget(grammar, words, kbest: int) -> None:
+    """The chart's memory, extrapolated from the chart of the first words (linear for left and
+    right recursion, quadratic or cubic for ambiguous grammars), against the budget."""
     from ..budget import check
+    from ..parse import chart_bytes_estimate
 
-    dotted = sum(len(p.rhs) + 1 for p in grammar.productions)
-    check((n_words + 1) ** 2 * dotted * 200, f"parsing {n_words} words with {len(grammar.productions)} productions",
+    check(chart_bytes_estimate(grammar, words), f"parsing {len(words)} words with {len(grammar.productions)} productions",
           "parse a shorter sentence")
-    check(kbest * (n_words + 1) * 200, f"listing {kbest} trees", "lower --kbest")
+    check(kbest * (len(words) + 1) * 200, f"listing {kbest} trees", "lower --kbest")
 
 
 def human(result: dict) -> str:

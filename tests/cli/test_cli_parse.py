@@ -206,3 +206,23 @@ def test_tree_plot_draws_figure_4_7_elements(tmp_path):
     texts = {t.get_text() for t in ax.texts}
     assert {"0.60", "0.47", "1.00"} <= texts and {"MOVE", "TO", "LEFT"} <= texts
     assert ax.lines  # the solid separating line
+
+
+@pytest.mark.parametrize("text", ["S -> a S [0.5] | a [0.5]", "S -> S a [0.5] | a [0.5]", "S -> S S [0.5] | a [0.5]"])
+def test_parse_2000_words_left_right_recursive_and_refuses_an_ambiguous_one(capsys, tmp_path, text):
+    """The memory check extrapolates the chart of the first words: linear for left and right
+    recursion (they parse, print the tree and the prefix probability), cubic for S -> S S (a
+    one-line refusal instead of gigabytes)."""
+    g = tmp_path / "g.txt"
+    g.write_text(text + "\n")
+    rc, out, err = run(capsys, "parse", g, *(["a"] * 2000), "--json")
+    if "S S" in text:
+        assert rc == 2 and "GiB" in err and err.count("\n") == 1
+        return
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["log_probability"] == pytest.approx(2000 * math.log(0.5), rel=1e-12)
+    assert res["n_trees"] == 1
+    tree = Tree.from_string(res["viterbi"]["tree"])
+    assert tree.leaves() == ("a",) * 2000 and tree.height == 2000
+    assert res["prefix_probability"] == 0.0  # 0.5^1999 underflows, as a probability
