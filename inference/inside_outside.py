@@ -8,8 +8,10 @@ on the core's no-grad path by its outside pass —, the M-step normalises them p
     θ_{A→β} ← (E[c(A→β)] + α) / Σ_{β'} (E[c(A→β')] + α),
 
 with an optional pseudocount α (a symmetric Dirichlet(α + 1) MAP estimate).  Every distinct
-sentence is parsed once; the forests are compiled into one hypergraph, so an EM iteration is
-two vectorised passes (inside, outside) whatever the corpus size.  The log-likelihood of the
+sentence is parsed once (:func:`pgm.parse.compile_forests`: length buckets of many short
+sentences in one batched chart pass, :mod:`pgm.cky`, the others by Earley); the forests are
+compiled into one hypergraph, so an EM iteration is two vectorised passes (inside, outside)
+whatever the corpus size.  The log-likelihood of the
 corpus (eq. 4.5, duplicates counted) never decreases from one iteration to the next.
 
 Example::
