@@ -148,13 +148,15 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     means = [None] * K
     covs = [None] * K
     for basis, ks, mw, cb, obs in pack:
-        if features is not None and basis in features:  # phi and phi (x) phi of these phases, cached
-            phi, outer = features[basis]
+        if features is not None and basis in features:  # phi of these phases, cached
+            phi = features[basis]
         else:
             phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
-            outer = (phi[:, None] * phi[None, :]).reshape(phi.shape[0] ** 2, P)
             if features is not None:
-                features[basis] = (phi, outer)
+                features[basis] = phi
+        # phi (x) phi per call: only phi is cached (at B = 15 the outer product of the letters'
+        # 40,000 phases is 72 MB; a matrix product with it costs no more than rebuilding it)
+        outer = (phi[:, None] * phi[None, :]).reshape(phi.shape[0] ** 2, P)
         mean = (mw @ phi).reshape(len(ks), D, P)
         cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
         for a, k in enumerate(ks):
@@ -361,7 +363,7 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                                    offset_scale=offset_scale, chunk_elements=chunk_elements)[0]
 
 
-#: at most this many bytes of basis features phi (x) phi are kept between E-steps per graph set
+#: at most this many bytes of basis features phi are kept between E-steps per graph set
 _FEATURE_CACHE_BYTES = 64 << 20
 
 
@@ -421,11 +423,11 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
         tabs = [_phase_table(pack, D, p.z, p.z_next, offset) for p in plans]
     else:  # one table for the union of the graphs' distinct phases
         z_all, inverses, features = _phase_union(graphs, plans)
-        B2 = sum(b.n_basis ** 2 + b.n_basis for b, *_ in pack)
+        B1 = sum(b.n_basis for b, *_ in pack)
         tab = _phase_table(pack, D, z_all, None, offset,
-                           features if z_all.numel() * B2 * 8 <= _FEATURE_CACHE_BYTES else None)
-        # rows per denominator of each graph, straight from the shared table
-        return [_score_segments(x, p, tab.index_select(0, inv), mode, K, D, offset_scale)
+                           features if z_all.numel() * B1 * 8 <= _FEATURE_CACHE_BYTES else None)
+        # each pair gathers its row of the shared table directly (rows per denominator -> union rows)
+        return [_score_segments(x, p, tab, mode, K, D, offset_scale, rows=inv)
                 for x, p, inv in zip(xs, plans, inverses)]
     out = []
     for x, plan, tab in zip(xs, plans, tabs):
@@ -435,9 +437,10 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
     return out
 
 
-def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale) -> torch.Tensor:
+def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale, rows=None) -> torch.Tensor:
     """The ``(|A|, K)`` table of one graph from its phase rows ``tab`` (see
-    :func:`segment_log_likelihood`)."""
+    :func:`segment_log_likelihood`); with ``rows``, ``tab`` is a shared table and ``rows`` maps
+    the graph's phase rows to its rows."""
     offset = mode == "offset"
     ent = _tril_entries(D)
     E = len(ent)
@@ -447,6 +450,8 @@ def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale) -> torch.T
     pieces = []
     for ch in plan.chunks:
         t, ph, sid = _chunk_indices(plan, ch)
+        if rows is not None:
+            ph = rows.index_select(0, ph)
         n_seg = ch.hi - ch.lo
         g = tab.index_select(0, ph)                                  # (n, F K)
         col = [g[:, f * K:(f + 1) * K] for f in range(F)]            # (n, K) each
