@@ -718,6 +718,40 @@ def _op_of(data):
     return OPERATORS[int(data["op"])]
 
 
+def conditioned_log_prob(grammar: Grammar, space: ProposalSpace, data: Mapping[str, torch.Tensor]) -> float:
+    """``log_prob_of_choice(grammar, space, data)[0]`` without running the program: the same
+    site distributions, built from the same domains, score the same values and are added in the
+    program's site order, so the result is the same float; no grammar is built (the move itself
+    is not needed to score a reverse move without ``exact``).  ``data`` must lie in the domains
+    at ``grammar``, as :func:`inverse_choice` makes it."""
+    w = space.op_probs(grammar)
+    if float(w.sum()) <= 0:
+        return -math.inf
+    op = _op_of(data)
+    if float(w[OPERATORS.index(op)]) <= 0:
+        return -math.inf
+    d = space.domains(grammar)
+    terms = [dist.Categorical(probs=w / w.sum(), validate_args=False).log_prob(data["op"])]
+    if op == "merge":
+        terms.append(_uniform(d.size("merge")).log_prob(data["merge.pair"]))
+    elif op == "split":
+        i = data["split.nonterminal"]
+        a = d.split[int(i)]
+        n_prod, n_occ = len(grammar.rules[a]), len(occurrences(grammar, a))
+        terms += [_uniform(d.size("split")).log_prob(i),
+                  UniformSubset(n_prod - 1, 1, n_prod - 1).log_prob(data["split.productions"]),
+                  UniformSubset(n_occ, 1, n_occ - 1).log_prob(data["split.occurrences"])]
+    elif op == "chunk":
+        site = SpanChoice(d.chunk) if isinstance(d.chunk, SampledChunks) else _uniform(d.size("chunk"))
+        terms.append(site.log_prob(data["chunk.sequence"]))
+    else:
+        terms.append(_uniform(d.size("insert")).log_prob(data["insert.nonterminal"]))
+    total = 0.0
+    for t in terms:
+        total = total + t
+    return float(total)
+
+
 def inverse_choice(old: Grammar, move: Move, space: ProposalSpace) -> dict | None:
     """The site values under which the inverse operator's program, run on ``move.grammar``,
     undoes ``move`` — or ``None`` if the inverse operator's domain at G' does not contain it."""
@@ -793,10 +827,12 @@ def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: b
     """
     data = (inverse or inverse_choice)(old, move, space)
     if data is not None:
+        if not exact:
+            # a conditioned inverse counts whether or not it gives ``old`` back: score it
+            # without building the grammar it makes (the same float as the traced program)
+            return conditioned_log_prob(move.grammar, space, data)
         lp, back = log_prob_of_choice(move.grammar, space, data)
-        # without ``exact`` a conditioned inverse counts whether or not it gives ``old`` back,
-        # so the (costly) comparison of canonical forms is made only with ``exact``
-        if back is not None and (not exact or canonical_form(back.grammar)[0] == canonical_form(old)[0]):
+        if back is not None and canonical_form(back.grammar)[0] == canonical_form(old)[0]:
             return lp
         if exact:
             return -math.inf

@@ -11,8 +11,8 @@ from hypothesis import given, settings, strategies as st
 from pyro.distributions.testing.gof import multinomial_goodness_of_fit
 
 from pgm.inference.induction import GrammarMH
-from pgm.inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonical_form, domains,
-                                 first_last_sets, is_connected, log_prob_of_choice, merge, occurrences,
+from pgm.inference.operators import (OPERATORS, Connectivity, ProposalSpace, canonical_form, conditioned_log_prob,
+                                 domains, first_last_sets, is_connected, log_prob_of_choice, merge, occurrences,
                                  propose, reverse_log_prob, inverse_choice)
 from pgm.models.grammar_prior import GrammarPoissonPrior
 from pgm.grammar import Grammar, Production, least_general_grammar
@@ -220,6 +220,8 @@ def _all_moves(g, space):
         for c in choices:
             data = dict(c, op=k)
             lp, move = log_prob_of_choice(g, space, data)
+            # the reverse moves of the chain are scored without running the program: same float
+            assert conditioned_log_prob(g, space, data) == lp, (op, c)
             if lp > -math.inf:
                 out.append((move, lp))
     return out
@@ -358,3 +360,14 @@ def test_is_connected_matches_brute_force_over_the_language():
     ok = all(conn.connectible(x, y) for s in language("S") for x, y in zip(s, s[1:]))
     assert is_connected(g, conn) == ok
     assert not ok  # c -> c occurs (A -> c, B -> c)
+
+
+def test_reverse_moves_scored_without_the_program_equal_the_traced_program(monkeypatch):
+    """Every choice at the tic-tac-toe grammars (GR 4.6, GR 4.7), also with a sampled chunk
+    domain, gets exactly the traced program's log-probability from conditioned_log_prob."""
+    import pgm.inference.operators as ops
+
+    for g in (least_general_grammar(TTT), G47):
+        assert _all_moves(g, ProposalSpace())
+    monkeypatch.setattr(ops, "ENUMERATED_SPANS", 0)
+    assert _all_moves(least_general_grammar(TTT), ProposalSpace())
