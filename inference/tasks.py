@@ -322,8 +322,9 @@ def _report_cleaning(head, stages, results):
     k = 0 if probs.shape[0] == 1 else _best_trial(results[-1].history)
     plans = []
     n_free = n_min = raw_free = raw_min = 0
-    boards = legal_boards()
-    raw_plans, safe_plans = greedy_plans(probs[k], boards), greedy_plans(probs[k], boards, cmap)
+    mm = getattr(stages[-1], "max_markers", 9)  # a sub-grammar's policy plans the boards it covers
+    boards = [b for b in legal_boards() if 9 - b.count(".") <= mm]
+    raw_plans, safe_plans = greedy_plans(probs[k], boards, max_markers=mm), greedy_plans(probs[k], boards, cmap, mm)
     for b, raw_plan, steps in zip(boards, raw_plans, safe_plans):
         ms = min_steps(b, cmap)
         raw_steps, raw_coll = check_plan(b, raw_plan, cmap)

@@ -374,12 +374,15 @@ def make_tictactoe_task(seed: int = 0) -> RLTask:
     return RLTask("tictactoe", (TicTacToeTask(),), get("tictactoe", "rl").settings)
 
 
-def make_cleaning_task(seed: int = 0, markers=range(2, 10), collision_penalty: float = 5.0) -> RLTask:
+def make_cleaning_task(seed: int = 0, markers=range(2, 10), collision_penalty: float = 5.0,
+                       max_markers: int = 9) -> RLTask:
     """Bimanual cleaning on the cell's collision map (:func:`pgm.sim.collision.collision_map`):
-    a curriculum of :class:`pgm.models.cleaning.CleaningTask` stages, 2 to 9 markers."""
+    a curriculum of :class:`pgm.models.cleaning.CleaningTask` stages, 2 to 9 markers
+    (``max_markers`` < 9: on the sub-grammar of the boards with at most that many markers)."""
     from pgm.models.cleaning import CleaningTask
     from pgm.sim.collision import collision_map
 
     cmap = collision_map()
-    stages = tuple(CleaningTask(cmap, markers=mk, collision_penalty=collision_penalty) for mk in markers)
+    stages = tuple(CleaningTask(cmap, markers=mk, collision_penalty=collision_penalty, max_markers=max_markers)
+                   for mk in markers)
     return RLTask("cleaning", stages, get("cleaning", "rl").settings)
