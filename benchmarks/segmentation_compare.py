@@ -9,15 +9,27 @@ segments; ``evidence``: its exact log p(τ | Θ) over all segmentations of its c
 boundary F1 and ARI against the ground truth (:func:`pgm.metrics.ground_truth_scores`) and the
 wall time of the fit.  Every method runs through :func:`pgm.inference.tasks.segment` with its
 defaults (BP-AR-HMM: velocities with AR order 2 on the translation-invariant tasks, positions
-with order 1 otherwise; SVI: ``init="prior"``).
+with order 1 otherwise; SVI: the task's start, as ProbS).  Encoding length is given per
+demonstration and per observation (the bits divided by the demonstration's samples).
 
-    python benchmarks/segmentation_compare.py [--seeds 0 1 2] [--tasks letters ...] [--methods ...]
+    python benchmarks/segmentation_compare.py [--seeds 0 1 2 3 4] [--tasks letters ...] [--methods ...]
         [--sweeps N] [--svi-steps N] [--page docs/segmentation-comparison.md] [--img-dir docs/img]
+        [--cache DIR] [--cached-only] [--refit]
     python benchmarks/segmentation_compare.py --json [--quick]     # benchmarks/run_all.py
 
+Every cell (task, method, seed) is cached as one JSON file under ``--cache`` (default
+``.cache/segmentation_compare``, git-ignored): its row and its segmentations.  A cell is reused
+while the sources it depends on are unchanged (a SHA-256 of those files, :data:`FIT_SOURCES`;
+the leave-one-out scores have their own, :data:`LOO_SOURCES`, and are recomputed from the cached
+segmentations when only those changed), so an interrupted run resumes where it stopped, runs
+can be split over processes (``--tasks``, ``--seeds``) and ``--cached-only --page ...``
+builds the page from whatever cells exist, naming the missing ones.  ``--refit`` ignores the
+cache.
+
 ``--page`` writes the table into the page's generated section and one figure per task
-(``compare-TASK.png``: the first demonstrations of seed 0 as coloured bars per method, like
-Fig. 3.9).  ``--json`` prints the run_all object: per task the fit time of each method against
+(``compare-TASK.png``: the first demonstrations of the first seed as coloured bars per method,
+like Fig. 3.9).  ``--json`` prints the run_all object: per task the fit time of each method
+against EM-GMM's, with every row's figures attached.  Progress goes to stderr.
 EM-GMM's, with every row's figures attached.  Progress goes to stderr.
 """
 
@@ -25,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -37,23 +50,47 @@ TASKS = ("letters", "lasa", "chair", "table-tennis")
 LABELS = {"probs": "ProbS", "em-gmm": "EM-GMM", "bp-ar-hmm": "BP-AR-HMM", "svi": "SVI"}
 
 
+#: the sources a cell's fit depends on, per method (the sim tasks and the segment graphs for all)
+_COMMON = ("sim", "pgm/segments.py", "pgm/promp.py", "pgm/metrics.py", "pgm/linalg.py", "inference/tasks.py")
+_PROBS = ("inference/probs.py", "inference/gmm.py", "inference/gmeans.py", "pgm/likelihood.py",
+          "models/segmentation.py", "pgm/semiring.py")
+FIT_SOURCES = {"probs": _COMMON + _PROBS, "em-gmm": _COMMON + _PROBS,
+               "svi": _COMMON + _PROBS + ("inference/probs_svi.py",),
+               "bp-ar-hmm": _COMMON + ("inference/bp_ar_hmm.py",)}
+#: what the leave-one-out scores of a cached segmentation depend on
+LOO_SOURCES = _COMMON + _PROBS
+
+
+def _fingerprint(paths) -> str:
+    """SHA-256 over the contents of the given files (folders: their .py files, sorted)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for rel in paths:
+        p = ROOT / rel
+        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
+        for f in files:
+            h.update(str(f.relative_to(ROOT)).encode())
+            h.update(f.read_bytes() if f.exists() else b"")
+    return h.hexdigest()[:16]
+
+
 def _args():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true", help="print the run_all JSON object")
     p.add_argument("--quick", action="store_true", help="a smoke test: 4 letter words, short runs")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    p.add_argument("--sweeps", type=int, default=100, help="BP-AR-HMM Gibbs sweeps")
-    p.add_argument("--svi-steps", type=int, default=40, help="Adam steps per SVI phase")
+    p.add_argument("--sweeps", type=int, default=60, help="BP-AR-HMM Gibbs sweeps")
+    p.add_argument("--svi-steps", type=int, default=15, help="Adam steps per SVI phase")
+    p.add_argument("--svi-phases", type=int, default=6, help="most SVI phases (its max_iter)")
     p.add_argument("--page", default=None, help="Markdown page whose generated section gets the table")
     p.add_argument("--img-dir", default="docs/img", help="where compare-TASK.png go (with --page)")
-    p.add_argument("--svi-phases", type=int, default=6, help="most SVI phases (its max_iter)")
-    p.add_argument("--rows-out", default=None, help="also write the rows and the figures' segmentations as JSON")
-    p.add_argument("--exclude", nargs="*", default=[], metavar="TASK:METHOD",
-                   help="with --from-rows: leave these rows out (e.g. runs of an older version)")
-    p.add_argument("--from-rows", nargs="+", default=None,
-                   help="build the page from --rows-out files (runs split over processes) instead of fitting")
+    p.add_argument("--cache", default=str(ROOT / ".cache" / "segmentation_compare"),
+                   help="folder of the per-cell JSON files")
+    p.add_argument("--cached-only", action="store_true", help="fit nothing: use the cached cells only")
+    p.add_argument("--refit", action="store_true", help="fit every requested cell again")
     return p.parse_args()
 
 
@@ -71,55 +108,102 @@ def _task(name, seed, quick):
     return task
 
 
+def _graphs(task):
+    """The candidate graphs :func:`pgm.inference.tasks.segment` builds (its defaults)."""
+    from pgm.segments import SegmentGraph
+
+    return [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(task.demos, task.candidates)]
+
+
+def _loo(task, graphs, segmentations) -> dict:
+    from pgm.inference.probs import leave_one_out_log_likelihood
+
+    return {f"loo_{score}": leave_one_out_log_likelihood(task.demos, graphs, segmentations,
+                                                         translation_invariant=task.translation_invariant,
+                                                         score=score)
+            for score in ("segments", "evidence")}
+
+
 def run_one(task, method, seed, *, sweeps, svi_steps, quick, svi_phases=6) -> tuple[dict, object]:
     """One fit and its figures (the row of the table) and the result."""
-    from pgm.inference.probs import leave_one_out_log_likelihood
     from pgm.inference.tasks import segment
     from pgm.metrics import ground_truth_scores
 
-    init = "prior" if method == "svi" and task.init == "auto" else task.init  # SVI: one start, not three
     max_iter = 4 if quick else (svi_phases if method == "svi" else 30)
     t0 = time.perf_counter()
     result, graphs = segment(task.demos, task.candidates, method=method, translation_invariant=task.translation_invariant,
-                             seed=seed, init=init, max_iter=max_iter, svi_steps=svi_steps, sweeps=sweeps)
+                             seed=seed, init=task.init, max_iter=max_iter, svi_steps=svi_steps, sweeps=sweeps)
     seconds = time.perf_counter() - t0
     scores = ground_truth_scores(result, task)
-    loo = {}
-    for score in ("segments", "evidence"):
-        loo[score] = leave_one_out_log_likelihood(task.demos, graphs, result.segmentations,
-                                                  translation_invariant=task.translation_invariant, score=score)
     bits = result.encoding_bits()
     row = {"task": task.name, "method": method, "seed": seed, "n_demos": len(task.demos),
            "K": result.n_primitives, "bits_per_demo": sum(bits) / len(bits),
-           "loo_segments": loo["segments"], "loo_evidence": loo["evidence"],
+           "bits_per_obs": sum(bits) / sum(x.shape[0] for x in task.demos),
+           **_loo(task, graphs, result.segmentations),
            "boundary_f1": scores.get("boundary_f1", float("nan")), "ari": scores.get("ari", float("nan")),
            "seconds": seconds}
     return row, result
 
 
+def cell(name, method, seed, args, log=print) -> dict | None:
+    """The cached cell ``{"row", "segmentations", ...}`` of (task, method, seed), fitted (and
+    saved) when it is missing or its sources changed; ``None`` with ``--cached-only`` then."""
+    from pgm.io import atomic_write_text
+
+    settings = {"sweeps": args.sweeps, "svi_steps": args.svi_steps, "svi_phases": args.svi_phases, "quick": args.quick}
+    tag = "-".join(f"{k}{v}" for k, v in settings.items() if k != "quick" or v)
+    path = Path(args.cache) / f"{name}-{method}-seed{seed}-{tag}.json"
+    fit_fp, loo_fp = _fingerprint(FIT_SOURCES[method]), _fingerprint(LOO_SOURCES)
+    saved = json.loads(path.read_text()) if path.exists() and not args.refit else None
+    if saved is not None and saved["fit_fingerprint"] == fit_fp:
+        if saved["loo_fingerprint"] != loo_fp and not args.cached_only:
+            log(f"[compare] {name} seed {seed}: {method}: LOO scores again (their sources changed)")
+            task = _task(name, seed, args.quick)
+            saved["row"].update(_loo(task, _graphs(task), saved["segmentations"]))
+            saved["loo_fingerprint"] = loo_fp
+            atomic_write_text(path, json.dumps(saved))
+        return saved
+    if args.cached_only:
+        return saved  # a stale cell is shown (its fingerprint is in the JSON) rather than nothing
+    log(f"[compare] {name} seed {seed}: {method} ...")
+    task = _task(name, seed, args.quick)
+    row, result = run_one(task, method, seed, sweeps=args.sweeps, svi_steps=args.svi_steps, quick=args.quick,
+                          svi_phases=args.svi_phases)
+    log(f"[compare]   {json.dumps(row)}")
+    out = {"row": row, "segmentations": result.segmentations, "n_samples": [x.shape[0] for x in task.demos],
+           "truth": _truth(task) if task.true_labels is not None else None, "settings": settings,
+           "fit_fingerprint": fit_fp, "loo_fingerprint": loo_fp,
+           "load": os.getloadavg()[0], "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(out))
+    return out
+
+
+_HEAD = ("| K | bits / demo | bits / obs | LOO ℓ̄ (segments) | LOO evidence | boundary F1 | ARI | time (s) |\n"
+         "|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _cells(r) -> str:
+    return (f"{r['bits_per_demo']:.1f} | {r['bits_per_obs']:.4f} | {r['loo_segments']:.0f} | {r['loo_evidence']:.0f} | "
+            f"{r['boundary_f1']:.3f} | {r['ari']:.3f} | {r['seconds']:.1f} |")
+
+
 def _table(rows) -> str:
-    head = ("| task | method | seed | K | bits / demo | LOO ℓ̄ (segments) | LOO evidence | boundary F1 | ARI | time (s) |\n"
-            "|---|---|---|---|---|---|---|---|---|---|")
-    body = [f"| {r['task']} | {LABELS[r['method']]} | {r['seed']} | {r['K']} | {r['bits_per_demo']:.1f} | "
-            f"{r['loo_segments']:.0f} | {r['loo_evidence']:.0f} | {r['boundary_f1']:.3f} | {r['ari']:.3f} | "
-            f"{r['seconds']:.1f} |" for r in rows]
-    return "\n".join([head, *body])
+    body = [f"| {r['task']} | {LABELS[r['method']]} | {r['seed']} | {r['K']} | {_cells(r)}" for r in rows]
+    return "\n".join(["| task | method | seed " + _HEAD, *body])
 
 
 def _means(rows) -> str:
-    """Per task and method the mean over seeds."""
+    """Per task and method the mean over seeds (K: mean and range)."""
     groups = {}
     for r in rows:
         groups.setdefault((r["task"], r["method"]), []).append(r)
-    head = ("| task | method | seeds | K | bits / demo | LOO ℓ̄ (segments) | LOO evidence | boundary F1 | ARI | time (s) |\n"
-            "|---|---|---|---|---|---|---|---|---|---|")
-    lines = [head]
+    lines = ["| task | method | seeds " + _HEAD]
     for (t, m), rs in groups.items():
-        mean = {k: sum(r[k] for r in rs) / len(rs) for k in ("K", "bits_per_demo", "loo_segments", "loo_evidence",
-                                                             "boundary_f1", "ari", "seconds")}
-        lines.append(f"| {t} | {LABELS[m]} | {len(rs)} | {mean['K']:.1f} | {mean['bits_per_demo']:.1f} | "
-                     f"{mean['loo_segments']:.0f} | {mean['loo_evidence']:.0f} | {mean['boundary_f1']:.3f} | "
-                     f"{mean['ari']:.3f} | {mean['seconds']:.1f} |")
+        mean = {k: sum(r[k] for r in rs) / len(rs) for k in rs[0] if isinstance(rs[0][k], float)}
+        ks = [r["K"] for r in rs]
+        k = f"{sum(ks) / len(ks):.1f} ({min(ks)}–{max(ks)})" if len(rs) > 1 else f"{ks[0]}"
+        lines.append(f"| {t} | {LABELS[m]} | {len(rs)} | {k} | {_cells(mean)}")
     return "\n".join(lines)
 
 
@@ -156,11 +240,23 @@ def recovery(img_dir, seed=0) -> str:
             f"{seconds:.1f} s. ![BP-AR-HMM recovery](img/bp-ar-hmm-recovery.png)")
 
 
-def _save(path, rows, figures, load, sweeps, svi_steps) -> None:
+def _cached_recovery(args) -> str:
+    """:func:`recovery`'s line, fitted again only when the BP-AR-HMM sources changed (or the
+    figure is missing)."""
     from pgm.io import atomic_write_text
 
-    atomic_write_text(path, json.dumps({"rows": rows, "figures": figures, "load": load, "sweeps": sweeps,
-                                        "svi_steps": svi_steps}))
+    path = Path(args.cache) / "bp-ar-hmm-recovery.json"
+    fp = _fingerprint(FIT_SOURCES["bp-ar-hmm"])
+    if path.exists() and not args.refit and (Path(args.img_dir) / "bp-ar-hmm-recovery.png").exists():
+        saved = json.loads(path.read_text())
+        if saved["fingerprint"] == fp or args.cached_only:
+            return saved["line"]
+    if args.cached_only:
+        return "Recovery check: not run (`--cached-only` and no cached run)."
+    line = recovery(args.img_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps({"fingerprint": fp, "line": line}))
+    return line
 
 
 def _truth(task):
@@ -175,82 +271,56 @@ def _truth(task):
 def main():
     args = _args()
     sys.path.insert(0, str(ROOT))
-    import os
-
     import torch
 
     from pgm.plots import plot_segmentation_comparison
     from pgm.report import replace_section
 
-    seeds = [0] if args.quick else args.seeds
-    tasks = ["letters"] if args.quick else args.tasks
-    sweeps, svi_steps = (8, 5) if args.quick else (args.sweeps, args.svi_steps)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    if args.quick:
+        args.seeds, args.tasks, args.sweeps, args.svi_steps = [0], ["letters"], 8, 5
+    load = os.getloadavg()[0]
     torch.set_num_threads(1)  # every method on one thread: times compare, and a loaded machine is not oversubscribed
-    rows, figures = [], {}
-    if args.from_rows:
-        # later files replace earlier rows of the same (task, method, seed) and their figure panels
-        keyed = {}
-        for f in args.from_rows:
-            saved = json.loads(Path(f).read_text())
-            for r in saved["rows"]:
-                keyed[(r["task"], r["method"], r["seed"])] = r
-            for k, (segs, lengths) in saved["figures"].items():
-                old = figures.get(k, ({}, lengths))[0]
-                figures[k] = ({**old, **segs}, lengths)
-            load = max(load, saved.get("load", load)) if load == load else saved.get("load", load)
-        drop = {tuple(d.split(":")) for d in args.exclude}
-        rows = [r for k, r in keyed.items() if (k[0], k[1]) not in drop]
-        for t, m in drop:
-            if t in figures:
-                figures[t][0].pop(LABELS[m], None)
-        tasks = list(dict.fromkeys(r["task"] for r in rows))
-        seeds = sorted({r["seed"] for r in rows})
-        sweeps, svi_steps = saved.get("sweeps", sweeps), saved.get("svi_steps", svi_steps)
-    for name in ([] if args.from_rows else tasks):
-        for seed in seeds:
-            task = _task(name, seed, args.quick)
-            segs = {"truth": _truth(task)} if task.true_labels is not None else {}
-            for method in args.methods:
-                print(f"[compare] {name} seed {seed}: {method} ...", file=sys.stderr, flush=True)
-                row, result = run_one(task, method, seed, sweeps=sweeps, svi_steps=svi_steps, quick=args.quick,
-                                      svi_phases=args.svi_phases)
-                print(f"[compare]   {json.dumps(row)}", file=sys.stderr, flush=True)
-                rows.append(row)
-                segs[LABELS[method]] = result.segmentations
-                if seed == seeds[0]:
-                    figures[name] = (segs, [x.shape[0] for x in task.demos])
-                if args.rows_out:  # after every fit, so that a long run can be cut short
-                    _save(args.rows_out, rows, figures, load, sweeps, svi_steps)
-    if args.rows_out:
-        from pgm.io import atomic_write_text
+    rows, figures, missing, stale = [], {}, [], []
 
-        atomic_write_text(args.rows_out, json.dumps({"rows": rows, "figures": figures, "load": load, "sweeps": sweeps,
-                                                     "svi_steps": svi_steps}))
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    for name in args.tasks:
+        for seed in args.seeds:
+            for method in args.methods:
+                got = cell(name, method, seed, args, log)
+                if got is None:
+                    missing.append(f"{name} {LABELS[method]} seed {seed}")
+                    continue
+                if got["fit_fingerprint"] != _fingerprint(FIT_SOURCES[method]):
+                    stale.append(f"{name} {LABELS[method]} seed {seed}")
+                rows.append(got["row"])
+                if seed == args.seeds[0]:
+                    segs, _ = figures.setdefault(name, ({"truth": got["truth"]} if got["truth"] else {},
+                                                        got["n_samples"]))
+                    segs[LABELS[method]] = got["segmentations"]
     if args.page:
         for name, (segs, lengths) in figures.items():
             plot_segmentation_comparison(segs, Path(args.img_dir) / f"compare-{name}.png", n_samples=lengths,
-                                         title=f"{name}: the first demonstrations, seed {seeds[0]}")
-        how = (f"`python benchmarks/segmentation_compare.py --from-rows ...`, from runs split over parallel "
-               f"processes (`--tasks TASK --seeds S --rows-out FILE`)" if args.from_rows else
-               f"`python benchmarks/segmentation_compare.py --seeds {' '.join(map(str, seeds))}`")
-        done = {(r["task"], r["method"], r["seed"]) for r in rows}
-        missing = [f"{t} {LABELS[m]} seed {sd}" for t in tasks for m in METHODS for sd in seeds
-                   if (t, m, sd) not in done]
-        note = (f"Generated by {how} "
-                f"({platform.machine()}, {os.cpu_count()} cores, 1-minute load average {load:.1f} at the start; "
-                f"BP-AR-HMM {sweeps} sweeps, SVI {svi_steps} steps per phase), "
-                f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.  Times are wall seconds on one thread of "
-                f"that machine; with runs in parallel under a varying load they are rough, and compare "
-                f"best between methods of one task and seed." +
-                (f"  Not run (time): {', '.join(missing)}." if missing else ""))
+                                         title=f"{name}: the first demonstrations, seed {args.seeds[0]}")
+        cmd = (f"python benchmarks/segmentation_compare.py {'--quick ' if args.quick else ''}--seeds {' '.join(map(str, args.seeds))} "
+               f"--tasks {' '.join(args.tasks)} --sweeps {args.sweeps} --svi-steps {args.svi_steps} "
+               f"--page {args.page}")
+        note = (f"Generated by `{cmd}` ({platform.machine()}, {os.cpu_count()} cores, 1-minute load average "
+                f"{load:.1f} when the page was written; each cell's own load is in its cache file), "
+                f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.  BP-AR-HMM {args.sweeps} Gibbs sweeps, "
+                f"SVI at most {args.svi_steps} Adam steps per phase and {args.svi_phases} phases.  Times are "
+                f"wall seconds on one thread; the cells ran at different times under a varying load, so they "
+                f"compare roughly, best between the methods of one task and seed."
+                + (f"  Not run (time): {', '.join(missing)}." if missing else "")
+                + (f"  From an older version of their sources: {', '.join(stale)}." if stale else ""))
         figs = " ".join(f"![{n}](img/compare-{n}.png)" for n in figures)
         body = "\n\n".join([note, "Means over seeds:", _means(rows), "Every run:", _table(rows),
                              "The first demonstrations of each task, one panel per method (colours are "
-                             "per panel):", figs, recovery(args.img_dir)])
+                             "per panel):", figs, _cached_recovery(args)])
         replace_section(args.page, "segmentation-comparison", body)
     cases = []
-    for name in tasks:
+    for name in args.tasks:
         base = [r for r in rows if r["task"] == name and r["method"] == "em-gmm"]
         for m in args.methods:
             mine = [r for r in rows if r["task"] == name and r["method"] == m]
