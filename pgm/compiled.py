@@ -49,16 +49,25 @@ _M53 = (1 << 53) - 1
 
 def _tmix(x: torch.Tensor) -> torch.Tensor:
     """splitmix64 elementwise on int64 tensors (add γ, then the finaliser); the products wrap
-    modulo 2**64 and the masks make the right shifts logical."""
+    modulo 2**64 and the masks make the right shifts logical.  In place on one new tensor."""
     x = x + _G
-    x = (x ^ ((x >> 30) & ((1 << 34) - 1))) * _C1
-    x = (x ^ ((x >> 27) & ((1 << 37) - 1))) * _C2
-    return x ^ ((x >> 31) & ((1 << 33) - 1))
+    t = torch.empty_like(x)
+    for shift, c in ((30, _C1), (27, _C2), (31, None)):
+        torch.bitwise_right_shift(x, shift, out=t)
+        t &= (1 << (64 - shift)) - 1
+        x ^= t
+        if c is not None:
+            x *= c
+    return x
 
 
-def _node_uniforms(h: torch.Tensor) -> torch.Tensor:
-    """A draw v in (0, 1] per node: 1 - (the top 53 bits of its hash) / 2**53."""
-    return 1.0 - ((h >> 11) & _M53).to(torch.float64) * (2.0 ** -53)
+def _node_draws(h: torch.Tensor) -> torch.Tensor:
+    """A node's draw r in [0, 2**53): the top 53 bits of its hash.  The uniform is
+    v = 1 - r / 2**53 in (0, 1], and cum < v exactly when r < 2**53 - floor(cum * 2**53), so
+    the inverse CDF compares integers (:func:`_cum_columns`)."""
+    r = h >> 11
+    r &= _M53
+    return r
 
 
 __all__ = ["SampleBatch", "sample", "log_prob_counts", "DEFAULT_MAX_DEPTH", "DEFAULT_MAX_LENGTH"]
@@ -274,7 +283,8 @@ def sample(grammar: Grammar, n: int, *, probs=None, generator: torch.Generator |
 def _cum_columns(tab: _Tables, pr: torch.Tensor) -> tuple[list[torch.Tensor], int]:
     """Cumulative probabilities per nonterminal row, ``(V+1, K)`` or ``(n, V+1, K)`` flattened to
     rows, as the list of their first ``K - 1`` columns (a draw v in (0, 1] never exceeds the last,
-    1.0): the draw is ``k = #{j : cum[j] < v}``, computed column by column.  Padding repeats the
+    1.0): the draw is ``k = #{j : cum[j] < v}``, computed column by column — as integer
+    thresholds ``2**53 - floor(cum[j] * 2**53)`` for the node's 53-bit draw (:func:`_node_draws`).  Padding repeats the
     row total; the extra row V (the stack machine's finished samples) always picks row P."""
     pad = tab.prod_of < 0
     cum = pr[..., tab.prod_of.clamp(min=0)].masked_fill(pad, 0.0).cumsum(-1)
@@ -282,7 +292,8 @@ def _cum_columns(tab: _Tables, pr: torch.Tensor) -> tuple[list[torch.Tensor], in
     cum = torch.cat([cum, torch.ones(cum.shape[:-2] + (1, cum.shape[-1]), dtype=torch.float64)], -2)
     K = cum.shape[-1]
     flat = cum.reshape(-1, K)
-    return [flat[:, j].contiguous() for j in range(K - 1)], K
+    scale = float(2 ** 53)
+    return [(2 ** 53 - torch.floor(flat[:, j] * scale).to(torch.long)).contiguous() for j in range(K - 1)], K
 
 
 def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> SampleBatch:
@@ -381,11 +392,11 @@ def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_lengt
             flagged = _flag(flagged, n, tree)
             break
         h = _tmix(key)
-        v = _node_uniforms(h)
+        r = _node_draws(h)
         at = tree * V1 + A if per_sample else A
         k = A * K
         for col in cols:
-            k += col.index_select(0, at) < v
+            k += col.index_select(0, at) > r
         p = prod_flat.index_select(0, k)
         levels.append((tree, p, par, rank))
         m = tree.numel()
@@ -673,10 +684,10 @@ def _stack_sample(tab, n, start, root_keys, cum_cols, K, per_sample, max_depth, 
         A = sym.gather(1, q[:, None]).squeeze(1).long() - T
         at = ids * V1 + A if per_sample else A
         h = _tmix(kst.gather(1, slot[:, None]).squeeze(1))
-        v = _node_uniforms(h)
+        r = _node_draws(h)
         k = A * K
         for col in cum_cols:
-            k += col[at] < v
+            k += col[at] > r
         p = prod_flat[k]
         if step + 1 > der.shape[1]:
             der = grow(der, 2 * der.shape[1], -1)

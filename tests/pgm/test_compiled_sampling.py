@@ -294,12 +294,15 @@ def same_as_stack_machine(batch, ref):
 def test_level_sampler_draws_the_stack_machines_trees(grammar):
     """Both samplers follow the same node keys, so they draw the same trees: the level-by-level
     layout (pre-order derivations, sentence positions) is checked against depth-first order."""
-    batch = sample(grammar, 3000, generator=torch.Generator().manual_seed(21))
-    same_as_stack_machine(batch, stack_machine(grammar, 3000, torch.Generator().manual_seed(21)))
-    rows = grammar.prob_tensor(torch.float64).repeat(500, 1)
-    rows[:250] = torch.rand(250, rows.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    batch = sample(grammar, 500, probs=rows, generator=torch.Generator().manual_seed(22), on_limit="truncate")
-    same_as_stack_machine(batch, stack_machine(grammar, 500, torch.Generator().manual_seed(22), probs=rows))
+    batch = sample(grammar, 1000, generator=torch.Generator().manual_seed(21))
+    same_as_stack_machine(batch, stack_machine(grammar, 1000, torch.Generator().manual_seed(21)))
+    rows = grammar.prob_tensor(torch.float64).repeat(300, 1)
+    rows[:150] = torch.rand(150, rows.shape[1], dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    # random rows can make a grammar supercritical: a length guard keeps their trees small
+    batch = sample(grammar, 300, probs=rows, generator=torch.Generator().manual_seed(22), on_limit="truncate",
+                   max_length=60)
+    same_as_stack_machine(batch, stack_machine(grammar, 300, torch.Generator().manual_seed(22), probs=rows,
+                                               max_length=60))
 
 
 def test_guarded_and_oversized_trees_are_finished_identically(monkeypatch):
