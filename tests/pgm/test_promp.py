@@ -137,6 +137,29 @@ def test_log_prob_equals_dense_multivariate_normal(d, T, basis):
     assert torch.allclose(shifted.log_prob(x + 500.0), ref, rtol=1e-10, atol=1e-8)
 
 
+def test_log_prob_gradients_equal_the_dense_multivariate_normal():
+    """The one-trajectory Woodbury path is differentiable and its gradients in the weight mean,
+    the weight covariance's factor and the noise are those of the dense TD x TD Gaussian."""
+    d, T, basis = 2, 9, RBFBasis(4)
+    p0 = _random_promp(d=d, basis=basis, seed=11)
+    x = p0.sample(1, T, generator=torch.Generator().manual_seed(11))[0]
+    phi = _dense_features(basis, T, d)
+    grads = []
+    for dense in (False, True):
+        mu = p0.mean_w.clone().requires_grad_()
+        A = torch.linalg.cholesky(p0.cov_w).clone().requires_grad_()
+        s = torch.tensor(0.07, dtype=F64, requires_grad=True)
+        obs = s * torch.eye(d, dtype=F64) + 0.01 * torch.ones(d, d, dtype=F64)
+        if dense:
+            cov = phi @ (A @ A.T) @ phi.T + torch.kron(torch.eye(T, dtype=F64), obs)
+            lp = torch.distributions.MultivariateNormal(phi @ mu, covariance_matrix=cov).log_prob(x.reshape(-1))
+        else:
+            lp = ProMP(basis, mu, A @ A.T, obs).log_prob(x)
+        grads.append(torch.autograd.grad(lp, (mu, A, s)))
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, rtol=1e-8, atol=1e-9)
+
+
 def test_log_prob_many_matches_log_prob():
     p = _random_promp(d=2, b=6, seed=5)
     g = torch.Generator().manual_seed(5)
