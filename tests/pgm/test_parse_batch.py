@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 from pgm import Grammar
 from pgm.errors import UnknownTerminalError
 from pgm.grammar import enumerate_trees
-from pgm.parse import CompiledCorpus, compile_forests, earley, viterbi_corpus
+from pgm.parse import CompiledCorpus, compile_forests, viterbi_corpus
 
 BATCH, EARLEY = 0, math.inf  # batch_min: every bucket batched / none
 
