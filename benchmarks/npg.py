@@ -95,7 +95,27 @@ def main():
     t_c = median_time(compiled, repeats=3)
     t_p = median_time(traced, repeats=1, warmup=0)
     cases.append(case(f"one NPG iteration, {n} anbn trees", "pyro-traced", t_p, "compiled", t_c))
-    emit("npg", "seconds", cases, args, threads=torch.get_num_threads())
+
+    # The ceiling: an iteration draws one categorical per tree node (GR 5.1: ~5 nodes per tree),
+    # so it cannot beat those draws on one core; the sampler itself (level by level, with
+    # per-sample probabilities and log-probabilities) is the next bound.
+    from pgm.compiled import sample
+
+    per = probs[None].expand(n, -1)
+    batch = sample(g, n, probs=per, generator=gen, max_depth=400, on_limit="truncate")
+    nodes = float(batch.counts.sum(1).double().mean())
+    cum = torch.tensor([0.25, 0.5, 0.75, 1.0], dtype=torch.float64)
+    m_draws = max(1, int(n * nodes))
+    t_draws = median_time(lambda: torch.searchsorted(cum, torch.rand(m_draws, dtype=torch.float64, generator=gen)),
+                          repeats=5)
+    t_sample = median_time(lambda: sample(g, n, probs=per, generator=gen, max_depth=400, on_limit="truncate").log_prob,
+                           repeats=3)
+    emit("npg", "seconds", cases, args, threads=torch.get_num_threads(),
+         ceiling={"draws_s": t_draws, "sampling_with_log_probs_s": t_sample, "iteration_s": t_c,
+                  "pyro_over_draws": t_p / t_draws, "sampling_share_of_iteration": t_sample / t_c},
+         reasoning=("one iteration samples its trees (one categorical draw per node; level-by-level "
+                    "sampling pays ~40 tensor operations per depth, which dominates at 500 trees) and then "
+                    "forms the gradient and Fisher from production counts (a few passes over (n, P))"))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,10 @@ tree (the definition), on GR 5.1.  Both sides run in this process; rates are med
 
 Cases (unit: trees per second, higher is better; ratio = compiled / Pyro):
 
-* GR 5.1, one probability vector for the whole batch;
+* GR 5.1, one probability vector for the whole batch (production counts, lengths and
+  log-probabilities of every tree; the level-by-level sampler keeps the trees as levels);
+* the same with the padded derivation and sentence matrices laid out as well (what a consumer
+  of ``batch.derivations`` / ``batch.sentences`` pays);
 * GR 5.1 with per-sample probabilities, 50 trials x 500 trees in one batch (the NPG set-up of
   §5.2.1), against Pyro traces whose program gets the trial's probabilities;
 * scoring given trees: ``log_prob_counts`` on production counts against conditioning the Pyro
@@ -90,6 +93,14 @@ def main():
     ours = rates(lambda: sample(g, n, generator=gen), n)
     cases.append(cpu_case(f"GR 5.1, {n} trees in one batch", "pyro_trace", base, "compiled", ours))
 
+    def with_layout():
+        b = sample(g, n, generator=gen)
+        return b.derivations, b.sentences
+
+    ours_lay = rates(with_layout, n)
+    cases.append(cpu_case(f"GR 5.1, {n} trees with padded derivations and sentences", "pyro_trace", base,
+                          "compiled_layout", ours_lay))
+
     # Per-sample probabilities: 50 trials with different parameters (as NPG trials drift apart).
     # Near GR 5.1's own (0.25 each), so that the trees, and hence the work, are comparable.
     theta = torch.distributions.Dirichlet(torch.full((4,), 400.0, dtype=torch.float64)).sample((trials,))
@@ -128,8 +139,10 @@ def main():
          ceiling={"draws_per_s_one_core": draw_rate, "nodes_per_tree": nodes, "trees_per_s": ceiling,
                   "compiled_fraction_of_ceiling": ours[0] / ceiling},
          reasoning=("one categorical draw per nonterminal node: the draw rate on one core divided by the "
-                    "mean number of nodes per tree bounds any sampler; the compiled sampler also moves each "
-                    "tree's symbols through its stack, so it reaches a fraction of that bound"))
+                    "mean number of nodes per tree bounds any sampler; the compiled sampler draws level by "
+                    "level (one batched draw per depth, ~40 tensor operations each, ~40 depths for 25,000 "
+                    "GR 5.1 trees), so per-operation dispatch and the node hashes keep it at a fraction of that "
+                    "bound; laying out the padded (n, max length) matrices costs as much again"))
 
 
 if __name__ == "__main__":
