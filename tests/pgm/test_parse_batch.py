@@ -169,3 +169,20 @@ def test_a_batch_with_an_unknown_symbol_names_it(sents):
     with pytest.raises(UnknownTerminalError) as err:
         compile_forests(g, sents, batch_min=BATCH)
     assert any(repr(w) in str(err.value) for w in bad)
+
+
+def test_zero_probability_productions_kept_and_huge_unit_closures_fall_back_to_earley():
+    g = Grammar.from_text("S -> S S [0.5] | a [0.5] | a b [0.0] | A [0.0]\nA -> b [1.0]")
+    sents = [("a", "b"), ("a", "a", "b"), ("b",), ("a", "a")] * 5
+    for keep in (False, True):
+        ours = compile_forests(g, sents, keep_zero=keep, batch_min=BATCH)
+        ref = compile_forests(g, sents, keep_zero=keep, batch_min=EARLEY)
+        assert _edges_by_sentence(ours) == _edges_by_sentence(ref)
+        assert ours.parsable.tolist() == [keep, keep, keep, True]
+    n = 2000  # a unit chain whose closure has ~2,000,000 pairs: no dense chart, Earley instead
+    chain = Grammar.from_text("\n".join(f"N{i} -> N{i + 1} [1.0]" for i in range(n)) + f"\nN{n} -> a [1.0]\n")
+    from pgm.parse import _binarized, _compiled
+
+    assert not _binarized(_compiled(chain)).usable
+    cc = compile_forests(chain, [("a",)] * 30, batch_min=BATCH)
+    assert cc.log_likelihoods(np.zeros(n + 1)).tolist() == [0.0]
