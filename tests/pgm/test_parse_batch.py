@@ -186,3 +186,26 @@ def test_zero_probability_productions_kept_and_huge_unit_closures_fall_back_to_e
     assert not _binarized(_compiled(chain)).usable
     cc = compile_forests(chain, [("a",)] * 30, batch_min=BATCH)
     assert cc.log_likelihoods(np.zeros(n + 1)).tolist() == [0.0]
+
+
+@pytest.mark.parametrize("text", [
+    "S -> a S [0.3] | a S b [0.2] | S S [0.1] | a [0.4]",   # ambiguous right recursion
+    "S -> a B [0.5] | b [0.5]\nB -> S [0.6] | b S [0.4]",    # chains through a unit step
+    "S -> A [1.0]\nA -> a A [0.4] | B [0.3] | a [0.3]\nB -> b A [0.5] | b [0.5]",
+])
+def test_leo_chains_give_the_full_forests_on_every_short_string(text):
+    """Earley with Leo's chains against the batched chart (which has no chains), on every
+    string of length <= 6: the same nodes and edges."""
+    import itertools
+
+    g = Grammar.from_text(text)
+    sents = [s for n in range(1, 7) for s in itertools.product("ab", repeat=n)]
+    ours = compile_forests(g, sents, batch_min=EARLEY)
+    ref = compile_forests(g, sents, batch_min=BATCH)
+    assert ours.parsable.any()
+    assert _edges_by_sentence(ours) == _edges_by_sentence(ref)
+    from pgm.parse import _Chart, _compiled
+
+    cg = _compiled(g)
+    hits = sum(len(h) for s in sents[-30:] for h in _Chart(cg, cg.codes(s)).leo_hits)
+    assert hits > 0 or "S S" in text  # the chains really fire (S S makes them ambiguous)
