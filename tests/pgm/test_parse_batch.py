@@ -207,5 +207,5 @@ def test_leo_chains_give_the_full_forests_on_every_short_string(text):
     from pgm.parse import _Chart, _compiled
 
     cg = _compiled(g)
-    hits = sum(len(h) for s in sents[-30:] for h in _Chart(cg, cg.codes(s)).leo_hits)
+    hits = sum(len(h) for s in sents[-64:] for h in _Chart(cg, cg.codes(s)).leo_hits)  # all of length 6
     assert hits > 0 or "S S" in text  # the chains really fire (S S makes them ambiguous)
