@@ -1,6 +1,6 @@
 """The pipeline on 5 demonstration seeds: writes the generated section of docs/pipeline-results.md.
 
-For each seed: simulated tic-tac-toe demonstrations (``make_demos(columns="board")``) → the
+For each seed: simulated tic-tac-toe demonstrations (``make_demos(columns="sides")``) → the
 task's rest candidates → ProbS (K, boundary F1, sequences equal to the truth up to names) →
 grammar induction with the library's connectivity (is the language the four turns?) → games
 of one NPG strategy against the thesis opponent in pybullet with the attributed turn grammar of
@@ -8,7 +8,15 @@ the learned grammar and library (W/D/L against the strategy's exact outcome prob
 placement errors) → one cleaning plan of the learned cleaning policy on the two Pandas
 (contacts, steps against the plan's).
 
+Before that, the cause of merged primitives: for every layout of ``sim.demos.COLUMNS`` and
+seed, the true segments' weights (ProbS's weight space: translation-invariant projections,
+ProbS's basis size) give the distance between the centres of pick_near/pick_far and of
+place_left/place_right, each primitive's spread (root mean squared distance to its centre) and
+the Anderson-Darling statistic G-means computes when it tests the pooled pair for a split
+(critical value at ProbS's significance), and the K that G-means finds on all true segments.
+
     python benchmarks/pipeline_seeds.py [--seeds 0,1,2,3,4] [--games 3] [--out docs/pipeline-results.md]
+        [--rows-out R.json]   # one process per seed, then: --from-rows R0.json,R1.json,...
 """
 
 from __future__ import annotations
@@ -19,17 +27,74 @@ import json
 import sys
 import time
 
+LAYOUT = "sides"
+PAIRS = (("pick_near", "pick_far"), ("place_left", "place_right"))
+
+
+def split_statistics(layout: str, seed: int) -> dict:
+    """G-means' view of the true segments of one demonstration set (see the module docstring)."""
+    import math
+
+    import torch
+
+    from pgm.inference.gmeans import ad_corrected, ad_critical_value, anderson_darling, gmeans, kmeans
+    from pgm.inference.probs import ProbS, project_graph_segments
+    from pgm.promp import RBFBasis
+    from pgm.segments import SegmentGraph
+    from pgm.sim.demos import PROBS_SETTINGS, make_demos
+
+    task = make_demos("tictactoe", seed=seed, columns=layout)
+    basis, alpha = RBFBasis(PROBS_SETTINGS["n_basis"]), ProbS().gmeans_alpha
+    Ws, labels = [], []
+    for x, b, lab in zip(task.demos, task.true_boundaries, task.true_labels):
+        W, _ = project_graph_segments(x, SegmentGraph(x.shape[0], b.tolist(), max_skip=0), basis, 1e-4, True)
+        Ws.append(W)
+        labels += lab
+    W = torch.cat(Ws)
+    row = {"layout": layout, "seed": seed, "critical": ad_critical_value(alpha), "gmeans_k": gmeans(W, alpha=alpha).k}
+    for a, b in PAIRS:
+        rows = torch.tensor([lab in (a, b) for lab in labels])
+        X = W[rows]
+        ca, cb = (W[torch.tensor([lab == n for lab in labels])].mean(0) for n in (a, b))
+        spread = [float(((W[torch.tensor([lab == n for lab in labels])] - c) ** 2).sum(1).mean().sqrt())
+                  for n, c in ((a, ca), (b, cb))]
+        # G-means' split test on the pooled pair: children along the principal direction, 2-means,
+        # Anderson-Darling of the projections on the line joining the children
+        c = X.mean(0)
+        ev, evec = torch.linalg.eigh((X - c).T @ (X - c) / X.shape[0])
+        step = evec[:, -1] * math.sqrt(2 * float(ev[-1]) / math.pi)
+        ch, _ = kmeans(X, torch.stack([c + step, c - step]))
+        v = ch[0] - ch[1]
+        ad = ad_corrected(anderson_darling((X @ v) / (v @ v)), X.shape[0])
+        row[f"{a}/{b}"] = {"distance": float((ca - cb).norm()), "spread": spread, "ad": ad}
+    return row
+
+
+def statistics_table(stats) -> str:
+    lines = ["| layout | seed | pick_near–pick_far: distance / spreads / A-D | place_left–place_right: distance / spreads / A-D | "
+             "G-means K on the true segments |", "|---|---|---|---|---|"]
+    for r in stats:
+        cells = []
+        for a, b in PAIRS:
+            c = r[f"{a}/{b}"]
+            mark = "split" if c["ad"] > r["critical"] else "merged"
+            cells.append(f"{c['distance']:.2f} / {c['spread'][0]:.2f}, {c['spread'][1]:.2f} / {c['ad']:.2f} ({mark})")
+        lines.append(f"| {r['layout']} | {r['seed']} | {cells[0]} | {cells[1]} | {r['gmeans_k']} |")
+    crit = stats[0]["critical"] if stats else float("nan")
+    lines += ["", f"Distances and spreads in ProbS's weight space (radians); A-D: the corrected Anderson-Darling "
+              f"statistic of G-means' split test on the pooled pair, which splits above {crit:.3f} (significance of "
+              "ProbS's G-means); 'spread' is each primitive's root mean squared distance to its centre."]
+    return "\n".join(lines) + "\n"
+
 
 def run_seed(seed: int, games: int, policy: dict, cleaning: dict, log) -> dict:
     from pgm.inference.pipeline import induce_grammar, language_equals, learn_library
-    from pgm.models.attributes import movement_grammar
     from pgm.sim.demos import TICTACTOE_TURNS, make_demos
-    from pgm.sim.placement import ARM_DOFS, turn_samples
-    from pgm.sim.play import play_tictactoe, run_cleaning, turn_keywords
+    from pgm.sim.play import play_tictactoe, run_cleaning, turn_movement_grammar
     from pgm.sim.tasks import get, induction_task
 
     row = {"seed": seed}
-    task = make_demos("tictactoe", seed=seed, columns="board")
+    task = make_demos("tictactoe", seed=seed, columns=LAYOUT)
     t0 = time.perf_counter()
     lib = learn_library(task, seed=seed)
     row.update({k: lib.figures[k] for k in ("n_primitives", "boundary_f1", "ari", "sequences_equal_truth")})
@@ -46,9 +111,7 @@ def run_seed(seed: int, games: int, policy: dict, cleaning: dict, log) -> dict:
     row["grammar"] = res.grammar.to_text()
     log(f"seed {seed}: induced grammar, four turns: {row['language_is_four_turns']}")
     try:
-        samples = turn_samples()
-        n = {a: samples.get(a, 50) for a in lib.library.names}
-        mg = movement_grammar(res.grammar, lib.library, turn_keywords(lib.library.names), target_dofs=ARM_DOFS, n_samples=n)
+        mg = turn_movement_grammar(res.grammar, lib.library)  # GR 4.1 on the learned grammar and library
         ev = policy["evaluation"]
         play = play_tictactoe(mg, policy["policy"], games, seed=seed,
                               exact={k: ev[k] for k in ("win", "draw", "loss")}).to_dict()
@@ -95,6 +158,8 @@ def main(argv=None) -> int:
     ap.add_argument("--games", type=int, default=3)
     ap.add_argument("--board", default="ox.xo.x..")
     ap.add_argument("--out", default="docs/pipeline-results.md")
+    ap.add_argument("--rows-out", default=None, help="write this run's rows (JSON) instead of the page")
+    ap.add_argument("--from-rows", default=None, help="comma-separated row files of earlier runs: write the page")
     args = ap.parse_args(argv)
 
     def log(msg):
@@ -102,14 +167,29 @@ def main(argv=None) -> int:
         sys.stderr.flush()
 
     from pgm.cli.learn import learn_task
+    from pgm.io import atomic_write_text
     from pgm.report import replace_section
+    from pgm.sim.demos import COLUMNS
 
-    ttt, _ = learn_task("tictactoe", iterations=60, trials=2, seed=0)
-    cl, _ = learn_task("cleaning", iterations=10, samples=4, trials=1, seed=0)
-    cleaning = {"plans": cl["plans"], "board": args.board}
-    rows = [run_seed(int(s), args.games, ttt, cleaning, log) for s in args.seeds.split(",")]
-    body = table(rows, ttt["evaluation"], args.board)
-    replace_section(args.out, "pipeline-seeds", body, title="Pipeline results")
+    if args.from_rows:
+        docs = [json.loads(open(f).read()) for f in args.from_rows.split(",")]
+        rows = sorted((r for d in docs for r in d["rows"]), key=lambda r: r["seed"])
+        stats = sorted((r for d in docs for r in d["stats"]), key=lambda r: (r["layout"], r["seed"]))
+        evaluation = docs[0]["evaluation"]
+    else:
+        seeds = [int(s) for s in args.seeds.split(",")]
+        stats = [split_statistics(layout, s) for layout in COLUMNS for s in seeds]
+        log("split statistics done")
+        ttt, _ = learn_task("tictactoe", iterations=60, trials=2, seed=0)
+        cl, _ = learn_task("cleaning", iterations=10, samples=4, trials=1, seed=0)
+        cleaning = {"plans": cl["plans"], "board": args.board}
+        rows = [run_seed(s, args.games, ttt, cleaning, log) for s in seeds]
+        evaluation = ttt["evaluation"]
+        if args.rows_out:
+            atomic_write_text(args.rows_out, json.dumps({"rows": rows, "stats": stats, "evaluation": evaluation}, default=str))
+            return 0
+    replace_section(args.out, "pipeline-statistics", statistics_table(stats), title="Pipeline results")
+    replace_section(args.out, "pipeline-seeds", table(rows, evaluation, args.board), title="Pipeline results")
     print(json.dumps({"rows": rows}, default=str))
     return 0
 

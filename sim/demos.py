@@ -67,9 +67,26 @@ TASKS = ("tictactoe", "toolbox")
 #: columns a place primitive puts stones on: the thesis' GR 4.6 turns use the outer columns only;
 #: ``"board"`` lets ``place_left`` cover columns 0-1 and ``place_right`` 1-2, so that the learned
 #: place primitives reach every field (the middle column lies outside both otherwise), and picks
-#: the supplies' real stones in turn (the thesis layout jitters around each supply's centre)
+#: the supplies' real stones in turn (the thesis layout jitters around each supply's centre);
+#: ``"sides"`` (the pipeline's layout) has the columns of ``"board"``, stones within
+#: ±:data:`STONE_JITTER` of the supply's centre, and each place primitive carries the stone over a
+#: via point beside the board on its own side (:data:`SIDE_VIA`).  Why: segments are compared up
+#: to translation, and a place starts where its pick ended, so the place primitives inherit the
+#: near/far difference of the picks as within-primitive spread (on the shoulder and elbow joints)
+#: while left and right differ only by about 0.2 rad of base and wrist yaw; G-means then merges
+#: them (docs/pipeline-results.md prints the statistics).  The via points make left and right
+#: differ by more than that spread, and tight picks keep near and far separable with 15 turns
 COLUMNS = {"thesis": {"place_left": (0,), "place_right": (2,)},
-           "board": {"place_left": (0, 1), "place_right": (1, 2)}}
+           "board": {"place_left": (0, 1), "place_right": (1, 2)},
+           "sides": {"place_left": (0, 1), "place_right": (1, 2)}}
+#: ``"sides"``: the via point of each place primitive, ``(x, y, z)`` in metres (beside the board,
+#: above the supplies' height)
+SIDE_VIA = {"place_left": (0.55, 0.25, 0.35), "place_right": (0.55, -0.25, 0.35)}
+#: half-width (m) of the square around a supply's centre where a demonstrated stone lies
+STONE_JITTER = 0.02
+#: the toolbox parts lie where the tic-tac-toe supplies lay before the supplies moved closer
+#: together (so the toolbox demonstrations did not change): screws near, boards far
+TOOLBOX_SITES = {"near": (0.30, 0.32), "far": (0.62, 0.36)}
 #: candidates: every primitive starts and ends at rest, so a transition is the middle of a run of
 #: samples where every DoF (smoothed over 40 ms) moves slower than 0.015 rad/s (or m/s)
 REST_HEURISTIC = ("low-velocity", {"threshold": 0.015, "smooth": 0.04, "mode": "center"})
@@ -181,14 +198,16 @@ def _home() -> torch.Tensor:
     return home
 
 
-def _tictactoe_turn(g: _Generator, labels, grasp, above) -> tuple[torch.Tensor, torch.Tensor]:
+def _tictactoe_turn(g: _Generator, labels, grasp, above, via=None) -> tuple[torch.Tensor, torch.Tensor]:
     """One turn ``pick_* close place_* open home`` from the key configurations of its stone
-    (index 0) and its field (index 1)."""
+    (index 0) and its field (index 1); ``via``: the configuration the place passes beside the
+    board (layout ``"sides"``)."""
     home = _home()
     closed = FINGER_CLOSED["stone"]
     pieces = [g.arm_motion([home, above[0], grasp[0]], "pick", FINGER_OPEN)]
     pieces.append(g.hand_motion(pieces[-1][-1], FINGER_OPEN, closed))
-    pieces.append(g.arm_motion([pieces[-1][-1], above[0], above[1], grasp[1]], "place", closed))
+    carry = [above[0], above[1]] if via is None else [above[0], via, above[1]]
+    pieces.append(g.arm_motion([pieces[-1][-1], *carry, grasp[1]], "place", closed))
     pieces.append(g.hand_motion(pieces[-1][-1], closed, FINGER_OPEN))
     pieces.append(g.arm_motion([pieces[-1][-1], above[1], home], "home", FINGER_OPEN))
     return g.finish(pieces)
@@ -235,8 +254,8 @@ def _tictactoe(seed: int, n: int | None, dt: float, noise: float, columns: str =
     for k in plan:
         seq = TICTACTOE_TURNS[k][0]
         supply = "near" if seq[0] == "pick_near" else "far"
-        if columns == "thesis":
-            stone = _jitter(g, _scenes.site_position(supply))
+        if columns != "board":  # around the supply's centre
+            stone = _jitter(g, _scenes.site_position(supply), STONE_JITTER)
         else:  # the supply's real stones, in turn (±5 mm), as the scene holds them
             used = sum(1 for t in info if t["supply"] == supply)
             dx, dy = ((used % 2) - 0.5) * 0.05, ((used // 2 % 2) - 0.5) * 0.05
@@ -247,9 +266,14 @@ def _tictactoe(seed: int, n: int | None, dt: float, noise: float, columns: str =
         targets += [stone, fields[field]]
         info.append({"sequence": k, "supply": supply, "field": field, "stone": stone.tolist()})
     grasp, above = g.grasp_and_above(torch.stack(targets))  # one batched IK for all turns
+    vias = None
+    if columns == "sides":
+        pts = [torch.tensor(SIDE_VIA[TICTACTOE_TURNS[t["sequence"]][0][2]], dtype=DTYPE) for t in info]
+        vias = g.ik(torch.stack(pts), q0=above[1::2])
     demos, bounds, labels = [], [], []
     for i, k in enumerate(plan):
-        x, b = _tictactoe_turn(g, TICTACTOE_TURNS[k][0], grasp[2 * i: 2 * i + 2], above[2 * i: 2 * i + 2])
+        x, b = _tictactoe_turn(g, TICTACTOE_TURNS[k][0], grasp[2 * i: 2 * i + 2], above[2 * i: 2 * i + 2],
+                               None if vias is None else vias[i])
         demos.append(x)
         bounds.append(b)
         labels.append(list(TICTACTOE_TURNS[k][0]))
@@ -271,7 +295,8 @@ def _toolbox(seed: int, n: int | None, dt: float, noise: float) -> SegmentationT
     targets = []
     for order in orders:
         for part in order:
-            targets.append(_jitter(g, _scenes.site_position("far" if part == "B" else "near")))
+            x, y = TOOLBOX_SITES["far" if part == "B" else "near"]
+            targets.append(_jitter(g, torch.tensor([x, y, _scenes.GRASP_HEIGHT], dtype=DTYPE)))
             targets.append(_jitter(g, handover, 0.03))
     grasp, above = g.grasp_and_above(torch.stack(targets))  # one batched IK for everything
     demos, bounds, labels = [], [], []
@@ -303,9 +328,10 @@ def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT
     n: number of demonstrations (default 15 / 3); tic-tac-toe takes them from the shuffled 15
         observations (cyclically), toolbox cycles through the orders.
     dt: sampling interval (s); noise: standard deviation of the additive sensor noise.
-    columns: tic-tac-toe only, the board columns of ``place_left`` / ``place_right``
-        (:data:`COLUMNS`: ``"thesis"`` 0 / 2 and stones around the supply centres, ``"board"``
-        0-1 / 1-2 and the supplies' real stones).
+    columns: tic-tac-toe only, the layout (:data:`COLUMNS`): ``"thesis"`` columns 0 / 2 of
+        ``place_left`` / ``place_right`` and stones around the supply centres, ``"board"``
+        columns 0-1 / 1-2 and the supplies' real stones, ``"sides"`` columns 0-1 / 1-2, stones
+        around the centres and a via point beside the board per place primitive.
 
     Returns a :class:`~sim.tasks.SegmentationTask` whose ``demos`` are ``(T_i, 9)`` float64,
     ``true_boundaries`` the interior primitive boundaries, ``true_labels`` the primitive names,
@@ -320,6 +346,12 @@ def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT
     if task == "toolbox":
         return _toolbox(seed, n, dt, noise)
     raise ConfigError(f"unknown demonstration task {task!r} (known: {', '.join(TASKS)})")
+
+
+def tictactoe_demos(seed: int = 0, n: int | None = None, **kwargs) -> SegmentationTask:
+    """The pipeline's tic-tac-toe demonstrations (``pgm sim demos --task tictactoe``):
+    :func:`make_demos` with the ``"sides"`` layout, under which ProbS can tell the 7 primitives apart."""
+    return make_demos("tictactoe", seed, n, **{"columns": "sides", **kwargs})
 
 
 def sequences(task: SegmentationTask) -> list[tuple[str, ...]]:

@@ -154,15 +154,30 @@ def _position(value, what: str) -> torch.Tensor:
     return t
 
 
+def check_on_board(position, what: str = "field target") -> None:
+    """ConfigError when ``position`` (x, y, ...) lies outside the board's square (centre ± 1.5
+    field spacings in x and y): a field target off the board is a bad input, not an
+    unproducible turn."""
+    cx, cy, _ = _scenes.BOARD_CENTER
+    half = 1.5 * _scenes.FIELD_SPACING
+    x, y = float(position[0]), float(position[1])
+    if not (abs(x - cx) <= half and abs(y - cy) <= half):
+        raise ConfigError(f"the {what} ({x:.3f}, {y:.3f}) m is off the board (x {cx - half:.2f}..{cx + half:.2f}, "
+                          f"y {cy - half:.2f}..{cy + half:.2f} m)")
+
+
 def produce_turn(field=None, stone="near", *, field_pos=None, stone_pos=None, seed: int = 0,
                  grammar=None) -> tuple:
     """Produce one turn: targets ``field`` (index) or ``field_pos`` (x, y, z); ``stone``
     (``near``/``far``: that supply's stone 0) or ``stone_pos``.  Returns ``(production,
-    targets)`` with the Cartesian targets ``{"field": [...], "stone": [...]}``; an unreachable
-    target gives the empty sequence and a message naming it (positions in metres)."""
+    targets)`` with the Cartesian targets ``{"field": [...], "stone": [...]}``; a ``field_pos``
+    off the board is a ConfigError (:func:`check_on_board`); an unreachable target gives the
+    empty sequence and a message naming it (positions in metres)."""
     if (field is None) == (field_pos is None):
         raise ConfigError("give exactly one of field (an index 0..8) and field_pos (x, y, z)")
     fpos = field_position(field) if field_pos is None else _position(field_pos, "field target")
+    if field_pos is not None:
+        check_on_board(fpos)
     spos = stone_position(stone) if stone_pos is None else _position(stone_pos, "stone target")
     mg = turn_grammar() if grammar is None else grammar
     targets = {"stone": joint_target(spos), "field": joint_target(fpos)}

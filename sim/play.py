@@ -41,6 +41,12 @@ PHYSICS_HZ = 240
 BASKETS = {"left": (0.50, 0.52, 0.0), "right": (0.50, -0.45, 0.0)}
 BASKET_HALF = 0.07
 _SUPPLY_ORDER = tuple(("near", k) for k in range(4)) + tuple(("far", k) for k in range(4))
+#: the dispenser's supplies: the stone ``k = None`` lies at the supply's centre (refilled after each pick)
+_DISPENSER_ORDER = (("near", None), ("far", None))
+#: ``reachable`` band (standard deviations) of the learned turn grammar in play: 15 demonstrated
+#: turns sample the 9 fields sparsely (about 7 placements per place primitive over its 6 fields),
+#: so a field between demonstrated ones lies up to about 3 std from a learned primitive's mean
+TURN_N_STD = 3.0
 
 __all__ = ["GameRecord", "PlayResult", "play_tictactoe", "run_cleaning", "outcome_test", "physical_board",
            "TOLERANCE", "BASKETS"]
@@ -136,9 +142,11 @@ def _x_move(scene, movement, board, f, stone, g, record, tag):
     seed = int(torch.randint(0, 2**31 - 1, (), generator=g))
     prod = None
     for i, (supply, k) in enumerate(stone):  # the first remaining stone the grammar can reach
-        prod, _ = produce_turn(f, supply, stone_pos=stone_position(supply, k), grammar=movement, seed=seed)
+        pos = _scenes.site_position(supply) if k is None else stone_position(supply, k)
+        prod, _ = produce_turn(f, supply, stone_pos=pos, grammar=movement, seed=seed)
         if prod.producible:
-            del stone[i]
+            if k is not None:  # a dispenser's stone (k None) is refilled, not used up
+                del stone[i]
             break
     if prod is None or not prod.producible:
         raise UnproducibleMove(f"the turn grammar cannot produce a move to field {f}: "
@@ -151,11 +159,37 @@ def _x_move(scene, movement, board, f, stone, g, record, tag):
     return prod, res, (grasped[0] if grasped else None)
 
 
-def play_game(movement, policy, g: torch.Generator, record=None, game: int = 0) -> GameRecord:
-    """One game of the strategy ``policy`` (board → 9 probabilities) on the simulated table."""
+def _dispense(scene, supply: str) -> str:
+    """Put a stone at the centre of ``supply``'s pad (the dispenser); returns its body name."""
+    x, y, _ = _scenes.site_position(supply).tolist()
+    body = _scenes._cylinder(scene.client, _scenes.STONE_RADIUS, _scenes.STONE_HEIGHT,
+                             [x, y, 0.006 + _scenes.STONE_HEIGHT / 2], [0.85, 0.15, 0.1, 1], mass=0.02)
+    name = f"stone_{supply}_dispensed_{len(scene.stones)}"
+    scene.bodies[name] = body
+    scene.stones.append(body)
+    return name
+
+
+def _use_dispensers(scene) -> dict:
+    """Replace the supplies' four stones by one stone at each supply's centre."""
+    p = _scenes._bullet()
+    for name in [n for n in scene.bodies if n.startswith(("stone_near_", "stone_far_"))]:
+        body = scene.bodies.pop(name)
+        scene.stones.remove(body)
+        p.removeBody(body, physicsClientId=scene.client)
+    return {supply: _dispense(scene, supply) for supply, _ in _DISPENSER_ORDER}
+
+
+def play_game(movement, policy, g: torch.Generator, record=None, game: int = 0, dispenser: bool = True) -> GameRecord:
+    """One game of the strategy ``policy`` (board → 9 probabilities) on the simulated table.
+
+    ``dispenser``: each supply presents one stone at its centre and is refilled after every pick
+    (the demonstrations of :func:`pgm.sim.demos.make_demos` pick there, ±2 cm); otherwise the
+    scene's four stones per supply are used in turn."""
     board, moves, stones, worst, ok = _ttt.EMPTY, [], {}, 0.0, True
-    collisions, frames, supply = [], [], list(_SUPPLY_ORDER)
+    collisions, frames, supply = [], [], list(_DISPENSER_ORDER if dispenser else _SUPPLY_ORDER)
     with _scenes.tictactoe_scene(board=_ttt.EMPTY) as scene:
+        presented = _use_dispensers(scene) if dispenser else {}
         while True:
             f = _draw(policy(board), board, g)
             try:
@@ -169,6 +203,9 @@ def play_game(movement, policy, g: torch.Generator, record=None, game: int = 0) 
             board = _ttt.place(board, f, "x")
             if body is not None:
                 stones[body] = "x"
+            for sup, name in list(presented.items()):  # refill the supply whose stone was taken
+                if name == body:
+                    presented[sup] = _dispense(scene, sup)
             _settle(scene)
             phys, err = physical_board(scene, stones)
             worst, ok = max(worst, err), ok and phys == board and err <= TOLERANCE
@@ -404,7 +441,8 @@ def turn_movement_grammar(grammar, library, keywords: dict | None = None):
     check_arm_library(library)
     samples = turn_samples()
     n = {name: samples.get(name, samples.get(name.rsplit("_", 1)[0], 50)) for name in library.names}
-    return movement_grammar(grammar, library, turn_keywords(library.names, keywords), target_dofs=ARM_DOFS, n_samples=n)
+    return movement_grammar(grammar, library, turn_keywords(library.names, keywords), target_dofs=ARM_DOFS, n_samples=n,
+                            n_std=TURN_N_STD)
 
 
 def tictactoe_from_files(grammar_path, library_path, policy_path, *, games: int, seed: int = 0, record=None,
@@ -415,8 +453,8 @@ def tictactoe_from_files(grammar_path, library_path, policy_path, *, games: int,
 
     if games < 1:
         raise ConfigError(f"--games must be positive, got {games}")
+    policy = load_policy(policy_path, "tictactoe")  # the cheap check first: a policy of another task
     grammar, library = load_grammar(grammar_path), load_library(library_path)
-    policy = load_policy(policy_path, "tictactoe")
     if library.names is None:
         raise DataError(f"{library_path}: the library has no primitive names")
     check_arm_library(library)

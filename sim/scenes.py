@@ -41,8 +41,10 @@ GRASP_HEIGHT = 0.02
 # height of the approach point above a grasp
 APPROACH_HEIGHT = 0.10
 
-NEAR_SUPPLY = (0.30, 0.32, 0.0)
-FAR_SUPPLY = (0.62, 0.36, 0.0)
+# the two supplies 0.2 m apart (they were 0.32 m): a place starts where its pick ended, so the
+# supplies' distance is spread within each place primitive (sim/demos.py COLUMNS, issue 13)
+NEAR_SUPPLY = (0.40, 0.30, 0.0)
+FAR_SUPPLY = (0.60, 0.33, 0.0)
 SIDE_PANEL = (0.50, -0.52, 0.0)
 BASKET = (0.50, 0.52, 0.0)
 HANDOVER = (0.45, -0.15, 0.25)  # where the toolbox parts are handed to the human

@@ -117,3 +117,67 @@ def test_policy_file_round_trip_and_bad_rows(tmp_path):
     (tmp_path / "B.json").write_text(json.dumps(bad))
     with pytest.raises(FileFormatError, match="plays an occupied field"):
         load_policy(tmp_path / "B.json", "tictactoe")
+
+
+# ---- bad inputs of issue 13 as properties: one line on stderr, exit code 2, nothing written ----
+
+TASK_NAMES = st.one_of(st.sampled_from(["tictactoe", "cleaning", "anbn", "toolbox", "chair"]),
+                       st.text(alphabet="abcxyz_-", min_size=1, max_size=8))
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(TASK_NAMES, st.sampled_from(["tictactoe", "cleaning"]))
+def test_a_policy_of_any_other_task_is_refused(tmp_path_factory, capsys, written_for, asked_for):
+    from pgm.io import POLICY_FORMAT
+
+    d = tmp_path_factory.mktemp("pol")
+    (d / "P.json").write_text(json.dumps({"format": POLICY_FORMAT, "task": written_for, "method": "npg", "policy": {},
+                                          "plans": []}))
+    before = sorted(p.name for p in d.iterdir())
+    extra = ["--board", "ox.xo.x.."] if asked_for == "cleaning" else ["--grammar", d / "G.txt", "--library", d / "L.json"]
+    (d / "G.txt").write_text("START -> a [1.0]\n")
+    code, out, err = _run(capsys, "sim", "play", "--task", asked_for, "--policy", d / "P.json", *extra, "--json",
+                          "--record", d / "frames")
+    if written_for == asked_for:
+        return  # a policy of the right task is not this property's subject (a missing library fails elsewhere)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert f"a policy for task {written_for!r}, not for {asked_for!r}" in err
+    assert sorted(p.name for p in d.iterdir()) == sorted(before + ["G.txt"])  # no frames folder, nothing else
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(1, 14).filter(lambda n: n != 9))
+def test_a_library_of_any_other_dof_count_is_refused(tmp_path_factory, capsys, n_dof):
+    from pgm.io import save_library
+    from pgm.promp import Library, ProMP
+
+    d = tmp_path_factory.mktemp("dof")
+    g = torch.Generator().manual_seed(n_dof)
+    p = ProMP.fit([torch.randn(8, n_dof, generator=g, dtype=F64) for _ in range(3)], n_basis=2)
+    save_library(d / "L.json", Library((p, p), names=("pick_a", "place_b")))
+    (d / "G.txt").write_text("START -> pick_a place_b [1.0]\n")
+    _ttt_policy(d / "P.json")
+    code, out, err = _run(capsys, "sim", "play", "--task", "tictactoe", "--grammar", d / "G.txt", "--library",
+                          d / "L.json", "--policy", d / "P.json", "--json", "--record", d / "frames")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert f"the library has {n_dof} DoFs but the panda arm has 9" in err
+    assert not (d / "frames").exists()
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.floats(-1.0, 2.0), st.floats(-1.0, 1.0))
+def test_a_field_target_off_the_board_is_refused(tmp_path_factory, capsys, x, y):
+    from pgm.sim.placement import check_on_board
+    from pgm.sim.scenes import BOARD_CENTER, FIELD_SPACING
+
+    half = 1.5 * FIELD_SPACING
+    on = abs(x - BOARD_CENTER[0]) <= half and abs(y - BOARD_CENTER[1]) <= half
+    if on:
+        check_on_board((x, y, 0.02))  # on the board: no error (the produced turn is tested elsewhere)
+        return
+    d = tmp_path_factory.mktemp("off")
+    code, out, err = _run(capsys, "produce", "--task", "tictactoe", "--target", f"field={x!r},{y!r},0.02", "--json",
+                          "--out", d / "turn.npz", "--plot", d / "tree.png")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "off the board" in err and "field target" in err
+    assert list(d.iterdir()) == []

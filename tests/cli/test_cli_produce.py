@@ -51,11 +51,15 @@ def test_tictactoe_turn_is_produced_executed_plotted_and_saved(capsys, tmp_path)
     assert plot.stat().st_size > 0
     demos, candidates = load_demos(traj)
     assert demos[0].shape == (r["n_samples"], 9) and len(candidates[0]) == len(r["sequence"]) - 1
-    # off the board: no sequence, a message naming the field target, exit code 0
-    code, out, _ = run_cli(capsys, "produce", "--task", "tictactoe", "--target", "field=0.55,0.5,0.02", "--json")
+    # a stone no pick primitive reaches: no sequence, a message naming the stone target, exit code 0
+    code, out, _ = run_cli(capsys, "produce", "--task", "tictactoe", "--field", 4, "--target", "stone=0.55,-0.45,0.02",
+                           "--json")
     r = json.loads(out)
     assert code == 0 and not r["producible"] and r["sequence"] == [] and r["tree"] is None
-    assert "'field'" in r["message"] and "'stone'" not in r["message"]
+    assert "'stone'" in r["message"] and "'field'" not in r["message"]
+    # a field target off the board is a bad input (issue 13): one line, exit code 2
+    code, out, err = run_cli(capsys, "produce", "--task", "tictactoe", "--target", "field=0.55,0.5,0.02", "--json")
+    assert code == 2 and out == "" and "off the board" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.fixture()

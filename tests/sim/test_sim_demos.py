@@ -90,6 +90,9 @@ def test_labels_line_up_with_boundaries(ttt_clean, toolbox):
                 end = arm.fk(seg[-1])[0]
                 if label in ("pick_near", "pick_far", "take_screw", "take_board"):
                     site = scenes.site_position("near" if label in ("pick_near", "take_screw") else "far")
+                    if label.startswith("take"):  # the toolbox parts keep their own sites
+                        xy = demos.TOOLBOX_SITES["near" if label == "take_screw" else "far"]
+                        site = torch.tensor([*xy, scenes.GRASP_HEIGHT], dtype=torch.float64)
                     assert (end - site)[:2].norm() < 0.03 and abs(end[2] - site[2]) < 1e-3, label
                 elif label in ("place_left", "place_right"):
                     col = 0 if label == "place_left" else 2
@@ -200,3 +203,56 @@ def test_fewer_tictactoe_demos_mix_the_sequences():
     assert counts == Counter({k: 2 * v for k, v in GR46.items()})
     small = demos.make_demos("tictactoe", seed=0, n=6)
     assert len({tuple(l) for l in small.true_labels}) >= 2
+
+
+def _true_segment_weights(task, n_basis):
+    from pgm.inference.probs import project_graph_segments
+    from pgm.promp import RBFBasis
+    from pgm.segments import SegmentGraph
+
+    Ws, labels = [], []
+    for x, b, lab in zip(task.demos, task.true_boundaries, task.true_labels):
+        W, _ = project_graph_segments(x, SegmentGraph(x.shape[0], b.tolist(), max_skip=0), RBFBasis(n_basis), 1e-4, True)
+        Ws.append(W)
+        labels += lab
+    return torch.cat(Ws), labels
+
+
+def test_sides_layout_lets_gmeans_tell_the_seven_primitives_apart():
+    """The cause of merged primitives (issue 13): a place starts where its pick ended, so with the
+    "board" layout place_left/place_right differ less than each one's spread and G-means keeps them
+    together; the "sides" layout's via points separate them, and G-means on the true segments (the
+    weight space ProbS clusters) finds exactly the seven true primitives."""
+    from pgm.inference.gmeans import gmeans
+
+    nb = demos.PROBS_SETTINGS["n_basis"]
+    for layout in ("board", "sides"):
+        W, labels = _true_segment_weights(demos.make_demos("tictactoe", seed=0, columns=layout), nb)
+        lab = torch.tensor([sorted(set(labels)).index(n) for n in labels])
+        centre = {k: W[lab == k].mean(0) for k in range(7)}
+        spread = {k: float(((W[lab == k] - centre[k]) ** 2).sum(1).mean().sqrt()) for k in range(7)}
+        left, right = sorted(set(labels)).index("place_left"), sorted(set(labels)).index("place_right")
+        gap = float((centre[left] - centre[right]).norm())
+        gm = gmeans(W, alpha=1e-4)
+        pairs = set(zip(lab.tolist(), gm.labels.tolist()))
+        if layout == "board":
+            assert gap < max(spread[left], spread[right])
+            assert gm.k < 7
+        else:
+            assert gap > max(spread[left], spread[right])
+            assert gm.k == 7 and len(pairs) == 7  # a bijection between true and found clusters
+
+
+def test_sides_layout_carries_stones_past_the_side_via_points():
+    task = demos.make_demos("tictactoe", seed=1, n=4, columns="sides", noise=0.0)
+    arm = robots.panda()
+    for i in range(len(task.demos)):
+        for label, seg in _segments(task, i):
+            if label.startswith("place"):
+                path = arm.fk(seg)[0]
+                via = torch.tensor(demos.SIDE_VIA[label], dtype=torch.float64)
+                assert float((path - via).norm(dim=-1).min()) < 0.05, label
+            if label.startswith("pick"):
+                site = scenes.site_position("near" if label == "pick_near" else "far")
+                end = arm.fk(seg[-1])[0]
+                assert float((end - site)[:2].abs().max()) <= demos.STONE_JITTER + 1e-3
