@@ -29,7 +29,7 @@ from pgm.errors import ConfigError, DataError
 DTYPE = torch.float64
 START, STOP = "<start>", "<stop>"
 
-__all__ = ["TransitionTable", "continuous_trajectory"]
+__all__ = ["TransitionTable", "continuous_trajectory", "mean_durations"]
 
 
 @dataclass(frozen=True)
@@ -116,6 +116,16 @@ class TransitionTable:
                 break
         return [tuple(self.names[i - 1] for i in row.tolist() if i != 0) for row in out[:, :]]
 
+    def sample_unseen(self, demonstrated, generator: torch.Generator | None = None, *, length: int | None = None,
+                      draws: int = 512) -> tuple:
+        """A sequence drawn from the chain that is none of ``demonstrated`` (and has ``length``
+        primitives, if given): the first such of ``draws`` samples; DataError when none is."""
+        seen = {tuple(str(a) for a in s) for s in demonstrated}
+        for s in self.sample(draws, generator):
+            if s not in seen and (length is None or len(s) == length):
+                return s
+        raise DataError(f"none of {draws} sampled sequences is new" + (f" with {length} primitives" if length else ""))
+
     def successors(self, name: str) -> dict:
         """``{next primitive or STOP: probability}`` with positive probability after ``name``."""
         i = self._ids([name])[0]
@@ -159,3 +169,15 @@ def continuous_trajectory(library, sequence, n_samples, start=None, y_cov=None) 
     parts = [pieces[0]] + [p[1:] for p in pieces[1:]]
     lengths = torch.tensor([p.shape[0] - 1 for p in pieces])
     return torch.cat(parts, 0), torch.cumsum(lengths, 0)[:-1].long()
+
+
+def mean_durations(segmentations, names) -> dict:
+    """``{name: samples}``: the mean number of samples of each primitive's segments (``+ 1``,
+    the shared end sample), from per-demonstration ``[(start, stop, k), ...]`` lists; the
+    ``n_samples`` of :func:`continuous_trajectory` for the durations that were demonstrated."""
+    total, count = [0] * len(names), [0] * len(names)
+    for seg in segmentations:
+        for s, e, k in seg:
+            total[int(k)] += int(e) - int(s)
+            count[int(k)] += 1
+    return {n: max(2, round(t / c) + 1) for n, t, c in zip(names, total, count) if c}

@@ -401,3 +401,31 @@ def plot_segmentation_comparison(segmentations: dict, path, *, n_samples=None, n
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, path, dpi=90)
+
+
+def plot_transition_sequence(demos, trajectory, boundaries, sequence, path, *, unconditioned=None, title: str = "",
+                             dpi: int = 100) -> None:
+    """A sequence produced by a transition table (2-D data): left the demonstrations (grey), right
+    the produced ``trajectory (T, 2)`` coloured by primitive (``sequence``, cut at ``boundaries``)
+    with the unconditioned library means (``unconditioned``: list of ``(T_k, 2)``, dashed)."""
+    fig = _figure(figsize=(10, 3.6))
+    a, b = fig.subplots(1, 2)
+    for d in demos:
+        a.plot(d[:, 0], d[:, 1], color="0.55", lw=0.8)
+    a.set_title(f"{len(demos)} demonstrations")
+    names = list(dict.fromkeys(sequence))
+    col = _colours(len(names))
+    edges = [0] + [int(v) for v in boundaries] + [trajectory.shape[0] - 1]
+    for k, name in enumerate(sequence):
+        piece = trajectory[edges[k]: edges[k + 1] + 1]
+        b.plot(piece[:, 0], piece[:, 1], color=col(names.index(name)), lw=2.2,
+               label=name if name not in sequence[:k] else None)
+        b.plot(piece[0, 0], piece[0, 1], "k|", ms=9)
+    for m in unconditioned or ():
+        b.plot(m[:, 0], m[:, 1], "--", color="0.5", lw=0.8)
+    b.set_title(title or " ".join(sequence))
+    b.legend(fontsize=7, loc="best")
+    for ax in (a, b):
+        ax.set_aspect("equal", adjustable="datalim")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=dpi)

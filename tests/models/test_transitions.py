@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pgm.errors import DataError
-from pgm.models.transitions import STOP, TransitionTable, continuous_trajectory
+from pgm.models.transitions import STOP, TransitionTable, continuous_trajectory, mean_durations
 from pgm.promp import Library, ProMP
 from pgm.testing import assert_discrete_gof
 
@@ -113,3 +113,18 @@ def test_continuous_trajectory_has_no_jumps():
 def test_continuous_trajectory_refuses_unknown_names():
     with pytest.raises(DataError, match="'left' is not in the library"):
         continuous_trajectory(_library(), ("up", "left"), 10)
+
+
+def test_sample_unseen_is_new_and_allowed_by_the_table():
+    t = TransitionTable.fit(DEMOS)
+    for seed in range(5):
+        s = t.sample_unseen(DEMOS, torch.Generator().manual_seed(seed), length=5)
+        assert s not in DEMOS and len(s) == 5 and t.log_prob(s) > float("-inf")
+    # a table that can only repeat its one demonstration has nothing new to offer
+    with pytest.raises(DataError, match="none of 64 sampled sequences is new"):
+        TransitionTable.fit([("a", "b")]).sample_unseen([("a", "b")], torch.Generator().manual_seed(0), draws=64)
+
+
+def test_mean_durations_are_the_segment_lengths_plus_the_shared_sample():
+    segs = [[(0, 10, 0), (10, 30, 1)], [(0, 20, 0), (20, 25, 1)], [(0, 6, 1)]]
+    assert mean_durations(segs, ("a", "b", "c")) == {"a": 16, "b": round((20 + 5 + 6) / 3) + 1}
