@@ -17,6 +17,8 @@ only pass files along.
 
 from __future__ import annotations
 
+#: the cleaning board executed (--quick: a board of the <= QUICK_MARKERS sub-grammar)
+BOARD, QUICK_BOARD, QUICK_MARKERS = "ox.xo.x..", "ox.xo....", 4
 SEEDS_NOTE = "primitive names: majority vote of the true labels over each learned primitive's segments"
 
 
@@ -25,13 +27,13 @@ def stage_demos(ctx) -> dict:
     from pgm.sim.demos import make_demos
     from pgm.sim.tasks import save_task_npz
 
-    task = make_demos("tictactoe", seed=ctx.seed, n=8 if ctx.quick else None, columns="board")
+    task = make_demos("tictactoe", seed=ctx.seed, n=8 if ctx.quick else None, columns="sides")
     save_task_npz(task, ctx.path("files/demos.npz"))
     lengths = [int(x.shape[0]) for x in task.demos]
     return {"demonstrations": len(task.demos), "distinct turns demonstrated": len({tuple(l) for l in task.true_labels}),
             "true primitives": len({n for l in task.true_labels for n in l}),
             "mean duration (s)": round(sum(lengths) / len(lengths) * task.dt, 2), "DoFs (7 arm + 2 fingers)": 9,
-            "file": "files/demos.npz"}
+            "reads": [], "writes": ["files/demos.npz"]}
 
 
 def stage_segment(ctx) -> dict:
@@ -52,7 +54,8 @@ def stage_segment(ctx) -> dict:
             "boundary F1 (tolerance ±3 samples)": round(f["boundary_f1"], 3), "ARI of per-sample labels": round(f["ari"], 3),
             "sequences equal the truth up to names": f["sequences_equal_truth"],
             "candidates per demonstration": round(f["mean_candidates"], 2), "ProbS iterations": f["iterations"],
-            "primitive names": ", ".join(res.library.names), "naming": res.naming}
+            "primitive names": ", ".join(res.library.names), "naming": res.naming,
+            "reads": ["files/demos.npz"], "writes": ["files/library.json", "files/sequences.txt"]}
 
 
 def stage_induce(ctx) -> dict:
@@ -74,7 +77,8 @@ def stage_induce(ctx) -> dict:
             "language = the four demonstrated turns of GR 4.6": language_equals(result.grammar, four),
             "language = the learned sequences": language_equals(result.grammar, set(seqs)),
             "log posterior (nats)": round(result.log_posterior, 3), "MH steps x chains": f"{task.steps} x {task.chains}",
-            "grammar": result.grammar.pretty()}
+            "grammar": result.grammar.pretty(),
+            "reads": ["files/library.json", "files/sequences.txt"], "writes": ["files/grammar.txt"]}
 
 
 def stage_attributes(ctx) -> dict:
@@ -94,7 +98,8 @@ def stage_attributes(ctx) -> dict:
         ok.append(prod.producible)
         jumps.append(prod.max_jump if prod.producible else 0.0)
     return {"fields with a producible turn (of 9)": sum(ok), "unproducible fields": [f for f in range(9) if not ok[f]],
-            "largest jump between produced primitives (rad)": round(max(jumps), 5)}
+            "largest jump between produced primitives (rad)": round(max(jumps), 5),
+            "reads": ["files/library.json", "files/grammar.txt"], "writes": []}
 
 
 def stage_learn(ctx) -> dict:
@@ -103,15 +108,24 @@ def stage_learn(ctx) -> dict:
 
     from .learn import learn_task
 
-    t, _ = learn_task("tictactoe", iterations=40 if ctx.quick else 150, samples=100, trials=2 if ctx.quick else 10,
-                      seed=ctx.seed)
+    t, _ = learn_task("tictactoe", iterations=20 if ctx.quick else 150, samples=50 if ctx.quick else 100,
+                      trials=1 if ctx.quick else 10, seed=ctx.seed)
     save_policy(ctx.path("files/policy-tictactoe.json"), t)
-    c, _ = learn_task("cleaning", iterations=5 if ctx.quick else 15, samples=4, trials=1, seed=ctx.seed)
+    if ctx.quick:  # the sub-grammar of boards with <= 4 markers, evaluated on every such legal board
+        from pgm.inference.tasks import learn
+        from pgm.sim.tasks import make_cleaning_task
+
+        c, _ = learn(make_cleaning_task(ctx.seed, markers=(2, 3, 4), max_markers=QUICK_MARKERS), iterations=3,
+                     samples=4, trials=1, seed=ctx.seed)
+    else:
+        c, _ = learn_task("cleaning", iterations=15, samples=4, trials=1, seed=ctx.seed)
     save_policy(ctx.path("files/policy-cleaning.json"), c)
     e, ev = t["evaluation"], c["evaluation"]
     return {"tic-tac-toe exact expected return (learned / expectimax)": [round(e["expected_return"], 4), round(e["expectimax"], 4)],
             "tic-tac-toe exact win / draw / loss": [round(e["win"], 4), round(e["draw"], 4), round(e["loss"], 4)],
-            "cleaning boards with collision-free minimum-step plans": f"{ev['minimum_steps']} / {ev['boards']}"}
+            "cleaning boards with collision-free minimum-step plans": f"{ev['minimum_steps']} / {ev['boards']}",
+            "cleaning curriculum (markers per board)": f"2 to {QUICK_MARKERS} (--quick)" if ctx.quick else "2 to 9",
+            "reads": [], "writes": ["files/policy-tictactoe.json", "files/policy-cleaning.json"]}
 
 
 def stage_play(ctx) -> dict:
@@ -122,9 +136,9 @@ def stage_play(ctx) -> dict:
     games = 1 if ctx.quick else 3
     g = tictactoe_from_files(files / "grammar.txt", files / "library.json", files / "policy-tictactoe.json",
                              games=games, seed=ctx.seed, record=ctx.path("frames/tictactoe"))
-    board = "ox.xo.x.."
+    board = QUICK_BOARD if ctx.quick else BOARD
     c = cleaning_from_files(files / "policy-cleaning.json", board, record=ctx.path("frames/cleaning"),
-                            frames_every=40)
+                            frames_every=150 if ctx.quick else 40)
     from pathlib import Path
 
     shown = (g["frame_files"][:: max(1, len(g["frame_files"]) // 4)][:4] + c["frames"][:: max(1, len(c["frames"]) // 4)][:4])
@@ -138,4 +152,6 @@ def stage_play(ctx) -> dict:
             f"cleaning {board}: steps executed / in the plan": f"{c['steps']} / {c['plan_steps']}",
             "cleaning: arm-arm contact points": c["contacts"],
             "cleaning: smallest arm-arm distance (m)": None if c["min_distance_m"] is None else round(c["min_distance_m"], 3),
-            "cleaning: every marker in its arm's basket": c["all_in_basket"]}
+            "cleaning: every marker in its arm's basket": c["all_in_basket"],
+            "reads": ["files/grammar.txt", "files/library.json", "files/policy-tictactoe.json", "files/policy-cleaning.json"],
+            "writes": [], "frames": len(g["frame_files"]) + len(c["frames"])}

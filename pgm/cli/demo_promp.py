@@ -9,7 +9,7 @@ and backwards (leave-one-out: :func:`pgm.metrics.promp_scores`; the figure:
 from __future__ import annotations
 
 SHAPES = ("Angle", "GShape", "Sshape", "Khamesh")
-QUICK_SHAPES = ("Angle", "GShape")
+QUICK_SHAPES = ("Angle",)
 N_BASIS = 15
 
 

@@ -57,24 +57,6 @@ def _check_report(out: Path, stdout: str, expected_modules):
     return summary
 
 
-def test_demo_promp_stage_end_to_end(tmp_path):
-    out = tmp_path / "report"
-    page = tmp_path / "results.md"
-    page.write_text("# Results\n\nTyped by hand.\n\n<!-- demo:begin -->\nold\n<!-- demo:end -->\n\nAfter.\n")
-    r = _pgm("demo", "--quick", "--only", "demo_promp", "--out", str(out), "--results", str(page), "--json")
-    assert r.returncode == 0, r.stderr
-    summary = _check_report(out, r.stdout, ["pgm.cli.demo_promp"])
-    text = page.read_text()
-    assert text.startswith("# Results\n\nTyped by hand.\n") and text.endswith("<!-- demo:end -->\n\nAfter.\n")
-    assert "old" not in text and f"### {summary['stages'][0]['title']}" in text
-    res = summary["stages"][0]["results"]
-    assert res["shapes"] and set(res["per_shape"]) == set(res["shapes"])
-    for fig in res["per_shape"].values():
-        assert 0.0 <= fig["coverage_2std"] <= 1.0
-        assert fig["loo_loglik_per_sample"] > fig["loo_loglik_per_sample_reversed"]
-    assert summary["stages"][0]["figures"] == ["promp_lasa.png"]
-
-
 def _existing_stages():
     from pgm.cli.demo import STAGES
 
@@ -92,9 +74,56 @@ def _existing_stages():
     return mods
 
 
-@pytest.mark.slow
-def test_full_quick_demo_runs_every_existing_stage(tmp_path):
-    out = tmp_path / "report"
-    r = _pgm("demo", "--quick", "--out", str(out), "--json", timeout=1200)
-    assert r.returncode == 0, r.stderr[-3000:]
-    _check_report(out, r.stdout, _existing_stages())
+PIPELINE = ["pgm.cli.demo_pipeline:stage_" + s for s in ("demos", "segment", "induce", "attributes", "learn", "play")]
+
+
+def test_full_quick_demo_runs_every_existing_stage_each_reading_the_previous_files(tmp_path, capsys):
+    """One in-process run of ``pgm demo --quick`` (every stage, the results page too): the stages
+    pass real files along, each read back by a later stage, and the report shows what they held."""
+    from pgm.cli import main
+    from pgm.inference.pipeline import read_library_files
+    from pgm.io import load_grammar, load_policy
+
+    out, page = tmp_path / "report", tmp_path / "results.md"
+    page.write_text("# Results\n\nTyped by hand.\n\n<!-- demo:begin -->\nold\n<!-- demo:end -->\n\nAfter.\n")
+    rc = main(["demo", "--quick", "--out", str(out), "--results", str(page), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err[-3000:]
+    summary = _check_report(out, captured.out, _existing_stages())
+    # one progress line per stage on stderr although it is not a terminal
+    for st in summary["stages"]:
+        assert f"[demo] stage: {st['title']}" in captured.err and f"[demo] done: {st['title']}" in captured.err
+    stages = {s["module"]: s["results"] for s in summary["stages"]}
+    written = set()
+    for where in PIPELINE:  # every file a stage reads was written by an earlier stage, and exists
+        res = stages[where]
+        assert set(res["reads"]) <= written, (where, res["reads"], written)
+        written |= set(res["writes"])
+        for f in res["writes"]:
+            assert (out / f).stat().st_size > 0
+    assert all(stages[w]["reads"] for w in PIPELINE[1:4] + PIPELINE[5:])
+    # what the later stages report is what the files hold
+    files = out / "files"
+    lib, _, seqs = read_library_files(files / "library.json", files / "sequences.txt")
+    assert stages[PIPELINE[1]]["primitive names"] == ", ".join(lib.names)
+    assert stages[PIPELINE[2]]["sequences read back"] == len(seqs) == stages[PIPELINE[0]]["demonstrations"]
+    assert stages[PIPELINE[2]]["grammar"] == load_grammar(files / "grammar.txt").pretty()
+    ttt, cl = load_policy(files / "policy-tictactoe.json", "tictactoe"), load_policy(files / "policy-cleaning.json", "cleaning")
+    learn = stages[PIPELINE[4]]
+    e = ttt["evaluation"]
+    assert learn["tic-tac-toe exact expected return (learned / expectimax)"] == [round(e["expected_return"], 4),
+                                                                              round(e["expectimax"], 4)]
+    play = stages[PIPELINE[5]]
+    board = next(k for k in play if k.startswith("cleaning ") and "steps" in k).split()[1].rstrip(":")
+    plan = next(p for p in cl["plans"] if p["board"] == board)
+    assert play[f"cleaning {board}: steps executed / in the plan"].endswith(f"/ {len(plan['steps'])}")
+    assert play["frames"] > 0 and any("frames/cleaning" in f for f in summary["stages"][5]["figures"])
+    # the promp side stage and the results page
+    text = page.read_text()
+    assert text.startswith("# Results\n\nTyped by hand.\n") and text.endswith("<!-- demo:end -->\n\nAfter.\n")
+    assert "old" not in text and all(f"### {st['title']}" in text for st in summary["stages"])
+    res = stages["pgm.cli.demo_promp"]
+    assert res["shapes"] and set(res["per_shape"]) == set(res["shapes"])
+    for fig in res["per_shape"].values():
+        assert 0.0 <= fig["coverage_2std"] <= 1.0
+        assert fig["loo_loglik_per_sample"] > fig["loo_loglik_per_sample_reversed"]
