@@ -92,7 +92,7 @@ def main():
                       "batched capsules, broad phase", n_col / t_check, higher_is_better=True, n=n_col,
                       pybullet_collisions=sum(answers), missed=missed, extra_capsule_positives=extra))
     cases.append(case("collision_checks_same_answers_as_pybullet", "pybullet getClosestPoints loop", n_loop / t_pb,
-                      "capsules, pybullet on flagged pairs", n_ex / t_exact, higher_is_better=True, n=n_ex,
+                      "capsules, hull-point certificates, pybullet on the rest", n_ex / t_exact, higher_is_better=True, n=n_ex,
                       checked=n_loop, disagreements=sum(a != b for a, b in zip(exact, answers))))
 
     # inverse kinematics (position + gripper-down orientation) to field-like targets
@@ -108,8 +108,8 @@ def main():
          kinematics_threads=robots.THREADS,
          reasoning=("batched FK streams a few (B, 3, 3) arrays per frame through one core (memory-bound), the "
                     "loop pays torch's per-operation dispatch ~150 times per configuration; the exact collision "
-                    "check is bounded by pybullet's cost on the configurations the capsules flag (the fraction "
-                    "flagged sets its ceiling: 1 / flagged share of the pybullet rate)"))
+                    "check is bounded by pybullet's cost on the flagged configurations that hull-point "
+                    "certificates do not decide (ceiling: 1 / that share of the pybullet rate)"))
 
 
 if __name__ == "__main__":

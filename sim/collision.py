@@ -201,13 +201,84 @@ def panda_capsules() -> tuple[tuple[str, tuple, tuple, float], ...]:
     return tuple(out)
 
 
+@lru_cache(maxsize=1)
+def _hull_samples(per_link: int = 16) -> tuple[tuple[str, ...], torch.Tensor, torch.Tensor]:
+    """Points on the convex hull of each capsule-carrying link's collision mesh, in the link's
+    frame: ``(links, points (L, per_link, 3), capsule_link (C,))`` — up to ``per_link`` hull
+    vertices spread over the hull (repeated to pad), and the link index of every capsule of
+    :func:`panda_capsules`.  Each point lies in what pybullet collides, so two such points
+    closer than a margin certify a contact without asking pybullet."""
+    import numpy as np
+    from scipy.spatial import ConvexHull
+
+    urdf = Path(_robots.panda().urdf)
+    root = ET.parse(urdf).getroot()
+    caps = panda_capsules()
+    links = tuple(dict.fromkeys(c[0] for c in caps))
+    pts = {name: [] for name in links}
+    for link in root.findall("link"):
+        name = link.get("name")
+        if name not in pts:
+            continue
+        for col in link.findall("collision"):
+            mesh = col.find("geometry/mesh")
+            if mesh is None:
+                continue
+            v = _read_obj_vertices(urdf.parent / mesh.get("filename").replace("package://", ""))
+            origin = col.find("origin")
+            if origin is not None:
+                xyz = [float(x) for x in origin.get("xyz", "0 0 0").split()]
+                rpy = [float(x) for x in origin.get("rpy", "0 0 0").split()]
+                v = v @ _rpy_matrix(*rpy).T + torch.tensor(xyz, dtype=DTYPE)
+            pts[name].append(v[torch.as_tensor(ConvexHull(v.numpy()).vertices.astype(np.int64))])
+    out = torch.zeros(len(links), per_link, 3, dtype=DTYPE)
+    for k, name in enumerate(links):
+        v = torch.cat(pts[name])
+        idx = torch.linspace(0, v.shape[0] - 1, min(per_link, v.shape[0])).round().long()
+        v = v[idx]
+        out[k] = v[torch.arange(per_link) % v.shape[0]]
+    index = {name: k for k, name in enumerate(links)}
+    return links, out, torch.tensor([index[c[0]] for c in caps])
+
+
+def _certain_contacts(pose_left, pose_right, n, i, j, d, margin: float) -> torch.Tensor:
+    """Flagged configurations (``n``, with capsule pairs ``i``, ``j`` at capsule distance ``d``)
+    where hull points of the links of their closest capsule pair are closer than ``margin`` (less
+    a 0.5 mm safety gap): pybullet, which collides the meshes' convex hulls, reports a contact
+    there for sure.  ``pose_left``, ``pose_right``: ``(N, L, 4, 4)`` poses of the capsule-carrying
+    links.  Returns a bool per configuration."""
+    links, pts, cap_link = _hull_samples()
+    N = pose_left.shape[0]
+    best = torch.full((N,), math.inf, dtype=DTYPE).scatter_reduce(0, n, d, reduce="amin")
+    top = (d <= best[n]) | (d < -0.01)  # each configuration's closest capsule pair, and deep overlaps
+    n, la, lb = n[top], cap_link[i[top]], cap_link[j[top]]
+    L = len(links)
+    code = torch.unique((n * L + la) * L + lb)  # one test per (config, link, link)
+    kn, kl = torch.div(code, L * L, rounding_mode="floor"), code % (L * L)
+    ka, kb = torch.div(kl, L, rounding_mode="floor"), kl % L
+    Ta, Tb = pose_left[kn, ka], pose_right[kn, kb]  # (K, 4, 4)
+    wa = pts[ka] @ Ta[:, :3, :3].transpose(1, 2) + Ta[:, None, :3, 3]
+    wb = pts[kb] @ Tb[:, :3, :3].transpose(1, 2) + Tb[:, None, :3, 3]
+    close = torch.cdist(wa, wb).flatten(1).amin(1) < margin - 5e-4
+    hit = torch.zeros(N, dtype=torch.bool)
+    hit[kn[close]] = True
+    return hit
+
+
 def capsule_points(robot: _robots.Robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """World end points of the robot's capsules for ``q (..., n)``: ``(a (..., C, 3), b (..., C, 3),
     radius (C,))`` — one batched forward-kinematics pass."""
     caps = panda_capsules()
     links = tuple(dict.fromkeys(c[0] for c in caps))
+    return _capsules_at(robot.link_poses(q, links))  # (..., L, 4, 4)
+
+
+def _capsules_at(poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`capsule_points` from the poses of the capsule-carrying links (in
+    :func:`panda_capsules` order of first appearance)."""
+    caps = panda_capsules()
+    links = tuple(dict.fromkeys(c[0] for c in caps))
     index = {name: i for i, name in enumerate(links)}
-    poses = robot.link_poses(q, links)  # (..., L, 4, 4)
     sel = torch.tensor([index[c[0]] for c in caps])
     R = poses[..., sel, :3, :3]
     t = poses[..., sel, :3, 3]
@@ -271,8 +342,10 @@ def cell_collisions(q_left: torch.Tensor, q_right: torch.Tensor, margin: float =
 
     The capsule model decides what it can: its capsules enclose the links' collision meshes,
     so arms whose capsules stay ``margin`` apart (batched, with the broad phase of
-    :func:`arm_distance`) are not that close in pybullet either; pybullet is asked (one
-    whole-body ``getClosestPoints``) only about the configurations the capsules flag.  (Asking
+    :func:`arm_distance`) are not that close in pybullet either.  Of the configurations the
+    capsules flag, those where two hull vertices of the flagged links' meshes are closer than
+    ``margin`` (less 0.5 mm) certainly collide in pybullet too (points of the convex hulls it
+    collides); pybullet is asked (one whole-body ``getClosestPoints``) only about the rest.  (Asking
     per flagged link pair instead is not equivalent: pybullet attributes some contacts to a
     neighbouring link of the one whose capsule is close.)  ``scene``: an open
     ``scenes.cleaning_scene(objects=False)`` to reuse (one is opened and closed otherwise)."""
@@ -281,19 +354,27 @@ def cell_collisions(q_left: torch.Tensor, q_right: torch.Tensor, margin: float =
     q_right = torch.as_tensor(q_right, dtype=DTYPE).reshape(-1, arms["right"].n_dof)
     if q_left.shape[0] != q_right.shape[0]:
         raise ConfigError(f"q_left has {q_left.shape[0]} configurations but q_right has {q_right.shape[0]}")
+    links = _hull_samples()[0]
     with _robots._few_threads():
-        a0, a1, ra = capsule_points(arms["left"], q_left)
-        b0, b1, rb = capsule_points(arms["right"], q_right)
+        pl = arms["left"].link_poses(q_left, links)
+        pr = arms["right"].link_poses(q_right, links)
+        a0, a1, ra = _capsules_at(pl)
+        b0, b1, rb = _capsules_at(pr)
         n, i, j, d = _close_pairs(a0, a1, ra, b0, b1, rb, margin)
-    out = torch.zeros(q_left.shape[0], dtype=torch.bool)
-    if n.numel() == 0:
+        out = torch.zeros(q_left.shape[0], dtype=torch.bool)
+        if n.numel() == 0:
+            return out
+        out |= _certain_contacts(pl, pr, n, i, j, d, margin)
+    ask = torch.unique(n)
+    ask = ask[~out[ask]]
+    if ask.numel() == 0:
         return out
     p = _scenes._bullet()
-    own = scene is None
+    own = scene is None  # pybullet decides the flagged configurations no hull points certify
     scene = _scenes.cleaning_scene(objects=False) if own else scene
     try:
         left, right = scene.arms["left"], scene.arms["right"]
-        for k in torch.unique(n).tolist():
+        for k in ask.tolist():
             scene.set_q("left", q_left[k])
             scene.set_q("right", q_right[k])
             out[k] = bool(p.getClosestPoints(left.body, right.body, margin, physicsClientId=scene.client))

@@ -59,3 +59,32 @@ def test_cell_collisions_shape_mismatch_is_a_clear_error():
 
     with pytest.raises(ConfigError, match="configurations"):
         collision.cell_collisions(torch.zeros(3, 9), torch.zeros(2, 9))
+
+
+def test_hull_point_certificates_are_pybullet_contacts():
+    """The configurations certified by hull vertices closer than the margin (skipping
+    pybullet) are pybullet contacts, on configurations along the cell's reaching motions where
+    many pairs do collide; and the certificate decides a share of them."""
+    paths_l, paths_r = collision._cell_paths(8)
+    g = torch.Generator().manual_seed(6)
+    k = 200
+    ql = paths_l.reshape(-1, 9)[torch.randint(0, 72, (k,), generator=g)]
+    qr = paths_r.reshape(-1, 9)[torch.randint(0, 72, (k,), generator=g)]
+    margin = collision.DEFAULT_MARGIN
+    arms = scenes.cleaning_robots()
+    links = collision._hull_samples()[0]
+    pl, pr = arms["left"].link_poses(ql, links), arms["right"].link_poses(qr, links)
+    a0, a1, ra = collision.capsule_points(arms["left"], ql)
+    b0, b1, rb = collision.capsule_points(arms["right"], qr)
+    n, i, j, d = collision._close_pairs(a0, a1, ra, b0, b1, rb, margin)
+    certain = collision._certain_contacts(pl, pr, n, i, j, d, margin)
+    with scenes.cleaning_scene(objects=False) as sc:
+        truth = []
+        for c in range(k):
+            sc.set_q("left", ql[c])
+            sc.set_q("right", qr[c])
+            truth.append(bool(p.getClosestPoints(sc.arms["left"].body, sc.arms["right"].body, margin,
+                                                 physicsClientId=sc.client)))
+    truth = torch.tensor(truth)
+    assert not (certain & ~truth).any()
+    assert int(certain.sum()) >= 0.2 * int(truth.sum()) > 0  # not vacuous: it decides some
