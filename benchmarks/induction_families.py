@@ -36,6 +36,12 @@ def _run(method, family, prior, seed, steps, time_limit=None):
     from pgm.inference.tasks import held_out_scores, induce
     from pgm.sim.tasks import induction_task
 
+    try:                      # every run cold: no inside-outside fits shared from earlier runs in the process
+        from pgm.inference.induction import clear_shared_fits
+    except ImportError:       # a library without shared fits
+        def clear_shared_fits():
+            return None
+    clear_shared_fits()
     task = induction_task(family.sequences)
     t0 = time.perf_counter()
     res, _ = induce(task, UNRESTRICTED, prior=prior, method=method, seed=seed, steps=steps, time_limit=time_limit)
@@ -43,7 +49,7 @@ def _run(method, family, prior, seed, steps, time_limit=None):
     ho = held_out_scores(res.grammar, family.held_out)["held_out_log_likelihood"] if family.held_out else None
     return res, {"method": method, "family": family.name, "prior": prior, "seed": seed, "wall_s": wall,
                  "log_posterior": res.log_posterior, "map_log_posterior": res.map.log_posterior,
-                 "accepted": res.accepted, "held_out": ho, "grammar": res.grammar.to_text()}
+                 "accepted": res.accepted, "held_out": ho, "grammar": res.grammar.to_text(), "cold": True}
 
 
 def _fmt(x, nd=1):
@@ -93,6 +99,12 @@ def _page(rows, best, refs, args, load) -> str:
              "*within 1 nat* counts corpus × seed cases with gap ≤ 1.", ""]
     from pgm.corpora import FAMILY_NAMES
 
+    warm = sorted({r["method"] for r in rows if not r.get("cold")})
+    if warm:
+        lines += [f"The {', '.join(warm)} rows were measured before the benchmark cleared the inside-outside fits "
+                  "that the scorers of one corpus share within a process: a run could reuse fits of the runs before "
+                  "it (earlier methods and seeds of the same case), so their wall times are not cold and the MCTS "
+                  "time limits taken from them are, if anything, short.", ""]
     missing = [f"{f}/{p}" for f in FAMILY_NAMES for p in PRIOR_NAMES if (f, p) not in best]
     if missing:
         lines += [f"Not run in this generation: {', '.join(missing)}.", ""]
@@ -212,6 +224,8 @@ def main():
     ap.add_argument("--from-rows", default=None, metavar="F",
                     help="write the page and the held-out figure from rows saved by --rows, running nothing")
     ap.add_argument("--families", default=None, help="comma-separated family names (default: all)")
+    ap.add_argument("--rerun-search", action="store_true",
+                    help="with --from-rows: run the data-driven search and then MCTS again")
     ap.add_argument("--rerun-mcts", action="store_true",
                     help="with --from-rows: run MCTS again (at each saved search run's wall time)")
     args = ap.parse_args()
@@ -260,7 +274,12 @@ def main():
                 mine = [r for r in saved["rows"] if r["family"] == fam.name and r["prior"] == p]
                 if not mine:
                     continue
-                if args.rerun_mcts:          # MCTS again, at each saved search run's wall time
+                if args.rerun_search:        # the search again (cold), then MCTS at its new wall time
+                    olds = [r for r in mine if r["method"] == "search"]
+                    mine = [r for r in mine if r["method"] != "search"]
+                    for r in olds:
+                        mine.append(_run("search", fam, p, r["seed"], None)[1])
+                if args.rerun_mcts or args.rerun_search:   # MCTS again, at each search run's wall time
                     mine = [r for r in mine if r["method"] != "mcts"]
                     for r in [r for r in mine if r["method"] == "search"]:
                         row = _run("mcts", fam, p, r["seed"], None, time_limit=r["wall_s"])[1]
@@ -285,7 +304,7 @@ def main():
                                        img / f"induction-{fam.name}.png", grammar_text=res.grammar.pretty(),
                                        title=f"{fam.name}: thesis chain, Grammar Poisson prior, seed 0")
             best[(fam.name, p)] = max(found)
-            if args.rows and (saved is None or args.rerun_mcts):
+            if args.rows and (saved is None or args.rerun_mcts or args.rerun_search):
                 atomic_write_text(args.rows, json.dumps({"load": load, "seeds": len(seeds), "rows": rows}))
     for r in rows:
         r["gap"] = best[(r["family"], r["prior"])] - r["log_posterior"]
