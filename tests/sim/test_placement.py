@@ -45,12 +45,12 @@ def test_executed_turn_puts_the_stone_on_the_field(grammar, field, supply):
 
 
 def test_targets_nobody_reaches_give_the_empty_sequence_and_a_message(grammar):
-    prod, _ = placement.produce_turn(field_pos=[0.55, 0.5, 0.02], grammar=grammar)  # beside the board
+    with pytest.raises(ConfigError, match="off the board"):  # beside the board: a bad input
+        placement.produce_turn(field_pos=[0.55, 0.5, 0.02], grammar=grammar)
+    # a stone beyond the supplies: neither pick primitive reaches it
+    prod, _ = placement.produce_turn(4, stone_pos=[0.50, 0.45, 0.02], grammar=grammar)
     assert not prod.producible and prod.sequence == () and prod.trajectory.shape[0] == 0
-    assert "'field'" in prod.message and "0.500" in prod.message
-    # a stone between the supplies: neither pick primitive reaches it
-    prod, _ = placement.produce_turn(4, stone_pos=[0.46, 0.34, 0.02], grammar=grammar)
-    assert not prod.producible and "'stone'" in prod.message
+    assert "'stone'" in prod.message and "0.450" in prod.message
     with pytest.raises(DataError, match="nothing to execute"):
         placement.place_stone(prod)
 
