@@ -145,3 +145,26 @@ def test_learn_reports_the_anbn_optimum_and_the_same_run_as_npg_fit():
     assert out["reference"]["expected_reward"] == opt.expected_reward
     assert out["learned"]["expected_reward"] <= opt.expected_reward + 1e-12  # the optimum bounds every policy
     assert extra["params"].shape == (5, 2, len(task.stages[0].grammar.productions))  # the start and 4 steps
+
+
+def test_cleaning_stage_sizes_are_checked():
+    """A cleaning stage needs 2 <= markers <= max_markers <= 9 (its boards exist in its
+    sub-grammar); anything else is a DataError naming both numbers, before any grammar is built."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from pgm.errors import DataError
+    from pgm.models.cleaning import CleaningTask
+
+    cmap = torch.zeros(9, 9, dtype=torch.bool)
+
+    @settings(max_examples=60, deadline=None)
+    @given(st.integers(-3, 12), st.integers(-3, 12))
+    def check(markers, max_markers):
+        if 2 <= markers <= max_markers <= 9:
+            assert CleaningTask(cmap, markers=markers, max_markers=max_markers).markers == markers
+        else:
+            with pytest.raises(DataError, match=f"markers={markers}, max_markers={max_markers}"):
+                CleaningTask(cmap, markers=markers, max_markers=max_markers)
+
+    check()
