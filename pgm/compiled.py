@@ -22,7 +22,7 @@ generator); a node's uniform comes from splitmix64 of its key and its ``r``-th n
 (the first samples are the same whatever ``n``), and any sampler that follows these keys draws
 the same tree.  The depth-first *stack machine* :func:`_stack_sample` (the previous sampler,
 which expands each tree's leftmost open nonterminal per step) follows them too: the trees that
-hit the depth or length guard — or grow past :data:`NODE_CAP` nodes, whose level frontier would
+hit the depth or length guard — or grow past :data:`NODE_CAP` nodes (fewer in big batches), whose level frontier would
 be large — are handed to it and redrawn identically, so the guard semantics (the prefix drawn in
 leftmost order) are exactly those of the Pyro program.
 """
@@ -41,6 +41,9 @@ DEFAULT_MAX_LENGTH = 10_000
 #: a tree with more nodes than this (drawn level by level) is finished by the stack machine,
 #: whose memory is bounded by the tree's height rather than its width
 NODE_CAP = 100_000
+#: ... and so is a tree past ``NODE_BUDGET / n`` nodes (at least 500): the level sampler then
+#: holds at most about this many nodes for the whole batch (e.g. supercritical grammars)
+NODE_BUDGET = 4_000_000
 _G = 0x9E3779B97F4A7C15 - (1 << 64)   # splitmix64's increment γ, as a signed 64-bit integer
 _C1 = 0xBF58476D1CE4E5B9 - (1 << 64)
 _C2 = 0x94D049BB133111EB - (1 << 64)
@@ -385,6 +388,7 @@ def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_lengt
     tcount = ncount = None
     bound_t = bound_n = 0  # upper bounds on any tree's terminals and nodes so far
     width = 1              # upper bound on any tree's number of nodes at this level
+    cap = min(NODE_CAP, max(500, NODE_BUDGET // max(n, 1)))
     depth = 0
     while tree.numel():
         depth += 1
@@ -403,7 +407,7 @@ def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_lengt
         width = min(width, m)
         bound_t += tmax * width
         bound_n += width
-        if counting or bound_t > max_length or bound_n > NODE_CAP:
+        if counting or bound_t > max_length or bound_n > cap:
             if not counting:
                 counting = True
                 tcount = torch.zeros(n, dtype=torch.long)
@@ -414,7 +418,7 @@ def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_lengt
             else:
                 tcount.index_add_(0, tree, term_cnt[p])
                 ncount.index_add_(0, tree, torch.ones_like(tree))
-            bad = (tcount > max_length) | (ncount > NODE_CAP)
+            bad = (tcount > max_length) | (ncount > cap)
             if flagged is not None:
                 bad &= ~flagged
             if not bool(bad.any()):
