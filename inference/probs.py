@@ -39,7 +39,8 @@ coarse).  The ``"rests"`` start cuts each demonstration where it (nearly) stops 
 primitive k from the k-th movement of every demonstration, for tasks whose demonstrations
 repeat one sequence of phases: on chair assembly (six demonstrations) every other start locks
 into its first labelling, because a ProMP fitted to six segments explains them almost exactly.
-``"auto"`` runs all four (:data:`DEFAULT_STARTS`) and returns the one with the highest
+``"auto"`` runs all four (:data:`DEFAULT_STARTS`; the rests start only where the demonstrations
+have about equally many movements between rests, :func:`_rests_apply`) and returns the one with the highest
 *objective* — the tempered evidence Σ_τ log Z_κ(τ), the quantity the tempered EM increases —
 as one keeps the best of several EM restarts of a mixture model; where the rests start does
 not suit the data its objective is lower and another start wins (docs/segmentation-study.md).
@@ -62,9 +63,9 @@ Two departures from a literal reading, both measured (docs/deviations.md):
   from re-aligned time steps; the segment prior and the mixing weights cannot compete with
   ``n`` counted samples.  The E-step therefore uses ``log p(s | θ_k) / κ`` for α and the MAP
   (a power likelihood), with the temperature κ derived from the data
-  (``temperature="signal"``, the default: twice the mean number of samples per stroke of the
-  speed profile, :func:`signal_temperature`; ``"auto"``: twice the mean number of samples
-  between consecutive candidates, :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
+  (``temperature="auto"``, the default: twice the mean number of samples between consecutive
+  candidates, :func:`auto_temperature`; ``"signal"``: twice the mean number of samples per
+  stroke of the speed profile, :func:`signal_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
   log-likelihoods are always the untempered exact ``log p(τ | Θ)``.  The segment graphs'
   transition prior ``p_c`` matters with tempering; 0.2 (the CLI default) prefers fewer
   transitions (eq. 3.8).
@@ -111,7 +112,10 @@ MERGE_COOCCURRENCE = 0.75
 AUTO_STARTS = ("prior", "annealed", "over-segmentation")
 #: the starts of ProbS's ``init="auto"``, in this order (the first of equal objectives wins)
 DEFAULT_STARTS = (*AUTO_STARTS, "rests")
-#: the default level of G-means' dip test of unimodality (ProbS ``dip_alpha``)
+#: ``init="auto"`` runs the rests start only where the demonstrations' numbers of rest-to-rest
+#: movements differ by at most this much (one fixed sequence of phases, an occasional extra pause)
+REST_SPREAD = 1
+#: the level of G-means' dip test of unimodality the segmentation study uses (ProbS ``dip_alpha``)
 DIP_ALPHA = 0.05
 #: the ``"rests"`` start cuts at candidates slower than this fraction of the demo's peak speed
 REST_SPEED = 0.1
@@ -376,9 +380,10 @@ class ProbS:
         offset_scale: prior scale of that translation (default: the data range).
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
-        temperature: E-step temperature κ ≥ 1, ``"signal"`` (default: from the speed profile
-            alone, :func:`signal_temperature`) or ``"auto"`` (from the candidates, module
-            docstring; every false candidate lowers it).
+        temperature: E-step temperature κ ≥ 1, ``"auto"`` (default: from the candidates, module
+            docstring; every false candidate lowers it) or ``"signal"`` (from the speed profile
+            alone, :func:`signal_temperature`; on the letters it cuts more, see
+            docs/segmentation-study.md).
         init: ``"auto"`` (default: the best of the ``auto_starts`` runs — ``"prior"``,
             ``"annealed"``, ``"over-segmentation"`` and ``"rests"`` — by the tempered
             evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
@@ -398,9 +403,10 @@ class ProbS:
             phases (every pair of phases always follows each other, and at the auto
             temperature joining two phases can score higher — measured on chair assembly).
         dip_alpha: G-means splits a cluster only where its projection is also multimodal by
-            Hartigan's dip test at this level (default :data:`DIP_ALPHA`; :func:`pgm.inference.gmeans.gmeans`): a
+            Hartigan's dip test at this level (e.g. :data:`DIP_ALPHA`; :func:`pgm.inference.gmeans.gmeans`): a
             continuous variant of one movement (a larger or slower swing) then stays one
-            primitive; ``None``: the normality test alone (docs/segmentation-study.md).
+            primitive; ``None`` (default): the normality test alone (measured in
+            docs/segmentation-study.md; with the dip test the letters lose boundaries).
         auto_starts: the starts ``init="auto"`` runs and chooses among by the objective
             (default :data:`DEFAULT_STARTS`).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
@@ -413,8 +419,8 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
-                 gmm_iter: int = 100, temperature="signal", init="auto", min_support: int = 3,
-                 merge_cooccurring: bool | None = None, dip_alpha: float | None = DIP_ALPHA,
+                 gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
+                 merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
                  seed: int = 0):
         if method not in METHODS:
@@ -607,7 +613,8 @@ class ProbS:
         if self.init != "auto":
             runs = [self._fit_from(ctx, self.init)]
         else:
-            runs = [self._fit_from(ctx, start) for start in self.auto_starts]
+            starts = [s for s in self.auto_starts if s != "rests" or _rests_apply(demos, graphs, self.n_basis)]
+            runs = [self._fit_from(ctx, start) for start in starts or self.auto_starts]
         best = max(runs, key=lambda r: r.objective)
         if self.merge_cooccurring:
             best, merged = self._merge_refine(ctx, best)
@@ -755,6 +762,15 @@ def _joined_at_rest(demos, segmentations, pair) -> bool:
                 at_rest += bool(speed[cut] < REST_SPEED * speed.max())
                 total += 1
     return total > 0 and 2 * at_rest > total
+
+
+def _rests_apply(demos, graphs, min_length: int) -> bool:
+    """Whether the rests start's assumption holds: every demonstration has about the same number
+    of movements between rests (within :data:`REST_SPREAD`).  Words of letters (4–11 rest-to-rest
+    movements for 3 letters) and table tennis (2–4 swings) do not; chair assembly (4 phases, an
+    occasional extra pause) and LASA words (3 letters, at rest between them) do."""
+    counts = [len(s) for s in _rest_segmentations(demos, graphs, min_length)]
+    return max(counts) - min(counts) <= REST_SPREAD
 
 
 def _rest_segmentations(demos, graphs, min_length: int):

@@ -314,6 +314,27 @@ def test_merge_moves_skip_pairs_that_meet_at_a_rest():
     assert not _joined_at_rest([x], [at_rest], (1, 0))  # the pair never occurs
 
 
+def test_auto_runs_the_rests_start_only_for_one_sequence_of_phases():
+    from pgm.inference.probs import _rests_apply
+
+    ramp = torch.linspace(0, 1, 20, dtype=F64)
+    rest = torch.zeros(10, dtype=F64)
+
+    def demo(n_moves):  # n_moves ramps with a rest between consecutive ones; candidates in the
+        parts = [ramp]     # middle of every ramp (moving) and of every rest
+        for i in range(1, n_moves):
+            parts += [rest + i, i + ramp]
+        x = torch.cat(parts)[:, None] * torch.tensor([[1.0, 0.5]], dtype=F64)
+        return x, torch.arange(10, x.shape[0] - 5, 15)
+
+    def applies(counts):
+        demos, cands = zip(*(demo(n) for n in counts))
+        return _rests_apply(list(demos), _graphs(demos, cands), 5)
+
+    assert applies([3, 3, 3]) and applies([3, 4, 3])  # one sequence, an extra pause allowed
+    assert not applies([2, 4, 3])  # different numbers of movements: not one sequence
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.one_of(st.floats(allow_nan=True), st.text(max_size=3), st.integers()))
 def test_bad_dip_alpha_is_a_config_error(value):
