@@ -162,6 +162,10 @@ def _defined(path: Path) -> set[str]:
             if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
                 names.add(prefix + child.name)
                 walk(child, prefix + child.name + ".")
+            elif isinstance(child, (ast.Assign, ast.AnnAssign)) and not prefix:
+                # module-level constants (`sim/demos.py:COLUMNS`) are real names too
+                targets = child.targets if isinstance(child, ast.Assign) else [child.target]
+                names.update(t.id for t in targets if isinstance(t, ast.Name))
             elif not isinstance(child, (ast.Lambda,)):
                 walk(child, prefix)
 
