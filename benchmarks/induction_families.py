@@ -101,10 +101,11 @@ def _page(rows, best, refs, args, load) -> str:
 
     warm = sorted({r["method"] for r in rows if not r.get("cold")})
     if warm:
-        lines += [f"The {', '.join(warm)} rows were measured before the benchmark cleared the inside-outside fits "
+        lines += [f"The {' and '.join(warm)} rows were measured before the benchmark cleared the inside-outside fits "
                   "that the scorers of one corpus share within a process: a run could reuse fits of the runs before "
-                  "it (earlier methods and seeds of the same case), so their wall times are not cold and the MCTS "
-                  "time limits taken from them are, if anything, short.", ""]
+                  "it (earlier methods and seeds of the same case), so their wall times are not cold"
+                  + (" and the MCTS time limits taken from them are, if anything, short." if "search" in warm
+                     else "; the other rows were run cold, one by one."), ""]
     missing = [f"{f}/{p}" for f in FAMILY_NAMES for p in PRIOR_NAMES if (f, p) not in best]
     if missing:
         lines += [f"Not run in this generation: {', '.join(missing)}.", ""]
