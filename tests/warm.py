@@ -24,14 +24,12 @@ see another run's state, because each is forked from the untouched server.
 
 from __future__ import annotations
 
-import array
 import json
 import os
 import socket
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 PRELOAD = ("numpy", "scipy.linalg", "scipy.stats", "torch", "pyro", "pyro.distributions",
@@ -186,7 +184,7 @@ class WarmServer:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def run(self, argv, *, cwd, env, kind="script", timeout=180.0, stdout=None, stderr=None):
+    def run(self, argv, *, cwd, env, kind="script", timeout=180.0):
         """Run and return ``(exit code, stdout text, stderr text)``."""
         import tempfile
 

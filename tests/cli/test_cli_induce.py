@@ -200,9 +200,13 @@ def test_fit_prior_holds_a_grammar_against_the_induced_one(capsys, turns, tmp_pa
     assert code == 2 and "eta-length" in err and out == ""
 
 
+# a block repeated one to three times: the corpus whose compact grammar is one recursive rule
+BLOCKS = "s a b e\ns a b a b e\ns a b a b e\ns a b a b a b e\n"
+
+
 def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys, tmp_path):
     data = tmp_path / "blocks.txt"
-    data.write_text("s a b e\ns a b a b e\ns a b a b e\ns a b a b a b e\n")
+    data.write_text(BLOCKS)
     held = tmp_path / "held.txt"
     held.write_text("s a b a b a b a b e\nq e\n")
     code, out, err = run_cli(capsys, "induce", "--data", str(data), "--method", "search", "--prior", "mdl",
@@ -221,7 +225,7 @@ def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys
 
 def test_induce_mcts_recovers_the_recursion_and_generalises(capsys, tmp_path):
     data = tmp_path / "blocks.txt"
-    data.write_text("s a b e\ns a b a b e\ns a b a b e\ns a b a b a b e\n")
+    data.write_text(BLOCKS)
     held = tmp_path / "held.txt"
     held.write_text("s a b a b a b a b e\n")
     code, out, err = run_cli(capsys, "induce", "--data", str(data), "--method", "mcts", "--prior", "mdl",
