@@ -15,7 +15,7 @@ place_left/place_right, each primitive's spread (root mean squared distance to i
 the Anderson-Darling statistic G-means computes when it tests the pooled pair for a split
 (critical value at ProbS's significance), and the K that G-means finds on all true segments.
 
-    python benchmarks/pipeline_seeds.py [--seeds 0,1,2,3,4] [--games 3] [--out docs/pipeline-results.md]
+    python benchmarks/pipeline_seeds.py [--seeds 0,1,2,3,4] [--games 20] [--out docs/pipeline-results.md]
         [--rows-out R.json]   # one process per seed, then: --from-rows R0.json,R1.json,...
 """
 
@@ -115,7 +115,7 @@ def run_seed(seed: int, games: int, policy: dict, cleaning: dict, log) -> dict:
         ev = policy["evaluation"]
         play = play_tictactoe(mg, policy["policy"], games, seed=seed,
                               exact={k: ev[k] for k in ("win", "draw", "loss")}).to_dict()
-        row.update(games=play["games"], counts=play["counts"], p_value=play["p_value"],
+        row.update(games=play["games"], counts=play["counts"], p_value=play["p_value"], exact_p_value=play["exact_p_value"],
                    boards_match=play["boards_match"], max_placement_error_m=play["max_placement_error_m"])
     except Exception as exc:  # a seed whose grammar cannot produce a move is reported, not hidden
         row.update(games=0, play_error=str(exc).splitlines()[0][:160])
@@ -129,20 +129,40 @@ def run_seed(seed: int, games: int, policy: dict, cleaning: dict, log) -> dict:
     return row
 
 
+def pooled_line(rows, evaluation) -> str:
+    """One line: the games of every seed pooled (the same strategy everywhere) against the exact
+    evaluation, by the exact multinomial test and the expected counts."""
+    from pgm.sim.play import exact_outcome_test
+
+    played = [r for r in rows if r.get("games")]
+    c = {k: sum(int((r.get("counts") or {}).get(k, 0)) for r in played) for k in ("win", "draw", "loss", "unproducible")}
+    n = c["win"] + c["draw"] + c["loss"]
+    if not n:
+        return "No game was completed."
+    ex = {k: evaluation[k] for k in ("win", "draw", "loss")}
+    p = exact_outcome_test(c, ex)
+    expected = "/".join(f"{n * ex[k]:.1f}" for k in ("win", "draw", "loss"))
+    stopped = f", {c['unproducible']} stopped (unproducible move)" if c["unproducible"] else ""
+    return (f"All seeds pooled: {n} completed games{stopped}, W/D/L {c['win']}/{c['draw']}/{c['loss']} "
+            f"(expected {expected}); exact multinomial test against the exact evaluation: p = {p:.3f} "
+            f"({'consistent' if p >= 0.05 else 'NOT consistent'} at the 5 % level).")
+
+
 def table(rows, policy_eval, board) -> str:
     lines = ["| seed | K (7 true) | boundary F1 (±3 samples) | sequences = truth up to names | language = 4 turns | "
-             "games W/D/L | chi-square p vs exact | physical = logical board after every executed move | largest placement error (cm) | "
+             "games W/D/L | exact multinomial p vs exact evaluation | physical = logical board after every executed move | largest placement error (cm) | "
              "cleaning contacts | cleaning steps / plan |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         c = r.get("counts") or {}
         wdl = (f"{c.get('win', 0)}/{c.get('draw', 0)}/{c.get('loss', 0)}" + (f" (+{c['unproducible']} stopped: unproducible move)" if c.get("unproducible") else "")) if r.get("games") else f"not played: {r.get('play_error', '')}"
         err = f"{100 * r['max_placement_error_m']:.2f}" if r.get("games") else "–"
-        p = f"{r['p_value']:.2f}" if r.get("p_value") is not None else "–"
+        p = f"{r['exact_p_value']:.2f}" if r.get("exact_p_value") is not None else "–"
         lines.append(f"| {r['seed']} | {r['n_primitives']} | {r['boundary_f1']:.3f} | {r['sequences_equal_truth']} | "
                      f"{r['language_is_four_turns']} | {wdl} | {p} | {r.get('boards_match', '–')} | {err} | "
                      f"{r['cleaning_contacts']} | {r['cleaning_steps']} / {r['cleaning_plan_steps']} |")
     e = policy_eval
+    lines += ["", pooled_line(rows, e)]
     lines += ["", f"The strategy's exact outcome probabilities (the same NPG policy for every seed): win {e['win']:.4f}, "
               f"draw {e['draw']:.4f}, loss {e['loss']:.4f}.  Cleaning board `{board}` (left arm removes o, right arm x), "
               "the plan of the learned cleaning policy.  Primitive names are a majority vote of the true labels "
@@ -155,7 +175,7 @@ def table(rows, policy_eval, board) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", default="0,1,2,3,4")
-    ap.add_argument("--games", type=int, default=3)
+    ap.add_argument("--games", type=int, default=20)
     ap.add_argument("--board", default="ox.xo.x..")
     ap.add_argument("--out", default="docs/pipeline-results.md")
     ap.add_argument("--rows-out", default=None, help="write this run's rows (JSON) instead of the page")

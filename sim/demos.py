@@ -62,7 +62,20 @@ PRIMITIVE_CATEGORY = {
 DURATION = {"pick": 1.4, "place": 1.8, "home": 1.4, "hand": 0.6, "take": 1.4, "give": 1.6}
 FINGER_OPEN = 0.04
 FINGER_CLOSED = {"stone": _scenes.STONE_RADIUS - 0.002, "board": 0.008, "screw": 0.004}
+#: the toolbox's board and screw grasps (GR 4.8's close_board / close_screw) differ only in how far
+#: the parallel fingers close (3.2 vs 3.6 cm of travel), so they are nearly one motion and ProbS may
+#: learn one close and one open for both parts.  A wider board grasp (2 cm per finger) is slower
+#: than the toolbox rest threshold (0.06 m/s at its peak, :data:`TOOLBOX_HEURISTIC`): 12 of seed
+#: 1's 39 first-demonstration boundaries lost their candidate, so the grasps stay as they are
 NOISE_STD = 5e-4  # rad / m of additive sensor noise
+#: the sensor noise of the ``"sides"`` layout (the pipeline's; an encoder resolution well within
+#: a Panda's): at a transition between a short hand motion and an arm motion the smoothed speed
+#: of the motion itself is about 0.01 rad/s within ±3 samples of the boundary, so with
+#: :data:`NOISE_STD` the noise's smoothed speed (max over the 9 DoFs) pushes some transitions over
+#: the 0.015 rad/s rest threshold of :data:`REST_HEURISTIC` and they get no candidate (a seed-4
+#: turn lost its close → place boundary so); half that noise leaves every transition of the five
+#: seeds a rest candidate within ±3 samples (docs/pipeline-results.md)
+SIDES_NOISE_STD = 2.5e-4
 TASKS = ("tictactoe", "toolbox")
 #: columns a place primitive puts stones on: the thesis' GR 4.6 turns use the outer columns only;
 #: ``"board"`` lets ``place_left`` cover columns 0-1 and ``place_right`` 1-2, so that the learned
@@ -90,6 +103,14 @@ TOOLBOX_SITES = {"near": (0.30, 0.32), "far": (0.62, 0.36)}
 #: candidates: every primitive starts and ends at rest, so a transition is the middle of a run of
 #: samples where every DoF (smoothed over 40 ms) moves slower than 0.015 rad/s (or m/s)
 REST_HEURISTIC = ("low-velocity", {"threshold": 0.015, "smooth": 0.04, "mode": "center"})
+#: the toolbox's candidates: eight handovers per demonstration, so a ``home`` ends at rest and the
+#: next ``take`` starts at once; the arm's slowest sample there still moves 0.026-0.046 rad/s
+#: (40 ms smoothing), above the tic-tac-toe threshold, so the toolbox rests are runs slower than
+#: 0.06 rad/s
+TOOLBOX_HEURISTIC = ("low-velocity", {"threshold": 0.06, "smooth": 0.04, "mode": "center"})
+#: the toolbox demonstrations of the task registry (``pgm sim demos --task toolbox``) are sampled at
+#: 25 Hz: half the samples of 50 Hz for ProbS to score, the same rests
+TOOLBOX_DT = 0.04
 #: the ProbS settings of the demonstration tasks (pgm.inference.pipeline.learn_library): the
 #: over-segmentation start and the untempered E-step (the rests are the candidates, so every
 #: candidate is a likely transition), 5 basis functions per DoF (a 45-dimensional weight space
@@ -232,12 +253,23 @@ def _toolbox_demo(g: _Generator, order: str, grasp, above) -> tuple[torch.Tensor
     return x, b, labels
 
 
-def _with_heuristic(task: SegmentationTask, dt: float) -> SegmentationTask:
+def _with_heuristic(task: SegmentationTask, dt: float, heuristic=REST_HEURISTIC) -> SegmentationTask:
     import dataclasses
 
-    name, params = REST_HEURISTIC
+    name, params = heuristic
     return dataclasses.replace(task, heuristic=name, heuristic_params={**params, "dt": dt}, translation_invariant=True,
                                meta={**task.meta, "probs": dict(PROBS_SETTINGS)})
+
+
+def _next_field(g: _Generator, queue: list, cols) -> int:
+    """The next field of a place primitive whose fields are the columns ``cols`` of every row: the
+    fields are used up in a random order before any repeats (layout ``"sides"``).  Drawing each
+    field independently can leave one primitive's 7-8 placements on two far-apart rows, and the
+    home primitives that start there then form two clusters that G-means splits."""
+    if not queue:
+        cells = [3 * r + c for r in range(3) for c in cols]
+        queue.extend(cells[i] for i in torch.randperm(len(cells), generator=g.g).tolist())
+    return queue.pop(0)
 
 
 def _tictactoe(seed: int, n: int | None, dt: float, noise: float, columns: str = "thesis") -> SegmentationTask:
@@ -250,7 +282,7 @@ def _tictactoe(seed: int, n: int | None, dt: float, noise: float, columns: str =
     order = torch.randperm(len(full), generator=g.g).tolist()
     plan = [full[order[i % len(full)]] for i in range(len(full) if n is None else n)]
     fields = _scenes.field_positions()
-    info, targets = [], []
+    info, targets, queues = [], [], {}
     for k in plan:
         seq = TICTACTOE_TURNS[k][0]
         supply = "near" if seq[0] == "pick_near" else "far"
@@ -261,8 +293,11 @@ def _tictactoe(seed: int, n: int | None, dt: float, noise: float, columns: str =
             dx, dy = ((used % 2) - 0.5) * 0.05, ((used // 2 % 2) - 0.5) * 0.05
             stone = _jitter(g, _scenes.site_position(supply) + torch.tensor([dx, dy, 0.0], dtype=DTYPE), 0.005)
         cols = COLUMNS[columns][seq[2]]
-        column = cols[0] if len(cols) == 1 else cols[int(torch.randint(0, len(cols), (), generator=g.g))]
-        field = 3 * int(torch.randint(0, 3, (), generator=g.g)) + column
+        if columns == "sides":  # each place primitive's fields in turn (a fresh random order per round)
+            field = _next_field(g, queues.setdefault(seq[2], []), cols)
+        else:
+            column = cols[0] if len(cols) == 1 else cols[int(torch.randint(0, len(cols), (), generator=g.g))]
+            field = 3 * int(torch.randint(0, 3, (), generator=g.g)) + column
         targets += [stone, fields[field]]
         info.append({"sequence": k, "supply": supply, "field": field, "stone": stone.tolist()})
     grasp, above = g.grasp_and_above(torch.stack(targets))  # one batched IK for all turns
@@ -313,10 +348,10 @@ def _toolbox(seed: int, n: int | None, dt: float, noise: float) -> SegmentationT
         dof_names=_robots.panda().joint_names,
         meta={"categories": {k: list(v) for k, v in CATEGORIES.items()}, "primitive_category": dict(PRIMITIVE_CATEGORY),
               "orders": orders, "seed": seed, "robot": "panda"},
-    ), dt)
+    ), dt, TOOLBOX_HEURISTIC)
 
 
-def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT, noise: float = NOISE_STD,
+def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT, noise: float | None = None,
                columns: str = "thesis") -> SegmentationTask:
     """Simulated Panda demonstrations with ground truth.
 
@@ -327,7 +362,8 @@ def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT
     seed: random seed (targets, durations, order, noise).
     n: number of demonstrations (default 15 / 3); tic-tac-toe takes them from the shuffled 15
         observations (cyclically), toolbox cycles through the orders.
-    dt: sampling interval (s); noise: standard deviation of the additive sensor noise.
+    dt: sampling interval (s); noise: standard deviation of the additive sensor noise (default
+        :data:`NOISE_STD`, :data:`SIDES_NOISE_STD` for the ``"sides"`` layout).
     columns: tic-tac-toe only, the layout (:data:`COLUMNS`): ``"thesis"`` columns 0 / 2 of
         ``place_left`` / ``place_right`` and stones around the supply centres, ``"board"``
         columns 0-1 / 1-2 and the supplies' real stones, ``"sides"`` columns 0-1 / 1-2, stones
@@ -341,6 +377,8 @@ def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT
     """
     if columns not in COLUMNS:
         raise ConfigError(f"unknown columns {columns!r} (known: {', '.join(COLUMNS)})")
+    if noise is None:
+        noise = SIDES_NOISE_STD if task == "tictactoe" and columns == "sides" else NOISE_STD
     if task == "tictactoe":
         return _tictactoe(seed, n, dt, noise, columns)
     if task == "toolbox":
@@ -352,6 +390,12 @@ def tictactoe_demos(seed: int = 0, n: int | None = None, **kwargs) -> Segmentati
     """The pipeline's tic-tac-toe demonstrations (``pgm sim demos --task tictactoe``):
     :func:`make_demos` with the ``"sides"`` layout, under which ProbS can tell the 7 primitives apart."""
     return make_demos("tictactoe", seed, n, **{"columns": "sides", **kwargs})
+
+
+def toolbox_demos(seed: int = 0, n: int | None = None, **kwargs) -> SegmentationTask:
+    """The pipeline's toolbox demonstrations (``pgm sim demos --task toolbox``): :func:`make_demos`
+    sampled every :data:`TOOLBOX_DT` seconds; the task names :data:`TOOLBOX_HEURISTIC`."""
+    return make_demos("toolbox", seed, n, **{"dt": TOOLBOX_DT, **kwargs})
 
 
 def sequences(task: SegmentationTask) -> list[tuple[str, ...]]:

@@ -14,7 +14,10 @@ on the two Pandas (thesis §4.7.1, §5.2.2, Fig. 5.11).
   marker, carries it to its own basket and returns home; the arms' contacts with each other
   (pybullet contact points) and their smallest distance are recorded at every control step.
 * :func:`outcome_test` — the games' win/draw/loss counts against the strategy's exact outcome
-  probabilities (Pearson chi-square with the exact probabilities; a p-value).
+  probabilities (Pearson chi-square with the exact probabilities; a p-value);
+  :func:`exact_outcome_test` — the same hypothesis by the exact multinomial test (valid for any
+  number of games: the strategy loses with probability 0.014, far too rare for the chi-square
+  approximation with tens of games).
 
 With ``record`` a folder receives PNG frames (TinyRenderer) of the runs.
 """
@@ -48,7 +51,8 @@ _DISPENSER_ORDER = (("near", None), ("far", None))
 #: so a field between demonstrated ones lies up to about 3 std from a learned primitive's mean
 TURN_N_STD = 3.0
 
-__all__ = ["GameRecord", "PlayResult", "play_tictactoe", "run_cleaning", "outcome_test", "physical_board",
+__all__ = ["GameRecord", "PlayResult", "play_tictactoe", "run_cleaning", "outcome_test", "exact_outcome_test",
+           "physical_board",
            "TOLERANCE", "BASKETS"]
 
 
@@ -77,9 +81,11 @@ class PlayResult:
     counts: dict
     exact: dict | None
     p_value: float | None
+    exact_p_value: float | None = None
 
     def to_dict(self) -> dict:
         return {"games": len(self.games), "counts": self.counts, "exact": self.exact, "p_value": self.p_value,
+                "exact_p_value": self.exact_p_value,
                 "boards_match": all(g.boards_match for g in self.games),
                 "max_placement_error_m": max((g.max_placement_error_m for g in self.games), default=0.0),
                 "collisions": sum(len(g.collisions) for g in self.games),
@@ -243,6 +249,32 @@ def outcome_test(counts: dict, exact: dict) -> float:
     return float(chi2.sf(stat, len(keys) - 1))
 
 
+def exact_outcome_test(counts: dict, exact: dict) -> float:
+    """Exact multinomial test of win/draw/loss ``counts`` under the ``exact`` probabilities: the
+    probability, under ``exact``, of every outcome of the same number of games that is no more
+    likely than the observed one (the outcomes are enumerated; an outcome of probability 0 that
+    occurred gives 0)."""
+    n = int(sum(int(counts.get(k, 0)) for k in ("win", "draw", "loss")))
+    c = [int(counts.get(k, 0)) for k in ("win", "draw", "loss")]
+    if any(v < 0 for v in c):
+        raise DataError(f"negative outcome counts {counts}")
+    p = torch.tensor([float(exact.get(k, 0.0)) for k in ("win", "draw", "loss")], dtype=DTYPE)
+    if bool((p < 0).any()) or abs(float(p.sum()) - 1.0) > 1e-6:
+        raise DataError(f"exact outcome probabilities must be non-negative and sum to 1, got {exact}")
+    if n == 0:
+        return 1.0
+    w, d = torch.meshgrid(torch.arange(n + 1, dtype=DTYPE), torch.arange(n + 1, dtype=DTYPE), indexing="ij")
+    y = torch.stack([w, d, n - w - d], -1).reshape(-1, 3)
+    y = y[y[:, 2] >= 0]
+    logp = torch.where(p > 0, p.log(), torch.tensor(float("-inf"), dtype=DTYPE))
+    terms = torch.where(y > 0, y * logp, torch.zeros((), dtype=DTYPE))  # 0 log 0 = 0
+    lp = math.lgamma(n + 1) - torch.lgamma(y + 1).sum(-1) + terms.sum(-1)
+    obs = lp[(y == torch.tensor(c, dtype=DTYPE)).all(-1)][0]
+    if obs == float("-inf"):
+        return 0.0
+    return float(lp[lp <= obs + 1e-7 * abs(float(obs)) + 1e-12].exp().sum().clamp(max=1.0))
+
+
 def play_tictactoe(movement, policy, games: int, *, seed: int = 0, record=None, exact: dict | None = None) -> PlayResult:
     """Play ``games`` games (see :func:`play_game`); ``movement`` is the attributed turn grammar
     (:func:`pgm.sim.placement.turn_grammar`), ``policy`` a board → probabilities callable or
@@ -262,7 +294,8 @@ def play_tictactoe(movement, policy, games: int, *, seed: int = 0, record=None, 
     counts = {k: sum(r.outcome == k for r in played) for k in ("win", "draw", "loss", "unproducible")}
     done = {k: counts[k] for k in ("win", "draw", "loss")}
     p = outcome_test(done, exact) if exact is not None and sum(done.values()) else None
-    return PlayResult(played, counts, exact, p)
+    q = exact_outcome_test(done, exact) if exact is not None and sum(done.values()) else None
+    return PlayResult(played, counts, exact, p, q)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -256,3 +256,38 @@ def test_sides_layout_carries_stones_past_the_side_via_points():
                 site = scenes.site_position("near" if label == "pick_near" else "far")
                 end = arm.fk(seg[-1])[0]
                 assert float((end - site)[:2].abs().max()) <= demos.STONE_JITTER + 1e-3
+
+
+def test_sides_layout_uses_each_place_primitives_fields_evenly():
+    """Layout "sides": a place primitive's fields are used up before any repeats, so 7-8
+    placements cover its 6 fields (columns 0-1 or 1-2, every row) and never crowd two rows."""
+    for seed in range(2):
+        task = demos.make_demos("tictactoe", seed=seed, columns="sides", noise=0.0)
+        for name, cols in demos.COLUMNS["sides"].items():
+            used = [t["field"] for t, lab in zip(task.meta["turns"], task.true_labels) if lab[2] == name]
+            counts = Counter(used)
+            assert set(counts) == {3 * r + c for r in range(3) for c in cols}
+            assert max(counts.values()) - min(counts.values()) <= 1
+
+
+def test_sides_layout_gives_every_transition_a_rest_candidate():
+    """The task's rest heuristic finds a candidate within ±3 samples of every true transition of
+    the pipeline's demonstrations (layout "sides", its sensor noise), so ProbS can place every
+    boundary; and the margin is the noise: at NOISE_STD, twice the layout's, the speed of some
+    transitions stays above the rest threshold."""
+    from pgm.segments import low_velocity
+
+    name, params = demos.REST_HEURISTIC
+    assert name == "low-velocity"
+    hit = {}
+    for noise in (None, demos.NOISE_STD):
+        found = total = 0
+        for seed in (0, 1):
+            task = demos.make_demos("tictactoe", seed=seed, columns="sides", noise=noise)
+            for x, b in zip(task.demos, task.true_boundaries):
+                c = low_velocity(x, dt=task.dt, **params)
+                found += sum(int((c - int(t)).abs().min()) <= 3 for t in b.tolist())
+                total += len(b)
+        hit[noise] = (found, total)
+    assert hit[None][0] == hit[None][1]
+    assert hit[demos.NOISE_STD][0] < hit[demos.NOISE_STD][1]
