@@ -94,38 +94,48 @@ class InsideOutside:
         sentences count as often as they occur).  Returns a new grammar; the input is unchanged.
         Raises :class:`~pgm.errors.UnknownTerminalError` for a symbol not in the grammar."""
         corpus = [tuple(s) for s in corpus]
-        alpha = self.pseudocount
-        compiled = compile_forests(grammar, corpus, keep_zero=alpha > 0.0)
-        lhs = grammar.lhs_tensor().numpy()
-        n_lhs = len(grammar.nonterminals)
-        theta = grammar.prob_tensor().numpy().copy()
+        compiled = compile_forests(grammar, corpus, keep_zero=self.pseudocount > 0.0)
+        return em(grammar, compiled.e_step, max_iterations=self.max_iterations, tol=self.tol,
+                  pseudocount=self.pseudocount, show_progress=self.show_progress)
+
+
+def em(grammar: Grammar, e_step, *, max_iterations: int = 100, tol: float = 1e-9, pseudocount: float = 0.0,
+       show_progress: bool = False) -> InsideOutsideResult:
+    """The EM loop of :class:`InsideOutside` for any E-step: ``e_step(log θ)`` returns the corpus
+    log-likelihood and the (P,) expected production counts (``grammar.productions`` order), e.g.
+    :meth:`pgm.parse.CompiledCorpus.e_step` or the kept forests of
+    :class:`inference.incremental.IncrementalScorer`.  Starts from ``grammar``'s probabilities."""
+    alpha = float(pseudocount)
+    lhs = grammar.lhs_tensor().numpy()
+    n_lhs = len(grammar.nonterminals)
+    theta = grammar.prob_tensor().numpy().copy()
+    with np.errstate(divide="ignore"):
+        log_theta = np.log(theta)
+    ll, counts = e_step(log_theta)
+    history = [ll]
+    if not math.isfinite(ll):
+        return InsideOutsideResult(grammar, ll, _history(history), 0, False)
+    converged = False
+    it = 0
+    steps = range(max_iterations)
+    if show_progress:
+        steps = progress(steps, total=max_iterations, desc="inside-outside")
+    for it in steps:
+        c = counts + alpha
+        totals = np.bincount(lhs, weights=c, minlength=n_lhs)
+        used = totals[lhs] > 0.0
+        new_theta = np.where(used, c / np.where(used, totals[lhs], 1.0), theta)
         with np.errstate(divide="ignore"):
-            log_theta = np.log(theta)
-        ll, counts = compiled.e_step(log_theta)
-        history = [ll]
-        if not math.isfinite(ll):
-            return InsideOutsideResult(grammar, ll, _history(history), 0, False)
-        converged = False
-        it = 0
-        steps = range(self.max_iterations)
-        if self.show_progress:
-            steps = progress(steps, total=self.max_iterations, desc="inside-outside")
-        for it in steps:
-            c = counts + alpha
-            totals = np.bincount(lhs, weights=c, minlength=n_lhs)
-            used = totals[lhs] > 0.0
-            new_theta = np.where(used, c / np.where(used, totals[lhs], 1.0), theta)
-            with np.errstate(divide="ignore"):
-                new_log = np.log(new_theta)
-            new_ll, new_counts = compiled.e_step(new_log)
-            gain = new_ll - ll
-            theta, log_theta, ll, counts = new_theta, new_log, new_ll, new_counts
-            history.append(ll)
-            if gain < self.tol * max(1.0, abs(ll)):
-                converged = True
-                it += 1
-                break
-        else:
-            it = self.max_iterations
-        new_grammar = grammar.with_probs(theta.tolist(), normalize=True) if it else grammar
-        return InsideOutsideResult(new_grammar, float(ll), _history(history), it, converged)
+            new_log = np.log(new_theta)
+        new_ll, new_counts = e_step(new_log)
+        gain = new_ll - ll
+        theta, log_theta, ll, counts = new_theta, new_log, new_ll, new_counts
+        history.append(ll)
+        if gain < tol * max(1.0, abs(ll)):
+            converged = True
+            it += 1
+            break
+    else:
+        it = max_iterations
+    new_grammar = grammar.with_probs(theta.tolist(), normalize=True) if it else grammar
+    return InsideOutsideResult(new_grammar, float(ll), _history(history), it, converged)

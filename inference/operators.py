@@ -332,6 +332,89 @@ class SpanChoice(dist.TorchDistribution):
         return None
 
 
+ENUMERATED_PAIRS = 20_000
+"""Above this many candidate pairs (Σ over compatibility groups of n(n-1)/2) Ω_merge is not
+enumerated: :class:`MergePairs` indexes the same ordered pairs arithmetically."""
+
+
+class MergePairs:
+    """Ω_merge without its list: the pairs ``(a, b)`` of one compatibility group, ``a`` before
+    ``b``, less the unit-closure exclusions, in the order of the enumerated tuple (by the position
+    of ``a``, then of ``b``, among the nonterminals).  ``len``, indexing, ``in``, ``index`` and
+    iteration as for that tuple; memory O(nonterminals + exclusions) instead of O(n²) (a
+    least-general grammar of 1,000 sequences has 499,500 pairs)."""
+
+    def __init__(self, nts, groups, closure):
+        import bisect
+
+        self._bisect = bisect.bisect_right
+        order = {a: i for i, a in enumerate(nts)}
+        self._group, self._pos, self._skip = {}, {}, {}
+        for g in groups:
+            g = sorted(g, key=order.__getitem__)
+            for k, a in enumerate(g):
+                self._group[a], self._pos[a] = g, k
+        if closure is not None:
+            for a in nts:
+                for b in closure[a]:
+                    if b != a and b in self._group and self._group[b] is self._group[a]:
+                        x, y = (a, b) if order[a] < order[b] else (b, a)
+                        self._skip.setdefault(x, set()).add(self._pos[y])
+        self._skip = {a: sorted(s) for a, s in self._skip.items()}
+        self._nts = list(nts)
+        self._rank = order
+        cum, total = [], 0
+        for a in self._nts:
+            g = self._group.get(a)
+            n = 0 if g is None else len(g) - self._pos[a] - 1 - len(self._skip.get(a, ()))
+            total += n
+            cum.append(total)
+        self._cum, self.total = cum, total
+
+    def __len__(self) -> int:
+        return self.total
+
+    def __getitem__(self, i: int) -> tuple[str, str]:
+        i = int(i)
+        if i < 0:
+            i += self.total
+        if not 0 <= i < self.total:
+            raise IndexError("merge pair index out of range")
+        r = self._bisect(self._cum, i)
+        a = self._nts[r]
+        k = i - (self._cum[r - 1] if r else 0)
+        pos = self._pos[a] + 1 + k
+        for s in self._skip.get(a, ()):   # sorted excluded positions: step over those at or before
+            if s <= pos:
+                pos += 1
+        return a, self._group[a][pos]
+
+    def __contains__(self, pair) -> bool:
+        a, b = pair
+        g = self._group.get(a)
+        return (g is not None and self._group.get(b) is g and self._pos[a] < self._pos[b]
+                and self._pos[b] not in self._skip.get(a, ()))
+
+    def index(self, pair) -> int:
+        if pair not in self:
+            raise ValueError(f"{pair!r} is not a merge candidate")
+        a, b = pair
+        r = self._rank[a]
+        before = self._cum[r - 1] if r else 0
+        skipped = sum(1 for s in self._skip.get(a, ()) if s < self._pos[b])
+        return before + self._pos[b] - self._pos[a] - 1 - skipped
+
+    def __iter__(self):
+        for a in self._nts:
+            g = self._group.get(a)
+            if g is None:
+                continue
+            skip = set(self._skip.get(a, ()))
+            for k in range(self._pos[a] + 1, len(g)):
+                if k not in skip:
+                    yield a, g[k]
+
+
 def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity) -> bool:
     """Whether ``a`` and ``b`` may be merged without breaking connectivity (intersection form, see module doc)."""
     if connectivity.successors is None:
@@ -378,6 +461,8 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
             by_sig.setdefault(sig[a], []).append(a)
         groups = list(by_sig.values())
     order = {a: i for i, a in enumerate(nts)}
+    if sum(len(g) * (len(g) - 1) // 2 for g in groups) > ENUMERATED_PAIRS:
+        return Domains(MergePairs(nts, groups, closure), split, chunk, insert)
     merge = []
     for group in groups:
         for i, a in enumerate(group):

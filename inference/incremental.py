@@ -1,0 +1,401 @@
+"""An incremental induction scorer: per-sequence parse forests kept across proposals.
+
+A Metropolis-Hastings move changes a few productions of a grammar, yet
+:class:`inference.induction.GrammarScorer` parses every distinct sequence again for every new
+structure.  :class:`IncrementalScorer` keeps, for each distinct sequence ``s``, the packed forest
+of ``s`` under a small *restricted* grammar ``R_s`` (the productions that can take part in a
+parse tree of ``s``), and re-parses only the sequences whose restricted grammar may have grown.
+
+Soundness (why the kept forests are exact).  Call a production ``A -> X1 .. Xk`` *relevant* to
+``s`` under grammar ``G`` when, with first / last / alphabet sets of ``G`` (the terminals that can
+begin / end / occur in a yield of a symbol; a terminal's sets are itself):
+
+* every ``Xi``'s alphabet meets the terminals of ``s``, and
+* for every adjacent pair ``Xi Xi+1`` some bigram ``u v`` of ``s`` has ``u`` in last(Xi) and
+  ``v`` in first(Xi+1).
+
+A tree of ``s`` that uses the production splits a substring of ``s`` into non-empty yields of
+``X1 .. Xk`` (there are no ε-productions), so both conditions are necessary: a production not
+relevant to ``s`` is in no tree of ``s``, and the trees of ``s`` under ``G`` are those under its
+relevant productions.  The forest of ``s`` parsed under ``R_s`` (all of its relevant productions
+when it was parsed) stays exact for a later grammar ``G'`` as long as every production of ``G'``
+relevant to ``s`` is in ``R_s``: its trees under ``G'`` are then the kept trees whose productions
+all survive in ``G'`` (edges of removed productions are dropped).  Between the grammar the store
+last served (the *base*) and ``G'``, a production's verdict can only change if it is new or one
+of its right-hand side nonterminals changed its first, last or alphabet set (a merge that gives
+``N`` new alternatives changes ``N``'s sets, and an unchanged ``S -> a N d`` may now parse
+sequences it could not parse before).  So only those productions are tested, and a sequence is
+re-parsed exactly when one of them is relevant to it.  Sets of sequences are Python integers
+used as bit sets (one bit per distinct sequence), so a test is a few big-integer ``&`` / ``|``.
+
+The parameters are then fitted by inside-outside over all distinct sequences at once, weighted
+by their counts: a forest with a single tree contributes a fixed vector of production counts;
+the ambiguous forests are compiled into one :class:`pgm.semiring.Hypergraph` whose LOG pass and
+outside pass are the E-step (:func:`inference.inside_outside.em`, the loop
+:class:`~inference.inside_outside.InsideOutside` runs).  The log likelihood equals the full
+re-parse's up to floating-point summation order (tests: every step of MH chains).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from pgm.grammar import Grammar, Production
+from pgm.semiring import NEG_INF, Hypergraph
+
+from .induction import GrammarScorer
+
+__all__ = ["IncrementalScorer", "symbol_sets", "relevant_masks"]
+
+
+def symbol_sets(grammar: Grammar) -> dict[str, tuple[frozenset, frozenset]]:
+    """``{nonterminal: (first, last)}``: the terminals that can begin / end a sentence derived
+    from it (least fixed point over the productions)."""
+    nts = grammar.nonterminal_index
+    first = {a: set() for a in nts}
+    last = {a: set() for a in nts}
+    up_first: dict[str, set] = {a: set() for a in nts}    # b -> {a : a -> b ...}
+    up_last: dict[str, set] = {a: set() for a in nts}
+    for p in grammar.productions:
+        x, y, lhs = p.rhs[0], p.rhs[-1], p.lhs
+        if x in nts:
+            up_first[x].add(lhs)
+        else:
+            first[lhs].add(x)
+        if y in nts:
+            up_last[y].add(lhs)
+        else:
+            last[lhs].add(y)
+    for table, up in ((first, up_first), (last, up_last)):
+        todo = [a for a in nts if table[a]]
+        while todo:
+            b = todo.pop()
+            tb = table[b]
+            for a in up[b]:
+                ta = table[a]
+                if not tb <= ta:
+                    ta |= tb
+                    todo.append(a)
+    return {a: (frozenset(first[a]), frozenset(last[a])) for a in nts}
+
+
+class _CorpusBits:
+    """The distinct sequences as bit sets: which sequences contain a terminal, a bigram."""
+
+    def __init__(self, sequences: Sequence[tuple[str, ...]]):
+        self.term: dict[str, int] = {}
+        self.bigram: dict[tuple[str, str], int] = {}
+        self.succ: dict[str, set] = {}
+        for i, s in enumerate(sequences):
+            bit = 1 << i
+            for t in set(s):
+                self.term[t] = self.term.get(t, 0) | bit
+            for u, v in set(zip(s, s[1:])):
+                self.bigram[(u, v)] = self.bigram.get((u, v), 0) | bit
+                self.succ.setdefault(u, set()).add(v)
+        self._junction: dict[tuple[frozenset, frozenset], int] = {}
+
+    def junction_mask(self, last: frozenset, first: frozenset) -> int:
+        key = (last, first)
+        m = self._junction.get(key)
+        if m is None:
+            m = 0
+            bg = self.bigram
+            for u in last:
+                for v in self.succ.get(u, ()):
+                    if v in first:
+                        m |= bg[(u, v)]
+            self._junction[key] = m
+        return m
+
+
+def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
+                   static: dict | None = None) -> tuple[list[int], dict[str, int]]:
+    """``(masks, viable)``: for each production of ``grammar`` the bit set of the distinct
+    sequences it is relevant to, and for each nonterminal the sequences with a substring it may
+    derive (see the module docstring; the least fixed point of ``viable(A) = ∪ relevant(A -> β)``,
+    ``relevant(A -> X1..Xk) = ∩ viable(Xi) ∩ junctions``, a terminal's viable set being the
+    sequences that contain it).  ``static``: a cache of each production's terminal-only part."""
+    sets = symbol_sets(grammar) if sets is None else sets
+    static = {} if static is None else static
+    term = bits.term
+    prods = grammar.productions
+    viable = dict.fromkeys(sets, 0)
+    plans = []
+    for p in prods:
+        rhs = p.rhs
+        key = (p.key, tuple(sets[x][:2] if x in sets else None for x in rhs))
+        hit = static.get(key)
+        if hit is None:
+            m = -1
+            dyn = []
+            for k, x in enumerate(rhs):
+                if x in sets:
+                    dyn.append(x)
+                else:
+                    m &= term.get(x, 0)
+                if k + 1 < len(rhs):
+                    y = rhs[k + 1]
+                    last = sets[x][1] if x in sets else frozenset((x,))
+                    first = sets[y][0] if y in sets else frozenset((y,))
+                    m &= bits.junction_mask(last, first)
+            hit = static[key] = (m, tuple(dyn))
+        plans.append(hit)
+    masks = [0] * len(prods)
+    lhs = [p.lhs for p in prods]
+    changed = True
+    while changed:
+        changed = False
+        for i, (m, dyn) in enumerate(plans):
+            for x in dyn:
+                if not m:
+                    break
+                m &= viable[x]
+            if m != masks[i]:
+                masks[i] = m
+                a = lhs[i]
+                viable[a] |= m
+                changed = True
+    return masks, viable
+
+
+def _bits(m: int):
+    while m:
+        low = m & -m
+        yield low.bit_length() - 1
+        m ^= low
+
+
+class _KeptForest:
+    """One sequence's forest under its restricted grammar: production keys as global ids.
+
+    ``tree``: the forest holds one tree (every node has one edge); then only ``prods`` (the
+    production ids of its edges, partial-item edges left out) is needed."""
+
+    __slots__ = ("n_nodes", "head", "c1", "c2", "prods", "tree", "cyclic", "dead")
+
+    def __init__(self, n_nodes, head, c1, c2, prods, tree, cyclic, dead=False):
+        self.n_nodes, self.head, self.c1, self.c2 = n_nodes, head, c1, c2
+        self.prods, self.tree, self.cyclic, self.dead = prods, tree, cyclic, dead
+
+
+_DEAD = _KeptForest(0, None, None, None, None, True, False, True)
+
+
+class _Restricted:
+    """The few productions of one sequence's restricted grammar, as the parser's compiler reads a
+    grammar (a :class:`pgm.grammar.Grammar` would validate and index them first: most of the cost
+    of a small parse).  Probabilities play no part in the forest's structure (all are 1)."""
+
+    def __init__(self, prods, start, nonterminals):
+        nts = list(dict.fromkeys([start] + [p.lhs for p in prods]))
+        self.nonterminals = nts
+        self.nonterminal_index = {a: i for i, a in enumerate(nts)}
+        terms = dict.fromkeys(x for p in prods for x in p.rhs if x not in nonterminals)
+        self.terminal_index = {t: i for i, t in enumerate(terms)}
+        self.productions = prods
+        self.start = start
+
+
+class IncrementalScorer(GrammarScorer):
+    """:class:`inference.induction.GrammarScorer` that re-parses only the sequences a move can
+    affect (see the module docstring); same scores (up to summation order), same cache.
+
+    ``stats`` counts ``fits``, ``reparsed`` (sequences parsed again) and ``kept`` (forests
+    reused) over the scorer's life.  Falls back to the full scorer for ``parameters="uniform"``
+    and ``likelihood=False`` (nothing is parsed there, or once)."""
+
+    def __init__(self, corpus, prior, **kwargs):
+        super().__init__(corpus, prior, **kwargs)
+        index: dict[tuple, int] = {}
+        inverse = []
+        for s in self.corpus:
+            inverse.append(index.setdefault(s, len(index)))
+        self.distinct = list(index)
+        self.counts = np.bincount(np.asarray(inverse, dtype=np.int64), minlength=len(index)).astype(np.float64)
+        self._bits = _CorpusBits(self.distinct)
+        self._all = (1 << len(self.distinct)) - 1
+        self._forests: list[_KeptForest | None] = [None] * len(self.distinct)
+        self._key_id: dict[tuple, int] = {}
+        self._base_keys: set | None = None
+        self._base_sig: dict | None = None
+        self._static: dict = {}
+        self.stats = {"fits": 0, "reparsed": 0, "kept": 0}
+
+    # -- forests ---------------------------------------------------------------------------
+    def _kid(self, key) -> int:
+        k = self._key_id.get(key)
+        if k is None:
+            k = self._key_id[key] = len(self._key_id)
+        return k
+
+    def _parse(self, si: int, prods: list[Production], start: str, nonterminals) -> _KeptForest:
+        """The forest of distinct sequence ``si`` under ``prods`` (its relevant productions of a
+        grammar with ``nonterminals``), after dropping the unproductive and unreachable ones."""
+        from pgm.parse import _Builder, _Chart, _Compiled
+
+        s = self.distinct[si]
+        alive: set = set()
+        changed = True
+        while changed:      # productive within the restricted set
+            changed = False
+            for p in prods:
+                if p.lhs not in alive and all(x in alive or x not in nonterminals for x in p.rhs):
+                    alive.add(p.lhs)
+                    changed = True
+        keep = [p for p in prods if all(x in alive or x not in nonterminals for x in p.rhs)]
+        if start not in alive:
+            return _DEAD
+        by_lhs: dict[str, list] = {}
+        for p in keep:
+            by_lhs.setdefault(p.lhs, []).append(p)
+        reach, todo = {start}, [start]
+        while todo:
+            for p in by_lhs.get(todo.pop(), ()):
+                for x in p.rhs:
+                    if x in by_lhs and x not in reach:
+                        reach.add(x)
+                        todo.append(x)
+        keep = [p for p in keep if p.lhs in reach]
+        if not set(s) <= {x for p in keep for x in p.rhs if x not in nonterminals}:
+            return _DEAD
+        g = _Restricted(keep, start, nonterminals)
+        cg = _Compiled(g, True)
+        chart = _Chart(cg, [cg.V + g.terminal_index[x] for x in s])
+        n = len(s)
+        if (cg.start, 0) not in chart.done[n]:
+            return _DEAD
+        b = _Builder(chart)
+        b.node(("N", cg.start, 0, n))
+        b.run()
+        kid = [self._kid(p.key) for p in keep]
+        prods_e = np.asarray([kid[p] if p >= 0 else -1 for p in b.prod], dtype=np.int64)
+        n_nodes = len(b.keys)
+        if len(b.head) == n_nodes - 1:    # every node (but the unit node) has one edge: one tree
+            return _KeptForest(n_nodes, None, None, None, prods_e[prods_e >= 0], True, False)
+        return _KeptForest(n_nodes, np.asarray(b.head, dtype=np.int64),
+                           np.maximum(np.asarray(b.c1, dtype=np.int64), 0),
+                           np.maximum(np.asarray(b.c2, dtype=np.int64), 0), prods_e, False, cg.unit_cycles)
+
+    def _update(self, grammar: Grammar) -> None:
+        """Bring every kept forest up to ``grammar``: re-parse the sequences some new production,
+        or some production over a nonterminal whose first, last or viable set changed, is
+        relevant to (all of them the first time)."""
+        sets = symbol_sets(grammar)
+        masks, viable = relevant_masks(grammar, self._bits, sets, self._static)
+        if len(self._static) > 200_000:
+            self._static.clear()
+        prods = grammar.productions
+        sig = {a: (sets[a], viable[a]) for a in sets}
+        if self._base_keys is None:
+            affected = self._all
+        else:
+            bs = self._base_sig
+            changed = {a for a, v in sig.items() if bs.get(a) != v}
+            base_keys = self._base_keys
+            affected = 0
+            for i, p in enumerate(prods):
+                if p.key not in base_keys or any(x in changed for x in p.rhs):
+                    affected |= masks[i]
+            for si, f in enumerate(self._forests):
+                if f is None:
+                    affected |= 1 << si
+        n_affected = bin(affected).count("1")
+        if affected:
+            per_seq: dict[int, list] = {}
+            for i, m in enumerate(masks):
+                m &= affected
+                if m:
+                    p = prods[i]
+                    for si in _bits(m):
+                        per_seq.setdefault(si, []).append(p)
+            nts = grammar.nonterminal_index
+            for si in _bits(affected):
+                self._forests[si] = self._parse(si, per_seq.get(si, []), grammar.start, nts)
+        self.stats["reparsed"] += n_affected
+        self.stats["kept"] += len(self._forests) - n_affected
+        self._base_keys = {p.key for p in prods}
+        self._base_sig = sig
+
+    # -- the fit ----------------------------------------------------------------------------
+    def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:
+        if not (self.likelihood and self.parameters == "inside-outside") or \
+                not self._terminals <= grammar.terminal_index.keys():
+            return super()._fit(grammar)
+        from pgm.inference.inside_outside import em
+
+        self.stats["fits"] += 1
+        uniform = Grammar([Production(p.lhs, p.rhs, 1.0) for p in grammar.productions], grammar.start,
+                          normalize=True)
+        self._update(uniform)
+        e_step = self._e_step(uniform)
+        if e_step is None:
+            return uniform, -math.inf
+        res = em(uniform, e_step, max_iterations=self.io_iterations, tol=self.io_tol)
+        return res.grammar, float(res.log_likelihood)
+
+    def _e_step(self, grammar: Grammar):
+        """The E-step over all kept forests under ``grammar`` (a function ``log θ -> (LL,
+        expected counts)``), or ``None`` when some sequence has no tree."""
+        P = len(grammar.productions)
+        to_index = np.full(len(self._key_id) + 1, -1, dtype=np.int64)
+        idx = grammar.production_index
+        for key, k in self._key_id.items():
+            j = idx.get(key)
+            if j is not None:
+                to_index[k] = j
+        tree_p, tree_w = [], []
+        heads, c1s, c2s, pr, roots, owners, weights = [], [], [], [], [], [], []
+        off = 1            # node 0 is the shared unit node
+        cyclic = False
+        for si, f in enumerate(self._forests):
+            if f.dead:
+                return None
+            if f.tree:
+                mapped = to_index[f.prods]
+                if (mapped < 0).any():
+                    return None
+                tree_p.append(mapped)
+                tree_w.append(np.full(mapped.shape[0], self.counts[si]))
+                continue
+            mapped = np.where(f.prods >= 0, to_index[f.prods], -1)
+            live = (f.prods < 0) | (mapped >= 0)
+            h = f.head[live]
+            heads.append(h + (off - 1))
+            c1 = f.c1[live]
+            c2 = f.c2[live]
+            c1s.append(np.where(c1 > 0, c1 + (off - 1), 0))
+            c2s.append(np.where(c2 > 0, c2 + (off - 1), 0))
+            pr.append(mapped[live])
+            roots.append(off)                        # local node 1 is the root
+            owners.append(np.full(f.n_nodes - 1, len(roots) - 1, dtype=np.int64))
+            weights.append(self.counts[si])
+            off += f.n_nodes - 1
+            cyclic |= f.cyclic
+        fixed = (np.bincount(np.concatenate(tree_p), weights=np.concatenate(tree_w), minlength=P)
+                 if tree_p else np.zeros(P))
+        if not heads:
+            def e_step(log_theta):
+                with np.errstate(invalid="ignore"):
+                    terms = np.where(fixed > 0, fixed * log_theta, 0.0)
+                return float(terms.sum()), fixed
+            return e_step
+        hg = Hypergraph(off, np.concatenate(heads), np.concatenate(c1s), np.concatenate(c2s), np.concatenate(pr),
+                        np.asarray(roots, dtype=np.int64), np.concatenate([[-1]] + owners), acyclic=not cyclic)
+        forest_w = np.asarray(weights)
+
+        def e_step(log_theta):
+            w = hg.edge_weights(log_theta)
+            ins = hg.inside(w)
+            ll_s = ins[hg.roots]
+            if not np.all(np.isfinite(ll_s)):
+                return NEG_INF, np.zeros(P)
+            with np.errstate(invalid="ignore"):
+                terms = np.where(fixed > 0, fixed * log_theta, 0.0)
+            ll = float(np.dot(forest_w, ll_s)) + float(terms.sum())
+            out = hg.outside(w, ins)
+            return ll, hg.expected_counts(w, ins, out, P, forest_w) + fixed
+        return e_step

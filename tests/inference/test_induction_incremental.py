@@ -1,0 +1,195 @@
+"""The incremental induction scorer (inference/incremental.py) against the full re-parse, and
+the arithmetic merge domain (operators.MergePairs) against the enumerated one."""
+
+import math
+import random
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import pgm.inference.operators as ops
+from pgm.grammar import Grammar, least_general_grammar
+from pgm.inference.incremental import IncrementalScorer, _CorpusBits, relevant_masks, symbol_sets
+from pgm.inference.induction import GrammarMH, GrammarScorer, geometric_schedule
+from pgm.models.grammar_prior import GrammarPoissonPrior, MDLPrior
+from pgm.parse import compile_forests
+from pgm.sim.demos import TICTACTOE_TURNS
+
+TTT = [turn for turn, count in TICTACTOE_TURNS for _ in range(count)]
+REL = 1e-9
+
+
+class Checked(IncrementalScorer):
+    """Every fit also runs the full scorer's re-parse and must agree with it."""
+
+    checks = 0
+
+    def _fit(self, grammar):
+        g, ll = super()._fit(grammar)
+        g_ref, ll_ref = GrammarScorer._fit(self, grammar)
+        if math.isfinite(ll_ref):
+            assert math.isclose(ll, ll_ref, rel_tol=REL, abs_tol=REL), (ll, ll_ref, grammar.to_text())
+            assert np.allclose(g.prob_tensor().numpy(), g_ref.prob_tensor().numpy(), rtol=0, atol=1e-7)
+        else:
+            assert ll == ll_ref
+        Checked.checks += 1
+        return g, ll
+
+
+def _chain(seqs, prior, steps, seed, temperature=2.0, **kw):
+    sc = Checked(seqs, prior, cache=False)
+    mh = GrammarMH(prior, steps=steps, temperature=temperature, progress_bar=False, **kw)
+    res = mh.fit(seqs, seed=seed, scorer=sc)
+    return res, sc
+
+
+@pytest.mark.parametrize("prior", [MDLPrior(), GrammarPoissonPrior(5, 2, 3)], ids=["mdl", "poisson"])
+def test_every_step_of_a_tictactoe_chain_scores_as_the_full_reparse(prior):
+    res, sc = _chain(TTT, prior, 60, seed=3)
+    assert res.accepted >= 5 and sc.stats["fits"] >= 50
+    assert sc.stats["kept"] > 0          # some forests were reused, not all re-parsed
+
+
+def test_every_step_of_a_toolbox_chain_scores_as_the_full_reparse():
+    from pgm.corpora import induction_families
+
+    toolbox = [tuple(("take_screw close_screw give_screw open_screw home "
+                      "take_board close_board give_board open_board home " * k).split()) for k in (2, 3, 4)]
+    weights = {"merge": 1.0, "split": 1.0, "chunk": 2.0, "insert": 2.0}
+    res, sc = _chain(toolbox, GrammarPoissonPrior(5, 2, 3), 30, seed=0, weights=weights)
+    assert res.accepted >= 3
+    for fam in induction_families().values():        # recursion, choices, optional parts, noise
+        res, sc = _chain(list(fam.sequences), MDLPrior(), 25, seed=1)
+        assert sc.stats["fits"] >= 10
+
+
+_SEQS = st.lists(st.lists(st.sampled_from("abc"), min_size=1, max_size=5).map(tuple), min_size=1, max_size=5)
+
+
+@settings(max_examples=12, deadline=None)
+@given(_SEQS, st.integers(0, 2 ** 16))
+def test_random_corpora_score_as_the_full_reparse_on_every_step(seqs, seed):
+    seqs = seqs + seqs[:1]                    # a repeated sequence counts twice
+    _chain(seqs, MDLPrior(), 20, seed=seed, temperature=5.0)
+
+
+def _random_grammar(rng):
+    nts = ["S", "A", "B", "C"]
+    lines = []
+    for a in nts:
+        alts = {" ".join(rng.choice(nts[1:] + ["a", "b", "c"]) for _ in range(rng.randint(1, 3)))
+                for _ in range(rng.randint(1, 3))}
+        alts.add(" ".join(rng.choice("abc") for _ in range(rng.randint(1, 2))))   # productive
+        lines.append(f"{a} -> " + " | ".join(sorted(alts)))
+    return Grammar.from_text("\n".join(lines))
+
+
+def test_every_production_some_tree_uses_is_relevant_to_its_sequence():
+    """The soundness of the re-parse criterion: brute force over random grammars and sentences,
+    a production with a positive expected count in a sentence's forest is relevant to it."""
+    rng = random.Random(0)
+    used_somewhere = 0
+    for _ in range(60):
+        g = _random_grammar(rng)
+        terms = sorted(g.terminals)
+        sents = [tuple(rng.choice(terms) for _ in range(rng.randint(1, 6))) for _ in range(6)]
+        bits = _CorpusBits(sents)
+        masks, viable = relevant_masks(g, bits, symbol_sets(g))
+        for si, s in enumerate(sents):
+            cc = compile_forests(g, [s], keep_zero=True)
+            ll, counts = cc.e_step(np.log(g.prob_tensor().numpy()))
+            if not math.isfinite(ll):
+                continue
+            for p, c in enumerate(counts):
+                if c > 1e-12:
+                    used_somewhere += 1
+                    assert masks[p] >> si & 1, (g.to_text(), s, g.productions[p])
+    assert used_somewhere > 50
+
+
+def test_the_kept_forest_likelihood_is_the_sum_over_trees():
+    """S -> S S [p] | a [q]: 'a a a' has two trees, each of probability p^2 q^3."""
+    g = Grammar.from_text("S -> S S [0.5] | a [0.5]")
+    sc = IncrementalScorer([("a", "a", "a"), ("a",)], MDLPrior())
+    sc._update(g)
+    e_step = sc._e_step(g)
+    p, q = 0.3, 0.7
+    ll, counts = e_step(np.log([p, q]))
+    assert math.isclose(ll, math.log(2 * p ** 2 * q ** 3) + math.log(q), rel_tol=1e-12)
+    # expected counts: 2 uses of S -> S S and 3 of S -> a in each tree, plus the one-word sentence
+    assert np.allclose(counts, [2.0, 4.0])
+
+
+def test_only_the_sequences_a_move_can_touch_are_reparsed():
+    seqs = [("go", x, y, "stop") for x in ("a", "b", "c", "d") for y in ("e", "f", "g")]
+    g = least_general_grammar(seqs)
+    sc = IncrementalScorer(seqs, MDLPrior())
+    sc.score(g)
+    before = sc.stats["reparsed"]
+    sc.score(ops.chunk(g, ("a", "e")))          # one sequence holds 'a e'
+    assert sc.stats["reparsed"] - before == 1
+    before = sc.stats["reparsed"]
+    demo = [p.rhs[0] for p in g.rules[g.start]]
+    merged, _ = ops.merge(g, demo[0], demo[1])  # two sequences' nonterminals merged
+    sc.score(merged)
+    assert sc.stats["reparsed"] - before <= 3   # those two (and the chunked one, back to base)
+
+
+def _pairs_match(g, connectivity=ops.UNRESTRICTED):
+    full = ops.domains(g, connectivity).merge
+    keep, ops.ENUMERATED_PAIRS = ops.ENUMERATED_PAIRS, -1
+    try:
+        lazy = ops.domains(g, connectivity).merge
+    finally:
+        ops.ENUMERATED_PAIRS = keep
+    assert isinstance(lazy, ops.MergePairs) and not isinstance(full, ops.MergePairs)
+    assert len(lazy) == len(full) and list(lazy) == list(full)
+    assert [lazy[i] for i in range(len(full))] == list(full)
+    for i, pair in enumerate(full):
+        assert pair in lazy and lazy.index(pair) == i
+    for a in g.nonterminals:
+        for b in g.nonterminals:
+            assert ((a, b) in lazy) == ((a, b) in full)
+    with pytest.raises(IndexError):
+        lazy[len(full)]
+    return len(full)
+
+
+def test_the_arithmetic_merge_domain_is_the_enumerated_one():
+    rng = random.Random(1)
+    sizes = []
+    for _ in range(80):
+        n = rng.randint(2, 8)
+        nts = [f"N{i}" for i in range(n)]
+        lines = ["S -> " + " | ".join(sorted({" ".join(rng.sample(nts, rng.randint(1, 2))) for _ in range(3)}))]
+        for a in nts:
+            alts = {rng.choice(nts) if rng.random() < 0.3 else " ".join(rng.choice("abcd") for _ in range(2))
+                    for _ in range(rng.randint(1, 3))}
+            alts.add(rng.choice("abcd"))
+            lines.append(f"{a} -> " + " | ".join(sorted(alts)))
+        sizes.append(_pairs_match(Grammar.from_text("\n".join(lines))))
+    assert max(sizes) >= 15
+    from pgm.connectivity import Connectivity
+
+    g = least_general_grammar(TTT)
+    terms = sorted(g.terminals)
+    conn = Connectivity({t: frozenset(terms[: 1 + i % len(terms)]) for i, t in enumerate(terms)})
+    _pairs_match(g, conn)
+    _pairs_match(ops.chunk(ops.chunk(g, TTT[0][:2]), TTT[0][2:4]), conn)
+
+
+def test_a_large_corpus_chain_runs_with_kept_forests():
+    """120 distinct sequences (480 in all): the lazy merge domain and the kept forests together;
+    the incremental scores still match the full re-parse at a few steps."""
+    rng = random.Random(2)
+    distinct = sorted({("go",) + tuple(rng.choice(("a", "b", "c", "d")) + str(k) for k in range(4)) + ("stop",)
+                       for _ in range(400)})[:120]
+    seqs = [rng.choice(distinct) for _ in range(360)] + distinct
+    keep, ops.ENUMERATED_PAIRS = ops.ENUMERATED_PAIRS, 1000
+    try:
+        res, sc = _chain(seqs, GrammarPoissonPrior(5, 2, 3), 6, seed=0, temperature=geometric_schedule(0.3, 0.02, 6))
+    finally:
+        ops.ENUMERATED_PAIRS = keep
+    assert sc.stats["kept"] > sc.stats["reparsed"] - len(distinct)
