@@ -154,7 +154,8 @@ def m_step(x: torch.Tensor, sample_weight: torch.Tensor, resp: torch.Tensor, rho
     scatter = torch.zeros(means.shape[0], P, P, dtype=x.dtype)
     for a, b in _row_chunks(x.shape[0], means.shape[0], P):  # bounded memory, see CHUNK_ELEMENTS
         diff = x[None, a:b, :] - means[:, None, :]  # (K, n, P)
-        scatter += torch.einsum("kn,knp,knq->kpq", ab[a:b].T, diff, diff)
+        # Σ_n αβ_kn d_kn d_knᵀ as one batched matrix product (einsum took a slower path here)
+        scatter += torch.bmm((diff * ab[a:b].T[:, :, None]).transpose(1, 2), diff)
     eye = torch.eye(x.shape[1], dtype=x.dtype)
     covs = (scatter + rho * eye) / nk[:, None, None]
     covs = 0.5 * (covs + covs.transpose(-1, -2))
