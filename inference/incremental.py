@@ -42,6 +42,7 @@ import math
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from pgm.grammar import Grammar, Production
 from pgm.semiring import NEG_INF, Hypergraph
@@ -127,7 +128,9 @@ def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
     plans = []
     for p in prods:
         rhs = p.rhs
-        key = (p.key, tuple(sets[x][:2] if x in sets else None for x in rhs))
+        key = p.key
+        if any(x in sets for x in rhs):     # the junctions depend on the nonterminals' first/last sets
+            key = (key, tuple(sets.get(x) for x in rhs))
         hit = static.get(key)
         if hit is None:
             m = -1
@@ -200,12 +203,43 @@ class _Restricted:
         self.start = start
 
 
+class _Parameters:
+    """Production probabilities over a grammar's productions, as :func:`inside_outside.em` and
+    :meth:`GrammarScorer.fitted` read a grammar (``productions``, ``nonterminals``,
+    ``lhs_tensor``, ``prob_tensor``, ``with_probs``) without building a
+    :class:`~pgm.grammar.Grammar` of a thousand productions twice per fit."""
+
+    def __init__(self, grammar: Grammar, theta: np.ndarray, lhs: np.ndarray):
+        self.productions, self.nonterminals = grammar.productions, grammar.nonterminals
+        self._grammar, self._theta, self._lhs = grammar, theta, lhs
+
+    @classmethod
+    def uniform(cls, grammar: Grammar) -> "_Parameters":
+        lhs = grammar.lhs_tensor().numpy()
+        n = np.bincount(lhs, minlength=len(grammar.nonterminals)).astype(np.float64)
+        return cls(grammar, 1.0 / n[lhs], lhs)
+
+    def lhs_tensor(self):
+        return torch.from_numpy(self._lhs)
+
+    def prob_tensor(self):
+        return torch.from_numpy(self._theta)
+
+    def with_probs(self, probs, normalize: bool = True) -> "_Parameters":
+        theta = np.asarray(probs, dtype=np.float64)
+        if normalize:
+            tot = np.bincount(self._lhs, weights=theta, minlength=len(self.nonterminals))
+            theta = theta / tot[self._lhs]
+        return _Parameters(self._grammar, theta, self._lhs)
+
+
 class IncrementalScorer(GrammarScorer):
     """:class:`inference.induction.GrammarScorer` that re-parses only the sequences a move can
     affect (see the module docstring); same scores (up to summation order), same cache.
 
-    ``stats`` counts ``fits``, ``reparsed`` (sequences parsed again) and ``kept`` (forests
-    reused) over the scorer's life.  Falls back to the full scorer for ``parameters="uniform"``
+    ``stats`` counts ``fits``, ``reparsed`` (sequences whose forest was rebuilt; ``memo`` of them
+    found under the same restricted grammar earlier) and ``kept`` (forests reused) over the
+    scorer's life.  Falls back to the full scorer for ``parameters="uniform"``
     and ``likelihood=False`` (nothing is parsed there, or once)."""
 
     def __init__(self, corpus, prior, **kwargs):
@@ -223,7 +257,9 @@ class IncrementalScorer(GrammarScorer):
         self._base_keys: set | None = None
         self._base_sig: dict | None = None
         self._static: dict = {}
-        self.stats = {"fits": 0, "reparsed": 0, "kept": 0}
+        self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0}
+        self._memo: dict = {}
+        self.memo_size = max(4096, 8 * len(self.distinct))
 
     # -- forests ---------------------------------------------------------------------------
     def _kid(self, key) -> int:
@@ -234,9 +270,9 @@ class IncrementalScorer(GrammarScorer):
 
     def _parse(self, si: int, prods: list[Production], start: str, nonterminals) -> _KeptForest:
         """The forest of distinct sequence ``si`` under ``prods`` (its relevant productions of a
-        grammar with ``nonterminals``), after dropping the unproductive and unreachable ones."""
-        from pgm.parse import _Builder, _Chart, _Compiled
-
+        grammar with ``nonterminals``), after dropping the unproductive and unreachable ones;
+        remembered per restricted grammar (a rejected move's sequences come back to the forests
+        they had)."""
         s = self.distinct[si]
         alive: set = set()
         changed = True
@@ -262,6 +298,19 @@ class IncrementalScorer(GrammarScorer):
         keep = [p for p in keep if p.lhs in reach]
         if not set(s) <= {x for p in keep for x in p.rhs if x not in nonterminals}:
             return _DEAD
+        memo_key = (si, frozenset(p.key for p in keep))
+        hit = self._memo.get(memo_key)
+        if hit is not None:        # parsed under the same restricted grammar before (a move undone)
+            self.stats["memo"] += 1
+            return hit
+        if len(self._memo) >= self.memo_size:
+            self._memo.clear()
+        self._memo[memo_key] = forest = self._chart_forest(s, keep, start, nonterminals)
+        return forest
+
+    def _chart_forest(self, s, keep, start, nonterminals) -> _KeptForest:
+        from pgm.parse import _Builder, _Chart, _Compiled
+
         g = _Restricted(keep, start, nonterminals)
         cg = _Compiled(g, True)
         chart = _Chart(cg, [cg.V + g.terminal_index[x] for x in s])
@@ -328,10 +377,9 @@ class IncrementalScorer(GrammarScorer):
         from pgm.inference.inside_outside import em
 
         self.stats["fits"] += 1
-        uniform = Grammar([Production(p.lhs, p.rhs, 1.0) for p in grammar.productions], grammar.start,
-                          normalize=True)
-        self._update(uniform)
-        e_step = self._e_step(uniform)
+        self._update(grammar)
+        e_step = self._e_step(grammar)
+        uniform = _Parameters.uniform(grammar)
         if e_step is None:
             return uniform, -math.inf
         res = em(uniform, e_step, max_iterations=self.io_iterations, tol=self.io_tol)
@@ -341,25 +389,29 @@ class IncrementalScorer(GrammarScorer):
         """The E-step over all kept forests under ``grammar`` (a function ``log θ -> (LL,
         expected counts)``), or ``None`` when some sequence has no tree."""
         P = len(grammar.productions)
-        to_index = np.full(len(self._key_id) + 1, -1, dtype=np.int64)
-        idx = grammar.production_index
-        for key, k in self._key_id.items():
-            j = idx.get(key)
-            if j is not None:
+        key_id = self._key_id
+        to_index = np.full(len(key_id) + 1, -1, dtype=np.int64)
+        for j, p in enumerate(grammar.productions):
+            k = key_id.get(p.key)
+            if k is not None:
                 to_index[k] = j
+        forests = self._forests
+        if any(f.dead for f in forests):
+            return None
+        trees = [si for si, f in enumerate(forests) if f.tree]
         tree_p, tree_w = [], []
+        if trees:
+            parts = [forests[si].prods for si in trees]
+            mapped = to_index[np.concatenate(parts)]
+            if (mapped < 0).any():
+                return None
+            tree_p = [mapped]
+            tree_w = [np.repeat(self.counts[trees], [x.shape[0] for x in parts])]
         heads, c1s, c2s, pr, roots, owners, weights = [], [], [], [], [], [], []
         off = 1            # node 0 is the shared unit node
         cyclic = False
-        for si, f in enumerate(self._forests):
-            if f.dead:
-                return None
+        for si, f in enumerate(forests):
             if f.tree:
-                mapped = to_index[f.prods]
-                if (mapped < 0).any():
-                    return None
-                tree_p.append(mapped)
-                tree_w.append(np.full(mapped.shape[0], self.counts[si]))
                 continue
             mapped = np.where(f.prods >= 0, to_index[f.prods], -1)
             live = (f.prods < 0) | (mapped >= 0)
