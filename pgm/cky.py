@@ -25,9 +25,12 @@ longest one of their length bucket; a padded position matches no terminal.
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
+
+from .tree import Tree
 
 #: a length bucket uses the batched chart when it holds at least this many sentences per word
 #: of its padded length: each span length costs a fixed ~25 NumPy calls whatever the batch size,
@@ -56,6 +59,7 @@ class Binarized:
         V = cg.V
         T = len(cg.grammar.terminals)
         self.V, self.T = V, T
+        self.nonterminals = cg.grammar.nonterminals
         partial: list[tuple[int, int]] = []
         par, left, right, prod = [], [], [], []
         lex_a, lex_t, lex_p = [], [], []
@@ -285,3 +289,467 @@ def batch_forests(bz: Binarized, start: int, tokens: Sequence[Sequence[int]], L:
     root = np.where(R[root_rows, bi], 1 + np.searchsorted(nodes, root_rows * B + bi), 0)
     return {"keys": keys, "sentence": b_of, "level": level, "head": ref(head), "c1": ref(c1),
             "c2": ref(c2), "prod": prod, "root": root}
+
+
+# ----------------------------------------------------------------------------------------------
+# Batched Viterbi: the best trees of many short sentences straight from a max-plus chart
+# ----------------------------------------------------------------------------------------------
+#: longest sentence the max-plus chart takes (longer ones go through Earley forests)
+VITERBI_MAX_LEN = 40
+#: most floats (chart and largest per-span gather, all sentences of one batch) built at once
+VITERBI_MAX_CELLS = 4_000_000
+#: sentences are charted in plain Python (:func:`viterbi_sparse`) unless over half the cells of
+#: their spans up to this length are filled (then in NumPy batches, :func:`viterbi_batch`:
+#: cheaper for dense charts); both give the same trees
+VITERBI_SPARSE_CHECK = 8
+#: the fixed cost of one span length (about ten NumPy calls) in gathered floats, for grouping
+#: sentences of different lengths into padded batches (:func:`viterbi_groups`)
+VITERBI_STEP_FLOATS = 4000
+
+
+class ViterbiTables:
+    """Max-plus tables of one binarised grammar under its own probabilities (built once per
+    :class:`Binarized`: the grammar is immutable, just as NLTK's parser is built once).
+
+    Unit productions are folded into the other steps: the best chain of unit productions from
+    each nonterminal ``A`` down to each nonterminal ``B`` below it (every log-weight is
+    ``<= 0``, so a shortest-path search on ``-log p`` finds it, cycles included) is composed
+    with ``B``'s binary and lexical steps, so a head's candidates over a span are its own binary
+    steps and those of every nonterminal it reaches by unit chains.  Per head ``h`` (row of the
+    tables, padded to the longest list with weight ``-inf``): ``pair[h, e]`` (``1 +`` the unit
+    chain, ``0`` for none), ``rule[h, e]`` (the binary step), ``ls``/``rs`` (its children) and
+    ``w`` (log-weight of chain and step); ``lex_w[t, A]``, ``lex_pair[t, A]`` the same for
+    ``A`` over one word ``t`` (row ``T``: padding, ``-inf``).  ``usable`` is False when a unit
+    production has probability above one (then there is no best chain)."""
+
+    def __init__(self, bz: Binarized, log_probs: np.ndarray):
+        import heapq
+        V, T = bz.V, bz.T
+        lp = np.asarray(log_probs, dtype=np.float64)
+        self.usable = bz.usable
+        out: dict[int, list] = {}
+        for a, b, p in zip(bz.unit_a.tolist(), bz.unit_b.tolist(), bz.unit_p.tolist()):
+            if lp[p] > 0.0:
+                self.usable = False
+            out.setdefault(a, []).append((-float(lp[p]), b))
+        self.unit_paths: list[tuple[int, ...]] = []  # chain -> (A, X1, .., Xm) above its bottom
+        self.unit_bottom: list[int] = []
+        below: dict[int, list] = {}  # A -> [(chain, B, log-weight)]
+        for a in sorted(out):
+            dist, prev, heap, settled = {a: 0.0}, {}, [(0.0, a)], set()
+            while heap:
+                d, x = heapq.heappop(heap)
+                if x in settled:
+                    continue
+                settled.add(x)
+                for c, y in sorted(out.get(x, ())):
+                    if y not in dist or d + c < dist[y]:
+                        dist[y], prev[y] = d + c, x
+                        heapq.heappush(heap, (d + c, y))
+            for b in sorted(dist):
+                if b != a:
+                    chain = [prev[b]]
+                    while chain[-1] != a:
+                        chain.append(prev[chain[-1]])
+                    below.setdefault(a, []).append((len(self.unit_paths), b, -dist[b]))
+                    self.unit_paths.append(tuple(reversed(chain)))
+                    self.unit_bottom.append(b)
+        # binary candidates per head: its own steps, then those below its unit chains
+        rules_of: dict[int, list[int]] = {}
+        for r, h in enumerate(bz.par.tolist()):
+            rules_of.setdefault(h, []).append(r)
+        wr = np.where(bz.prod >= 0, lp[np.maximum(bz.prod, 0)], 0.0) if bz.par.shape[0] else np.zeros(0)
+        ents = {}
+        for h in sorted(set(rules_of) | set(below)):
+            e = [(0, r, 0.0) for r in rules_of.get(h, ())]
+            for c, b, uw in below.get(h, ()):
+                e += [(c + 1, r, uw) for r in rules_of.get(b, ())]
+            if e:
+                ents[h] = e
+        # Heads padded to the longest candidate list; heads of one candidate (the partial
+        # productions) in a class of their own when that saves over a quarter of the padding.
+        single = [h for h in sorted(ents) if len(ents[h]) == 1]
+        multi = [h for h in sorted(ents) if len(ents[h]) > 1]
+        R = max((len(e) for e in ents.values()), default=1)
+        if single and multi and len(single) * (R - 1) * 4 > len(ents) * R:
+            groups = [single, multi]
+        else:
+            groups = [sorted(ents)] if ents else []
+        self.classes = []
+        self.R = {}  # symbol -> candidates of its class (back-pointer stride)
+        self.ent_pair, self.ent_left, self.ent_right = {}, {}, {}  # symbol -> lists per candidate
+        for heads in groups:
+            Rc = max(len(ents[h]) for h in heads)
+            pair = np.zeros((len(heads), Rc), dtype=np.int64)
+            rule = np.zeros((len(heads), Rc), dtype=np.int64)
+            w = np.full((len(heads), Rc), -np.inf)
+            for row, h in enumerate(heads):
+                for k, (c, r, uw) in enumerate(ents[h]):
+                    pair[row, k], rule[row, k], w[row, k] = c, r, uw + wr[r]
+                self.R[h] = Rc
+                self.ent_pair[h] = pair[row].tolist()
+                self.ent_left[h] = bz.left[rule[row]].tolist()
+                self.ent_right[h] = bz.right[rule[row]].tolist()
+            self.classes.append((np.asarray(heads, dtype=np.int64), bz.left[rule], bz.right[rule], w))
+        self.H = sum(c[0].shape[0] * c[3].shape[1] for c in self.classes)  # padded candidates
+        # one word: the best lexical step of each nonterminal, directly or below a unit chain
+        direct = np.full((T + 1, V), -np.inf)
+        for a, t, p in zip(bz.lex_a.tolist(), bz.lex_t.tolist(), bz.lex_p.tolist()):
+            direct[t - V, a] = max(direct[t - V, a], lp[p])
+        self.lex_w = direct.copy()
+        self.lex_pair = np.zeros((T + 1, V), dtype=np.int64)
+        for a, lst in below.items():
+            for c, b, uw in lst:
+                cand = direct[:, b] + uw
+                better = cand > self.lex_w[:, a]
+                self.lex_w[better, a] = cand[better]
+                self.lex_pair[better, a] = c + 1
+        self._plans: dict[int, list] = {}
+        self.S, self.V, self.T = bz.S, V, T
+        self.nonterminals = bz.nonterminals
+        self.longest_chain = max((len(p) for p in self.unit_paths), default=0)
+
+    def sparse(self):
+        """(``lex1``, ``binl``) for :func:`viterbi_sparse` (built on first use):
+        ``lex1[t]`` the ``(A, log-weight, 1 + chain or 0)`` of nonterminals over word ``t``;
+        ``binl[X][Y]`` the ``(head, log-weight, candidate)`` of the binary candidates with
+        children ``X Y``."""
+        hit = self.__dict__.get("_sparse")
+        if hit is None:
+            lex1: dict = {}
+            for t in range(self.T):
+                for a in np.flatnonzero(np.isfinite(self.lex_w[t])).tolist():
+                    lex1.setdefault(self.V + t, []).append((a, float(self.lex_w[t, a]), int(self.lex_pair[t, a])))
+            binl: dict = {}
+            for heads, ls, rs, w in self.classes:
+                for row, h in enumerate(heads.tolist()):
+                    for e, (x, y, we) in enumerate(zip(ls[row].tolist(), rs[row].tolist(), w[row].tolist())):
+                        if we > -math.inf:
+                            binl.setdefault(x, {}).setdefault(y, []).append((h, we, e))
+            hit = self._sparse = (lex1, binl)
+        return hit
+
+    def tree_info(self):
+        """(``info``, ``chains``) for :func:`viterbi_tree` (built on first use): ``info[s][e]``
+        of head ``s`` and candidate ``e`` the labels of its unit chain above the node, the
+        node's label, its two children; ``chains[c]`` the chain's labels above its bottom and
+        the bottom's label."""
+        hit = self.__dict__.get("_tree_info")
+        if hit is None:
+            nts = self.nonterminals
+            chains = [(tuple(nts[x] for x in p), nts[b]) for p, b in zip(self.unit_paths, self.unit_bottom)]
+            info = {}
+            for s, pairs in self.ent_pair.items():
+                lab = nts[s] if s < self.V else None
+                info[s] = [(chains[c - 1][0] if c else (), chains[c - 1][1] if c else lab, x, y)
+                           for c, x, y in zip(pairs, self.ent_left[s], self.ent_right[s])]
+            hit = self._tree_info = (info, chains)
+        return hit
+
+    def floats(self, L: int) -> int:
+        """Floats held per sentence of a batch padded to ``L`` words (chart and largest gather)."""
+        return (L + 1) ** 2 * self.S + (L * L // 4 + 1) * self.H
+
+    def work(self, L: int) -> int:
+        """Floats written per sentence of a batch padded to ``L`` words (chart and gathers)."""
+        return (L + 1) ** 2 * self.S + (L ** 3 - L) // 6 * self.H
+
+    def plan(self, L: int) -> list:
+        """Row indices of the ``((L+1)^2 * S, B)`` chart for each span length (cached per padded
+        length): row ``(i * (L+1) + j) * S + s`` is symbol ``s`` over ``[i, j)``."""
+        hit = self._plans.get(L)
+        if hit is not None:
+            return hit
+        S, W, V = self.S, L + 1, self.V
+        i0 = np.arange(L)
+        plan = [(i0 * W + i0 + 1) * S]  # l = 1: the cells (i, i + 1)
+        for l in range(2, L + 1):
+            i0 = np.arange(L - l + 1)
+            K = np.arange(1, l)
+            lc = (i0 * W + i0)[:, None] + K
+            rc = (i0[:, None] + K) * W + i0[:, None] + l
+            steps = []
+            for heads, ls, rs, w in self.classes:
+                left = lc[:, None, :, None] * S + ls[None, :, None, :]
+                right = rc[:, None, :, None] * S + rs[None, :, None, :]
+                steps.append((left, right, ((i0 * W + i0 + l)[:, None] * S + heads).ravel(), w[:, None, :]))
+            plan.append(steps)
+        self._plans[L] = plan
+        return plan
+
+
+def viterbi_tables(bz: Binarized, log_probs: np.ndarray) -> ViterbiTables:
+    """The :class:`ViterbiTables` of ``bz`` under ``log_probs`` (cached on ``bz``)."""
+    vt = bz.__dict__.get("_viterbi")
+    if vt is None:
+        vt = bz._viterbi = ViterbiTables(bz, log_probs)
+    return vt
+
+
+def viterbi_groups(vt: ViterbiTables, lengths: Sequence[int]) -> list[list[int]]:
+    """Batches of sentence indices (by ``lengths``) that :func:`viterbi_batch` pads to their
+    longest member: contiguous runs of the sorted lengths chosen by dynamic programming to
+    minimise ``span lengths x VITERBI_STEP_FLOATS + sentences x floats per sentence`` (few
+    batches for few sentences, tighter padding for many), each under ``VITERBI_MAX_CELLS``."""
+    order = sorted(range(len(lengths)), key=lengths.__getitem__)
+    distinct = sorted(set(lengths))
+    count = [0] * len(distinct)
+    pos = {n: k for k, n in enumerate(distinct)}
+    for n in lengths:
+        count[pos[n]] += 1
+    k = len(distinct)
+    best, cut = [0.0] + [math.inf] * k, [0] * (k + 1)
+    for j in range(1, k + 1):
+        L = distinct[j - 1]
+        per, step = vt.work(L), L * VITERBI_STEP_FLOATS * max(1, len(vt.classes))
+        chunk = max(1, VITERBI_MAX_CELLS // per)
+        size = 0
+        for i in range(j, 0, -1):
+            size += count[i - 1]
+            c = best[i - 1] + -(-size // chunk) * step + size * per
+            if c < best[j]:
+                best[j], cut[j] = c, i - 1
+    bounds, j = [], k
+    while j > 0:
+        bounds.append((cut[j], j))
+        j = cut[j]
+    out, start = [], 0
+    for a, b in reversed(bounds):
+        size = sum(count[a:b])
+        idx = order[start:start + size]
+        start += size
+        chunk = max(1, VITERBI_MAX_CELLS // vt.floats(distinct[b - 1]))
+        out.extend(idx[c:c + chunk] for c in range(0, len(idx), chunk))
+    return out
+
+
+def viterbi_batch(vt: ViterbiTables, start: int, tokens: Sequence[Sequence[int]]):
+    """Best-tree log-probabilities and back-pointers of the sentences ``tokens`` (terminal
+    codes, each non-empty) in one max-plus CKY pass over all of them, padded to the longest
+    (a padded position holds no word).  Per span length: two gathers of the children's values
+    over every split, head and sentence, one ``max`` and one ``argmax``.
+
+    Returns ``(score, bp, L)``: ``score[b]`` the best tree's log-probability (``-inf``: no
+    tree), ``bp`` the ``(B, (L+1)^2 * S)`` back-pointers (read by :func:`viterbi_tree`)."""
+    V, T, S = vt.V, vt.T, vt.S
+    B = len(tokens)
+    n = np.array([len(t) for t in tokens], dtype=np.int64)
+    L = int(n.max())
+    W = L + 1
+    plan = vt.plan(L)
+    tok = np.full((B, L), V + T, dtype=np.int64)  # padding: the extra terminal row
+    for b, t in enumerate(tokens):
+        tok[b, :len(t)] = t
+    C = np.full((B, W * W * S), -np.inf)
+    BP = np.zeros(C.shape, dtype=np.int64)
+    cell1 = plan[0]
+    real = tok < V + T
+    C[np.nonzero(real)[0], (cell1 + tok)[real]] = 0.0  # the words themselves
+    if V:
+        rows = (cell1[:, None] + np.arange(V)).ravel()
+        C[:, rows] = vt.lex_w[tok - V].reshape(B, L * V)
+        BP[:, rows] = vt.lex_pair[tok - V].reshape(B, L * V)
+    for steps in plan[1:]:
+        for left, right, heads, w in steps:
+            sc = C.take(left, axis=1)
+            sc += C.take(right, axis=1)
+            sc += w
+            sc = sc.reshape(-1, w.shape[-1] * left.shape[2])
+            arg = sc.argmax(axis=1)
+            BP[:, heads] = arg.reshape(B, -1)
+            C[:, heads] = sc[np.arange(sc.shape[0]), arg].reshape(B, -1)
+    score = C[np.arange(B), n * S + start]
+    return score, BP, L
+
+
+def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
+    """The max-plus charts of short sentences in plain Python, holding only the symbols that
+    cover each span, with a dictionary per distinct substring of the batch (a substring's best
+    derivations do not depend on where it occurs, so sentences sharing words share cells).
+
+    A cell ``[i, j)`` is built only from splits ``m`` where both ``[i, m)`` and ``[m, j)`` hold
+    something (``ends[i]``: the non-empty cells starting at ``i``), so an unambiguous grammar
+    costs about the number of its non-empty cells.  Returns per sentence its cells
+    ``cells[i][j]`` (``{symbol: (log-weight, k, e)}``: split ``i + k`` and candidate ``e`` of the
+    head, or over one word ``k = 0`` and the unit chain ``e = 1 + c``), or ``None`` for a
+    sentence whose chart turned out dense (over half its cells filled past
+    :data:`VITERBI_SPARSE_CHECK` words): the NumPy batch is cheaper there.  Candidates are tried
+    in the order of :func:`viterbi_batch`'s ``argmax`` (split, then candidate) and a later one
+    wins only when strictly better, with the same float additions: both give the same scores
+    and the same trees."""
+    memo: dict = {}
+    lex1, binl = vt.sparse()
+    out = []
+    for toks in tokens:
+        toks = tuple(toks)
+        n = len(toks)
+        cells = [{} for _ in range(n + 1)]  # cells[i][j]: the non-empty cell [i, j)
+        starts = [[] for _ in range(n + 1)]  # starts[j]: i of the non-empty cells [i, j)
+        pend: dict = {}  # (i, j) -> splits m of a candidate cell [i, j)
+        by_len = [[] for _ in range(n + 1)]  # l -> i of the candidate cells [i, i + l)
+        for i, t in enumerate(toks):
+            cell = memo.get(t)  # one word: keyed by its code
+            if cell is None:
+                cell = memo[t] = {t: (0.0, 0, 0)}
+                for a, w, c in lex1.get(t, ()):
+                    cell[a] = (w, 0, c)
+            cells[i][i + 1] = cell
+            starts[i + 1].append(i)
+            for h in starts[i]:  # [h, i) + [i, i + 1)
+                pend[(h, i + 1)] = [i]
+                by_len[i + 1 - h].append(h)
+        filled = n
+        for l in range(2, n + 1):
+            for i in by_len[l]:  # cells of one length are independent: any order
+                j = i + l
+                key = toks[i:j]
+                cell = memo.get(key)
+                if cell is None:
+                    cell = memo[key] = {}
+                    row = cells[i]
+                    for m in sorted(pend[(i, j)]):
+                        right = cells[m][j]
+                        k = m - i
+                        for x, vx in row[m].items():
+                            d = binl.get(x)
+                            if d is None:
+                                continue
+                            sx = vx[0]
+                            for y, vy in right.items():
+                                lst = d.get(y)
+                                if lst is None:
+                                    continue
+                                sxy = sx + vy[0]
+                                for h, w, e in lst:
+                                    v = sxy + w
+                                    old = cell.get(h)
+                                    if old is None or v > old[0] or (v == old[0] and k == old[1] and e < old[2]):
+                                        cell[h] = (v, k, e)
+                if not cell:
+                    continue
+                filled += 1
+                # register [i, j) and queue the longer cells it can build with its neighbours
+                cells[i][j] = cell
+                for h in starts[i]:  # [h, i) + [i, j)
+                    q = pend.get((h, j))
+                    if q is None:
+                        pend[(h, j)] = [i]
+                        by_len[j - h].append(h)
+                    else:
+                        q.append(i)
+                for m in cells[j]:  # [i, j) + [j, m)
+                    q = pend.get((i, m))
+                    if q is None:
+                        pend[(i, m)] = [j]
+                        by_len[m - i].append(i)
+                    else:
+                        q.append(j)
+                starts[j].append(i)
+            if l == VITERBI_SPARSE_CHECK and 2 * filled > (2 * n - l + 1) * l // 2:
+                cells = None
+                break
+        out.append(cells)
+    return out
+
+
+def dense_codes(vt: ViterbiTables, bp: np.ndarray, b: int, L: int):
+    """``get(i, j, s) -> (_, k, e)`` for sentence ``b`` of a :func:`viterbi_batch`, in the
+    form of :func:`viterbi_sparse`'s cells (for :func:`viterbi_tree`)."""
+    item, W, S, Rs = bp[b].item, L + 1, vt.S, vt.R
+
+    def get(i, j, s):
+        c = item((i * W + j) * S + s)
+        if j == i + 1:
+            return 0, 0, c
+        k, e = divmod(c, Rs[s])
+        return 0, k + 1, e
+
+    return get
+
+
+def viterbi_tree(vt: ViterbiTables, nts, sent, get, start: int, shared: dict | None = None) -> Tree:
+    """The best tree of ``sent`` from its back-pointers ``get(i, j, s) -> (_, k, e)``
+    (:func:`viterbi_sparse`'s cells, or :func:`dense_codes`).  Recursive for short sentences
+    and short unit chains, else iterative (any depth).  ``shared``: a dictionary kept over the
+    sentences of one :func:`viterbi_sparse` call, so that a substring's subtree is built once
+    and shared by every tree that holds it (trees are immutable; keyed by the identity of its
+    cell entry, which lives as long as the cells)."""
+    V, VT = vt.V, vt.V + vt.T
+    info, chains = vt.tree_info()
+    if len(sent) * (2 + vt.longest_chain) > 400:
+        return _tree_iterative(vt, nts, sent, get, start)
+    memo = shared if shared is not None else {}
+
+    def node(i, j, s):
+        ent = get(i, j, s)
+        t = memo.get(id(ent)) if shared is not None else None
+        if t is not None:
+            return t
+        _, k, e = ent
+        if j == i + 1:
+            if not e:
+                t = memo[id(ent)] = Tree(nts[s], (sent[i],))
+                return t
+            ups, lab = chains[e - 1]
+            t = Tree(lab, (sent[i],))
+        else:
+            ups, lab, ls, rs = info[s][e]
+            kids: list = []
+            part(i, i + k, ls, kids)
+            part(i + k, j, rs, kids)
+            t = Tree(lab, tuple(kids))
+        for x in reversed(ups):
+            t = Tree(x, (t,))
+        memo[id(ent)] = t
+        return t
+
+    def part(i, j, s, kids):
+        if s < V:
+            kids.append(node(i, j, s))
+        elif s < VT:
+            kids.append(sent[i])
+        else:  # a partial production: its two parts join the same node's children
+            _, k, e = get(i, j, s)
+            _, _, ls, rs = info[s][e]
+            part(i, i + k, ls, kids)
+            part(i + k, j, rs, kids)
+
+    return node(0, len(sent), start)
+
+
+def _tree_iterative(vt: ViterbiTables, nts, sent, get, start: int) -> Tree:
+    """:func:`viterbi_tree` with an explicit stack (no recursion limit)."""
+    V, VT = vt.V, vt.V + vt.T
+    info, chains = vt.tree_info()
+    root: list = []
+    stack: list = [(None, root, [(0, len(sent), start)])]
+    while stack:
+        label, kids, todo = stack[-1]
+        if not todo:
+            stack.pop()
+            if label is not None:
+                stack[-1][1].append(Tree(label, tuple(kids)))
+            continue
+        i, j, s = todo.pop()
+        if s >= VT:  # a partial production: its two parts join the same node's children
+            _, k, e = get(i, j, s)
+            _, _, ls, rs = info[s][e]
+            todo.append((i + k, j, rs))
+            todo.append((i, i + k, ls))
+        elif s >= V:
+            kids.append(sent[i])
+        elif j == i + 1:
+            _, _, c = get(i, j, s)
+            if c:
+                ups, lab = chains[c - 1]
+                stack.extend([(x, [], ()) for x in ups])
+                stack.append((lab, [sent[i]], ()))
+            else:
+                kids.append(Tree(nts[s], (sent[i],)))
+        else:
+            _, k, e = get(i, j, s)
+            ups, lab, ls, rs = info[s][e]
+            if ups:
+                stack.extend([(x, [], ()) for x in ups])
+            stack.append((lab, [], [(i + k, j, rs), (i, i + k, ls)]))
+    return root[0]

@@ -68,6 +68,7 @@ class _Compiled:
         self.start = nt[grammar.start]
         code = {a: i for a, i in nt.items()}
         code.update({t: V + i for t, i in grammar.terminal_index.items()})
+        self.code_of = {t: V + i for t, i in grammar.terminal_index.items()}
         self.rhs = [tuple(code[s] for s in p.rhs) for p in grammar.productions]
         self.lhs = [nt[p.lhs] for p in grammar.productions]
         probs = np.array([p.prob for p in grammar.productions], dtype=np.float64)
@@ -834,18 +835,70 @@ def _build_tree(nts, sent, keys, raw1, raw2, root: int, choose) -> Tree:
 
 
 def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
-                   batch_min: float | None = None) -> list[tuple[Tree, float] | None]:
+                   batch_min: float | None = None, dense: bool = True) -> list[tuple[Tree, float] | None]:
     """The Viterbi tree and its log-probability of every sentence (``None`` where it has no
-    tree), in input order: each distinct sentence parsed once (short sentences in batched
-    charts, see :class:`CompiledCorpus`) and all forests maximised in one pass
-    (:meth:`CompiledCorpus.viterbi`); the same scores as ``earley(grammar, s).viterbi()`` one
-    sentence at a time."""
+    tree), in input order; the same scores as ``earley(grammar, s).viterbi()`` one sentence at
+    a time, and the same tree for the same sentence whatever else is in the batch.
+
+    Each distinct sentence is parsed once.  Sentences of up to
+    :data:`pgm.cky.VITERBI_MAX_LEN` words go through one max-plus CKY pass over all of them
+    (:func:`pgm.cky.viterbi_batch`: no forest is built, back-pointers only, then one
+    :class:`~pgm.tree.Tree` per sentence); the rest (or all with ``dense=False``) are packed
+    into a :class:`CompiledCorpus` and maximised in one pass over all forests
+    (``batch_min`` as there).  The grammar's compiled tables are built once per
+    :class:`~pgm.grammar.Grammar` object and reused (it is immutable)."""
     sentences = [tuple(s) for s in sentences]
     if not sentences:
         return []
-    corpus = CompiledCorpus(grammar, sentences, batch_min=batch_min)
-    per = corpus.viterbi()
-    return [per[i] for i in corpus.inverse]
+    cg = _compiled(grammar)
+    index: dict[tuple, int] = {}
+    inverse = [index.setdefault(s, len(index)) for s in sentences]
+    distinct = list(index)
+    code = cg.code_of
+    try:
+        toks = [tuple(map(code.__getitem__, s)) for s in distinct]
+    except (KeyError, TypeError):  # name the symbol (UnknownTerminalError)
+        toks = [cg.codes(s) for s in distinct]
+    per: list = [None] * len(distinct)
+    rest = list(range(len(distinct)))
+    bz = _binarized(cg)
+    if dense and bz.usable:
+        vt = _cky.viterbi_tables(bz, cg.log_probs)
+        if vt.usable:
+            short = [i for i, t in enumerate(toks) if 0 < len(t) <= _cky.VITERBI_MAX_LEN
+                     and vt.floats(len(t)) <= _cky.VITERBI_MAX_CELLS]
+            taken = set(short)
+            rest = [i for i in rest if i not in taken]
+            _viterbi_dense(cg, vt, distinct, toks, short, per)
+    if rest:
+        corpus = CompiledCorpus(grammar, [distinct[i] for i in rest], batch_min=batch_min)
+        for i, v in zip(rest, corpus.viterbi()):
+            per[i] = v
+    return [per[i] for i in inverse]
+
+
+@_without_gc
+def _viterbi_dense(cg, vt, distinct, toks, short, per) -> None:
+    """Fill ``per[i]`` for the sentences ``short``: sparse charts in plain Python
+    (:func:`pgm.cky.viterbi_sparse`), dense ones in padded NumPy batches
+    (:func:`pgm.cky.viterbi_groups`, :func:`pgm.cky.viterbi_batch`)."""
+    nts, start = cg.grammar.nonterminals, cg.start
+    many, shared = [], {}
+    charts = _cky.viterbi_sparse(vt, [toks[i] for i in short])
+    for i, cells in zip(short, charts):
+        if cells is None:
+            many.append(i)
+            continue
+        best = cells[0].get(len(toks[i]), {}).get(start)
+        if best is not None:
+            per[i] = (_cky.viterbi_tree(vt, nts, distinct[i], lambda i, j, s, c=cells: c[i][j][s], start, shared),
+                      best[0])
+    for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]):
+        idx = [many[g] for g in group]
+        score, bp, L = _cky.viterbi_batch(vt, start, [toks[i] for i in idx])
+        for b, (i, sc) in enumerate(zip(idx, score.tolist())):
+            if sc > NEG_INF:
+                per[i] = (_cky.viterbi_tree(vt, nts, distinct[i], _cky.dense_codes(vt, bp, b, L), start), sc)
 
 
 def parse_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
