@@ -1,12 +1,13 @@
 """Full ProbS on the letters task, before and after a change, measured in one run.
 
 The baseline is the library as it was at a git revision (``--baseline REV``, default the commit
-before the E-step / EM-GMM speed-ups): its files are extracted into a temporary folder laid out
+before the race of the starts; ``c13ed62~1`` is the one before the E-step / EM-GMM speed-ups): its files are extracted into a temporary folder laid out
 as the installed package (``pgm``, ``pgm.models``, ``pgm.inference``, ``pgm.sim``) and run in a
 child process with that folder first on the path; the current working tree runs in a second
 child process.  Both children fit the same task with the same defaults (``init="auto"``: all
 starts, merge moves), pinned to the same ``--threads`` torch threads, and report wall time, CPU
-time, K, iterations, boundary F1 and ARI, so a speed-up that changed the answer shows.
+time, K, E-steps, boundary F1, ARI and the objective; ``same_segmentation`` says whether the two
+returned the same segmentations, so a speed-up that changed the answer shows.
 
     python benchmarks/probs_speed.py --json [--quick] [--every N] [--baseline REV] [--threads 2]
 
@@ -25,7 +26,7 @@ from pathlib import Path
 
 from _common import ROOT, case, emit, parse_args
 
-BASELINE = "c13ed62~1"  # before the shared phase table and the one-evaluation EM-GMM
+BASELINE = "b55d054"  # before the race of the starts (inference/probs_race.py) and the bmm scatter
 
 CHILD = r"""
 import json, sys, time, torch
@@ -44,7 +45,8 @@ wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 sc = ground_truth_scores(res, task)
 print(json.dumps({"wall": wall, "cpu": cpu, "n_primitives": res.n_primitives,
                   "iterations": sum(a["n_iter"] for a in res.alternatives) or res.n_iter,
-                  "boundary_f1": sc["boundary_f1"], "ari": sc["ari"], "import": __import__("pgm").__file__}))
+                  "boundary_f1": sc["boundary_f1"], "ari": sc["ari"], "objective": res.objective,
+                  "segmentations": res.segmentations, "import": __import__("pgm").__file__}))
 """
 
 
@@ -85,9 +87,10 @@ def main():
     after = _run(None, threads, str(every))
     assert before["import"].startswith(tmp), before["import"]  # the baseline really ran the old code
     load = os.getloadavg()[0]
+    same = before.pop("segmentations") == after.pop("segmentations")
     words = len(range(0, 27, every))
     cases = [case(f"letters ({words} words), full ProbS (init=auto), wall s", f"baseline {rev}", before["wall"],
-                  "current", after["wall"], threads=threads, load_1min=round(load, 2),
+                  "current", after["wall"], threads=threads, load_1min=round(load, 2), same_segmentation=same,
                   before={k: v for k, v in before.items() if k != "import"},
                   after={k: v for k, v in after.items() if k != "import"}),
              case(f"letters ({words} words), full ProbS (init=auto), CPU s", f"baseline {rev}", before["cpu"],

@@ -411,6 +411,10 @@ class ProbS:
             (default :data:`DEFAULT_STARTS`).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
             changes by less than ``tol`` relative (default 1e-4), or after ``max_iter`` E-steps.
+        prune_starts: with ``init="auto"``, run the starts' EM in lockstep and stop a start
+            whose MAP segmentation has settled where another start's already is, or far below
+            another start's objective (:mod:`pgm.inference.probs_race`; default on: the same
+            segmentation as running every start to the end, in fewer E-steps).
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
             (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
         seed: seeds k-means++ where it is needed.
@@ -422,7 +426,7 @@ class ProbS:
                  gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
-                 seed: int = 0):
+                 prune_starts: bool = True, seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
         if int(n_basis) < 2:
@@ -467,6 +471,7 @@ class ProbS:
             raise ConfigError(f"auto_starts must name starts among {', '.join(STARTS[1:])}, got {auto_starts!r}")
         self.auto_starts = auto_starts
         self.svi_steps = int(svi_steps)
+        self.prune_starts = bool(prune_starts)
         self.svi_lr = float(svi_lr)
         self.seed = int(seed)
 
@@ -610,17 +615,25 @@ class ProbS:
             return fit_svi(self, ctx)
         if self.method != "probs":  # the baselines start from the over-segmentation
             return self._fit_from(ctx, "over-segmentation" if isinstance(self.init, str) else self.init)
+        pruned = []
         if self.init != "auto":
             runs = [self._fit_from(ctx, self.init)]
         else:
             starts = [s for s in self.auto_starts if s != "rests" or _rests_apply(demos, graphs, self.n_basis)]
-            runs = [self._fit_from(ctx, start) for start in starts or self.auto_starts]
-        best = max(runs, key=lambda r: r.objective)
+            starts = starts or self.auto_starts
+            if self.prune_starts and len(starts) > 1:  # lockstep; starts that cannot win stop early
+                from .probs_race import race
+
+                runs, pruned = race(self, ctx, starts)
+            else:
+                runs = [self._fit_from(ctx, start) for start in starts]
+        best = max((r for r in runs if not any(r is p for p in pruned)), key=lambda r: r.objective)
         if self.merge_cooccurring:
             best, merged = self._merge_refine(ctx, best)
             runs += merged
         alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
-                              "n_iter": r.n_iter, "converged": r.converged} for r in runs)
+                              "n_iter": r.n_iter, "converged": r.converged,
+                              "pruned": any(r is p for p in pruned)} for r in runs)
         return dataclasses.replace(best, alternatives=alternatives if len(runs) > 1 else ())
 
     def _merge_refine(self, ctx, best):
@@ -684,6 +697,23 @@ class ProbS:
         return library, schedule
 
     def _fit_from(self, ctx, start) -> ProbSResult:
+        """EM from one start until it converges (or ``max_iter``)."""
+        run = self._em_run(ctx, start)
+        while True:
+            try:
+                next(run)
+            except StopIteration as done:
+                return done.value
+
+    def _em_run(self, ctx, start):
+        """EM from one start as a generator (:func:`pgm.inference.probs_race.race` runs several in
+        lockstep): after every E-step that does not end the run it yields ``(objective, frozen,
+        at_target, map_key)`` — ``frozen``: the MAP segmentation repeated after the start's
+        temperature schedule, ``at_target``: the E-step ran at the target temperature κ,
+        ``map_key``: :func:`pgm.inference.probs_race.map_key` of the MAP — and, sent ``True``,
+        stops and returns the result so far (``converged=False``)."""
+        from .probs_race import map_key
+
         demos, graphs, data = ctx.demos, ctx.graphs, ctx.data
         generator = torch.Generator().manual_seed(self.seed)
         library, schedule = self._first_library(ctx, start, generator)
@@ -714,6 +744,8 @@ class ProbS:
             prev_keys, prev_ll = keys, ll
             if it == self.max_iter:
                 break
+            if (yield obj, not changed and it > len(schedule) + 1, it > len(schedule), map_key(m[1] for m in maps)):
+                break  # stopped by the race of the starts: this start cannot win
             # M-step
             alpha = torch.cat(alphas)
             rows = torch.cat([data.offset[i] + m[0] for i, m in enumerate(maps)])

@@ -96,7 +96,8 @@ def _tempered_evidence(demos, graphs, library, kappa):
 def test_auto_init_keeps_the_start_with_the_higher_tempered_evidence():
     demos, cands, _ = _toy(5)
     graphs = _graphs(demos, cands)
-    kw = dict(n_basis=6, max_iter=8, temperature=4.0, merge_cooccurring=False)
+    # every start to the end (the race, which stops starts early, is tested in test_probs_race.py)
+    kw = dict(n_basis=6, max_iter=8, temperature=4.0, merge_cooccurring=False, prune_starts=False)
     res = ProbS("probs", **kw).fit(demos, graphs)
     starts = ["prior", "annealed", "over-segmentation", "rests"]
     assert [a["start"] for a in res.alternatives] == starts
