@@ -17,6 +17,7 @@ the Anderson-Darling statistic G-means computes when it tests the pooled pair fo
 
     python benchmarks/pipeline_seeds.py [--seeds 0,1,2,3,4] [--games 20] [--out docs/pipeline-results.md]
         [--rows-out R.json]   # one process per seed, then: --from-rows R0.json,R1.json,...
+    python benchmarks/pipeline_seeds.py --candidates [--seeds ...]   # the rest-candidate section only
 """
 
 from __future__ import annotations
@@ -68,6 +69,43 @@ def split_statistics(layout: str, seed: int) -> dict:
         ad = ad_corrected(anderson_darling((X @ v) / (v @ v)), X.shape[0])
         row[f"{a}/{b}"] = {"distance": float((ca - cb).norm()), "spread": spread, "ad": ad}
     return row
+
+
+def candidate_coverage(seed: int) -> dict:
+    """For the pipeline's layout at both sensor-noise levels: how many true transitions have a
+    candidate of the task's rest heuristic within ±3 samples, and the largest (over the
+    transitions) of the smallest smoothed speed (max over the DoFs) within ±3 samples."""
+    from pgm.segments import _velocity, low_velocity
+    from pgm.sim.demos import NOISE_STD, REST_HEURISTIC, SIDES_NOISE_STD, make_demos
+
+    params = REST_HEURISTIC[1]
+    row = {"seed": seed, "threshold": params["threshold"]}
+    for key, noise in (("layout", SIDES_NOISE_STD), ("doubled", NOISE_STD)):
+        task = make_demos("tictactoe", seed=seed, columns=LAYOUT, noise=noise)
+        found = total = 0
+        worst = 0.0
+        for x, b in zip(task.demos, task.true_boundaries):
+            c = low_velocity(x, dt=task.dt, **params)
+            speed = _velocity(x, None, params["smooth"], task.dt)[1].abs().max(-1).values
+            for t in b.tolist():
+                found += bool(c.numel()) and int((c - t).abs().min()) <= 3
+                total += 1
+                worst = max(worst, float(speed[max(0, t - 3): t + 4].min()))
+        row[key] = {"noise": noise, "found": found, "total": total, "worst_speed": worst}
+    return row
+
+
+def coverage_table(rows) -> str:
+    lines = ["| seed | sensor noise (rad) | transitions with a rest candidate within ±3 samples | largest smallest speed near a transition (rad/s) |",
+             "|---|---|---|---|"]
+    for r in rows:
+        for key in ("layout", "doubled"):
+            c = r[key]
+            lines.append(f"| {r['seed']} | {c['noise']:.2e} | {c['found']} / {c['total']} | {c['worst_speed']:.4f} |")
+    thr = rows[0]["threshold"] if rows else float("nan")
+    lines += ["", f"Rest threshold of the task's heuristic: {thr} rad/s (every DoF slower, 40 ms smoothing); speeds "
+              "are the smoothed speed of the fastest DoF, minimised over ±3 samples around each true transition."]
+    return "\n".join(lines) + "\n"
 
 
 def statistics_table(stats) -> str:
@@ -180,6 +218,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs/pipeline-results.md")
     ap.add_argument("--rows-out", default=None, help="write this run's rows (JSON) instead of the page")
     ap.add_argument("--from-rows", default=None, help="comma-separated row files of earlier runs: write the page")
+    ap.add_argument("--candidates", action="store_true", help="only the rest-candidate coverage section")
     args = ap.parse_args(argv)
 
     def log(msg):
@@ -191,6 +230,10 @@ def main(argv=None) -> int:
     from pgm.report import replace_section
     from pgm.sim.demos import COLUMNS
 
+    if args.candidates:
+        rows = [candidate_coverage(int(s)) for s in args.seeds.split(",")]
+        replace_section(args.out, "pipeline-candidates", coverage_table(rows), title="Pipeline results")
+        return 0
     if args.from_rows:
         docs = [json.loads(open(f).read()) for f in args.from_rows.split(",")]
         rows = sorted((r for d in docs for r in d["rows"]), key=lambda r: r["seed"])
