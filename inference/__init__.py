@@ -18,6 +18,7 @@ _EXPORTS = {
     "GrammarMH": "pgm.inference.induction",
     "BeamSearch": "pgm.inference.induction",
     "GrammarScorer": "pgm.inference.induction",
+    "IncrementalScorer": "pgm.inference.incremental",
     "DataDrivenSearch": "pgm.inference.search",
     "MCTSearch": "pgm.inference.mcts",
     "mh_step": "pgm.inference.induction",

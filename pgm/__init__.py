@@ -95,7 +95,7 @@ _SUBPACKAGE_EXPORTS = {
     ),
     "pgm.inference": (
         "InsideOutside", "InsideOutsideResult", "ProbS", "BPARHMM", "GrammarMH", "BeamSearch", "GrammarScorer",
-        "DataDrivenSearch", "MCTSearch",
+        "IncrementalScorer", "DataDrivenSearch", "MCTSearch",
         "mh_step", "NPG", "Reinforce", "curriculum",
         "segment", "induce", "learn", "posterior_traces", "recover_probabilities", "sample_trees",
         "learn_library",
