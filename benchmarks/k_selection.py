@@ -37,13 +37,15 @@ from _common import ROOT
 PAGE = ROOT / "docs" / "segmentation-study.md"
 FIGURE = ROOT / "docs" / "img" / "seg-extra-candidates.png"
 TT_FIGURE = ROOT / "docs" / "img" / "table-tennis-primitives.png"
-PARTS = ("extra", "lasa", "chair", "table-tennis", "tictactoe")
+PARTS = ("extra", "dip", "variants", "lasa", "chair", "table-tennis", "tictactoe")
 DIP = 0.05  # the dip test's level in the rows that use it
 THREE_STARTS = ("prior", "annealed", "over-segmentation")
 REST_STARTS = (*THREE_STARTS, "rests")
 #: ProbS's defaults before this study, and the ones it chose (each row spells its options out)
 OLD = {"temperature": "auto", "dip_alpha": None, "auto_starts": THREE_STARTS}
-NEW = {"temperature": "signal", "dip_alpha": DIP, "auto_starts": REST_STARTS}
+NEW = {"temperature": "signal", "dip_alpha": None, "auto_starts": REST_STARTS}
+#: the option set of the earlier study (signal temperature with the dip test)
+SIGNAL_DIP = dict(NEW, dip_alpha=DIP)
 
 
 def _variants(*extra):
@@ -140,8 +142,8 @@ def extra_candidates(rows, quick, seeds):
                      if w in which]:
         for kw in _variants(dict(NEW, temperature="auto")) if label != "letters" else _variants():
             res, row = _fit(t, _graphs(t), **kw)
-            rows.add("extra", {"data": label, **row})
-            if label != "letters" and kw.get("dip_alpha") == DIP:
+            rows.add("extra", {"data": label, "words": len(t.demos), **row})
+            if label != "letters" and kw is NEW:
                 results[(label, kw["temperature"])] = (t, res)
     if results:
         _figure(results)
@@ -218,6 +220,82 @@ def table_tennis(rows, quick, seeds):
                 _tt_figure(task, res)
 
 
+def dip_letters(rows, quick, seeds):
+    """Why the dip test loses letter boundaries: the letters with the signal temperature from the
+    prior and the annealed start, with and without the dip test, each run's tempered objective
+    (all at the same κ, so comparable) and the split tests G-means ran in its M-steps."""
+    import pgm.inference.probs as probs_module
+    from pgm.sim.letters import WORDS
+    from pgm.sim.tasks import load_task
+
+    task = load_task("letters", seed=0, words=WORDS[::3] if quick else WORDS)
+    graphs = _graphs(task)
+    original = probs_module.gmeans
+    for start in _arg("--dip-starts", "annealed,prior").split(","):
+        for dip in (None, DIP):
+            tests = []
+
+            def recording(*a, **k):
+                result = original(*a, **k)
+                tests.extend(result.split_tests)
+                return result
+
+            probs_module.gmeans = recording  # instrumentation only: the same G-means, its tests kept
+            try:
+                res, row = _fit(task, graphs, **dict(NEW, dip_alpha=dip), init=start)
+            finally:
+                probs_module.gmeans = original
+            rejected = [t for t in tests if t["stat"] > t["crit"]]
+            refused = [t for t in rejected if not t["split"]]
+            row.update({"objective": round(res.objective, 1), "split tests": len(tests),
+                        "non-Gaussian": len(rejected), "refused by dip": len(refused)})
+            if refused:
+                ns = sorted(t["n"] for t in refused)
+                row.update({"refused: cluster sizes": f"{ns[0]}–{ns[-1]} (median {ns[len(ns) // 2]})",
+                            "refused: minority share": f"{_median([t['minority'] / t['n'] for t in refused]):.2f}",
+                            "refused: AD*": f"{min(t['stat'] for t in refused):.2f}–{max(t['stat'] for t in refused):.2f}",
+                            "refused: dip p": f"{min(t['dip_p'] for t in refused):.2f}–{max(t['dip_p'] for t in refused):.2f}"})
+                split = [t for t in rejected if t["split"]]
+                if split:
+                    row["split: median size"] = sorted(t["n"] for t in split)[len(split) // 2]
+            rows.add("dip", {"start": start, **row})
+
+
+def variant_pairs(rows, quick, seeds):
+    """Would ProbS's variant merges join true primitives?  For each task, the true segmentation
+    (true cuts moved to the nearest candidate) and :func:`pgm.inference.gmeans.unimodal_pairs`
+    on the projections of its segments: the pairs of true primitives that look like one mode."""
+    import torch
+
+    from pgm.inference.gmeans import unimodal_pairs
+    from pgm.inference.probs import DIP_ALPHA, ProbS, _rows_of
+    from pgm.sim.tasks import load_task
+
+    for name in ("letters", "lasa", "chair", "table-tennis"):
+        for seed in seeds:
+            task = load_task(name, seed=seed, **({"n_words": 12} if name == "lasa" else {}))
+            task = task.with_candidates() if name == "table-tennis" else task
+            graphs = _graphs(task)
+            algo = ProbS(translation_invariant=task.translation_invariant)
+            data = algo._segment_data(task.demos, graphs, algo.basis())
+            names = sorted({lab for labs in task.true_labels for lab in labs})
+            segs = []
+            for x, g, bounds, labels in zip(task.demos, graphs, task.true_boundaries, task.true_labels):
+                cuts = [int(g.candidates[torch.argmin((g.candidates - int(b)).abs())]) for b in bounds]
+                edges = [0, *cuts, x.shape[0]]
+                segs.append([(a, b, names.index(lab)) for a, b, lab in zip(edges, edges[1:], labels)])
+            W_rows, labels = _rows_of(graphs, data, segs)
+            pairs = unimodal_pairs(data.W[W_rows], labels, DIP_ALPHA)
+            rows.add("variants", {"task": name, "seed": seed, "true primitives": ", ".join(names),
+                                  "pairs of them with one mode": "; ".join(f"{names[a]}+{names[b]}" for a, b in pairs)
+                                  or "none"})
+
+
+def _median(values):
+    values = sorted(values)
+    return values[len(values) // 2]
+
+
 def _tt_figure(task, res):
     """Each found primitive's segments in Cartesian space, named by its most frequent true label
     (Figure 3.18)."""
@@ -261,15 +339,23 @@ def _table(rows):
 
 
 def _summary(rows, truth):
-    """One generated line per part: on how many rows K equals the true K, F1 >= 0.9, ARI >= 0.85."""
+    """Generated lines per part, one per option set: on how many rows (seeds) K equals the true K,
+    F1 >= 0.9, ARI >= 0.85 (and, on LASA, ProbS ahead of EM-GMM in leave-one-out)."""
     if not rows:
         return ""
-    ok_k = sum(r["K"] == truth(r) for r in rows)
-    ok_f1 = sum(r["F1"] >= 0.9 for r in rows)
-    ok_ari = sum(r["ARI"] >= 0.85 for r in rows)
-    seeds = sorted({r.get("seed", 0) for r in rows})
-    return (f"Rows with the true K: {ok_k} of {len(rows)}; F1 ≥ 0.9: {ok_f1}; ARI ≥ 0.85: {ok_ari} "
-            f"(seeds {', '.join(map(str, seeds))}).\n\n")
+    lines = []
+    for options in dict.fromkeys(r["options"] for r in rows):
+        mine = [r for r in rows if r["options"] == options]
+        ok_k = sum(r["K"] == truth(r) for r in mine)
+        ok_f1 = sum(r["F1"] >= 0.9 for r in mine)
+        ok_ari = sum(r["ARI"] >= 0.85 for r in mine)
+        seeds = sorted({r.get("seed", 0) for r in mine})
+        loo = "".join(f"; LOO {score} ahead: {sum(r[key] > 0 for r in mine)}"
+                      for score in ("segments", "evidence")
+                      for key in [f"LOO {score}: ProbS − EM-GMM"] if all(key in r for r in mine))
+        lines.append(f"* {options}: true K on {ok_k} of {len(mine)}; F1 ≥ 0.9: {ok_f1}; ARI ≥ 0.85: {ok_ari}{loo} "
+                     f"(seeds {', '.join(map(str, seeds))})")
+    return "\n".join(lines) + "\n\n"
 
 
 def _page(rows, quick, load):
@@ -295,9 +381,22 @@ def _page(rows, quick, load):
         "10 extra candidate transitions per word, uniformly at random (seed 1).\n\n"
         + _table(rows.get("extra")) + "\n\n"
         + ("![cuts of two words](img/seg-extra-candidates.png)\n\n"
-           if any(r.get("data") != "letters" for r in rows.get("extra", [])) else
+           if FIGURE.exists() and any(r.get("data") != "letters" for r in rows.get("extra", [])) else
            "The rows with extra candidates were not run this time (the last run on a third of the words is in "
            "the history of this page).\n\n")
+        + "## Why the dip test loses letter boundaries\n\n"
+        "The letters (27 words) with the signal temperature, one start at a time, with and without the dip "
+        "test.  All runs share κ, so their objectives (the tempered evidence) compare directly.  `split tests`: "
+        "the G-means split tests of all M-steps; `non-Gaussian`: those whose normality test rejected; "
+        "`refused by dip`: of those, the ones the dip test kept together (one mode at its level), with the "
+        "refused clusters' sizes (segments), the share of the smaller child, their AD* statistics "
+        "(critical value 1.87) and dip p-values.\n\n" + _table(rows.get("dip")) + "\n\n"
+        + "## Variant merges: which true primitives look like one mode?\n\n"
+        "`init=\"auto\"` ends with merge moves for variants: two primitives whose MAP segments together are "
+        "unimodal along the line through their means (the dip test) are joined, EM restarts with the dip test "
+        "on, and the run is kept if its tempered evidence is higher.  Applied to the *true* segmentations "
+        "(true cuts moved to the nearest candidate), the test names the pairs of true primitives it would "
+        "try to join:\n\n" + _table(rows.get("variants")) + "\n\n"
         + "## Library size on LASA words (12 words, 3 shapes, composition seeds)\n\n"
         "The LOO columns are ProbS's leave-one-out log-likelihood minus the EM-GMM baseline's "
         "(positive: ProbS ahead).\n\n" + _summary(rows.get("lasa"), lambda r: 3) + _table(rows.get("lasa")) + "\n\n"
@@ -317,17 +416,30 @@ def _page(rows, quick, load):
 
 WHY = """## Why these defaults
 
-* **The split test.**  Hamerly & Elkan's normality test splits any cluster whose projection is
-  not Gaussian, a continuum of variants of one movement included.  The dip test (`dip_alpha`)
-  refuses a split unless the projection has two modes.  It helps where one movement varies
-  continuously, but a single projection can show several groups as one broad mode: on the
-  tic-tac-toe over-segmentation the dip test keeps five primitives together that the normality
-  test separates, and the table above shows the pipeline losing a primitive with it on some
-  seeds.  With the signal temperature and the dip test, LASA words, chair and table tennis
-  reach their targets on the seeds run, but the plain letters keep false cuts (F1 below 0.9 in
-  the extra part, and in `test_probs_beats_the_em_gmm_baseline_on_letters` on half the words).
-  No setting measured here meets every target at once; the letters must not get worse, so the
-  normality test stays the default and the dip test is an option.
+* **One default.**  `ProbS()` and `pgm segment` without options use the signal temperature, the
+  normality test alone (no dip test) and the four automatic starts (the rests start where the
+  demonstrations have about equally many movements between rests), each run chosen by its
+  tempered evidence.  The tables above measure that option set on every task with the rows of
+  the earlier option sets beside it.
+* **Why the dip test is not in it.**  The dip table compares runs at one temperature, so the
+  objectives compare: with the dip test EM ends in a *lower* tempered evidence than without it,
+  from the same start.  The objective does not prefer the letters' false cuts; the search cannot
+  reach the better optimum.  The splits the dip test refuses are small clusters (tens of MAP
+  segments) whose smaller child holds a minority of them: two letters mixed in an early MAP
+  segmentation, or a letter beside a few pieces of another.  The dip test has little power on
+  such samples (a minority mode or a short gap leaves the empirical distribution within the
+  dip of a unimodal one), so G-means keeps the mixture and the next E-steps cut the words to fit
+  it.  The variants the dip test was meant to keep together (LASA letters written at several
+  sizes, larger and smaller swings) stay together without it: on LASA the rests start and the
+  signal temperature carry K = 3, and on table tennis the four primitives are the only modes of
+  the data since the strokes alternate.
+* **The temperature.**  The signal temperature does not move with false candidates (extra part);
+  on the plain letters it is close to the candidate-based value, so the letters keep their
+  segmentation.  On LASA words and the chair it is higher than the candidate-based value (a
+  stroke there is a whole letter or phase).  At that temperature the tempered evidence ranks,
+  on one chair seed, an over-segmentation run with fewer primitives above the rests run (the
+  chair table's `start` column), which the candidate-based temperature does not; the chair
+  target (F1 ≥ 0.9 on 4 of 5 seeds) is met either way.
 * **Table tennis** had six clusters for four primitives because every swing started from both
   waiting sides (two modes, which no variant-blind criterion should merge: the tic-tac-toe
   pick near / pick far differ the same way).  The generator now alternates the strokes
@@ -336,9 +448,8 @@ WHY = """## Why these defaults
   there; merge moves no longer join primitives that meet at a rest.  On the letters it won the
   objective with a worse segmentation, so `init="auto"` runs it only where its assumption holds
   (about equally many movements between rests in every demonstration).
-* **The temperature.**  The signal temperature does not move with false candidates (extra part),
-  but on the plain letters it is lower than the candidate-based value, and with the dip test it
-  loses letter boundaries there; the candidate-based `"auto"` stays the default.
+* **Tic-tac-toe** keeps its own settings (the pipeline's `temperature=1`, no dip test), so the
+  default does not change it.
 """
 
 
@@ -370,7 +481,7 @@ def main():
         parts = _arg("--parts", ",".join(PARTS)).split(",")
         seeds = [int(s) for s in _arg("--seeds", "0,1" if quick else "0,1,2,3,4").split(",")]
         collected = Rows(_arg("--rows-out"))
-        run = {"extra": extra_candidates, "lasa": lasa_k, "chair": chair, "table-tennis": table_tennis,
+        run = {"extra": extra_candidates, "dip": dip_letters, "variants": variant_pairs, "lasa": lasa_k, "chair": chair, "table-tennis": table_tennis,
                "tictactoe": tictactoe}
         for part in parts:
             run[part](collected, quick, seeds)

@@ -211,19 +211,25 @@ def dip_pvalue(z: torch.Tensor) -> float:
 @dataclass(frozen=True)
 class GMeansResult:
     """``centres (K, P)``, ``labels (N,)``, ``k``; ``history``: a :class:`pgm.history.History`
-    with ``round`` and ``n_components`` (K after that round of split tests)."""
+    with ``round`` and ``n_components`` (K after that round of split tests); ``split_tests``: one
+    dict per split test (``round``, cluster size ``n``, ``n_eff``, the corrected statistic ``stat``
+    of its least Gaussian direction and the critical value ``crit``, ``dip_p`` (the dip test's
+    p-value of that direction, where the dip test ran), ``minority`` (points of the smaller child)
+    and ``split``), for studies of why a cluster did or did not split."""
 
     centres: torch.Tensor
     labels: torch.Tensor
     history: History = field(default_factory=History)
+    split_tests: tuple = ()
 
     @property
     def k(self) -> int:
         return int(self.centres.shape[0])
 
 
-def _split_test(x, w, centre, alpha, min_size, n_directions, dip_alpha=None):
+def _split_test(x, w, centre, alpha, min_size, n_directions, dip_alpha=None, record=None):
     """Try to split one cluster; return the two children or None if it looks Gaussian.
+    ``record`` (a dict), if given, receives what the test saw (see :class:`GMeansResult`).
 
     Hamerly & Elkan initialise the two children along the principal direction only.  When the
     dominant variance of a cluster is a continuous one (e.g. the size of handwritten strokes)
@@ -253,6 +259,7 @@ def _split_test(x, w, centre, alpha, min_size, n_directions, dip_alpha=None):
     m = max(1, min(int(n_directions), int((evals >= 0.01 * evals[0]).sum())))
     crit = ad_critical_value(alpha / m)
     best, best_stat = None, -math.inf
+    seen = {"stat": -math.inf, "crit": crit, "dip_p": None, "minority": 0}
     for i in range(m):
         step = evecs[:, i] * torch.sqrt(2.0 * evals[i].clamp_min(0) / math.pi)
         children, lab = kmeans(x, torch.stack([centre + step, centre - step]), sample_weight=w)
@@ -265,10 +272,15 @@ def _split_test(x, w, centre, alpha, min_size, n_directions, dip_alpha=None):
         proj = (x @ v) / vv
         a2 = anderson_darling(proj, w)
         stat = ad_corrected(a2, n_eff) if math.isfinite(a2) else math.inf
-        if dip_alpha is not None and stat > crit and dip_pvalue(proj) >= dip_alpha / m:
+        dip_p = dip_pvalue(proj) if dip_alpha is not None and stat > crit else None
+        if stat > seen["stat"]:
+            seen.update(stat=stat, dip_p=dip_p, minority=int(torch.bincount(lab, minlength=2).min()))
+        if dip_p is not None and dip_p >= dip_alpha / m:
             continue  # not Gaussian, but one mode: a continuous variant, not two clusters
         if stat > best_stat:
             best, best_stat = children, stat
+    if record is not None:
+        record.update(n=int(x.shape[0]), n_eff=n_eff, **seen, split=best is not None and best_stat > crit)
     if best is not None and best_stat > crit:
         return best
     return None
@@ -309,7 +321,7 @@ def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha:
             centres, _ = _weighted_centres(x[valid], w[valid], remap[lab[valid]], used.numel())
     else:
         centres = ((w[:, None] * x).sum(0) / w.sum())[None]
-    history = []
+    history, tests = [], []
     centres, labels = kmeans(x, centres, sample_weight=w)
     for _ in range(max_rounds):
         new_centres = []
@@ -320,8 +332,11 @@ def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha:
                 continue
             children = None
             if len(new_centres) + (centres.shape[0] - j) < max_k:
+                record = {"round": len(history) + 1}
                 children = _split_test(x[members], w[members], centres[j], alpha, min_size, n_directions,
-                                       dip_alpha)
+                                       dip_alpha, record)
+                if len(record) > 1:  # the test ran (the cluster was large enough)
+                    tests.append(record)
             if children is None:
                 new_centres.append(centres[j])
             else:
@@ -336,4 +351,33 @@ def gmeans(x: torch.Tensor, sample_weight: torch.Tensor | None = None, *, alpha:
         history.append({"round": len(history) + 1, "n_components": int(centres.shape[0])})
         if not split:
             break
-    return GMeansResult(centres, labels, History(history))
+    return GMeansResult(centres, labels, History(history), tuple(tests))
+
+
+def unimodal_pairs(x: torch.Tensor, labels: torch.Tensor, alpha: float = 0.05, min_size: int = 8) -> list:
+    """Pairs ``(a, b)`` (a < b) of clusters whose points together look like *one* mode: their
+    union, projected on the line through the two cluster means, is unimodal by the dip test at
+    level ``alpha`` (p-value ≥ alpha; :func:`dip_pvalue`).  Two variants of one movement (a
+    larger and a smaller letter, which the normality test split) qualify; two different
+    movements leave a gap between them and do not.  Clusters with fewer than ``min_size`` points
+    are left out (the dip test has no power there).  Most unimodal (highest p-value) first."""
+    x = torch.as_tensor(x, dtype=torch.float64)
+    labels = torch.as_tensor(labels, dtype=torch.long)
+    if x.ndim != 2 or labels.shape != (x.shape[0],):
+        raise DataError(f"unimodal_pairs expects points (N, P) and labels (N,), got shapes {tuple(x.shape)} "
+                        f"and {tuple(labels.shape)}")
+    if not bool(torch.isfinite(x).all()):
+        raise DataError("unimodal_pairs: the points contain NaN or infinite values")
+    ks = [int(k) for k in torch.unique(labels) if int((labels == k).sum()) >= min_size]
+    means = {k: x[labels == k].mean(0) for k in ks}
+    out = []
+    for i, a in enumerate(ks):  # K is small: a loop over pairs of clusters, not points
+        for b in ks[i + 1:]:
+            v = means[a] - means[b]
+            if float(v @ v) <= 0:
+                continue
+            both = (labels == a) | (labels == b)
+            p = dip_pvalue(x[both] @ v)
+            if p >= alpha:
+                out.append((p, a, b))
+    return [(a, b) for p, a, b in sorted(out, key=lambda t: -t[0])]

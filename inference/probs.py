@@ -63,9 +63,9 @@ Two departures from a literal reading, both measured (docs/deviations.md):
   from re-aligned time steps; the segment prior and the mixing weights cannot compete with
   ``n`` counted samples.  The E-step therefore uses ``log p(s | θ_k) / κ`` for α and the MAP
   (a power likelihood), with the temperature κ derived from the data
-  (``temperature="auto"``, the default: twice the mean number of samples between consecutive
-  candidates, :func:`auto_temperature`; ``"signal"``: twice the mean number of samples per
-  stroke of the speed profile, :func:`signal_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
+  (``temperature="signal"``, the default: twice the mean number of samples per stroke of the
+  speed profile, :func:`signal_temperature`, which false candidates do not move; ``"auto"``:
+  twice the mean number of samples between consecutive candidates, :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
   log-likelihoods are always the untempered exact ``log p(τ | Θ)``.  The segment graphs'
   transition prior ``p_c`` matters with tempering; 0.2 (the CLI default) prefers fewer
   transitions (eq. 3.8).
@@ -380,10 +380,10 @@ class ProbS:
         offset_scale: prior scale of that translation (default: the data range).
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
-        temperature: E-step temperature κ ≥ 1, ``"auto"`` (default: from the candidates, module
-            docstring; every false candidate lowers it) or ``"signal"`` (from the speed profile
-            alone, :func:`signal_temperature`; on the letters it cuts more, see
-            docs/segmentation-study.md).
+        temperature: E-step temperature κ ≥ 1, ``"signal"`` (default: from the speed profile
+            alone, :func:`signal_temperature`; false candidates do not move it) or ``"auto"``
+            (from the candidates, :func:`auto_temperature`; every false candidate lowers it;
+            measured in docs/segmentation-study.md).
         init: ``"auto"`` (default: the best of the ``auto_starts`` runs — ``"prior"``,
             ``"annealed"``, ``"over-segmentation"`` and ``"rests"`` — by the tempered
             evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
@@ -406,7 +406,8 @@ class ProbS:
             Hartigan's dip test at this level (e.g. :data:`DIP_ALPHA`; :func:`pgm.inference.gmeans.gmeans`): a
             continuous variant of one movement (a larger or slower swing) then stays one
             primitive; ``None`` (default): the normality test alone (measured in
-            docs/segmentation-study.md; with the dip test the letters lose boundaries).
+            docs/segmentation-study.md: on small clusters with a minority mode the dip test has
+            little power, refuses splits the letters need and EM ends in a lower objective).
         auto_starts: the starts ``init="auto"`` runs and chooses among by the objective
             (default :data:`DEFAULT_STARTS`).
         max_iter, tol: ProbS stops when the MAP segmentations repeat and the log-likelihood
@@ -423,7 +424,7 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
-                 gmm_iter: int = 100, temperature="auto", init="auto", min_support: int = 3,
+                 gmm_iter: int = 100, temperature="signal", init="auto", min_support: int = 3,
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
                  prune_starts: bool = True, seed: int = 0):
@@ -631,6 +632,8 @@ class ProbS:
         if self.merge_cooccurring:
             best, merged = self._merge_refine(ctx, best)
             runs += merged
+            best, merged = self._merge_variants(ctx, best)
+            runs += merged
         alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
                               "n_iter": r.n_iter, "converged": r.converged,
                               "pruned": any(r is p for p in pruned)} for r in runs)
@@ -668,6 +671,44 @@ class ProbS:
             if improved is None:
                 return best, tried
             best = improved
+
+    def _merge_variants(self, ctx, best):
+        """Merge moves for variants of one movement: ``(best, tried runs)``.
+
+        The normality test splits a continuously varying movement (a letter written larger and
+        smaller) into several primitives.  Every pair of primitives whose MAP segments together
+        are unimodal along the line through their means (:func:`pgm.inference.gmeans.unimodal_pairs`,
+        the dip test at :data:`DIP_ALPHA`) is joined under one label, and EM is restarted from
+        that labelling with G-means' dip test on (so the joined primitive is not split again
+        where it has one mode); the run is kept if its tempered evidence is higher, at the same
+        temperature.  Repeated until nothing improves.  Two different movements leave a gap
+        between them, so no pair of them is tried (on the true segmentations of the letters,
+        LASA words, chair and table tennis no pair of true primitives qualifies:
+        docs/segmentation-study.md, "Variant merges").
+        """
+        import copy
+
+        from .gmeans import unimodal_pairs
+
+        tried = []
+        variant = copy.copy(self)
+        variant.dip_alpha = DIP_ALPHA if self.dip_alpha is None else self.dip_alpha
+        while best.n_primitives > 1:
+            rows, labels = _rows_of(ctx.graphs, ctx.data, best.segmentations)
+            pairs = unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8))
+            improved = None
+            for a, b in pairs:
+                relabelled = [[(s, e, a if k == b else k) for s, e, k in seg] for seg in best.segmentations]
+                run = variant._fit_from(ctx, relabelled)
+                run = dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
+                tried.append(run)
+                if run.objective > best.objective + 1e-9 * abs(best.objective) and (
+                        improved is None or run.objective > improved.objective):
+                    improved = run
+            if improved is None:
+                return best, tried
+            best = improved
+        return best, tried
 
     def _first_library(self, ctx, start, generator):
         """The first M-step of a start: ``(library, schedule)`` (schedule: κ factors per E-step)."""

@@ -1,0 +1,64 @@
+"""What ``ProbS()`` and ``pgm segment`` use without options (docs/segmentation-study.md says why):
+the signal temperature, which false candidates do not move, and G-means' normality test."""
+
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from pgm.errors import DataError
+from pgm.inference.gmeans import unimodal_pairs
+from pgm.inference.probs import DEFAULT_STARTS, ProbS, auto_temperature, signal_temperature
+from pgm.segments import SegmentGraph
+
+DT = torch.float64
+
+
+def _strokes(n=5, L=40):
+    # n minimum-jerk strokes of L samples, alternating direction (the speed dips to 0 between them)
+    tau = torch.linspace(0, 1, L + 1, dtype=DT)[:-1]
+    s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
+    pieces, pos = [], torch.zeros(2, dtype=DT)
+    for k in range(n):
+        d = torch.tensor([1.0, (-1.0) ** k], dtype=DT)
+        pieces.append(pos + s[:, None] * d)
+        pos = pos + d
+    return torch.cat(pieces), L
+
+
+def test_default_options():
+    algo = ProbS()
+    assert algo.temperature == "signal" and algo.dip_alpha is None
+    assert algo.init == "auto" and algo.auto_starts == DEFAULT_STARTS
+
+
+def test_default_temperature_does_not_move_with_false_candidates():
+    x, L = _strokes()
+    true = SegmentGraph(x.shape[0], torch.arange(L, x.shape[0] - 1, L))
+    # a false candidate in the middle of every stroke: the candidate-based value halves
+    noisy = SegmentGraph(x.shape[0], torch.arange(L // 2, x.shape[0] - 1, L // 2))
+    assert auto_temperature([noisy]) < 0.6 * auto_temperature([true])
+    kappas = [ProbS(n_basis=5, init="prior", max_iter=1).fit([x], [g]).history[0]["temperature"]
+              for g in (true, noisy)]
+    assert kappas[0] == kappas[1] == signal_temperature([x]) == pytest.approx(2 * L)
+
+
+def test_pgm_segment_library_entry_uses_the_default_temperature():
+    from pgm.inference.tasks import segment
+
+    x, L = _strokes(n=4)
+    res, graphs = segment([x], [torch.arange(L // 2, x.shape[0] - 1, L // 2)], n_basis=5, max_iter=1, init="prior")
+    assert res.history[0]["temperature"] == signal_temperature([x])
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(1, 30), extra=st.integers(1, 5), p=st.integers(1, 4))
+def test_unimodal_pairs_rejects_labels_of_another_length(n, extra, p):
+    x = torch.zeros(n, p, dtype=DT)
+    with pytest.raises(DataError, match="labels"):
+        unimodal_pairs(x, torch.zeros(n + extra, dtype=torch.long))
+    with pytest.raises(DataError, match="labels"):
+        unimodal_pairs(x[0], torch.zeros(n, dtype=torch.long))  # points must be (N, P)
+    bad = x.clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(DataError, match="NaN"):
+        unimodal_pairs(bad, torch.zeros(n, dtype=torch.long))
