@@ -1,8 +1,9 @@
 """ProbS timings: the full algorithm on the letters task against the EM-GMM baseline, and the
 batched M-step projections against a per-segment loop.
 
-The full fit is ProbS with its defaults (``init="auto"``: three EM runs from different starts,
-the best kept); ``runs`` reports each run's iterations.
+The full fit is ProbS with its defaults (``init="auto"``: EM runs from different starts raced
+in lockstep, the best kept); ``runs`` reports each run's iterations, ``stopped_early`` the starts
+the race stopped (inference/probs_race.py).
 
     python benchmarks/probs.py --json [--quick]
 """
@@ -37,6 +38,7 @@ def main():
     cases.append(case(f"letters ({len(words)} words): full fit", "em-gmm baseline", t_em, "probs", t_probs,
                       probs_iterations=best.n_iter, probs_start=best.start,
                       runs={a["start"]: a["n_iter"] for a in best.alternatives},
+                      stopped_early=[a["start"] for a in best.alternatives if a.get("pruned")],
                       n_segments=sum(g.n_segments for g in graphs)))
 
     # 2. batched projections of every segment (eq. 3.22) vs one ridge regression per segment

@@ -9,7 +9,10 @@ starts, merge moves), pinned to the same ``--threads`` torch threads, and report
 time, K, E-steps, boundary F1, ARI and the objective; ``same_segmentation`` says whether the two
 returned the same segmentations, so a speed-up that changed the answer shows.
 
-    python benchmarks/probs_speed.py --json [--quick] [--every N] [--baseline REV] [--threads 2]
+    python benchmarks/probs_speed.py --json [--quick] [--every N] [--baseline REV] [--current REV] [--threads 2]
+
+(``--current REV``: time that revision instead of the working tree, e.g. where other
+uncommitted changes in the tree would mix into the comparison.)
 
 (``--quick``: every 3rd word, 9 words; ``--every N``: every N-th of the 27 words.)
 
@@ -71,7 +74,7 @@ def _run(path_first: str | None, threads: int, size: str) -> dict:
 
 def main():
     argv = sys.argv[1:]
-    opts = {"--baseline": BASELINE, "--threads": "2", "--every": None}
+    opts = {"--baseline": BASELINE, "--threads": "2", "--every": None, "--current": None}
     for flag in opts:
         if flag in argv:
             i = argv.index(flag)
@@ -84,17 +87,22 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         _extract(rev, Path(tmp))
         before = _run(tmp, threads, str(every))
-    after = _run(None, threads, str(every))
     assert before["import"].startswith(tmp), before["import"]  # the baseline really ran the old code
+    current = opts["--current"]
+    with tempfile.TemporaryDirectory() as tmp:
+        if current:
+            _extract(current, Path(tmp))
+        after = _run(tmp if current else None, threads, str(every))
+        assert not current or after["import"].startswith(tmp), after["import"]
     load = os.getloadavg()[0]
     same = before.pop("segmentations") == after.pop("segmentations")
     words = len(range(0, 27, every))
     cases = [case(f"letters ({words} words), full ProbS (init=auto), wall s", f"baseline {rev}", before["wall"],
-                  "current", after["wall"], threads=threads, load_1min=round(load, 2), same_segmentation=same,
+                  current or "current", after["wall"], threads=threads, load_1min=round(load, 2), same_segmentation=same,
                   before={k: v for k, v in before.items() if k != "import"},
                   after={k: v for k, v in after.items() if k != "import"}),
              case(f"letters ({words} words), full ProbS (init=auto), CPU s", f"baseline {rev}", before["cpu"],
-                  "current", after["cpu"], threads=threads)]
+                  current or "current", after["cpu"], threads=threads)]
     emit("probs_speed", "seconds", cases, args)
 
 
