@@ -1,85 +1,167 @@
 """The toolbox chain from raw demonstrations (thesis §4.7.2): simulated Panda handovers →
-candidates → ProbS library → grammar induction with the library's connectivity.  Writes the
-generated ``toolbox`` section of ``docs/transitions.md`` (one row per seed).
+candidates of the task's own heuristic → ProbS library → grammar induction with the library's
+connectivity.  Everything comes from the task registry: ``pgm.sim.tasks.load_demo_task("toolbox")``
+(25 Hz, :data:`pgm.sim.demos.TOOLBOX_HEURISTIC`, the task's ProbS settings) and the ``toolbox``
+induction settings (η = 9, 2, 2, MH from the beam-search grammar).
 
-The toolbox demonstrations hold eight handovers each, so a ``home`` ends at rest and the next
-``take`` starts at once: at 50 Hz with 40 ms smoothing the arm's slowest sample there still
-moves 0.026-0.046 rad/s, above the tic-tac-toe rest threshold (0.015 rad/s), and those
-boundaries got no candidate.  Here the demonstrations are sampled at 25 Hz (``dt=0.04``) and
-the low-velocity threshold is 0.06 rad/s (:data:`HEURISTIC`); the task's ProbS settings are kept.
+Per seed one row: K (true 9), boundary F1, ARI, whether the learned sequences equal the truth up to
+names, and whether the induced grammar *abstracts both turns*: for each part (board, screw) the
+learned handover (the most common run of five learned primitives that starts with the part's
+``take``) is the one sentence some nonterminal produces, as ``BOARD`` and ``SCREW`` in GR 4.8.
 
-Usage::
+Usage (one process per seed, then the table)::
 
-    python benchmarks/toolbox_pipeline.py [--seeds 0 1] [--out-md PATH]
+    python benchmarks/toolbox_pipeline.py --seeds 3 --rows-dir /tmp/toolbox   # writes seed_3.json
+    python benchmarks/toolbox_pipeline.py --from-rows /tmp/toolbox            # the page section
+
+The table goes into the ``toolbox-seeds`` section of ``docs/pipeline-results.md``.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import json
+import os
+import platform
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-DT = 0.04
-HEURISTIC = ("low-velocity", {"threshold": 0.06, "smooth": 0.04, "mode": "center", "dt": DT})
+PAGE = ROOT / "docs" / "pipeline-results.md"
+SECTION = "toolbox-seeds"
+PARTS = ("board", "screw")
+
+
+def single_yields(grammar, max_sentences: int = 2, max_depth: int = 12) -> dict:
+    """``{nonterminal: sentence}`` for the nonterminals that produce exactly one sentence (a
+    recursive nonterminal, or one with two or more sentences, is left out)."""
+    prods = {}
+    for p in grammar.productions:
+        prods.setdefault(p.lhs, []).append(tuple(p.rhs))
+    memo: dict = {}
+
+    def lang(sym, depth):
+        if sym not in prods:
+            return {(sym,)}
+        if depth > max_depth:
+            return None
+        if sym in memo:
+            return memo[sym]
+        out = set()
+        for rhs in prods[sym]:
+            part = {()}
+            for s in rhs:
+                sub = lang(s, depth + 1)
+                if sub is None:
+                    return None
+                part = {a + b for a in part for b in sub}
+                if len(part) > max_sentences:
+                    break
+            out |= part
+            if len(out) > max_sentences:
+                break
+        memo[sym] = out
+        return out
+
+    res = {}
+    for a in prods:
+        s = lang(a, 0)
+        if s is not None and len(s) == 1:
+            res[a] = next(iter(s))
+    return res
+
+
+def learned_turns(sequences) -> dict:
+    """``{part: the most common five learned primitives starting with take_<part>}``."""
+    out = {}
+    for part in PARTS:
+        grams = Counter(tuple(s[i:i + 5]) for s in sequences for i in range(len(s) - 4) if s[i] == f"take_{part}")
+        out[part] = grams.most_common(1)[0][0] if grams else None
+    return out
 
 
 def run_seed(seed: int) -> dict:
     from pgm.inference.pipeline import induce_grammar, learn_library
-    from pgm.sim.demos import make_demos
-    from pgm.sim.tasks import get, induction_task
+    from pgm.sim.tasks import get, induction_task, load_demo_task
 
     t0 = time.process_time()
-    task = make_demos("toolbox", seed=seed, dt=DT)
-    task = dataclasses.replace(task, heuristic=HEURISTIC[0], heuristic_params=dict(HEURISTIC[1]))
-    res = learn_library(task, seed=seed)
+    task = load_demo_task("toolbox", seed=seed)
+    res = learn_library(task, seed=seed)  # candidates from the task's own heuristic
     f = res.figures
     t1 = time.process_time()
     st = dict(get("toolbox", "induction").settings)
-    itask = induction_task(res.sequences, name="toolbox", **{k: st[k] for k in st if k in ("init",
-        "weights", "steps", "eta_rules", "eta_productions", "eta_length", "chains")})
+    itask = induction_task(res.sequences, name="toolbox", **st)
     ind, _ = induce_grammar(itask, res.library, res.dof_sets, seed=seed)
     g = ind.grammar
+    ys = set(single_yields(g).values())
+    turns = learned_turns(res.sequences)
+    abstracted = {p: bool(turns[p] and turns[p] in ys) for p in PARTS}
+    truth = {p: (f"take_{p}", f"close_{p}", f"give_{p}", f"open_{p}", "home") for p in PARTS}
     return {"seed": seed, "K": f["n_primitives"], "K_true": f["n_true_primitives"], "f1": f["boundary_f1"],
-            "ari": f["ari"], "equal": f["sequences_equal_truth"], "candidates": f["mean_candidates"],
-            "names": ", ".join(res.library.names), "rules": len(g.nonterminals), "productions": len(g.productions),
+            "ari": f["ari"], "equal": bool(f["sequences_equal_truth"]), "candidates": f["mean_candidates"],
+            "names": list(res.library.names), "turns": {p: list(turns[p] or ()) for p in PARTS},
+            "turns_true": {p: turns[p] == truth[p] for p in PARTS}, "abstracted": abstracted,
+            "both": all(abstracted.values()), "rules": len(g.nonterminals), "productions": len(g.productions),
             "grammar": g.pretty(), "probs_cpu": t1 - t0, "induce_cpu": time.process_time() - t1}
 
 
-def markdown(rows) -> str:
-    import platform
-    import os
-
-    lines = [f"Generated by `benchmarks/toolbox_pipeline.py` ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-             f"{platform.machine()}, load {os.getloadavg()[0]:.0f}; CPU seconds of one process).", "",
-             "| seed | K (true) | boundary F1 | ARI | sequences = truth | candidates/demo | rules | productions | ProbS CPU s | induction CPU s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+def markdown(rows, load: float | None = None) -> str:
+    rows = sorted(rows, key=lambda r: r["seed"])
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    lines = [f"Generated by `benchmarks/toolbox_pipeline.py` ({stamp}, {platform.machine()}"
+             + (f", load {load:.0f} when the table was written" if load is not None else "")
+             + "; one process per seed, CPU seconds of that process).", "",
+             "| seed | K (true) | boundary F1 | ARI | sequences = truth | board turn abstracted | screw turn abstracted "
+             "| learned turns = true names | rules | productions | ProbS CPU s | induction CPU s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['seed']} | {r['K']} ({r['K_true']}) | {r['f1']:.3f} | {r['ari']:.3f} | {r['equal']} | "
-                     f"{r['candidates']:.1f} | {r['rules']} | {r['productions']} | {r['probs_cpu']:.0f} | {r['induce_cpu']:.0f} |")
+                     f"{r['abstracted']['board']} | {r['abstracted']['screw']} | "
+                     f"{all(r['turns_true'].values())} | {r['rules']} | {r['productions']} | "
+                     f"{r['probs_cpu']:.0f} | {r['induce_cpu']:.0f} |")
+    both = sum(r["both"] for r in rows)
+    lines += ["", f"The induced grammar abstracts both turns on {both} of {len(rows)} seeds; K = 9 on "
+              f"{sum(r['K'] == r['K_true'] for r in rows)} of {len(rows)}."]
     for r in rows:
-        lines += ["", f"Seed {r['seed']}: primitives {r['names']}; induced grammar:", "", "```text",
-                  r["grammar"].strip(), "```"]
+        lines += ["", f"Seed {r['seed']}: primitives {', '.join(r['names'])}; learned turns: board "
+                  f"{' '.join(r['turns']['board'])}, screw {' '.join(r['turns']['screw'])}; induced grammar:", "",
+                  "```text", r["grammar"].strip(), "```"]
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
+    from pgm.io import atomic_write_text
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--out-md", default=str(ROOT / "docs" / "transitions.md"))
+    ap.add_argument("--rows-dir", default=None, help="write one seed_N.json per seed here (no page)")
+    ap.add_argument("--from-rows", default=None, help="build the page section from the seed_N.json files here")
+    ap.add_argument("--out-md", default=str(PAGE))
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    rows = []
-    for s in a.seeds:
-        rows.append(run_seed(s))
-        print(f"seed {s}: K {rows[-1]['K']}, F1 {rows[-1]['f1']:.3f}", file=sys.stderr, flush=True)
+    if a.from_rows:
+        rows = [json.loads(p.read_text()) for p in sorted(Path(a.from_rows).glob("seed_*.json"))]
+    else:
+        rows = []
+        for s in a.seeds:
+            print(f"toolbox seed {s}: ProbS and induction ...", file=sys.stderr, flush=True)
+            rows.append(run_seed(s))
+            r = rows[-1]
+            print(f"seed {s}: K {r['K']}, F1 {r['f1']:.3f}, both turns {r['both']}", file=sys.stderr, flush=True)
+            if a.rows_dir:
+                Path(a.rows_dir).mkdir(parents=True, exist_ok=True)
+                atomic_write_text(Path(a.rows_dir) / f"seed_{s}.json", json.dumps(r, indent=1))
+        if a.rows_dir:
+            return
+    if not rows:
+        raise SystemExit("no rows")
     from pgm.report import replace_section
 
-    replace_section(a.out_md, "toolbox", markdown(rows))
+    replace_section(a.out_md, SECTION, markdown(rows, os.getloadavg()[0]))
     print(markdown(rows))
 
 

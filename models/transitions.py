@@ -136,12 +136,24 @@ class TransitionTable:
         return {"names": list(self.names), "counts": self.counts.tolist(), "pseudocount": self.pseudocount}
 
 
-def continuous_trajectory(library, sequence, n_samples, start=None, y_cov=None) -> tuple[torch.Tensor, torch.Tensor]:
+#: variance (units²) of an end-target entry left free (NaN): large enough that it does not pull
+FREE_VARIANCE = 1e8
+
+
+def continuous_trajectory(library, sequence, n_samples, start=None, y_cov=None, *, targets=None,
+                          target_var: float = 0.0, cov_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """One trajectory for ``sequence`` (names of ``library``'s primitives): primitive ``k`` is
     conditioned to start at primitive ``k-1``'s end (the first at ``start`` if given) and
     contributes its conditioned mean over ``n_samples`` samples (an int, or one per primitive,
     or a ``{name: samples}`` mapping).  Returns ``(x (T, D), boundaries (K-1,))``; consecutive
-    pieces share their meeting sample."""
+    pieces share their meeting sample.
+
+    ``targets``: optional, one entry per primitive, ``None`` or a ``(D,)`` end point (phase 1)
+    whose NaN entries are free (a point of interest such as a hole's position, the orientation
+    left to the primitive); conditioned jointly with the start, with variance ``target_var`` on
+    the given entries (0: exact up to a jitter) and :data:`FREE_VARIANCE` on the free ones.
+    ``cov_scale`` multiplies every primitive's weight covariance before conditioning (the thesis
+    widened primitives learned from six samples so that they could reach new targets, §3.4.2)."""
     seq = [str(a) for a in sequence]
     if not seq:
         raise DataError("an empty sequence has no trajectory")
@@ -157,18 +169,64 @@ def continuous_trajectory(library, sequence, n_samples, start=None, y_cov=None) 
         counts = [int(c) for c in n_samples]
     if len(counts) != len(seq) or min(counts) < 2:
         raise ConfigError("need at least 2 samples for every primitive of the sequence")
+    if not (math.isfinite(cov_scale) and cov_scale > 0) or not (math.isfinite(target_var) and target_var >= 0):
+        raise ConfigError(f"cov_scale must be > 0 and target_var >= 0, got {cov_scale} and {target_var}")
+    D = library[seq[0]].n_dof
+    ends = _end_targets(targets, len(seq), D)
     current = None if start is None else torch.as_tensor(start, dtype=DTYPE)
     pieces = []
-    for name, T in zip(seq, counts):
+    for name, T, end in zip(seq, counts, ends):
         promp = library[name]
-        if current is not None:
-            promp = promp.condition(torch.zeros(1, dtype=DTYPE), current.reshape(1, -1), y_cov=y_cov)
+        if cov_scale != 1.0:
+            from pgm.promp import ProMP
+
+            promp = ProMP(promp.basis, promp.mean_w, promp.cov_w * cov_scale, promp.obs_cov)
+        promp = _condition(promp, current, end, y_cov, target_var)
         piece = promp.mean(T)
         pieces.append(piece)
         current = piece[-1]
     parts = [pieces[0]] + [p[1:] for p in pieces[1:]]
     lengths = torch.tensor([p.shape[0] - 1 for p in pieces])
     return torch.cat(parts, 0), torch.cumsum(lengths, 0)[:-1].long()
+
+
+def _end_targets(targets, n: int, D: int) -> list:
+    if targets is None:
+        return [None] * n
+    targets = list(targets)
+    if len(targets) != n:
+        raise DataError(f"{len(targets)} end targets for a sequence of {n} primitives")
+    out = []
+    for k, t in enumerate(targets):
+        if t is None:
+            out.append(None)
+            continue
+        t = torch.as_tensor(t, dtype=DTYPE).reshape(-1)
+        if t.numel() != D or bool(torch.isinf(t).any()):
+            raise DataError(f"end target {k} must be {D} finite numbers or NaN (free), got {t.tolist()}")
+        out.append(None if bool(torch.isnan(t).all()) else t)
+    return out
+
+
+def _condition(promp, start, end, y_cov, target_var: float):
+    """``promp`` conditioned at phase 0 on ``start`` (all DoFs, noise ``y_cov``) and at phase 1 on
+    ``end``'s non-NaN entries (either may be ``None``), in one joint solve."""
+    if end is None:
+        if start is None:
+            return promp
+        return promp.condition(torch.zeros(1, dtype=DTYPE), start.reshape(1, -1), y_cov=y_cov)
+    D = promp.n_dof
+    free = torch.isnan(end)
+    y_end = torch.where(free, promp.mean_at(torch.ones(1, dtype=DTYPE)).reshape(-1), end)
+    c_end = torch.diag(torch.where(free, torch.full((D,), FREE_VARIANCE, dtype=DTYPE),
+                                   torch.full((D,), float(target_var), dtype=DTYPE)))
+    if start is None:
+        return promp.condition(torch.ones(1, dtype=DTYPE), y_end.reshape(1, -1), y_cov=c_end[None])
+    c_start = torch.zeros(D, D, dtype=DTYPE) if y_cov is None else torch.as_tensor(y_cov, dtype=DTYPE)
+    if c_start.ndim == 0:
+        c_start = c_start * torch.eye(D, dtype=DTYPE)
+    return promp.condition(torch.tensor([0.0, 1.0], dtype=DTYPE), torch.stack([start, y_end]),
+                           y_cov=torch.stack([c_start, c_end]))
 
 
 def mean_durations(segmentations, names) -> dict:

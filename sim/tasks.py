@@ -176,7 +176,7 @@ REGISTRY: tuple[TaskSpec, ...] = (
     _spec("table-tennis", "segmentation", "pgm.sim.table_tennis:make_task", "table tennis strokes (§3.4.3)"),
     # --- demonstrations (pgm sim demos --task) -----------------------------------------------
     _spec("tictactoe", "demos", "pgm.sim.demos:tictactoe_demos", "Panda tic-tac-toe turns (GR 4.6)"),
-    _spec("toolbox", "demos", "pgm.sim.demos:make_demos", "Panda toolbox handovers (§4.7.2)", ("toolbox",)),
+    _spec("toolbox", "demos", "pgm.sim.demos:toolbox_demos", "Panda toolbox handovers (§4.7.2)"),
     _spec("table-tennis", "demos", "pgm.sim.tasks:table_tennis_demos", "table tennis strokes (§3.4.3)"),
     # --- grammar induction (pgm induce --task) -----------------------------------------------
     # tictactoe: 8 independent chains of 400 steps (one score cache): the posterior is flat around

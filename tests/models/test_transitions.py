@@ -128,3 +128,80 @@ def test_sample_unseen_is_new_and_allowed_by_the_table():
 def test_mean_durations_are_the_segment_lengths_plus_the_shared_sample():
     segs = [[(0, 10, 0), (10, 30, 1)], [(0, 20, 0), (20, 25, 1)], [(0, 6, 1)]]
     assert mean_durations(segs, ("a", "b", "c")) == {"a": 16, "b": round((20 + 5 + 6) / 3) + 1}
+
+
+def _partial_conditioning_oracle(promp, start, end, given):
+    """Brute-force Gaussian conditioning of the weights on the start (all DoFs, phase 0) and on
+    the DoFs ``given`` of the end (phase 1): the observation rows are built one DoF at a time."""
+    D, B = promp.n_dof, promp.n_basis
+    rows, ys = [], []
+    for z, y, dofs in ((0.0, start, range(D)), (1.0, end, given)):
+        phi = promp.basis.basis(torch.tensor([z], dtype=F64)).reshape(-1)
+        for d in dofs:
+            h = torch.zeros(D * B, dtype=F64)
+            h[d * B:(d + 1) * B] = phi
+            rows.append(h)
+            ys.append(float(y[d]))
+    H, y = torch.stack(rows), torch.tensor(ys, dtype=F64)
+    S = H @ promp.cov_w @ H.T + 1e-10 * torch.eye(len(ys), dtype=F64)
+    mean = promp.mean_w + promp.cov_w @ H.T @ torch.linalg.solve(S, y - H @ promp.mean_w)
+    phi_all = promp.basis.basis(torch.linspace(0, 1, 25, dtype=F64))
+    return torch.stack([phi_all @ mean[d * B:(d + 1) * B] for d in range(D)], -1)
+
+
+def test_end_targets_condition_only_the_given_entries():
+    """A target whose second entry is NaN fixes the first DoF's end and leaves the second to the
+    primitive: the trajectory equals exact conditioning on the start and the first DoF's end only
+    (brute force), the first DoF ends on the target and the second does not."""
+    lib = _library()
+    start = lib["up"].mean(25)[0] + torch.tensor([0.02, -0.01], dtype=F64)
+    end = torch.tensor([0.7, float("nan")], dtype=F64)
+    x, _ = continuous_trajectory(lib, ("up",), 25, start=start, targets=[end])
+    oracle = _partial_conditioning_oracle(lib["up"], start, end, [0])
+    assert torch.allclose(x, oracle, atol=1e-5)
+    assert abs(float(x[-1, 0]) - 0.7) < 1e-5 and abs(float(x[-1, 1]) - 0.7) > 0.05
+    # all-NaN and None are the same as no target; the next primitive starts at the target
+    none, _ = continuous_trajectory(lib, ("up", "down"), 25, start=start)
+    nan, _ = continuous_trajectory(lib, ("up", "down"), 25, start=start,
+                                   targets=[torch.full((2,), float("nan")), None])
+    assert torch.allclose(none, nan)
+    two, b = continuous_trajectory(lib, ("up", "down"), 25, start=start, targets=[end, None])
+    assert torch.allclose(two[int(b[0])], x[-1])
+
+
+def test_cov_scale_widens_before_conditioning():
+    """Scaling the weight covariance leaves the unconditioned mean alone and cancels under exact
+    constraints; under a noisy end target (``target_var``) widening by ``c`` is the same as a ``c``
+    times smaller target variance, so the primitive ends nearer the target."""
+    lib = _library()
+    plain = lib["up"].mean(25)
+    x1, _ = continuous_trajectory(lib, ("up",), 25, cov_scale=4.0)
+    assert torch.allclose(x1, plain)
+    start = plain[0] + torch.tensor([0.1, 0.1], dtype=F64)
+    a, _ = continuous_trajectory(lib, ("up",), 25, start=start)
+    b, _ = continuous_trajectory(lib, ("up",), 25, start=start, cov_scale=9.0)
+    assert torch.allclose(a, b, atol=1e-6)
+    end = torch.tensor([0.6, 0.2], dtype=F64)
+    wide, _ = continuous_trajectory(lib, ("up",), 25, start=start, targets=[end], target_var=1e-3, cov_scale=100.0)
+    narrow, _ = continuous_trajectory(lib, ("up",), 25, start=start, targets=[end], target_var=1e-3)
+    # Σ Hᵀ (H Σ Hᵀ + R)⁻¹ is unchanged by (cΣ, cR): widening by 100 = a 100 times surer target
+    sure, _ = continuous_trajectory(lib, ("up",), 25, start=start, targets=[end], target_var=1e-5)
+    assert torch.allclose(wide, sure, atol=1e-8)
+    assert float((wide[-1] - end).norm()) < float((narrow[-1] - end).norm())
+
+
+@given(st.sampled_from(["short", "long", "inf"]), st.floats(allow_nan=True, allow_infinity=True))
+@settings(max_examples=25, deadline=None)
+def test_bad_end_targets_and_scales_are_refused(kind, scale):
+    lib = _library()
+    bad = {"short": torch.zeros(1, dtype=F64), "long": torch.zeros(3, dtype=F64),
+           "inf": torch.tensor([float("inf"), 0.0], dtype=F64)}[kind]
+    with pytest.raises(DataError, match="end target 0"):
+        continuous_trajectory(lib, ("up",), 10, targets=[bad])
+    with pytest.raises(DataError, match="1 end targets for a sequence of 2"):
+        continuous_trajectory(lib, ("up", "down"), 10, targets=[None])
+    if not (math.isfinite(scale) and scale > 0):
+        from pgm.errors import ConfigError
+
+        with pytest.raises(ConfigError, match="cov_scale"):
+            continuous_trajectory(lib, ("up",), 10, cov_scale=scale)
