@@ -120,6 +120,13 @@ TOOLBOX_DT = 0.04
 PROBS_SETTINGS = {"init": "over-segmentation", "temperature": 1.0, "transition_prob": 0.5, "n_basis": 5,
                   "max_iter": 30}
 
+#: the toolbox's ProbS settings: those of the demonstration tasks, and a segment may skip at most
+#: 3 candidates (the rests are the handover's transitions, so a primitive spans one gap between
+#: candidates, or a few where noise added a rest; without the bound ProbS scores all ~800
+#: candidate pairs of each 40-primitive demonstration: one iteration took ~10 minutes on the
+#: loaded 2-core machine)
+TOOLBOX_PROBS = {**PROBS_SETTINGS, "max_skip": 3}
+
 __all__ = ["make_demos", "blend", "min_jerk", "assemble", "TICTACTOE_TURNS", "TOOLBOX_ORDERS", "CATEGORIES"]
 
 
@@ -253,12 +260,12 @@ def _toolbox_demo(g: _Generator, order: str, grasp, above) -> tuple[torch.Tensor
     return x, b, labels
 
 
-def _with_heuristic(task: SegmentationTask, dt: float, heuristic=REST_HEURISTIC) -> SegmentationTask:
+def _with_heuristic(task: SegmentationTask, dt: float, heuristic=REST_HEURISTIC, probs=None) -> SegmentationTask:
     import dataclasses
 
     name, params = heuristic
     return dataclasses.replace(task, heuristic=name, heuristic_params={**params, "dt": dt}, translation_invariant=True,
-                               meta={**task.meta, "probs": dict(PROBS_SETTINGS)})
+                               meta={**task.meta, "probs": dict(PROBS_SETTINGS if probs is None else probs)})
 
 
 def _next_field(g: _Generator, queue: list, cols) -> int:
@@ -348,7 +355,7 @@ def _toolbox(seed: int, n: int | None, dt: float, noise: float) -> SegmentationT
         dof_names=_robots.panda().joint_names,
         meta={"categories": {k: list(v) for k, v in CATEGORIES.items()}, "primitive_category": dict(PRIMITIVE_CATEGORY),
               "orders": orders, "seed": seed, "robot": "panda"},
-    ), dt, TOOLBOX_HEURISTIC)
+    ), dt, TOOLBOX_HEURISTIC, TOOLBOX_PROBS)
 
 
 def make_demos(task: str, seed: int = 0, n: int | None = None, *, dt: float = DT, noise: float | None = None,

@@ -19,7 +19,7 @@ def test_registry_toolbox_names_its_heuristic_and_rate(toolbox):
     assert toolbox.dt == demos.TOOLBOX_DT
     assert toolbox.heuristic == demos.TOOLBOX_HEURISTIC[0]
     assert toolbox.heuristic_params == {**demos.TOOLBOX_HEURISTIC[1], "dt": demos.TOOLBOX_DT}
-    assert toolbox.translation_invariant and toolbox.meta["probs"] == demos.PROBS_SETTINGS
+    assert toolbox.translation_invariant and toolbox.meta["probs"] == {**demos.PROBS_SETTINGS, "max_skip": 3}
     # the tic-tac-toe demonstrations keep their own (slower) rest threshold
     assert demos.make_demos("tictactoe", seed=0, n=1).heuristic_params["threshold"] == demos.REST_HEURISTIC[1]["threshold"]
 
