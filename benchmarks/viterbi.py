@@ -5,8 +5,13 @@ sentences, same process), plus the inside-outside timings the grammar-induction 
 
 Cases: GR 5.1 (sampled sentences, 60 and 600), GR 4.7 (tic-tac-toe turns: the 4 distinct ones and
 the 15 of the corpus) and GR 4.8 (toolbox assembly, 40-terminal sentences), pgm's corpus API
-(``viterbi_corpus``) against NLTK, with Earley one sentence at a time in the same run.  Every
-Viterbi probability is checked against NLTK's before timing.  ``long_inputs``: 2,000-word left-
+(``viterbi_corpus``) against NLTK, with Earley one sentence at a time and the packed-forest
+corpus path (``viterbi_corpus(..., dense=False)``) in the same run.  Both sides build their
+parser once outside the timing (NLTK's ``ViterbiParser``; pgm's tables, cached on the immutable
+``Grammar``), and both return a tree object and its probability for every sentence.  Every
+Viterbi probability is checked against NLTK's before timing.  Besides the wall-clock medians
+each case reports ``ratio_cpu``: the same ratio from the thread's CPU time (``time.thread_time``),
+steadier on a loaded machine.  ``long_inputs``: 2,000-word left-
 and right-recursive sentences (no baseline: NLTK's tables are cubic in the length).
 The ``inside_outside`` field reports full fits to convergence (milliseconds, median).
 """
@@ -55,16 +60,20 @@ TICTACTOE = ([("pick_far close place_right open home".split())] * 5 + [("pick_ne
              + [("pick_far close place_left open home".split())] * 4 + [("pick_near close place_left open home".split())] * 3)
 
 
-def interleaved(a, b, repeats):
+def interleaved(a, b, repeats, cpu=None):
     """Median times of ``a`` and ``b`` measured alternately (so that a change in machine load
-    during the run affects both sides alike)."""
+    during the run affects both sides alike).  ``cpu``: a list that receives the two medians of
+    the thread's CPU time as well."""
     a(), b()
-    ta, tb = [], []
+    ta, tb, ca, cb = [], [], [], []
     for _ in range(repeats):
-        for fn, out in ((a, ta), (b, tb)):
-            t0 = time.perf_counter()
+        for fn, out, cout in ((a, ta, ca), (b, tb, cb)):
+            c0, t0 = time.thread_time(), time.perf_counter()
             fn()
             out.append(time.perf_counter() - t0)
+            cout.append(time.thread_time() - c0)
+    if cpu is not None:
+        cpu[:] = [statistics.median(ca), statistics.median(cb)]
     return statistics.median(ta), statistics.median(tb)
 
 
@@ -132,15 +141,23 @@ def main():
         def one_by_one():
             return [earley(g, s).viterbi() for s in sents]
 
-        for a, b in zip(theirs(), ours()):  # same answers before timing
-            assert (a is None) == (b is None)
+        def forests():
+            return viterbi_corpus(g, sents, dense=False)
+
+        for a, b, c in zip(theirs(), ours(), forests()):  # same answers before timing
+            assert (a is None) == (b is None) == (c is None)
             if a is not None:
                 assert math.isclose(a.prob(), math.exp(b[1]), rel_tol=1e-9), (a.prob(), b[1])
-        t_nltk, t_ours = interleaved(theirs, ours, repeats)
+                assert math.isclose(b[0].log_prob(g), b[1], rel_tol=1e-9, abs_tol=1e-12)
+                assert math.isclose(c[1], b[1], rel_tol=1e-9, abs_tol=1e-12)
+        cpu = []
+        t_nltk, t_ours = interleaved(theirs, ours, repeats, cpu)
         _, t_one = interleaved(theirs, one_by_one, repeats)
+        _, t_forest = interleaved(theirs, forests, repeats)
         cases.append(case(name, "nltk.ViterbiParser", t_nltk, "pgm.parse.viterbi_corpus()", t_ours,
-                          n_sentences=len(sents), earley_one_sentence_at_a_time_s=t_one,
-                          ratio_one_sentence_at_a_time=t_nltk / t_one))
+                          n_sentences=len(sents), ratio_cpu=cpu[0] / cpu[1],
+                          earley_one_sentence_at_a_time_s=t_one, ratio_one_sentence_at_a_time=t_nltk / t_one,
+                          forest_corpus_s=t_forest, ratio_forest_corpus=t_nltk / t_forest))
     io = {}
     for name, g, corpus in (("tictactoe GR 4.6, 15 sentences", g46, TICTACTOE),
                             ("tictactoe GR 4.7, 15 sentences", g47, TICTACTOE),
@@ -152,16 +169,18 @@ def main():
         io[name] = {"ms": round(1000 * t, 3), "iterations": res.iterations, "log_likelihood": res.log_likelihood}
     emit("viterbi", "seconds", cases, args, inside_outside_full_fit=io,
          long_inputs=long_inputs(300 if args.quick else 2000),
-         reasoning=("viterbi_corpus parses each distinct sentence once (the 15 tic-tac-toe turns are 4 sentences) and "
-                    "charts a length bucket in one batched boolean CKY pass once it holds >= 4 sentences per word "
-                    "(a fixed ~25 NumPy calls per span length against a few dictionary operations per Earley item "
-                    "and sentence: batching pays only for many sentences of similar length, as in the 600-sentence "
-                    "case); the rest is one Earley chart per sentence in Python, the bound for a few short "
-                    "sentences.  NLTK's ViterbiParser fills a table over every span and nonterminal (cubic in the "
-                    "length), so the gap grows with the length (40-word toolbox sequences).  Long inputs: with "
-                    "Leo's right-recursion chains the chart holds a few entries per word for left and right "
-                    "recursion alike, so a 2,000-word sentence costs about as much per word as a short one; the "
-                    "prefix probability adds one small linear solve per position"))
+         reasoning=("viterbi_corpus parses each distinct sentence once (the 15 tic-tac-toe turns are 4 sentences) "
+                    "and builds no forest for sentences of up to 40 words: a max-plus chart keeps the best entry "
+                    "per (span, symbol), unit chains folded into the other steps.  Sparse charts are plain Python "
+                    "with only the non-empty cells (a few dictionary operations per cell), rows shared by "
+                    "sentences with a common suffix and cells by equal substrings; charts that fill up (ambiguous "
+                    "grammars) go to padded NumPy batches (about ten calls per span length).  For a few short "
+                    "sentences the bound is that Python work per cell plus one Tree object per node; NLTK's "
+                    "ViterbiParser fills every span x nonterminal in Python and builds a tree per constituent, "
+                    "so its cost grows with the cube of the length (40-word toolbox sequences).  Long inputs: "
+                    "with Leo's right-recursion chains the Earley chart holds a few entries per word for left "
+                    "and right recursion alike, so a 2,000-word sentence costs about as much per word as a short "
+                    "one; the prefix probability adds one small linear solve per position"))
 
 
 if __name__ == "__main__":

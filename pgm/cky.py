@@ -298,10 +298,13 @@ def batch_forests(bz: Binarized, start: int, tokens: Sequence[Sequence[int]], L:
 VITERBI_MAX_LEN = 40
 #: most floats (chart and largest per-span gather, all sentences of one batch) built at once
 VITERBI_MAX_CELLS = 4_000_000
-#: sentences are charted in plain Python (:func:`viterbi_sparse`) unless over half the cells of
-#: their spans up to this length are filled (then in NumPy batches, :func:`viterbi_batch`:
+#: sentences are charted in plain Python (:func:`viterbi_sparse`) unless over half the
+#: multi-word cells of this many rows are filled (then in NumPy batches, :func:`viterbi_batch`:
 #: cheaper for dense charts); both give the same trees
 VITERBI_SPARSE_CHECK = 8
+#: :func:`viterbi_sparse` shares the cells of equal substrings up to this length (longer ones
+#: rarely recur outside a shared suffix, and the lookup costs about as much as the cell)
+VITERBI_MEMO_LEN = 10
 #: the fixed cost of one span length (about ten NumPy calls) in gathered floats, for grouping
 #: sentences of different lengths into padded batches (:func:`viterbi_groups`)
 VITERBI_STEP_FLOATS = 4000
@@ -315,12 +318,15 @@ class ViterbiTables:
     each nonterminal ``A`` down to each nonterminal ``B`` below it (every log-weight is
     ``<= 0``, so a shortest-path search on ``-log p`` finds it, cycles included) is composed
     with ``B``'s binary and lexical steps, so a head's candidates over a span are its own binary
-    steps and those of every nonterminal it reaches by unit chains.  Per head ``h`` (row of the
-    tables, padded to the longest list with weight ``-inf``): ``pair[h, e]`` (``1 +`` the unit
-    chain, ``0`` for none), ``rule[h, e]`` (the binary step), ``ls``/``rs`` (its children) and
-    ``w`` (log-weight of chain and step); ``lex_w[t, A]``, ``lex_pair[t, A]`` the same for
-    ``A`` over one word ``t`` (row ``T``: padding, ``-inf``).  ``usable`` is False when a unit
-    production has probability above one (then there is no best chain)."""
+    steps and those of every nonterminal it reaches by unit chains.  ``classes``: the heads
+    (one class, or the one-candidate heads such as partial productions apart when that saves
+    padding), each as ``(heads, left children, right children, log-weights)`` arrays of shape
+    ``(heads, candidates)`` padded with weight ``-inf``; ``R[s]``, ``ent_pair[s]``,
+    ``ent_left[s]``, ``ent_right[s]``: head ``s``'s class width and, per candidate, its unit
+    chain (``1 +`` chain, ``0`` for none) and children.  ``lex_w[t, A]``, ``lex_pair[t, A]``:
+    the best log-weight and unit chain of ``A`` over one word ``t`` (row ``T``: padding).
+    ``usable`` is False when a unit production has probability above one (then there is no
+    best chain)."""
 
     def __init__(self, bz: Binarized, log_probs: np.ndarray):
         import heapq
@@ -526,8 +532,8 @@ def viterbi_groups(vt: ViterbiTables, lengths: Sequence[int]) -> list[list[int]]
 def viterbi_batch(vt: ViterbiTables, start: int, tokens: Sequence[Sequence[int]]):
     """Best-tree log-probabilities and back-pointers of the sentences ``tokens`` (terminal
     codes, each non-empty) in one max-plus CKY pass over all of them, padded to the longest
-    (a padded position holds no word).  Per span length: two gathers of the children's values
-    over every split, head and sentence, one ``max`` and one ``argmax``.
+    (a padded position holds no word).  Per span length and head class: two gathers of the
+    children's values over every split, head and sentence, one ``argmax``, one gather.
 
     Returns ``(score, bp, L)``: ``score[b]`` the best tree's log-probability (``-inf``: no
     tree), ``bp`` the ``(B, (L+1)^2 * S)`` back-pointers (read by :func:`viterbi_tree`)."""
@@ -564,53 +570,61 @@ def viterbi_batch(vt: ViterbiTables, start: int, tokens: Sequence[Sequence[int]]
 
 def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     """The max-plus charts of short sentences in plain Python, holding only the symbols that
-    cover each span, with a dictionary per distinct substring of the batch (a substring's best
-    derivations do not depend on where it occurs, so sentences sharing words share cells).
+    cover each span.  Built row by row from the last word back: the row of start ``i``
+    (cells ``[i, i + L)`` by length ``L``) depends only on the suffix ``toks[i:]``, so sentences
+    sharing a suffix share its rows, and a cell depends only on its substring, so equal
+    substrings share one cell (within one call).
 
-    A cell ``[i, j)`` is built only from splits ``m`` where both ``[i, m)`` and ``[m, j)`` hold
-    something (``ends[i]``: the non-empty cells starting at ``i``), so an unambiguous grammar
-    costs about the number of its non-empty cells.  Returns per sentence its cells
-    ``cells[i][j]`` (``{symbol: (log-weight, k, e)}``: split ``i + k`` and candidate ``e`` of the
-    head, or over one word ``k = 0`` and the unit chain ``e = 1 + c``), or ``None`` for a
-    sentence whose chart turned out dense (over half its cells filled past
-    :data:`VITERBI_SPARSE_CHECK` words): the NumPy batch is cheaper there.  Candidates are tried
-    in the order of :func:`viterbi_batch`'s ``argmax`` (split, then candidate) and a later one
-    wins only when strictly better, with the same float additions: both give the same scores
-    and the same trees."""
-    memo: dict = {}
+    Inside a row, a cell is a candidate only when some split has both parts non-empty: each new
+    cell ``[i, i + L)`` queues ``L + L2`` for every non-empty ``[i + L, i + L + L2)``, and the
+    candidates are taken shortest first, so an unambiguous grammar costs about its non-empty
+    cells.  Returns per sentence its rows, ``rows[i][L]`` = ``{symbol: (log-weight, k, e)}``
+    (split ``i + k`` and candidate ``e`` of the head; over one word ``k = 0`` and the unit chain
+    ``e = 1 + c``), or ``None`` for a sentence whose chart turned out dense (over half of at
+    least :data:`VITERBI_SPARSE_CHECK` rows' multi-word cells filled): the NumPy batch is
+    cheaper there.  Candidates are tried in the order of :func:`viterbi_batch`'s ``argmax``
+    (split, then candidate) and a later one wins only when strictly better, with the same
+    float additions: both give the same scores and the same trees."""
+    import heapq
+    memo: dict = {}  # short substring -> cell
+    suffixes: dict = {}  # suffix -> row
     lex1, binl = vt.sparse()
+    words: dict = {}  # one word: its cell, by its code
+    for t in {t for toks in tokens for t in toks}:
+        cell = words[t] = {t: (0.0, 0, 0)}
+        for a, w, c in lex1.get(t, ()):
+            cell[a] = (w, 0, c)
+    push, pop = heapq.heappush, heapq.heappop
     out = []
     for toks in tokens:
         toks = tuple(toks)
         n = len(toks)
-        cells = [{} for _ in range(n + 1)]  # cells[i][j]: the non-empty cell [i, j)
-        starts = [[] for _ in range(n + 1)]  # starts[j]: i of the non-empty cells [i, j)
-        pend: dict = {}  # (i, j) -> splits m of a candidate cell [i, j)
-        by_len = [[] for _ in range(n + 1)]  # l -> i of the candidate cells [i, i + l)
-        for i, t in enumerate(toks):
-            cell = memo.get(t)  # one word: keyed by its code
-            if cell is None:
-                cell = memo[t] = {t: (0.0, 0, 0)}
-                for a, w, c in lex1.get(t, ()):
-                    cell[a] = (w, 0, c)
-            cells[i][i + 1] = cell
-            starts[i + 1].append(i)
-            for h in starts[i]:  # [h, i) + [i, i + 1)
-                pend[(h, i + 1)] = [i]
-                by_len[i + 1 - h].append(h)
-        filled = n
-        for l in range(2, n + 1):
-            for i in by_len[l]:  # cells of one length are independent: any order
-                j = i + l
-                key = toks[i:j]
-                cell = memo.get(key)
-                if cell is None:
-                    cell = memo[key] = {}
-                    row = cells[i]
-                    for m in sorted(pend[(i, j)]):
-                        right = cells[m][j]
-                        k = m - i
-                        for x, vx in row[m].items():
+        rows: list = [None] * n + [{}]
+        filled = seen = 0
+        for i in range(n - 1, -1, -1):
+            suffix = toks[i:]
+            row = suffixes.get(suffix)
+            if row is None:
+                row = {1: words[toks[i]]}
+                pend = {1 + l2: [1] for l2 in rows[i + 1]}  # total length -> left lengths
+                heap = sorted(pend)
+                while heap:
+                    L = pop(heap)
+                    lefts = pend.pop(L)
+                    if L <= VITERBI_MEMO_LEN:  # short substrings recur in other suffixes
+                        key = toks[i:i + L]
+                        cell = memo.get(key)
+                        if cell is not None:
+                            lefts = ()
+                        else:
+                            cell = memo[key] = {}
+                    else:
+                        cell = {}
+                    if len(lefts) > 1:
+                        lefts.sort()
+                    for k in lefts:
+                        right = rows[i + k][L - k]
+                        for x, vx in row[k].items():
                             d = binl.get(x)
                             if d is None:
                                 continue
@@ -625,30 +639,23 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
                                     old = cell.get(h)
                                     if old is None or v > old[0] or (v == old[0] and k == old[1] and e < old[2]):
                                         cell[h] = (v, k, e)
-                if not cell:
-                    continue
-                filled += 1
-                # register [i, j) and queue the longer cells it can build with its neighbours
-                cells[i][j] = cell
-                for h in starts[i]:  # [h, i) + [i, j)
-                    q = pend.get((h, j))
-                    if q is None:
-                        pend[(h, j)] = [i]
-                        by_len[j - h].append(h)
-                    else:
-                        q.append(i)
-                for m in cells[j]:  # [i, j) + [j, m)
-                    q = pend.get((i, m))
-                    if q is None:
-                        pend[(i, m)] = [j]
-                        by_len[m - i].append(i)
-                    else:
-                        q.append(j)
-                starts[j].append(i)
-            if l == VITERBI_SPARSE_CHECK and 2 * filled > (2 * n - l + 1) * l // 2:
-                cells = None
+                    if cell:
+                        row[L] = cell
+                        for l2 in rows[i + L]:  # [i, i + L) + [i + L, i + L + l2)
+                            q = pend.get(L + l2)
+                            if q is None:
+                                pend[L + l2] = [L]
+                                push(heap, L + l2)
+                            else:
+                                q.append(L)
+                suffixes[suffix] = row
+            rows[i] = row
+            filled += len(row) - 1
+            seen += n - i - 1
+            if n - i >= VITERBI_SPARSE_CHECK and 2 * filled > seen:
+                rows = None
                 break
-        out.append(cells)
+        out.append(rows)
     return out
 
 
@@ -695,8 +702,15 @@ def viterbi_tree(vt: ViterbiTables, nts, sent, get, start: int, shared: dict | N
         else:
             ups, lab, ls, rs = info[s][e]
             kids: list = []
-            part(i, i + k, ls, kids)
-            part(i + k, j, rs, kids)
+            m = i + k
+            if V <= ls < VT:
+                kids.append(sent[i])
+            else:
+                part(i, m, ls, kids)
+            if V <= rs < VT:
+                kids.append(sent[m])
+            else:
+                part(m, j, rs, kids)
             t = Tree(lab, tuple(kids))
         for x in reversed(ups):
             t = Tree(x, (t,))

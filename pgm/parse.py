@@ -841,12 +841,14 @@ def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
     a time, and the same tree for the same sentence whatever else is in the batch.
 
     Each distinct sentence is parsed once.  Sentences of up to
-    :data:`pgm.cky.VITERBI_MAX_LEN` words go through one max-plus CKY pass over all of them
-    (:func:`pgm.cky.viterbi_batch`: no forest is built, back-pointers only, then one
-    :class:`~pgm.tree.Tree` per sentence); the rest (or all with ``dense=False``) are packed
-    into a :class:`CompiledCorpus` and maximised in one pass over all forests
-    (``batch_min`` as there).  The grammar's compiled tables are built once per
-    :class:`~pgm.grammar.Grammar` object and reused (it is immutable)."""
+    :data:`pgm.cky.VITERBI_MAX_LEN` words get no forest: a max-plus chart keeps the best entry
+    per span and symbol (:func:`pgm.cky.viterbi_sparse`, plain Python over the non-empty cells,
+    rows and cells shared by sentences with equal suffixes and substrings; charts that fill up
+    go to padded NumPy batches, :func:`pgm.cky.viterbi_batch`, with the same answers), and each
+    tree is read off the back-pointers.  The rest (or all with ``dense=False``) are packed into
+    a :class:`CompiledCorpus` and maximised in one pass over all forests (``batch_min`` as
+    there).  The grammar's compiled tables are built once per :class:`~pgm.grammar.Grammar`
+    object and reused (it is immutable); nothing else is kept between calls."""
     sentences = [tuple(s) for s in sentences]
     if not sentences:
         return []
@@ -891,7 +893,7 @@ def _viterbi_dense(cg, vt, distinct, toks, short, per) -> None:
             continue
         best = cells[0].get(len(toks[i]), {}).get(start)
         if best is not None:
-            per[i] = (_cky.viterbi_tree(vt, nts, distinct[i], lambda i, j, s, c=cells: c[i][j][s], start, shared),
+            per[i] = (_cky.viterbi_tree(vt, nts, distinct[i], lambda i, j, s, r=cells: r[i][j - i][s], start, shared),
                       best[0])
     for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]):
         idx = [many[g] for g in group]

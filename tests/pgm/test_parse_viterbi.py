@@ -115,7 +115,7 @@ def test_sparse_and_dense_charts_are_identical(case):
             assert score[b] == -math.inf
             continue
         assert ent[0] == score[b]
-        t_sparse = _trees(vt, g, words, lambda i, j, s, c=cells: c[i][j][s], cg.start)
+        t_sparse = _trees(vt, g, words, lambda i, j, s, r=cells: r[i][j - i][s], cg.start)
         t_dense = _trees(vt, g, words, cky.dense_codes(vt, bp, b, L), cg.start)
         assert t_sparse == t_dense
 
