@@ -81,13 +81,28 @@ def main():
             per = [acceptance_summary(mh.fit(turns, seed=s, scorer=scorer).history) for s in range(args.seeds)]
         rows.append({"reading": name, "summaries": per})
     classes = ("accepted", "zero_likelihood", "no_reverse", "downhill_rejected", "uphill_rejected", "no_move")
+
+    def valid(summary):      # proposals that moved to a grammar producing every turn, with an inverse move
+        t = summary["total"]
+        return t["proposed"] - t["zero_likelihood"] - t["no_reverse"] - t["no_move"]
     lines = [BEGIN, "", f"Proposals of the plain chain on the 15 tic-tac-toe turns, 400 steps from GR 4.6, Grammar "
              f"Poisson prior η = (5, 2, 3), median over {args.seeds} seeds (load average "
              f"{os.getloadavg()[0]:.1f}); the thesis reports 324 of 400 accepted.", "",
-             "| reading of eq. 4.16 | " + " | ".join(classes) + " |", "|---" * (len(classes) + 1) + "|"]
+             "| reading of eq. 4.16 | " + " | ".join(classes) + " | valid proposals |",
+             "|---" * (len(classes) + 2) + "|"]
     for r in rows:
         cells = [f"{statistics.median(s['total'][c] for s in r['summaries']):g}" for c in classes]
-        lines.append(f"| {r['reading'].replace('|', chr(92) + '|')} | " + " | ".join(cells) + " |")
+        r["accepted"] = statistics.median(s["total"]["accepted"] for s in r["summaries"])
+        r["valid"] = statistics.median(valid(s) for s in r["summaries"])
+        lines.append(f"| {r['reading'].replace('|', chr(92) + '|')} | " + " | ".join(cells) + f" | {r['valid']:g} |")
+    near_acc = min(rows, key=lambda r: abs(r["accepted"] - 324))
+    near_val = min(rows, key=lambda r: abs(r["valid"] - 324))
+    lines += ["", f"*Valid proposals*: 400 minus the zero-likelihood, no-reverse and no-move columns (a move to a "
+              f"grammar that still produces every turn and can be undone). The accepted count nearest 324 is "
+              f"{near_acc['accepted']:g} ({near_acc['reading'].split(':')[0]}), {abs(near_acc['accepted'] - 324):g} "
+              f"away; the valid count nearest 324 is {near_val['valid']:g} ({near_val['reading'].split(':')[0]}), "
+              f"{abs(near_val['valid'] - 324):g} away. Under pgm's reading {rows[0]['accepted']:g} are accepted and "
+              f"{rows[0]['valid']:g} are valid."]
     ops = sorted({op for r in rows[:1] for s in r["summaries"] for op in s["by_op"]})
     lines += ["", "Per operator under pgm's reading (median over seeds: accepted / proposed):", "",
               "| operator | accepted / proposed | zero likelihood | no reverse | downhill rejected | uphill rejected |",

@@ -608,40 +608,13 @@ class BeamSearch:
         scorer = scorer or GrammarScorer(seqs, self.prior, parameters=self.parameters)
         start = init if init is not None else least_general_grammar(seqs)
         s0 = scorer.score(start)
-        beam = [s0]
-        best, best_it = GrammarMH._pruned(scorer, s0), 0
-        seen = {canonical_form(start)[0]}
-        history = []
-        stale = 0
-        it = 0
-        for it in progress(range(1, self.max_iterations + 1), total=self.max_iterations, desc="beam search"):
-            candidates = []
-            for sc in beam:
-                for g in _beam_neighbours(sc.grammar, self.connectivity):
-                    key = canonical_form(g)[0]
-                    if key in seen:
-                        continue
-                    seen.add(key)
-                    candidates.append(scorer.score(g))
-                    if scorer.evaluations >= self.max_evaluations:
-                        break
-                if scorer.evaluations >= self.max_evaluations:
-                    break
-            if not candidates:
-                break
-            candidates.sort(key=lambda s: -s.log_posterior)
-            beam = candidates[:self.width]
-            history.append(step_record(it, "beam", True, beam[0].log_posterior, beam[0].log_likelihood,
-                                       beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
-            top = GrammarMH._pruned(scorer, beam[0])
-            if top.log_posterior > best.log_posterior:
-                best, best_it, stale = top, it, 0
-            else:
-                stale += 1
-                if stale >= self.patience:
-                    break
-            if scorer.evaluations >= self.max_evaluations:
-                break
+        from .search import beam_rounds  # the beam loop shared with the data-driven search
+
+        best, best_it, history, _ = beam_rounds(
+            scorer, s0, lambda g: _beam_neighbours(g, self.connectivity), width=self.width,
+            patience=self.patience, max_rounds=self.max_iterations, max_evaluations=self.max_evaluations,
+            label="beam", desc="beam search", prune=False)
+        it = len(history)
         return InductionResult(readable_names(best.grammar), best.log_posterior, best.log_likelihood,
                                best.log_prior, best_it, len(history), it, History(history), s0, "beam",
                                Score(readable_names(best.grammar), best.log_likelihood, best.log_prior), best_it)

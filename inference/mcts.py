@@ -52,12 +52,10 @@ from dataclasses import dataclass, field
 from pgm.connectivity import UNRESTRICTED, Connectivity
 from pgm.errors import ConfigError
 from pgm.grammar import Grammar, canonical_form, least_general_grammar
-from pgm.history import History
 from pgm.progress import progress
 
-from .induction import GrammarMH, GrammarScorer, InductionResult, Score, _prepare, occam_select, readable_names, \
-    step_record
-from .search import neighbours
+from .induction import GrammarMH, GrammarScorer, InductionResult, Score, _prepare, step_record
+from .search import neighbours, search_result
 
 __all__ = ["MCTSearch"]
 
@@ -241,14 +239,6 @@ class MCTSearch:
         finally:
             if bar is not None:
                 bar.close()
-        it = state["it"]
-        scores = [sc for sc, _ in visited.values()] or [root.score]
-        top = max(scores, key=lambda s: s.log_posterior)
-        chosen = occam_select(scores, self.occam_window)
-        step_of = visited.get(canonical_form(chosen.grammar)[0], (chosen, 0))[1]
-        top_step = visited.get(canonical_form(top.grammar)[0], (top, 0))[1]
         expanded = sum(r.accepted for r in history)
-        return InductionResult(readable_names(chosen.grammar), chosen.log_posterior, chosen.log_likelihood,
-                               chosen.log_prior, step_of, expanded, it, History(history), s0, "mcts",
-                               Score(readable_names(top.grammar), top.log_likelihood, top.log_prior), top_step,
-                               self.occam_window)
+        visited = visited or {canonical_form(root.score.grammar)[0]: (root.score, 0)}
+        return search_result(visited, s0, "mcts", expanded, history, self.occam_window, steps=state["it"])

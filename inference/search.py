@@ -237,16 +237,89 @@ def neighbours(g: Grammar, connectivity: Connectivity = UNRESTRICTED, chunk_limi
             yield label, h
 
 
+def beam_rounds(scorer: GrammarScorer, first: Score, expand, *, width: int, patience: int, max_rounds: int,
+                max_evaluations: int, label: str, desc: str, prune: bool = True, progress_bar: bool = True):
+    """The beam loop shared by :class:`DataDrivenSearch` and
+    :class:`pgm.inference.induction.BeamSearch`: from ``first``, every beam grammar's neighbours
+    (``expand(grammar)`` yields grammars) not seen before are scored (unused productions pruned
+    when ``prune``), the ``width`` best with a positive likelihood form the next beam; stops after
+    ``patience`` rounds without a better (pruned) grammar, ``max_rounds`` rounds, no new
+    candidate, or ``max_evaluations`` score evaluations made by the loop.  Returns ``(best,
+    best_round, history, visited)``: the best pruned grammar, the round that found it, one record
+    per round (``label`` as its operator; ``desc`` names the progress bar) and every scored
+    grammar by canonical key with the round that first scored it."""
+    best, best_round = GrammarMH._pruned(scorer, first), 0
+    visited = {canonical_form(first.grammar)[0]: (first, 0)}
+    visited.setdefault(canonical_form(best.grammar)[0], (best, 0))
+    beam, history, stale, spent = [first], [], 0, 0
+    rounds = range(1, max_rounds + 1)
+    for it in progress(rounds, total=max_rounds, desc=desc) if progress_bar else rounds:
+        cands: list[Score] = []
+        for sc in beam:
+            for g in expand(sc.grammar):
+                key = canonical_form(g)[0]
+                if key in visited:
+                    continue
+                before = scorer.evaluations
+                new = scorer.score(g)
+                new = GrammarMH._pruned(scorer, new) if prune else new
+                spent += scorer.evaluations - before
+                visited[key] = (new, it)
+                visited.setdefault(canonical_form(new.grammar)[0], (new, it))
+                if new.log_posterior > -math.inf:
+                    cands.append(new)
+                if spent >= max_evaluations:
+                    break
+            if spent >= max_evaluations:
+                break
+        if not cands:
+            break
+        cands.sort(key=lambda s: -s.log_posterior)
+        beam = cands[:width]
+        history.append(step_record(it, label, True, beam[0].log_posterior, beam[0].log_likelihood,
+                                   beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
+        top = beam[0] if prune else GrammarMH._pruned(scorer, beam[0])
+        if top.log_posterior > best.log_posterior + 1e-9:
+            best, best_round, stale = top, it, 0
+        else:
+            stale += 1
+            if stale >= patience:
+                break
+        if spent >= max_evaluations:
+            break
+    return best, best_round, history, visited
+
+
+def search_result(visited: dict, initial: Score, method: str, accepted: int, history: list,
+                  occam_window: float, steps: int | None = None) -> InductionResult:
+    """The :class:`InductionResult` of a search that scored the grammars in ``visited``
+    (canonical key -> ``(Score, step first scored)``): the grammar :func:`occam_select` picks
+    from them (``occam_window`` nats), the best one as ``map``, readable names on both."""
+    scores = [sc for sc, _ in visited.values() if sc.log_posterior > -math.inf] or [initial]
+    top = max(scores, key=lambda s: s.log_posterior)
+    chosen = occam_select(scores, occam_window)
+    step_of = visited.get(canonical_form(chosen.grammar)[0], (chosen, 0))[1]
+    top_step = visited.get(canonical_form(top.grammar)[0], (top, 0))[1]
+    return InductionResult(readable_names(chosen.grammar), chosen.log_posterior, chosen.log_likelihood,
+                           chosen.log_prior, step_of, accepted, len(history) if steps is None else steps,
+                           History(history), initial, method,
+                           Score(readable_names(top.grammar), top.log_likelihood, top.log_prior), top_step,
+                           occam_window)
+
+
 class DataDrivenSearch:
     """Beam search over data-driven compound rewrites, then a short MH polish (module doc).
 
-    ``width``: beam width; ``patience``: rounds without improvement before stopping;
+    ``width``: beam width; ``patience``: rounds without improvement before stopping (3: on the
+    ``optional`` family of :mod:`pgm.corpora` under the MDL priors the first rewrite after the flat
+    grammar lowers the posterior twice before the factored grammar raises it; with 2 the search
+    stopped 14 nats below it);
     ``max_evaluations``: most new score evaluations of the beam phase; ``polish_steps``: steps of
     the closing :class:`GrammarMH` chain (temperature ``polish_temperature``, constant);
     ``occam_window``: as in :class:`GrammarMH`.
     """
 
-    def __init__(self, prior, *, width: int = 3, patience: int = 2, max_evaluations: int = 600,
+    def __init__(self, prior, *, width: int = 3, patience: int = 3, max_evaluations: int = 600,
                  polish_steps: int = 60, polish_temperature: float = 0.05, connectivity: Connectivity = UNRESTRICTED,
                  weights=None, occam_window: float = 1.0, progress_bar: bool = True, max_rounds: int = 60):
         if width < 1 or patience < 1 or max_evaluations < 1 or polish_steps < 0 or max_rounds < 1:
@@ -266,43 +339,11 @@ class DataDrivenSearch:
         scorer = scorer or GrammarScorer(seqs, self.prior)
         start = init if init is not None else least_general_grammar(seqs)
         s0 = scorer.score(start)
-        best = GrammarMH._pruned(scorer, s0)
-        visited = {canonical_form(best.grammar)[0]: (best, 0)}
-        beam, history, stale, spent = [best], [], 0, 0
-        rounds = range(1, self.max_rounds + 1)
-        for it in (progress(rounds, total=self.max_rounds, desc="data-driven search") if self.progress_bar
-                   else rounds):
-            cands: list[Score] = []
-            for sc in beam:
-                for label, g in neighbours(sc.grammar, self.connectivity):
-                    key = canonical_form(g)[0]
-                    if key in visited:
-                        continue
-                    before = scorer.evaluations
-                    new = GrammarMH._pruned(scorer, scorer.score(g))
-                    spent += scorer.evaluations - before
-                    visited[key] = (new, it)
-                    visited.setdefault(canonical_form(new.grammar)[0], (new, it))
-                    if new.log_posterior > -math.inf:
-                        cands.append(new)
-                    if spent >= self.max_evaluations:
-                        break
-                if spent >= self.max_evaluations:
-                    break
-            if not cands:
-                break
-            cands.sort(key=lambda s: -s.log_posterior)
-            beam = cands[:self.width]
-            history.append(step_record(it, "search", True, beam[0].log_posterior, beam[0].log_likelihood,
-                                       beam[0].log_prior, 0.0, 0.0, 1.0, beam[0].grammar, beam[0].log_posterior))
-            if beam[0].log_posterior > best.log_posterior + 1e-9:
-                best, stale = beam[0], 0
-            else:
-                stale += 1
-                if stale >= self.patience:
-                    break
-            if spent >= self.max_evaluations:
-                break
+        best, _, history, visited = beam_rounds(
+            scorer, GrammarMH._pruned(scorer, s0), lambda g: (h for _, h in neighbours(g, self.connectivity)),
+            width=self.width, patience=self.patience, max_rounds=self.max_rounds,
+            max_evaluations=self.max_evaluations, label="search", desc="data-driven search",
+            progress_bar=self.progress_bar)
         n_rounds = len(history)
         accepted = 0
         if self.polish_steps:
@@ -319,12 +360,4 @@ class DataDrivenSearch:
                     visited.setdefault(canonical_form(sc.grammar)[0], (sc, n_rounds + rec.step))
             m = res.map
             visited.setdefault(canonical_form(m.grammar)[0], (m, n_rounds + res.map_step))
-        scores = [sc for sc, _ in visited.values() if sc.log_posterior > -math.inf]
-        top = max(scores, key=lambda s: s.log_posterior)
-        chosen = occam_select(scores, self.occam_window)
-        step_of = visited[canonical_form(chosen.grammar)[0]][1]
-        top_step = visited[canonical_form(top.grammar)[0]][1]
-        return InductionResult(readable_names(chosen.grammar), chosen.log_posterior, chosen.log_likelihood,
-                               chosen.log_prior, step_of, accepted, len(history), History(history), s0, "search",
-                               Score(readable_names(top.grammar), top.log_likelihood, top.log_prior), top_step,
-                               self.occam_window)
+        return search_result(visited, s0, "search", accepted, history, self.occam_window)

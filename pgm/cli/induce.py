@@ -3,7 +3,8 @@
 ::
 
     pgm induce --task tictactoe --seed 0 --json
-    pgm induce --data turns.txt --prior grammar-poisson --steps 400 --seed 1 --json --plot induce.png
+    pgm induce --data turns.txt --prior mdl --seed 1 --json --held-out held.txt
+    pgm induce --data turns.txt --method mh --steps 400 --seed 1 --json --plot induce.png
     pgm induce --data turns.txt --library lib.json --categories arm=0-6,hand=7-8 --seed 0
 
 Tasks (:mod:`pgm.sim.tasks`, kind ``induction``): ``tictactoe`` (15 simulated turns, 4 unique
@@ -11,8 +12,9 @@ sequences; η_R = 5, 2 productions per rule, η_r = 3; operator weights 1; 8 cha
 and ``toolbox`` (3 simulated sequences of 40 primitives; 9, 2, 2; split/merge weight 1,
 chunk/insert 2; 400 steps from the beam-search grammar).  Their sequences are the true labels of
 the simulated demonstrations; one ProMP per label gives the categories and connectivity.  With
-``--data`` connectivity is unrestricted unless ``--library`` names the terminals.  The search is
-:func:`pgm.inference.tasks.induce` (``--method search``: docs/induction-search.md); ``--plot``
+``--data`` connectivity is unrestricted unless ``--library`` names the terminals.  The default
+method is the data-driven search with ``--data`` (docs/induction-search.md), the thesis chain
+(``--method mh``) with ``--task``; all run through :func:`pgm.inference.tasks.induce`; ``--plot``
 draws :func:`pgm.plots.plot_induction`.  Settings and measurements: docs/induction.md.
 """
 
@@ -64,17 +66,17 @@ def _parse_weights(text: str | None):
 def register(sub):
     from pgm.inference.tasks import INDUCTION_INITS, INDUCTION_METHODS
 
-    p = sub.add_parser("induce", help="induce a PCFG from primitive sequences (MH over grammar space)")
+    p = sub.add_parser("induce", help="induce a PCFG from primitive sequences (search or MH over grammar space)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", metavar="F.txt", help="sequences file: one demonstration per line")
     add_task_argument(src, "induction")
     p.add_argument("--prior", default="grammar-poisson",
                    choices=("grammar-poisson", "mdl", "poisson-mdl", "avg-poisson"))
-    p.add_argument("--steps", type=int, default=None,
-                   help="MH steps (task default, else 400); with --method mcts: tree iterations (default 30)")
-    p.add_argument("--method", default="mh", choices=INDUCTION_METHODS, help="mh (default: the thesis chain), "
-                   "beam (baseline), search (data-driven rewrites, then --steps MH polish steps, default 60) "
-                   "or mcts (Monte Carlo tree search over the rewrites)")
+    p.add_argument("--steps", type=int, default=None, help="with --method search: MH polish steps (default 60); "
+                   "with mh: MH steps (task default, else 400); with mcts: tree iterations (default 30)")
+    p.add_argument("--method", default=None, choices=INDUCTION_METHODS, help="search (default with --data: "
+                   "data-driven rewrites, then --steps MH polish steps), mh (the thesis chain; default with "
+                   "--task, --chains or --init), beam (baseline) or mcts (tree search over the rewrites)")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                    help="with --method mcts: stop after this many seconds (alone: no iteration bound)")
     p.add_argument("--held-out", metavar="F.txt", help="left-out sequences: report their log-likelihood")
@@ -141,6 +143,8 @@ def _check(args) -> None:
     if args.steps is not None and args.steps < (1 if args.method == "mcts" else 0):
         raise ConfigError("--steps must be >= 1 with --method mcts (tree iterations)" if args.method == "mcts"
                           else "--steps must be >= 0")
+    if args.method != "mh" and (args.chains is not None or args.init is not None):
+        raise ConfigError(f"--chains and --init set up the thesis chain: add --method mh (got --method {args.method})")
     if args.beam_width < 1:
         raise ConfigError("--beam-width must be >= 1")
     if args.chains is not None and args.chains < 1:
@@ -157,6 +161,8 @@ def run(args) -> dict:
     from pgm.inference.tasks import held_out_scores, induce
     from pgm.io import load_sequences
 
+    chain = args.task or args.chains is not None or args.init is not None   # the defaults --help states
+    args.method = args.method or ("mh" if chain else "search")
     _check(args)
     weights = _parse_weights(args.weights)
     if weights is not None:

@@ -36,8 +36,8 @@ def turns(tmp_path):
 
 def test_induce_data_json_shape(capsys, turns, tmp_path):
     png = tmp_path / "ind.png"
-    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "3", "--json",
-                             "--plot", str(png))
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--method", "mh", "--steps", "40", "--seed",
+                             "3", "--json", "--plot", str(png))
     assert code == 0, err
     res = json.loads(out)
     for key in ("grammar", "log_posterior", "best_step", "accepted", "steps", "prior", "pretty"):
@@ -65,26 +65,24 @@ def test_induce_is_reproducible_and_beam_runs(capsys, turns):
 def test_induce_occam_window_and_chains(capsys, turns):
     from pgm.models.grammar_prior import description_length
 
-    m = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "1",
-                           "--occam-window", "0", "--json")[1])
+    mh = ("induce", "--data", str(turns), "--method", "mh")
+    m = json.loads(run_cli(capsys, *mh, "--steps", "40", "--seed", "1", "--occam-window", "0", "--json")[1])
     assert m["log_posterior"] == pytest.approx(m["map_log_posterior"], abs=1e-12)
-    o = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "40", "--seed", "1", "--json")[1])
+    o = json.loads(run_cli(capsys, *mh, "--steps", "40", "--seed", "1", "--json")[1])
     assert o["map_log_posterior"] == pytest.approx(m["map_log_posterior"], abs=1e-12)   # same chain
     assert o["map_log_posterior"] - 1.0 <= o["log_posterior"] <= o["map_log_posterior"]
     assert (description_length(Grammar.from_text(o["grammar"]))
             <= description_length(Grammar.from_text(m["grammar"])) + 1e-9)
-    c = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "20", "--chains", "3", "--seed", "1",
-                           "--json")[1])
+    c = json.loads(run_cli(capsys, *mh, "--steps", "20", "--chains", "3", "--seed", "1", "--json")[1])
     assert c["steps"] == 60 and len(c["history"]["op"]) == 60
-    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "10", "--init", "beam",
-                             "--occam-window", "0", "--json")
+    code, out, err = run_cli(capsys, *mh, "--steps", "10", "--init", "beam", "--occam-window", "0", "--json")
     assert code == 0, err
     bi = json.loads(out)
     beam = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--method", "beam", "--json")[1])
     assert bi["init"] == "beam" and bi["initial_log_posterior"] == pytest.approx(beam["log_posterior"], abs=1e-9)
     assert bi["log_posterior"] >= beam["log_posterior"] - 1e-9
     for bad in (("--chains", "0"), ("--occam-window", "-1")):
-        code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--steps", "5", *bad)
+        code, out, err = run_cli(capsys, *mh, "--steps", "5", *bad)
         assert code == 2 and err.strip()
 
 
@@ -258,3 +256,42 @@ def test_induce_mcts_bad_budget_exits_2_with_one_line(flag_value_method):
     assert code == 2 and out.getvalue() == ""
     assert len(err.getvalue().strip().splitlines()) == 1
     assert flag.lstrip("-") in err.getvalue() or "argument" in err.getvalue()
+
+
+def test_default_method_with_data_is_the_search_and_reaches_the_compact_grammar(capsys, tmp_path):
+    """A user's plain `pgm induce --data` runs the data-driven search: on the repeated-block corpus
+    under the MDL prior it reports a grammar within 1 nat of the recursive reference (scored by
+    `pgm fit --prior`), which the thesis chain's default run stays far below (docs/induction-search.md)."""
+    data = tmp_path / "blocks.txt"
+    data.write_text(BLOCKS)
+    ref = tmp_path / "ref.txt"
+    ref.write_text("START -> s R e\nR -> a b R | a b\n")
+    code, out, err = run_cli(capsys, "fit", str(ref), str(data), "--prior", "mdl", "--json")
+    assert code == 0, err
+    reference = json.loads(out)["log_posterior"]
+    code, out, err = run_cli(capsys, "induce", "--data", str(data), "--prior", "mdl", "--steps", "0", "--seed", "0",
+                             "--json")
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["method"] == "search" and res["init"] is None
+    assert res["log_posterior"] >= reference - 1.0
+    code, out, err = run_cli(capsys, "induce", "--data", str(data), "--steps", "3", "--chains", "1", "--json")
+    assert code == 0, err
+    assert json.loads(out)["method"] == "mh"          # a chain option alone selects the thesis chain
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.sampled_from([("--chains", "2"), ("--chains", "1"), ("--init", "lgg"), ("--init", "beam")]),
+       st.sampled_from([("--method", "search"), ("--method", "beam"), ("--method", "mcts")]))
+def test_chain_options_with_another_method_exit_2_with_one_line(option, method):
+    """--chains and --init configure the thesis chain only (alone they select it): with another
+    method they are refused in one line naming the option, before any file is read."""
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()) as out:
+        code = main(["induce", "--data", "/nonexistent/never-read.txt", *method, *option, "--json"])
+    assert code == 2 and out.getvalue() == ""
+    lines = err.getvalue().strip().splitlines()
+    assert len(lines) == 1 and option[0] in lines[0] and "--method mh" in lines[0]

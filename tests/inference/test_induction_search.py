@@ -109,3 +109,21 @@ def test_acceptance_summary_accounts_for_every_proposal():
     for r in res.history:   # an uphill move whose proposal ratio does not penalise it is always taken
         if r.op and r.log_posterior >= r.current_log_posterior and r.log_q_reverse >= r.log_q_forward > -math.inf:
             assert r.accepted
+
+
+def test_patience_three_crosses_the_valley_to_the_factored_optional_grammar():
+    """On the `optional` family under the MDL prior the flat grammar (every demonstration one START
+    production) is the first improvement; the rewrites after it lower the posterior for two rounds
+    before factoring `a ... e` out and turning the optional `d` into recursion pays.  The default
+    patience (3) gets there, within 1 nat of a hand-written factored grammar or better; patience 2
+    stops below it.  The oracle grammar is scored by the same scorer, no number is copied."""
+    fam = induction_families()["optional"]
+    scorer = GrammarScorer(fam.sequences, MDLPrior())
+    factored = scorer.score(Grammar.from_text("START -> a X e\nX -> X d | b c | c")).log_posterior
+    flat = scorer.score(Grammar.from_text("START -> " + " | ".join(" ".join(s) for s in set(fam.sequences))))
+    assert factored > flat.log_posterior + 5.0     # the structure is worth finding
+    default = DataDrivenSearch(MDLPrior(), polish_steps=0, progress_bar=False).fit(fam.sequences, scorer=scorer)
+    assert default.log_posterior >= factored - 1.0 and produces_all(default.grammar, list(fam.sequences))
+    short = DataDrivenSearch(MDLPrior(), patience=2, polish_steps=0, progress_bar=False).fit(fam.sequences,
+                                                                                           scorer=scorer)
+    assert short.log_posterior < factored - 1.0
