@@ -601,13 +601,14 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
         n = len(toks)
         rows: list = [None] * n + [{}]
         filled = seen = 0
+        check = n >= VITERBI_SPARSE_CHECK
         for i in range(n - 1, -1, -1):
             suffix = toks[i:]
             row = suffixes.get(suffix)
             if row is None:
                 row = {1: words[toks[i]]}
                 pend = {1 + l2: [1] for l2 in rows[i + 1]}  # total length -> left lengths
-                heap = sorted(pend)
+                heap = list(pend)  # a row's lengths are stored shortest first: already a heap
                 while heap:
                     L = pop(heap)
                     lefts = pend.pop(L)
@@ -650,11 +651,12 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
                                 q.append(L)
                 suffixes[suffix] = row
             rows[i] = row
-            filled += len(row) - 1
-            seen += n - i - 1
-            if n - i >= VITERBI_SPARSE_CHECK and 2 * filled > seen:
-                rows = None
-                break
+            if check:
+                filled += len(row) - 1
+                seen += n - i - 1
+                if n - i >= VITERBI_SPARSE_CHECK and 2 * filled > seen:
+                    rows = None
+                    break
         out.append(rows)
     return out
 
