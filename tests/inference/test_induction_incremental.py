@@ -193,3 +193,48 @@ def test_a_large_corpus_chain_runs_with_kept_forests():
     finally:
         ops.ENUMERATED_PAIRS = keep
     assert sc.stats["kept"] > sc.stats["reparsed"] - len(distinct)
+
+
+def _variant(rng, base_lines):
+    """``base_lines`` with one alternative dropped or one (possibly unit) alternative added."""
+    lines = [list(alts) for alts in base_lines]
+    k = rng.randrange(len(lines))
+    if rng.random() < 0.4 and len(lines[k]) > 2:
+        lines[k].pop(rng.randrange(1, len(lines[k])))
+    else:
+        sym = rng.choice(["A", "B", "C", "a", "b", "c"])
+        lines[k].append(sym if rng.random() < 0.5 else f"{sym} {rng.choice('abcAB')}")
+    return lines
+
+
+def _grammar(lines):
+    text = "\n".join(f"{a} -> " + " | ".join(dict.fromkeys(alts)) for a, alts in zip("SABC", lines))
+    return Grammar.from_text(text)
+
+
+def test_ambiguous_and_cyclic_forests_are_kept_exactly_across_grammar_changes():
+    """Grammars with ambiguity and unit cycles (A -> B, B -> A), changed one alternative at a
+    time: each fit equals the full re-parse, and the corpus keeps ambiguous and cyclic forests."""
+    from pgm.parse import log_probability
+
+    rng = random.Random(5)
+    seen = {"ambiguous": 0, "cyclic": 0, "kept": 0}
+    for _ in range(4):
+        lines = [["A B", "S S", "a"], ["B", "a A", "a"], ["A", "b B", "b"], ["c", "A c"]]
+        g = _grammar(lines)
+        cand = [tuple(rng.choice("abc") for _ in range(rng.randint(1, 5))) for _ in range(40)]
+        lp = log_probability(g, cand).numpy()
+        seqs = [s for s, v in zip(cand, lp) if np.isfinite(v)][:5]
+        sc = Checked(seqs, MDLPrior(), cache=False, io_iterations=6)   # a few EM passes: cycles are slow
+        for _ in range(7):
+            try:
+                g = _grammar(lines)
+            except Exception:          # an alternative dropped made a symbol unproductive
+                lines = [["A B", "S S", "a"], ["B", "a A", "a"], ["A", "b B", "b"], ["c", "A c"]]
+                continue
+            sc.score(g)
+            seen["ambiguous"] += sum(not f.tree for f in sc._forests)
+            seen["cyclic"] += sum(bool(f.cyclic) for f in sc._forests)
+            lines = _variant(rng, lines)
+        seen["kept"] += sc.stats["kept"]
+    assert seen["ambiguous"] > 15 and seen["cyclic"] > 5 and seen["kept"] > 10, seen
