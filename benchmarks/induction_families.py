@@ -82,7 +82,7 @@ def _head_to_head(rows) -> str:
             f"in {sum(d < -1.0 for d in diffs)}.")
 
 
-def _verdict(rows, best, priors) -> str:
+def _verdict(rows, best, priors, timing=None) -> str:
     """The issue's target, checked for the default method: within 1 nat of the best known on at least
     90 % of the cases (overall and per prior), in no more wall time than the thesis chain."""
     rs = _sel(rows, "search")
@@ -94,18 +94,38 @@ def _verdict(rows, best, priors) -> str:
     low = [p for p, v in per.items() if v and sum(v) < 0.9 * len(v)]
     mh = {(r["family"], r["prior"], r["seed"]): r["wall_s"] for r in _sel(rows, "mh")}
     ratio = [r["wall_s"] / mh[k] for r in rs if (k := (r["family"], r["prior"], r["seed"])) in mh]
+    where = "(median"
+    if timing:                    # back-to-back runs in one process beat rows from different runs
+        ratio = [c["search_s"] / c["mh_s"] for c in timing["cases"]]
+        where = (f"measured back to back with the chain in one process, seed 0 of {len(ratio)} family × prior "
+                 f"cases ([below](#same-run-wall-times)), median")
     slower = sum(x > 1.0 for x in ratio)
     met = within >= 0.9 * len(rs) and not low and ratio and statistics.median(ratio) <= 1.0
     return (f"**The default** (`pgm induce --data`, the data-driven search) is within 1 nat of the best known "
             f"posterior in {within} of {len(rs)} family × prior × seed cases ({100 * within / len(rs):.0f} %); "
             + (f"below 90 % under {', '.join(low)}; " if low else "at least 90 % under every prior; ")
-            + (f"its wall time is {statistics.median(ratio):.2f}× the thesis chain's (median; longer in {slower} "
+            + (f"its wall time is {statistics.median(ratio):.2f}× the thesis chain's ({where}; longer in {slower} "
                f"of {len(ratio)} cases). " if ratio else "")
             + ("The issue's target (≥ 90 % within 1 nat, no more wall time than the chain) is met."
                if met else "The issue's target (≥ 90 % within 1 nat, no more wall time than the chain) is not met."))
 
 
-def _page(rows, best, refs, args, load) -> str:
+def _timing_section(timing) -> list:
+    if not timing:
+        return []
+    lines = ["## Same-run wall times", "",
+             f"The thesis chain (`--method mh`, 400 steps) and the default search on seed 0, cold, one after the "
+             f"other in one process (load average {timing['load_start']} at the start, {timing['load_end']} at "
+             f"the end; 2 cores shared with other work): the ratio is the comparison to read, the seconds "
+             f"depend on the load.", "", "| family | prior | thesis chain (s) | search (s) | search / chain |",
+             "|---|---|---|---|---|"]
+    for c in timing["cases"]:
+        lines.append(f"| {c['family']} | {c['prior']} | {c['mh_s']:.1f} | {c['search_s']:.1f} | "
+                     f"{c['search_s'] / c['mh_s']:.2f} |")
+    return lines + [""]
+
+
+def _page(rows, best, refs, args, load, timing=None) -> str:
     from pgm.models.grammar_prior import PRIOR_NAMES
 
     priors = [p for p in PRIOR_NAMES if any(r["prior"] == p for r in rows)]
@@ -137,7 +157,9 @@ def _page(rows, best, refs, args, load) -> str:
     if missing:
         lines += [f"Not run in this generation: {', '.join(missing)}.", ""]
     lines += [
-             "| prior | method | within 1 nat | median / max gap (nats) | wall time / thesis chain's (median) |",
+             "| prior | method | within 1 nat | median / max gap (nats) | wall time / thesis chain's (median"
+             + (", rows of different runs: see [same-run wall times](#same-run-wall-times)" if timing else "")
+             + ") |",
              "|---|---|---|---|---|"]
     for p in priors + ["all"]:
         for m in METHODS:
@@ -150,7 +172,7 @@ def _page(rows, best, refs, args, load) -> str:
             lines.append(f"| {p} | {LABELS[m]} | {within}/{len(gaps)} ({100 * within / len(gaps):.0f} %) | "
                          f"{_fmt(statistics.median(gaps))} / {_fmt(max(gaps))} | "
                          f"{_fmt(statistics.median(ratio), 2)} |")
-    lines += ["", _verdict(rows, best, priors)]
+    lines += ["", _verdict(rows, best, priors, timing)]
     lines += ["", "Per family and prior: the reference grammar's log posterior, the best known, and each "
               "method's median gap.", "", "| family | prior | reference | best known | gap mh | gap search | "
               "gap mcts |", "|---|---|---|---|---|---|---|"]
@@ -177,7 +199,8 @@ def _page(rows, best, refs, args, load) -> str:
               "(as Fig. 4.6 / 4.9):", ""]
     for fam in dict.fromkeys(r["family"] for r in rows):
         lines.append(f"![posterior traces, {fam}](img/induction-{fam}.png)")
-    lines += ["", "## Monte Carlo tree search", "",
+    lines += [""] + _timing_section(timing)
+    lines += ["## Monte Carlo tree search", "",
               "`--method mcts` (`pgm.inference.mcts.MCTSearch`) is the search the thesis names as future work: "
               "UCT over the same compound rewrites, each expansion scoring every move of a node, a short random "
               "rollout from the best new child, the best grammar seen reported (through the Occam window). "
@@ -242,6 +265,22 @@ def _plot_held_out(rows, refs, families, priors, path) -> None:
     plt.close(fig)
 
 
+def _timing(families, priors, path) -> None:
+    """Wall times of the thesis chain and the default search on the same case, measured back to back
+    in one process (cold: shared inside-outside fits cleared before each run)."""
+    from pgm.io import atomic_write_text
+
+    out = {"load_start": f"{os.getloadavg()[0]:.1f}", "cases": []}
+    for fam in families:
+        for p in priors:
+            mh, search = _run("mh", fam, p, 0, None)[1], _run("search", fam, p, 0, None)[1]
+            out["cases"].append({"family": fam.name, "prior": p, "mh_s": mh["wall_s"], "search_s": search["wall_s"]})
+            print(f"timing {fam.name} {p}: mh {mh['wall_s']:.1f} s, search {search['wall_s']:.1f} s",
+                  file=sys.stderr, flush=True)
+            out["load_end"] = f"{os.getloadavg()[0]:.1f}"
+            atomic_write_text(path, json.dumps(out))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true")
@@ -254,6 +293,10 @@ def main():
                     help="write the page and the held-out figure from rows saved by --rows, running nothing")
     ap.add_argument("--families", default=None, help="comma-separated family names (default: all)")
     ap.add_argument("--priors", default=None, help="comma-separated prior names (default: all)")
+    ap.add_argument("--timing", default=None, metavar="F",
+                    help="run only the thesis chain and the default search, cold and alternating in this one "
+                         "process, on seed 0 of each family and prior, and write their wall times to F (JSON); "
+                         "with --from-rows: read them from F for the page's same-run wall-time comparison")
     ap.add_argument("--rerun-search", action="store_true",
                     help="with --from-rows: run the data-driven search and then MCTS again")
     ap.add_argument("--rerun-mcts", action="store_true",
@@ -295,6 +338,9 @@ def main():
         args.seeds = len(seeds)
     if args.priors:
         priors = tuple(p for p in priors if p in args.priors.split(","))
+    if args.timing and not args.from_rows:
+        _timing(families, priors, args.timing)
+        return
     for fam in families:
         for p in priors:
             ref = GrammarScorer(fam.sequences, make_prior(p)).score(fam.reference).log_posterior
@@ -357,7 +403,8 @@ def main():
                           "mcts_median_gap": statistics.median(r["gap"] for r in c),
                           "wall_s_mcts": statistics.median(r["wall_s"] for r in c)})
     _plot_held_out(rows, refs, families, priors, img / "induction-held-out.png")
-    atomic_write_text(page, _page(rows, best, refs, args, load))
+    timing = json.loads(Path(args.timing).read_text()) if args.timing and args.from_rows else None
+    atomic_write_text(page, _page(rows, best, refs, args, load, timing))
     obj = {"benchmark": "induction_families", "unit": "nats below the best known log posterior; ratio = speed",
            "cases": cases, "runs": [{k: v for k, v in r.items() if k != "grammar"} for r in rows]}
     print(json.dumps(obj, indent=None if args.json else 2))
