@@ -416,16 +416,18 @@ class ViterbiTables:
         self.longest_chain = max((len(p) for p in self.unit_paths), default=0)
 
     def sparse(self):
-        """(``lex1``, ``binl``) for :func:`viterbi_sparse` (built on first use):
-        ``lex1[t]`` the ``(A, log-weight, 1 + chain or 0)`` of nonterminals over word ``t``;
+        """(``words``, ``binl``) for :func:`viterbi_sparse` (built on first use, from the
+        grammar alone): ``words[t]`` the chart cell of word ``t``, ``{t: (0, 0, 0)}`` and
+        ``{A: (log-weight, 0, 1 + chain or 0)}`` for the nonterminals over it;
         ``binl[X][Y]`` the ``(head, log-weight, candidate)`` of the binary candidates with
         children ``X Y``."""
         hit = self.__dict__.get("_sparse")
         if hit is None:
             lex1: dict = {}
             for t in range(self.T):
+                cell = lex1[self.V + t] = {self.V + t: (0.0, 0, 0)}
                 for a in np.flatnonzero(np.isfinite(self.lex_w[t])).tolist():
-                    lex1.setdefault(self.V + t, []).append((a, float(self.lex_w[t, a]), int(self.lex_pair[t, a])))
+                    cell[a] = (float(self.lex_w[t, a]), 0, int(self.lex_pair[t, a]))
             binl: dict = {}
             for heads, ls, rs, w in self.classes:
                 for row, h in enumerate(heads.tolist()):
@@ -451,6 +453,15 @@ class ViterbiTables:
                            for c, x, y in zip(pairs, self.ent_left[s], self.ent_right[s])]
             hit = self._tree_info = (info, chains)
         return hit
+
+    @property
+    def max_len(self) -> int:
+        """The longest sentence the charts take: at most :data:`VITERBI_MAX_LEN` words and
+        :data:`VITERBI_MAX_CELLS` floats for one sentence's dense chart."""
+        n = VITERBI_MAX_LEN
+        while n > 0 and self.floats(n) > VITERBI_MAX_CELLS:
+            n -= 1
+        return n
 
     def floats(self, L: int) -> int:
         """Floats held per sentence of a batch padded to ``L`` words (chart and largest gather)."""
@@ -588,12 +599,7 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     import heapq
     memo: dict = {}  # short substring -> cell
     suffixes: dict = {}  # suffix -> row
-    lex1, binl = vt.sparse()
-    words: dict = {}  # one word: its cell, by its code
-    for t in {t for toks in tokens for t in toks}:
-        cell = words[t] = {t: (0.0, 0, 0)}
-        for a, w, c in lex1.get(t, ()):
-            cell[a] = (w, 0, c)
+    words, binl = vt.sparse()
     push, pop = heapq.heappush, heapq.heappop
     out = []
     for toks in tokens:

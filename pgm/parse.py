@@ -867,10 +867,11 @@ def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
     if dense and bz.usable:
         vt = _cky.viterbi_tables(bz, cg.log_probs)
         if vt.usable:
-            short = [i for i, t in enumerate(toks) if 0 < len(t) <= _cky.VITERBI_MAX_LEN
-                     and vt.floats(len(t)) <= _cky.VITERBI_MAX_CELLS]
-            taken = set(short)
-            rest = [i for i in rest if i not in taken]
+            top = vt.__dict__.get("_max_len")
+            if top is None:
+                top = vt._max_len = vt.max_len
+            short = [i for i, t in enumerate(toks) if 0 < len(t) <= top]
+            rest = [i for i, t in enumerate(toks) if not 0 < len(t) <= top] if len(short) < len(toks) else []
             _viterbi_dense(cg, vt, distinct, toks, short, per)
     if rest:
         corpus = CompiledCorpus(grammar, [distinct[i] for i in rest], batch_min=batch_min)
@@ -895,7 +896,7 @@ def _viterbi_dense(cg, vt, distinct, toks, short, per) -> None:
         if best is not None:
             per[i] = (_cky.viterbi_tree(vt, nts, distinct[i], lambda i, j, s, r=cells: r[i][j - i][s], start, shared),
                       best[0])
-    for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]):
+    for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]) if many else ():
         idx = [many[g] for g in group]
         score, bp, L = _cky.viterbi_batch(vt, start, [toks[i] for i in idx])
         for b, (i, sc) in enumerate(zip(idx, score.tolist())):
