@@ -41,5 +41,10 @@ def human(res: dict) -> str:
         unit = "nat" if res["occam_window"] == 1 else "nats"
         sel = (f"; the smallest within {res['occam_window']:g} {unit} of the MAP grammar's "
                f"{res['map_log_posterior']:.3f}")
-    return (f"best grammar (step {res['best_step']} of {res['steps']}, {res['accepted']} accepted, "
-            f"log posterior {res['log_posterior']:.3f}{sel}, prior {res['prior']}):\n{res['pretty']}")
+    held = ""
+    if res.get("held_out_n"):
+        ll = res["held_out_log_likelihood"]
+        held = (f"held-out: {res['held_out_produced']} of {res['held_out_n']} sequences produced, log-likelihood "
+                + (f"{ll:.3f}\n" if ll is not None else "-inf (some have probability 0)\n"))
+    return (f"best grammar ({res['method']}: step {res['best_step']} of {res['steps']}, {res['accepted']} accepted, "
+            f"log posterior {res['log_posterior']:.3f}{sel}, prior {res['prior']}):\n{res['pretty']}{held}")

@@ -295,3 +295,15 @@ def test_chain_options_with_another_method_exit_2_with_one_line(option, method):
     assert code == 2 and out.getvalue() == ""
     lines = err.getvalue().strip().splitlines()
     assert len(lines) == 1 and option[0] in lines[0] and "--method mh" in lines[0]
+
+
+def test_text_output_reports_the_held_out_sequences(capsys, tmp_path):
+    data = tmp_path / "blocks.txt"
+    data.write_text(BLOCKS)
+    held = tmp_path / "held.txt"
+    held.write_text("s a b a b a b a b e\nq e\n")
+    code, out, err = run_cli(capsys, "induce", "--data", str(data), "--prior", "mdl", "--steps", "0",
+                             "--held-out", str(held), "--seed", "0")
+    assert code == 0, err
+    assert out.startswith("best grammar (search:")
+    assert "held-out: 1 of 2 sequences produced, log-likelihood -inf" in out     # q is not a known terminal
