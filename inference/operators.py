@@ -629,11 +629,18 @@ class ProposalSpace:
             raise ConfigError("operator weights must be finite and non-negative")
 
     def domains(self, grammar: Grammar) -> Domains:
+        # the same grammar object is asked for several times per step (proposal, op
+        # probabilities, reverse move): an identity check first, since hashing a grammar sorts
+        # all of its productions (2,000 for the least-general grammar of 1,000 sequences)
+        last = self._cache.get("last")
+        if last is not None and last[0] is grammar:
+            return last[1]
         d = self._cache.get(grammar)
         if d is None:
             if len(self._cache) > 256:
                 self._cache.clear()
             d = self._cache[grammar] = domains(grammar, self.connectivity)
+        self._cache["last"] = (grammar, d)
         return d
 
     def op_probs(self, grammar: Grammar) -> torch.Tensor:
