@@ -84,7 +84,7 @@ def learned_turns(sequences) -> dict:
     return out
 
 
-def run_seed(seed: int) -> dict:
+def run_seed(seed: int, induce: bool = True) -> dict:
     from pgm.inference.pipeline import induce_grammar, learn_library
     from pgm.sim.tasks import get, induction_task, load_demo_task
 
@@ -93,20 +93,23 @@ def run_seed(seed: int) -> dict:
     res = learn_library(task, seed=seed)  # candidates from the task's own heuristic
     f = res.figures
     t1 = time.process_time()
+    turns = learned_turns(res.sequences)
+    truth = {p: (f"take_{p}", f"close_{p}", f"give_{p}", f"open_{p}", "home") for p in PARTS}
+    row = {"seed": seed, "K": f["n_primitives"], "K_true": f["n_true_primitives"], "f1": f["boundary_f1"],
+           "ari": f["ari"], "equal": bool(f["sequences_equal_truth"]), "candidates": f["mean_candidates"],
+           "names": list(res.library.names), "turns": {p: list(turns[p] or ()) for p in PARTS},
+           "turns_true": {p: turns[p] == truth[p] for p in PARTS}, "probs_cpu": t1 - t0, "induced": False}
+    if not induce:
+        return row
     st = dict(get("toolbox", "induction").settings)
     itask = induction_task(res.sequences, name="toolbox", **st)
     ind, _ = induce_grammar(itask, res.library, res.dof_sets, seed=seed)
     g = ind.grammar
     ys = set(single_yields(g).values())
-    turns = learned_turns(res.sequences)
     abstracted = {p: bool(turns[p] and turns[p] in ys) for p in PARTS}
-    truth = {p: (f"take_{p}", f"close_{p}", f"give_{p}", f"open_{p}", "home") for p in PARTS}
-    return {"seed": seed, "K": f["n_primitives"], "K_true": f["n_true_primitives"], "f1": f["boundary_f1"],
-            "ari": f["ari"], "equal": bool(f["sequences_equal_truth"]), "candidates": f["mean_candidates"],
-            "names": list(res.library.names), "turns": {p: list(turns[p] or ()) for p in PARTS},
-            "turns_true": {p: turns[p] == truth[p] for p in PARTS}, "abstracted": abstracted,
-            "both": all(abstracted.values()), "rules": len(g.nonterminals), "productions": len(g.productions),
-            "grammar": g.pretty(), "probs_cpu": t1 - t0, "induce_cpu": time.process_time() - t1}
+    row.update(induced=True, abstracted=abstracted, both=all(abstracted.values()), rules=len(g.nonterminals),
+               productions=len(g.productions), grammar=g.pretty(), induce_cpu=time.process_time() - t1)
+    return row
 
 
 def markdown(rows, load: float | None = None) -> str:
@@ -119,17 +122,22 @@ def markdown(rows, load: float | None = None) -> str:
              "| learned turns = true names | rules | productions | ProbS CPU s | induction CPU s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        ind = r.get("induced")
+        cells = ([r["abstracted"]["board"], r["abstracted"]["screw"]] if ind else ["not run", "not run"])
+        grammar = [r["rules"], r["productions"], f"{r['induce_cpu']:.0f}"] if ind else ["-", "-", "-"]
         lines.append(f"| {r['seed']} | {r['K']} ({r['K_true']}) | {r['f1']:.3f} | {r['ari']:.3f} | {r['equal']} | "
-                     f"{r['abstracted']['board']} | {r['abstracted']['screw']} | "
-                     f"{all(r['turns_true'].values())} | {r['rules']} | {r['productions']} | "
-                     f"{r['probs_cpu']:.0f} | {r['induce_cpu']:.0f} |")
-    both = sum(r["both"] for r in rows)
-    lines += ["", f"The induced grammar abstracts both turns on {both} of {len(rows)} seeds; K = 9 on "
+                     f"{cells[0]} | {cells[1]} | {all(r['turns_true'].values())} | "
+                     f"{grammar[0]} | {grammar[1]} | {r['probs_cpu']:.0f} | {grammar[2]} |")
+    done = [r for r in rows if r.get("induced")]
+    lines += ["", f"The induced grammar abstracts both turns on {sum(r['both'] for r in done)} of {len(done)} seeds "
+              f"whose induction ran ({len(rows) - len(done)} not run: 'not run'); K = 9 on "
               f"{sum(r['K'] == r['K_true'] for r in rows)} of {len(rows)}."]
     for r in rows:
         lines += ["", f"Seed {r['seed']}: primitives {', '.join(r['names'])}; learned turns: board "
-                  f"{' '.join(r['turns']['board'])}, screw {' '.join(r['turns']['screw'])}; induced grammar:", "",
-                  "```text", r["grammar"].strip(), "```"]
+                  f"{' '.join(r['turns']['board'])}, screw {' '.join(r['turns']['screw'])}"
+                  + ("; induced grammar:" if r.get("induced") else "; induction not run.")]
+        if r.get("induced"):
+            lines += ["", "```text", r["grammar"].strip(), "```"]
     return "\n".join(lines)
 
 
@@ -140,21 +148,28 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--rows-dir", default=None, help="write one seed_N.json per seed here (no page)")
     ap.add_argument("--from-rows", default=None, help="build the page section from the seed_N.json files here")
+    ap.add_argument("--probs-only", action="store_true", help="stop after ProbS (rows without a grammar)")
     ap.add_argument("--out-md", default=str(PAGE))
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     if a.from_rows:
-        rows = [json.loads(p.read_text()) for p in sorted(Path(a.from_rows).glob("seed_*.json"))]
+        found = {}
+        for p in sorted(Path(a.from_rows).glob("*seed_*.json")):  # full rows win over --probs-only rows
+            r = json.loads(p.read_text())
+            if r["seed"] not in found or r.get("induced"):
+                found[r["seed"]] = r
+        rows = list(found.values())
     else:
         rows = []
         for s in a.seeds:
             print(f"toolbox seed {s}: ProbS and induction ...", file=sys.stderr, flush=True)
-            rows.append(run_seed(s))
+            rows.append(run_seed(s, induce=not a.probs_only))
             r = rows[-1]
-            print(f"seed {s}: K {r['K']}, F1 {r['f1']:.3f}, both turns {r['both']}", file=sys.stderr, flush=True)
+            print(f"seed {s}: K {r['K']}, F1 {r['f1']:.3f}, both turns {r.get('both')}", file=sys.stderr, flush=True)
             if a.rows_dir:
                 Path(a.rows_dir).mkdir(parents=True, exist_ok=True)
-                atomic_write_text(Path(a.rows_dir) / f"seed_{s}.json", json.dumps(r, indent=1))
+                name = f"{'probs_' if a.probs_only else ''}seed_{s}.json"
+                atomic_write_text(Path(a.rows_dir) / name, json.dumps(r, indent=1))
         if a.rows_dir:
             return
     if not rows:
