@@ -202,11 +202,16 @@ def test_fit_prior_holds_a_grammar_against_the_induced_one(capsys, turns, tmp_pa
 BLOCKS = "s a b e\ns a b a b e\ns a b a b e\ns a b a b a b e\n"
 
 
-def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys, tmp_path):
-    data = tmp_path / "blocks.txt"
+def _blocks(tmp_path, held="s a b a b a b a b e\nq e\n"):
+    """The BLOCKS corpus and a held-out file (one block more than shown; a sequence with an unknown terminal)."""
+    data, held_path = tmp_path / "blocks.txt", tmp_path / "held.txt"
     data.write_text(BLOCKS)
-    held = tmp_path / "held.txt"
-    held.write_text("s a b a b a b a b e\nq e\n")
+    held_path.write_text(held)
+    return data, held_path
+
+
+def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys, tmp_path):
+    data, held = _blocks(tmp_path)
     code, out, err = run_cli(capsys, "induce", "--data", str(data), "--method", "search", "--prior", "mdl",
                              "--steps", "0", "--held-out", str(held), "--seed", "0", "--json")
     assert code == 0, err
@@ -222,10 +227,7 @@ def test_induce_held_out_reports_the_log_likelihood_of_left_out_sequences(capsys
 
 
 def test_induce_mcts_recovers_the_recursion_and_generalises(capsys, tmp_path):
-    data = tmp_path / "blocks.txt"
-    data.write_text(BLOCKS)
-    held = tmp_path / "held.txt"
-    held.write_text("s a b a b a b a b e\n")
+    data, held = _blocks(tmp_path, "s a b a b a b a b e\n")
     code, out, err = run_cli(capsys, "induce", "--data", str(data), "--method", "mcts", "--prior", "mdl",
                              "--steps", "4", "--held-out", str(held), "--seed", "0", "--json")
     assert code == 0, err
@@ -262,8 +264,7 @@ def test_default_method_with_data_is_the_search_and_reaches_the_compact_grammar(
     """A user's plain `pgm induce --data` runs the data-driven search: on the repeated-block corpus
     under the MDL prior it reports a grammar within 1 nat of the recursive reference (scored by
     `pgm fit --prior`), which the thesis chain's default run stays far below (docs/induction-search.md)."""
-    data = tmp_path / "blocks.txt"
-    data.write_text(BLOCKS)
+    data, _ = _blocks(tmp_path)
     ref = tmp_path / "ref.txt"
     ref.write_text("START -> s R e\nR -> a b R | a b\n")
     code, out, err = run_cli(capsys, "fit", str(ref), str(data), "--prior", "mdl", "--json")
@@ -298,10 +299,7 @@ def test_chain_options_with_another_method_exit_2_with_one_line(option, method):
 
 
 def test_text_output_reports_the_held_out_sequences(capsys, tmp_path):
-    data = tmp_path / "blocks.txt"
-    data.write_text(BLOCKS)
-    held = tmp_path / "held.txt"
-    held.write_text("s a b a b a b a b e\nq e\n")
+    data, held = _blocks(tmp_path)
     code, out, err = run_cli(capsys, "induce", "--data", str(data), "--prior", "mdl", "--steps", "0",
                              "--held-out", str(held), "--seed", "0")
     assert code == 0, err
