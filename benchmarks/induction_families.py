@@ -152,14 +152,14 @@ def _page(rows, best, refs, args, load, timing=None) -> str:
                   "that the scorers of one corpus share within a process: a run could reuse fits of the runs before "
                   "it (earlier methods and seeds of the same case), so their wall times are not cold"
                   + (" and the MCTS time limits taken from them are, if anything, short." if "search" in warm
-                     else "; the other rows were run cold, one by one."), ""]
+                     else "; the other rows were run cold (one run at a time in each process)."), ""]
     missing = [f"{f}/{p}" for f in FAMILY_NAMES for p in PRIOR_NAMES if (f, p) not in best]
     if missing:
         lines += [f"Not run in this generation: {', '.join(missing)}.", ""]
     lines += [
              "| prior | method | within 1 nat | median / max gap (nats) | wall time / thesis chain's (median"
-             + (", rows of different runs: see [same-run wall times](#same-run-wall-times)" if timing else "")
-             + ") |",
+             + ("; –: these rows come from different runs, see [same-run wall times](#same-run-wall-times)"
+                if timing else "") + ") |",
              "|---|---|---|---|---|"]
     for p in priors + ["all"]:
         for m in METHODS:
@@ -171,7 +171,7 @@ def _page(rows, best, refs, args, load, timing=None) -> str:
             ratio = [a["wall_s"] / b["wall_s"] for a, b in zip(rs, _sel(rows, "mh", None if p == "all" else p))]
             lines.append(f"| {p} | {LABELS[m]} | {within}/{len(gaps)} ({100 * within / len(gaps):.0f} %) | "
                          f"{_fmt(statistics.median(gaps))} / {_fmt(max(gaps))} | "
-                         f"{_fmt(statistics.median(ratio), 2)} |")
+                         f"{'–' if timing and m != 'mh' else _fmt(statistics.median(ratio), 2)} |")
     lines += ["", _verdict(rows, best, priors, timing)]
     lines += ["", "Per family and prior: the reference grammar's log posterior, the best known, and each "
               "method's median gap.", "", "| family | prior | reference | best known | gap mh | gap search | "
