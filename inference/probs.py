@@ -63,9 +63,10 @@ Two departures from a literal reading, both measured (docs/deviations.md):
   from re-aligned time steps; the segment prior and the mixing weights cannot compete with
   ``n`` counted samples.  The E-step therefore uses ``log p(s | θ_k) / κ`` for α and the MAP
   (a power likelihood), with the temperature κ derived from the data
-  (``temperature="signal"``, the default: twice the mean number of samples per stroke of the
-  speed profile, :func:`signal_temperature`, which false candidates do not move; ``"auto"``:
-  twice the mean number of samples between consecutive candidates, :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
+  (``temperature="max"``, the default: the larger of ``"signal"``, twice the mean number of
+  samples per stroke of the speed profile, :func:`signal_temperature`, which false candidates do
+  not move, and ``"auto"``, twice the mean number of samples between consecutive candidates,
+  :func:`auto_temperature`).  ``temperature=1`` is the untempered thesis E-step.  Reported
   log-likelihoods are always the untempered exact ``log p(τ | Θ)``.  The segment graphs'
   transition prior ``p_c`` matters with tempering; 0.2 (the CLI default) prefers fewer
   transitions (eq. 3.8).
@@ -380,10 +381,12 @@ class ProbS:
         offset_scale: prior scale of that translation (default: the data range).
         gmeans_alpha: significance of G-means' Anderson-Darling test (1e-4 as Hamerly & Elkan).
         max_primitives: optional cap on K.
-        temperature: E-step temperature κ ≥ 1, ``"signal"`` (default: from the speed profile
-            alone, :func:`signal_temperature`; false candidates do not move it) or ``"auto"``
-            (from the candidates, :func:`auto_temperature`; every false candidate lowers it;
-            measured in docs/segmentation-study.md).
+        temperature: E-step temperature κ ≥ 1, ``"max"`` (default: the larger of the two
+            data-derived values below, so false candidates cannot lower it below the signal
+            value, and where the candidates are sparser than the strokes the candidate value
+            is kept), ``"signal"`` (from the speed profile alone, :func:`signal_temperature`)
+            or ``"auto"`` (from the candidates, :func:`auto_temperature`; every false candidate
+            lowers it); measured in docs/segmentation-study.md.
         init: ``"auto"`` (default: the best of the ``auto_starts`` runs — ``"prior"``,
             ``"annealed"``, ``"over-segmentation"`` and ``"rests"`` — by the tempered
             evidence), ``"prior"``, ``"annealed"`` (the prior start with the E-step
@@ -424,7 +427,7 @@ class ProbS:
     def __init__(self, method: str = "probs", *, n_basis: int = 15, ridge: float = 1e-4, cov_reg: float = 1e-3,
                  translation_invariant=False, offset_scale=None, gmeans_alpha: float = 1e-4,
                  max_primitives: int | None = None, max_iter: int = 30, tol: float = 1e-4,
-                 gmm_iter: int = 100, temperature="signal", init="auto", min_support: int = 3,
+                 gmm_iter: int = 100, temperature="max", init="auto", min_support: int = 3,
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
                  prune_starts: bool = True, seed: int = 0):
@@ -445,11 +448,12 @@ class ProbS:
             raise ConfigError(f"max_iter must be a positive integer, got {max_iter!r}")  # 0 gave NaN, no segments
         self.tol = float(tol)
         self.gmm_iter = int(gmm_iter)
-        if temperature not in ("auto", "signal"):
+        if temperature not in ("auto", "signal", "max"):
             try:
                 temperature = float(temperature)
             except (TypeError, ValueError):
-                raise ConfigError(f"temperature must be a number >= 1, 'auto' or 'signal', got {temperature!r}") from None
+                raise ConfigError(f"temperature must be a number >= 1, 'max', 'auto' or 'signal', got {temperature!r}") \
+                    from None
             if not temperature >= 1.0:
                 raise ConfigError("temperature must be >= 1 or 'auto'")
         self.temperature = temperature
@@ -606,7 +610,8 @@ class ProbS:
         demos = _check_inputs(demos, graphs)
         self._check_memory(demos, graphs)
         kappa = auto_temperature(graphs) if self.temperature == "auto" else \
-            signal_temperature(demos) if self.temperature == "signal" else self.temperature
+            signal_temperature(demos) if self.temperature == "signal" else \
+            max(auto_temperature(graphs), signal_temperature(demos)) if self.temperature == "max" else self.temperature
         basis = self.basis()
         ctx = _FitContext(demos, graphs, basis, _noise_floor(demos), self._offset_scale(demos),
                           self._segment_data(demos, graphs, basis), kappa)

@@ -1,5 +1,6 @@
 """What ``ProbS()`` and ``pgm segment`` use without options (docs/segmentation-study.md says why):
-the signal temperature, which false candidates do not move, and G-means' normality test."""
+the larger of the signal and the candidate temperature, which false candidates cannot lower
+below the signal value, and G-means' normality test."""
 
 import pytest
 import torch
@@ -27,7 +28,7 @@ def _strokes(n=5, L=40):
 
 def test_default_options():
     algo = ProbS()
-    assert algo.temperature == "signal" and algo.dip_alpha is None
+    assert algo.temperature == "max" and algo.dip_alpha is None
     assert algo.init == "auto" and algo.auto_starts == DEFAULT_STARTS
 
 
@@ -37,9 +38,12 @@ def test_default_temperature_does_not_move_with_false_candidates():
     # a false candidate in the middle of every stroke: the candidate-based value halves
     noisy = SegmentGraph(x.shape[0], torch.arange(L // 2, x.shape[0] - 1, L // 2))
     assert auto_temperature([noisy]) < 0.6 * auto_temperature([true])
+    sparse = SegmentGraph(x.shape[0], torch.arange(2 * L, x.shape[0] - 1, 2 * L))  # every other stroke end
     kappas = [ProbS(n_basis=5, init="prior", max_iter=1).fit([x], [g]).history[0]["temperature"]
-              for g in (true, noisy)]
+              for g in (true, noisy, sparse)]
     assert kappas[0] == kappas[1] == signal_temperature([x]) == pytest.approx(2 * L)
+    # candidates sparser than the strokes: the candidate value is the larger one and is kept
+    assert kappas[2] == auto_temperature([sparse]) > 1.5 * signal_temperature([x])
 
 
 def test_pgm_segment_library_entry_uses_the_default_temperature():
@@ -47,7 +51,7 @@ def test_pgm_segment_library_entry_uses_the_default_temperature():
 
     x, L = _strokes(n=4)
     res, graphs = segment([x], [torch.arange(L // 2, x.shape[0] - 1, L // 2)], n_basis=5, max_iter=1, init="prior")
-    assert res.history[0]["temperature"] == signal_temperature([x])
+    assert res.history[0]["temperature"] == max(signal_temperature([x]), auto_temperature(graphs))
 
 
 @settings(max_examples=25, deadline=None)

@@ -166,7 +166,7 @@ from hypothesis import given, settings, strategies as st  # noqa: E402
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.one_of(st.text(max_size=8).filter(lambda t: t not in ("auto", "signal")),
+@given(st.one_of(st.text(max_size=8).filter(lambda t: t not in ("auto", "signal", "max")),
                  st.floats(max_value=0.999), st.just(float("nan")), st.none()))
 def test_bad_temperatures_are_config_errors(value):
     from pgm.errors import ConfigError
