@@ -476,7 +476,11 @@ class GrammarMH:
         self.progress_bar = progress_bar
 
     def scorer(self, sequences) -> GrammarScorer:
-        return GrammarScorer(sequences, self.prior, likelihood=self.likelihood, parameters=self.parameters)
+        """The chain's default scorer: :class:`inference.incremental.IncrementalScorer` (the same
+        scores as :class:`GrammarScorer`, re-parsing only the sequences a move can reach)."""
+        from pgm.inference.incremental import IncrementalScorer
+
+        return IncrementalScorer(sequences, self.prior, likelihood=self.likelihood, parameters=self.parameters)
 
     @staticmethod
     def _pruned(scorer: GrammarScorer, sc: Score) -> Score:
