@@ -156,7 +156,8 @@ def main(argv=None) -> None:
         found = {}
         for p in sorted(Path(a.from_rows).glob("*seed_*.json")):  # full rows win over --probs-only rows
             r = json.loads(p.read_text())
-            if r["seed"] not in found or r.get("induced"):
+            r.setdefault("induced", "grammar" in r)
+            if r["seed"] not in found or r["induced"]:
                 found[r["seed"]] = r
         rows = list(found.values())
     else:
