@@ -872,7 +872,7 @@ def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
                 top = vt._max_len = vt.max_len
             short = [i for i, t in enumerate(toks) if 0 < len(t) <= top]
             rest = [i for i, t in enumerate(toks) if not 0 < len(t) <= top] if len(short) < len(toks) else []
-            _viterbi_dense(cg, vt, distinct, toks, short, per)
+            _viterbi_charts(cg, vt, distinct, toks, short, per)
     if rest:
         corpus = CompiledCorpus(grammar, [distinct[i] for i in rest], batch_min=batch_min)
         for i, v in zip(rest, corpus.viterbi()):
@@ -881,7 +881,7 @@ def viterbi_corpus(grammar: Grammar, sentences: Iterable[Sequence[str]], *,
 
 
 @_without_gc
-def _viterbi_dense(cg, vt, distinct, toks, short, per) -> None:
+def _viterbi_charts(cg, vt, distinct, toks, short, per) -> None:
     """Fill ``per[i]`` for the sentences ``short``: sparse charts in plain Python
     (:func:`pgm.cky.viterbi_sparse`), dense ones in padded NumPy batches
     (:func:`pgm.cky.viterbi_groups`, :func:`pgm.cky.viterbi_batch`)."""
