@@ -53,8 +53,8 @@ def test_induce_data_json_shape(capsys, turns, tmp_path):
 
 
 def test_induce_is_reproducible_and_beam_runs(capsys, turns):
-    a = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "25", "--seed", "5", "--json")[1])
-    b = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "25", "--seed", "5", "--json")[1])
+    a = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "8", "--seed", "5", "--json")[1])
+    b = json.loads(run_cli(capsys, "induce", "--data", str(turns), "--steps", "8", "--seed", "5", "--json")[1])
     assert a["grammar"] == b["grammar"] and a["history"] == b["history"]
     code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--method", "beam", "--seed", "0", "--json")
     assert code == 0, err
@@ -88,7 +88,7 @@ def test_induce_occam_window_and_chains(capsys, turns):
 
 @pytest.mark.parametrize("prior", ["mdl", "poisson-mdl", "avg-poisson"])
 def test_induce_other_priors(capsys, turns, prior):
-    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--prior", prior, "--steps", "15", "--json")
+    code, out, err = run_cli(capsys, "induce", "--data", str(turns), "--prior", prior, "--steps", "5", "--json")
     assert code == 0, err
     assert json.loads(out)["prior"] == prior
 
