@@ -1,8 +1,8 @@
 """Learned chair phases sequenced in a new order and executed on the simulated Panda (thesis
 §3.4.2, Fig. 3.14).
 
-The chain: ProbS learns the chair library from the wrist demonstrations
-(:func:`pgm.inference.pipeline.learn_library` on the ``chair`` task: ``pick``, ``show``,
+The chain: ProbS learns the chair library from the wrist demonstrations (the caller runs
+:func:`pgm.inference.pipeline.learn_library` on the ``chair`` task: ``pick``, ``show``,
 ``insert``, ``return``); a first-order :class:`pgm.models.transitions.TransitionTable` is
 fitted to the demonstrations recorded back to back (each one ends at home, where the next
 begins, so the table also learns ``return → pick``); a sequence drawn from the table that was
@@ -65,6 +65,8 @@ def new_assembly(task, n_legs: int = 4) -> tuple[tuple, tuple]:
     ``legs`` and ``holes`` permutations (demonstration ``d`` used ``legs[d % 4], holes[d % 4]``)."""
     from .chair import _HOLES, _LEGS
 
+    if not {"legs", "holes"} <= set(getattr(task, "meta", {}) or {}):
+        raise DataError("a chair assembly needs the chair task's meta['legs'] and meta['holes'] permutations")
     legs, holes = list(task.meta["legs"]), list(task.meta["holes"])
     if not 1 <= n_legs <= len(_LEGS):
         raise ConfigError(f"n_legs must be 1..{len(_LEGS)}, got {n_legs}")
@@ -258,10 +260,14 @@ def _steps(x: torch.Tensor, b: torch.Tensor, dims) -> tuple[float, float, float]
     return float(at.max()), float(d.median()), float(d.max())
 
 
-def replay_chair(seed: int = 0, n_legs: int = 4, *, cov_scale: float = 1.0, frames_every: int | None = None,
-                 frame_dir=None, progress=None) -> ChairReplay:
-    """Learn the chair library (ProbS, seed ``seed``), draw a new assembly from the transition
-    table, condition it, convert it to Panda joints and execute it in pybullet.
+def replay_chair(result, task, n_legs: int = 4, *, seed: int = 0, cov_scale: float = 1.0,
+                 frames_every: int | None = None, frame_dir=None, progress=None) -> ChairReplay:
+    """Draw a new assembly from the transition table of a learned chair library, condition it,
+    convert it to Panda joints and execute it in pybullet.
+
+    ``result``: the :class:`pgm.inference.pipeline.LibraryResult` of ProbS on ``task`` (the
+    ``chair`` task, ``learn_library(task)``; learning is left to the caller, :mod:`pgm.sim` does
+    not import :mod:`pgm.inference`); ``seed`` seeds the table's draw.
 
     ``figures``: ``wrist_junction_cm`` / ``wrist_median_step_cm`` / ``wrist_max_step_cm`` (steps
     between consecutive wrist samples), ``joint_junction_step`` / ``joint_median_step`` /
@@ -269,14 +275,10 @@ def replay_chair(seed: int = 0, n_legs: int = 4, *, cov_scale: float = 1.0, fram
     conditioned phase vs its leg or hole), ``ik_position_error_mm``, ``ik_rotation_error_deg``,
     ``executed_target_error_cm`` (measured tool position vs target), ``within_joint_limits``,
     ``table_contacts``, ``self_contacts``, ``table_clearance_cm``, ``max_tracking_error``."""
-    from pgm.inference.pipeline import learn_library
-
     from .execute import execute
-    from .tasks import load_task
 
     say = progress or (lambda s: None)
-    task = load_task("chair", seed=seed)
-    res = learn_library(task, seed=seed)
+    res = result
     say(f"chair library: K {res.figures['n_primitives']}, boundary F1 {res.figures.get('boundary_f1', float('nan')):.3f}")
     g = torch.Generator().manual_seed(int(seed))
     sequence, pairs, table, x, b, targets = chair_trajectory(res, task, g, n_legs, cov_scale)

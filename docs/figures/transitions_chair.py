@@ -1,7 +1,7 @@
 """Chair phases in a new order on the simulated Panda (thesis §3.4.2, Fig. 3.14).  Writes
 ``docs/img/transitions-chair.png`` and the generated ``chair`` section of ``docs/transitions.md``.
 
-:func:`pgm.sim.replay.replay_chair`: ProbS learns the four phases from the six chair
+:func:`pgm.inference.pipeline.learn_library` and :func:`pgm.sim.replay.replay_chair`: ProbS learns the four phases from the six chair
 demonstrations, the transition table of the demonstrations recorded back to back draws a whole
 four-leg assembly (never demonstrated), every leg goes into a hole it never went into, each
 phase is conditioned to start where the previous one ended (pick and insert also to end at their
@@ -108,6 +108,7 @@ def markdown(r, seconds: float) -> str:
 def main(argv=None) -> None:
     import torch
 
+    from pgm.inference.pipeline import learn_library
     from pgm.report import replace_section
     from pgm.sim.replay import replay_chair
     from pgm.sim.tasks import load_task
@@ -120,12 +121,13 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
+    task = load_task("chair", seed=a.seed)
     with tempfile.TemporaryDirectory() as tmp:
-        r = replay_chair(a.seed, a.legs, frames_every=600, frame_dir=tmp,
-                         progress=lambda s: print(s, file=sys.stderr, flush=True))
+        r = replay_chair(learn_library(task, seed=a.seed), task, a.legs, seed=a.seed, frames_every=600,
+                         frame_dir=tmp, progress=lambda s: print(s, file=sys.stderr, flush=True))
         seconds = time.perf_counter() - t0
         picks = [f for f in r.frames][1::3]
-        plot(r, load_task("chair", seed=a.seed), a.plot, picks)
+        plot(r, task, a.plot, picks)
     replace_section(a.out_md, "chair", markdown(r, seconds))
     print(markdown(r, seconds))
 

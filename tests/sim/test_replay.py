@@ -15,7 +15,11 @@ F64 = torch.float64
 
 @pytest.fixture(scope="module")
 def run():
-    return replay.replay_chair(seed=0, n_legs=2)
+    from pgm.inference.pipeline import learn_library
+    from pgm.sim.tasks import load_task
+
+    task = load_task("chair", seed=0)
+    return replay.replay_chair(learn_library(task, seed=0), task, n_legs=2)
 
 
 @pytest.mark.slow
@@ -104,3 +108,10 @@ def test_bad_wrist_poses_are_refused(kind):
         x = x[:, :6]
     with pytest.raises(DataError, match="wrist poses"):
         replay.wrist_to_joints(x)
+
+
+def test_an_assembly_needs_the_chair_task():
+    from types import SimpleNamespace
+
+    with pytest.raises(DataError, match="meta\\['legs'\\]"):
+        replay.new_assembly(SimpleNamespace(meta={}, demos=[]))
