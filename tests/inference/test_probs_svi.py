@@ -121,3 +121,19 @@ def test_tempered_distribution_rejects_a_temperature_below_one(toy):
     lib = ProbS("em-gmm", n_basis=6).fit(demos, graphs).library
     with pytest.raises(ConfigError, match="temperature"):
         SegmentedTrajectory(graphs[0], lib, temperature=0.5)
+
+
+def test_svi_from_the_default_start_adapts_k_and_segments_right(toy):
+    """``init="auto"`` (the default): SVI from each of ProbS's data-agnostic starts, the highest
+    tempered evidence kept; the kept library has the true size and the segmentation is right."""
+    demos, graphs, bounds, labels = toy
+    res = ProbS("svi", n_basis=6, svi_steps=8, svi_lr=0.02, max_iter=4, temperature=4.0,
+                translation_invariant=True).fit(demos, graphs)
+    starts = [a["start"] for a in res.alternatives]
+    assert starts == ["prior", "annealed", "over-segmentation"]
+    assert res.objective == max(a["objective"] for a in res.alternatives)
+    assert res.n_primitives == 2
+    assert boundary_f1(res.boundaries(), bounds, tolerance=2) >= 0.85
+    truth = torch.tensor([k for lab in labels for k in lab])
+    pred = torch.cat([sample_labels(s, x.shape[0]) for s, x in zip(res.segmentations, demos)])
+    assert adjusted_rand_index(truth, pred) >= 0.85
