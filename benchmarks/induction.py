@@ -118,7 +118,7 @@ def main():
     if args.quick:
         cases.append(_scale_case(100, 1000, 20, 2))
     else:
-        cases.append(_scale_case(1000, 10_000, 400, 2))
+        cases.append(_scale_case(1000, 10_000, 400, 1))   # the full scorer: minutes per step here
         t_full, res = _mh(task, full, seed=0)
         limit = 20.0 if name == "tictactoe" else 120.0
         prior = make_prior("grammar-poisson", eta_rules=task.eta_rules, eta_productions=task.eta_productions,
