@@ -238,3 +238,14 @@ def test_ambiguous_and_cyclic_forests_are_kept_exactly_across_grammar_changes():
             lines = _variant(rng, lines)
         seen["kept"] += sc.stats["kept"]
     assert seen["ambiguous"] > 15 and seen["cyclic"] > 5 and seen["kept"] > 10, seen
+
+
+def test_the_chain_default_scorer_is_incremental_and_gives_the_full_scorers_chain():
+    prior = GrammarPoissonPrior(5, 2, 3)
+    mh = GrammarMH(prior, steps=40, temperature=1.0, progress_bar=False)
+    assert isinstance(mh.scorer(TTT), IncrementalScorer)
+    default = mh.fit(TTT, seed=4)
+    full = mh.fit(TTT, seed=4, scorer=GrammarScorer(TTT, prior, cache=False))
+    assert [r.accepted for r in default.history] == [r.accepted for r in full.history]
+    assert np.allclose(default.history["log_posterior"], full.history["log_posterior"], rtol=REL, atol=REL)
+    assert default.accepted >= 5
