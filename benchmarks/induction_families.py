@@ -94,11 +94,12 @@ def _verdict(rows, best, priors, timing=None) -> str:
     low = [p for p, v in per.items() if v and sum(v) < 0.9 * len(v)]
     mh = {(r["family"], r["prior"], r["seed"]): r["wall_s"] for r in _sel(rows, "mh")}
     ratio = [r["wall_s"] / mh[k] for r in rs if (k := (r["family"], r["prior"], r["seed"])) in mh]
-    where = "(median"
+    where = "median"
     if timing:                    # back-to-back runs in one process beat rows from different runs
         ratio = [c["search_s"] / c["mh_s"] for c in timing["cases"]]
-        where = (f"measured back to back with the chain in one process, seed 0 of {len(ratio)} family × prior "
-                 f"cases ([below](#same-run-wall-times)), median")
+        total = sum(c["search_s"] for c in timing["cases"]) / sum(c["mh_s"] for c in timing["cases"])
+        where = (f"median over seed 0 of {len(ratio)} family × prior cases run back to back with the chain in one "
+                 f"process ([below](#same-run-wall-times)); {total:.2f}× summed over them")
     slower = sum(x > 1.0 for x in ratio)
     met = within >= 0.9 * len(rs) and not low and ratio and statistics.median(ratio) <= 1.0
     return (f"**The default** (`pgm induce --data`, the data-driven search) is within 1 nat of the best known "
@@ -117,7 +118,8 @@ def _timing_section(timing) -> list:
              f"The thesis chain (`--method mh`, 400 steps) and the default search on seed 0, cold, one after the "
              f"other in one process (load average {timing['load_start']} at the start, {timing['load_end']} at "
              f"the end; 2 cores shared with other work): the ratio is the comparison to read, the seconds "
-             f"depend on the load.", "", "| family | prior | thesis chain (s) | search (s) | search / chain |",
+             f"depend on the load.  Both use the chain's default scorer (`IncrementalScorer`, the same scores as "
+             f"`GrammarScorer`, with which the search rows above were run).", "", "| family | prior | thesis chain (s) | search (s) | search / chain |",
              "|---|---|---|---|---|"]
     for c in timing["cases"]:
         lines.append(f"| {c['family']} | {c['prior']} | {c['mh_s']:.1f} | {c['search_s']:.1f} | "

@@ -162,7 +162,7 @@ class MCTSearch:
         other runs."""
         seqs = _prepare(sequences)
         rng = random.Random(0 if seed is None else int(seed))
-        scorer = scorer or GrammarScorer(seqs, self.prior)
+        scorer = scorer or GrammarMH(self.prior).scorer(seqs)   # the chain's default: the incremental scorer
         start = init if init is not None else least_general_grammar(seqs)
         s0 = scorer.score(start)
         root = _Node(GrammarMH._pruned(scorer, s0), None, "start")

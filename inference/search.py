@@ -336,7 +336,7 @@ class DataDrivenSearch:
     def fit(self, sequences, init: Grammar | None = None, *, seed: int | None = None,
             generator: torch.Generator | None = None, scorer: GrammarScorer | None = None) -> InductionResult:
         seqs = _prepare(sequences)
-        scorer = scorer or GrammarScorer(seqs, self.prior)
+        scorer = scorer or GrammarMH(self.prior).scorer(seqs)   # the chain's default: the incremental scorer
         start = init if init is not None else least_general_grammar(seqs)
         s0 = scorer.score(start)
         best, _, history, visited = beam_rounds(

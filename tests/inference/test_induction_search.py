@@ -127,3 +127,7 @@ def test_patience_three_crosses_the_valley_to_the_factored_optional_grammar():
     short = DataDrivenSearch(MDLPrior(), patience=2, polish_steps=0, progress_bar=False).fit(fam.sequences,
                                                                                            scorer=scorer)
     assert short.log_posterior < factored - 1.0
+    # the search's default scorer (the chain's incremental one) finds the same grammar with the same score
+    again = DataDrivenSearch(MDLPrior(), polish_steps=0, progress_bar=False).fit(fam.sequences)
+    assert again.log_posterior == pytest.approx(default.log_posterior, abs=1e-9)
+    assert again.grammar.to_text() == default.grammar.to_text()
