@@ -440,8 +440,8 @@ def _page(rows, quick, load):
         "## Table tennis: variants of one swing (4 true primitives)\n\n"
         + _summary(rows.get("table-tennis"), lambda r: 4) + _table(rows.get("table-tennis")) + "\n\n"
         + ("The racket's Cartesian paths (forward kinematics) of each found primitive's segments, named by "
-           "the true label most of its segments carry (Fig. 3.18; the run with the signal temperature and the dip "
-           "test, the last seed that finished):\n\n"
+           "the true label most of its segments carry (Fig. 3.18; a run with the default options, the last seed "
+           "that finished):\n\n"
            "![found primitives in Cartesian space](img/table-tennis-primitives.png)\n\n" if TT_FIGURE.exists() else "")
         + "## Tic-tac-toe demonstrations (the pipeline's settings): does the split test merge real primitives?\n\n"
         + _summary(rows.get("tictactoe"), lambda r: r["true K"]) + _table(rows.get("tictactoe")) + "\n\n"
@@ -497,8 +497,9 @@ WHY = """## Why these defaults
   objective table: the dip test reaches K = 3 only by refusing the split, at a lower objective),
   so a criterion that charges for a primitive, not another split test, is what LASA needs; a
   parameter count (BIC) charges the 7-D chair's full covariances so much that it would keep one
-  primitive there.  With false candidates the letters keep K = 3 but some false cuts.  ProbS
-  is behind EM-GMM in leave-one-out on LASA under both scores.
+  primitive there.  With false candidates the 27 letter words keep their segmentation, but on
+  a third of them (9 words, fewer segments per primitive) some false cuts stay.  ProbS is behind
+  EM-GMM in leave-one-out on LASA under both scores.
 * **Tic-tac-toe** keeps its own settings (the pipeline's `temperature=1`, no dip test), so the
   default does not change it.
 """
