@@ -164,6 +164,8 @@ class GrammarScorer:
         # same productions in the same order: the structural canonical form carries over
         # (pgm.grammar.canonical_form keeps it on the grammar object)
         fitted.__dict__["_canonical_form"] = grammar.__dict__["_canonical_form"]
+        if "_domains" in grammar.__dict__:       # the proposal domains (ProposalSpace.domains) too
+            fitted.__dict__["_domains"] = grammar.__dict__["_domains"]
         return fitted, ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
@@ -233,7 +235,9 @@ def _canon_prod(colour, p: Production):
 def _canonical_order(grammar: Grammar, colour) -> list[int]:
     """The production indices of ``grammar`` sorted by their canonical form (``colour``: the
     labels of :func:`pgm.grammar.canonical_form`)."""
-    keys = [_canon_prod(colour, p) for p in grammar.productions]
+    from pgm.grammar import canonical_production_keys
+
+    keys = canonical_production_keys(grammar, colour)      # == [_canon_prod(colour, p) for p in ...]
     return sorted(range(len(keys)), key=keys.__getitem__)
 
 
@@ -521,8 +525,13 @@ class GrammarMH:
             i = j % self.steps
             if i == 0:
                 cur = initial          # every chain starts from the initial grammar
+            prev = cur
             cur, st = mh_step(cur, scorer, space, generator, temperature=float(self.temperature(i)),
                               exact=self.exact, check=check)
+            if st.move is not None:
+                # the proposal domains kept on a grammar (ProposalSpace.domains) serve only the
+                # chain's current state: drop them from the one left behind (kept in the history)
+                (prev if st.accepted else st.proposed).grammar.__dict__.pop("_domains", None)
             if st.move is None:
                 history.append(step_record(j + 1, None, False, cur.log_posterior, cur.log_likelihood,
                                            cur.log_prior, -math.inf, -math.inf, st.temperature, None,

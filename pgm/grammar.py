@@ -82,6 +82,14 @@ class Production:
         return f"{self.lhs} -> {' '.join(self.rhs)} [{self.prob!r}]"
 
 
+def _production(lhs: str, rhs: tuple, prob: float, _new=object.__new__) -> Production:
+    """``Production(lhs, rhs, prob)`` without the checks, for a tuple ``rhs`` and a float
+    ``prob`` (a grammar renormalising or re-weighting productions it has already checked)."""
+    p = _new(Production)
+    p.__dict__.update(lhs=lhs, rhs=rhs, prob=prob)
+    return p
+
+
 class GrammarIndex:
     """The integer layout of a grammar, shared by every tensor computation on its parameters.
 
@@ -269,7 +277,7 @@ class Grammar:
             if normalize:
                 if total <= 0.0:
                     raise GrammarError(f"probabilities of {lhs!r} sum to zero", line=lines.get(lhs), source=source)
-                group = [Production(p.lhs, p.rhs, p.prob / total) for p in group]
+                group = [_production(p.lhs, p.rhs, p.prob / total) for p in group]
             elif abs(total - 1.0) > SUM_TOLERANCE:
                 raise GrammarError(f"probabilities of {lhs!r} sum to {total:.9g}, not 1",
                                    line=lines.get(lhs), source=source)
@@ -370,8 +378,38 @@ class Grammar:
             values = [float(v) for v in (probs.tolist() if torch.is_tensor(probs) else probs)]
             if len(values) != len(self._productions):
                 raise GrammarError(f"expected {len(self._productions)} probabilities, got {len(values)}")
-        return Grammar([Production(p.lhs, p.rhs, v) for p, v in zip(self._productions, values)],
-                       self._start, normalize=normalize)
+        # the same productions: only the probabilities are checked (as the constructor does)
+        # and renormalised; the layout (symbols, order, index maps) is the parent's
+        final: list[Production] = []
+        rules = {}
+        i = 0
+        for lhs, group in self._rules.items():
+            vals = values[i:i + len(group)]
+            i += len(group)
+            for p, v in zip(group, vals):
+                if not (math.isfinite(v) and v >= 0.0):
+                    raise GrammarError(f"invalid probability {v!r} in {lhs} -> {' '.join(p.rhs)}")
+            total = math.fsum(vals)
+            if normalize:
+                if total <= 0.0:
+                    raise GrammarError(f"probabilities of {lhs!r} sum to zero")
+                new = tuple([_production(lhs, p.rhs, v / total) for p, v in zip(group, vals)])
+            elif abs(total - 1.0) > SUM_TOLERANCE:
+                raise GrammarError(f"probabilities of {lhs!r} sum to {total:.9g}, not 1")
+            else:
+                new = tuple([_production(lhs, p.rhs, v) for p, v in zip(group, vals)])
+            rules[lhs] = new
+            final.extend(new)
+        g = Grammar.__new__(Grammar)
+        g._start = self._start
+        g._productions = tuple(final)
+        g._nonterminals = self._nonterminals
+        g._terminals = self._terminals
+        g._rules = rules
+        g.nonterminal_index = dict(self.nonterminal_index)
+        g.terminal_index = dict(self.terminal_index)
+        g.production_index = dict(self.production_index)
+        return g
 
     # -- text ------------------------------------------------------------------------------
     @classmethod
@@ -695,21 +733,83 @@ def canonical_form(grammar: "Grammar", *, with_probs: bool = False):
     return _canonical_form(grammar, True)
 
 
+_TERMINAL_LABELS: dict = {}
+"""All-terminal right-hand side -> its canonical labelling ``(("T", s), ...)`` (the same tuple in
+every grammar where none of its symbols is a nonterminal); shared across grammars, since an MH
+chain re-labels the same unchanged productions at every step.  Bounded (cleared when full)."""
+_TERMINAL_LABELS_MAX = 200_000
+
+
+def _prepared_rules(grammar: "Grammar", with_probs: bool) -> dict:
+    """Per nonterminal, its right-hand sides as ``(fixed labels or None, rhs, p)``: an
+    all-terminal right-hand side has labels that no colouring changes, computed once."""
+    nts = grammar.nonterminal_index
+    isdisjoint = nts.keys().isdisjoint
+    cache = _TERMINAL_LABELS
+    if len(cache) > _TERMINAL_LABELS_MAX:
+        cache.clear()
+    out = {}
+    for a, prods in grammar.rules.items():
+        row = []
+        for p in prods:
+            rhs = p.rhs
+            fixed = None
+            if isdisjoint(rhs):
+                fixed = cache.get(rhs)
+                if fixed is None:
+                    fixed = cache[rhs] = tuple([("T", s) for s in rhs])
+            row.append((fixed, rhs, round(p.prob, 9) if with_probs else 0.0))
+        out[a] = row
+    return out, {t: ("T", t) for t in grammar.terminals}
+
+
+def canonical_production_keys(grammar: "Grammar", colour) -> list:
+    """Each production of ``grammar`` (in order) written in the labels ``colour`` of
+    :func:`canonical_form`: ``(label of lhs, (("N", label) or ("T", terminal), ...))``."""
+    get = _getter(colour, {t: ("T", t) for t in grammar.terminals})
+    isdisjoint = grammar.nonterminal_index.keys().isdisjoint
+    cache = _TERMINAL_LABELS
+    out = []
+    for p in grammar.productions:
+        rhs = p.rhs
+        if isdisjoint(rhs):
+            fixed = cache.get(rhs)
+            if fixed is None:
+                fixed = cache[rhs] = tuple([("T", s) for s in rhs])
+        else:
+            fixed = tuple(map(get, rhs))
+        out.append((colour[p.lhs], fixed))
+    return out
+
+
+def _labelled(row, get):
+    """The sorted labelled alternatives of one nonterminal (``get``: symbol -> label)."""
+    if len(row) == 1:
+        fixed, rhs, p = row[0]
+        return ((fixed if fixed is not None else tuple(map(get, rhs)), p),)
+    return tuple(sorted([(fixed if fixed is not None else tuple(map(get, rhs)), p) for fixed, rhs, p in row]))
+
+
+def _getter(colour, terminal_labels):
+    """symbol -> canonical label under ``colour``: nonterminals ``("N", colour)``, terminals
+    ``("T", s)`` (``terminal_labels``: every terminal's label)."""
+    labels = dict(terminal_labels)
+    labels.update({s: ("N", c) for s, c in colour.items()})
+    return labels.__getitem__
+
+
 def _canonical_form(grammar: "Grammar", with_probs: bool):
     start = grammar.start
     nts = [a for a in grammar.nonterminals if a != start]
-    rules = {a: [(p.rhs, round(p.prob, 9)) for p in grammar.rules[a]] for a in grammar.nonterminals}
-
-    def lab(colour, s):
-        return ("N", colour[s]) if s in colour else ("T", s)
+    prep = _prepared_rules(grammar, with_probs)
+    rows, terminal_labels = prep
 
     def key_of(colour):
-        return tuple(sorted((colour[a], tuple(sorted((tuple(lab(colour, s) for s in rhs), p if with_probs else 0.0)
-                                                     for rhs, p in rules[a])))
-                            for a in grammar.nonterminals))
+        get = _getter(colour, terminal_labels)
+        return tuple(sorted((colour[a], _labelled(rows[a], get)) for a in grammar.nonterminals))
 
     def search(colour, depth=0):
-        colour = _refine(nts, start, rules, colour, with_probs)
+        colour = _refine(nts, start, None, colour, with_probs, prep=prep)
         classes: dict[int, list[str]] = {}
         for a in nts:
             classes.setdefault(colour[a], []).append(a)
@@ -735,18 +835,19 @@ def _initial_colouring(nts, start) -> dict[str, int]:
     return init
 
 
-def _refine(nts, start, rules, colour, with_probs) -> dict[str, int]:
+def _refine(nts, start, rules, colour, with_probs, *, prep=None) -> dict[str, int]:
     """Colour refinement to the stable partition; the new colours are ranks of sorted
-    signatures, so they are canonical (equal for isomorphic inputs)."""
-
-    def lab(s):
-        return ("N", colour[s]) if s in colour else ("T", s)
-
+    signatures, so they are canonical (equal for isomorphic inputs).  ``rules``: per
+    nonterminal ``[(rhs, p)]`` (``p`` counts only ``with_probs``), or ``prep`` as made by
+    :func:`_prepared_rules`."""
+    if prep is None:
+        rows = {a: [(None, rhs, p if with_probs else 0.0) for rhs, p in rules[a]] for a in nts}
+        terminal_labels = {s: ("T", s) for a in nts for rhs, _ in rules[a] for s in rhs if s not in colour}
+    else:
+        rows, terminal_labels = prep
     while True:
-        sigs = {}
-        for a in nts:
-            alts = sorted((tuple(lab(s) for s in rhs), p if with_probs else 0.0) for rhs, p in rules[a])
-            sigs[a] = (colour[a], tuple(alts))
+        get = _getter(colour, terminal_labels)
+        sigs = {a: (colour[a], _labelled(rows[a], get)) for a in nts}
         rank = {sig: i + 1 for i, sig in enumerate(sorted(set(sigs.values())))}
         new = {a: rank[sigs[a]] for a in nts}
         new[start] = 0
