@@ -103,11 +103,25 @@ TOOLBOX_SITES = {"near": (0.30, 0.32), "far": (0.62, 0.36)}
 #: candidates: every primitive starts and ends at rest, so a transition is the middle of a run of
 #: samples where every DoF (smoothed over 40 ms) moves slower than 0.015 rad/s (or m/s)
 REST_HEURISTIC = ("low-velocity", {"threshold": 0.015, "smooth": 0.04, "mode": "center"})
-#: the toolbox's candidates: eight handovers per demonstration, so a ``home`` ends at rest and the
-#: next ``take`` starts at once; the arm's slowest sample there still moves 0.026-0.046 rad/s
-#: (40 ms smoothing), above the tic-tac-toe threshold, so the toolbox rests are runs slower than
-#: 0.06 rad/s
+#: the toolbox's candidates: at 25 Hz the 40 ms smoothing spans about one sample, and the
+#: differentiated sensor noise alone moves about as fast as the tic-tac-toe threshold
+#: (0.015 rad/s), so the toolbox rests are runs slower than 0.06 rad/s (the transitions between
+#: primitives, including the pause at home between handovers, :data:`TOOLBOX_HOLD`)
 TOOLBOX_HEURISTIC = ("low-velocity", {"threshold": 0.06, "smooth": 0.04, "mode": "center"})
+#: the toolbox demonstrator pauses at the home pose between handovers: every ``take`` starts
+#: (a demonstration's first too, so that all takes look alike) and every ``home`` but a
+#: demonstration's last ends with this many seconds at rest.  Without the pause a ``home`` ran
+#: straight into the next ``take``; at 25 Hz only a sample or two on either side of that
+#: transition moved slower than the rest threshold, the sensor noise hid some of them, and the
+#: transition got no candidate (1-4 of the 21 home → take transitions per seed, seeds 0-4).
+#: ProbS then covered that ``home`` and the ``take`` after it with one segment and learned the
+#: pair as an extra primitive (``home_2``: the K = 9 of seeds 2 and 3), those handovers no
+#: longer repeated the turn, and the induction abstracted pieces of the turns.  Without a pause
+#: before the first take, the first takes were 3 samples shorter and ProbS learned them apart
+#: (``take_screw_2``); with a pause after the last home, the demonstration's final rest put a
+#: candidate 3 samples before its end and ProbS gave those samples a primitive of their own
+#: (docs/pipeline-results.md)
+TOOLBOX_HOLD = 0.12
 #: the toolbox demonstrations of the task registry (``pgm sim demos --task toolbox``) are sampled at
 #: 25 Hz: half the samples of 50 Hz for ProbS to score, the same rests
 TOOLBOX_DT = 0.04
@@ -208,6 +222,11 @@ class _Generator:
         x[:, 7:] = start + s * (end - start)
         return x
 
+    def hold(self, q: torch.Tensor) -> torch.Tensor:
+        """:data:`TOOLBOX_HOLD` seconds at rest at ``q`` (the samples after or before a motion's
+        end point ``q``)."""
+        return q.expand(max(1, int(round(TOOLBOX_HOLD / self.dt))), -1).clone()
+
     def finish(self, pieces: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         x, b = assemble(pieces)
         x = x + self.noise * torch.randn(x.shape, generator=self.g, dtype=DTYPE)
@@ -250,11 +269,13 @@ def _toolbox_demo(g: _Generator, order: str, grasp, above) -> tuple[torch.Tensor
         name = "board" if part == "B" else "screw"
         closed = FINGER_CLOSED[name]
         start = pieces[-1][-1] if pieces else home
-        pieces.append(g.arm_motion([start, above[2 * k], grasp[2 * k]], "take", FINGER_OPEN))
+        take = g.arm_motion([start, above[2 * k], grasp[2 * k]], "take", FINGER_OPEN)
+        pieces.append(torch.cat([g.hold(start), take]))
         pieces.append(g.hand_motion(pieces[-1][-1], FINGER_OPEN, closed))
         pieces.append(g.arm_motion([pieces[-1][-1], above[2 * k], grasp[2 * k + 1]], "give", closed))
         pieces.append(g.hand_motion(pieces[-1][-1], closed, FINGER_OPEN))
-        pieces.append(g.arm_motion([pieces[-1][-1], above[2 * k + 1], home], "home", FINGER_OPEN))
+        back = g.arm_motion([pieces[-1][-1], above[2 * k + 1], home], "home", FINGER_OPEN)
+        pieces.append(torch.cat([back, g.hold(home)]) if k < len(order) - 1 else back)
         labels += [f"take_{name}", f"close_{name}", f"give_{name}", f"open_{name}", "home"]
     x, b = g.finish(pieces)
     return x, b, labels

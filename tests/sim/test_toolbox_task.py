@@ -36,11 +36,46 @@ def test_candidates_find_the_true_handover_boundaries(toolbox):
         total += b.numel()
         assert b.numel() - 3 <= c.numel() <= b.numel() + 5
     assert hit >= 0.9 * total
-    # the tic-tac-toe threshold finds too few: the home → take transitions never rest that slowly
+    # the tic-tac-toe threshold finds fewer: at 25 Hz the differentiated sensor noise alone moves
+    # about as fast as 0.015 rad/s, so some rests break up or vanish
     import dataclasses
 
     slow = dataclasses.replace(toolbox, heuristic_params={**toolbox.heuristic_params, "threshold": 0.015})
-    assert sum(int(c.numel()) for c in slow.with_candidates().candidates) < 0.8 * total
+    slow_hit = 0
+    for c, b in zip(slow.with_candidates().candidates, t.true_boundaries):
+        slow_hit += int(((b[:, None] - c[None, :]).abs().min(1).values <= 2).sum())
+    assert slow_hit < hit
+
+
+def test_every_home_to_take_transition_has_a_candidate(toolbox):
+    """The demonstrator pauses at home between handovers (:data:`TOOLBOX_HOLD`), so every
+    ``home → take`` transition rests and gets a candidate within 2 samples: without the pause
+    some had none and ProbS learned ``home take`` as one extra primitive."""
+    t = toolbox.with_candidates()
+    n = 0
+    for c, b, lab in zip(t.candidates, t.true_boundaries, t.true_labels):
+        for i, bb in enumerate(b.tolist()):
+            if lab[i] == "home":
+                n += 1
+                assert int((c - bb).abs().min()) <= 2, f"home -> {lab[i + 1]} at {bb} has no candidate"
+    assert n == 7  # 8 handovers, 7 of them followed by another
+
+
+def test_the_pause_belongs_to_home_and_take():
+    """Without noise, every ``take`` starts (the first too, so all takes look alike) and every
+    ``home`` but the demonstration's last ends with the pause's samples at the home pose."""
+    task = demos.make_demos("toolbox", seed=1, n=1, dt=demos.TOOLBOX_DT, noise=0.0)
+    x, b, lab = task.demos[0], task.true_boundaries[0], task.true_labels[0]
+    edges = [0] + b.tolist() + [x.shape[0] - 1]
+    h = round(demos.TOOLBOX_HOLD / demos.TOOLBOX_DT)
+    home = x[0]
+    assert not torch.allclose(x[-2], home)  # the last home ends the demonstration without a pause
+    for k, name in enumerate(lab):
+        s, e = edges[k], edges[k + 1]
+        if name.startswith("take_"):
+            assert torch.allclose(x[s: s + h + 1], home.expand(h + 1, -1)) and not torch.allclose(x[s + h + 1], home)
+        if name == "home" and k < len(lab) - 1:
+            assert torch.allclose(x[e - h: e + 1], home.expand(h + 1, -1)) and not torch.allclose(x[e - h - 1], home)
 
 
 def test_demonstration_file_keeps_the_heuristic(toolbox, tmp_path):
