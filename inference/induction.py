@@ -181,22 +181,27 @@ def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
     After inside-outside, a production with probability 0 is used by no parse of the data; the
     pruned grammar has the same likelihood and produces only what the data supports.
     """
-    keep = {p.key for p in grammar.productions if p.prob > tol}
+    nti = grammar.nonterminal_index
+    disjoint = nti.keys().isdisjoint
+    no_nts = frozenset()
+    # the nonterminals on each kept right-hand side (a terminal is always available)
+    need = {(p.lhs, p.rhs): (no_nts if disjoint(p.rhs) else frozenset(s for s in p.rhs if s in nti))
+            for p in grammar.productions if p.prob > tol}
+    keep = set(need)
     while True:
         alive = {lhs for lhs, _ in keep}
-        new = {(lhs, rhs) for lhs, rhs in keep
-               if all(s in alive or s in grammar.terminal_index for s in rhs)}
-        by_lhs: dict[str, list[tuple]] = {}
-        for lhs, rhs in new:
-            by_lhs.setdefault(lhs, []).append(rhs)
+        new = {k for k in keep if need[k] <= alive}
+        by_lhs: dict[str, list[frozenset]] = {}
+        for k in new:
+            by_lhs.setdefault(k[0], []).append(need[k])
         reach, stack = {grammar.start}, [grammar.start]
         while stack:
-            for rhs in by_lhs.get(stack.pop(), ()):
-                for s in rhs:
-                    if s in alive and s not in reach:
+            for syms in by_lhs.get(stack.pop(), ()):
+                for s in syms:
+                    if s not in reach:      # every symbol of ``syms`` is alive (``new``)
                         reach.add(s)
                         stack.append(s)
-        new = {(lhs, rhs) for lhs, rhs in new if lhs in reach}
+        new = {k for k in new if k[0] in reach}
         if new == keep:
             break
         keep = new

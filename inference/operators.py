@@ -148,6 +148,8 @@ def fresh_name(grammar: Grammar, taken: Sequence[str] = (), prefix: str = "N") -
 
 
 def _replace_seq(rhs: Rhs, seq: Rhs, name: str) -> Rhs:
+    if seq[0] not in rhs:        # most right-hand sides of a large grammar: nothing to replace
+        return rhs if type(rhs) is tuple else tuple(rhs)
     out: list[str] = []
     i, n = 0, len(seq)
     while i < len(rhs):

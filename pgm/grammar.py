@@ -31,6 +31,7 @@ matches the probabilities.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import re
@@ -74,8 +75,9 @@ class Production:
         except (TypeError, ValueError):
             raise GrammarError(f"production {self.lhs} -> {' '.join(map(str, self.rhs))}: probability {self.prob!r} is not a number") from None
 
-    @property
+    @functools.cached_property
     def key(self) -> tuple[str, tuple[str, ...]]:
+        """``(lhs, rhs)``; computed once per production (read many times per MH step)."""
         return self.lhs, self.rhs
 
     def __str__(self) -> str:
@@ -297,7 +299,7 @@ class Grammar:
         self._rules = {lhs: tuple(grp) for lhs, grp in itertools.groupby(final, key=lambda p: p.lhs)}
         self.nonterminal_index = {a: i for i, a in enumerate(self._nonterminals)}
         self.terminal_index = {a: i for i, a in enumerate(self._terminals)}
-        self.production_index = {p.key: i for i, p in enumerate(final)}
+        self.production_index = {(p.lhs, p.rhs): i for i, p in enumerate(final)}
 
     # -- basic views -----------------------------------------------------------------------
     @property
