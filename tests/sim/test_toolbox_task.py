@@ -84,3 +84,22 @@ def test_demonstration_file_keeps_the_heuristic(toolbox, tmp_path):
     back = load_task_npz(path, find_candidates=True)
     assert back.heuristic == toolbox.heuristic and back.heuristic_params == toolbox.heuristic_params
     assert all(torch.equal(a, b) for a, b in zip(back.candidates, toolbox.with_candidates().candidates))
+
+
+@pytest.mark.slow
+def test_chain_on_a_formerly_split_seed_abstracts_both_turns():
+    """The whole toolbox chain of ``benchmarks/toolbox_pipeline.py`` on seed 2, whose ProbS
+    learned ``home take`` as an extra primitive before the demonstrator paused at home: no
+    learned primitive is a second ``home`` or ``take``, the boundaries are found, and the induced
+    grammar has a nonterminal for each part's whole learned handover (about 15 s of CPU)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "toolbox_pipeline.py"
+    spec = importlib.util.spec_from_file_location("toolbox_pipeline", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    row = mod.run_seed(2)
+    assert not [n for n in row["names"] if n.startswith(("home_", "take_board_", "take_screw_"))], row["names"]
+    assert row["f1"] >= 0.99
+    assert row["abstracted"] == {"board": True, "screw": True}, row["grammar"]
