@@ -103,10 +103,11 @@ TOOLBOX_SITES = {"near": (0.30, 0.32), "far": (0.62, 0.36)}
 #: candidates: every primitive starts and ends at rest, so a transition is the middle of a run of
 #: samples where every DoF (smoothed over 40 ms) moves slower than 0.015 rad/s (or m/s)
 REST_HEURISTIC = ("low-velocity", {"threshold": 0.015, "smooth": 0.04, "mode": "center"})
-#: the toolbox's candidates: at 25 Hz the 40 ms smoothing spans about one sample, and the
-#: differentiated sensor noise alone moves about as fast as the tic-tac-toe threshold
-#: (0.015 rad/s), so the toolbox rests are runs slower than 0.06 rad/s (the transitions between
-#: primitives, including the pause at home between handovers, :data:`TOOLBOX_HOLD`)
+#: the toolbox's candidates: at 25 Hz a minimum-jerk motion leaves and reaches rest within a
+#: sample or two, and the 40 ms smoothing blends those faster samples into a transition's slowest
+#: one, so some transitions (mostly ``give → open``, noise-free too) have no sample slower than
+#: the tic-tac-toe threshold (0.015 rad/s); the toolbox rests are runs slower than 0.06 rad/s
+#: (the transitions between primitives and the pause at home, :data:`TOOLBOX_HOLD`)
 TOOLBOX_HEURISTIC = ("low-velocity", {"threshold": 0.06, "smooth": 0.04, "mode": "center"})
 #: the toolbox demonstrator pauses at the home pose between handovers: every ``take`` starts
 #: (a demonstration's first too, so that all takes look alike) and every ``home`` but a

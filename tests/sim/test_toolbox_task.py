@@ -36,8 +36,8 @@ def test_candidates_find_the_true_handover_boundaries(toolbox):
         total += b.numel()
         assert b.numel() - 3 <= c.numel() <= b.numel() + 5
     assert hit >= 0.9 * total
-    # the tic-tac-toe threshold finds fewer: at 25 Hz the differentiated sensor noise alone moves
-    # about as fast as 0.015 rad/s, so some rests break up or vanish
+    # the tic-tac-toe threshold finds fewer: at 25 Hz a transition's slowest (smoothed) sample
+    # can already move faster than 0.015 rad/s (mostly give -> open)
     import dataclasses
 
     slow = dataclasses.replace(toolbox, heuristic_params={**toolbox.heuristic_params, "threshold": 0.015})
