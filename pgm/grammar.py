@@ -31,7 +31,6 @@ matches the probabilities.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import math
 import re
@@ -59,6 +58,18 @@ _TOKEN = re.compile(
 _PLAIN_SYMBOL = re.compile(r"^[^\s\[\]()|'\"#]+$")
 
 
+class _KeyOnce:
+    """``Production.key``, ``(lhs, rhs)``: computed on first use and kept in the instance's
+    ``__dict__`` (a non-data descriptor, so later reads are plain attribute lookups; productions
+    are immutable)."""
+
+    def __get__(self, obj, cls=None):
+        if obj is None:
+            return self
+        key = obj.__dict__["key"] = (obj.lhs, obj.rhs)
+        return key
+
+
 @dataclass(frozen=True)
 class Production:
     """One production ``lhs -> rhs`` with probability ``prob``."""
@@ -75,10 +86,7 @@ class Production:
         except (TypeError, ValueError):
             raise GrammarError(f"production {self.lhs} -> {' '.join(map(str, self.rhs))}: probability {self.prob!r} is not a number") from None
 
-    @functools.cached_property
-    def key(self) -> tuple[str, tuple[str, ...]]:
-        """``(lhs, rhs)``; computed once per production (read many times per MH step)."""
-        return self.lhs, self.rhs
+    key = _KeyOnce()
 
     def __str__(self) -> str:
         return f"{self.lhs} -> {' '.join(self.rhs)} [{self.prob!r}]"
@@ -88,7 +96,10 @@ def _production(lhs: str, rhs: tuple, prob: float, _new=object.__new__) -> Produ
     """``Production(lhs, rhs, prob)`` without the checks, for a tuple ``rhs`` and a float
     ``prob`` (a grammar renormalising or re-weighting productions it has already checked)."""
     p = _new(Production)
-    p.__dict__.update(lhs=lhs, rhs=rhs, prob=prob)
+    d = p.__dict__
+    d["lhs"] = lhs
+    d["rhs"] = rhs
+    d["prob"] = prob
     return p
 
 
@@ -279,7 +290,8 @@ class Grammar:
             if normalize:
                 if total <= 0.0:
                     raise GrammarError(f"probabilities of {lhs!r} sum to zero", line=lines.get(lhs), source=source)
-                group = [_production(p.lhs, p.rhs, p.prob / total) for p in group]
+                # an already normalised production keeps its (immutable) object
+                group = [p if (q := p.prob / total) == p.prob else _production(p.lhs, p.rhs, q) for p in group]
             elif abs(total - 1.0) > SUM_TOLERANCE:
                 raise GrammarError(f"probabilities of {lhs!r} sum to {total:.9g}, not 1",
                                    line=lines.get(lhs), source=source)
