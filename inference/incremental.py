@@ -129,7 +129,7 @@ def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
     for p in prods:
         rhs = p.rhs
         key = p.key
-        if any(x in sets for x in rhs):     # the junctions depend on the nonterminals' first/last sets
+        if not sets.keys().isdisjoint(rhs):  # the junctions depend on the nonterminals' first/last sets
             key = (key, tuple(sets.get(x) for x in rhs))
         hit = static.get(key)
         if hit is None:
@@ -149,10 +149,19 @@ def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
         plans.append(hit)
     masks = [0] * len(prods)
     lhs = [p.lhs for p in prods]
+    # a production without nonterminals has its static mask: set once; the fixed point iterates
+    # over the others (a monotone iteration: the same least fixed point in any order)
+    dynamic = []
+    for i, (m, dyn) in enumerate(plans):
+        if dyn:
+            dynamic.append((i, m, dyn))
+        elif m:
+            masks[i] = m
+            viable[lhs[i]] |= m
     changed = True
     while changed:
         changed = False
-        for i, (m, dyn) in enumerate(plans):
+        for i, m, dyn in dynamic:
             for x in dyn:
                 if not m:
                     break
@@ -347,7 +356,7 @@ class IncrementalScorer(GrammarScorer):
             base_keys = self._base_keys
             affected = 0
             for i, p in enumerate(prods):
-                if p.key not in base_keys or any(x in changed for x in p.rhs):
+                if p.key not in base_keys or (changed and not changed.isdisjoint(p.rhs)):
                     affected |= masks[i]
             for si, f in enumerate(self._forests):
                 if f is None:
