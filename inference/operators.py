@@ -495,7 +495,8 @@ def merge(grammar: Grammar, a: str, b: str, name: str | None = None) -> tuple[Gr
     for lhs, alts in _rules(grammar).items():
         new_lhs = ren.get(lhs, lhs)
         bucket = rules.setdefault(new_lhs, [])
-        bucket.extend((tuple(ren.get(s, s) for s in rhs), p) for rhs, p in alts)
+        bucket.extend((rhs if a not in rhs and b not in rhs else tuple(ren.get(s, s) for s in rhs), p)
+                      for rhs, p in alts)
     return _build(rules, grammar.start)
 
 
@@ -553,7 +554,8 @@ def insert(grammar: Grammar, a: str) -> tuple[Grammar, bool]:
     for lhs, alts in _rules(grammar).items():
         if lhs == a:
             continue
-        rules[lhs] = [(tuple(x for s in rhs for x in (body if s == a else (s,))), p) for rhs, p in alts]
+        rules[lhs] = [(rhs if a not in rhs else tuple(x for s in rhs for x in (body if s == a else (s,))), p)
+                      for rhs, p in alts]
     return _build(rules, grammar.start)
 
 

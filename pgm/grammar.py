@@ -31,7 +31,6 @@ matches the probabilities.
 
 from __future__ import annotations
 
-import itertools
 import math
 import re
 from dataclasses import dataclass
@@ -271,6 +270,7 @@ class Grammar:
             raise GrammarError(f"quoted terminal {sym!r} also appears on a left-hand side",
                                line=lines.get(sym), source=source)
         final: list[Production] = []
+        grouped: dict[str, tuple[Production, ...]] = {}
         for lhs in order:
             group = groups[lhs]
             seen = set()
@@ -295,6 +295,7 @@ class Grammar:
             elif abs(total - 1.0) > SUM_TOLERANCE:
                 raise GrammarError(f"probabilities of {lhs!r} sum to {total:.9g}, not 1",
                                    line=lines.get(lhs), source=source)
+            grouped[lhs] = group = tuple(group)
             final.extend(group)
         self._start = start
         self._productions = tuple(final)
@@ -308,7 +309,7 @@ class Grammar:
                     tseen.add(s)
                     terms.append(s)
         self._terminals = tuple(terms)
-        self._rules = {lhs: tuple(grp) for lhs, grp in itertools.groupby(final, key=lambda p: p.lhs)}
+        self._rules = grouped      # each left side's productions, in ``nonterminals`` order
         self.nonterminal_index = {a: i for i, a in enumerate(self._nonterminals)}
         self.terminal_index = {a: i for i, a in enumerate(self._terminals)}
         self.production_index = {(p.lhs, p.rhs): i for i, p in enumerate(final)}
