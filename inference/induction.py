@@ -164,8 +164,6 @@ class GrammarScorer:
         # same productions in the same order: the structural canonical form carries over
         # (pgm.grammar.canonical_form keeps it on the grammar object)
         fitted.__dict__["_canonical_form"] = grammar.__dict__["_canonical_form"]
-        if "_domains" in grammar.__dict__:       # the proposal domains (ProposalSpace.domains) too
-            fitted.__dict__["_domains"] = grammar.__dict__["_domains"]
         return fitted, ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
@@ -394,7 +392,6 @@ def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator
             return cur, MHStep(None, None, -math.inf, -math.inf, -math.inf, False, t)
         new = scorer.score(move.grammar)
         lq_r = reverse_log_prob(cur.grammar, move, space, exact=exact, inverse=inverse)
-        _carry_domains(move.grammar, new.grammar)
         log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
         accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
             log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
@@ -402,16 +399,6 @@ def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator
         _check_round_trip(cur.grammar, move, choices, lq_f, lq_r, space, exact, inverse or inverse_choice)
     step = MHStep(move, new, lq_f, lq_r, log_a, bool(accepted), t, choices)
     return (new if accepted else cur), step
-
-
-def _carry_domains(proposed: Grammar, fitted: Grammar) -> None:
-    """Hand the proposal domains the reverse move computed on ``proposed`` to its fitted copy
-    (the chain's next state if accepted): they depend only on the productions and their order."""
-    memo = proposed.__dict__.get("_domains")
-    if memo is not None and "_domains" not in fitted.__dict__ and fitted is not proposed and \
-            len(fitted.productions) == len(proposed.productions) and \
-            all(p.key == q.key for p, q in zip(fitted.productions, proposed.productions)):
-        fitted.__dict__["_domains"] = memo
 
 
 def _check_round_trip(old: Grammar, move: Move, choices: dict, lq_f: float, lq_r: float, space: ProposalSpace,
@@ -541,13 +528,8 @@ class GrammarMH:
             i = j % self.steps
             if i == 0:
                 cur = initial          # every chain starts from the initial grammar
-            prev = cur
             cur, st = mh_step(cur, scorer, space, generator, temperature=float(self.temperature(i)),
                               exact=self.exact, check=check)
-            if st.move is not None:
-                # the proposal domains kept on a grammar (ProposalSpace.domains) serve only the
-                # chain's current state: drop them from the one left behind (kept in the history)
-                (prev if st.accepted else st.proposed).grammar.__dict__.pop("_domains", None)
             if st.move is None:
                 history.append(step_record(j + 1, None, False, cur.log_posterior, cur.log_likelihood,
                                            cur.log_prior, -math.inf, -math.inf, st.temperature, None,

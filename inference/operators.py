@@ -619,11 +619,11 @@ class Move:
 
 @dataclass
 class ProposalSpace:
-    """Operator weights η_op and connectivity shared by the programs (the domains of a grammar
-    are kept on the grammar object: :meth:`domains`)."""
+    """Operator weights η_op, connectivity and a domain cache shared by the programs."""
 
     weights: Mapping[str, float] = field(default_factory=lambda: {op: 1.0 for op in OPERATORS})
     connectivity: Connectivity = UNRESTRICTED
+    _cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
         unknown = set(self.weights) - set(OPERATORS)
@@ -634,17 +634,18 @@ class ProposalSpace:
             raise ConfigError("operator weights must be finite and non-negative")
 
     def domains(self, grammar: Grammar) -> Domains:
-        # the same grammar is asked for several times per step (proposal, op probabilities,
-        # reverse move, and as the next state once accepted): the domains are kept on the
-        # grammar object itself with the connectivity they were built for (grammars are
-        # immutable, and a re-weighted copy with the same productions may carry them over:
-        # the domains do not depend on the probabilities); hashing a grammar instead sorts all of
-        # its productions (2,000 for the least-general grammar of 1,000 sequences)
-        memo = grammar.__dict__.get("_domains")
-        if memo is not None and memo[0] is self.connectivity:
-            return memo[1]
-        d = domains(grammar, self.connectivity)
-        grammar.__dict__["_domains"] = (self.connectivity, d)
+        # the same grammar object is asked for several times per step (proposal, op
+        # probabilities, reverse move): an identity check first; then a cache keyed by the
+        # grammar's value (equal grammars share their domains; the grammar memoises its hash)
+        last = self._cache.get("last")
+        if last is not None and last[0] is grammar:
+            return last[1]
+        d = self._cache.get(grammar)
+        if d is None:
+            if len(self._cache) > 256:
+                self._cache.clear()
+            d = self._cache[grammar] = domains(grammar, self.connectivity)
+        self._cache["last"] = (grammar, d)
         return d
 
     def op_probs(self, grammar: Grammar) -> torch.Tensor:

@@ -629,7 +629,11 @@ class Grammar:
         return isinstance(other, Grammar) and self._canonical() == other._canonical()
 
     def __hash__(self) -> int:
-        return hash(self._canonical())
+        # immutable: hashed once (the MH chain's domain cache hashes each grammar several times)
+        h = self.__dict__.get("_hash")
+        if h is None:
+            h = self.__dict__["_hash"] = hash(self._canonical())
+        return h
 
     def __repr__(self) -> str:
         return (f"Grammar(start={self._start!r}, {len(self._nonterminals)} nonterminals, "
