@@ -659,23 +659,14 @@ class ProbS:
         where the tempered evidence would rather join them (measured on chair assembly: from
         the rests start the merges join true phases, K 4 → 2, F1 0.5).
         """
-        tried = []
-        while True:  # the objective rises strictly every round, so no state is visited twice
+        def runs(best):
             pairs = _cooccurring_pairs(best.segmentations, MERGE_COOCCURRENCE, self.min_support)
-            pairs = [p for p in pairs if not _joined_at_rest(ctx.demos, best.segmentations, p)]
-            if not pairs:
-                return best, tried
-            improved = None
             for pair in pairs:
-                run = self._fit_from(ctx, _join_pairs(best.segmentations, pair))
-                run = dataclasses.replace(run, start=f"merge {pair[0]}+{pair[1]} of {best.start}")
-                tried.append(run)
-                if run.objective > best.objective + 1e-9 * abs(best.objective) and (
-                        improved is None or run.objective > improved.objective):
-                    improved = run
-            if improved is None:
-                return best, tried
-            best = improved
+                if not _joined_at_rest(ctx.demos, best.segmentations, pair):
+                    run = self._fit_from(ctx, _join_pairs(best.segmentations, pair))
+                    yield dataclasses.replace(run, start=f"merge {pair[0]}+{pair[1]} of {best.start}")
+
+        return _climb(best, runs)
 
     def _merge_variants(self, ctx, best):
         """Merge moves for variants of one movement: ``(best, tried runs)``.
@@ -695,25 +686,19 @@ class ProbS:
 
         from .gmeans import unimodal_pairs
 
-        tried = []
         variant = copy.copy(self)
         variant.dip_alpha = DIP_ALPHA if self.dip_alpha is None else self.dip_alpha
-        while best.n_primitives > 1:
+
+        def runs(best):
+            if best.n_primitives <= 1:
+                return
             rows, labels = _rows_of(ctx.graphs, ctx.data, best.segmentations)
-            pairs = unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8))
-            improved = None
-            for a, b in pairs:
+            for a, b in unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8)):
                 relabelled = [[(s, e, a if k == b else k) for s, e, k in seg] for seg in best.segmentations]
                 run = variant._fit_from(ctx, relabelled)
-                run = dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
-                tried.append(run)
-                if run.objective > best.objective + 1e-9 * abs(best.objective) and (
-                        improved is None or run.objective > improved.objective):
-                    improved = run
-            if improved is None:
-                return best, tried
-            best = improved
-        return best, tried
+                yield dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
+
+        return _climb(best, runs)
 
     def _first_library(self, ctx, start, generator):
         """The first M-step of a start: ``(library, schedule)`` (schedule: κ factors per E-step)."""
@@ -866,6 +851,24 @@ def _rest_segmentations(demos, graphs, min_length: int):
                 cuts.append(int(c))
         out.append([(a, b, k) for k, (a, b) in enumerate(zip([0, *cuts], [*cuts, T]))])
     return out
+
+
+def _climb(best, runs):
+    """Greedy rounds of moves: ``runs(best)`` yields the fitted runs of one round's moves; the
+    highest objective above ``best``'s (by more than 1e-9 relative) becomes the next ``best``,
+    until a round improves nothing.  The objective rises strictly every round, so no state is
+    visited twice.  Returns ``(best, every run tried)``."""
+    tried = []
+    while True:
+        improved = None
+        for run in runs(best):
+            tried.append(run)
+            if run.objective > best.objective + 1e-9 * abs(best.objective) and (
+                    improved is None or run.objective > improved.objective):
+                improved = run
+        if improved is None:
+            return best, tried
+        best = improved
 
 
 def _cooccurring_pairs(segmentations, fraction: float, min_count: int) -> list:
