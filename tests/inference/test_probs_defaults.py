@@ -10,20 +10,14 @@ from pgm.errors import DataError
 from pgm.inference.gmeans import unimodal_pairs
 from pgm.inference.probs import DEFAULT_STARTS, ProbS, auto_temperature, signal_temperature
 from pgm.segments import SegmentGraph
+from strokes import minimum_jerk_strokes
 
 DT = torch.float64
 
 
 def _strokes(n=5, L=40):
     # n minimum-jerk strokes of L samples, alternating direction (the speed dips to 0 between them)
-    tau = torch.linspace(0, 1, L + 1, dtype=DT)[:-1]
-    s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
-    pieces, pos = [], torch.zeros(2, dtype=DT)
-    for k in range(n):
-        d = torch.tensor([1.0, (-1.0) ** k], dtype=DT)
-        pieces.append(pos + s[:, None] * d)
-        pos = pos + d
-    return torch.cat(pieces), L
+    return minimum_jerk_strokes(n, L), L
 
 
 def test_default_options():

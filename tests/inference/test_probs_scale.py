@@ -141,15 +141,10 @@ def test_signal_temperature_counts_strokes_and_ignores_candidates():
 
     # n minimum-jerk strokes of L samples each, alternating directions: the speed dips to zero
     # between strokes, so there are n strokes of L samples: kappa = 2 L
+    from strokes import minimum_jerk_strokes
+
     L, n = 40, 5
-    tau = torch.linspace(0, 1, L + 1, dtype=DT)[:-1]
-    s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
-    pieces, pos = [], torch.zeros(2, dtype=DT)
-    for k in range(n):
-        d = torch.tensor([1.0, (-1.0) ** k], dtype=DT)
-        pieces.append(pos + s[:, None] * d)
-        pos = pos + d
-    x = torch.cat(pieces)
+    x = minimum_jerk_strokes(n, L)
     assert abs(signal_temperature([x]) - 2 * L) < 1e-9
     # candidates do not enter it; the candidate-based temperature halves with twice the candidates
     few = SegmentGraph(x.shape[0], torch.arange(L, x.shape[0] - 1, L))
