@@ -48,14 +48,11 @@ __all__ = ["ChairReplay", "new_assembly", "chair_trajectory", "wrist_to_joints",
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` ``(w, x, y, z)`` (normalised first)."""
-    q = torch.as_tensor(q, dtype=DTYPE)
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    """Rotation matrices ``(..., 3, 3)`` of quaternions ``(..., 4)`` ``(w, x, y, z)``, any
+    non-zero norm (pytorch-kinematics' conversion, which divides by the squared norm)."""
+    import pytorch_kinematics as pk
+
+    return pk.transforms.quaternion_to_matrix(torch.as_tensor(q, dtype=DTYPE))
 
 
 def new_assembly(task, n_legs: int = 4) -> tuple[tuple, tuple]:
@@ -147,13 +144,8 @@ def wrist_to_joints(x: torch.Tensor, robot=None, chunk: int = 8, iters: int = 50
     q[:, 7:] = FINGERS
     pos, rot = robot.fk(q)
     perr = (pos - x[:, :3]).norm(dim=-1)
-    rerr = _angle(rot, R)
+    rerr = _robots._rotation_angle(rot, R)
     return q, perr, rerr
-
-
-def _angle(R, Rd):
-    c = ((R.transpose(-1, -2) @ Rd).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.arccos(c.clamp(-1.0, 1.0))
 
 
 def _chair_scene():
