@@ -18,8 +18,10 @@ demonstration and per observation (the bits divided by the demonstration's sampl
     python benchmarks/segmentation_compare.py --json [--quick]     # benchmarks/run_all.py
 
 Every cell (task, method, seed) is cached as one JSON file under ``--cache`` (default
-``.cache/segmentation_compare``, git-ignored): its row and its segmentations.  A cell is reused
-while the sources it depends on are unchanged (a SHA-256 of those files, :data:`FIT_SOURCES`;
+``.cache/segmentation_compare``, git-ignored; named by the task, method, seed and that method's
+own settings, :data:`SETTINGS`): its row and its segmentations.  A cell is reused while the task's
+data (:func:`_task_fingerprint`) and the sources its method depends on are unchanged (a SHA-256
+of those, :data:`FIT_SOURCES`;
 the leave-one-out scores have their own, :data:`LOO_SOURCES`, and are recomputed from the cached
 segmentations when only those changed), so an interrupted run resumes where it stopped, runs
 can be split over processes (``--tasks``, ``--seeds``) and ``--cached-only --page ...``
@@ -30,12 +32,12 @@ cache.
 (``compare-TASK.png``: the first demonstrations of the first seed as coloured bars per method,
 like Fig. 3.9).  ``--json`` prints the run_all object: per task the fit time of each method
 against EM-GMM's, with every row's figures attached.  Progress goes to stderr.
-EM-GMM's, with every row's figures attached.  Progress goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -50,28 +52,79 @@ TASKS = ("letters", "lasa", "chair", "table-tennis")
 LABELS = {"probs": "ProbS", "em-gmm": "EM-GMM", "bp-ar-hmm": "BP-AR-HMM", "svi": "SVI"}
 
 
-#: the sources a cell's fit depends on, per method (the sim tasks and the segment graphs for all)
-_COMMON = ("sim", "pgm/segments.py", "pgm/promp.py", "pgm/metrics.py", "pgm/linalg.py", "inference/tasks.py")
-_PROBS = ("inference/probs.py", "inference/gmm.py", "inference/gmeans.py", "pgm/likelihood.py",
-          "models/segmentation.py", "pgm/semiring.py")
-FIT_SOURCES = {"probs": _COMMON + _PROBS, "em-gmm": _COMMON + _PROBS,
-               "svi": _COMMON + _PROBS + ("inference/probs_svi.py",),
-               "bp-ar-hmm": _COMMON + ("inference/bp_ar_hmm.py",)}
+#: the sources a cell's fit depends on, per method.  The task's data enters through its own
+#: fingerprint (:func:`_task_fingerprint`: the demonstrations, candidates and ground truth
+#: themselves), so a change to a generator module that leaves the data alone stales nothing.
+#: ``"path!a,b"`` is the module without its top-level definitions ``a`` and ``b``;
+#: ``"path:a,b"`` is only those definitions (Python files are compared by their syntax tree:
+#: comments and formatting do not count).
+LOO_FUNCS = "leave_one_out_log_likelihood,_loo_segment_scores"
+_COMMON = ("pgm/segments.py", "pgm/metrics.py", "inference/tasks.py")
+_PROBS = _COMMON + (f"inference/probs.py!{LOO_FUNCS}", "inference/probs_race.py", "inference/gmm.py",
+                    "inference/gmeans.py", "pgm/likelihood.py", "pgm/promp.py", "pgm/linalg.py",
+                    "models/segmentation.py", "pgm/semiring.py")
+FIT_SOURCES = {"probs": _PROBS, "em-gmm": _PROBS, "svi": _PROBS + ("inference/probs_svi.py",),
+               # the sampler's segmentations do not depend on inference/probs.py (only the
+               # library it fits afterwards, which the table does not use)
+               "bp-ar-hmm": _COMMON + ("inference/bp_ar_hmm.py", "pgm/semiring.py")}
 #: what the leave-one-out scores of a cached segmentation depend on
-LOO_SOURCES = _COMMON + _PROBS
+LOO_SOURCES = ("pgm/metrics.py", f"inference/probs.py:{LOO_FUNCS},library_from_segments,_noise_floor,"
+               "_default_offset_scale,_check_inputs", "pgm/promp.py", "pgm/likelihood.py", "pgm/linalg.py",
+               "models/segmentation.py", "pgm/semiring.py", "pgm/segments.py")
+#: the settings a method's cell depends on (they name its cache file)
+SETTINGS = {"probs": (), "em-gmm": (), "bp-ar-hmm": ("sweeps",), "svi": ("svi_steps", "svi_phases")}
 
 
-def _fingerprint(paths) -> str:
-    """SHA-256 over the contents of the given files (folders: their .py files, sorted)."""
+@functools.lru_cache(maxsize=None)
+def _source_text(rel: str) -> bytes:
+    """What :func:`_fingerprint` hashes of one source entry (see :data:`FIT_SOURCES`); read once
+    per process, near when the process imported the code it runs."""
+    import ast
+
+    path, sel = rel, None
+    for sep in "!:":
+        if sep in rel:
+            path, names = rel.split(sep, 1)
+            sel = (sep, set(names.split(",")))
+    p = ROOT / path
+    if not p.exists():
+        return b""
+    if p.suffix != ".py":
+        return p.read_bytes()
+    tree = ast.parse(p.read_text())
+    if sel is not None:
+        named = lambda n: getattr(n, "name", None) in sel[1]  # noqa: E731
+        tree.body = [n for n in tree.body if named(n) == (sel[0] == ":")]
+    return ast.dump(tree).encode()
+
+
+def _fingerprint(paths, extra: str = "") -> str:
+    """SHA-256 over the given source entries (and ``extra``, e.g. the task's data fingerprint)."""
     import hashlib
 
     h = hashlib.sha256()
     for rel in paths:
-        p = ROOT / rel
-        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
-        for f in files:
-            h.update(str(f.relative_to(ROOT)).encode())
-            h.update(f.read_bytes() if f.exists() else b"")
+        h.update(rel.encode())
+        h.update(_source_text(rel))
+    h.update(extra.encode())
+    return h.hexdigest()[:16]
+
+
+def _task_fingerprint(task) -> str:
+    """SHA-256 over what a fit and its scores see of a task: demonstrations, candidates, start,
+    translation invariance, tolerance and ground truth."""
+    import hashlib
+
+    import torch
+
+    h = hashlib.sha256()
+    for x in task.demos:
+        h.update(torch.as_tensor(x, dtype=torch.float64).contiguous().numpy().tobytes())
+    meta = {"candidates": [[int(c) for c in cs] for cs in task.candidates], "init": task.init,
+            "ti": task.translation_invariant, "tolerance": task.tolerance,
+            "boundaries": None if task.true_boundaries is None else [[int(b) for b in bs] for bs in task.true_boundaries],
+            "labels": None if task.true_labels is None else [list(map(str, ls)) for ls in task.true_labels]}
+    h.update(json.dumps(meta, sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
 
 
@@ -94,9 +147,15 @@ def _args():
     return p.parse_args()
 
 
+_TASKS: dict = {}
+
+
 def _task(name, seed, quick):
+    """The task of a cell, built once per process (its data fingerprint is checked for every cell)."""
     from pgm.sim.tasks import load_task
 
+    if (name, seed, quick) in _TASKS:
+        return _TASKS[name, seed, quick]
     kw = {}
     if quick:
         from pgm.sim.letters import WORDS
@@ -105,6 +164,7 @@ def _task(name, seed, quick):
     task = load_task(name, seed=seed, **kw)
     if task.candidates is None and task.heuristic:
         task = task.with_candidates()
+    _TASKS[name, seed, quick] = task
     return task
 
 
@@ -145,16 +205,29 @@ def run_one(task, method, seed, *, sweeps, svi_steps, quick, svi_phases=6) -> tu
     return row, result
 
 
+def cell_path(name, method, seed, args) -> Path:
+    """The cache file of a cell: named by the task, method, seed and the method's own settings."""
+    settings = {k: getattr(args, k) for k in SETTINGS[method]}
+    tag = "".join(f"-{k}{v}" for k, v in settings.items()) + ("-quick" if args.quick else "")
+    return Path(args.cache) / f"{name}-{method}-seed{seed}{tag}.json"
+
+
+def fingerprints(name, method, seed, args) -> tuple[str, str]:
+    """The fit and leave-one-out fingerprints a cell must carry to be current."""
+    data = _task_fingerprint(_task(name, seed, args.quick))
+    return _fingerprint(FIT_SOURCES[method], data), _fingerprint(LOO_SOURCES, data)
+
+
 def cell(name, method, seed, args, log=print) -> dict | None:
     """The cached cell ``{"row", "segmentations", ...}`` of (task, method, seed), fitted (and
-    saved) when it is missing or its sources changed; ``None`` with ``--cached-only`` then."""
+    saved) when it is missing or its sources or data changed; with ``--cached-only`` the cached
+    cell, current or not, or ``None``."""
     from pgm.io import atomic_write_text
 
-    settings = {"sweeps": args.sweeps, "svi_steps": args.svi_steps, "svi_phases": args.svi_phases, "quick": args.quick}
-    tag = "-".join(f"{k}{v}" for k, v in settings.items() if k != "quick" or v)
-    path = Path(args.cache) / f"{name}-{method}-seed{seed}-{tag}.json"
-    fit_fp, loo_fp = _fingerprint(FIT_SOURCES[method]), _fingerprint(LOO_SOURCES)
+    settings = {k: getattr(args, k) for k in SETTINGS[method]} | {"quick": args.quick}
+    path = cell_path(name, method, seed, args)
     saved = json.loads(path.read_text()) if path.exists() and not args.refit else None
+    fit_fp, loo_fp = fingerprints(name, method, seed, args)
     if saved is not None and saved["fit_fingerprint"] == fit_fp:
         if saved["loo_fingerprint"] != loo_fp and not args.cached_only:
             log(f"[compare] {name} seed {seed}: {method}: LOO scores again (their sources changed)")
@@ -164,7 +237,7 @@ def cell(name, method, seed, args, log=print) -> dict | None:
             atomic_write_text(path, json.dumps(saved))
         return saved
     if args.cached_only:
-        return saved  # a stale cell is shown (its fingerprint is in the JSON) rather than nothing
+        return saved  # a stale cell is shown (and named as such) rather than nothing
     log(f"[compare] {name} seed {seed}: {method} ...")
     task = _task(name, seed, args.quick)
     row, result = run_one(task, method, seed, sweeps=args.sweeps, svi_steps=args.svi_steps, quick=args.quick,
@@ -280,7 +353,7 @@ def main():
         args.seeds, args.tasks, args.sweeps, args.svi_steps = [0], ["letters"], 8, 5
     load = os.getloadavg()[0]
     torch.set_num_threads(1)  # every method on one thread: times compare, and a loaded machine is not oversubscribed
-    rows, figures, missing, stale = [], {}, [], []
+    rows, figures, missing, stale, stale_loo = [], {}, [], [], []
 
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -292,8 +365,11 @@ def main():
                 if got is None:
                     missing.append(f"{name} {LABELS[method]} seed {seed}")
                     continue
-                if got["fit_fingerprint"] != _fingerprint(FIT_SOURCES[method]):
+                fit_fp, loo_fp = fingerprints(name, method, seed, args)
+                if got["fit_fingerprint"] != fit_fp:
                     stale.append(f"{name} {LABELS[method]} seed {seed}")
+                elif got["loo_fingerprint"] != loo_fp:
+                    stale_loo.append(f"{name} {LABELS[method]} seed {seed}")
                 rows.append(got["row"])
                 if seed == args.seeds[0]:
                     segs, _ = figures.setdefault(name, ({"truth": got["truth"]} if got["truth"] else {},
@@ -313,7 +389,9 @@ def main():
                 f"wall seconds on one thread; the cells ran at different times under a varying load, so they "
                 f"compare roughly, best between the methods of one task and seed."
                 + (f"  Not run (time): {', '.join(missing)}." if missing else "")
-                + (f"  From an older version of their sources: {', '.join(stale)}." if stale else ""))
+                + (f"  From an older version of their sources or data: {', '.join(stale)}." if stale else "")
+                + (f"  Leave-one-out scores from an older version of their sources: {', '.join(stale_loo)}."
+                   if stale_loo else ""))
         figs = " ".join(f"![{n}](img/compare-{n}.png)" for n in figures)
         body = "\n\n".join([note, "Means over seeds:", _means(rows), "Every run:", _table(rows),
                              "The first demonstrations of each task, one panel per method (colours are "
