@@ -41,8 +41,8 @@ from pgm.grammar import Grammar, canonical_form, least_general_grammar
 from pgm.history import History, Record
 from pgm.progress import progress
 
-from .induction import (GrammarMH, GrammarScorer, InductionResult, Score, _prepare, occam_select, readable_names,
-                        step_record)
+from .induction import GrammarMH, GrammarScorer, InductionResult, Score, _prepare, occam_select, step_record
+from .naming import readable_names
 from .operators import _build, _replace_seq, domains, fresh_name, insert, is_connected, merge
 
 Rhs = tuple[str, ...]

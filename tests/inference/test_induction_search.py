@@ -80,7 +80,7 @@ def test_held_out_scores_match_the_parser_and_zero_probability_is_none():
 
 
 def test_names_describe_what_a_nonterminal_produces():
-    from pgm.inference.induction import readable_names
+    from pgm.inference.naming import readable_names
 
     fams = induction_families()
     named = {name: readable_names(f.reference) for name, f in fams.items()}
@@ -90,8 +90,17 @@ def test_names_describe_what_a_nonterminal_produces():
     assert "A_B_REPEAT" in named["repeat"].nonterminals                  # R -> a b R | a b
     assert {"X1_OR_X2", "Y1_OR_Y2", "Z1_OR_Z2"} <= set(named["factor"].nonterminals)
     assert {"P_OR_Q", "U_P_OR_Q_V", "U_P_OR_Q_V_REPEAT"} <= set(named["nested"].nonterminals)
+    # B -> b C | C, C -> c D, D -> d e | e: optional b, then c, optional d, then e
+    assert {"OPT_B_C_OPT_D_E", "C_OPT_D_E", "OPT_D_E"} == set(named["optional"].nonterminals) - {"START"}
     long = readable_names(Grammar.from_text("S -> T T\nT -> take_board close_board give_board open_board home"))
     assert "TAKE_BOARD_ETC_HOME" in long.nonterminals                    # elided, and says so
+    # a recursion whose base differs from the repeated block, and its left-recursive mirror
+    assert readable_names(Grammar.from_text("S -> s N2 e\nN2 -> b a N2 | b")).nonterminals == ("S", "B_A_REPEAT_THEN_B")
+    assert readable_names(Grammar.from_text("S -> N2 e\nN2 -> N2 a | b")).nonterminals == ("S", "B_THEN_A_REPEAT")
+    # alternatives of several words, and a mutual recursion named by its shortest yield
+    assert "ALT_A_OR_B_C_OR_E" in readable_names(Grammar.from_text("S -> N1 N1\nN1 -> a | b c | e")).nonterminals
+    assert set(readable_names(Grammar.from_text("S -> A\nA -> a B | c\nB -> b A | d")).nonterminals) == \
+        {"S", "LIKE_C", "LIKE_D"}
 
 
 def test_acceptance_summary_accounts_for_every_proposal():
