@@ -40,6 +40,7 @@ in the first part, which removes the two-fold redundancy of the thesis' count ex
 
 from __future__ import annotations
 
+import functools
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -570,6 +571,14 @@ def isomorphic_structure(g1: Grammar, g2: Grammar) -> bool:
 # ---------------------------------------------------------------------------------------------
 # A uniform distribution over subsets, for the split program's choices
 # ---------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=4096)
+def _subset_log_count(n: int, min_size: int, max_size: int) -> float:
+    """log of the number of subsets of ``n`` items with ``min_size`` to ``max_size`` members."""
+    if not 0 <= min_size <= max_size <= n:
+        raise ConfigError(f"empty subset range [{min_size}, {max_size}] of {n}")
+    return math.log(sum(math.comb(n, k) for k in range(min_size, max_size + 1)))
+
+
 class UniformSubset(dist.TorchDistribution):
     """Uniform over bool vectors of length ``n`` with between ``min_size`` and ``max_size`` True entries."""
 
@@ -581,7 +590,7 @@ class UniformSubset(dist.TorchDistribution):
         self.n, self.min_size, self.max_size = int(n), int(min_size), int(max_size)
         if not 0 <= self.min_size <= self.max_size <= self.n:
             raise ConfigError(f"empty subset range [{min_size}, {max_size}] of {n}")
-        self._log_count = math.log(sum(math.comb(self.n, k) for k in range(self.min_size, self.max_size + 1)))
+        self._log_count = _subset_log_count(self.n, self.min_size, self.max_size)
         super().__init__(torch.Size(), torch.Size([self.n]), validate_args=validate_args)
 
     def sample(self, sample_shape=torch.Size()):
@@ -654,53 +663,97 @@ class ProposalSpace:
         w = torch.tensor([self.weights[op] * (d.size(op) > 0) for op in OPERATORS], dtype=torch.float64)
         return w
 
+    def op_table(self, grammar: Grammar) -> "OpTable | None":
+        """The ``op`` site of ``grammar``'s program, computed once per set of applicable
+        operators (``None`` if none applies); see :class:`OpTable`."""
+        d = self.domains(grammar)
+        key = tuple(d.size(op) > 0 for op in OPERATORS)
+        tables = self._cache.setdefault("op_tables", {})
+        if key not in tables:
+            w = torch.tensor([self.weights[op] * on for op, on in zip(OPERATORS, key)], dtype=torch.float64)
+            tables[key] = OpTable(w) if float(w.sum()) > 0 else None
+        return tables[key]
+
+
+class OpTable:
+    """The operator site of a proposal program for one weight vector ``w`` (eq. 4.11): the
+    program's ``Categorical(probs=w / w.sum())``, its 2-D probabilities (what its ``sample`` hands
+    to ``torch.multinomial``) and its log-probability of each operator as a float (what its
+    ``log_prob`` returns).  Built by that distribution itself, so a compiled draw and a compiled
+    log q are the traced program's to the last bit."""
+
+    def __init__(self, w: torch.Tensor):
+        self.w = w
+        self.site = dist.Categorical(probs=w / w.sum(), validate_args=False)
+        self.probs_2d = self.site.probs.reshape(-1, len(OPERATORS))
+        self.log_probs = tuple(float(self.site.log_prob(torch.tensor(k))) for k in range(len(OPERATORS)))
+
+
+def _program_body(grammar: Grammar, space: ProposalSpace, sample):
+    """The proposal program with its sample statements abstracted: ``sample(name, kind, arg)``
+    returns the site's value, with ``kind`` one of ``"op"`` (``arg``: the :class:`OpTable`),
+    ``"uniform"`` (``arg``: the domain size), ``"subset"`` (``arg``: ``(n, min, max)``) or
+    ``"span"`` (``arg``: a :class:`SampledChunks`).  :func:`proposal_program` runs it with
+    ``pyro.sample``; :func:`propose_compiled` with direct draws from a generator."""
+    d = space.domains(grammar)
+    table = space.op_table(grammar)
+    if table is None:
+        return None
+    op = OPERATORS[int(sample("op", "op", table))]
+    if op == "merge":
+        a, b = d.merge[int(sample("merge.pair", "uniform", d.size("merge")))]
+        name = fresh_name(grammar)
+        g2, dedup = merge(grammar, a, b, name)
+        raw = {"n_productions": len(grammar.rules[a]) + len(grammar.rules[b]),
+               "n_occurrences": len(occurrences(grammar, a)) + len(occurrences(grammar, b))}
+        return Move("merge", (a, b), g2, (name,), (a, b), not dedup, raw)
+    if op == "split":
+        a = d.split[int(sample("split.nonterminal", "uniform", d.size("split")))]
+        n_prod = len(grammar.rules[a])
+        n_occ = len(occurrences(grammar, a))
+        rest = sample("split.productions", "subset", (n_prod - 1, 1, n_prod - 1))
+        occ = sample("split.occurrences", "subset", (n_occ, 1, n_occ - 1))
+        pm = [False] + [bool(x) for x in rest.tolist()]
+        n1 = fresh_name(grammar)
+        names = (n1, fresh_name(grammar, (n1,)))
+        g2 = split(grammar, a, pm, [bool(x) for x in occ.tolist()], names)
+        return Move("split", (a, tuple(pm), tuple(bool(x) for x in occ.tolist())), g2, names, (a,))
+    if op == "chunk":
+        if isinstance(d.chunk, SampledChunks):
+            seq = d.chunk.span(int(sample("chunk.sequence", "span", d.chunk)))
+        else:
+            seq = d.chunk[int(sample("chunk.sequence", "uniform", d.size("chunk")))]
+        name = fresh_name(grammar)
+        return Move("chunk", seq, chunk(grammar, seq, name), (name,))
+    a = d.insert[int(sample("insert.nonterminal", "uniform", d.size("insert")))]
+    g2, dedup = insert(grammar, a)
+    body = grammar.rules[a][0].rhs
+    return Move("insert", a, g2, (), (a,), not dedup and _chunk_restores(g2, body, a, grammar), {"body": body})
+
+
+def _pyro_site(name: str, kind: str, arg):
+    """A sample statement of the traced program (the site distributions of the module doc)."""
+    if kind == "op":
+        fn = dist.Categorical(probs=arg.w / arg.w.sum(), validate_args=False)
+    elif kind == "uniform":
+        fn = _uniform(arg)
+    elif kind == "subset":
+        fn = UniformSubset(*arg)
+    else:
+        fn = SpanChoice(arg)
+    return pyro.sample(name, fn)
+
 
 def proposal_program(grammar: Grammar, space: ProposalSpace):
     """The Pyro program of q(G', op | G); returns a :class:`Move` (or ``None`` if no operator applies).
 
     Sites: ``op`` (eq. 4.11) and then ``merge.pair`` | ``split.nonterminal``,
     ``split.productions``, ``split.occurrences`` | ``chunk.sequence`` | ``insert.nonterminal``.
+    :func:`propose_compiled` runs the same program without Pyro.
     """
 
     def program():
-        d = space.domains(grammar)
-        w = space.op_probs(grammar)
-        if float(w.sum()) <= 0:
-            return None
-        k = int(pyro.sample("op", dist.Categorical(probs=w / w.sum(), validate_args=False)))
-        op = OPERATORS[k]
-        if op == "merge":
-            i = int(pyro.sample("merge.pair", _uniform(d.size("merge"))))
-            a, b = d.merge[i]
-            name = fresh_name(grammar)
-            g2, dedup = merge(grammar, a, b, name)
-            raw = {"n_productions": len(grammar.rules[a]) + len(grammar.rules[b]),
-                   "n_occurrences": len(occurrences(grammar, a)) + len(occurrences(grammar, b))}
-            return Move("merge", (a, b), g2, (name,), (a, b), not dedup, raw)
-        if op == "split":
-            i = int(pyro.sample("split.nonterminal", _uniform(d.size("split"))))
-            a = d.split[i]
-            n_prod = len(grammar.rules[a])
-            n_occ = len(occurrences(grammar, a))
-            rest = pyro.sample("split.productions", UniformSubset(n_prod - 1, 1, n_prod - 1))
-            occ = pyro.sample("split.occurrences", UniformSubset(n_occ, 1, n_occ - 1))
-            pm = [False] + [bool(x) for x in rest.tolist()]
-            n1 = fresh_name(grammar)
-            names = (n1, fresh_name(grammar, (n1,)))
-            g2 = split(grammar, a, pm, [bool(x) for x in occ.tolist()], names)
-            return Move("split", (a, tuple(pm), tuple(bool(x) for x in occ.tolist())), g2, names, (a,))
-        if op == "chunk":
-            if isinstance(d.chunk, SampledChunks):
-                seq = d.chunk.span(int(pyro.sample("chunk.sequence", SpanChoice(d.chunk))))
-            else:
-                seq = d.chunk[int(pyro.sample("chunk.sequence", _uniform(d.size("chunk"))))]
-            name = fresh_name(grammar)
-            return Move("chunk", seq, chunk(grammar, seq, name), (name,))
-        i = int(pyro.sample("insert.nonterminal", _uniform(d.size("insert"))))
-        a = d.insert[i]
-        g2, dedup = insert(grammar, a)
-        body = grammar.rules[a][0].rhs
-        return Move("insert", a, g2, (), (a,), not dedup and _chunk_restores(g2, body, a, grammar), {"body": body})
+        return _program_body(grammar, space, _pyro_site)
 
     return program
 
@@ -762,6 +815,49 @@ def propose_traced(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None,
     return move, _log_prob_sum(tr), choices
 
 
+def propose_compiled(grammar: Grammar, space: ProposalSpace,
+                     generator: torch.Generator | None = None) -> tuple[Move | None, float, dict]:
+    """:func:`propose_traced` without Pyro: the program of :func:`proposal_program` run with
+    each sample statement replaced by the draw its distribution's ``sample`` makes, taken from
+    ``generator`` (``None``: torch's global stream) — ``torch.multinomial`` for the operator,
+    ``torch.randint`` for a uniform index or span, ``torch.rand(n) < 0.5`` until the size fits
+    for a subset — and its log-probability as a float.  Under ``generator_as_global_rng(g)`` the
+    traced program draws the same numbers from the same stream, so both return the same move,
+    the same choices and the same log q to the last bit (a test checks this over many seeds
+    and grammars); this one skips the trace, the distribution objects and the swap of torch's
+    global state."""
+    if generator is not None and generator.device.type != "cpu":
+        raise ConfigError("the proposal programs need a CPU torch.Generator")
+    choices: dict = {}
+    log_q = [0.0]
+
+    def sample(name, kind, arg):
+        if kind == "op":
+            value = torch.multinomial(arg.probs_2d, 1, True, generator=generator).reshape(())
+            lp = arg.log_probs[int(value)]
+        elif kind == "uniform":
+            value = torch.randint(arg, (), generator=generator)
+            lp = -math.log(arg)
+        elif kind == "subset":
+            n, lo, hi = arg
+            lp = -_subset_log_count(n, lo, hi)
+            while True:
+                value = torch.rand(n, generator=generator) < 0.5
+                if lo <= int(value.sum()) <= hi:
+                    break
+        else:
+            value = torch.randint(arg.total, (), generator=generator)
+            lp = math.log(arg.n_spans(arg.span(int(value))) / arg.total)
+        choices[name] = value
+        log_q[0] = log_q[0] + lp
+        return value
+
+    move = _program_body(grammar, space, sample)
+    if move is None:
+        return None, -math.inf, {}
+    return move, log_q[0], choices
+
+
 def _log_prob_sum(trace) -> float:
     """``trace.log_prob_sum()`` for the proposal programs' traces: the same site log-probabilities
     added in the same order (the programs use no scale, mask or plate, so Pyro's scale-and-mask
@@ -816,37 +912,48 @@ def _op_of(data):
 
 
 def conditioned_log_prob(grammar: Grammar, space: ProposalSpace, data: Mapping[str, torch.Tensor]) -> float:
-    """``log_prob_of_choice(grammar, space, data)[0]`` without running the program: the same
-    site distributions, built from the same domains, score the same values and are added in the
-    program's site order, so the result is the same float; no grammar is built (the move itself
-    is not needed to score a reverse move without ``exact``).  ``data`` must lie in the domains
-    at ``grammar``, as :func:`inverse_choice` makes it."""
-    w = space.op_probs(grammar)
-    if float(w.sum()) <= 0:
+    """``log_prob_of_choice(grammar, space, data)[0]`` without running the program: the site
+    log-probabilities of the program's distributions (the operator's from its :class:`OpTable`,
+    the uniform and subset sites' closed forms, which are what those distributions return),
+    added as floats in the program's site order, so the result is the same float; no grammar and
+    no distribution object is built (the move itself is not needed to score a reverse move
+    without ``exact``).  ``data`` must lie in the domains at ``grammar``, as
+    :func:`inverse_choice` makes it."""
+    table = space.op_table(grammar)
+    if table is None:
         return -math.inf
     op = _op_of(data)
-    if float(w[OPERATORS.index(op)]) <= 0:
+    k = OPERATORS.index(op)
+    if float(table.w[k]) <= 0:
         return -math.inf
     d = space.domains(grammar)
-    terms = [dist.Categorical(probs=w / w.sum(), validate_args=False).log_prob(data["op"])]
+    total = 0.0 + table.log_probs[k]
     if op == "merge":
-        terms.append(_uniform(d.size("merge")).log_prob(data["merge.pair"]))
-    elif op == "split":
+        return total + _uniform_log_prob(d.size("merge"), data["merge.pair"])
+    if op == "split":
         i = data["split.nonterminal"]
         a = d.split[int(i)]
         n_prod, n_occ = len(grammar.rules[a]), len(occurrences(grammar, a))
-        terms += [_uniform(d.size("split")).log_prob(i),
-                  UniformSubset(n_prod - 1, 1, n_prod - 1).log_prob(data["split.productions"]),
-                  UniformSubset(n_occ, 1, n_occ - 1).log_prob(data["split.occurrences"])]
-    elif op == "chunk":
-        site = SpanChoice(d.chunk) if isinstance(d.chunk, SampledChunks) else _uniform(d.size("chunk"))
-        terms.append(site.log_prob(data["chunk.sequence"]))
-    else:
-        terms.append(_uniform(d.size("insert")).log_prob(data["insert.nonterminal"]))
-    total = 0.0
-    for t in terms:
-        total = total + t
-    return float(total)
+        total = total + _uniform_log_prob(d.size("split"), i)
+        total = total + _subset_log_prob(n_prod - 1, 1, n_prod - 1, data["split.productions"])
+        return total + _subset_log_prob(n_occ, 1, n_occ - 1, data["split.occurrences"])
+    if op == "chunk":
+        if isinstance(d.chunk, SampledChunks):
+            return total + float(SpanChoice(d.chunk).log_prob(data["chunk.sequence"]))
+        return total + _uniform_log_prob(d.size("chunk"), data["chunk.sequence"])
+    return total + _uniform_log_prob(d.size("insert"), data["insert.nonterminal"])
+
+
+def _uniform_log_prob(n: int, value) -> float:
+    """``UniformChoice(n).log_prob(value)`` as a float."""
+    return -math.log(n) if 0 <= int(value) < n else -math.inf
+
+
+def _subset_log_prob(n: int, min_size: int, max_size: int, value) -> float:
+    """``UniformSubset(n, min_size, max_size).log_prob(value)`` as a float."""
+    count = _subset_log_count(n, min_size, max_size)
+    k = int(torch.as_tensor(value).sum())
+    return -count if value.shape[-1] == n and min_size <= k <= max_size else -math.inf
 
 
 def inverse_choice(old: Grammar, move: Move, space: ProposalSpace) -> dict | None:

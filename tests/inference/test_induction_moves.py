@@ -371,3 +371,34 @@ def test_reverse_moves_scored_without_the_program_equal_the_traced_program(monke
         assert _all_moves(g, ProposalSpace())
     monkeypatch.setattr(ops, "ENUMERATED_SPANS", 0)
     assert _all_moves(least_general_grammar(TTT), ProposalSpace())
+
+
+@pytest.mark.parametrize("sampled_chunks", [False, True])
+def test_compiled_proposal_makes_the_traced_programs_draws(monkeypatch, sampled_chunks):
+    """propose_compiled draws from the generator what the Pyro program draws from the same
+    stream (under generator_as_global_rng): the same move, choices and log q to the last bit,
+    and the generator left in the same state, over many seeds, grammars and weightings
+    (zero weights, a connectivity restriction, a sampled chunk domain, no applicable operator)."""
+    import pgm.inference.operators as ops
+    from pgm.inference.operators import generator_as_global_rng, propose_compiled, propose_traced
+
+    if sampled_chunks:
+        monkeypatch.setattr(ops, "ENUMERATED_SPANS", 0)
+    conn = Connectivity({"a": {"b", "c"}, "b": {"c", "a"}, "c": {"a", "b", "d"}, "d": {"a"}})
+    spaces = [ProposalSpace(), ProposalSpace({"merge": 1.0, "split": 3.0, "chunk": 0.5}),
+              ProposalSpace({"insert": 1.0, "split": 2.0}), ProposalSpace(connectivity=conn)]
+    grammars = some_grammars() + [Grammar.from_text("S -> a b")]
+    seen = Counter()
+    for seed in range(8):
+        for g in grammars:
+            for space in spaces:
+                fast, slow = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed)
+                m1, lq1, c1 = propose_compiled(g, space, fast)
+                with generator_as_global_rng(slow):
+                    m2, lq2, c2 = propose_traced(g, space)
+                assert m1 == m2 and lq1 == lq2
+                assert c1.keys() == c2.keys() and all(torch.equal(c1[k], c2[k]) for k in c1)
+                assert all(c1[k].dtype == c2[k].dtype and c1[k].shape == c2[k].shape for k in c1)
+                assert torch.equal(fast.get_state(), slow.get_state())
+                seen[m1.op if m1 else None] += 1
+    assert set(seen) == set(OPERATORS) | {None} and min(seen.values()) >= 8, seen
