@@ -30,7 +30,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .tree import Tree
+from .tree import Tree, make_tree
 
 #: a length bucket uses the batched chart when it holds at least this many sentences per word
 #: of its padded length: each span length costs a fixed ~25 NumPy calls whatever the batch size,
@@ -454,6 +454,28 @@ class ViterbiTables:
             hit = self._tree_info = (info, chains)
         return hit
 
+    def tree_plans(self):
+        """(``plans``, ``words``) for :func:`sparse_tree` (built on first use):
+        ``plans[s][e]`` of head ``s`` and candidate ``e`` is ``(ups, label, kind of the left
+        child, left child, kind of the right child, right child)`` with ``ups`` the labels of
+        its unit chain from the node up (innermost first) and a kind ``0`` for a terminal,
+        ``1`` for a nonterminal, ``2`` for a partial production (only ever a left child);
+        ``words[c]`` the same ``(ups, label)`` for the unit chain ``c >= 1`` above a
+        nonterminal over one word."""
+        hit = self.__dict__.get("_tree_plans")
+        if hit is None:
+            info, chains = self.tree_info()
+            V, VT = self.V, self.V + self.T
+
+            def kind(x):
+                return 1 if x < V else 0 if x < VT else 2
+
+            plans = {s: [(tuple(reversed(ups)), lab, kind(x), x, kind(y), y) for ups, lab, x, y in lst]
+                     for s, lst in info.items()}
+            words = [None] + [(tuple(reversed(u)), lab) for u, lab in chains]
+            hit = self._tree_plans = (plans, words)
+        return hit
+
     @property
     def max_len(self) -> int:
         """The longest sentence the charts take: at most :data:`VITERBI_MAX_LEN` words and
@@ -583,8 +605,9 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     """The max-plus charts of short sentences in plain Python, holding only the symbols that
     cover each span.  Built row by row from the last word back: the row of start ``i``
     (cells ``[i, i + L)`` by length ``L``) depends only on the suffix ``toks[i:]``, so sentences
-    sharing a suffix share its rows, and a cell depends only on its substring, so equal
-    substrings share one cell (within one call).
+    sharing a suffix share its rows (a row is keyed by its word and the identity of the next
+    row, so the lookup costs the same at any length), and a cell depends only on its substring,
+    so equal substrings share one cell (within one call).
 
     Inside a row, a cell is a candidate only when some split has both parts non-empty: each new
     cell ``[i, i + L)`` queues ``L + L2`` for every non-empty ``[i + L, i + L + L2)``, and the
@@ -596,43 +619,47 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     cheaper there.  Candidates are tried in the order of :func:`viterbi_batch`'s ``argmax``
     (split, then candidate) and a later one wins only when strictly better, with the same
     float additions: both give the same scores and the same trees."""
-    import heapq
     memo: dict = {}  # short substring -> cell
-    suffixes: dict = {}  # suffix -> row
+    suffixes: dict = {}  # (word, id of the next row) -> row
     words, binl = vt.sparse()
-    push, pop = heapq.heappush, heapq.heappop
+    binl_get = binl.get
+    end: dict = {}  # the empty row after the last word (one object: its identity keys rows)
+    memo_len, check_len = VITERBI_MEMO_LEN, VITERBI_SPARSE_CHECK
     out = []
     for toks in tokens:
         toks = tuple(toks)
         n = len(toks)
-        rows: list = [None] * n + [{}]
+        rows: list = [None] * n + [end]
         filled = seen = 0
-        check = n >= VITERBI_SPARSE_CHECK
+        check = n >= check_len
+        nxt = end
         for i in range(n - 1, -1, -1):
-            suffix = toks[i:]
-            row = suffixes.get(suffix)
+            t = toks[i]
+            key = (t, id(nxt))
+            row = suffixes.get(key)
             if row is None:
-                row = {1: words[toks[i]]}
-                pend = {1 + l2: [1] for l2 in rows[i + 1]}  # total length -> left lengths
-                heap = list(pend)  # a row's lengths are stored shortest first: already a heap
-                while heap:
-                    L = pop(heap)
-                    lefts = pend.pop(L)
-                    if L <= VITERBI_MEMO_LEN:  # short substrings recur in other suffixes
-                        key = toks[i:i + L]
-                        cell = memo.get(key)
-                        if cell is not None:
-                            lefts = ()
+                row = {1: words[t]}
+                m = n - i
+                pend: list = [None] * (m + 1)  # total length -> left lengths (ascending)
+                for l2 in nxt:
+                    pend[1 + l2] = [1]
+                for L in range(2, m + 1):
+                    lefts = pend[L]
+                    if lefts is None:
+                        continue
+                    if L <= memo_len:  # short substrings recur in other suffixes
+                        sub = toks[i:i + L]
+                        cell = memo.get(sub)
+                        if cell is None:
+                            cell = memo[sub] = {}
                         else:
-                            cell = memo[key] = {}
+                            lefts = ()
                     else:
                         cell = {}
-                    if len(lefts) > 1:
-                        lefts.sort()
                     for k in lefts:
                         right = rows[i + k][L - k]
                         for x, vx in row[k].items():
-                            d = binl.get(x)
+                            d = binl_get(x)
                             if d is None:
                                 continue
                             sx = vx[0]
@@ -649,18 +676,17 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
                     if cell:
                         row[L] = cell
                         for l2 in rows[i + L]:  # [i, i + L) + [i + L, i + L + l2)
-                            q = pend.get(L + l2)
+                            q = pend[L + l2]
                             if q is None:
                                 pend[L + l2] = [L]
-                                push(heap, L + l2)
                             else:
                                 q.append(L)
-                suffixes[suffix] = row
-            rows[i] = row
+                suffixes[key] = row
+            rows[i] = nxt = row
             if check:
                 filled += len(row) - 1
                 seen += n - i - 1
-                if n - i >= VITERBI_SPARSE_CHECK and 2 * filled > seen:
+                if n - i >= check_len and 2 * filled > seen:
                     rows = None
                     break
         out.append(rows)
@@ -737,6 +763,63 @@ def viterbi_tree(vt: ViterbiTables, nts, sent, get, start: int, shared: dict | N
             part(i + k, j, rs, kids)
 
     return node(0, len(sent), start)
+
+
+def sparse_tree(vt: ViterbiTables, sent, rows, start: int, shared: dict) -> Tree:
+    """The best tree of ``sent`` from its :func:`viterbi_sparse` rows (the same tree as
+    :func:`viterbi_tree` gives).  ``shared``: a dictionary kept over the sentences of one
+    :func:`viterbi_sparse` call, so that a substring's subtree is built once and shared by every
+    tree that holds it (trees are immutable; keyed by the identity of its cell entry, which lives
+    as long as the rows).  Recursive over the nonterminal levels (a production's partial steps
+    are walked by a loop) for short sentences and unit chains, else :func:`viterbi_tree`'s
+    explicit stack."""
+    n = len(sent)
+    if n * (2 + vt.longest_chain) > 400:
+        return _tree_iterative(vt, vt.nonterminals, sent, lambda i, j, s: rows[i][j - i][s], start)
+    plans, words = vt.tree_plans()
+    nts = vt.nonterminals
+    memo_get = shared.get
+    make = make_tree
+
+    def node(i, L, s):
+        ent = rows[i][L][s]
+        key = id(ent)
+        t = memo_get(key)
+        if t is not None:
+            return t
+        if L == 1:
+            c = ent[2]
+            if not c:
+                t = shared[key] = make(nts[s], (sent[i],))
+                return t
+            ups, lab = words[c]
+            t = make(lab, (sent[i],))
+        else:
+            k = ent[1]
+            ups, lab, lk, ls, rk, rs = plans[s][ent[2]]
+            m = i + k
+            right = node(m, L - k, rs) if rk else sent[m]
+            if lk == 2:  # a partial production: walk its steps leftwards, children last first
+                kids = [right]
+                L0 = k
+                while lk == 2:
+                    e0 = rows[i][L0][ls]
+                    k0 = e0[1]
+                    _, _, lk, ls, rk, rs = plans[ls][e0[2]]
+                    m = i + k0
+                    kids.append(node(m, L0 - k0, rs) if rk else sent[m])
+                    L0 = k0
+                kids.append(node(i, L0, ls) if lk else sent[i])
+                kids.reverse()
+                t = make(lab, tuple(kids))
+            else:
+                t = make(lab, ((node(i, k, ls) if lk else sent[i]), right))
+        for x in ups:
+            t = make(x, (t,))
+        shared[key] = t
+        return t
+
+    return node(0, n, start)
 
 
 def _tree_iterative(vt: ViterbiTables, nts, sent, get, start: int) -> Tree:

@@ -894,8 +894,7 @@ def _viterbi_charts(cg, vt, distinct, toks, short, per) -> None:
             continue
         best = cells[0].get(len(toks[i]), {}).get(start)
         if best is not None:
-            per[i] = (_cky.viterbi_tree(vt, nts, distinct[i], lambda i, j, s, r=cells: r[i][j - i][s], start, shared),
-                      best[0])
+            per[i] = (_cky.sparse_tree(vt, distinct[i], cells, start, shared), best[0])
     for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]) if many else ():
         idx = [many[g] for g in group]
         score, bp, L = _cky.viterbi_batch(vt, start, [toks[i] for i in idx])

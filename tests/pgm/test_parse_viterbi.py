@@ -98,7 +98,8 @@ def _trees(vt, g, words, get, start):
 @given(corpus(cyclic=True))
 def test_sparse_and_dense_charts_are_identical(case):
     """Same scores bit for bit and the same trees, ties included (both try the candidates in
-    the same order and keep the first best)."""
+    the same order and keep the first best); the sparse rows' own tree builder gives the same
+    trees as the general one."""
     g, sents = case
     cg = _compiled(g)
     bz = _binarized(cg)
@@ -118,6 +119,9 @@ def test_sparse_and_dense_charts_are_identical(case):
         t_sparse = _trees(vt, g, words, lambda i, j, s, r=cells: r[i][j - i][s], cg.start)
         t_dense = _trees(vt, g, words, cky.dense_codes(vt, bp, b, L), cg.start)
         assert t_sparse == t_dense
+        shared = {}  # the builder viterbi_corpus uses, with subtrees shared over the batch
+        assert str(cky.sparse_tree(vt, tuple(words), cells, cg.start, shared)) == t_sparse
+        assert str(cky.sparse_tree(vt, tuple(words), cells, cg.start, shared)) == t_sparse
 
 
 @settings(max_examples=40, deadline=None, derandomize=True)
