@@ -1000,7 +1000,7 @@ def _relabel_library(library, segmentations):
 
 def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int = 15, ridge: float = 1e-4,
                                  cov_reg: float = 1e-3, translation_invariant=False, offset_scale=None,
-                                 score: str = "segments") -> float:
+                                 score: str = "segments", exclude=None) -> float:
     """Average held-out log-likelihood of learned segmentations (§3.4.1).
 
     For each demonstration τ, one ProMP per primitive label is fitted to the labelled segments of
@@ -1050,4 +1050,26 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
         ll = segment_log_likelihood(x, g, lib, translation_invariant=ti, offset_scale=scale)
         return float(torch.logsumexp(ll + torch.log(lib.weights), -1).sum())
 
-    return leave_one_out(len(demos), fit, scorer)
+    if exclude is None:
+        return leave_one_out(len(demos), fit, scorer)
+    return _loo_excluding(len(demos), exclude, fit, scorer)
+
+
+def _loo_excluding(n: int, exclude, fit, scorer) -> float:
+    """:func:`pgm.metrics.leave_one_out` with demonstration i's fold also leaving out
+    ``exclude[i]``; a fold left with no training demonstration is an error."""
+    if len(exclude) != n:
+        raise DataError(f"exclude must name one set of demonstrations per demonstration ({n}), got {len(exclude)}")
+    folds = []
+    for i in range(n):
+        drop = {int(j) for j in exclude[i]}
+        if not drop <= set(range(n)):
+            raise DataError(f"exclude[{i}] names demonstrations outside 0..{n - 1}: {sorted(drop - set(range(n)))}")
+        folds.append([j for j in range(n) if j != i and j not in drop])
+        if not folds[-1]:
+            raise DataError(f"exclude[{i}] leaves demonstration {i}'s fold with no training demonstration")
+    return sum(float(scorer(fit(train), i)) for i, train in enumerate(folds)) / n
+    ``exclude`` (default ``None``: the thesis' folds) gives per demonstration τ the indices of
+    further demonstrations left out of τ's fold, e.g. those that replay a recording τ also
+    contains: with copies of τ's pieces in the training folds the score rewards a library that
+    memorises recordings (one primitive per copy) rather than one that generalises.

@@ -1,0 +1,80 @@
+"""Leave-one-out folds that also leave out related demonstrations (``exclude``,
+:func:`pgm.inference.probs.leave_one_out_log_likelihood`)."""
+
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from pgm.errors import DataError
+from pgm.inference.probs import leave_one_out_log_likelihood
+from pgm.segments import SegmentGraph
+
+F64 = torch.float64
+
+
+def _demos(seed=0, n=4, copies=()):
+    """2-D demos of a bump then a ramp, true segmentations; ``copies`` = (i, j): demo j is demo i
+    translated (no new noise), like a LASA letter recording replayed in two words."""
+    g = torch.Generator().manual_seed(seed)
+    demos, segs, graphs = [], [], []
+    for _ in range(n):
+        L1, L2 = (int(torch.randint(18, 24, (), generator=g)) for _ in range(2))
+        z1 = torch.linspace(0, 1, L1, dtype=F64)[:, None]
+        z2 = torch.linspace(0, 1, L2, dtype=F64)[:, None]
+        amp = 1.0 + 0.3 * float(torch.rand((), generator=g))
+        bump = torch.cat([3 * z1, amp * 2 * torch.sin(torch.pi * z1)], 1)
+        ramp = bump[-1] + torch.cat([z2, -amp * 3 * z2 ** 2], 1)[1:]
+        x = torch.cat([bump, ramp]) + 0.02 * torch.randn(L1 + L2 - 1, 2, generator=g, dtype=F64)
+        demos.append(x)
+        segs.append([(0, L1 - 1, 0), (L1 - 1, x.shape[0], 1)])
+    for i, j in copies:
+        demos[j] = demos[i] + torch.tensor([5.0, -2.0], dtype=F64)
+        segs[j] = list(segs[i])
+    for x, s in zip(demos, segs):
+        graphs.append(SegmentGraph(x.shape[0], [s[1][0] // 2, s[1][0]], transition_prob=0.2))
+    return demos, graphs, segs
+
+
+@pytest.mark.parametrize("score", ["segments", "evidence"])
+def test_empty_exclusions_are_the_thesis_folds(score):
+    demos, graphs, segs = _demos(1, n=3)
+    kw = dict(n_basis=5, translation_invariant=True, score=score)
+    assert leave_one_out_log_likelihood(demos, graphs, segs, exclude=[[], [], []], **kw) == \
+        leave_one_out_log_likelihood(demos, graphs, segs, **kw)
+
+
+def test_excluded_folds_are_the_thesis_folds_of_the_blocks():
+    """exclude splitting 4 demos into blocks {0,1} and {2,3}: each fold trains on its block
+    partner only, so the average is the mean of the two 2-demo thesis-fold scores."""
+    demos, graphs, segs = _demos(2, n=4)
+    kw = dict(n_basis=5, translation_invariant=True, score="segments")
+    got = leave_one_out_log_likelihood(demos, graphs, segs, exclude=[[2, 3], [2, 3], [0, 1], [0, 1]], **kw)
+    a = leave_one_out_log_likelihood(demos[:2], graphs[:2], segs[:2], **kw)
+    b = leave_one_out_log_likelihood(demos[2:], graphs[2:], segs[2:], **kw)
+    assert got == pytest.approx((a + b) / 2, rel=1e-12, abs=1e-9)
+
+
+def test_a_replayed_demo_inflates_the_thesis_folds_and_exclusion_removes_it():
+    """Demo 3 replays demo 0 (translated): on the thesis' folds demo 0 is scored by primitives
+    that saw an exact copy of it; leaving the copy out gives the score of the demo set without
+    the replay's help (same folds as a data set where demo 3 is absent for demo 0)."""
+    demos, graphs, segs = _demos(3, n=4, copies=[(0, 3)])
+    kw = dict(n_basis=5, translation_invariant=True, score="segments")
+    thesis = leave_one_out_log_likelihood(demos, graphs, segs, **kw)
+    held = leave_one_out_log_likelihood(demos, graphs, segs, exclude=[[3], [], [], [0]], **kw)
+    assert held < thesis
+
+
+@settings(max_examples=15, deadline=None)
+@given(kind=st.sampled_from(["length", "range", "empty"]), i=st.integers(0, 2), bad=st.integers(3, 50))
+def test_bad_exclusions_are_data_errors(kind, i, bad):
+    demos, graphs, segs = _demos(4, n=3)
+    ex = [[], [], []]
+    if kind == "length":
+        ex = ex[:1]
+    elif kind == "range":
+        ex[i] = [bad]
+    else:
+        ex[i] = [j for j in range(3) if j != i]
+    with pytest.raises(DataError, match="exclude"):
+        leave_one_out_log_likelihood(demos, graphs, segs, n_basis=5, exclude=ex)
