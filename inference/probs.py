@@ -1012,6 +1012,10 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
 
     Nothing fitted sees τ: the noise floor and (translation-invariant, ``offset_scale=None``)
     the offset prior's scale are computed from the other demonstrations of each fold too.
+    ``exclude`` (default ``None``: the thesis' folds) gives per demonstration τ the indices of
+    further demonstrations left out of τ's fold, e.g. those that replay a recording τ also
+    contains: with copies of τ's pieces in the training folds the score rewards a library that
+    memorises recordings (one primitive per copy) rather than one that generalises.
     Returns the average over demonstrations.
     """
     from pgm.metrics import leave_one_out
@@ -1069,7 +1073,3 @@ def _loo_excluding(n: int, exclude, fit, scorer) -> float:
         if not folds[-1]:
             raise DataError(f"exclude[{i}] leaves demonstration {i}'s fold with no training demonstration")
     return sum(float(scorer(fit(train), i)) for i, train in enumerate(folds)) / n
-    ``exclude`` (default ``None``: the thesis' folds) gives per demonstration τ the indices of
-    further demonstrations left out of τ's fold, e.g. those that replay a recording τ also
-    contains: with copies of τ's pieces in the training folds the score rewards a library that
-    memorises recordings (one primitive per copy) rather than one that generalises.
