@@ -58,7 +58,7 @@ LABELS = {"probs": "ProbS", "em-gmm": "EM-GMM", "bp-ar-hmm": "BP-AR-HMM", "svi":
 #: ``"path!a,b"`` is the module without its top-level definitions ``a`` and ``b``;
 #: ``"path:a,b"`` is only those definitions (Python files are compared by their syntax tree:
 #: comments and formatting do not count).
-LOO_FUNCS = "leave_one_out_log_likelihood,_loo_segment_scores"
+LOO_FUNCS = "leave_one_out_log_likelihood,_loo_excluding"
 _COMMON = ("pgm/segments.py", "pgm/metrics.py", "inference/tasks.py")
 _PROBS = _COMMON + (f"inference/probs.py!{LOO_FUNCS}", "inference/probs_race.py", "inference/gmm.py",
                     "inference/gmeans.py", "pgm/likelihood.py", "pgm/promp.py", "pgm/linalg.py",
@@ -70,7 +70,8 @@ FIT_SOURCES = {"probs": _PROBS, "em-gmm": _PROBS, "svi": _PROBS + ("inference/pr
 #: what the leave-one-out scores of a cached segmentation depend on
 LOO_SOURCES = ("pgm/metrics.py", f"inference/probs.py:{LOO_FUNCS},library_from_segments,_noise_floor,"
                "_default_offset_scale,_check_inputs", "pgm/promp.py", "pgm/likelihood.py", "pgm/linalg.py",
-               "models/segmentation.py", "pgm/semiring.py", "pgm/segments.py")
+               "models/segmentation.py", "pgm/semiring.py", "pgm/segments.py",
+               "benchmarks/segmentation_compare.py:_loo,shared_recordings", "pgm/datasets.py")
 #: the settings a method's cell depends on (they name its cache file)
 SETTINGS = {"probs": (), "em-gmm": (), "bp-ar-hmm": ("sweeps",), "svi": ("svi_steps", "svi_phases")}
 
@@ -175,13 +176,52 @@ def _graphs(task):
     return [SegmentGraph(x.shape[0], c, transition_prob=0.2) for x, c in zip(task.demos, task.candidates)]
 
 
+def shared_recordings(task):
+    """Per LASA word the other words that replay one of its letter recordings (each LASA letter
+    instance is one of 7 recordings, translated, no noise added: a word-level fold would still
+    train on exact copies of the held-out letters); ``None`` for the other tasks, whose
+    demonstrations are generated afresh with their own noise.  The recording of a letter is
+    found by comparing the true segment with every recording of its shape up to translation."""
+    if task.name != "lasa":
+        return None
+    import torch
+
+    from pgm.datasets import lasa_shape
+
+    step = int(round(task.dt / 0.01))
+    shapes = {n: [d[::step] for d in lasa_shape(n)] for n in task.meta["alphabet"]}
+    used = []
+    for x, b, lab in zip(task.demos, task.true_boundaries, task.true_labels):
+        e = [0] + [int(v) for v in b] + [x.shape[0] - 1]
+        mine = set()
+        for i, n in enumerate(lab):
+            piece = x[e[i]:e[i + 1] + 1] - x[e[i]]
+            hit = [j for j, d in enumerate(shapes[n])
+                   if d.shape[0] == piece.shape[0] and torch.allclose(d - d[0], piece, atol=1e-9, rtol=0)]
+            if len(hit) != 1:
+                raise RuntimeError(f"a {n} letter matches {len(hit)} recordings")
+            mine.add((n, hit[0]))
+        used.append(mine)
+    return [[j for j in range(len(used)) if j != i and used[i] & used[j]] for i in range(len(used))]
+
+
 def _loo(task, graphs, segmentations) -> dict:
+    """Both leave-one-out scores on the thesis' folds and, as ``loo_*_held``, on folds that also
+    leave out the demonstrations sharing a recording with the held-out one (LASA; elsewhere the
+    same folds, so the same numbers)."""
     from pgm.inference.probs import leave_one_out_log_likelihood
 
-    return {f"loo_{score}": leave_one_out_log_likelihood(task.demos, graphs, segmentations,
-                                                         translation_invariant=task.translation_invariant,
-                                                         score=score)
-            for score in ("segments", "evidence")}
+    exclude = shared_recordings(task)
+    out = {}
+    for score in ("segments", "evidence"):
+        for key, ex in ((f"loo_{score}", None), (f"loo_{score}_held", exclude)):
+            if ex is None and key.endswith("_held"):
+                out[key] = out[f"loo_{score}"]
+                continue
+            out[key] = leave_one_out_log_likelihood(task.demos, graphs, segmentations,
+                                                    translation_invariant=task.translation_invariant,
+                                                    score=score, exclude=ex)
+    return out
 
 
 def run_one(task, method, seed, *, sweeps, svi_steps, quick, svi_phases=6) -> tuple[dict, object]:
@@ -252,12 +292,15 @@ def cell(name, method, seed, args, log=print) -> dict | None:
     return out
 
 
-_HEAD = ("| K | bits / demo | bits / obs | LOO ℓ̄ (segments) | LOO evidence | boundary F1 | ARI | time (s) |\n"
-         "|---|---|---|---|---|---|---|---|---|---|---|")
+_HEAD = ("| K | bits / demo | bits / obs | LOO ℓ̄ (segments) | LOO evidence | LOO ℓ̄, recordings held out | "
+         "LOO evidence, recordings held out | boundary F1 | ARI | time (s) |\n"
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _cells(r) -> str:
+    nan = float("nan")
     return (f"{r['bits_per_demo']:.1f} | {r['bits_per_obs']:.4f} | {r['loo_segments']:.0f} | {r['loo_evidence']:.0f} | "
+            f"{r.get('loo_segments_held', nan):.0f} | {r.get('loo_evidence_held', nan):.0f} | "
             f"{r['boundary_f1']:.3f} | {r['ari']:.3f} | {r['seconds']:.1f} |")
 
 
@@ -273,7 +316,7 @@ def _means(rows) -> str:
         groups.setdefault((r["task"], r["method"]), []).append(r)
     lines = ["| task | method | seeds " + _HEAD]
     for (t, m), rs in groups.items():
-        mean = {k: sum(r[k] for r in rs) / len(rs) for k in rs[0] if isinstance(rs[0][k], float)}
+        mean = {k: sum(r[k] for r in rs) / len(rs) for k in rs[0] if isinstance(rs[0][k], float) and all(k in r for r in rs)}
         ks = [r["K"] for r in rs]
         k = f"{sum(ks) / len(ks):.1f} ({min(ks)}–{max(ks)})" if len(rs) > 1 else f"{ks[0]}"
         lines.append(f"| {t} | {LABELS[m]} | {len(rs)} | {k} | {_cells(mean)}")
