@@ -404,7 +404,10 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
     The per-phase statistics are computed once for the union of the graphs' distinct phases
     (graphs of similar demonstrations share most fractions ``m / d``), so an E-step over many
     demonstrations evaluates the library's per-step marginals once instead of once per graph.
-    Equal to calling :func:`segment_log_likelihood` per demonstration (tested)."""
+    Equal to calling :func:`segment_log_likelihood` per demonstration (tested).  The
+    ``"offset"`` tables of graphs up to ``2**21`` pairs in all come from
+    :func:`_score_offset_grouped` (matrix products per segment denominator over all graphs)
+    unless a gradient is wanted; the rest are scored per pair."""
     promps, _ = _library_parts(library)
     D = promps[0].n_dof
     if len(demos) != len(graphs):
@@ -417,15 +420,19 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
     E = len(ent)
     n_sum = 1 + (D + E if offset else 0)        # per-pair quantities summed into segments
     chunk_pairs = max(1, chunk_elements // (K * (D + E + 1 + n_sum + 2 * D) + D + 3))
+    chunk_pairs = 1 << (chunk_pairs.bit_length() - 1)  # a power of two: fewer cached plans as K changes
     plans = [_pair_plan(g, chunk_pairs, differences=mode == "velocity") for g in graphs]
     pack = _library_pack(promps, differences=mode == "velocity")
-    if mode == "velocity" or len(plans) == 1:  # phase pairs: one table per graph
+    grouped = offset and _GROUPED and sum(int(p.lengths.sum()) for p in plans) <= _PLAN_CACHE_PAIRS
+    if not grouped and (mode == "velocity" or len(plans) == 1):  # phase pairs: one table per graph
         tabs = [_phase_table(pack, D, p.z, p.z_next, offset) for p in plans]
     else:  # one table for the union of the graphs' distinct phases
         z_all, inverses, features = _phase_union(graphs, plans)
         B1 = sum(b.n_basis for b, *_ in pack)
         tab = _phase_table(pack, D, z_all, None, offset,
                            features if z_all.numel() * B1 * 8 <= _FEATURE_CACHE_BYTES else None)
+        if grouped and not tab.requires_grad:  # (the products write in place: no autograd)
+            return _score_offset_grouped(xs, graphs, plans, tab, z_all, K, D, offset_scale)
         # each pair gathers its row of the shared table directly (rows per denominator -> union rows)
         return [_score_segments(x, p, tab, mode, K, D, offset_scale, rows=inv)
                 for x, p, inv in zip(xs, plans, inverses)]
@@ -435,6 +442,126 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
             tab = tab.index_select(0, plan.phase_index)
         out.append(_score_segments(x, plan, tab, mode, K, D, offset_scale))
     return out
+
+
+#: ``"offset"`` tables by :func:`_score_offset_grouped` (False: per pair, the reference path)
+_GROUPED = True
+
+
+class _Groups:
+    """The segments of a list of graphs grouped by denominator ``d`` (kept on the first graph)."""
+
+    __slots__ = ("graphs", "order", "gid", "counts", "glen", "rows", "inner", "last", "has_last",
+                 "full", "gseg", "xs", "feats", "ys")
+
+
+def _offset_groups(xs, graphs, plans, z_all: torch.Tensor, D: int) -> _Groups:
+    """All segments of ``graphs`` grouped by denominator ``d = end - start``: group ``d`` reads
+    the phase rows ``m / d``, ``m = 0 .. L_d - 1`` (``L_d`` its longest segment, ``d`` or
+    ``d + 1`` samples; ``rows``: their rows of the union table ``z_all``), and the per-pair
+    features of the samples, the segments of a group consecutive and padded with zeros to
+    ``L_d``: ``y = x_t - x_b`` (``b`` the segment's first sample) as
+    ``[y_i y_j / (2 if i == j else 1), (i, j), j <= i; y_i]``, ``(pairs, E + D)``, and ``y``
+    itself (``ys``, ``(pairs, D)``).  The groups
+    depend only on the graphs; the features are kept with copies of the trajectories and
+    rebuilt when other trajectories come."""
+    key = ("offset-groups", len(graphs))
+    grp = graphs[0]._cache.get(key)
+    if grp is None or len(grp.graphs) != len(graphs) or not all(a is b for a, b in zip(grp.graphs, graphs)):
+        grp = _Groups()
+        grp.graphs = tuple(graphs)
+        den = torch.cat([g.ends - g.starts for g in graphs])
+        length = torch.cat([p.lengths for p in plans])
+        ud, grp.gid = torch.unique(den, return_inverse=True)
+        glen = torch.zeros_like(ud).scatter_reduce(0, grp.gid, length, "amax", include_self=False)
+        grp.order = torch.argsort(grp.gid, stable=True)
+        counts = torch.bincount(grp.gid, minlength=ud.numel())
+        gseg, m = segment_pairs(glen)
+        z = pair_phase(m, ud[gseg])
+        grp.rows = torch.searchsorted(z_all, z).clamp(max=z_all.numel() - 1)
+        if not bool((z_all[grp.rows] == z).all()):  # every phase of a segment is in the union
+            raise RuntimeError("segment phases missing from the phase table")
+        grp.inner = m < ud[gseg]                                  # rows m < d (every segment has them)
+        grp.has_last = glen > ud                                  # groups with a row m = d
+        grp.last = (torch.cumsum(glen, 0) - 1)[grp.has_last]      # its position
+        grp.full = length > den                                   # segments that include m = d
+        grp.gseg = gseg
+        grp.counts, grp.glen = counts.tolist(), glen.tolist()
+        grp.xs = grp.feats = None
+        graphs[0]._cache[key] = grp
+    if grp.xs is None or not all(torch.equal(a, b) for a, b in zip(grp.xs, xs)):
+        X = torch.cat(xs, 0)
+        xoff = torch.tensor([0] + [x.shape[0] for x in xs[:-1]]).cumsum(0)
+        start = torch.cat([p.starts + o for p, o in zip(plans, xoff.tolist())])
+        length = torch.cat([p.lengths for p in plans])
+        glen = torch.tensor(grp.glen)
+        sid, m = segment_pairs(glen[grp.gid[grp.order]])          # padded pairs, segments in group order
+        seg = grp.order[sid]
+        valid = m < length[seg]
+        b = start[seg]
+        y = (X.index_select(0, torch.where(valid, b + m, b)) - X.index_select(0, b))  # 0 on padding
+        ent = _tril_entries(D)
+        grp.feats = torch.stack([y[:, i] * y[:, j] * (0.5 if i == j else 1.0) for i, j in ent]
+                                + [y[:, i] for i in range(D)], 1).contiguous()
+        grp.ys = y.contiguous()
+        grp.xs = [x.clone() for x in xs]
+    return grp
+
+
+def _score_offset_grouped(xs, graphs, plans, tab, z_all, K: int, D: int, offset_scale) -> list:
+    """The ``"offset"`` tables of :func:`segment_log_likelihood` for all graphs by one matrix
+    product per segment denominator instead of arithmetic per (segment, sample, primitive).
+
+    With ``y_t = x_t - x_b``, ``P = C^{-1}`` and ``a = P mu`` at each phase,
+    ``sum_t -log N(y_t | mu, C) = sum_t (log det L + D log(2 pi) / 2 + mu^T a / 2)
+    + sum_t (y_t^T P y_t / 2 - y_t^T a)``, ``h = sum_t P y_t - sum_t a`` and ``H = sum_t P``.
+    The first sum, ``sum_t a`` and ``H`` depend only on the segment's phases (its denominator
+    and whether it holds ``m = d``); the rest is linear in the per-pair features of
+    :func:`_offset_groups` (fixed over EM) with per-phase coefficients: for the ``n`` segments
+    of denominator ``d`` the products ``(n, L_d (E + D)) @ (L_d (E + D), K)`` (the quadratic
+    part) and ``(n, L_d D) @ (L_d D, D K)`` (``P y``).  Equal
+    to :func:`_score_segments` up to rounding of the expanded quadratic form (tested against
+    it on random inputs)."""
+    ent = _tril_entries(D)
+    E = len(ent)
+    grp = _offset_groups(xs, graphs, plans, z_all, D)
+    R = grp.rows.numel()
+    g = tab.index_select(0, grp.rows).reshape(R, -1, K)           # (R, F, K) per group row
+    mu = [g[:, d] for d in range(D)]
+    pe = [g[:, D + E + 1 + n] for n in range(E)]
+    P = [[pe[ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
+    a = [sum(P[i][j] * mu[j] for j in range(D)) for i in range(D)]
+    c = g[:, D + E] + 0.5 * sum(mu[i] * a[i] for i in range(D))
+    nf = E + D
+    # coefficients of the quadratic part (R, E + D, K) and of P y (R, D (features), D (rows of P), K)
+    Wq = torch.stack(pe + [-v for v in a], 1).reshape(R, nf * K)
+    Wy = torch.stack([torch.stack([P[d][i] for d in range(D)], 1) for i in range(D)], 1).reshape(R, D * D * K)
+    n_seg = grp.gid.numel()
+    res = torch.empty(n_seg, (1 + D) * K, dtype=DTYPE)
+    pos = rpos = fpos = 0
+    for n, L in zip(grp.counts, grp.glen):                        # two products per denominator
+        torch.mm(grp.feats[fpos:fpos + n * L].reshape(n, L * nf), Wq[rpos:rpos + L].reshape(L * nf, K),
+                 out=res[pos:pos + n, :K])
+        torch.mm(grp.ys[fpos:fpos + n * L].reshape(n, L * D), Wy[rpos:rpos + L].reshape(L * D, D * K),
+                 out=res[pos:pos + n, K:])
+        pos, rpos, fpos = pos + n, rpos + L, fpos + n * L
+    out = torch.empty_like(res).index_copy_(0, grp.order, res).reshape(-1, 1 + D, K)  # (|A|, 1 + D, K)
+    # the terms that depend only on the phases: sums over rows m < d, plus row m = d where held
+    vals = torch.stack([c] + a + pe, 1)                            # (R, 1 + D + E, K)
+    inner = torch.zeros(len(grp.counts), 1 + D + E, K, dtype=DTYPE).index_add_(
+        0, grp.gseg[grp.inner], vals[grp.inner])
+    last = torch.zeros_like(inner)
+    last[grp.has_last] = vals[grp.last]
+    sums = inner.index_select(0, grp.gid) + last.index_select(0, grp.gid) * grp.full[:, None, None]
+    tables, lo = [], 0
+    for x, gr in zip(xs, graphs):
+        hi = lo + gr.n_segments
+        s, o = sums[lo:hi], out[lo:hi]
+        prec = {e: s[:, 1 + D + n] for n, e in enumerate(ent)}
+        tables.append(_offset_integral(x, s[:, 0] + o[:, 0], (o[:, 1:] - s[:, 1:1 + D]).transpose(1, 2),
+                                       prec, D, offset_scale))
+        lo = hi
+    return tables
 
 
 def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale, rows=None) -> torch.Tensor:
@@ -476,20 +603,27 @@ def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale, rows=None)
         summed = torch.cat(pieces, 0)                                # (|A|, n_sum, K)
         h = summed[:, 1:1 + D].transpose(1, 2)                       # (|A|, K, D)
         prec = {e: summed[:, 1 + D + n] for n, e in enumerate(ent)}
-        H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
-                         for i in range(D)], -2)                     # (|A|, K, D, D)
-        LH = _chol(H)
-        v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
-        ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - summed[:, 0]
-        if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
-            rng = x.max(0).values - x.min(0).values
-            top = float(rng.max())
-            scale = rng.clamp(min=0.01 * top if top > 0 else 1.0)
-        else:
-            scale = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
-            if not bool((scale > 0).all()):
-                raise ConfigError("offset_scale must be positive")
-        ll = ll - torch.log(scale).sum()
+        ll = _offset_integral(x, summed[:, 0], h, prec, D, offset_scale)
     return ll
+
+
+def _offset_integral(x, nll, h, prec: dict, D: int, offset_scale) -> torch.Tensor:
+    """``h^T H^{-1} h / 2 - log|H| / 2 - sum_t (-log N) - log|S| / 2`` per segment and primitive
+    (see :func:`segment_log_likelihood`) from ``nll`` ``(|A|, K)``, ``h`` ``(|A|, K, D)`` and the
+    entries of ``H`` ``(|A|, K)`` each."""
+    H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
+                     for i in range(D)], -2)                         # (|A|, K, D, D)
+    LH = _chol(H)
+    v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
+    ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - nll
+    if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
+        rng = x.max(0).values - x.min(0).values
+        top = float(rng.max())
+        scale = rng.clamp(min=0.01 * top if top > 0 else 1.0)
+    else:
+        scale = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
+        if not bool((scale > 0).all()):
+            raise ConfigError("offset_scale must be positive")
+    return ll - torch.log(scale).sum()
 
 

@@ -175,3 +175,47 @@ def test_bad_temperatures_are_config_errors(value):
         return
     with pytest.raises(ConfigError, match="temperature"):
         ProbS("probs", temperature=value)
+
+
+@pytest.mark.parametrize("D,K,seed", [(1, 3, 0), (2, 4, 1), (3, 2, 2)])
+def test_grouped_offset_table_equals_the_per_pair_computation(monkeypatch, D, K, seed):
+    """The offset table by one matrix product per denominator (the E-step's path) against the
+    per-pair scorer, float64, on random trajectories: graphs of different lengths sharing some
+    denominators, a maximum span, and trajectories swapped on the same graphs (the cached
+    per-pair features must follow the data)."""
+    import pgm.likelihood as lk
+
+    g = torch.Generator().manual_seed(seed)
+    lib = _library(K=K, D=D, B=6, seed=seed)
+    graphs, demos = [], []
+    for i in range(4):
+        T = 30 + 9 * i
+        cand = torch.sort(torch.randperm(T - 2, generator=g)[:6 + i] + 1).values
+        graphs.append(SegmentGraph(T, cand, transition_prob=0.3, max_span=None if i % 2 else 25))
+        demos.append(5.0 + torch.cumsum(0.2 * torch.randn(T, D, generator=g, dtype=DT), 0))
+    others = [x.flip(0) * 1.5 for x in demos]
+    for xs in (demos, others, demos):
+        fast = segment_log_likelihoods(xs, graphs, lib, translation_invariant="offset")
+        one = segment_log_likelihood(xs[1], graphs[1], lib, translation_invariant="offset")
+        monkeypatch.setattr(lk, "_GROUPED", False)
+        slow = segment_log_likelihoods(xs, graphs, lib, translation_invariant="offset")
+        monkeypatch.setattr(lk, "_GROUPED", True)
+        for a, b in zip(fast, slow):
+            assert a.shape == b.shape == (b.shape[0], K)
+            assert torch.allclose(a, b, rtol=1e-11, atol=1e-9)
+        assert torch.allclose(one, slow[1], rtol=1e-11, atol=1e-9)
+
+
+def test_offset_table_keeps_its_gradient():
+    """With library tensors that require grad the table is scored per pair (differentiable)."""
+    demos, graphs = _demos(n=2)
+    lib = _library()
+    ref = segment_log_likelihoods(demos, graphs, lib, translation_invariant="offset")
+    mean = lib.promps[0].mean_w.clone().requires_grad_(True)
+    p0 = lib.promps[0]
+    lib2 = Library((ProMP(p0.basis, mean, p0.cov_w, p0.obs_cov),) + tuple(lib.promps[1:]))
+    tabs = segment_log_likelihoods(demos, graphs, lib2, translation_invariant="offset")
+    sum(t[:, 0].sum() for t in tabs).backward()
+    assert mean.grad is not None and bool(torch.isfinite(mean.grad).all()) and float(mean.grad.abs().sum()) > 0
+    for a, b in zip(tabs, ref):
+        assert torch.allclose(a.detach(), b, rtol=1e-11, atol=1e-9)

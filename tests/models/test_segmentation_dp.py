@@ -488,6 +488,7 @@ def test_uncached_plan_gives_the_same_table(mode, monkeypatch):
     """Graphs too large to keep per-pair indices rebuild them per chunk: same table."""
     import pgm.likelihood as seg
 
+    monkeypatch.setattr(seg, "_GROUPED", False)  # the per-pair scorer both times (grouped: test_probs_scale)
     graph = SegmentGraph(70, [8, 19, 27, 40, 51, 60])
     lib = random_library(K=2)
     x = torch.randn(70, 2, dtype=F64, generator=torch.Generator().manual_seed(24))
