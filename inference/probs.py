@@ -93,6 +93,7 @@ data range; ``n_basis`` and ``ridge`` are dimensionless (normalised RBF features
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -118,6 +119,8 @@ DEFAULT_STARTS = (*AUTO_STARTS, "rests")
 REST_SPREAD = 1
 #: the level of G-means' dip test of unimodality the segmentation study uses (ProbS ``dip_alpha``)
 DIP_ALPHA = 0.05
+#: ProbS ``primitive_charge`` values that name a rule (a number is a fixed charge per primitive)
+CHARGES = ("bic", "none")
 #: the ``"rests"`` start cuts at candidates slower than this fraction of the demo's peak speed
 REST_SPEED = 0.1
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
@@ -419,6 +422,16 @@ class ProbS:
             whose MAP segmentation has settled where another start's already is, or far below
             another start's objective (:mod:`pgm.inference.probs_race`; default on: the same
             segmentation as running every start to the end, in fewer E-steps).
+        primitive_charge: what ``init="auto"`` charges per primitive when it compares runs (the
+            starts and the merge moves): it keeps the run of the highest *score*, the objective
+            minus ``K`` times the charge.  ``"bic"`` (default): :func:`primitive_charge`, a
+            Schwarz charge of two parameters per DoF on the tempered scale, ``D log n`` for ``n``
+            MAP segments of ``D`` DoF; ``"none"``: the objective alone (the old criterion, which
+            on LASA words keeps a fourth primitive for a variant of one shape); a number: that
+            charge.  With a charge the variant merges try every pair of primitives that G-means
+            with the dip test keeps joined, and a merged run counts only where it ends with
+            fewer primitives (measured in
+            docs/segmentation-study.md, "Library size").
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
             (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
         seed: seeds k-means++ where it is needed.
@@ -430,7 +443,7 @@ class ProbS:
                  gmm_iter: int = 100, temperature="max", init="auto", min_support: int = 3,
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
-                 prune_starts: bool = True, seed: int = 0):
+                 prune_starts: bool = True, primitive_charge="bic", seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
         if int(n_basis) < 2:
@@ -478,6 +491,11 @@ class ProbS:
         self.svi_steps = int(svi_steps)
         self.prune_starts = bool(prune_starts)
         self.svi_lr = float(svi_lr)
+        if isinstance(primitive_charge, bool) or not (
+                primitive_charge in CHARGES or isinstance(primitive_charge, (int, float))
+                and math.isfinite(primitive_charge) and primitive_charge >= 0):
+            raise ConfigError(f"primitive_charge must be 'bic', 'none' or a finite number >= 0, got {primitive_charge!r}")
+        self.primitive_charge = primitive_charge if isinstance(primitive_charge, str) else float(primitive_charge)
         self.seed = int(seed)
 
     # ---- pieces -------------------------------------------------------------------------------
@@ -633,14 +651,15 @@ class ProbS:
                 runs, pruned = race(self, ctx, starts)
             else:
                 runs = [self._fit_from(ctx, start) for start in starts]
-        best = max((r for r in runs if not any(r is p for p in pruned)), key=lambda r: r.objective)
+        score = self._scorer(ctx)
+        best = max((r for r in runs if not any(r is p for p in pruned)), key=score)
         if self.merge_cooccurring:
             best, merged = self._merge_refine(ctx, best)
             runs += merged
             best, merged = self._merge_variants(ctx, best)
             runs += merged
-        alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
-                              "n_iter": r.n_iter, "converged": r.converged,
+        alternatives = tuple({"start": r.start, "objective": r.objective, "score": score(r),
+                              "n_primitives": r.n_primitives, "n_iter": r.n_iter, "converged": r.converged,
                               "pruned": any(r is p for p in pruned)} for r in runs)
         return dataclasses.replace(best, alternatives=alternatives if len(runs) > 1 else ())
 
@@ -666,7 +685,7 @@ class ProbS:
                     run = self._fit_from(ctx, _join_pairs(best.segmentations, pair))
                     yield dataclasses.replace(run, start=f"merge {pair[0]}+{pair[1]} of {best.start}")
 
-        return _climb(best, runs)
+        return _climb(best, runs, self._scorer(ctx))
 
     def _merge_variants(self, ctx, best):
         """Merge moves for variants of one movement: ``(best, tried runs)``.
@@ -689,16 +708,39 @@ class ProbS:
         variant = copy.copy(self)
         variant.dip_alpha = DIP_ALPHA if self.dip_alpha is None else self.dip_alpha
 
+        charged = self.primitive_charge != "none"
+
         def runs(best):
             if best.n_primitives <= 1:
                 return
             rows, labels = _rows_of(ctx.graphs, ctx.data, best.segmentations)
-            for a, b in unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8)):
+            pairs = itertools.combinations(range(best.n_primitives), 2) if charged else \
+                unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8))
+            for a, b in pairs:
+                if charged and gmeans(ctx.data.W[rows], alpha=self.gmeans_alpha, init_labels=torch.where(
+                        labels == b, a, labels), max_k=self.max_primitives, dip_alpha=variant.dip_alpha).k \
+                        >= best.n_primitives:
+                    continue  # G-means with the dip test splits the joined pair again: no smaller library
                 relabelled = [[(s, e, a if k == b else k) for s, e, k in seg] for seg in best.segmentations]
                 run = variant._fit_from(ctx, relabelled)
-                yield dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
+                if not charged or run.n_primitives < best.n_primitives:  # with a charge: a smaller library
+                    yield dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
 
-        return _climb(best, runs)
+        return _climb(best, runs, self._scorer(ctx))
+
+    def _scorer(self, ctx):
+        """The score ``init="auto"`` compares runs by: the objective minus ``K`` times the
+        per-primitive charge (``primitive_charge``) of the run's own MAP segmentation."""
+        dof = ctx.demos[0].shape[1]
+
+        def score(run):
+            if self.primitive_charge == "none":
+                return run.objective
+            n = sum(len(seg) for seg in run.segmentations)
+            charge = primitive_charge(dof, n) if self.primitive_charge == "bic" else self.primitive_charge
+            return run.objective - charge * run.n_primitives
+
+        return score
 
     def _first_library(self, ctx, start, generator):
         """The first M-step of a start: ``(library, schedule)`` (schedule: κ factors per E-step)."""
@@ -853,18 +895,34 @@ def _rest_segmentations(demos, graphs, min_length: int):
     return out
 
 
-def _climb(best, runs):
+def primitive_charge(dof: int, n_segments: int) -> float:
+    """The default per-primitive charge of ``init="auto"`` (ProbS ``primitive_charge="bic"``):
+    Schwarz's ``(p / 2) log n`` with ``p = 2 D`` parameters per primitive and ``n`` the MAP
+    segments, i.e. ``D log n``.
+
+    Why two per DoF: the objective is tempered, each segment's log-likelihood divided by κ
+    (about twice a stroke's length in samples), so a segment weighs about as much as one
+    observation per DoF, and at that resolution a primitive is a mean and a spread per DoF;
+    its weight-space detail (``D·B`` means and their covariance) is not resolved, and
+    charging for it (the plain parameter count) joins the true phases of the 7-DoF chair.
+    """
+    if int(dof) < 1 or int(n_segments) < 1:
+        raise DataError(f"primitive_charge needs at least one DoF and one segment, got {dof} and {n_segments}")
+    return float(dof) * math.log(n_segments)
+
+
+def _climb(best, runs, score=lambda r: r.objective):
     """Greedy rounds of moves: ``runs(best)`` yields the fitted runs of one round's moves; the
-    highest objective above ``best``'s (by more than 1e-9 relative) becomes the next ``best``,
-    until a round improves nothing.  The objective rises strictly every round, so no state is
-    visited twice.  Returns ``(best, every run tried)``."""
+    highest ``score`` (default: the objective) above ``best``'s (by more than 1e-9 relative)
+    becomes the next ``best``, until a round improves nothing.  The score rises strictly every
+    round, so no state is visited twice.  Returns ``(best, every run tried)``."""
     tried = []
     while True:
         improved = None
         for run in runs(best):
             tried.append(run)
-            if run.objective > best.objective + 1e-9 * abs(best.objective) and (
-                    improved is None or run.objective > improved.objective):
+            if score(run) > score(best) + 1e-9 * abs(score(best)) and (
+                    improved is None or score(run) > score(improved)):
                 improved = run
         if improved is None:
             return best, tried
