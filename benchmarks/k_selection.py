@@ -49,8 +49,10 @@ DIP = 0.05  # the dip test's level in the rows that use it
 THREE_STARTS = ("prior", "annealed", "over-segmentation")
 REST_STARTS = (*THREE_STARTS, "rests")
 #: ProbS's defaults before this study, and the ones it chose (each row spells its options out)
-OLD = {"temperature": "auto", "dip_alpha": None, "auto_starts": THREE_STARTS}
-NEW = {"temperature": "max", "dip_alpha": None, "auto_starts": REST_STARTS}
+OLD = {"temperature": "auto", "dip_alpha": None, "auto_starts": THREE_STARTS, "primitive_charge": "none"}
+#: the default before the per-primitive charge, and the default now
+PREVIOUS = {"temperature": "max", "dip_alpha": None, "auto_starts": REST_STARTS, "primitive_charge": "none"}
+NEW = {**PREVIOUS, "primitive_charge": "bic"}
 
 
 def _variants(*extra):
@@ -198,7 +200,10 @@ def lasa_k(rows, quick, seeds):
                 ours = leave_one_out_log_likelihood(task.demos, graphs, res.segmentations,
                                                     translation_invariant=True, score=score)
                 loo[f"LOO {score}: ProbS − EM-GMM"] = round(ours - base_loo[score], 1)
-            rows.add("lasa", {"seed": seed, **row, "EM-GMM K": brow["K"], **loo})
+            runs = "; ".join(f"{a['start']}: {a['objective']:.1f}" + (f" / {a['score']:.1f}" if "score" in a else "")
+                             + f", {a['n_primitives']}" for a in res.alternatives)
+            rows.add("lasa", {"seed": seed, **row, "EM-GMM K": brow["K"], **loo, "objective": round(res.objective, 1),
+                              "every run (start: objective / score, K)": runs})
 
 
 def chair(rows, quick, seeds):
@@ -391,7 +396,8 @@ def _page(rows, quick, load):
 
     d = ProbS()
     defaults = (f"temperature={d.temperature}, dip_alpha={d.dip_alpha}, starts {'+'.join(d.auto_starts)} "
-                "(the rests start only where the demonstrations have about equally many movements between rests)")
+                "(the rests start only where the demonstrations have about equally many movements between rests), "
+                f"primitive_charge={d.primitive_charge}")
     for part in rows.values():  # marks of defaults saved by older runs are dropped: the header names them
         for r in part:
             if "options" in r:
@@ -424,14 +430,17 @@ def _page(rows, quick, load):
         "refused clusters' sizes (segments), the share of the smaller child, their AD* statistics "
         "(critical value 1.87) and dip p-values.\n\n" + _table(rows.get("dip")) + "\n\n"
         + "## Variant merges: which true primitives look like one mode?\n\n"
-        "`init=\"auto\"` ends with merge moves for variants: two primitives whose MAP segments together are "
-        "unimodal along the line through their means (the dip test) are joined, EM restarts with the dip test "
-        "on, and the run is kept if its tempered evidence is higher.  Applied to the *true* segmentations "
-        "(true cuts moved to the nearest candidate), the test names the pairs of true primitives it would "
-        "try to join:\n\n" + _table(rows.get("variants")) + "\n\n"
+        "`init=\"auto\"` ends with merge moves for variants: two primitives are joined, EM restarts with the "
+        "dip test on, and the run is kept if its score is higher.  With `primitive_charge=\"none\"` only pairs "
+        "whose MAP segments together are unimodal along the line through their means (the dip test) are tried; "
+        "with a charge (the default) every pair that G-means with the dip test keeps joined.  Applied to the "
+        "*true* segmentations (true cuts moved to the nearest candidate), the unimodality test names the pairs "
+        "of true primitives it would try to join:\n\n" + _table(rows.get("variants")) + "\n\n"
         + "## Library size on LASA words (12 words, 3 shapes, composition seeds)\n\n"
         "The LOO columns are ProbS's leave-one-out log-likelihood minus the EM-GMM baseline's "
-        "(positive: ProbS ahead).\n\n" + _summary(rows.get("lasa"), lambda r: 3) + _table(rows.get("lasa")) + "\n\n"
+        "(positive: ProbS ahead).  `primitive_charge=none` rows: `init=\"auto\"` keeps the highest tempered "
+        "evidence; `bic` rows (the default): the highest score, the objective minus K · D log n (D DoF, n MAP "
+        "segments; `every run` lists objective / score).\n\n" + _summary(rows.get("lasa"), lambda r: 3) + _table(rows.get("lasa")) + "\n\n"
         + ("### LASA: the objective of every run\n\n`init=\"auto\"` keeps the run with the highest tempered "
            "evidence; here every run it made, with and without the dip test (the same κ within a seed).\n\n"
            + _table(rows.get("lasa-starts")) + "\n\n" if rows.get("lasa-starts") else "")

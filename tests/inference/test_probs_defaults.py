@@ -60,3 +60,71 @@ def test_unimodal_pairs_rejects_labels_of_another_length(n, extra, p):
     bad[0, 0] = float("nan")
     with pytest.raises(DataError, match="NaN"):
         unimodal_pairs(bad, torch.zeros(n, dtype=torch.long))
+
+
+# ---- the per-primitive charge of init="auto" (primitive_charge) -----------------------------------
+def test_default_charge_is_schwarz_with_two_parameters_per_dof():
+    import math
+    from types import SimpleNamespace
+
+    from pgm.inference.probs import primitive_charge
+
+    assert ProbS().primitive_charge == "bic"
+    for dof, n in ((1, 1), (2, 35), (7, 24)):
+        assert primitive_charge(dof, n) == pytest.approx((2 * dof / 2) * math.log(n), rel=1e-15)
+    # the score of a run: its objective minus K charges of its own MAP segment count (2 DoF, 6 segments)
+    ctx = SimpleNamespace(demos=[torch.zeros(10, 2, dtype=DT)])
+    run = SimpleNamespace(objective=-10.0, n_primitives=3, segmentations=[[(0, 5, 0), (5, 10, 1)]] * 3)
+    assert ProbS()._scorer(ctx)(run) == pytest.approx(-10.0 - 3 * 2 * math.log(6))
+    assert ProbS(primitive_charge="none")._scorer(ctx)(run) == -10.0
+    assert ProbS(primitive_charge=1.5)._scorer(ctx)(run) == pytest.approx(-10.0 - 4.5)
+    with pytest.raises(DataError, match="segment"):
+        primitive_charge(2, 0)
+
+
+def test_climb_keeps_the_smaller_library_exactly_when_the_charge_pays_for_it():
+    from types import SimpleNamespace
+
+    from pgm.inference.probs import _climb
+
+    # from a 4-primitive state one move reaches 3 primitives, 2.5 lower in objective; from there
+    # a move to 2 primitives costs 40 more (the gaps LASA's variant and the chair's true phase have)
+    states = {4: -214.8, 3: -217.3, 2: -257.3}
+
+    def runs(best):
+        if best.n_primitives > 2:
+            k = best.n_primitives - 1
+            yield SimpleNamespace(objective=states[k], n_primitives=k)
+
+    start = SimpleNamespace(objective=states[4], n_primitives=4)
+    for charge in (0.0, 1.0, 2.4, 2.6, 10.0, 39.0, 41.0, 100.0):
+        best, tried = _climb(start, runs, lambda r: r.objective - charge * r.n_primitives)
+        # brute force: the greedy climb from 4 stops at the first k whose next step does not pay
+        expect = 4
+        while expect > 2 and states[expect - 1] - charge * (expect - 1) > states[expect] - charge * expect:
+            expect -= 1
+        assert best.n_primitives == expect, charge
+    assert _climb(start, runs)[0] is start  # the objective alone keeps the 4 primitives
+
+
+def test_auto_returns_the_run_of_the_highest_score():
+    x, L = _strokes(n=4)
+    g = SegmentGraph(x.shape[0], torch.arange(L // 2, x.shape[0] - 1, L // 2))
+    for charge in ("bic", "none"):
+        res = ProbS(n_basis=5, max_iter=4, primitive_charge=charge).fit([x, x.flip(0)], [g, g])
+        kept = [a for a in res.alternatives if not a["pruned"]]
+        assert kept and max(a["score"] for a in kept) == pytest.approx(
+            res.objective - (0 if charge == "none" else 2 * torch.log(torch.tensor(
+                float(sum(len(s) for s in res.segmentations)))).item() * res.n_primitives))
+        if charge == "none":
+            assert all(a["score"] == a["objective"] for a in res.alternatives)
+
+
+@settings(max_examples=30, deadline=None)
+@given(bad=st.one_of(st.floats(max_value=-1e-12), st.just(float("nan")), st.just(float("inf")),
+                     st.booleans(), st.text(max_size=6).filter(lambda s: s not in ("bic", "none")), st.none()))
+def test_bad_primitive_charge_is_a_config_error(bad):
+    from pgm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="primitive_charge"):
+        ProbS(primitive_charge=bad)
