@@ -174,11 +174,199 @@ def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
     return masks, viable
 
 
+class _Relevance:
+    """:func:`relevant_masks` and :func:`symbol_sets` kept across grammars.
+
+    Between the grammar it last served (the base) and a new one, only the nonterminals above a
+    changed left-hand side can change their first / last / viable sets: call ``C`` the left
+    sides of the added and removed productions (and the nonterminals that appear or disappear),
+    ``U`` its upward closure (the left sides of productions whose right-hand side holds a member).
+    A nonterminal outside ``U`` derives through the same productions as before, so its sets are
+    the base's; a production whose right-hand side has no member of ``U`` and which the base had
+    keeps its mask.  The least fixed points are solved again over ``U`` alone, the rest held at
+    the base's values (the same least fixed point: tests compare every step with the full one)."""
+
+    def __init__(self, bits: _CorpusBits, static: dict):
+        self.bits, self.static = bits, static
+        self.sets: dict | None = None
+
+    def update(self, grammar: Grammar):
+        """``(masks, sets, viable, changed, added)``: ``masks`` in ``grammar.productions`` order,
+        ``changed`` the nonterminals whose sets differ from the base's (``None`` the first
+        time), ``added`` the production keys the base lacked."""
+        keys = grammar.production_index
+        prods = grammar.productions
+        if self.sets is None:
+            sets = symbol_sets(grammar)
+            masks, viable = relevant_masks(grammar, self.bits, sets, self.static)
+            self.sets, self.viable = sets, viable
+            self.mask = dict(zip(keys, masks))
+            uses: dict = {}
+            for k in keys:
+                for x in set(k[1]):
+                    uses.setdefault(x, set()).add(k)
+            self.uses = uses
+            return masks, sets, viable, None, set(keys)
+        old_mask, uses = self.mask, self.uses
+        added = keys.keys() - old_mask.keys()
+        removed = old_mask.keys() - keys.keys()
+        nts = grammar.nonterminal_index
+        c = {k[0] for k in added} | {k[0] for k in removed}
+        c.update(nts.keys() ^ self.sets.keys())
+        for k in removed:
+            for x in set(k[1]):
+                uses[x].discard(k)
+        for k in added:
+            for x in set(k[1]):
+                uses.setdefault(x, set()).add(k)
+        up = set()
+        todo = [a for a in c if a in nts]
+        up.update(todo)
+        while todo:
+            for k in uses.get(todo.pop(), ()):
+                a = k[0]
+                if a not in up:
+                    up.add(a)
+                    todo.append(a)
+        sets = {a: v for a, v in self.sets.items() if a in nts}
+        viable = {a: v for a, v in self.viable.items() if a in nts}
+        rules = grammar.rules
+        self._sets_over(up, rules, sets)
+        mask = dict(old_mask)
+        for k in removed:
+            del mask[k]
+        redo = set(added)
+        for x in up:
+            redo.update(uses.get(x, ()))
+        self._masks_over(up, rules, sets, viable, mask, redo)
+        changed = {a for a in up if self.sets.get(a) != sets[a] or self.viable.get(a) != viable[a]}
+        self.sets, self.viable, self.mask = sets, viable, mask
+        return [mask[k] for k in keys], sets, viable, changed, added
+
+    @staticmethod
+    def _sets_over(up, rules, sets) -> None:
+        """First / last sets of the nonterminals in ``up`` (the others fixed), in place."""
+        first = {a: set() for a in up}
+        last = {a: set() for a in up}
+        up_first: dict = {a: set() for a in up}
+        up_last: dict = {a: set() for a in up}
+        for a in up:
+            fa, la = first[a], last[a]
+            for p in rules[a]:
+                x, y = p.rhs[0], p.rhs[-1]
+                if x in up:
+                    up_first[x].add(a)
+                elif x in sets:
+                    fa |= sets[x][0]
+                else:
+                    fa.add(x)
+                if y in up:
+                    up_last[y].add(a)
+                elif y in sets:
+                    la |= sets[y][1]
+                else:
+                    la.add(y)
+        for table, upt in ((first, up_first), (last, up_last)):
+            todo = [a for a in up if table[a]]
+            while todo:
+                b = todo.pop()
+                tb = table[b]
+                for a in upt[b]:
+                    ta = table[a]
+                    if not tb <= ta:
+                        ta |= tb
+                        todo.append(a)
+        for a in up:
+            sets[a] = (frozenset(first[a]), frozenset(last[a]))
+
+    def _masks_over(self, up, rules, sets, viable, mask, redo) -> None:
+        """Masks of the productions in ``redo`` and viable sets of ``up`` (the rest fixed)."""
+        bits, static, term = self.bits, self.static, self.bits.term
+        dynamic = []
+        for a in up:
+            viable[a] = 0
+        for k in redo:
+            lhs, rhs = k
+            key = k
+            if not sets.keys().isdisjoint(rhs):
+                key = (k, tuple(sets.get(x) for x in rhs))
+            hit = static.get(key)
+            if hit is None:
+                m = -1
+                dyn = []
+                for j, x in enumerate(rhs):
+                    if x in sets:
+                        dyn.append(x)
+                    else:
+                        m &= term.get(x, 0)
+                    if j + 1 < len(rhs):
+                        y = rhs[j + 1]
+                        last = sets[x][1] if x in sets else frozenset((x,))
+                        first = sets[y][0] if y in sets else frozenset((y,))
+                        m &= bits.junction_mask(last, first)
+                hit = static[key] = (m, tuple(dyn))
+            m, dyn = hit
+            if dyn:
+                mask[k] = 0
+                dynamic.append((k, lhs, m, dyn))
+            else:
+                mask[k] = m
+        for a in up:
+            v = 0
+            for p in rules[a]:
+                v |= mask[p.key]
+            viable[a] = v
+        changed = True
+        while changed:
+            changed = False
+            for k, a, m, dyn in dynamic:
+                for x in dyn:
+                    if not m:
+                        break
+                    m &= viable[x]
+                if m != mask[k]:
+                    mask[k] = m
+                    viable[a] |= m
+                    changed = True
+
+
 def _bits(m: int):
     while m:
         low = m & -m
         yield low.bit_length() - 1
         m ^= low
+
+
+MEMO_EDGES = 2_000_000
+"""The memo of rejected moves' forests is emptied when its ambiguous forests hold more edges
+(four int64 arrays each: about 64 MB) or more than ``memo_size`` forests."""
+PROBE_WORDS = 64
+"""Sequences longer than this get a memory estimate before their chart is built."""
+FOREST_ENTRY_BYTES = 500
+"""Bytes per chart entry (an item's split point) from the chart to the E-step: the chart's
+lists, the forest's edges, their hypergraph and its passes (measured on ``S -> S S | a | b``:
+about 300 at 200 words, where the E-step's hypergraph is the peak)."""
+
+
+def _check_forest_memory(cg, toks, n_prods: int) -> None:
+    """Raise :class:`pgm.errors.BudgetError` before parsing ``toks`` when its forest would not
+    fit the memory budget (:mod:`pgm.budget`): the charts of the first ``PROBE_WORDS / 2`` and
+    ``PROBE_WORDS`` words give the growth exponent of the entry count (1 for linear and, with Leo's
+    chains, right-recursive grammars; up to 3 for ``S -> S S``), extrapolated to the whole
+    sequence (as :func:`pgm.parse.chart_bytes_estimate`)."""
+    from pgm.budget import check
+    from pgm.parse import _Chart
+
+    def entries(t):
+        chart = _Chart(cg, t)
+        return 1 + sum(len(bp) for S in chart.items for bp in S.values()) + sum(len(d) for d in chart.done)
+
+    n = len(toks)
+    e1, e2 = entries(toks[:PROBE_WORDS // 2]), entries(toks[:PROBE_WORDS])
+    power = min(3.0, max(1.0, math.log2(e2 / e1)))
+    check(e2 * (n / PROBE_WORDS) ** power * FOREST_ENTRY_BYTES,
+          f"the parse forest of a {n}-symbol sequence under a proposed grammar ({n_prods} productions)",
+          "split long sequences")
 
 
 class _KeptForest:
@@ -263,11 +451,11 @@ class IncrementalScorer(GrammarScorer):
         self._all = (1 << len(self.distinct)) - 1
         self._forests: list[_KeptForest | None] = [None] * len(self.distinct)
         self._key_id: dict[tuple, int] = {}
-        self._base_keys: set | None = None
-        self._base_sig: dict | None = None
         self._static: dict = {}
+        self._relevance = _Relevance(self._bits, self._static)
         self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0}
         self._memo: dict = {}
+        self._memo_edges = 0        # the ambiguous memo forests' edges (bounded by MEMO_EDGES)
         self.memo_size = max(4096, 8 * len(self.distinct))
 
     # -- forests ---------------------------------------------------------------------------
@@ -307,23 +495,60 @@ class IncrementalScorer(GrammarScorer):
         keep = [p for p in keep if p.lhs in reach]
         if not set(s) <= {x for p in keep for x in p.rhs if x not in nonterminals}:
             return _DEAD
+        if len(keep) == len(reach):     # one production per nonterminal: at most one tree
+            return self._single_forest(s, keep, start)
         memo_key = (si, frozenset(p.key for p in keep))
         hit = self._memo.get(memo_key)
         if hit is not None:        # parsed under the same restricted grammar before (a move undone)
             self.stats["memo"] += 1
             return hit
-        if len(self._memo) >= self.memo_size:
+        if len(self._memo) >= self.memo_size or self._memo_edges > MEMO_EDGES:
             self._memo.clear()
+            self._memo_edges = 0
         self._memo[memo_key] = forest = self._chart_forest(s, keep, start, nonterminals)
+        if not forest.tree:
+            self._memo_edges += forest.head.shape[0]
         return forest
+
+    def _single_forest(self, s, keep, start) -> _KeptForest:
+        """The forest of ``s`` under ``keep``, productive productions reachable from ``start``
+        with one production per left side: the grammar derives one sentence (no recursion, as
+        every symbol is productive), so the forest is its one tree if that sentence is ``s``,
+        else empty.  The tree is found by expanding from ``start`` left to right, stopping at the
+        first terminal that differs from ``s`` or when the pending symbols outnumber the words
+        left (every symbol yields at least one)."""
+        rule = {p.lhs: p for p in keep}
+        n = len(s)
+        used = []
+        stack = [start]
+        pos = 0
+        while stack:
+            x = stack.pop()
+            p = rule.get(x)
+            if p is None:
+                if pos >= n or s[pos] != x:
+                    return _DEAD
+                pos += 1
+                continue
+            used.append(p.key)
+            if len(stack) + len(p.rhs) > n - pos:
+                return _DEAD
+            stack.extend(reversed(p.rhs))
+        if pos != n:
+            return _DEAD
+        kid = self._kid
+        return _KeptForest(0, None, None, None, np.asarray([kid(k) for k in used], dtype=np.int64), True, False)
 
     def _chart_forest(self, s, keep, start, nonterminals) -> _KeptForest:
         from pgm.parse import _Builder, _Chart, _Compiled
 
         g = _Restricted(keep, start, nonterminals)
         cg = _Compiled(g, True)
-        chart = _Chart(cg, [cg.V + g.terminal_index[x] for x in s])
+        toks = [cg.V + g.terminal_index[x] for x in s]
         n = len(s)
+        if n > PROBE_WORDS:
+            _check_forest_memory(cg, toks, len(keep))
+        chart = _Chart(cg, toks)
         if (cg.start, 0) not in chart.done[n]:
             return _DEAD
         b = _Builder(chart)
@@ -342,22 +567,20 @@ class IncrementalScorer(GrammarScorer):
         """Bring every kept forest up to ``grammar``: re-parse the sequences some new production,
         or some production over a nonterminal whose first, last or viable set changed, is
         relevant to (all of them the first time)."""
-        sets = symbol_sets(grammar)
-        masks, viable = relevant_masks(grammar, self._bits, sets, self._static)
+        masks, sets, viable, changed, added = self._relevance.update(grammar)
         if len(self._static) > 200_000:
             self._static.clear()
         prods = grammar.productions
-        sig = {a: (sets[a], viable[a]) for a in sets}
-        if self._base_keys is None:
+        if changed is None:
             affected = self._all
         else:
-            bs = self._base_sig
-            changed = {a for a, v in sig.items() if bs.get(a) != v}
-            base_keys = self._base_keys
+            mask, uses = self._relevance.mask, self._relevance.uses
             affected = 0
-            for i, p in enumerate(prods):
-                if p.key not in base_keys or (changed and not changed.isdisjoint(p.rhs)):
-                    affected |= masks[i]
+            for k in added:
+                affected |= mask[k]
+            for a in changed:
+                for k in uses.get(a, ()):
+                    affected |= mask[k]
             for si, f in enumerate(self._forests):
                 if f is None:
                     affected |= 1 << si
@@ -375,8 +598,6 @@ class IncrementalScorer(GrammarScorer):
                 self._forests[si] = self._parse(si, per_seq.get(si, []), grammar.start, nts)
         self.stats["reparsed"] += n_affected
         self.stats["kept"] += len(self._forests) - n_affected
-        self._base_keys = {p.key for p in prods}
-        self._base_sig = sig
 
     # -- the fit ----------------------------------------------------------------------------
     def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:

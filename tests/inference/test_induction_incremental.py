@@ -249,3 +249,72 @@ def test_the_chain_default_scorer_is_incremental_and_gives_the_full_scorers_chai
     assert [r.accepted for r in default.history] == [r.accepted for r in full.history]
     assert np.allclose(default.history["log_posterior"], full.history["log_posterior"], rtol=REL, atol=REL)
     assert default.accepted >= 5
+
+
+class RelevanceChecked(IncrementalScorer):
+    """Every update's kept first/last/viable sets and masks equal the full fixed points."""
+
+    checks = 0
+
+    def _update(self, grammar):
+        super()._update(grammar)
+        rel = self._relevance
+        sets = symbol_sets(grammar)
+        masks, viable = relevant_masks(grammar, self._bits, sets)
+        assert rel.sets == sets and rel.viable == viable
+        assert [rel.mask[p.key] for p in grammar.productions] == masks
+        assert rel.uses.keys() >= {x for p in grammar.productions for x in p.rhs}
+        assert all(k in grammar.production_index for ks in rel.uses.values() for k in ks)
+        RelevanceChecked.checks += 1
+
+
+@pytest.mark.parametrize("prior", [MDLPrior(), GrammarPoissonPrior(5, 2, 3)], ids=["mdl", "poisson"])
+def test_the_kept_relevance_sets_are_the_full_fixed_points_on_every_step(prior):
+    """The incremental first/last/viable sets and masks (inference/incremental.py:_Relevance)
+    against :func:`symbol_sets` / :func:`relevant_masks` of the whole grammar, on tic-tac-toe and
+    the corpus families (merges, splits, chunks, inserts, recursion)."""
+    from pgm.corpora import induction_families
+
+    corpora = [TTT] + [list(fam.sequences) for fam in induction_families().values()]
+    before = RelevanceChecked.checks
+    for k, seqs in enumerate(corpora):
+        sc = RelevanceChecked(seqs, prior, cache=False)
+        GrammarMH(prior, steps=40, temperature=3.0, progress_bar=False).fit(seqs, seed=k, scorer=sc)
+    assert RelevanceChecked.checks - before >= 150
+
+
+def test_a_one_production_per_symbol_grammar_gets_the_charts_tree_without_a_chart():
+    """_single_forest (expansion of the one derivable sentence) against the Earley chart's forest
+    on random grammars with one production per nonterminal: same tree (its production
+    multiset), or no tree, for the derivable sentence, its one-symbol edits and random ones."""
+    from collections import Counter
+
+    rng = random.Random(7)
+    sc = IncrementalScorer([("a",)], MDLPrior())
+    seen = Counter()
+    for _ in range(150):
+        nts = ["S", "A", "B", "C"][: rng.randint(1, 4)]
+        rules = {}
+        for i, a in enumerate(nts):      # only later nonterminals on the right: productive, acyclic
+            rules[a] = tuple(rng.choice(nts[i + 1:] + ["a", "b", "c"]) if i + 1 < len(nts) and rng.random() < 0.5
+                             else rng.choice("abc") for _ in range(rng.randint(1, 3)))
+        g = Grammar.from_text("\n".join(f"{a} -> {' '.join(r)}" for a, r in rules.items()))
+        keep = list(g.productions)
+        reach = {p.lhs for p in keep}
+
+        def expand(x):
+            return [y for z in rules[x] for y in expand(z)] if x in rules else [x]
+
+        sent = expand("S")
+        cands = [tuple(sent), tuple(sent[:-1]) or ("a",), tuple(sent) + ("a",),
+                 tuple(rng.choice("abc") for _ in range(len(sent)))]
+        for s in cands:
+            if not set(s) <= set(g.terminals):      # _parse rejects these before either
+                continue
+            fast = sc._single_forest(s, [p for p in keep if p.lhs in reach], "S")
+            ref = sc._chart_forest(s, keep, "S", g.nonterminal_index)
+            assert fast.dead == ref.dead and fast.tree and ref.tree
+            if not ref.dead:
+                assert Counter(fast.prods.tolist()) == Counter(ref.prods.tolist())
+            seen[ref.dead] += 1
+    assert seen[True] > 50 and seen[False] > 150, seen

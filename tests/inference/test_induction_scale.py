@@ -60,3 +60,30 @@ def test_the_induction_memory_estimate_counts_each_distinct_sequence_once():
     a, b = tuple("abc" * 100), tuple("ab" * 10)
     assert induction_bytes([a] * 10 + [b]) == induction_bytes([a, b]) == induction_bytes([b, a, a])
     assert induction_bytes([a, b]) > induction_bytes([a]) > 0
+
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.integers(70, 160), st.integers(0, 2 ** 16))
+def test_a_forest_too_large_for_the_budget_is_refused_before_it_is_built(n, seed):
+    """An ambiguous proposal over a long sequence (S -> S S: ~n^3/6 forest edges) raises
+    BudgetError from the probe charts, before the whole chart exists; the scorer then still
+    scores a grammar whose forest fits (a right-linear one)."""
+    import pytest
+
+    from pgm.budget import budget_setting
+    from pgm.errors import BudgetError
+    from pgm.inference.incremental import IncrementalScorer
+
+    rng = random.Random(seed)
+    s = tuple(rng.choice("ab") for _ in range(n))
+    sc = IncrementalScorer([s, s[:5]], MDLPrior())
+    ambiguous = Grammar.from_text("S -> S S [0.4] | a [0.3] | b [0.3]")
+    with budget_setting("1MB"):
+        with pytest.raises(BudgetError, match=f"{n}-symbol sequence"):
+            sc.score(ambiguous)
+        right = Grammar.from_text("S -> a S [0.3] | b S [0.3] | a [0.2] | b [0.2]")   # linear chart
+        assert math.isfinite(sc.score(right).log_likelihood)
