@@ -30,7 +30,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .tree import Tree, make_tree
+from .tree import Tree
 
 #: a length bucket uses the batched chart when it holds at least this many sentences per word
 #: of its padded length: each span length costs a fixed ~25 NumPy calls whatever the batch size,
@@ -437,6 +437,20 @@ class ViterbiTables:
             hit = self._sparse = (lex1, binl)
         return hit
 
+    def sparse_roles(self):
+        """(``lefts``, ``rights``, ``word_lefts``, ``word_rights``): the symbols that are the
+        left / right child of some binary candidate, and the words whose cell holds one (sets;
+        built on first use).  :func:`viterbi_sparse` pairs a cell with the cells after it only
+        when it holds a left child and they hold a right child."""
+        hit = self.__dict__.get("_sparse_roles")
+        if hit is None:
+            words, binl = self.sparse()
+            lefts, rights = frozenset(binl), frozenset(y for d in binl.values() for y in d)
+            hit = self._sparse_roles = (lefts, rights,
+                                        frozenset(t for t, c in words.items() if not lefts.isdisjoint(c)),
+                                        frozenset(t for t, c in words.items() if not rights.isdisjoint(c)))
+        return hit
+
     def tree_info(self):
         """(``info``, ``chains``) for :func:`viterbi_tree` (built on first use): ``info[s][e]``
         of head ``s`` and candidate ``e`` the labels of its unit chain above the node, the
@@ -620,8 +634,9 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     (split, then candidate) and a later one wins only when strictly better, with the same
     float additions: both give the same scores and the same trees."""
     memo: dict = {}  # short substring -> cell
-    suffixes: dict = {}  # (word, id of the next row) -> row
+    suffixes: dict = {}  # (word, id of the next row) -> (row, its right-child lengths)
     words, binl = vt.sparse()
+    lefts_of, rights_of, word_lefts, word_rights = vt.sparse_roles()
     binl_get = binl.get
     end: dict = {}  # the empty row after the last word (one object: its identity keys rows)
     memo_len, check_len = VITERBI_MEMO_LEN, VITERBI_SPARSE_CHECK
@@ -630,19 +645,22 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
         toks = tuple(toks)
         n = len(toks)
         rows: list = [None] * n + [end]
+        rls: list = [None] * n + [()]  # per row: lengths of its cells that can be a right child
         filled = seen = 0
         check = n >= check_len
-        nxt = end
+        nxt, nrl = end, ()
         for i in range(n - 1, -1, -1):
             t = toks[i]
             key = (t, id(nxt))
-            row = suffixes.get(key)
-            if row is None:
+            hit = suffixes.get(key)
+            if hit is None:
                 row = {1: words[t]}
+                rl = [1] if t in word_rights else []
                 m = n - i
                 pend: list = [None] * (m + 1)  # total length -> left lengths (ascending)
-                for l2 in nxt:
-                    pend[1 + l2] = [1]
+                if t in word_lefts:
+                    for l2 in nrl:
+                        pend[1 + l2] = [1]
                 for L in range(2, m + 1):
                     lefts = pend[L]
                     if lefts is None:
@@ -675,14 +693,20 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
                                         cell[h] = (v, k, e)
                     if cell:
                         row[L] = cell
-                        for l2 in rows[i + L]:  # [i, i + L) + [i + L, i + L + l2)
-                            q = pend[L + l2]
-                            if q is None:
-                                pend[L + l2] = [L]
-                            else:
-                                q.append(L)
-                suffixes[key] = row
+                        if not rights_of.isdisjoint(cell):
+                            rl.append(L)
+                        if not lefts_of.isdisjoint(cell):
+                            for l2 in rls[i + L]:  # [i, i + L) + [i + L, i + L + l2)
+                                q = pend[L + l2]
+                                if q is None:
+                                    pend[L + l2] = [L]
+                                else:
+                                    q.append(L)
+                suffixes[key] = (row, rl)
+            else:
+                row, rl = hit
             rows[i] = nxt = row
+            rls[i] = nrl = rl
             if check:
                 filled += len(row) - 1
                 seen += n - i - 1
@@ -765,21 +789,21 @@ def viterbi_tree(vt: ViterbiTables, nts, sent, get, start: int, shared: dict | N
     return node(0, len(sent), start)
 
 
-def sparse_tree(vt: ViterbiTables, sent, rows, start: int, shared: dict) -> Tree:
-    """The best tree of ``sent`` from its :func:`viterbi_sparse` rows (the same tree as
-    :func:`viterbi_tree` gives).  ``shared``: a dictionary kept over the sentences of one
-    :func:`viterbi_sparse` call, so that a substring's subtree is built once and shared by every
-    tree that holds it (trees are immutable; keyed by the identity of its cell entry, which lives
-    as long as the rows).  Recursive over the nonterminal levels (a production's partial steps
-    are walked by a loop) for short sentences and unit chains, else :func:`viterbi_tree`'s
-    explicit stack."""
-    n = len(sent)
-    if n * (2 + vt.longest_chain) > 400:
-        return _tree_iterative(vt, vt.nonterminals, sent, lambda i, j, s: rows[i][j - i][s], start)
+def sparse_trees(vt: ViterbiTables, sents, charts, start: int) -> list:
+    """The best tree and its log-probability of each sentence of ``sents`` from its
+    :func:`viterbi_sparse` rows ``charts`` (``None`` where it has no tree or its chart went to
+    the dense batch); the same trees as :func:`viterbi_tree`.  A substring's subtree is built
+    once and shared by every tree of the batch that holds it (trees are immutable; keyed by the
+    identity of its cell entry, which lives as long as the rows).  Recursive over the
+    nonterminal levels (a production's partial steps are walked by a loop) for short sentences
+    and unit chains, else :func:`viterbi_tree`'s explicit stack."""
     plans, words = vt.tree_plans()
     nts = vt.nonterminals
+    deep = 400 // (2 + vt.longest_chain)
+    shared: dict = {}
     memo_get = shared.get
-    make = make_tree
+    new = object.__new__
+    rows: list = []
 
     def node(i, L, s):
         ent = rows[i][L][s]
@@ -787,16 +811,19 @@ def sparse_tree(vt: ViterbiTables, sent, rows, start: int, shared: dict) -> Tree
         t = memo_get(key)
         if t is not None:
             return t
+        t = new(Tree)
+        d = t.__dict__
         if L == 1:
             c = ent[2]
             if not c:
-                t = shared[key] = make(nts[s], (sent[i],))
+                d["label"], d["children"] = nts[s], (sent[i],)
+                shared[key] = t
                 return t
-            ups, lab = words[c]
-            t = make(lab, (sent[i],))
+            ups, d["label"] = words[c]
+            d["children"] = (sent[i],)
         else:
             k = ent[1]
-            ups, lab, lk, ls, rk, rs = plans[s][ent[2]]
+            ups, d["label"], lk, ls, rk, rs = plans[s][ent[2]]
             m = i + k
             right = node(m, L - k, rs) if rk else sent[m]
             if lk == 2:  # a partial production: walk its steps leftwards, children last first
@@ -811,15 +838,29 @@ def sparse_tree(vt: ViterbiTables, sent, rows, start: int, shared: dict) -> Tree
                     L0 = k0
                 kids.append(node(i, L0, ls) if lk else sent[i])
                 kids.reverse()
-                t = make(lab, tuple(kids))
+                d["children"] = tuple(kids)
             else:
-                t = make(lab, ((node(i, k, ls) if lk else sent[i]), right))
+                d["children"] = ((node(i, k, ls) if lk else sent[i]), right)
         for x in ups:
-            t = make(x, (t,))
+            u = new(Tree)
+            d = u.__dict__
+            d["label"], d["children"] = x, (t,)
+            t = u
         shared[key] = t
         return t
 
-    return node(0, n, start)
+    out = []
+    for sent, rows in zip(sents, charts):
+        n = len(sent)
+        top = rows[0].get(n) if rows is not None else None
+        ent = top.get(start) if top is not None else None
+        if ent is None:
+            out.append(None)
+        elif n > deep:
+            out.append((_tree_iterative(vt, nts, sent, lambda i, j, s, r=rows: r[i][j - i][s], start), ent[0]))
+        else:
+            out.append((node(0, n, start), ent[0]))
+    return out
 
 
 def _tree_iterative(vt: ViterbiTables, nts, sent, get, start: int) -> Tree:

@@ -886,15 +886,10 @@ def _viterbi_charts(cg, vt, distinct, toks, short, per) -> None:
     (:func:`pgm.cky.viterbi_sparse`), dense ones in padded NumPy batches
     (:func:`pgm.cky.viterbi_groups`, :func:`pgm.cky.viterbi_batch`)."""
     nts, start = cg.grammar.nonterminals, cg.start
-    many, shared = [], {}
     charts = _cky.viterbi_sparse(vt, [toks[i] for i in short])
-    for i, cells in zip(short, charts):
-        if cells is None:
-            many.append(i)
-            continue
-        best = cells[0].get(len(toks[i]), {}).get(start)
-        if best is not None:
-            per[i] = (_cky.sparse_tree(vt, distinct[i], cells, start, shared), best[0])
+    many = [i for i, cells in zip(short, charts) if cells is None]
+    for i, res in zip(short, _cky.sparse_trees(vt, [distinct[i] for i in short], charts, start)):
+        per[i] = res
     for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]) if many else ():
         idx = [many[g] for g in group]
         score, bp, L = _cky.viterbi_batch(vt, start, [toks[i] for i in idx])

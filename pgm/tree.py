@@ -277,17 +277,3 @@ class Tree:
             if not stack:
                 return out
             stack[-1][1].append(out)
-
-
-_new_object = object.__new__
-
-
-def make_tree(label: str, children: tuple) -> Tree:
-    """A :class:`Tree` from trusted parts (``children`` a non-empty tuple of trees and
-    strings), without the constructor's checks: for parsers that build many nodes whose
-    children they made themselves.  Equal in every respect to ``Tree(label, children)``."""
-    t = _new_object(Tree)
-    d = t.__dict__
-    d["label"] = label
-    d["children"] = children
-    return t

@@ -119,9 +119,9 @@ def test_sparse_and_dense_charts_are_identical(case):
         t_sparse = _trees(vt, g, words, lambda i, j, s, r=cells: r[i][j - i][s], cg.start)
         t_dense = _trees(vt, g, words, cky.dense_codes(vt, bp, b, L), cg.start)
         assert t_sparse == t_dense
-        shared = {}  # the builder viterbi_corpus uses, with subtrees shared over the batch
-        assert str(cky.sparse_tree(vt, tuple(words), cells, cg.start, shared)) == t_sparse
-        assert str(cky.sparse_tree(vt, tuple(words), cells, cg.start, shared)) == t_sparse
+        # the builder viterbi_corpus uses (subtrees shared over the batch), twice in one batch
+        fast = cky.sparse_trees(vt, [tuple(words)] * 2, [cells] * 2, cg.start)
+        assert [str(t) for t, _ in fast] == [t_sparse] * 2 and [v for _, v in fast] == [ent[0]] * 2
 
 
 @settings(max_examples=40, deadline=None, derandomize=True)
