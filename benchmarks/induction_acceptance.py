@@ -47,17 +47,17 @@ def without_hastings(active: bool):
     if not active:
         yield
         return
-    saved = ind.propose_traced, ind.reverse_log_prob
+    saved = ind.propose_compiled, ind.reverse_log_prob
 
-    def forward(grammar, space):
-        move, _, choices = saved[0](grammar, space)
+    def forward(grammar, space, generator=None):
+        move, _, choices = saved[0](grammar, space, generator)
         return move, (0.0 if move is not None else -math.inf), choices
 
-    ind.propose_traced, ind.reverse_log_prob = forward, (lambda *a, **k: 0.0)
+    ind.propose_compiled, ind.reverse_log_prob = forward, (lambda *a, **k: 0.0)
     try:
         yield
     finally:
-        ind.propose_traced, ind.reverse_log_prob = saved
+        ind.propose_compiled, ind.reverse_log_prob = saved
 
 
 def main():

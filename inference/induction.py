@@ -27,7 +27,6 @@ whatever ran before, and a run leaves the global state as it found it.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
@@ -39,7 +38,7 @@ from pgm.history import History, Record
 from pgm.progress import progress
 
 from .operators import (OPERATORS, UNRESTRICTED, Connectivity, Move, ProposalSpace, chunk, domains,
-                        generator_as_global_rng, inverse_choice, log_prob_of_choice, merge, propose_traced,
+                        inverse_choice, log_prob_of_choice, merge, propose_compiled,
                         reverse_log_prob)
 
 
@@ -68,6 +67,8 @@ Bounded: at most :data:`SHARED_CORPORA` corpora and :data:`SHARED_ENTRIES` struc
 (the oldest corpus, or a full table, is dropped)."""
 SHARED_CORPORA = 8
 SHARED_ENTRIES = 50_000
+SCORE_MEMO = 256
+"""How many grammar objects a scorer remembers the :class:`Score` of (:meth:`GrammarScorer.score`)."""
 
 
 def clear_shared_fits() -> None:
@@ -98,6 +99,8 @@ class GrammarScorer:
         self.parameters = parameters
         self.io_iterations, self.io_tol = io_iterations, io_tol
         self._cache: dict = {}
+        self._scores: dict = {}     # id(grammar) -> (grammar, Score): see score()
+        self._pruned: dict = {}     # id(Score) -> (Score, pruned Score): see pruned()
         self.cache = cache
         self.evaluations = 0
         self._terminals = frozenset(t for s in self.corpus for t in s)
@@ -167,9 +170,42 @@ class GrammarScorer:
         return fitted, ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
+        """The :class:`Score` of ``grammar`` (under ``prior``, default the scorer's).  With the
+        cache on, the score of a grammar *object* scored before under the scorer's prior is
+        returned as it is (:data:`SCORE_MEMO` objects): an MH chain proposes the same move,
+        and so the same grammar object (:func:`inference.operators.propose_compiled`), again
+        and again while it rejects."""
+        own = prior is None or prior is self.prior
+        if own and self.cache:
+            hit = self._scores.get(id(grammar))
+            if hit is not None and hit[0] is grammar:
+                return hit[1]
         g, ll = self.fitted(grammar)
         prior = self.prior if prior is None else prior
-        return Score(g, ll if self.likelihood else 0.0, float(prior.log_prob(g)))
+        sc = Score(g, ll if self.likelihood else 0.0, float(prior.log_prob(g)))
+        if own and self.cache:
+            if len(self._scores) >= SCORE_MEMO:
+                self._scores.clear()
+            self._scores[id(grammar)] = (grammar, sc)
+        return sc
+
+    def pruned(self, sc: Score) -> Score:
+        """``sc`` with its unused productions dropped (:func:`prune_unused`) and re-scored;
+        remembered per :class:`Score` object like :meth:`score`.  A grammar of posterior −inf is
+        returned as it is: its zero-probability productions may be the ones some sequence
+        needs, so pruning means nothing there."""
+        if not sc.log_posterior > -math.inf:
+            return sc
+        hit = self._pruned.get(id(sc)) if self.cache else None
+        if hit is not None and hit[0] is sc:
+            return hit[1]
+        g = prune_unused(sc.grammar)
+        out = sc if g is sc.grammar else self.score(g)
+        if self.cache:
+            if len(self._pruned) >= SCORE_MEMO:
+                self._pruned.clear()
+            self._pruned[id(sc)] = (sc, out)
+        return out
 
 
 def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
@@ -208,6 +244,14 @@ def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
     if len(keep) == len(grammar.productions):
         return grammar
     return Grammar([p for p in grammar.productions if p.key in keep], grammar.start, normalize=True)
+
+
+def _pruned_score(scorer, sc: Score) -> Score:
+    """:meth:`GrammarScorer.pruned` for a scorer of another class (anything with ``score``)."""
+    if not sc.log_posterior > -math.inf:
+        return sc
+    g = prune_unused(sc.grammar)
+    return sc if g is sc.grammar else scorer.score(g)
 
 
 def occam_select(scores: Sequence[Score], window: float) -> Score:
@@ -386,15 +430,14 @@ def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator
     """
     t = float(temperature)
     cur = state
-    with generator_as_global_rng(generator):
-        move, lq_f, choices = propose_traced(cur.grammar, space)
-        if move is None:
-            return cur, MHStep(None, None, -math.inf, -math.inf, -math.inf, False, t)
-        new = scorer.score(move.grammar)
-        lq_r = reverse_log_prob(cur.grammar, move, space, exact=exact, inverse=inverse)
-        log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
-        accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
-            log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64)) + 1e-300) < log_a)
+    move, lq_f, choices = propose_compiled(cur.grammar, space, generator)
+    if move is None:
+        return cur, MHStep(None, None, -math.inf, -math.inf, -math.inf, False, t)
+    new = scorer.score(move.grammar)
+    lq_r = reverse_log_prob(cur.grammar, move, space, exact=exact, inverse=inverse)
+    log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
+    accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
+        log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64, generator=generator)) + 1e-300) < log_a)
     if check:
         _check_round_trip(cur.grammar, move, choices, lq_f, lq_r, space, exact, inverse or inverse_choice)
     step = MHStep(move, new, lq_f, lq_r, log_a, bool(accepted), t, choices)
@@ -494,10 +537,7 @@ class GrammarMH:
         """``sc`` with its unused productions dropped (:func:`prune_unused`) and re-scored.  A
         grammar of posterior −inf is returned as it is: its zero-probability productions may be
         the ones some sequence needs, so pruning means nothing there."""
-        if not sc.log_posterior > -math.inf:
-            return sc
-        g = prune_unused(sc.grammar)
-        return sc if g is sc.grammar else scorer.score(g)
+        return scorer.pruned(sc) if isinstance(scorer, GrammarScorer) else _pruned_score(scorer, sc)
 
     def fit(self, sequences: Sequence[Sequence[str]], init: Grammar | None = None, *, seed: int | None = None,
             generator: torch.Generator | None = None, scorer: GrammarScorer | None = None,
@@ -646,121 +686,5 @@ def _beam_neighbours(grammar: Grammar, connectivity: Connectivity):
             yield chunk(grammar, seq)
 
 
-# ---------------------------------------------------------------------------------------------
-# Readable nonterminal names
-# ---------------------------------------------------------------------------------------------
-_BAD = re.compile(r"[^A-Za-z0-9_]+")
-
-
-def _word(t: str) -> str:
-    return _BAD.sub("_", t).strip("_").upper() or "T"
-
-
-def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
-    """Rename nonterminals after what they produce (the start symbol keeps its name).
-
-    * one sentence: its terminals (``CLOSE_PLACE_LEFT_OPEN``); longer than three terminals, the
-      first and last with ``ETC`` between (``TAKE_BOARD_ETC_HOME``: elided, not joined);
-    * a repeated block ``A -> X A | X`` (or ``A X | X``): ``X``'s description and ``REPEAT``
-      (``A_B_REPEAT``);
-    * alternatives that differ in one position only: the differing terminals joined by ``OR``
-      (``PICK_NEAR_OR_PICK_FAR``); other alternatives: each one's first terminal, ``ALT_X_OR_Y``;
-    * anything longer than ``max_len`` characters falls back to ``N1``, ``N2``, ….
-
-    Names are unique (``_2``, ``_3`` … on a clash) and never clash with terminals."""
-    start = grammar.start
-    yields: dict[str, tuple | None] = {}
-    nts = grammar.nonterminal_index
-
-    def single_yield(a, stack=()):
-        if a in yields:
-            return yields[a]
-        if a in stack or len(grammar.rules[a]) != 1:
-            return None
-        out = []
-        for s in grammar.rules[a][0].rhs:
-            if s in nts:
-                y = single_yield(s, stack + (a,))
-                if y is None:
-                    yields[a] = None
-                    return None
-                out.extend(y)
-            else:
-                out.append(s)
-        yields[a] = tuple(out)
-        return yields[a]
-
-    def expanded(rhs):
-        out = []
-        for s in rhs:
-            y = single_yield(s) if s in nts and s != start else None
-            out.extend(y if y is not None else (s,))
-        return out
-
-    def words(seq):
-        w = [_word(t) for t in seq]
-        return "_".join(w) if len(w) <= 3 else f"{w[0]}_ETC_{w[-1]}"
-
-    def first_terminal(rhs, stack=()):
-        for s in rhs[:1]:
-            if s not in nts:
-                return s
-            if s in stack:
-                return None
-            return first_terminal(grammar.rules[s][0].rhs, stack + (s,))
-        return None
-
-    def part(sym, stack):
-        return _word(sym) if sym not in nts else describe(sym, stack)
-
-    def describe(a, stack=()):
-        if a in stack:
-            return None
-        stack = stack + (a,)
-        y = single_yield(a)
-        if y is not None:
-            return words(y)
-        alts = [p.rhs for p in grammar.rules[a]]
-        if len(alts) == 1:
-            parts = [part(s, stack) for s in alts[0]]
-            if None in parts:
-                return None
-            return "_".join(parts) if len(parts) <= 3 else f"{parts[0]}_ETC_{parts[-1]}"
-        if len(alts) == 2:
-            for rec, base in (alts, alts[::-1]):
-                if base and rec in (base + (a,), (a,) + base) and a not in base:
-                    parts = [part(s, stack) for s in base]
-                    if None not in parts:
-                        return "_".join(parts if len(parts) <= 3 else [parts[0], "ETC", parts[-1]]) + "_REPEAT"
-        rows = [expanded(r) for r in alts]
-        if len({len(r) for r in rows}) == 1:
-            diff = [j for j in range(len(rows[0])) if len({r[j] for r in rows}) > 1]
-            if len(diff) == 1 and all(r[diff[0]] in grammar.terminal_index for r in rows):
-                return "_OR_".join(_word(r[diff[0]]) for r in rows)
-        firsts = list(dict.fromkeys(first_terminal(r) for r in alts))
-        if None not in firsts and len(firsts) > 1:
-            return "ALT_" + "_OR_".join(_word(t) for t in firsts)
-        return None
-
-    taken = set(grammar.terminals) | {start}
-    names: dict[str, str] = {start: start}
-    fallback = 1
-    for a in grammar.nonterminals:
-        if a == start:
-            continue
-        cand = describe(a)
-        if cand and len(cand) <= max_len:
-            if cand in taken:
-                k = 2
-                while f"{cand}_{k}" in taken:
-                    k += 1
-                cand = f"{cand}_{k}"
-        else:
-            while f"N{fallback}" in taken or f"N{fallback}" in nts:
-                fallback += 1
-            cand = f"N{fallback}"
-        taken.add(cand)
-        names[a] = cand
-    ren = lambda s: names.get(s, s)  # noqa: E731
-    return Grammar([Production(ren(p.lhs), tuple(ren(s) for s in p.rhs), p.prob) for p in grammar.productions],
-                   start, normalize=True)
+# Readable nonterminal names live in inference/naming.py (imported here for the results above)
+from .naming import readable_names  # noqa: E402

@@ -633,6 +633,8 @@ class ProposalSpace:
     weights: Mapping[str, float] = field(default_factory=lambda: {op: 1.0 for op in OPERATORS})
     connectivity: Connectivity = UNRESTRICTED
     _cache: dict = field(default_factory=dict, repr=False)
+    _op_tables: dict = field(default_factory=dict, repr=False)
+    _moves: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
         unknown = set(self.weights) - set(OPERATORS)
@@ -668,7 +670,7 @@ class ProposalSpace:
         operators (``None`` if none applies); see :class:`OpTable`."""
         d = self.domains(grammar)
         key = tuple(d.size(op) > 0 for op in OPERATORS)
-        tables = self._cache.setdefault("op_tables", {})
+        tables = self._op_tables
         if key not in tables:
             w = torch.tensor([self.weights[op] * on for op, on in zip(OPERATORS, key)], dtype=torch.float64)
             tables[key] = OpTable(w) if float(w.sum()) > 0 else None
@@ -687,14 +689,38 @@ class OpTable:
         self.site = dist.Categorical(probs=w / w.sum(), validate_args=False)
         self.probs_2d = self.site.probs.reshape(-1, len(OPERATORS))
         self.log_probs = tuple(float(self.site.log_prob(torch.tensor(k))) for k in range(len(OPERATORS)))
+        self._probs = self.probs_2d[0].tolist()
+
+    def draw(self, generator: torch.Generator | None) -> torch.Tensor:
+        """The site's ``sample()``: ``torch.multinomial(probs_2d, 1, True)``, whose one-sample
+        path is argmax(p / q) with q ~ Exp(1) drawn by ``exponential_`` into a tensor like
+        ``probs_2d`` (Gumbel-max); the same exponential draw is made here and the argmax taken
+        over floats (the same IEEE quotients; a NaN counts as the maximum, as in
+        ``torch.argmax``), without multinomial's argument checks, which cost most of its time.
+        The compiled-path test pins this to ``torch.multinomial`` draw for draw."""
+        q = torch.empty_like(self.probs_2d).exponential_(1, generator=generator)[0].tolist()
+        ratios = [p / x if x != 0.0 else (math.inf if p > 0 else math.nan) for p, x in zip(self._probs, q)]
+        best = 0
+        for k, r in enumerate(ratios):
+            if r != r:
+                best = k
+                break
+            if r > ratios[best]:
+                best = k
+        return torch.tensor(best)
 
 
-def _program_body(grammar: Grammar, space: ProposalSpace, sample):
+def _program_body(grammar: Grammar, space: ProposalSpace, sample, memo: dict | None = None):
     """The proposal program with its sample statements abstracted: ``sample(name, kind, arg)``
     returns the site's value, with ``kind`` one of ``"op"`` (``arg``: the :class:`OpTable`),
     ``"uniform"`` (``arg``: the domain size), ``"subset"`` (``arg``: ``(n, min, max)``) or
     ``"span"`` (``arg``: a :class:`SampledChunks`).  :func:`proposal_program` runs it with
-    ``pyro.sample``; :func:`propose_compiled` with direct draws from a generator."""
+    ``pyro.sample``; :func:`propose_compiled` with direct draws from a generator.
+
+    ``memo``: moves already made from this grammar object, keyed by what the choices select
+    (the pair, the nonterminal and masks, the sequence) — a move is a function of the grammar
+    and of those alone, so a repeated choice returns the same :class:`Move` (and its grammar
+    object) instead of building it again; the draws are made all the same."""
     d = space.domains(grammar)
     table = space.op_table(grammar)
     if table is None:
@@ -702,30 +728,54 @@ def _program_body(grammar: Grammar, space: ProposalSpace, sample):
     op = OPERATORS[int(sample("op", "op", table))]
     if op == "merge":
         a, b = d.merge[int(sample("merge.pair", "uniform", d.size("merge")))]
+        key = ("merge", a, b)
+    elif op == "split":
+        a = d.split[int(sample("split.nonterminal", "uniform", d.size("split")))]
+        n_prod = len(grammar.rules[a])
+        n_occ = len(occurrences(grammar, a))
+        rest = sample("split.productions", "subset", (n_prod - 1, 1, n_prod - 1))
+        occ = sample("split.occurrences", "subset", (n_occ, 1, n_occ - 1))
+        pm = (False,) + tuple(bool(x) for x in rest.tolist())
+        om = tuple(bool(x) for x in occ.tolist())
+        key = ("split", a, pm, om)
+    elif op == "chunk":
+        if isinstance(d.chunk, SampledChunks):
+            seq = d.chunk.span(int(sample("chunk.sequence", "span", d.chunk)))
+        else:
+            seq = d.chunk[int(sample("chunk.sequence", "uniform", d.size("chunk")))]
+        key = ("chunk", seq)
+    else:
+        a = d.insert[int(sample("insert.nonterminal", "uniform", d.size("insert")))]
+        key = ("insert", a)
+    if memo is not None:
+        move = memo.get(key)
+        if move is None:
+            move = memo[key] = _make_move(grammar, key)
+        return move
+    return _make_move(grammar, key)
+
+
+def _make_move(grammar: Grammar, key: tuple) -> Move:
+    """The move selected by ``key`` (see :func:`_program_body`)."""
+    op = key[0]
+    if op == "merge":
+        _, a, b = key
         name = fresh_name(grammar)
         g2, dedup = merge(grammar, a, b, name)
         raw = {"n_productions": len(grammar.rules[a]) + len(grammar.rules[b]),
                "n_occurrences": len(occurrences(grammar, a)) + len(occurrences(grammar, b))}
         return Move("merge", (a, b), g2, (name,), (a, b), not dedup, raw)
     if op == "split":
-        a = d.split[int(sample("split.nonterminal", "uniform", d.size("split")))]
-        n_prod = len(grammar.rules[a])
-        n_occ = len(occurrences(grammar, a))
-        rest = sample("split.productions", "subset", (n_prod - 1, 1, n_prod - 1))
-        occ = sample("split.occurrences", "subset", (n_occ, 1, n_occ - 1))
-        pm = [False] + [bool(x) for x in rest.tolist()]
+        _, a, pm, om = key
         n1 = fresh_name(grammar)
         names = (n1, fresh_name(grammar, (n1,)))
-        g2 = split(grammar, a, pm, [bool(x) for x in occ.tolist()], names)
-        return Move("split", (a, tuple(pm), tuple(bool(x) for x in occ.tolist())), g2, names, (a,))
+        g2 = split(grammar, a, list(pm), list(om), names)
+        return Move("split", (a, pm, om), g2, names, (a,))
     if op == "chunk":
-        if isinstance(d.chunk, SampledChunks):
-            seq = d.chunk.span(int(sample("chunk.sequence", "span", d.chunk)))
-        else:
-            seq = d.chunk[int(sample("chunk.sequence", "uniform", d.size("chunk")))]
+        seq = key[1]
         name = fresh_name(grammar)
         return Move("chunk", seq, chunk(grammar, seq, name), (name,))
-    a = d.insert[int(sample("insert.nonterminal", "uniform", d.size("insert")))]
+    a = key[1]
     g2, dedup = insert(grammar, a)
     body = grammar.rules[a][0].rhs
     return Move("insert", a, g2, (), (a,), not dedup and _chunk_restores(g2, body, a, grammar), {"body": body})
@@ -815,6 +865,11 @@ def propose_traced(grammar: Grammar, space: ProposalSpace) -> tuple[Move | None,
     return move, _log_prob_sum(tr), choices
 
 
+MOVE_MEMO_GRAMMARS = 64
+""":func:`propose_compiled` remembers the moves made from this many grammar objects (an MH chain
+proposes again and again from its current grammar while it rejects)."""
+
+
 def propose_compiled(grammar: Grammar, space: ProposalSpace,
                      generator: torch.Generator | None = None) -> tuple[Move | None, float, dict]:
     """:func:`propose_traced` without Pyro: the program of :func:`proposal_program` run with
@@ -833,7 +888,7 @@ def propose_compiled(grammar: Grammar, space: ProposalSpace,
 
     def sample(name, kind, arg):
         if kind == "op":
-            value = torch.multinomial(arg.probs_2d, 1, True, generator=generator).reshape(())
+            value = arg.draw(generator)
             lp = arg.log_probs[int(value)]
         elif kind == "uniform":
             value = torch.randint(arg, (), generator=generator)
@@ -852,7 +907,13 @@ def propose_compiled(grammar: Grammar, space: ProposalSpace,
         log_q[0] = log_q[0] + lp
         return value
 
-    move = _program_body(grammar, space, sample)
+    moves = space._moves
+    entry = moves.get(id(grammar))
+    if entry is None or entry[0] is not grammar:
+        if len(moves) >= MOVE_MEMO_GRAMMARS:
+            moves.clear()
+        entry = moves[id(grammar)] = (grammar, {})
+    move = _program_body(grammar, space, sample, entry[1])
     if move is None:
         return None, -math.inf, {}
     return move, log_q[0], choices
