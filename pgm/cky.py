@@ -619,9 +619,10 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     """The max-plus charts of short sentences in plain Python, holding only the symbols that
     cover each span.  Built row by row from the last word back: the row of start ``i``
     (cells ``[i, i + L)`` by length ``L``) depends only on the suffix ``toks[i:]``, so sentences
-    sharing a suffix share its rows (a row is keyed by its word and the identity of the next
-    row, so the lookup costs the same at any length), and a cell depends only on its substring,
-    so equal substrings share one cell (within one call).
+    sharing a suffix share its rows (the rows form a trie of the reversed sentences: each row
+    maps a word to the row of that word followed by its suffix, so a lookup costs the same at
+    any length), and a cell depends only on its substring, so equal substrings share one cell
+    (within one call).
 
     Inside a row, a cell is a candidate only when some split has both parts non-empty: each new
     cell ``[i, i + L)`` queues ``L + L2`` for every non-empty ``[i + L, i + L + L2)``, and the
@@ -634,25 +635,23 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     (split, then candidate) and a later one wins only when strictly better, with the same
     float additions: both give the same scores and the same trees."""
     memo: dict = {}  # short substring -> cell
-    suffixes: dict = {}  # (word, id of the next row) -> (row, its right-child lengths)
     words, binl = vt.sparse()
     lefts_of, rights_of, word_lefts, word_rights = vt.sparse_roles()
     binl_get = binl.get
-    end: dict = {}  # the empty row after the last word (one object: its identity keys rows)
+    end = ({}, (), {})  # the empty row after the last word
     memo_len, check_len = VITERBI_MEMO_LEN, VITERBI_SPARSE_CHECK
     out = []
     for toks in tokens:
         toks = tuple(toks)
         n = len(toks)
-        rows: list = [None] * n + [end]
+        rows: list = [None] * n + [end[0]]
         rls: list = [None] * n + [()]  # per row: lengths of its cells that can be a right child
         filled = seen = 0
         check = n >= check_len
-        nxt, nrl = end, ()
+        _, nrl, before = end
         for i in range(n - 1, -1, -1):
             t = toks[i]
-            key = (t, id(nxt))
-            hit = suffixes.get(key)
+            hit = before.get(t)
             if hit is None:
                 row = {1: words[t]}
                 rl = [1] if t in word_rights else []
@@ -702,10 +701,9 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
                                     pend[L + l2] = [L]
                                 else:
                                     q.append(L)
-                suffixes[key] = (row, rl)
-            else:
-                row, rl = hit
-            rows[i] = nxt = row
+                hit = before[t] = (row, rl, {})
+            row, rl, before = hit
+            rows[i] = row
             rls[i] = nrl = rl
             if check:
                 filled += len(row) - 1
