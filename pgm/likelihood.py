@@ -103,7 +103,9 @@ def _features(basis, z: torch.Tensor) -> torch.Tensor:
 def _library_pack(promps, differences: bool = False) -> list:
     """The library's tensors arranged for :func:`_phase_stats`, once per call: per group of
     primitives sharing a basis, ``(basis, ks, mean weights (k D, B), covariance blocks
-    (k E, B B), observation noise (k, E, 1))`` with ``E = D(D+1)/2`` entries ``(i, j), j <= i``."""
+    (k E, B (B + 1) / 2), observation noise (k, E, 1))`` with ``E = D(D+1)/2`` entries
+    ``(i, j), j <= i``; a block ``M`` is kept as ``M_ab + M_ba`` (``a < b``) and ``M_aa``, the
+    coefficients of ``phi_a phi_b``, ``a <= b``."""
     D = promps[0].n_dof
     ent = _tril_entries(D)
     di = torch.tensor([i for i, _ in ent])
@@ -116,7 +118,10 @@ def _library_pack(promps, differences: bool = False) -> list:
         B = basis.n_basis
         mw = torch.stack([promps[k].mean_w.reshape(D, B) for k in ks]).reshape(-1, B)
         blocks = torch.stack([promps[k].cov_w.reshape(D, B, D, B) for k in ks])[:, di, :, dj]  # (E, k, B, B)
-        cb = blocks.permute(1, 0, 2, 3).reshape(len(ks) * len(ent), B * B)
+        # phi^T M phi = sum_{a <= b} (M_ab + M_ba [a < b]) phi_a phi_b: the pairs a <= b only
+        iu, ju = torch.triu_indices(B, B)
+        sym = blocks[..., iu, ju] + torch.where(iu < ju, blocks[..., ju, iu], torch.zeros((), dtype=DTYPE))
+        cb = sym.permute(1, 0, 2).reshape(len(ks) * len(ent), iu.numel())
         obs = torch.stack([promps[k].obs_cov[di, dj] for k in ks]) * (2.0 if differences else 1.0)
         pack.append((basis, ks, mw, cb, obs[..., None]))
     return pack
@@ -134,7 +139,7 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
 
     Uses the weight layout of ``pgm.promp`` (DoF-major ``w``, ``Phi_t = kron(I_D, phi(z_t))``):
     ``C[d, e] = phi^T Sigma[dB:(d+1)B, eB:(e+1)B] phi + Sigma_obs[d, e]``, computed for all
-    primitives sharing a basis as one matrix product of ``phi (x) phi`` with the stacked
+    primitives sharing a basis as one matrix product of ``phi_a phi_b`` (``a <= b``) with the stacked
     covariance blocks (only the entries ``e <= d``; ``pack`` from :func:`_library_pack`).  The
     factorisation is closed-form per entry, vectorised over primitives and phases; where a
     matrix is not numerically positive definite it falls back to :func:`_chol` (jitter).  With
@@ -154,9 +159,10 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
             phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
             if features is not None:
                 features[basis] = phi
-        # phi (x) phi per call: only phi is cached (at B = 15 the outer product of the letters'
-        # 40,000 phases is 72 MB; a matrix product with it costs no more than rebuilding it)
-        outer = (phi[:, None] * phi[None, :]).reshape(phi.shape[0] ** 2, P)
+        # phi_a phi_b (a <= b) per call: only phi is cached (at B = 15 these products of the
+        # letters' 40,000 phases are 38 MB; a matrix product with them costs no more than rebuilding them)
+        iu, ju = torch.triu_indices(phi.shape[0], phi.shape[0])
+        outer = phi.index_select(0, iu) * phi.index_select(0, ju)    # (B (B + 1) / 2, P)
         mean = (mw @ phi).reshape(len(ks), D, P)
         cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
         for a, k in enumerate(ks):
@@ -481,7 +487,7 @@ def _offset_groups(xs, graphs, plans, z_all: torch.Tensor, D: int) -> _Groups:
         grp.rows = torch.searchsorted(z_all, z).clamp(max=z_all.numel() - 1)
         if not bool((z_all[grp.rows] == z).all()):  # every phase of a segment is in the union
             raise RuntimeError("segment phases missing from the phase table")
-        grp.inner = m < ud[gseg]                                  # rows m < d (every segment has them)
+        grp.inner = torch.where(m < ud[gseg], gseg, ud.numel())  # rows m < d by group, rows m = d aside
         grp.has_last = glen > ud                                  # groups with a row m = d
         grp.last = (torch.cumsum(glen, 0) - 1)[grp.has_last]      # its position
         grp.full = length > den                                   # segments that include m = d
@@ -548,10 +554,10 @@ def _score_offset_grouped(xs, graphs, plans, tab, z_all, K: int, D: int, offset_
     out = torch.empty_like(res).index_copy_(0, grp.order, res).reshape(-1, 1 + D, K)  # (|A|, 1 + D, K)
     # the terms that depend only on the phases: sums over rows m < d, plus row m = d where held
     vals = torch.stack([c] + a + pe, 1)                            # (R, 1 + D + E, K)
-    inner = torch.zeros(len(grp.counts), 1 + D + E, K, dtype=DTYPE).index_add_(
-        0, grp.gseg[grp.inner], vals[grp.inner])
+    G = len(grp.counts)
+    inner = torch.zeros(G + 1, 1 + D + E, K, dtype=DTYPE).index_add_(0, grp.inner, vals)[:G]  # rows m = d -> G
     last = torch.zeros_like(inner)
-    last[grp.has_last] = vals[grp.last]
+    last[grp.has_last] = vals.index_select(0, grp.last)
     sums = inner.index_select(0, grp.gid) + last.index_select(0, grp.gid) * grp.full[:, None, None]
     tables, lo = [], 0
     for x, gr in zip(xs, graphs):
