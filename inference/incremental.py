@@ -338,8 +338,8 @@ def _bits(m: int):
 
 
 MEMO_EDGES = 2_000_000
-"""The memo of rejected moves' forests is emptied when its ambiguous forests hold more edges
-(four int64 arrays each: about 64 MB) or more than ``memo_size`` forests."""
+"""The memo of rejected moves' forests drops its older half when its ambiguous forests hold
+more edges (four int64 arrays each: about 64 MB) or it holds ``memo_size`` forests."""
 PROBE_WORDS = 64
 """Sequences longer than this get a memory estimate before their chart is built."""
 FOREST_ENTRY_BYTES = 500
@@ -456,6 +456,10 @@ class IncrementalScorer(GrammarScorer):
         self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0}
         self._memo: dict = {}
         self._memo_edges = 0        # the ambiguous memo forests' edges (bounded by MEMO_EDGES)
+        self._tree_users = np.zeros(0, dtype=np.int64)
+        self._tree_count = np.zeros(0)
+        self._n_dead = 0
+        self._ambiguous: set = set()
         self.memo_size = max(4096, 8 * len(self.distinct))
 
     # -- forests ---------------------------------------------------------------------------
@@ -498,17 +502,54 @@ class IncrementalScorer(GrammarScorer):
         if len(keep) == len(reach):     # one production per nonterminal: at most one tree
             return self._single_forest(s, keep, start)
         memo_key = (si, frozenset(p.key for p in keep))
-        hit = self._memo.get(memo_key)
+        hit = self._memo.pop(memo_key, None)
         if hit is not None:        # parsed under the same restricted grammar before (a move undone)
             self.stats["memo"] += 1
+            self._memo[memo_key] = hit          # now the most recent
             return hit
         if len(self._memo) >= self.memo_size or self._memo_edges > MEMO_EDGES:
-            self._memo.clear()
-            self._memo_edges = 0
+            self._evict()
         self._memo[memo_key] = forest = self._chart_forest(s, keep, start, nonterminals)
         if not forest.tree:
             self._memo_edges += forest.head.shape[0]
         return forest
+
+    def _set_forest(self, si: int, forest: _KeptForest) -> None:
+        """Replace sequence ``si``'s forest, keeping the sums the E-step reads: per production id
+        the count-weighted uses in one-tree forests (integers: exact in any order, so equal to
+        a sum over all forests) and how many such forests use it, the dead forests, the ambiguous
+        ones."""
+        old = self._forests[si]
+        if old is not None:
+            self._account(si, old, -1)
+        self._forests[si] = forest
+        self._account(si, forest, 1)
+
+    def _account(self, si: int, f: _KeptForest, sign: int) -> None:
+        if f.dead:
+            self._n_dead += sign
+        elif not f.tree:
+            (self._ambiguous.add if sign > 0 else self._ambiguous.discard)(si)
+        elif f.prods.shape[0]:
+            self._grow()
+            np.add.at(self._tree_users, f.prods, sign)
+            np.add.at(self._tree_count, f.prods, sign * self.counts[si])
+
+    def _grow(self) -> None:
+        """Room in the per-production-id sums for every id given out so far."""
+        have, need = self._tree_users.shape[0], len(self._key_id)
+        if have < need:
+            extra = max(need, 2 * have) - have
+            self._tree_users = np.concatenate([self._tree_users, np.zeros(extra, dtype=np.int64)])
+            self._tree_count = np.concatenate([self._tree_count, np.zeros(extra)])
+
+    def _evict(self) -> None:
+        """Drop the older half of the memo (insertion order: the moves of longest ago)."""
+        memo = self._memo
+        for k in list(memo)[: len(memo) // 2 + 1]:
+            f = memo.pop(k)
+            if not f.tree:
+                self._memo_edges -= f.head.shape[0]
 
     def _single_forest(self, s, keep, start) -> _KeptForest:
         """The forest of ``s`` under ``keep``, productive productions reachable from ``start``
@@ -595,7 +636,7 @@ class IncrementalScorer(GrammarScorer):
                         per_seq.setdefault(si, []).append(p)
             nts = grammar.nonterminal_index
             for si in _bits(affected):
-                self._forests[si] = self._parse(si, per_seq.get(si, []), grammar.start, nts)
+                self._set_forest(si, self._parse(si, per_seq.get(si, []), grammar.start, nts))
         self.stats["reparsed"] += n_affected
         self.stats["kept"] += len(self._forests) - n_affected
 
@@ -620,29 +661,26 @@ class IncrementalScorer(GrammarScorer):
         expected counts)``), or ``None`` when some sequence has no tree."""
         P = len(grammar.productions)
         key_id = self._key_id
-        to_index = np.full(len(key_id) + 1, -1, dtype=np.int64)
-        for j, p in enumerate(grammar.productions):
-            k = key_id.get(p.key)
-            if k is not None:
-                to_index[k] = j
-        forests = self._forests
-        if any(f.dead for f in forests):
+        if self._n_dead:
             return None
-        trees = [si for si, f in enumerate(forests) if f.tree]
-        tree_p, tree_w = [], []
-        if trees:
-            parts = [forests[si].prods for si in trees]
-            mapped = to_index[np.concatenate(parts)]
-            if (mapped < 0).any():
-                return None
-            tree_p = [mapped]
-            tree_w = [np.repeat(self.counts[trees], [x.shape[0] for x in parts])]
+        prod_kid = np.fromiter((key_id.get(p.key, -1) for p in grammar.productions), dtype=np.int64, count=P)
+        known = prod_kid >= 0
+        self._grow()
+        users = self._tree_users
+        in_grammar = np.zeros(users.shape[0], dtype=bool)
+        in_grammar[prod_kid[known]] = True
+        if (users[~in_grammar] > 0).any():      # a one-tree forest uses a production not in the grammar
+            return None
+        fixed = np.zeros(P)
+        fixed[known] = self._tree_count[prod_kid[known]]
+        forests = self._forests
+        to_index = np.full(len(key_id) + 1, -1, dtype=np.int64)
+        to_index[prod_kid[known]] = np.flatnonzero(known)
         heads, c1s, c2s, pr, roots, owners, weights = [], [], [], [], [], [], []
         off = 1            # node 0 is the shared unit node
         cyclic = False
-        for si, f in enumerate(forests):
-            if f.tree:
-                continue
+        for si in sorted(self._ambiguous):
+            f = forests[si]
             mapped = np.where(f.prods >= 0, to_index[f.prods], -1)
             live = (f.prods < 0) | (mapped >= 0)
             h = f.head[live]
@@ -657,8 +695,6 @@ class IncrementalScorer(GrammarScorer):
             weights.append(self.counts[si])
             off += f.n_nodes - 1
             cyclic |= f.cyclic
-        fixed = (np.bincount(np.concatenate(tree_p), weights=np.concatenate(tree_w), minlength=P)
-                 if tree_p else np.zeros(P))
         if not heads:
             def e_step(log_theta):
                 with np.errstate(invalid="ignore"):

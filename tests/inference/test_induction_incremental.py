@@ -265,14 +265,25 @@ class RelevanceChecked(IncrementalScorer):
         assert [rel.mask[p.key] for p in grammar.productions] == masks
         assert rel.uses.keys() >= {x for p in grammar.productions for x in p.rhs}
         assert all(k in grammar.production_index for ks in rel.uses.values() for k in ks)
+        # the E-step's running sums over one-tree forests equal a recount over all forests
+        self._grow()
+        users, count = np.zeros_like(self._tree_users), np.zeros_like(self._tree_count)
+        for si, f in enumerate(self._forests):
+            if f.tree and not f.dead:
+                np.add.at(users, f.prods, 1)
+                np.add.at(count, f.prods, self.counts[si])
+        assert np.array_equal(users, self._tree_users) and np.array_equal(count, self._tree_count)
+        assert self._ambiguous == {si for si, f in enumerate(self._forests) if not f.tree}
+        assert self._n_dead == sum(f.dead for f in self._forests)
         RelevanceChecked.checks += 1
 
 
 @pytest.mark.parametrize("prior", [MDLPrior(), GrammarPoissonPrior(5, 2, 3)], ids=["mdl", "poisson"])
 def test_the_kept_relevance_sets_are_the_full_fixed_points_on_every_step(prior):
     """The incremental first/last/viable sets and masks (inference/incremental.py:_Relevance)
-    against :func:`symbol_sets` / :func:`relevant_masks` of the whole grammar, on tic-tac-toe and
-    the corpus families (merges, splits, chunks, inserts, recursion)."""
+    against :func:`symbol_sets` / :func:`relevant_masks` of the whole grammar, and the E-step's
+    running tree sums against a recount, on tic-tac-toe and the corpus families (merges, splits,
+    chunks, inserts, recursion)."""
     from pgm.corpora import induction_families
 
     corpora = [TTT] + [list(fam.sequences) for fam in induction_families().values()]
@@ -318,3 +329,18 @@ def test_a_one_production_per_symbol_grammar_gets_the_charts_tree_without_a_char
                 assert Counter(fast.prods.tolist()) == Counter(ref.prods.tolist())
             seen[ref.dead] += 1
     assert seen[True] > 50 and seen[False] > 150, seen
+
+
+def test_a_small_memo_evicts_its_oldest_half_and_the_chain_stays_the_same():
+    """memo_size 1 (every parse evicts) against the default memo: the same chain to the last digit,
+    and the memo's edge count matches the ambiguous forests it holds."""
+    prior = MDLPrior()
+    runs = []
+    for size in (None, 1):
+        sc = IncrementalScorer(TTT, prior, cache=False)
+        if size:
+            sc.memo_size = size
+        res = GrammarMH(prior, steps=40, temperature=3.0, progress_bar=False).fit(TTT, seed=2, scorer=sc)
+        assert sc._memo_edges == sum(f.head.shape[0] for f in sc._memo.values() if not f.tree)
+        runs.append((res.history["log_posterior"], sc.stats["memo"]))
+    assert runs[0][0] == runs[1][0] and runs[0][1] > runs[1][1]
