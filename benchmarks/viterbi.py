@@ -10,8 +10,9 @@ corpus path (``viterbi_corpus(..., dense=False)``) in the same run.  Both sides 
 parser once outside the timing (NLTK's ``ViterbiParser``; pgm's tables, cached on the immutable
 ``Grammar``), and both return a tree object and its probability for every sentence.  Every
 Viterbi probability is checked against NLTK's before timing.  Besides the wall-clock medians
-each case reports ``ratio_cpu``: the same ratio from the thread's CPU time (``time.thread_time``),
-steadier on a loaded machine.  ``long_inputs``: 2,000-word left-
+each case reports ``ratio_cpu``: the same ratio from the medians of the thread's CPU time
+(``time.thread_time``), steadier on a loaded machine, and ``ratio_cpu_min`` from their minima
+(one thread: ``torch.set_num_threads(1)``).  ``long_inputs``: 2,000-word left-
 and right-recursive sentences (no baseline: NLTK's tables are cubic in the length).
 The ``inside_outside`` field reports full fits to convergence (milliseconds, median).
 """
@@ -63,7 +64,7 @@ TICTACTOE = ([("pick_far close place_right open home".split())] * 5 + [("pick_ne
 def interleaved(a, b, repeats, cpu=None):
     """Median times of ``a`` and ``b`` measured alternately (so that a change in machine load
     during the run affects both sides alike).  ``cpu``: a list that receives the two medians of
-    the thread's CPU time as well."""
+    the thread's CPU time as well, then the two minima."""
     a(), b()
     ta, tb, ca, cb = [], [], [], []
     for _ in range(repeats):
@@ -73,7 +74,7 @@ def interleaved(a, b, repeats, cpu=None):
             out.append(time.perf_counter() - t0)
             cout.append(time.thread_time() - c0)
     if cpu is not None:
-        cpu[:] = [statistics.median(ca), statistics.median(cb)]
+        cpu[:] = [statistics.median(ca), statistics.median(cb), min(ca), min(cb)]
     return statistics.median(ta), statistics.median(tb)
 
 
@@ -107,6 +108,8 @@ def main():
     args = parse_args(__doc__)
     import nltk
     import torch
+
+    torch.set_num_threads(1)  # both sides are single-threaded Python; no stray pool threads
 
     from pgm.inference.inside_outside import InsideOutside
     from pgm.compiled import sample
@@ -155,7 +158,7 @@ def main():
         _, t_one = interleaved(theirs, one_by_one, repeats)
         _, t_forest = interleaved(theirs, forests, repeats)
         cases.append(case(name, "nltk.ViterbiParser", t_nltk, "pgm.parse.viterbi_corpus()", t_ours,
-                          n_sentences=len(sents), ratio_cpu=cpu[0] / cpu[1],
+                          n_sentences=len(sents), ratio_cpu=cpu[0] / cpu[1], ratio_cpu_min=cpu[2] / cpu[3],
                           earley_one_sentence_at_a_time_s=t_one, ratio_one_sentence_at_a_time=t_nltk / t_one,
                           forest_corpus_s=t_forest, ratio_forest_corpus=t_nltk / t_forest))
     io = {}

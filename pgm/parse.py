@@ -886,10 +886,15 @@ def _viterbi_charts(cg, vt, distinct, toks, short, per) -> None:
     (:func:`pgm.cky.viterbi_sparse`), dense ones in padded NumPy batches
     (:func:`pgm.cky.viterbi_groups`, :func:`pgm.cky.viterbi_batch`)."""
     nts, start = cg.grammar.nonterminals, cg.start
-    charts = _cky.viterbi_sparse(vt, [toks[i] for i in short])
+    every = len(short) == len(toks)  # the usual case: no list of the short ones to build
+    charts = _cky.viterbi_sparse(vt, toks if every else [toks[i] for i in short])
     many = [i for i, cells in zip(short, charts) if cells is None]
-    for i, res in zip(short, _cky.sparse_trees(vt, [distinct[i] for i in short], charts, start)):
-        per[i] = res
+    found = _cky.sparse_trees(vt, distinct if every else [distinct[i] for i in short], charts, start)
+    if every:
+        per[:] = found
+    else:
+        for i, res in zip(short, found):
+            per[i] = res
     for group in _cky.viterbi_groups(vt, [len(toks[i]) for i in many]) if many else ():
         idx = [many[g] for g in group]
         score, bp, L = _cky.viterbi_batch(vt, start, [toks[i] for i in idx])
