@@ -171,3 +171,35 @@ def test_canonical_form_is_kept_on_the_grammar_and_returns_fresh_labels():
     assert again[0] == key and again[1]["A"] != 99
     renamed = Grammar.from_text("S -> Y X | X Y\nY -> a\nX -> b")
     assert canonical_form(renamed)[0] == key
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_the_compiled_chain_with_its_memos_is_the_traced_chain_without_them(monkeypatch, exact):
+    """mh_step's compiled proposals (with the move memo) and the scorer's per-object Score memo
+    give the chain that the traced Pyro program gives with a scorer that remembers nothing:
+    the same operators, acceptances, scores and log q, float for float."""
+    import pgm.inference.induction as ind
+    from pgm.inference.operators import generator_as_global_rng, propose_traced
+
+    from pgm.sim.demos import TICTACTOE_TURNS
+
+    seqs = [t for t, c in TICTACTOE_TURNS for _ in range(c)]
+    steps = 60
+
+    def chain(scorer):
+        res = GrammarMH(PRIOR, steps=steps, exact=exact, progress_bar=False).fit(seqs, seed=3, scorer=scorer)
+        return [(r.op, r.accepted, r.log_posterior, r.log_q_forward, r.log_q_reverse, r.current_log_posterior)
+                for r in res.history], res.map.log_posterior
+
+    memo = GrammarScorer(seqs, PRIOR)
+    fast = chain(memo)
+    assert len(memo._scores) < steps      # some proposals were repeats, answered by the memos
+
+    def traced(grammar, space, generator=None):
+        with generator_as_global_rng(generator):
+            return propose_traced(grammar, space)
+
+    monkeypatch.setattr(ind, "propose_compiled", traced)
+    slow = chain(GrammarScorer(seqs, PRIOR, cache=False))
+    assert fast == slow
+    assert sum(r[1] for r in fast[0]) > 5 and len({r[0] for r in fast[0]}) >= 3
