@@ -159,7 +159,7 @@ def test_readable_names_are_unique_and_parseable():
     g = readable_names(G47)
     assert g.start == "START" and len(set(g.nonterminals)) == len(g.nonterminals)
     assert "CLOSE_PLACE_LEFT_OPEN" in g.nonterminals and "CLOSE_PLACE_RIGHT_OPEN" in g.nonterminals
-    assert "PICK_NEAR_OR_PICK_FAR" in g.nonterminals
+    assert "PICK_NEAR_OR_PICK_FAR_ETC" in g.nonterminals      # the move, then a turn (elided context)
     assert Grammar.from_text(g.to_text()) == g
     assert structure(g).isomorphic(structure(G47))
 
