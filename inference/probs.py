@@ -429,8 +429,9 @@ class ProbS:
             MAP segments of ``D`` DoF; ``"none"``: the objective alone (the old criterion, which
             on LASA words keeps a fourth primitive for a variant of one shape); a number: that
             charge.  With a charge the variant merges try every pair of primitives that G-means
-            with the dip test keeps joined, and a merged run counts only where it ends with
-            fewer primitives (measured in
+            with the dip test keeps joined, except pairs used equally often in every
+            demonstration (phases of one sequence, e.g. the chair's), and a merged run counts
+            only where it ends with fewer primitives (measured in
             docs/segmentation-study.md, "Library size").
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
             (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
@@ -717,6 +718,8 @@ class ProbS:
             pairs = itertools.combinations(range(best.n_primitives), 2) if charged else \
                 unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8))
             for a, b in pairs:
+                if charged and _same_counts(best.segmentations, a, b):
+                    continue  # used equally often in every demonstration: two phases of one sequence
                 if charged and gmeans(ctx.data.W[rows], alpha=self.gmeans_alpha, init_labels=torch.where(
                         labels == b, a, labels), max_k=self.max_primitives, dip_alpha=variant.dip_alpha).k \
                         >= best.n_primitives:
@@ -929,6 +932,12 @@ def _climb(best, runs, score=lambda r: r.objective):
         best = improved
 
 
+def _same_counts(segmentations, a: int, b: int) -> bool:
+    """Whether primitives ``a`` and ``b`` are used equally often in every demonstration (phases
+    of one fixed sequence; a variant of a movement replaces its twin in some demonstrations)."""
+    return all(sum(k == a for _, _, k in seg) == sum(k == b for _, _, k in seg) for seg in segmentations)
+
+
 def _cooccurring_pairs(segmentations, fraction: float, min_count: int) -> list:
     """Primitive pairs ``(a, b)`` that follow each other in at least ``fraction`` of the uses of
     both (and at least ``min_count`` times), most frequent first."""
@@ -1058,7 +1067,7 @@ def _relabel_library(library, segmentations):
 
 def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int = 15, ridge: float = 1e-4,
                                  cov_reg: float = 1e-3, translation_invariant=False, offset_scale=None,
-                                 score: str = "segments", exclude=None) -> float:
+                                 score: str = "segments", exclude=None, covariance: str = "ridge") -> float:
     """Average held-out log-likelihood of learned segmentations (§3.4.1).
 
     For each demonstration τ, one ProMP per primitive label is fitted to the labelled segments of
@@ -1074,6 +1083,14 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
     further demonstrations left out of τ's fold, e.g. those that replay a recording τ also
     contains: with copies of τ's pieces in the training folds the score rewards a library that
     memorises recordings (one primitive per copy) rather than one that generalises.
+    ``covariance``: how each label's weight covariance is estimated from the fold's segments:
+    ``"ridge"`` (default, :func:`library_from_segments`: the sample covariance plus
+    ``cov_reg`` times the average variance, over the label's segment count) or
+    ``"ledoit-wolf"`` (:func:`_ledoit_wolf`, shrunk towards a multiple of the identity by the
+    data-chosen Ledoit-Wolf intensity, plus the same ridge).  With fewer segments than weight
+    dimensions (chair: 5 segments per phase in 105 dimensions) the ridge estimate is nearly
+    singular and a held-out segment pays for every direction the few training segments did not
+    span, so the score then ranks libraries by segments per label rather than by fit.
     Returns the average over demonstrations.
     """
     from pgm.metrics import leave_one_out
@@ -1084,6 +1101,8 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
 
     if score not in ("segments", "evidence"):
         raise ConfigError(f"score must be 'segments' or 'evidence', got {score!r}")
+    if covariance not in ("ridge", "ledoit-wolf"):
+        raise ConfigError(f"covariance must be 'ridge' or 'ledoit-wolf', got {covariance!r}")
     demos = _check_inputs(demos, graphs)
     basis = RBFBasis(int(n_basis))
     ti = "offset" if translation_invariant else False
@@ -1096,6 +1115,9 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
                                        ridge=ridge, cov_reg=cov_reg,
                                        translation_invariant=bool(translation_invariant),
                                        noise_floor=_noise_floor(others))
+        if covariance == "ledoit-wolf":
+            lib = _shrunk_library(lib, others, [segmentations[j] for j in train], basis, ridge, cov_reg,
+                                  bool(translation_invariant))
         scale = offset_scale
         if translation_invariant and scale is None:
             scale = _default_offset_scale(others)
@@ -1115,6 +1137,48 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
     if exclude is None:
         return leave_one_out(len(demos), fit, scorer)
     return _loo_excluding(len(demos), exclude, fit, scorer)
+
+
+def _ledoit_wolf(x: torch.Tensor) -> torch.Tensor:
+    """Ledoit-Wolf (2004) estimate of the covariance of the rows of ``x`` (N, P): the sample
+    covariance (1/N) shrunk towards μI, μ its mean eigenvalue, with the intensity that minimises
+    the estimated expected Frobenius loss (0 for one row)."""
+    n, p = x.shape
+    d = x - x.mean(0)
+    s = d.T @ d / n
+    mu = float(s.diagonal().mean())
+    delta = float(((s - mu * torch.eye(p, dtype=x.dtype)) ** 2).sum())
+    # (1/N^2) Σ_i ||d_i d_iᵀ - S||_F^2 = (1/N^2) Σ_i ||d_i||^4 - ||S||_F^2 / N
+    beta = float((d.pow(2).sum(1) ** 2).sum()) / n ** 2 - float((s ** 2).sum()) / n
+    shrink = 0.0 if delta <= 0 else min(max(beta, 0.0), delta) / delta
+    return (1 - shrink) * s + shrink * mu * torch.eye(p, dtype=x.dtype)
+
+
+def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translation_invariant):
+    """``lib`` (from :func:`library_from_segments` on the same segments) with each label's
+    weight covariance the Ledoit-Wolf estimate of its segments' projections plus the ridge fit's
+    ``ρ / n_k`` (ρ = ``cov_reg`` times the average variance); means, noise and weights kept."""
+    from pgm.promp import Library, ProMP
+    from pgm.segments import SegmentGraph
+
+    from .gmm import regularisation_scale
+
+    Ws, labs = [], []
+    for x, seg in zip(demos, segmentations):
+        g = SegmentGraph(x.shape[0], [s[0] for s in seg[1:]], max_skip=0)
+        Ws.append(project_graph_segments(x, g, basis, ridge, translation_invariant)[0])
+        labs += [int(s[2]) for s in seg]
+    W, lab = torch.cat(Ws), torch.tensor(labs, dtype=torch.long)
+    rho = cov_reg * regularisation_scale(W)
+    eye = torch.eye(W.shape[1], dtype=W.dtype)
+    labels = torch.unique(lab).tolist()  # library_from_segments' label order
+    if len(labels) != len(lib):
+        raise DataError(f"{len(labels)} labels in the segmentations but {len(lib)} primitives in the library")
+    promps = []
+    for p, k in zip(lib.promps, labels):
+        rows = W[lab == k]
+        promps.append(ProMP(p.basis, p.mean_w, _ledoit_wolf(rows) + rho / rows.shape[0] * eye, p.obs_cov))
+    return Library(tuple(promps), lib.weights)
 
 
 def _loo_excluding(n: int, exclude, fit, scorer) -> float:

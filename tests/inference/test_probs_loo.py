@@ -78,3 +78,53 @@ def test_bad_exclusions_are_data_errors(kind, i, bad):
         ex[i] = [j for j in range(3) if j != i]
     with pytest.raises(DataError, match="exclude"):
         leave_one_out_log_likelihood(demos, graphs, segs, n_basis=5, exclude=ex)
+
+
+def test_ledoit_wolf_equals_the_formula_term_by_term():
+    """The closed form of β (Σ_i ||d_i||^4 / N^2 - ||S||^2 / N) against the definition
+    (1/N^2) Σ_i ||d_i d_iᵀ - S||_F^2 with an explicit loop, and the shrunk estimate built from it."""
+    from pgm.inference.probs import _ledoit_wolf
+
+    g = torch.Generator().manual_seed(5)
+    for n, p in [(5, 12), (40, 6), (3, 3)]:
+        x = torch.randn(n, p, generator=g, dtype=F64) * torch.linspace(0.2, 3.0, p, dtype=F64)
+        d = x - x.mean(0)
+        s = sum(torch.outer(r, r) for r in d) / n
+        mu = s.trace() / p
+        delta = ((s - mu * torch.eye(p, dtype=F64)) ** 2).sum()
+        beta = sum(((torch.outer(r, r) - s) ** 2).sum() for r in d) / n ** 2
+        a = min(float(beta), float(delta)) / float(delta)
+        want = (1 - a) * s + a * mu * torch.eye(p, dtype=F64)
+        assert torch.allclose(_ledoit_wolf(x), want, rtol=1e-12, atol=1e-12)
+
+
+def test_ledoit_wolf_is_closer_to_the_truth_than_the_sample_covariance_with_few_samples():
+    """5 samples in 30 dimensions (a chair phase's segments per fold against its weight
+    dimensions): the shrunk estimate has the smaller Frobenius error on 20 of 20 draws."""
+    from pgm.inference.probs import _ledoit_wolf
+
+    g = torch.Generator().manual_seed(6)
+    p = 30
+    q = torch.linalg.qr(torch.randn(p, p, generator=g, dtype=F64))[0]
+    cov = q @ torch.diag(torch.linspace(0.5, 2.0, p, dtype=F64)) @ q.T
+    chol = torch.linalg.cholesky(cov)
+    wins = 0
+    for _ in range(20):
+        x = torch.randn(5, p, generator=g, dtype=F64) @ chol.T
+        d = x - x.mean(0)
+        wins += float(((_ledoit_wolf(x) - cov) ** 2).sum()) < float(((d.T @ d / 5 - cov) ** 2).sum())
+    assert wins == 20
+
+
+def test_shrunk_covariances_give_a_finite_other_score_and_bad_names_fail():
+    """covariance='ledoit-wolf' gives another finite score on the same folds; a bad name is a
+    ConfigError."""
+    from pgm.errors import ConfigError
+
+    demos, graphs, segs = _demos(7, n=4)
+    kw = dict(n_basis=5, translation_invariant=True)
+    a = leave_one_out_log_likelihood(demos, graphs, segs, **kw)
+    b = leave_one_out_log_likelihood(demos, graphs, segs, covariance="ledoit-wolf", **kw)
+    assert torch.isfinite(torch.tensor([a, b])).all() and a != b
+    with pytest.raises(ConfigError, match="covariance"):
+        leave_one_out_log_likelihood(demos, graphs, segs, covariance="oas", **kw)
