@@ -58,7 +58,7 @@ LABELS = {"probs": "ProbS", "em-gmm": "EM-GMM", "bp-ar-hmm": "BP-AR-HMM", "svi":
 #: ``"path!a,b"`` is the module without its top-level definitions ``a`` and ``b``;
 #: ``"path:a,b"`` is only those definitions (Python files are compared by their syntax tree:
 #: comments and formatting do not count).
-LOO_FUNCS = "leave_one_out_log_likelihood,_loo_excluding"
+LOO_FUNCS = "leave_one_out_log_likelihood,_loo_excluding,_ledoit_wolf,_shrunk_library"
 _COMMON = ("pgm/segments.py", "pgm/metrics.py", "inference/tasks.py")
 _PROBS = _COMMON + (f"inference/probs.py!{LOO_FUNCS}", "inference/probs_race.py", "inference/gmm.py",
                     "inference/gmeans.py", "pgm/likelihood.py", "pgm/promp.py", "pgm/linalg.py",
@@ -68,10 +68,10 @@ FIT_SOURCES = {"probs": _PROBS, "em-gmm": _PROBS, "svi": _PROBS + ("inference/pr
                # library it fits afterwards, which the table does not use)
                "bp-ar-hmm": _COMMON + ("inference/bp_ar_hmm.py", "pgm/semiring.py")}
 #: what the leave-one-out scores of a cached segmentation depend on
-LOO_SOURCES = ("pgm/metrics.py", f"inference/probs.py:{LOO_FUNCS},library_from_segments,_noise_floor,"
+LOO_SOURCES = ("pgm/metrics.py", f"inference/probs.py:{LOO_FUNCS},library_from_segments,library_from_mixture,project_graph_segments,_noise_floor,"
                "_default_offset_scale,_check_inputs", "pgm/promp.py", "pgm/likelihood.py", "pgm/linalg.py",
                "models/segmentation.py", "pgm/semiring.py", "pgm/segments.py",
-               "benchmarks/segmentation_compare.py:_loo,shared_recordings", "pgm/datasets.py")
+               "benchmarks/segmentation_compare.py:_loo,shared_recordings", "pgm/datasets.py", "inference/gmm.py")
 #: the settings a method's cell depends on (they name its cache file)
 SETTINGS = {"probs": (), "em-gmm": (), "bp-ar-hmm": ("sweeps",), "svi": ("svi_steps", "svi_phases")}
 
@@ -206,21 +206,19 @@ def shared_recordings(task):
 
 
 def _loo(task, graphs, segmentations) -> dict:
-    """Both leave-one-out scores on the thesis' folds and, as ``loo_*_held``, on folds that also
-    leave out the demonstrations sharing a recording with the held-out one (LASA; elsewhere the
-    same folds, so the same numbers)."""
+    """Both leave-one-out scores on the thesis' folds with the ridge covariances, and (as
+    ``loo_*_held``) with the two corrections: folds that also leave out the demonstrations
+    sharing a recording with the held-out one (LASA; the thesis' folds elsewhere) and each
+    label's weight covariance by Ledoit-Wolf shrinkage."""
     from pgm.inference.probs import leave_one_out_log_likelihood
 
     exclude = shared_recordings(task)
     out = {}
     for score in ("segments", "evidence"):
-        for key, ex in ((f"loo_{score}", None), (f"loo_{score}_held", exclude)):
-            if ex is None and key.endswith("_held"):
-                out[key] = out[f"loo_{score}"]
-                continue
+        for key, kw in ((f"loo_{score}", {}), (f"loo_{score}_held", {"exclude": exclude, "covariance": "ledoit-wolf"})):
             out[key] = leave_one_out_log_likelihood(task.demos, graphs, segmentations,
                                                     translation_invariant=task.translation_invariant,
-                                                    score=score, exclude=ex)
+                                                    score=score, **kw)
     return out
 
 
@@ -292,8 +290,8 @@ def cell(name, method, seed, args, log=print) -> dict | None:
     return out
 
 
-_HEAD = ("| K | bits / demo | bits / obs | LOO ℓ̄ (segments) | LOO evidence | LOO ℓ̄, recordings held out | "
-         "LOO evidence, recordings held out | boundary F1 | ARI | time (s) |\n"
+_HEAD = ("| K | bits / demo | bits / obs | LOO ℓ̄ (segments) | LOO evidence | LOO ℓ̄, corrected | "
+         "LOO evidence, corrected | boundary F1 | ARI | time (s) |\n"
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
