@@ -501,6 +501,9 @@ class IncrementalScorer(GrammarScorer):
             return _DEAD
         if len(keep) == len(reach):     # one production per nonterminal: at most one tree
             return self._single_forest(s, keep, start)
+        found = self._search_forest(s, by_lhs, start)
+        if found is not None:
+            return found
         memo_key = (si, frozenset(p.key for p in keep))
         hit = self._memo.pop(memo_key, None)
         if hit is not None:        # parsed under the same restricted grammar before (a move undone)
@@ -550,6 +553,49 @@ class IncrementalScorer(GrammarScorer):
             f = memo.pop(k)
             if not f.tree:
                 self._memo_edges -= f.head.shape[0]
+
+    def _search_forest(self, s, by_lhs, start, budget: int | None = None) -> _KeptForest | None:
+        """The forest of ``s`` when it has at most one tree, found by an exhaustive top-down
+        search (expand the leftmost pending symbol in every way, drop a branch at the first
+        terminal that differs from ``s`` or when its pending symbols outnumber the words left);
+        ``None`` when the search finds a second tree or takes more than ``budget`` expansions
+        (default ``32 * len(s)``: left recursion and unit cycles end there), and the caller
+        builds the chart.  ``by_lhs``: each nonterminal's productions (unproductive ones and
+        unreachable left sides may be among them; they find nothing)."""
+        n = len(s)
+        budget = 32 * n if budget is None else budget
+        found = None
+        todo = [((start,), 0, ())]        # pending symbols (next last), position, productions used
+        while todo:
+            pending, pos, used = todo.pop()
+            while pending:
+                x = pending[-1]
+                rules = by_lhs.get(x)
+                if rules is None:             # a terminal
+                    if pos >= n or s[pos] != x:
+                        break
+                    pos += 1
+                    pending = pending[:-1]
+                    continue
+                budget -= len(rules)
+                if budget < 0:
+                    return None
+                rest = pending[:-1]
+                room = n - pos - len(rest)
+                branches = [(rest + p.rhs[::-1], pos, used + (p.key,)) for p in rules if len(p.rhs) <= room]
+                if not branches:
+                    break
+                pending, pos, used = branches[0]
+                todo.extend(branches[1:])
+            else:
+                if pos == n:
+                    if found is not None:
+                        return None           # a second tree: the caller packs the forest
+                    found = used
+        if found is None:
+            return _DEAD
+        kid = self._kid
+        return _KeptForest(0, None, None, None, np.asarray([kid(k) for k in found], dtype=np.int64), True, False)
 
     def _single_forest(self, s, keep, start) -> _KeptForest:
         """The forest of ``s`` under ``keep``, productive productions reachable from ``start``

@@ -331,16 +331,61 @@ def test_a_one_production_per_symbol_grammar_gets_the_charts_tree_without_a_char
     assert seen[True] > 50 and seen[False] > 150, seen
 
 
+class ChartOnly(IncrementalScorer):
+    """Every restricted grammar with several productions per symbol goes to the chart (and memo)."""
+
+    def _search_forest(self, s, by_lhs, start, budget=None):
+        return None
+
+
 def test_a_small_memo_evicts_its_oldest_half_and_the_chain_stays_the_same():
     """memo_size 1 (every parse evicts) against the default memo: the same chain to the last digit,
     and the memo's edge count matches the ambiguous forests it holds."""
     prior = MDLPrior()
     runs = []
     for size in (None, 1):
-        sc = IncrementalScorer(TTT, prior, cache=False)
+        sc = ChartOnly(TTT, prior, cache=False)
         if size:
             sc.memo_size = size
         res = GrammarMH(prior, steps=40, temperature=3.0, progress_bar=False).fit(TTT, seed=2, scorer=sc)
         assert sc._memo_edges == sum(f.head.shape[0] for f in sc._memo.values() if not f.tree)
         runs.append((res.history["log_posterior"], sc.stats["memo"]))
     assert runs[0][0] == runs[1][0] and runs[0][1] > runs[1][1]
+    sc = IncrementalScorer(TTT, prior, cache=False)     # the top-down search: the same chain again
+    res = GrammarMH(prior, steps=40, temperature=3.0, progress_bar=False).fit(TTT, seed=2, scorer=sc)
+    assert res.history["log_posterior"] == runs[0][0]
+
+
+def test_the_top_down_search_finds_the_one_tree_or_hands_over_to_the_chart():
+    """_search_forest against the chart on random grammars with ambiguity, recursion and unit
+    cycles: an ambiguous sentence is always handed over (None); otherwise the same tree (its
+    production multiset) or no tree, unless the expansion budget ran out."""
+    from collections import Counter
+
+    rng = random.Random(11)
+    sc = IncrementalScorer([("a",)], MDLPrior())
+    seen = Counter()
+    for _ in range(60):
+        g = _random_grammar(rng)
+        if rng.random() < 0.3:                                              # a unit cycle
+            extra = "\n".join(line for line in ("A -> B", "B -> A") if line.split(" -> ")[1] not in
+                              {" ".join(p.rhs) for p in g.rules[line[0]]})
+            text = "\n".join(f"{p.lhs} -> {' '.join(p.rhs)}" for p in g.productions)
+            g = Grammar.from_text(text + "\n" + extra) if extra else g
+        by_lhs = {a: list(ps) for a, ps in g.rules.items()}
+        terms = sorted(g.terminals)
+        for _ in range(6):
+            s = tuple(rng.choice(terms) for _ in range(rng.randint(1, 6)))
+            ref = sc._chart_forest(s, list(g.productions), g.start, g.nonterminal_index)
+            got = sc._search_forest(s, by_lhs, g.start)
+            if not ref.tree:
+                assert got is None
+                seen["ambiguous"] += 1
+            elif got is None:
+                seen["budget"] += 1
+            else:
+                assert got.dead == ref.dead
+                if not ref.dead:
+                    assert Counter(got.prods.tolist()) == Counter(ref.prods.tolist())
+                seen["dead" if ref.dead else "tree"] += 1
+    assert seen["ambiguous"] > 20 and seen["tree"] > 20 and seen["dead"] > 20, seen
