@@ -58,7 +58,7 @@ LABELS = {"probs": "ProbS", "em-gmm": "EM-GMM", "bp-ar-hmm": "BP-AR-HMM", "svi":
 #: ``"path!a,b"`` is the module without its top-level definitions ``a`` and ``b``;
 #: ``"path:a,b"`` is only those definitions (Python files are compared by their syntax tree:
 #: comments and formatting do not count).
-LOO_FUNCS = "leave_one_out_log_likelihood,_loo_excluding,_ledoit_wolf,_shrunk_library"
+LOO_FUNCS = "leave_one_out_log_likelihood,_loo_folds,_ledoit_wolf,_shrunk_library"
 _COMMON = ("pgm/segments.py", "pgm/metrics.py", "inference/tasks.py")
 _PROBS = _COMMON + (f"inference/probs.py!{LOO_FUNCS}", "inference/probs_race.py", "inference/gmm.py",
                     "inference/gmeans.py", "pgm/likelihood.py", "pgm/promp.py", "pgm/linalg.py",
@@ -145,6 +145,8 @@ def _args():
                    help="folder of the per-cell JSON files")
     p.add_argument("--cached-only", action="store_true", help="fit nothing: use the cached cells only")
     p.add_argument("--refit", action="store_true", help="fit every requested cell again")
+    p.add_argument("--loo-only", action="store_true",
+                   help="fit nothing; recompute stale leave-one-out scores of cached cells whose data is unchanged")
     return p.parse_args()
 
 
@@ -214,11 +216,10 @@ def _loo(task, graphs, segmentations) -> dict:
 
     exclude = shared_recordings(task)
     out = {}
-    for score in ("segments", "evidence"):
-        for key, kw in ((f"loo_{score}", {}), (f"loo_{score}_held", {"exclude": exclude, "covariance": "ledoit-wolf"})):
-            out[key] = leave_one_out_log_likelihood(task.demos, graphs, segmentations,
-                                                    translation_invariant=task.translation_invariant,
-                                                    score=score, **kw)
+    for tail, kw in (("", {}), ("_held", {"exclude": exclude, "covariance": "ledoit-wolf"})):
+        seg, ev = leave_one_out_log_likelihood(task.demos, graphs, segmentations, score=("segments", "evidence"),
+                                               translation_invariant=task.translation_invariant, **kw)
+        out[f"loo_segments{tail}"], out[f"loo_evidence{tail}"] = seg, ev
     return out
 
 
@@ -266,7 +267,8 @@ def cell(name, method, seed, args, log=print) -> dict | None:
     path = cell_path(name, method, seed, args)
     saved = json.loads(path.read_text()) if path.exists() and not args.refit else None
     fit_fp, loo_fp = fingerprints(name, method, seed, args)
-    if saved is not None and saved["fit_fingerprint"] == fit_fp:
+    same_data = saved is not None and saved.get("data_fingerprint") == _task_fingerprint(_task(name, seed, args.quick))
+    if saved is not None and (saved["fit_fingerprint"] == fit_fp or (args.loo_only and same_data)):
         if saved["loo_fingerprint"] != loo_fp and not args.cached_only:
             log(f"[compare] {name} seed {seed}: {method}: LOO scores again (their sources changed)")
             task = _task(name, seed, args.quick)
@@ -274,7 +276,7 @@ def cell(name, method, seed, args, log=print) -> dict | None:
             saved["loo_fingerprint"] = loo_fp
             atomic_write_text(path, json.dumps(saved))
         return saved
-    if args.cached_only:
+    if args.cached_only or args.loo_only:
         return saved  # a stale cell is shown (and named as such) rather than nothing
     log(f"[compare] {name} seed {seed}: {method} ...")
     task = _task(name, seed, args.quick)
@@ -284,7 +286,7 @@ def cell(name, method, seed, args, log=print) -> dict | None:
     out = {"row": row, "segmentations": result.segmentations, "n_samples": [x.shape[0] for x in task.demos],
            "truth": _truth(task) if task.true_labels is not None else None, "settings": settings,
            "fit_fingerprint": fit_fp, "loo_fingerprint": loo_fp,
-           "load": os.getloadavg()[0], "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+           "data_fingerprint": _task_fingerprint(task), "load": os.getloadavg()[0], "when": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(out))
     return out

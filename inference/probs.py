@@ -1066,7 +1066,8 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
 
     * ``score="segments"`` (the thesis' ℓ̄): Σ_{s ∈ S_τ} log Σ_k λ_k p(s | θ_k) over τ's own
       learned segments;
-    * ``score="evidence"``: the exact ``log p(τ | Θ)`` summed over all segmentations of τ's graph.
+    * ``score="evidence"``: the exact ``log p(τ | Θ)`` summed over all segmentations of τ's graph;
+    * a tuple of these names: a tuple of the scores, from one fit per fold.
 
     Nothing fitted sees τ: the noise floor and (translation-invariant, ``offset_scale=None``)
     the offset prior's scale are computed from the other demonstrations of each fold too.
@@ -1090,8 +1091,10 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
 
     from pgm.models.segmentation import SegmentedTrajectory, segment_log_likelihood
 
-    if score not in ("segments", "evidence"):
-        raise ConfigError(f"score must be 'segments' or 'evidence', got {score!r}")
+    names = (score,) if isinstance(score, str) else tuple(score)
+    for name in names:
+        if name not in ("segments", "evidence"):
+            raise ConfigError(f"score must be 'segments' or 'evidence', got {name!r}")
     if covariance not in ("ridge", "ledoit-wolf"):
         raise ConfigError(f"covariance must be 'ridge' or 'ledoit-wolf', got {covariance!r}")
     demos = _check_inputs(demos, graphs)
@@ -1114,7 +1117,7 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
             scale = _default_offset_scale(others)
         return lib, scale
 
-    def scorer(fitted, i):
+    def scorer(fitted, i, score=names[0]):
         lib, scale = fitted
         x = demos[i]
         if score == "evidence":
@@ -1125,9 +1128,15 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
         ll = segment_log_likelihood(x, g, lib, translation_invariant=ti, offset_scale=scale)
         return float(torch.logsumexp(ll + torch.log(lib.weights), -1).sum())
 
-    if exclude is None:
+    if isinstance(score, str) and exclude is None:
         return leave_one_out(len(demos), fit, scorer)
-    return _loo_excluding(len(demos), exclude, fit, scorer)
+    n = len(demos)
+    totals = [0.0] * len(names)
+    for i, train in enumerate(_loo_folds(n, [()] * n if exclude is None else exclude)):
+        fitted = fit(train)  # one fit per fold for all the scores asked for
+        for j, name in enumerate(names):
+            totals[j] += float(scorer(fitted, i, name))
+    return totals[0] / n if isinstance(score, str) else tuple(t / n for t in totals)
 
 
 def _ledoit_wolf(x: torch.Tensor) -> torch.Tensor:
@@ -1172,9 +1181,9 @@ def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translatio
     return Library(tuple(promps), lib.weights)
 
 
-def _loo_excluding(n: int, exclude, fit, scorer) -> float:
-    """:func:`pgm.metrics.leave_one_out` with demonstration i's fold also leaving out
-    ``exclude[i]``; a fold left with no training demonstration is an error."""
+def _loo_folds(n: int, exclude) -> list[list[int]]:
+    """The training demonstrations of each fold: all but i and ``exclude[i]`` (checked before
+    any fit; a fold left with no training demonstration is an error)."""
     if len(exclude) != n:
         raise DataError(f"exclude must name one set of demonstrations per demonstration ({n}), got {len(exclude)}")
     folds = []
@@ -1185,4 +1194,4 @@ def _loo_excluding(n: int, exclude, fit, scorer) -> float:
         folds.append([j for j in range(n) if j != i and j not in drop])
         if not folds[-1]:
             raise DataError(f"exclude[{i}] leaves demonstration {i}'s fold with no training demonstration")
-    return sum(float(scorer(fit(train), i)) for i, train in enumerate(folds)) / n
+    return folds

@@ -128,3 +128,11 @@ def test_shrunk_covariances_give_a_finite_other_score_and_bad_names_fail():
     assert torch.isfinite(torch.tensor([a, b])).all() and a != b
     with pytest.raises(ConfigError, match="covariance"):
         leave_one_out_log_likelihood(demos, graphs, segs, covariance="oas", **kw)
+
+
+def test_a_tuple_of_scores_equals_the_separate_calls():
+    demos, graphs, segs = _demos(8, n=3)
+    kw = dict(n_basis=5, translation_invariant=True)
+    both = leave_one_out_log_likelihood(demos, graphs, segs, score=("segments", "evidence"), **kw)
+    assert both == (leave_one_out_log_likelihood(demos, graphs, segs, **kw),
+                    leave_one_out_log_likelihood(demos, graphs, segs, score="evidence", **kw))
