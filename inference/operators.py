@@ -41,6 +41,7 @@ in the first part, which removes the two-fold redundancy of the thesis' count ex
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -182,13 +183,28 @@ def _unit_closure(graph: dict[str, set[str]], a: str) -> set[str]:
     return seen
 
 
+_CON_TABLES: dict = {}
+"""(id(connectivity), terminal set) -> (connectivity, terminal set, Con← table, Con→ table): the
+grammars of one chain share their terminals, so the tables are built once (bounded)."""
+
+
+def _con_tables(connectivity: Connectivity, universe) -> tuple[frozenset, dict, dict]:
+    """The terminal set and Con←(t), Con→(t) within it for each terminal ``t`` of ``universe``."""
+    full = frozenset(universe)
+    hit = _CON_TABLES.get((id(connectivity), full))
+    if hit is None or hit[0] is not connectivity:
+        if len(_CON_TABLES) > 64:
+            _CON_TABLES.clear()
+        hit = _CON_TABLES[(id(connectivity), full)] = (
+            connectivity, full, {t: connectivity.con_prev(t, full) for t in full},
+            {t: connectivity.con_next(t, full) for t in full})
+    return full, hit[2], hit[3]
+
+
 def _compat_signatures(grammar: Grammar, nts, connectivity: Connectivity) -> dict:
     """(I←(first A), I→(last A)) per nonterminal: equal signatures = compatible (module doc)."""
     first, last = first_last_sets(grammar)
-    universe = grammar.terminals
-    prev = {t: connectivity.con_prev(t, universe) for t in universe}
-    nxt = {t: connectivity.con_next(t, universe) for t in universe}
-    full = frozenset(universe)
+    full, prev, nxt = _con_tables(connectivity, grammar.terminals)
 
     def inter(terms, table):
         out = full
@@ -427,6 +443,24 @@ def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity) -> 
     return sig[a] == sig[b]
 
 
+_SPANS: dict = {}
+"""(rhs, sole production) -> its chunkable spans (shared by the grammars of a chain, whose
+moves leave most right-hand sides as they are; bounded)."""
+
+
+def _rhs_spans(r: Rhs, single: bool) -> list[Rhs]:
+    """The subsequences r[i:j], j - i >= 2, by start then end; not the whole of ``r`` when it is
+    its left side's only production."""
+    hit = _SPANS.get((r, single))
+    if hit is None:
+        if len(_SPANS) > 20_000:
+            _SPANS.clear()
+        n = len(r)
+        hit = _SPANS[(r, single)] = [r[i:j] for i in range(n - 1) for j in range(i + 2, n + 1)
+                                     if not (single and i == 0 and j == n)]
+    return hit
+
+
 def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Domains:
     """Ω_merge, Ω_split, Ω_chunk and Ω_insert of ``grammar`` (module doc for the exact rules)."""
     start = grammar.start
@@ -443,17 +477,9 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
                    and a not in grammar.rules[a][0].rhs and a not in sole)
     chunk: tuple[Rhs, ...] | SampledChunks = SampledChunks(grammar)
     if chunk.total <= ENUMERATED_SPANS:
-        seen: dict[Rhs, None] = {}
-        for a in grammar.nonterminals:
-            single = len(grammar.rules[a]) == 1
-            for p in grammar.rules[a]:
-                r = p.rhs
-                for i in range(len(r) - 1):
-                    for j in range(i + 2, len(r) + 1):
-                        if single and i == 0 and j == len(r):
-                            continue
-                        seen.setdefault(r[i:j], None)
-        chunk = tuple(seen)
+        # distinct spans in order of first appearance (left side, production, start, end)
+        chunk = tuple(dict.fromkeys(itertools.chain.from_iterable(
+            _rhs_spans(p.rhs, len(grammar.rules[a]) == 1) for a in grammar.nonterminals for p in grammar.rules[a])))
     units = _unit_graph(grammar)
     closure = {a: _unit_closure(units, a) for a in nts} if any(units.values()) else None
     if connectivity.successors is None:
