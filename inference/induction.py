@@ -14,14 +14,16 @@ baseline (Stolcke 1994; Lee et al. 2013) with the same score.
 The score of a grammar is log p(D | G) + log p(G) (eq. 4.4–4.5) with its parameters re-estimated
 by inside-outside from uniform starting values (so the score is a function of the rule structure
 alone); scores are cached per structure up to renaming of nonterminals.  Proposals are the
-traced Pyro programs of :mod:`inference.operators`; acceptance is eq. 4.16 with a decaying
-temperature.  One move of the chain is :func:`mh_step`; :meth:`GrammarMH.fit` is a loop over it.
+Pyro programs of :mod:`inference.operators`, run compiled
+(:func:`inference.operators.propose_compiled`: the traced program's draws and log q without the
+trace); acceptance is eq. 4.16 with a decaying temperature.  One move of the chain is
+:func:`mh_step`; :meth:`GrammarMH.fit` is a loop over it.
 
-Randomness comes from a ``torch.Generator`` (``fit(seed=...)`` builds one).  The proposal
-programs draw through ``pyro.sample``, which takes no generator and reads torch's global random
-state, so each step runs under :func:`inference.operators.generator_as_global_rng`: the global
-state is the generator's for the step and is restored afterwards — a seed gives the same chain
-whatever ran before, and a run leaves the global state as it found it.
+Randomness comes from a ``torch.Generator`` (``fit(seed=...)`` builds one): the proposal's draws
+and the acceptance draw are taken from it directly, so a seed gives the same chain whatever ran
+before, and a run leaves torch's global random state alone.  The traced program, run under
+:func:`inference.operators.generator_as_global_rng` with the same generator, makes the same
+draws (a test runs the chain both ways).
 """
 
 from __future__ import annotations
@@ -410,7 +412,8 @@ def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator
 
     ``state`` is the chain's current grammar with its scores (a :class:`Score`, e.g.
     ``scorer.score(grammar)``).  The move: run the proposal program of
-    :mod:`inference.operators` (traced; eq. 4.11–4.15), score the proposed grammar with
+    :mod:`inference.operators` (compiled, :func:`inference.operators.propose_compiled`;
+    eq. 4.11–4.15), score the proposed grammar with
     ``scorer``, score the way back by conditioning the inverse operator's program on G'
     (:func:`inference.operators.reverse_log_prob`, with ``exact`` as there), and accept with
     probability min(1, exp(log α)),
@@ -418,7 +421,7 @@ def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator
     Returns ``(new state, MHStep)``; the new state is the proposal if accepted, else ``state``.
 
     ``generator``: the random stream (``None``: torch's global one).  The proposal's draws and
-    the acceptance draw come from it (see :func:`inference.operators.generator_as_global_rng`).
+    the acceptance draw come from it.
 
     ``check=True`` verifies the move at run time, as Gen's involutive MH does, and raises
     :class:`InvolutionCheckError` if it fails: replaying the forward choices gives the same

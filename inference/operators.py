@@ -733,7 +733,7 @@ class OpTable:
                 break
             if r > ratios[best]:
                 best = k
-        return torch.tensor(best)
+        return torch.scalar_tensor(best, dtype=torch.long)     # what torch.tensor(best) makes, sooner
 
 
 def _program_body(grammar: Grammar, space: ProposalSpace, sample, memo: dict | None = None):
