@@ -784,7 +784,9 @@ def viterbi_tree(vt: ViterbiTables, nts, sent, get, start: int, shared: dict | N
             part(i, i + k, ls, kids)
             part(i + k, j, rs, kids)
 
-    return node(0, len(sent), start)
+    tree = node(0, len(sent), start)
+    node = part = None  # the closures refer to each other: break the cycle
+    return tree
 
 
 def sparse_trees(vt: ViterbiTables, sents, charts, start: int) -> list:
@@ -858,6 +860,7 @@ def sparse_trees(vt: ViterbiTables, sents, charts, start: int) -> list:
             out.append((_tree_iterative(vt, nts, sent, lambda i, j, s, r=rows: r[i][j - i][s], start), ent[0]))
         else:
             out.append((node(0, n, start), ent[0]))
+    node = None  # the closure refers to itself: break the cycle, so the rows go now, not at a GC pass
     return out
 
 

@@ -184,3 +184,27 @@ def test_unknown_terminals_are_named(sents, bad, data):
     sents[k] = sents[k] + [bad]
     with pytest.raises(UnknownTerminalError, match=repr(bad)):
         viterbi_corpus(g, sents)
+
+
+def test_charts_leave_no_reference_cycles():
+    """The charts and tree builders free everything by reference counting: a call leaves no
+    cyclic garbage for the collector (which would otherwise keep every chart of a loop of calls
+    alive until its next pass), on the sparse path and on the dense NumPy batch alike."""
+    import gc
+
+    sparse = Grammar.from_text("S -> a S b [0.4] | a b [0.3] | c [0.3]")
+    dense = Grammar.from_text("S -> S S [0.3] | S S S [0.2] | a [0.4] | b [0.1]")
+    cases = [(sparse, [["a", "c", "b"], ["a", "a", "b", "b"]]), (dense, [["a", "b"] * 6, ["a"] * 3])]
+    for g, sents in cases:
+        viterbi_corpus(g, sents)  # tables built outside the check
+    gc.collect()
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        for g, sents in cases:
+            assert all(r is not None for r in viterbi_corpus(g, sents))
+            assert gc.collect() == 0
+    finally:
+        if was:
+            gc.enable()
+
