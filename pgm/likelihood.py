@@ -617,11 +617,21 @@ def _offset_integral(x, nll, h, prec: dict, D: int, offset_scale) -> torch.Tenso
     """``h^T H^{-1} h / 2 - log|H| / 2 - sum_t (-log N) - log|S| / 2`` per segment and primitive
     (see :func:`segment_log_likelihood`) from ``nll`` ``(|A|, K)``, ``h`` ``(|A|, K, D)`` and the
     entries of ``H`` ``(|A|, K)`` each."""
-    H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
-                     for i in range(D)], -2)                         # (|A|, K, D, D)
-    LH = _chol(H)
-    v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
-    ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - nll
+    LH, ok = cholesky_entries(prec, D)  # closed form, one entry at a time
+    if bool(ok.all()):  # v = L^{-1} h by forward substitution
+        v = []
+        for i in range(D):
+            r = h[..., i]
+            for k in range(i):
+                r = r - LH[(i, k)] * v[k]
+            v.append(r / LH[(i, i)])
+        ll = 0.5 * sum(u * u for u in v) - sum(torch.log(LH[(i, i)]) for i in range(D)) - nll
+    else:  # not numerically positive definite somewhere: jitter
+        H = torch.stack([torch.stack([prec[(max(i, j), min(i, j))] for j in range(D)], -1)
+                         for i in range(D)], -2)                     # (|A|, K, D, D)
+        LH = _chol(H)
+        v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
+        ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - nll
     if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
         rng = x.max(0).values - x.min(0).values
         top = float(rng.max())
