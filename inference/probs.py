@@ -429,8 +429,9 @@ class ProbS:
             MAP segments of ``D`` DoF; ``"none"``: the objective alone (the old criterion, which
             on LASA words keeps a fourth primitive for a variant of one shape); a number: that
             charge.  With a charge the variant merges try every pair of primitives that G-means
-            with the dip test keeps joined, and a merged run counts only where it ends with
-            fewer primitives (measured in
+            with the dip test keeps joined, except pairs that every demonstration
+            uses both of (phases of one sequence, e.g. the chair's), and a merged run counts
+            only where it ends with fewer primitives (measured in
             docs/segmentation-study.md, "Library size").
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
             (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
@@ -717,6 +718,8 @@ class ProbS:
             pairs = itertools.combinations(range(best.n_primitives), 2) if charged else \
                 unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8))
             for a, b in pairs:
+                if charged and _both_in_every_demo(best.segmentations, a, b):
+                    continue  # both used in every demonstration: two phases of one sequence
                 if charged and gmeans(ctx.data.W[rows], alpha=self.gmeans_alpha, init_labels=torch.where(
                         labels == b, a, labels), max_k=self.max_primitives, dip_alpha=variant.dip_alpha).k \
                         >= best.n_primitives:
@@ -927,6 +930,12 @@ def _climb(best, runs, score=lambda r: r.objective):
         if improved is None:
             return best, tried
         best = improved
+
+
+def _both_in_every_demo(segmentations, a: int, b: int) -> bool:
+    """Whether primitives ``a`` and ``b`` are both used in every demonstration (phases of one
+    fixed sequence; a variant of a movement replaces its twin in some demonstrations)."""
+    return all({a, b} <= {k for _, _, k in seg} for seg in segmentations)
 
 
 def _cooccurring_pairs(segmentations, fraction: float, min_count: int) -> list:

@@ -128,3 +128,15 @@ def test_bad_primitive_charge_is_a_config_error(bad):
 
     with pytest.raises(ConfigError, match="primitive_charge"):
         ProbS(primitive_charge=bad)
+
+
+def test_variant_merges_skip_pairs_that_every_demonstration_uses():
+    from pgm.inference.probs import _both_in_every_demo
+
+    # chair-like: every demonstration runs through phases 0..3 (one phase sometimes in two pieces)
+    phases = [[(0, 5, 0), (5, 9, 1), (9, 14, 2), (14, 20, 3)], [(0, 4, 0), (4, 9, 1), (9, 12, 2), (12, 16, 3), (16, 20, 3)]]
+    assert all(_both_in_every_demo(phases, a, b) for a in range(4) for b in range(a + 1, 4))
+    # LASA-like: primitive 2 is a variant of 1, so a demonstration uses one of them, not both
+    variants = [[(0, 5, 0), (5, 9, 1)], [(0, 5, 0), (5, 9, 2)], [(0, 4, 1), (4, 9, 2)]]
+    assert not _both_in_every_demo(variants, 1, 2)
+    assert not _both_in_every_demo(variants, 0, 1) and not _both_in_every_demo(variants, 0, 2)
