@@ -441,8 +441,8 @@ def _page(rows, quick, load):
         "(positive: ProbS ahead).  `primitive_charge=none` rows: `init=\"auto\"` keeps the highest tempered "
         "evidence; `bic` rows (the default): the highest score, the objective minus K · D log n (D DoF, n MAP "
         "segments; `every run` lists objective / score).\n\n" + _summary(rows.get("lasa"), lambda r: 3) + _table(rows.get("lasa")) + "\n\n"
-        + ("### LASA: the objective of every run\n\n`init=\"auto\"` keeps the run with the highest tempered "
-           "evidence; here every run it made, with and without the dip test (the same κ within a seed).\n\n"
+        + ("### LASA: the objective of every run\n\nWith `primitive_charge=\"none\"` `init=\"auto\"` keeps the "
+           "run with the highest tempered evidence; here every run it made, with and without the dip test (the same κ within a seed).\n\n"
            + _table(rows.get("lasa-starts")) + "\n\n" if rows.get("lasa-starts") else "")
         + "## Chair assembly: the rests start among the automatic ones\n\n"
         + _summary(rows.get("chair"), lambda r: 4) + _table(rows.get("chair")) + "\n\n"
@@ -463,8 +463,33 @@ WHY = """## Why these defaults
 * **One default.**  `ProbS()` and `pgm segment` without options use the larger of the signal
   and the candidate temperature (`temperature="max"`), the normality test alone (no dip test) and the four automatic starts (the rests start where the
   demonstrations have about equally many movements between rests), each run chosen by its
-  tempered evidence.  The tables above measure that option set on every task with the rows of
-  the earlier option sets beside it.
+  score, the tempered evidence minus `D log n` per primitive (`primitive_charge="bic"`).  The
+  tables above measure that option set on every task with the rows of the earlier option sets
+  beside it (`primitive_charge=none`: chosen by the tempered evidence alone).
+* **The library size: why a charge per primitive, and why this one.**  On LASA words the
+  tempered evidence itself prefers a fourth primitive for a variant of one shape (the LASA
+  rows with `primitive_charge=none`, and the `every run` columns: the run with four primitives
+  is a few units above the run with three).  No split test can fix that, since the objective
+  that chooses among the runs would take the four back; a charge per primitive can, and its size
+  is bounded on both sides by measured gaps: above the few units a variant adds on LASA, below
+  what a true primitive adds (joining two chair phases costs tens of units).  The options:
+  (a) a plain Schwarz charge for all the ProMP's parameters (`D·B` means and their covariance)
+  is hundreds of units per 7-DoF chair primitive, far above that gap, and would join the chair's
+  phases; (b) the charge chosen, Schwarz's `(p/2) log n` with two parameters per DoF, counts what
+  the tempered likelihood resolves: κ is about twice a stroke's length, so a segment weighs about
+  one observation per DoF, and a primitive at that resolution is a mean and a spread per DoF
+  (`D log n`: about 7 on LASA, about 22 on the chair); (c) held-out evidence of the K and K − 1
+  libraries (leaving demonstrations out) needs a refit per demonstration and candidate library
+  and was not measured in this round; (d) a Chinese-restaurant prior on the assignment charges a
+  split by the log of a binomial coefficient of the cluster sizes, which grows with the cluster
+  and not with the DoF, and was not measured either.  The charge only decides between runs, so
+  it needs runs with fewer primitives to choose from: with it the variant merges try every pair
+  of primitives that G-means with the dip test keeps together (a pair of two modes is split again
+  at once and skipped before EM) and keep a run only where it ends with fewer primitives.  Pairs
+  that every demonstration uses both of are not tried: they are phases of one sequence (the
+  chair's), while a variant replaces its twin in some demonstrations.  Without that rule the
+  charge joined two chair phases on two seeds, where the tempered evidence drops by less than
+  the charge when they are joined (few segments per phase in 105 weight dimensions).
 * **Why the dip test is not in it.**  The dip table compares runs at one temperature, so the
   objectives compare: with the dip test EM ends in a *lower* tempered evidence than without it,
   from the same start.  The objective does not prefer the letters' false cuts; the search cannot
@@ -501,14 +526,12 @@ WHY = """## Why these defaults
   there; merge moves no longer join primitives that meet at a rest.  On the letters it won the
   objective with a worse segmentation, so `init="auto"` runs it only where its assumption holds
   (about equally many movements between rests in every demonstration).
-* **Not met by this default** (the summary lines above): on some LASA compositions a letter
-  keeps two primitives, because there the tempered evidence is higher with them (the LASA
-  objective table: the dip test reaches K = 3 only by refusing the split, at a lower objective),
-  so a criterion that charges for a primitive, not another split test, is what LASA needs; a
-  parameter count (BIC) charges the 7-D chair's full covariances so much that it would keep one
-  primitive there.  With false candidates the 27 letter words keep their segmentation, but on
-  a third of them (9 words, fewer segments per primitive) some false cuts stay.  ProbS is behind
-  EM-GMM in leave-one-out on LASA under both scores.
+* **Not met by this default** (the summary lines above): with false candidates the 27 letter
+  words keep their segmentation, but on a third of them (9 words, fewer segments per primitive)
+  some false cuts stay.  ProbS is behind EM-GMM in leave-one-out on LASA under at least one of
+  the two scores on most seeds (the LOO columns).  Chair seed 3 keeps two primitives (an
+  over-segmentation run with fewer primitives scores higher than the rests run at the signal
+  temperature; the charge, which favours fewer primitives, does not change that).
 * **Tic-tac-toe** keeps its own settings (the pipeline's `temperature=1`, no dip test), so the
   default does not change it.
 """
