@@ -437,7 +437,17 @@ def mh_step(state: Score, scorer: GrammarScorer, space: ProposalSpace, generator
     if move is None:
         return cur, MHStep(None, None, -math.inf, -math.inf, -math.inf, False, t)
     new = scorer.score(move.grammar)
-    lq_r = reverse_log_prob(cur.grammar, move, space, exact=exact, inverse=inverse)
+    # a repeated proposal is the same Move object (propose_compiled's memo), from the same
+    # grammar: its reverse log-probability is remembered with it
+    memo = space._reverse if inverse is None else {}
+    hit = memo.get((id(move), exact))
+    if hit is not None and hit[0] is move:
+        lq_r = hit[1]
+    else:
+        lq_r = reverse_log_prob(cur.grammar, move, space, exact=exact, inverse=inverse)
+        if len(memo) >= 4096:
+            memo.clear()
+        memo[(id(move), exact)] = (move, lq_r)
     log_a = (new.log_posterior - cur.log_posterior) / t + lq_r - lq_f
     accepted = lq_r > -math.inf and new.log_posterior > -math.inf and (
         log_a >= 0 or math.log(float(torch.rand((), dtype=torch.float64, generator=generator)) + 1e-300) < log_a)

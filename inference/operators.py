@@ -661,6 +661,7 @@ class ProposalSpace:
     _cache: dict = field(default_factory=dict, repr=False)
     _op_tables: dict = field(default_factory=dict, repr=False)
     _moves: dict = field(default_factory=dict, repr=False)
+    _reverse: dict = field(default_factory=dict, repr=False)    # mh_step's reverse log q per move
 
     def __post_init__(self):
         unknown = set(self.weights) - set(OPERATORS)
