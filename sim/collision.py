@@ -38,9 +38,16 @@ DTYPE = torch.float64
 DEFAULT_MARGIN = 0.01  # metres
 DEFAULT_STEPS = 24
 GRIPPER_YAW = math.pi / 2  # tool x along world y: the hand's long side points away from the robot
-_GEOMETRY_VERSION = 4  # bump when the cell, the motions or the capsule model change
+_GEOMETRY_VERSION = 5  # bump when the cell, the motions or the capsule model change
+# pybullet loads every collision mesh as its convex hull inflated by this collision margin (the
+# URDF importer's default), so its distance between two links is the hull distance less 2 mm
+# (measured: tests/sim/test_collision_checks.py compares both on sampled link pairs)
+BULLET_MARGIN = 0.001
+BAND = 5e-4  # hull bounds within this of the decision threshold are left to pybullet
+HULL_ITERS = 48  # Frank-Wolfe steps of the hull bounds before a pair is left to pybullet
 
 __all__ = ["segment_distance", "panda_capsules", "capsule_points", "arm_distance", "cell_collisions", "reach_paths",
+           "hull_distance_bounds",
            "pair_distances", "collision_data", "collision_map", "plot_collision_map", "cache_dir"]
 
 
@@ -202,12 +209,12 @@ def panda_capsules() -> tuple[tuple[str, tuple, tuple, float], ...]:
 
 
 @lru_cache(maxsize=1)
-def _hull_samples(per_link: int = 16) -> tuple[tuple[str, ...], torch.Tensor, torch.Tensor]:
-    """Points on the convex hull of each capsule-carrying link's collision mesh, in the link's
-    frame: ``(links, points (L, per_link, 3), capsule_link (C,))`` — up to ``per_link`` hull
-    vertices spread over the hull (repeated to pad), and the link index of every capsule of
-    :func:`panda_capsules`.  Each point lies in what pybullet collides, so two such points
-    closer than a margin certify a contact without asking pybullet."""
+def _hull_vertices() -> tuple[tuple[str, ...], torch.Tensor, torch.Tensor]:
+    """The convex hull of each capsule-carrying link's collision mesh, in the link's frame:
+    ``(links, vertices (L, 3, V), capsule_link (C,))`` — every hull vertex as a column (a link with fewer than
+    ``V`` repeats its own, which changes no support point), and the link index of every capsule
+    of :func:`panda_capsules`.  These hulls are what pybullet collides (it loads each mesh as a
+    convex hull, inflated by :data:`BULLET_MARGIN`)."""
     import numpy as np
     from scipy.spatial import ConvexHull
 
@@ -230,39 +237,98 @@ def _hull_samples(per_link: int = 16) -> tuple[tuple[str, ...], torch.Tensor, to
                 xyz = [float(x) for x in origin.get("xyz", "0 0 0").split()]
                 rpy = [float(x) for x in origin.get("rpy", "0 0 0").split()]
                 v = v @ _rpy_matrix(*rpy).T + torch.tensor(xyz, dtype=DTYPE)
-            pts[name].append(v[torch.as_tensor(ConvexHull(v.numpy()).vertices.astype(np.int64))])
-    out = torch.zeros(len(links), per_link, 3, dtype=DTYPE)
-    for k, name in enumerate(links):
+            pts[name].append(v)
+    hulls = []
+    for name in links:
         v = torch.cat(pts[name])
-        idx = torch.linspace(0, v.shape[0] - 1, min(per_link, v.shape[0])).round().long()
-        v = v[idx]
-        out[k] = v[torch.arange(per_link) % v.shape[0]]
+        hulls.append(v[torch.as_tensor(ConvexHull(v.numpy()).vertices.astype(np.int64))])
+    size = max(h.shape[0] for h in hulls)
+    out = torch.stack([h[torch.arange(size) % h.shape[0]].T for h in hulls]).contiguous()
     index = {name: k for k, name in enumerate(links)}
     return links, out, torch.tensor([index[c[0]] for c in caps])
 
 
-def _certain_contacts(pose_left, pose_right, n, i, j, d, margin: float) -> torch.Tensor:
-    """Flagged configurations (``n``, with capsule pairs ``i``, ``j`` at capsule distance ``d``)
-    where hull points of the links of their closest capsule pair are closer than ``margin`` (less
-    a 0.5 mm safety gap): pybullet, which collides the meshes' convex hulls, reports a contact
-    there for sure.  ``pose_left``, ``pose_right``: ``(N, L, 4, 4)`` poses of the capsule-carrying
-    links.  Returns a bool per configuration."""
-    links, pts, cap_link = _hull_samples()
-    N = pose_left.shape[0]
+def hull_distance_bounds(A: torch.Tensor, B: torch.Tensor, below: float = -math.inf, above: float = math.inf,
+                         iters: int = HULL_ITERS, groups: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Certified bounds ``(upper (K,), lower (K,))`` of the distance between the convex hulls of
+    the point sets ``A (K, 3, Va)`` and ``B (K, 3, Vb)`` (points as columns), batched over ``K``
+    pairs.
+
+    Frank–Wolfe with exact line search on the Minkowski difference ``A − B`` (whose support
+    point in a direction is one vertex of ``A`` minus one of ``B``): the iterate ``x`` is always a
+    difference of two hull points, so ``|x|`` is an upper bound; for the unit direction
+    ``u = x/|x|``, the gap ``min_{a∈A} u·a − max_{b∈B} u·b`` along that separating axis is a lower
+    bound (0 when the hulls overlap: the distance is then 0 and ``upper`` goes to 0).  A pair
+    stops as soon as ``upper < below`` or ``lower > above`` (all it has to decide), else after
+    ``iters`` steps; decided pairs leave the batch every few steps.  ``groups (K,)``: when given,
+    a pair also stops once another pair of its group has ``upper < below`` (a caller that only
+    asks "does any pair of the group come closer than ``below``?"); its bounds stay valid."""
+    K = A.shape[0]
+    upper = torch.full((K,), math.inf, dtype=A.dtype)
+    lower = torch.zeros(K, dtype=A.dtype)
+    live = torch.arange(K)
+    x = A[:, :, 0] - B[:, :, 0]
+    a_pts, b_pts = A, B
+    for step in range(iters):
+        rows = torch.arange(live.numel())
+        xr = x.unsqueeze(1)  # (k, 1, 3)
+        sa = a_pts[rows, :, torch.bmm(xr, a_pts).squeeze(1).argmin(1)]
+        sb = b_pts[rows, :, torch.bmm(xr, b_pts).squeeze(1).argmax(1)]
+        s = sa - sb  # support point of A - B in the direction -x
+        nx = x.norm(dim=-1)
+        upper[live] = torch.minimum(upper[live], nx)
+        lower[live] = torch.maximum(lower[live], (x * s).sum(-1) / nx.clamp_min(1e-300))
+        dx = x - s
+        gamma = ((x * dx).sum(-1) / (dx * dx).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
+        x = x - gamma.unsqueeze(-1) * dx
+        if step % 4 == 3 or step == iters - 1:
+            up = torch.minimum(upper[live], x.norm(dim=-1))
+            upper[live] = up
+            keep = (up >= below) & (lower[live] <= above)
+            if groups is not None:
+                g = groups[live]
+                hit = torch.zeros(int(groups.max()) + 1, dtype=torch.bool)
+                hit[g[up < below]] = True
+                keep &= ~hit[g]
+            if not bool(keep.all()):
+                live, x, a_pts, b_pts = live[keep], x[keep], a_pts[keep], b_pts[keep]
+            if live.numel() == 0:
+                break
+    return upper, lower
+
+
+def _hull_decisions(pose_left, pose_right, n, i, j, d, threshold: float):
+    """Decide ``pybullet distance < threshold − 2·BULLET_MARGIN`` per flagged configuration from
+    the hulls of the links whose capsules are close (``n``, ``i``, ``j``, ``d``: the flat capsule
+    pairs of :func:`_close_pairs` and their distances).  Each (configuration, left link, right
+    link) is one pair of :func:`hull_distance_bounds`; ``threshold`` is on the hull distance.
+    First round: the link pair of each configuration's closest capsule pair (it proves most
+    contacts); second round: every link pair of the configurations that round left open.
+    Returns ``(contact, undecided)`` bools over all configurations: a contact when one link
+    pair's upper bound is below ``threshold − BAND``; undecided when no pair proves a contact and
+    some pair's lower bound is not above ``threshold + BAND``."""
+    links, verts, cap_link = _hull_vertices()
+    N, L = pose_left.shape[0], len(links)
+    contact = torch.zeros(N, dtype=torch.bool)
+    undecided = torch.zeros(N, dtype=torch.bool)
     best = torch.full((N,), math.inf, dtype=DTYPE).scatter_reduce(0, n, d, reduce="amin")
-    top = (d <= best[n]) | (d < -0.01)  # each configuration's closest capsule pair, and deep overlaps
-    n, la, lb = n[top], cap_link[i[top]], cap_link[j[top]]
-    L = len(links)
-    code = torch.unique((n * L + la) * L + lb)  # one test per (config, link, link)
-    kn, kl = torch.div(code, L * L, rounding_mode="floor"), code % (L * L)
-    ka, kb = torch.div(kl, L, rounding_mode="floor"), kl % L
-    Ta, Tb = pose_left[kn, ka], pose_right[kn, kb]  # (K, 4, 4)
-    wa = pts[ka] @ Ta[:, :3, :3].transpose(1, 2) + Ta[:, None, :3, 3]
-    wb = pts[kb] @ Tb[:, :3, :3].transpose(1, 2) + Tb[:, None, :3, 3]
-    close = torch.cdist(wa, wb).flatten(1).amin(1) < margin - 5e-4
-    hit = torch.zeros(N, dtype=torch.bool)
-    hit[kn[close]] = True
-    return hit
+    first = d <= best[n]
+    for sel in (first, None):
+        if sel is None:  # round 2: all link pairs of configurations not yet proven in contact
+            sel = ~contact[n]
+            if not bool(sel.any()):
+                break
+            undecided[:] = False
+        code = torch.unique((n[sel] * L + cap_link[i[sel]]) * L + cap_link[j[sel]])  # one per (config, link, link)
+        kn, kl = torch.div(code, L * L, rounding_mode="floor"), code % (L * L)
+        ka, kb = torch.div(kl, L, rounding_mode="floor"), kl % L
+        Ta, Tb = pose_left[kn, ka], pose_right[kn, kb]  # (K, 4, 4)
+        A = torch.bmm(Ta[:, :3, :3], verts[ka]) + Ta[:, :3, 3:]  # (K, 3, V) world points as columns
+        B = torch.bmm(Tb[:, :3, :3], verts[kb]) + Tb[:, :3, 3:]
+        upper, lower = hull_distance_bounds(A, B, below=threshold - BAND, above=threshold + BAND, groups=kn)
+        contact[kn[upper < threshold - BAND]] = True
+        undecided[kn[lower <= threshold + BAND]] = True
+    return contact, undecided & ~contact
 
 
 def capsule_points(robot: _robots.Robot, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -336,41 +402,53 @@ def _close_pairs(a0, a1, ra, b0, b1, rb, upto: float):
 
 
 def cell_collisions(q_left: torch.Tensor, q_right: torch.Tensor, margin: float = DEFAULT_MARGIN, *,
-                    scene=None) -> torch.Tensor:
+                    scene=None, stats: dict | None = None) -> torch.Tensor:
     """Do the cleaning cell's arms come closer than ``margin`` at ``(q_left[i], q_right[i])``?
     ``(N,)`` bool, pybullet's answer (``getClosestPoints(left, right, margin)`` non-empty).
 
-    The capsule model decides what it can: its capsules enclose the links' collision meshes,
-    so arms whose capsules stay ``margin`` apart (batched, with the broad phase of
-    :func:`arm_distance`) are not that close in pybullet either.  Of the configurations the
-    capsules flag, those where two hull vertices of the flagged links' meshes are closer than
-    ``margin`` (less 0.5 mm) certainly collide in pybullet too (points of the convex hulls it
-    collides); pybullet is asked (one whole-body ``getClosestPoints``) only about the rest.  (Asking
-    per flagged link pair instead is not equivalent: pybullet attributes some contacts to a
-    neighbouring link of the one whose capsule is close.)  ``scene``: an open
-    ``scenes.cleaning_scene(objects=False)`` to reuse (one is opened and closed otherwise)."""
+    pybullet's distance between two links is the distance of their meshes' convex hulls less
+    ``2·BULLET_MARGIN``, so the question is whether some link pair's hull distance is below
+    ``θ = margin + 2·BULLET_MARGIN``.  Three stages, all batched over the configurations:
+
+    1. capsules (which enclose the hulls): a configuration whose capsules all stay ``θ + BAND``
+       apart is free (most are; the broad phase of :func:`arm_distance`);
+    2. for every link pair of a flagged configuration with close capsules, certified bounds of
+       the hull distance (:func:`hull_distance_bounds`): an upper bound below ``θ − BAND`` is a
+       contact, lower bounds above ``θ + BAND`` on all its pairs make the configuration free;
+    3. pybullet (one whole-body ``getClosestPoints``) only for the configurations left
+       undecided, whose hull distance lies within ``BAND`` of ``θ`` or converges slowly.
+
+    ``scene``: an open ``scenes.cleaning_scene(objects=False)`` to reuse (one is opened and
+    closed otherwise).  ``stats``: a dict to receive the counts ``configurations``, ``flagged``
+    (by the capsules), ``hull_contacts``, ``hull_free`` and ``pybullet`` (asked)."""
     arms = _scenes.cleaning_robots()
     q_left = torch.as_tensor(q_left, dtype=DTYPE).reshape(-1, arms["left"].n_dof)
     q_right = torch.as_tensor(q_right, dtype=DTYPE).reshape(-1, arms["right"].n_dof)
     if q_left.shape[0] != q_right.shape[0]:
         raise ConfigError(f"q_left has {q_left.shape[0]} configurations but q_right has {q_right.shape[0]}")
-    links = _hull_samples()[0]
+    if not (isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0):
+        raise ConfigError(f"margin must be a non-negative number of metres, got {margin}")
+    threshold = float(margin) + 2 * BULLET_MARGIN  # on the hull distance
+    links = _hull_vertices()[0]
+    out = torch.zeros(q_left.shape[0], dtype=torch.bool)
+    ask = torch.zeros(0, dtype=torch.long)
     with _robots._few_threads():
         pl = arms["left"].link_poses(q_left, links)
         pr = arms["right"].link_poses(q_right, links)
         a0, a1, ra = _capsules_at(pl)
         b0, b1, rb = _capsules_at(pr)
-        n, i, j, d = _close_pairs(a0, a1, ra, b0, b1, rb, margin)
-        out = torch.zeros(q_left.shape[0], dtype=torch.bool)
-        if n.numel() == 0:
-            return out
-        out |= _certain_contacts(pl, pr, n, i, j, d, margin)
-    ask = torch.unique(n)
-    ask = ask[~out[ask]]
+        n, i, j, d = _close_pairs(a0, a1, ra, b0, b1, rb, threshold + BAND)
+        if n.numel():
+            out, undecided = _hull_decisions(pl, pr, n, i, j, d, threshold)
+            ask = undecided.nonzero().flatten()
+    if stats is not None:
+        flagged = int(torch.unique(n).numel())
+        stats.update(configurations=int(q_left.shape[0]), flagged=flagged, hull_contacts=int(out.sum()),
+                     hull_free=flagged - int(out.sum()) - int(ask.numel()), pybullet=int(ask.numel()))
     if ask.numel() == 0:
         return out
     p = _scenes._bullet()
-    own = scene is None  # pybullet decides the flagged configurations no hull points certify
+    own = scene is None
     scene = _scenes.cleaning_scene(objects=False) if own else scene
     try:
         left, right = scene.arms["left"], scene.arms["right"]
@@ -536,8 +614,9 @@ def collision_data(margin: float = DEFAULT_MARGIN, cache: bool = True, method: s
 
     ``method``:
 
-    * ``"exact"`` (default): the capsule model first — it encloses every link, so a pair whose
-      capsules stay ``margin`` apart is certainly free — then pybullet's ``getClosestPoints`` for
+    * ``"exact"`` (default): the capsule model first — it encloses every link's hull, so a pair
+      whose capsules stay ``margin + 2·BULLET_MARGIN + BAND`` apart is certainly free in pybullet
+      (which inflates each hull by ``BULLET_MARGIN``) — then pybullet's ``getClosestPoints`` for
       the remaining pairs only.  Gives exactly the pybullet map with fewer pybullet queries.
     * ``"pybullet"``: pybullet for all 81 pairs.
     * ``"capsules"``: the capsule model alone (conservative: it may report extra collisions).
@@ -572,7 +651,9 @@ def collision_data(margin: float = DEFAULT_MARGIN, cache: bool = True, method: s
         d = pair_distances("capsules", n_steps)
         checks = 0
         if method == "exact":
-            suspects = [(l, r) for l in range(9) for r in range(9) if bool(d[l, r] < margin)]
+            # pybullet's distance is the hull distance less 2·BULLET_MARGIN; capsules enclose the hulls
+            near = margin + 2 * BULLET_MARGIN + BAND
+            suspects = [(l, r) for l in range(9) for r in range(9) if bool(d[l, r] < near)]
             if suspects:
                 exact = pair_distances("pybullet", n_steps, pairs=suspects)
                 for (l, r), v in zip(suspects, exact.tolist()):
