@@ -91,7 +91,8 @@ def _scale_case(n_distinct, n_total, steps, baseline_steps):
                 peak_rss_mb_after_incremental=rss_inc, peak_rss_mb_after_full=rss_full,
                 accepted=res.accepted, log_posterior_map=res.map.log_posterior,
                 sequences_reparsed=scorer.stats["reparsed"], forests_kept=scorer.stats["kept"],
-                forests_from_memo=scorer.stats["memo"])
+                forests_from_memo=scorer.stats["memo"], charts_built=scorer.stats["charts"],
+                forests_without_chart=scorer.stats["no_chart"])
 
 
 def main():

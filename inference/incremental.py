@@ -27,6 +27,14 @@ of its right-hand side nonterminals changed its first, last or alphabet set (a m
 sequences it could not parse before).  So only those productions are tested, and a sequence is
 re-parsed exactly when one of them is relevant to it.  Sets of sequences are Python integers
 used as bit sets (one bit per distinct sequence), so a test is a few big-integer ``&`` / ``|``.
+The sets and masks themselves are kept from grammar to grammar (:class:`_Relevance`: only the
+nonterminals above a changed left-hand side are solved again).
+
+A sequence is parsed under its restricted grammar without a chart when that grammar has one
+production per nonterminal (it derives one sentence: :meth:`IncrementalScorer._single_forest`)
+or when an exhaustive top-down search within a budget finds at most one tree
+(:meth:`IncrementalScorer._search_forest`); otherwise by the Earley chart, whose memory is
+estimated first for long sequences (:class:`pgm.errors.BudgetError` over the budget).
 
 The parameters are then fitted by inside-outside over all distinct sequences at once, weighted
 by their counts: a forest with a single tree contributes a fixed vector of production counts;
@@ -435,8 +443,8 @@ class IncrementalScorer(GrammarScorer):
     affect (see the module docstring); same scores (up to summation order), same cache.
 
     ``stats`` counts ``fits``, ``reparsed`` (sequences whose forest was rebuilt; ``memo`` of them
-    found under the same restricted grammar earlier) and ``kept`` (forests reused) over the
-    scorer's life.  Falls back to the full scorer for ``parameters="uniform"``
+    found under the same restricted grammar earlier, ``no_chart`` found without a chart, ``charts``
+    parsed by the chart) and ``kept`` (forests reused) over the scorer's life.  Falls back to the full scorer for ``parameters="uniform"``
     and ``likelihood=False`` (nothing is parsed there, or once)."""
 
     def __init__(self, corpus, prior, **kwargs):
@@ -453,7 +461,7 @@ class IncrementalScorer(GrammarScorer):
         self._key_id: dict[tuple, int] = {}
         self._static: dict = {}
         self._relevance = _Relevance(self._bits, self._static)
-        self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0}
+        self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0, "charts": 0, "no_chart": 0}
         self._memo: dict = {}
         self._memo_edges = 0        # the ambiguous memo forests' edges (bounded by MEMO_EDGES)
         self._tree_users = np.zeros(0, dtype=np.int64)
@@ -500,10 +508,8 @@ class IncrementalScorer(GrammarScorer):
         if not set(s) <= {x for p in keep for x in p.rhs if x not in nonterminals}:
             return _DEAD
         if len(keep) == len(reach):     # one production per nonterminal: at most one tree
+            self.stats["no_chart"] += 1
             return self._single_forest(s, keep, start)
-        found = self._search_forest(s, by_lhs, start)
-        if found is not None:
-            return found
         memo_key = (si, frozenset(p.key for p in keep))
         hit = self._memo.pop(memo_key, None)
         if hit is not None:        # parsed under the same restricted grammar before (a move undone)
@@ -512,7 +518,13 @@ class IncrementalScorer(GrammarScorer):
             return hit
         if len(self._memo) >= self.memo_size or self._memo_edges > MEMO_EDGES:
             self._evict()
-        self._memo[memo_key] = forest = self._chart_forest(s, keep, start, nonterminals)
+        forest = self._search_forest(s, by_lhs, start)
+        if forest is not None:
+            self.stats["no_chart"] += 1
+        else:
+            self.stats["charts"] += 1
+            forest = self._chart_forest(s, keep, start, nonterminals)
+        self._memo[memo_key] = forest
         if not forest.tree:
             self._memo_edges += forest.head.shape[0]
         return forest
