@@ -655,9 +655,9 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
             if hit is None:
                 row = {1: words[t]}
                 rl = [1] if t in word_rights else []
-                m = n - i
-                pend: list = [None] * (m + 1)  # total length -> left lengths (ascending)
-                if t in word_lefts:
+                m = n - i if nrl and t in word_lefts else 1  # else no longer cell starts here
+                if m > 1:
+                    pend: list = [None] * (m + 1)  # total length -> left lengths (ascending)
                     for l2 in nrl:
                         pend[1 + l2] = [1]
                 for L in range(2, m + 1):
