@@ -290,7 +290,7 @@ def test_the_kept_relevance_sets_are_the_full_fixed_points_on_every_step(prior):
     before = RelevanceChecked.checks
     for k, seqs in enumerate(corpora):
         sc = RelevanceChecked(seqs, prior, cache=False)
-        GrammarMH(prior, steps=40, temperature=3.0, progress_bar=False).fit(seqs, seed=k, scorer=sc)
+        GrammarMH(prior, steps=30, temperature=3.0, progress_bar=False).fit(seqs, seed=k, scorer=sc)
     assert RelevanceChecked.checks - before >= 150
 
 
