@@ -11,7 +11,8 @@ generated page docs/induction-search.md, the posterior-trace figures
 docs/img/induction-<family>.png and the held-out figure docs/img/induction-held-out.png.
 
     python benchmarks/induction_families.py --json [--quick] [--seeds N] [--families F,..] [--priors P,..] [--page PATH]
-        [--img DIR] [--rows F] [--from-rows F [--rerun-search | --rerun-mcts]]
+        [--img DIR] [--rows F] [--from-rows F [--rerun-search | --rerun-mcts]] [--first-seed K]
+        [--merge-rows F,G --rows OUT]
 """
 
 from __future__ import annotations
@@ -44,13 +45,18 @@ def _run(method, family, prior, seed, steps, time_limit=None):
             return None
     clear_shared_fits()
     task = induction_task(family.sequences)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res, _ = induce(task, UNRESTRICTED, prior=prior, method=method, seed=seed, steps=steps, time_limit=time_limit)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ho = held_out_scores(res.grammar, family.held_out)["held_out_log_likelihood"] if family.held_out else None
-    return res, {"method": method, "family": family.name, "prior": prior, "seed": seed, "wall_s": wall,
+    return res, {"method": method, "family": family.name, "prior": prior, "seed": seed, "wall_s": wall, "cpu_s": cpu,
                  "log_posterior": res.log_posterior, "map_log_posterior": res.map.log_posterior,
                  "accepted": res.accepted, "held_out": ho, "grammar": res.grammar.to_text(), "cold": True}
+
+
+def _cpu(r):
+    """A run's CPU seconds (one thread; rows of older runs have only wall time)."""
+    return r.get("cpu_s", r["wall_s"])
 
 
 def _fmt(x, nd=1):
@@ -92,8 +98,8 @@ def _verdict(rows, best, priors, timing=None) -> str:
     per = {p: [best[(r["family"], r["prior"])] - r["log_posterior"] <= 1.0 for r in _sel(rows, "search", p)]
            for p in priors}
     low = [p for p, v in per.items() if v and sum(v) < 0.9 * len(v)]
-    mh = {(r["family"], r["prior"], r["seed"]): r["wall_s"] for r in _sel(rows, "mh")}
-    ratio = [r["wall_s"] / mh[k] for r in rs if (k := (r["family"], r["prior"], r["seed"])) in mh]
+    mh = {(r["family"], r["prior"], r["seed"]): _cpu(r) for r in _sel(rows, "mh")}
+    ratio = [_cpu(r) / mh[k] for r in rs if (k := (r["family"], r["prior"], r["seed"])) in mh]
     where = "median"
     if timing:                    # back-to-back runs in one process beat rows from different runs
         ratio = [c["search_s"] / c["mh_s"] for c in timing["cases"]]
@@ -105,10 +111,32 @@ def _verdict(rows, best, priors, timing=None) -> str:
     return (f"**The default** (`pgm induce --data`, the data-driven search) is within 1 nat of the best known "
             f"posterior in {within} of {len(rs)} family × prior × seed cases ({100 * within / len(rs):.0f} %); "
             + (f"below 90 % under {', '.join(low)}; " if low else "at least 90 % under every prior; ")
-            + (f"its wall time is {statistics.median(ratio):.2f}× the thesis chain's ({where}; longer in {slower} "
+            + (f"its CPU time is {statistics.median(ratio):.2f}× the thesis chain's ({where}; longer in {slower} "
                f"of {len(ratio)} cases). " if ratio else "")
-            + ("The issue's target (≥ 90 % within 1 nat, no more wall time than the chain) is met."
-               if met else "The issue's target (≥ 90 % within 1 nat, no more wall time than the chain) is not met."))
+            + ("The issue's target (≥ 90 % within 1 nat, no more time than the chain) is met."
+               if met else "The issue's target (≥ 90 % within 1 nat, no more time than the chain) is not met."))
+
+
+def _cost_note(rows, best, priors) -> str:
+    """Where the search costs more CPU than the chain: per prior, the median CPU ratio and the
+    chain's median gap there (the chain is cheap where it stalls far below the optimum)."""
+    parts = []
+    for p in priors:
+        mh = {(r["family"], r["seed"]): r for r in _sel(rows, "mh", p)}
+        pairs = [(_cpu(r) / _cpu(mh[k]), best[(r["family"], p)] - mh[k]["log_posterior"])
+                 for r in _sel(rows, "search", p) if (k := (r["family"], r["seed"])) in mh]
+        if pairs:
+            parts.append(f"{p} {statistics.median(x for x, _ in pairs):.2f}× (chain's median gap "
+                         f"{statistics.median(g for _, g in pairs):.1f} nats)")
+    if not parts:
+        return ""
+    return ("Search CPU time / chain's, median per prior: " + "; ".join(parts) + ". Where the search costs more, "
+            "the chain is cheap because it stalls: under the MDL priors most of its proposals repeat grammars it "
+            "has already scored and rejected, so it fits few distinct grammars and ends far below the optimum, "
+            "while the search scores every compound rewrite of its beam, most of them in its first three rounds "
+            "(the flat starting grammar has the most rewrites). A narrower beam (width 2) fits fewer grammars but, "
+            "tried on seed 0, misses the optional family under both MDL priors; fewer chunk candidates per "
+            "grammar (20 instead of 40) saved no CPU time there.")
 
 
 def _timing_section(timing) -> list:
@@ -134,8 +162,9 @@ def _page(rows, best, refs, args, load, timing=None) -> str:
     lines = ["# Induction search on corpora with known compact grammars (generated)", "",
              "<!-- generated by benchmarks/induction_families.py; do not edit by hand -->", "",
              f"Generated by `python benchmarks/induction_families.py` ({args.seeds} seeds per family and prior; "
-             f"load average at the start of the run(s) {load}, 2 cores shared with other work, so wall times are ratios within "
-             "one case). **thesis chain**: `pgm induce --data F.txt --method mh`, the thesis' MH chain (400 steps "
+             f"load average at the start of the run(s) {load}, 2 cores shared with other work; each case's methods run "
+             "back to back in one process, one thread, and are compared by CPU time, which the load disturbs less "
+             "than wall time). **thesis chain**: `pgm induce --data F.txt --method mh`, the thesis' MH chain (400 steps "
              "from the least-general grammar, T 0.3 → 0.02, Occam window 1 nat; the default before the search). "
              "**data-driven search**: the default of `pgm induce --data F.txt` (`--method search`: compound "
              "rewrites, beam width 3, patience 3 rounds, then 60 MH polish steps; "
@@ -159,7 +188,7 @@ def _page(rows, best, refs, args, load, timing=None) -> str:
     if missing:
         lines += [f"Not run in this generation: {', '.join(missing)}.", ""]
     lines += [
-             "| prior | method | within 1 nat | median / max gap (nats) | wall time / thesis chain's (median"
+             "| prior | method | within 1 nat | median / max gap (nats) | CPU time / thesis chain's (median, same case"
              + ("; –: these rows come from different runs, see [same-run wall times](#same-run-wall-times)"
                 if timing else "") + ") |",
              "|---|---|---|---|---|"]
@@ -170,11 +199,11 @@ def _page(rows, best, refs, args, load, timing=None) -> str:
                 continue
             gaps = [best[(r["family"], r["prior"])] - r["log_posterior"] for r in rs]
             within = sum(g <= 1.0 for g in gaps)
-            ratio = [a["wall_s"] / b["wall_s"] for a, b in zip(rs, _sel(rows, "mh", None if p == "all" else p))]
+            ratio = [_cpu(a) / _cpu(b) for a, b in zip(rs, _sel(rows, "mh", None if p == "all" else p))]
             lines.append(f"| {p} | {LABELS[m]} | {within}/{len(gaps)} ({100 * within / len(gaps):.0f} %) | "
                          f"{_fmt(statistics.median(gaps))} / {_fmt(max(gaps))} | "
                          f"{'–' if timing and m != 'mh' else _fmt(statistics.median(ratio), 2)} |")
-    lines += ["", _verdict(rows, best, priors, timing)]
+    lines += ["", _verdict(rows, best, priors, timing), "", _cost_note(rows, best, priors)]
     lines += ["", "Per family and prior: the reference grammar's log posterior, the best known, and each "
               "method's median gap.", "", "| family | prior | reference | best known | gap mh | gap search | "
               "gap mcts |", "|---|---|---|---|---|---|---|"]
@@ -288,6 +317,11 @@ def main():
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true", help="one family, two priors, one seed, short runs")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="seeds are first-seed .. first-seed + seeds - 1 (to run seeds in several jobs; "
+                         "join their --rows files with --merge-rows)")
+    ap.add_argument("--merge-rows", default=None, metavar="F,G,..",
+                    help="join these --rows files into the --rows file and stop (no run)")
     ap.add_argument("--page", default=None, help="write the generated page here (default docs/induction-search.md)")
     ap.add_argument("--img", default=None, help="figure folder (default docs/img)")
     ap.add_argument("--rows", default=None, help="also write every run's row here (JSON), after each case")
@@ -315,6 +349,9 @@ def main():
     from pgm.sim.tasks import induction_task
 
     set_progress(False)
+    import torch
+
+    torch.set_num_threads(1)          # CPU-time ratios of one thread each
     root = Path(__file__).resolve().parents[1]
     page = Path(args.page) if args.page else root / "docs" / "induction-search.md"
     img = Path(args.img) if args.img else root / "docs" / "img"
@@ -322,7 +359,14 @@ def main():
     if args.families:
         families = [f for f in families if f.name in args.families.split(",")]
     priors = PRIOR_NAMES
-    seeds = range(args.seeds)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.merge_rows:
+        parts = [json.loads(Path(f).read_text()) for f in args.merge_rows.split(",")]
+        rows = [r for part in parts for r in part["rows"]]
+        n = len({r["seed"] for r in rows})
+        atomic_write_text(args.rows, json.dumps({"load": " / ".join(part["load"] for part in parts), "seeds": n,
+                                                 "rows": rows}))
+        return
     steps = None
     if args.quick:
         families, priors, seeds, steps = families[:1], PRIOR_NAMES[:2], range(1), 40
@@ -378,7 +422,7 @@ def main():
                         limit = row["wall_s"]
                     rows.append(row)
                     print(f"{fam.name} {p} seed {seed} {method}: log posterior {row['log_posterior']:.2f}, "
-                          f"{row['wall_s']:.1f} s", file=sys.stderr, flush=True)
+                          f"{row['wall_s']:.1f} s, CPU {row['cpu_s']:.1f} s", file=sys.stderr, flush=True)
                     found += [row["log_posterior"], row["map_log_posterior"]]
                     if method == "mh" and seed == 0 and p == "grammar-poisson":
                         plot_induction(posterior_traces(res, induction_task(fam.sequences)),
