@@ -10,9 +10,16 @@ targets per second; higher is better); ``ratio`` = batched rate / loop rate.
 Ceilings: batched FK is memory-bound — 13 frames x a few (B, 3, 3) operations, so its rate is
 bounded by streaming ~1 kB per configuration through one core (millions per second); the loop
 pays torch's per-operation dispatch (microseconds) ~150 times per configuration.  A collision
-check is bounded by its 22 x 22 capsule-pair bounds plus the exact segment distances of the
-pairs the broad phase keeps; pybullet's check is bounded by its per-call overhead and its
-convex-mesh GJK per link pair.
+check asks what pybullet's getClosestPoints(left, right, margin) answers: pybullet collides each
+link mesh's convex hull inflated by a 1 mm collision margin, so the question is whether two
+hulls come within margin + 2 mm.  Capsules enclosing the hulls clear most configurations in one
+batch (22 x 22 capsule-pair bounds, exact segment distances on the pairs the broad phase keeps);
+certified hull-distance bounds (batched Frank-Wolfe on the Minkowski difference of the hull
+vertices: an upper bound from a point pair, a lower bound from a separating axis) decide nearly
+all flagged ones; pybullet is asked only about those within 0.5 mm of the threshold.  One
+pybullet check costs a joint reset of both arms (18 resetJointState calls) plus a broad phase
+and GJK over the close link pairs, a few hundred microseconds; the case reports both parts and
+how many configurations each stage decided.  Collision rates are CPU time of this process.
 
     python benchmarks/kinematics.py --json [--quick]
 """
@@ -21,10 +28,22 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import torch
 
 from _common import case, emit, median_time, parse_args
+
+
+def cpu_time(fn, repeats: int = 3) -> float:
+    """Median CPU time of this process for ``fn()`` (after one warm-up run), in seconds."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        fn()
+        times.append(time.process_time() - t0)
+    return sorted(times)[len(times) // 2]
 
 
 def main():
@@ -65,35 +84,50 @@ def main():
     cases.append(case("capsule_collision_checks", "per-sample loop", n_loop / t_loop, "batched", n_col / t_batch,
                       higher_is_better=True, n=n_col))
 
+    # the same question as pybullet's getClosestPoints(left, right, margin): every answer is
+    # compared with pybullet's on the same configurations before anything is timed; both sides
+    # are timed as CPU time of this process (one thread), so a loaded machine slows both alike
     margin = collision.DEFAULT_MARGIN
+    near = margin + 2 * collision.BULLET_MARGIN + collision.BAND  # pybullet inflates each hull by 1 mm
     p = scenes._bullet()
+    n_ex = n_col // 4 if not args.quick else n_col
     with scenes.cleaning_scene(objects=False) as sc:
         answers = []
 
         def pybullet_checks():
             answers.clear()
-            for i in range(n_loop):
+            for i in range(n_ex):
                 sc.set_q("left", ql[i])
                 sc.set_q("right", qr[i])
                 answers.append(bool(p.getClosestPoints(sc.arms["left"].body, sc.arms["right"].body, margin,
                                                        physicsClientId=sc.client)))
 
-        t_pb = median_time(pybullet_checks, repeats)
-        n_ex = n_loop * 4
-        t_exact = median_time(lambda: collision.cell_collisions(ql[:n_ex], qr[:n_ex], margin, scene=sc), repeats)
-        exact = collision.cell_collisions(ql[:n_loop], qr[:n_loop], margin, scene=sc).tolist()
-    t_check = median_time(lambda: collision.arm_distance(left, ql, right, qr, upto=margin) < margin, repeats)
-    ours = (collision.arm_distance(left, ql, right, qr, upto=margin) < margin)[:n_loop].tolist()
+        def queries_only():  # the query alone, at the last configuration set
+            for _ in range(n_ex):
+                p.getClosestPoints(sc.arms["left"].body, sc.arms["right"].body, margin, physicsClientId=sc.client)
+
+        stats = {}
+        exact = collision.cell_collisions(ql[:n_ex], qr[:n_ex], margin, scene=sc, stats=stats).tolist()
+        pybullet_checks()
+        assert exact == answers, f"cell_collisions differs from pybullet at {[k for k, (a, b) in enumerate(zip(exact, answers)) if a != b]}"
+        t_pb = cpu_time(pybullet_checks, repeats)
+        t_query = cpu_time(queries_only, repeats)
+        t_exact = cpu_time(lambda: collision.cell_collisions(ql[:n_ex], qr[:n_ex], margin, scene=sc), repeats)
+    ours = (collision.arm_distance(left, ql, right, qr, upto=near) < near)[:n_ex].tolist()
     missed = sum(pb and not c for pb, c in zip(answers, ours))
     extra = sum(c and not pb for pb, c in zip(answers, ours))
     assert missed == 0, f"the capsule check missed {missed} pybullet collisions"
-    assert exact == answers, f"cell_collisions differs from pybullet at {[k for k, (a, b) in enumerate(zip(exact, answers)) if a != b]}"
-    cases.append(case("collision_checks_capsules_vs_pybullet", "pybullet getClosestPoints loop", n_loop / t_pb,
+    t_check = cpu_time(lambda: collision.arm_distance(left, ql, right, qr, upto=near) < near, repeats)
+    cases.append(case("collision_checks_capsules_vs_pybullet", "pybullet getClosestPoints loop", n_ex / t_pb,
                       "batched capsules, broad phase", n_col / t_check, higher_is_better=True, n=n_col,
                       pybullet_collisions=sum(answers), missed=missed, extra_capsule_positives=extra))
-    cases.append(case("collision_checks_same_answers_as_pybullet", "pybullet getClosestPoints loop", n_loop / t_pb,
-                      "capsules, hull-point certificates, pybullet on the rest", n_ex / t_exact, higher_is_better=True, n=n_ex,
-                      checked=n_loop, disagreements=sum(a != b for a, b in zip(exact, answers))))
+    cases.append(case("collision_checks_same_answers_as_pybullet", "pybullet getClosestPoints loop", n_ex / t_pb,
+                      "capsules, certified hull-distance bounds, pybullet on the rest", n_ex / t_exact,
+                      higher_is_better=True, n=n_ex, checked=n_ex,
+                      disagreements=sum(a != b for a, b in zip(exact, answers)),
+                      pybullet_us_per_check=1e6 * t_pb / n_ex, pybullet_query_us=1e6 * t_query / n_ex,
+                      flagged_by_capsules=stats["flagged"], decided_contact=stats["hull_contacts"],
+                      decided_free=stats["hull_free"], asked_pybullet=stats["pybullet"]))
 
     # inverse kinematics (position + gripper-down orientation) to field-like targets
     targets = torch.stack([torch.tensor([0.35 + 0.3 * float(torch.rand((), generator=g)),
@@ -108,8 +142,9 @@ def main():
          kinematics_threads=robots.THREADS,
          reasoning=("batched FK streams a few (B, 3, 3) arrays per frame through one core (memory-bound), the "
                     "loop pays torch's per-operation dispatch ~150 times per configuration; the exact collision "
-                    "check is bounded by pybullet's cost on the flagged configurations that hull-point "
-                    "certificates do not decide (ceiling: 1 / that share of the pybullet rate)"))
+                    "check costs FK + capsules + hull bounds on the flagged share + one pybullet check per "
+                    "configuration left within 0.5 mm of the threshold (ceiling: 1 / that share of the "
+                    "pybullet rate, before the torch part)"))
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ _GEOMETRY_VERSION = 5  # bump when the cell, the motions or the capsule model ch
 # (measured: tests/sim/test_collision_checks.py compares both on sampled link pairs)
 BULLET_MARGIN = 0.001
 BAND = 5e-4  # hull bounds within this of the decision threshold are left to pybullet
-HULL_ITERS = 48  # Frank-Wolfe steps of the hull bounds before a pair is left to pybullet
+HULL_ITERS = 24  # Frank-Wolfe steps of the hull bounds before a pair is left to pybullet
 
 __all__ = ["segment_distance", "panda_capsules", "capsule_points", "arm_distance", "cell_collisions", "reach_paths",
            "hull_distance_bounds",
@@ -269,29 +269,32 @@ def hull_distance_bounds(A: torch.Tensor, B: torch.Tensor, below: float = -math.
     live = torch.arange(K)
     x = A[:, :, 0] - B[:, :, 0]
     a_pts, b_pts = A, B
+    up, lo = upper.clone(), lower.clone()  # the live pairs' bounds
     for step in range(iters):
-        rows = torch.arange(live.numel())
         xr = x.unsqueeze(1)  # (k, 1, 3)
-        sa = a_pts[rows, :, torch.bmm(xr, a_pts).squeeze(1).argmin(1)]
-        sb = b_pts[rows, :, torch.bmm(xr, b_pts).squeeze(1).argmax(1)]
-        s = sa - sb  # support point of A - B in the direction -x
-        nx = x.norm(dim=-1)
-        upper[live] = torch.minimum(upper[live], nx)
-        lower[live] = torch.maximum(lower[live], (x * s).sum(-1) / nx.clamp_min(1e-300))
-        dx = x - s
-        gamma = ((x * dx).sum(-1) / (dx * dx).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
-        x = x - gamma.unsqueeze(-1) * dx
+        ia = torch.bmm(xr, a_pts).argmin(-1, keepdim=True).expand(-1, 3, 1)
+        ib = torch.bmm(xr, b_pts).argmax(-1, keepdim=True).expand(-1, 3, 1)
+        s = (a_pts.gather(2, ia) - b_pts.gather(2, ib)).squeeze(-1)  # support point of A - B towards -x
+        xx = (x * x).sum(-1)
+        nx = xx.sqrt()
+        up = torch.minimum(up, nx)
+        xs = (x * s).sum(-1)
+        lo = torch.maximum(lo, xs / nx.clamp_min(1e-300))
+        # exact line search on |x + g (s - x)|: g = (x·x − x·s) / |x − s|²
+        dd = xx - 2 * xs + (s * s).sum(-1)
+        gamma = ((xx - xs) / dd.clamp_min(1e-300)).clamp(0.0, 1.0)
+        x = torch.lerp(x, s, gamma.unsqueeze(-1))
         if step % 4 == 3 or step == iters - 1:
-            up = torch.minimum(upper[live], x.norm(dim=-1))
-            upper[live] = up
-            keep = (up >= below) & (lower[live] <= above)
+            up = torch.minimum(up, x.norm(dim=-1))
+            upper[live], lower[live] = up, lo
+            keep = (up >= below) & (lo <= above)
             if groups is not None:
                 g = groups[live]
                 hit = torch.zeros(int(groups.max()) + 1, dtype=torch.bool)
                 hit[g[up < below]] = True
                 keep &= ~hit[g]
             if not bool(keep.all()):
-                live, x, a_pts, b_pts = live[keep], x[keep], a_pts[keep], b_pts[keep]
+                live, x, a_pts, b_pts, up, lo = live[keep], x[keep], a_pts[keep], b_pts[keep], up[keep], lo[keep]
             if live.numel() == 0:
                 break
     return upper, lower
