@@ -445,7 +445,10 @@ def compatible(grammar: Grammar, a: str, b: str, connectivity: Connectivity) -> 
 
 _SPANS: dict = {}
 """(rhs, sole production) -> its chunkable spans (shared by the grammars of a chain, whose
-moves leave most right-hand sides as they are; bounded)."""
+moves leave most right-hand sides as they are; bounded by the symbols it holds,
+:data:`SPAN_CACHE_SYMBOLS`)."""
+SPAN_CACHE_SYMBOLS = 2_000_000
+_span_symbols = [0]
 
 
 def _rhs_spans(r: Rhs, single: bool) -> list[Rhs]:
@@ -453,11 +456,14 @@ def _rhs_spans(r: Rhs, single: bool) -> list[Rhs]:
     its left side's only production."""
     hit = _SPANS.get((r, single))
     if hit is None:
-        if len(_SPANS) > 20_000:
-            _SPANS.clear()
         n = len(r)
-        hit = _SPANS[(r, single)] = [r[i:j] for i in range(n - 1) for j in range(i + 2, n + 1)
-                                     if not (single and i == 0 and j == n)]
+        hit = [r[i:j] for i in range(n - 1) for j in range(i + 2, n + 1) if not (single and i == 0 and j == n)]
+        size = n * (n + 1) * (n + 2) // 6 - n     # symbols in all spans of length >= 2
+        if _span_symbols[0] + size > SPAN_CACHE_SYMBOLS:
+            _SPANS.clear()
+            _span_symbols[0] = 0
+        _SPANS[(r, single)] = hit
+        _span_symbols[0] += size
     return hit
 
 

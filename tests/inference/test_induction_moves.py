@@ -402,3 +402,33 @@ def test_compiled_proposal_makes_the_traced_programs_draws(monkeypatch, sampled_
                 assert torch.equal(fast.get_state(), slow.get_state())
                 seen[m1.op if m1 else None] += 1
     assert set(seen) == set(OPERATORS) | {None} and min(seen.values()) >= 8, seen
+
+
+def test_chunk_domain_is_the_spans_in_order_of_first_appearance(monkeypatch):
+    """Ω_chunk (from the cached per-right-hand-side spans) is the ordered enumeration: left
+    side, production, start, end, first appearance kept; also right after the span cache is
+    cleared for being full."""
+    import random
+
+    import pgm.inference.operators as ops
+
+    def reference(g):
+        seen = {}
+        for a in g.nonterminals:
+            single = len(g.rules[a]) == 1
+            for p in g.rules[a]:
+                r = p.rhs
+                for i in range(len(r) - 1):
+                    for j in range(i + 2, len(r) + 1):
+                        if not (single and i == 0 and j == len(r)):
+                            seen.setdefault(r[i:j], None)
+        return tuple(seen)
+
+    rnd = random.Random(2)
+    grammars = some_grammars() + [least_general_grammar(
+        [tuple(rnd.choice("abc") for _ in range(rnd.randint(2, 9))) for _ in range(6)]) for _ in range(5)]
+    for limit in (ops.SPAN_CACHE_SYMBOLS, 40):
+        monkeypatch.setattr(ops, "SPAN_CACHE_SYMBOLS", limit)
+        for g in grammars + grammars:
+            assert domains(g).chunk == reference(g)
+            assert set(reference(g)) == brute_chunk_domain(g)
