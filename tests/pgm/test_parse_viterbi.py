@@ -197,13 +197,13 @@ def test_charts_leave_no_reference_cycles():
     cases = [(sparse, [["a", "c", "b"], ["a", "a", "b", "b"]]), (dense, [["a", "b"] * 6, ["a"] * 3])]
     for g, sents in cases:
         viterbi_corpus(g, sents)  # tables built outside the check
-    gc.collect()
+    gc.collect(0)  # only the youngest generation: a call's objects are all new (and it is quick)
     was = gc.isenabled()
     gc.disable()
     try:
         for g, sents in cases:
             assert all(r is not None for r in viterbi_corpus(g, sents))
-            assert gc.collect() == 0
+            assert gc.collect(0) == 0
     finally:
         if was:
             gc.enable()
