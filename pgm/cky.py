@@ -305,6 +305,10 @@ VITERBI_SPARSE_CHECK = 8
 #: :func:`viterbi_sparse` shares the cells of equal substrings up to this length (longer ones
 #: rarely recur outside a shared suffix, and the lookup costs about as much as the cell)
 VITERBI_MEMO_LEN = 10
+#: ... and only in sentences longer than this: a shorter sentence's few cells rarely recur
+#: outside its shared suffix rows and cost about what their lookups cost (the 5-word
+#: tic-tac-toe turns chart faster without the lookups)
+VITERBI_MEMO_MIN = 6
 #: the fixed cost of one span length (about ten NumPy calls) in gathered floats, for grouping
 #: sentences of different lengths into padded batches (:func:`viterbi_groups`)
 VITERBI_STEP_FLOATS = 4000
@@ -622,7 +626,8 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     sharing a suffix share its rows (the rows form a trie of the reversed sentences: each row
     maps a word to the row of that word followed by its suffix, so a lookup costs the same at
     any length), and a cell depends only on its substring, so equal substrings share one cell
-    (within one call).
+    (within one call; substrings of up to :data:`VITERBI_MEMO_LEN` words in sentences of more
+    than :data:`VITERBI_MEMO_MIN`).
 
     Inside a row, a cell is a candidate only when some split has both parts non-empty: each new
     cell ``[i, i + L)`` queues ``L + L2`` for every non-empty ``[i + L, i + L + L2)``, and the
@@ -644,6 +649,7 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
     for toks in tokens:
         toks = tuple(toks)
         n = len(toks)
+        short = memo_len if n > VITERBI_MEMO_MIN else 0  # short sentences: suffix rows only
         rows: list = [None] * n + [end[0]]
         rls: list = [None] * n + [()]  # per row: lengths of its cells that can be a right child
         filled = seen = 0
@@ -664,7 +670,7 @@ def viterbi_sparse(vt: ViterbiTables, tokens: Sequence[Sequence[int]]) -> list:
                     lefts = pend[L]
                     if lefts is None:
                         continue
-                    if L <= memo_len:  # short substrings recur in other suffixes
+                    if L <= short:  # short substrings recur in other suffixes
                         sub = toks[i:i + L]
                         cell = memo.get(sub)
                         if cell is None:

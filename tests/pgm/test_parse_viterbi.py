@@ -108,6 +108,14 @@ def test_sparse_and_dense_charts_are_identical(case):
         return
     toks = [cg.codes(s) for s in sents]
     sparse = cky.viterbi_sparse(vt, toks)
+    memo_min = cky.VITERBI_MEMO_MIN
+    cky.VITERBI_MEMO_MIN = 0  # cells of equal substrings shared in every sentence
+    try:
+        shared = cky.viterbi_sparse(vt, toks + toks[::-1])
+    finally:
+        cky.VITERBI_MEMO_MIN = memo_min
+    for a, b in zip(sparse + sparse[::-1], shared):
+        assert a == b  # the same cells, entries and back-pointers
     score, bp, L = cky.viterbi_batch(vt, cg.start, toks)
     for b, (words, cells) in enumerate(zip(sents, sparse)):
         assert cells is not None  # at most 7 words: never handed to the dense batch
