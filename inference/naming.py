@@ -46,6 +46,9 @@ _EXPAND_CAP = 48          # symbols a read-through right-hand side may grow to
 _UNIT_CAP = 24            # words a description may hold before it is cut (elision bounds it anyway)
 
 
+_KEYWORDS = frozenset({"ETC", "OR", "ALT", "OPT", "REPEAT", "THEN", "TWICE", "LIKE"})
+
+
 def _word(t: str) -> str:
     return _BAD.sub("_", t).strip("_").upper() or "T"
 
@@ -201,32 +204,38 @@ def _same(x, y) -> bool:
     return [w for w, _ in x] == [w for w, _ in y]
 
 
-def _fit(flagged: list[tuple[str, bool]], max_len: int) -> str:
-    """The words joined by ``_``, within ``max_len``: in full; else without the context the
-    alternatives share, marked ``ETC`` (``PICK_NEAR_OR_PICK_FAR_ETC``), or unmarked; else elided in
-    the middle with ``ETC`` (``TAKE_BOARD_ETC_HOME``), then with both ends cut."""
+def _candidates(flagged: list[tuple[str, bool]], max_len: int) -> list[str]:
+    """Names for one description, best first, each within ``max_len``: in full; else without the
+    context the alternatives share, marked ``ETC`` (``PICK_NEAR_OR_PICK_FAR_ETC``) or unmarked; else
+    elided in the middle with ``ETC`` (``TAKE_BOARD_ETC_HOME``); then, to tell apart descriptions
+    that elide alike, ones that keep one middle word (``PICK_NEAR_ETC_PLACE_LEFT_ETC``); last the
+    ends cut."""
     words = [w for w, _ in flagged]
     full = "_".join(words)
     if len(full) <= max_len:
-        return full
+        return [full]
+    out = []
     core = [w for w, ctx in flagged if not ctx]
     if core and len(core) < len(words):
-        for cand in ("_".join(core + ["ETC"]), "_".join(core)):
-            if len(cand) <= max_len:
-                return cand
-    for i in range(len(words) - 2, 0, -1):
-        cand = "_".join(words[:i] + ["ETC", words[-1]])
-        if len(cand) <= max_len:
-            return cand
+        out += ["_".join(core + ["ETC"]), "_".join(core)]
+    out += ["_".join(words[:i] + ["ETC"] + words[-k:]) for i in range(len(words) - 2, 0, -1)
+            for k in (1, 2) if i + k < len(words)]
+    for m in range(1, len(words) - 1):
+        if words[m] in _KEYWORDS or words[m].endswith("_TIMES"):
+            continue
+        out += ["_".join([words[0], "ETC", words[m], "ETC", words[-1]]), "_".join([words[0], "ETC", words[m], "ETC"]),
+                "_".join(["ETC", words[m], "ETC", words[-1]])]
     budget = max(1, (max_len - 5) // 2)        # FIRST_ETC_LAST with both words cut
-    cand = f"{words[0][:budget].rstrip('_')}_ETC_{words[-1][:budget].strip('_')}"
-    return cand if len(cand) <= max_len else full[:max_len].rstrip("_")
+    out += [f"{words[0][:budget].rstrip('_')}_ETC_{words[-1][:budget].strip('_')}", full[:max_len].rstrip("_")]
+    return list(dict.fromkeys(c for c in out if len(c) <= max_len))
 
 
-def describe_nonterminals(grammar: Grammar, max_len: int = 28) -> dict[str, str]:
-    """``{nonterminal: description}`` for every nonterminal but the start (not yet made unique)."""
+def describe_nonterminals(grammar: Grammar, max_len: int = 28) -> dict[str, list[str]]:
+    """``{nonterminal: candidate names, best first}`` for every nonterminal but the start (not yet
+    made unique)."""
     d = _Describer(grammar)
-    return {a: _fit(d.describe(a) or d.fallback(a), max_len) for a in grammar.nonterminals if a != grammar.start}
+    return {a: _candidates(d.describe(a) or d.fallback(a), max_len) for a in grammar.nonterminals
+            if a != grammar.start}
 
 
 def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
@@ -237,7 +246,15 @@ def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
     start = grammar.start
     taken = set(grammar.terminals) | {start}
     names = {start: start}
-    for a, cand in describe_nonterminals(grammar, max_len).items():
+    cands = describe_nonterminals(grammar, max_len)
+    firsts: dict[str, int] = {}
+    for c in cands.values():
+        firsts[c[0]] = firsts.get(c[0], 0) + 1
+    for a, mine in cands.items():
+        cand = mine[0]
+        if firsts[cand] > 1 or cand in taken:       # elides like another: the first candidate no other has
+            others = {c for b, cs in cands.items() if b != a for c in cs}
+            cand = next((c for c in mine if c not in others and c not in taken), cand)
         if cand in taken:
             k = 2
             while True:
