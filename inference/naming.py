@@ -17,9 +17,11 @@ read off its rules:
   nonterminals does not resolve): ``LIKE_`` and the nonterminal's shortest yield.
 
 Single-rule nonterminals are read through (``L -> I L | I`` with ``I -> u P v`` is the repeat of
-``U_P_OR_Q_V``).  A description longer than ``max_len`` characters is elided in the middle with
-``ETC`` (``TAKE_BOARD_ETC_HOME``), and words are cut if even that is too long.  Names are unique
-(``_2``, ``_3`` … on a clash), at most ``max_len`` characters, made of ``[A-Za-z0-9_]``, and never
+``U_P_OR_Q_V``).  A description longer than ``max_len`` characters first drops the context its
+alternatives share (``PICK_NEAR_OR_PICK_FAR_ETC``), then is elided in the middle with ``ETC``
+(``TAKE_BOARD_ETC_HOME``); descriptions that elide alike keep a middle word that tells them apart
+(``PICK_NEAR_ETC_PLACE_LEFT_ETC``), and words are cut if even that is too long.  Names are unique
+(``_2``, ``_3`` … where nothing else tells them apart), at most ``max_len`` characters, made of ``[A-Za-z0-9_]``, and never
 equal a terminal or the start symbol.  Renaming changes nothing else: the same productions and
 probabilities under the new names, so every sentence keeps its probability.
 
