@@ -19,7 +19,9 @@ options that matter for one question:
 * ``lasa`` — **library size on real handwriting.**  LASA words (3 shapes, 12 words of 3
   letters, word composition seeds): K, ARI, F1 and the leave-one-out log-likelihood (both
   scores, §3.4.1) against the EM-GMM baseline, under both temperatures and both G-means split
-  tests (Hamerly & Elkan's normality test; ``dip_alpha``: also a multimodal projection).
+  tests (Hamerly & Elkan's normality test; ``dip_alpha``: also a multimodal projection), and
+  with and without the per-primitive charge (``primitive_charge``; each row lists every run's
+  objective / score).
 * ``chair`` — **one default start.**  Chair assembly with the three automatic starts against
   the same plus the ``"rests"`` start, each chosen by the objective.
 * ``table-tennis`` — **variants of one swing.**  The split tests on table tennis (thesis: 4
