@@ -187,7 +187,7 @@ def lasa_k(rows, quick, seeds):
     from pgm.inference.probs import leave_one_out_log_likelihood
     from pgm.sim.tasks import load_task
 
-    variants = _variants(dict(NEW, dip_alpha=None), dict(NEW, temperature="auto"))
+    variants = _variants(PREVIOUS, dict(NEW, temperature="auto"))
     for seed in seeds:
         task = load_task("lasa", seed=seed, n_words=12)
         graphs = _graphs(task)
@@ -225,7 +225,7 @@ def table_tennis(rows, quick, seeds):
     for seed in seeds:
         task = load_task("table-tennis", seed=seed).with_candidates()
         graphs = _graphs(task)
-        for kw in _variants(dict(NEW, dip_alpha=None)):
+        for kw in _variants(PREVIOUS):
             res, row = _fit(task, graphs, **kw)
             rows.add("table-tennis", {"seed": seed, **row})
             if seed == seeds[0] and kw is NEW:
