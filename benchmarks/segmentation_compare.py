@@ -305,21 +305,25 @@ def _cells(r) -> str:
 
 
 def _table(rows) -> str:
-    body = [f"| {r['task']} | {LABELS[r['method']]} | {r['seed']} | {r['K']} | {_cells(r)}" for r in rows]
+    body = [f"| {r['task']} | {LABELS[r['method']]} | {r['seed']}{' (old)' if r.get('old') else ''} | {r['K']} | {_cells(r)}"
+            for r in rows]
     return "\n".join(["| task | method | seed " + _HEAD, *body])
 
 
 def _means(rows) -> str:
-    """Per task and method the mean over seeds (K: mean and range)."""
+    """Per task and method the mean over seeds (K: mean and range), over the current cells only;
+    a method with none shows its old cells, marked "(old)"."""
     groups = {}
     for r in rows:
         groups.setdefault((r["task"], r["method"]), []).append(r)
     lines = ["| task | method | seeds " + _HEAD]
     for (t, m), rs in groups.items():
+        current = [r for r in rs if not r.get("old")]
+        rs, tag = (current, "") if current else (rs, " (old)")
         mean = {k: sum(r[k] for r in rs) / len(rs) for k in rs[0] if isinstance(rs[0][k], float) and all(k in r for r in rs)}
         ks = [r["K"] for r in rs]
         k = f"{sum(ks) / len(ks):.1f} ({min(ks)}–{max(ks)})" if len(rs) > 1 else f"{ks[0]}"
-        lines.append(f"| {t} | {LABELS[m]} | {len(rs)} | {k} | {_cells(mean)}")
+        lines.append(f"| {t} | {LABELS[m]}{tag} | {len(rs)} | {k} | {_cells(mean)}")
     return "\n".join(lines)
 
 
@@ -413,7 +417,7 @@ def main():
                     stale.append(f"{name} {LABELS[method]} seed {seed}")
                 elif got["loo_fingerprint"] != loo_fp:
                     stale_loo.append(f"{name} {LABELS[method]} seed {seed}")
-                rows.append(got["row"])
+                rows.append(dict(got["row"], old=got["fit_fingerprint"] != fit_fp))
                 if seed == args.seeds[0]:
                     segs, _ = figures.setdefault(name, ({"truth": got["truth"]} if got["truth"] else {},
                                                         got["n_samples"]))
@@ -432,7 +436,8 @@ def main():
                 f"wall seconds on one thread; the cells ran at different times under a varying load, so they "
                 f"compare roughly, best between the methods of one task and seed."
                 + (f"  Not run (time): {', '.join(missing)}." if missing else "")
-                + (f"  From an older version of their sources or data: {', '.join(stale)}." if stale else "")
+                + (f"  From an older version of their sources or data (marked \"(old)\"; the means use the "
+                   f"current cells where a method has any): {', '.join(stale)}." if stale else "")
                 + (f"  Leave-one-out scores from an older version of their sources: {', '.join(stale_loo)}."
                    if stale_loo else ""))
         figs = " ".join(f"![{n}](img/compare-{n}.png)" for n in figures)
