@@ -250,13 +250,16 @@ def readable_names(grammar: Grammar, max_len: int = 28) -> Grammar:
     names = {start: start}
     cands = describe_nonterminals(grammar, max_len)
     firsts: dict[str, int] = {}
+    holders: dict[str, int] = {}            # candidate -> how many nonterminals list it
     for c in cands.values():
         firsts[c[0]] = firsts.get(c[0], 0) + 1
+        for x in set(c):
+            holders[x] = holders.get(x, 0) + 1
     for a, mine in cands.items():
         cand = mine[0]
         if firsts[cand] > 1 or cand in taken:       # elides like another: the first candidate no other has
-            others = {c for b, cs in cands.items() if b != a for c in cs}
-            cand = next((c for c in mine if c not in others and c not in taken), cand)
+            # another nonterminal lists c too (was the set of all other lists' candidates: quadratic)
+            cand = next((c for c in mine if holders[c] == 1 and c not in taken), cand)
         if cand in taken:
             k = 2
             while True:
