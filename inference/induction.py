@@ -221,7 +221,7 @@ def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
     disjoint = nti.keys().isdisjoint
     no_nts = frozenset()
     # the nonterminals on each kept right-hand side (a terminal is always available)
-    need = {(p.lhs, p.rhs): (no_nts if disjoint(p.rhs) else frozenset(s for s in p.rhs if s in nti))
+    need = {p.key: (no_nts if disjoint(p.rhs) else frozenset([s for s in p.rhs if s in nti]))
             for p in grammar.productions if p.prob > tol}
     keep = set(need)
     while True:

@@ -37,6 +37,19 @@ def poisson_log_pmf(k: float, rate: float) -> float:
     return k * math.log(rate) - rate - math.lgamma(k + 1.0)
 
 
+_PMF: dict = {}
+"""(k, rate) -> poisson_log_pmf(k, rate): the same few lengths and rates at every MH step."""
+
+
+def _pmf(k, rate) -> float:
+    v = _PMF.get((k, rate))
+    if v is None:
+        if len(_PMF) > 4096:
+            _PMF.clear()
+        v = _PMF[(k, rate)] = poisson_log_pmf(k, rate)
+    return v
+
+
 def _logsumexp(values) -> float:
     values = list(values)
     m = max(values)
@@ -90,14 +103,21 @@ class GrammarPoissonPrior:
     def rule_log_prob(self, grammar: Grammar, lhs: str) -> float:
         """log γ(A, R_A, ρ_A) (eq. 4.9–4.10) for one nonterminal."""
         rule = grammar.rules[lhs]
-        weighted = _logsumexp(
-            (math.log(p.prob) if p.prob > 0 else -math.inf) + poisson_log_pmf(len(p.rhs), self.eta_length)
-            for p in rule)
-        return poisson_log_pmf(len(rule), self.eta_productions) + weighted
+        if len(rule) == 1:
+            # _logsumexp of one finite value m is m + log(fsum([exp(0)])) = m + 0.0
+            p = rule[0]
+            weighted = (math.log(p.prob) if p.prob > 0 else -math.inf) + _pmf(len(p.rhs), self.eta_length)
+            if weighted != -math.inf:
+                weighted = weighted + 0.0
+        else:
+            weighted = _logsumexp(
+                (math.log(p.prob) if p.prob > 0 else -math.inf) + _pmf(len(p.rhs), self.eta_length)
+                for p in rule)
+        return _pmf(len(rule), self.eta_productions) + weighted
 
     def log_prob(self, grammar: Grammar) -> float:
         n_rules = len(grammar.nonterminals)
-        return (poisson_log_pmf(n_rules, self.eta_rules) - math.log(n_rules)
+        return (_pmf(n_rules, self.eta_rules) - math.log(n_rules)
                 + _logsumexp(self.rule_log_prob(grammar, a) for a in grammar.nonterminals))
 
 

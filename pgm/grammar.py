@@ -408,11 +408,13 @@ class Grammar:
             if normalize:
                 if total <= 0.0:
                     raise GrammarError(f"probabilities of {lhs!r} sum to zero")
-                new = tuple([_production(lhs, p.rhs, v / total) for p, v in zip(group, vals)])
+                # as the constructor does, a production whose probability stays keeps its object
+                new = tuple([p if (q := v / total) == p.prob else _production(lhs, p.rhs, q)
+                             for p, v in zip(group, vals)])
             elif abs(total - 1.0) > SUM_TOLERANCE:
                 raise GrammarError(f"probabilities of {lhs!r} sum to {total:.9g}, not 1")
             else:
-                new = tuple([_production(lhs, p.rhs, v) for p, v in zip(group, vals)])
+                new = tuple([p if v == p.prob else _production(lhs, p.rhs, v) for p, v in zip(group, vals)])
             rules[lhs] = new
             final.extend(new)
         g = Grammar.__new__(Grammar)
@@ -767,6 +769,8 @@ def _prepared_rules(grammar: "Grammar", with_probs: bool) -> dict:
     cache = _TERMINAL_LABELS
     if len(cache) > _TERMINAL_LABELS_MAX:
         cache.clear()
+        _T_LABEL.clear()
+    label = _t_label
     out = {}
     for a, prods in grammar.rules.items():
         row = []
@@ -776,10 +780,23 @@ def _prepared_rules(grammar: "Grammar", with_probs: bool) -> dict:
             if isdisjoint(rhs):
                 fixed = cache.get(rhs)
                 if fixed is None:
-                    fixed = cache[rhs] = tuple([("T", s) for s in rhs])
+                    fixed = cache[rhs] = tuple([label(s) for s in rhs])
             row.append((fixed, rhs, round(p.prob, 9) if with_probs else 0.0))
         out[a] = row
-    return out, {t: ("T", t) for t in grammar.terminals}
+    return out, {t: label(t) for t in grammar.terminals}
+
+
+_T_LABEL: dict = {}
+"""terminal -> its label ``("T", terminal)``, one object per terminal: equal labels are the same
+object, so comparing labelled right-hand sides (the refinement's sorts) skips equal prefixes by
+identity.  Cleared with :data:`_TERMINAL_LABELS`."""
+
+
+def _t_label(s):
+    lab = _T_LABEL.get(s)
+    if lab is None:
+        lab = _T_LABEL[s] = ("T", s)
+    return lab
 
 
 def canonical_production_keys(grammar: "Grammar", colour) -> list:
@@ -813,7 +830,8 @@ def _getter(colour, terminal_labels):
     """symbol -> canonical label under ``colour``: nonterminals ``("N", colour)``, terminals
     ``("T", s)`` (``terminal_labels``: every terminal's label)."""
     labels = dict(terminal_labels)
-    labels.update({s: ("N", c) for s, c in colour.items()})
+    shared = {c: ("N", c) for c in set(colour.values())}       # one label object per colour
+    labels.update({s: shared[c] for s, c in colour.items()})
     return labels.__getitem__
 
 
@@ -858,21 +876,44 @@ def _refine(nts, start, rules, colour, with_probs, *, prep=None) -> dict[str, in
     """Colour refinement to the stable partition; the new colours are ranks of sorted
     signatures, so they are canonical (equal for isomorphic inputs).  ``rules``: per
     nonterminal ``[(rhs, p)]`` (``p`` counts only ``with_probs``), or ``prep`` as made by
-    :func:`_prepared_rules`."""
+    :func:`_prepared_rules`.
+
+    A round ranks the signatures ``(colour, sorted labelled right-hand sides)``; since the old
+    colour comes first, a nonterminal alone in its colour class has the rank that follows the
+    distinct signatures of the smaller classes, whatever its right-hand sides: only the members
+    of shared classes are labelled (the same colours as ranking every signature)."""
     if prep is None:
         rows = {a: [(None, rhs, p if with_probs else 0.0) for rhs, p in rules[a]] for a in nts}
         terminal_labels = {s: ("T", s) for a in nts for rhs, _ in rules[a] for s in rhs if s not in colour}
     else:
         rows, terminal_labels = prep
+    n_colours = len(set(colour.values()))
     while True:
-        get = _getter(colour, terminal_labels)
-        sigs = {a: (colour[a], _labelled(rows[a], get)) for a in nts}
-        rank = {sig: i + 1 for i, sig in enumerate(sorted(set(sigs.values())))}
-        new = {a: rank[sigs[a]] for a in nts}
+        classes: dict[int, list[str]] = {}
+        for a in nts:
+            classes.setdefault(colour[a], []).append(a)
+        get = None
+        rank: dict[str, int] = {}
+        following = 1
+        for c in sorted(classes):
+            members = classes[c]
+            if len(members) == 1:
+                rank[members[0]] = following
+                following += 1
+                continue
+            if get is None:
+                get = _getter(colour, terminal_labels)
+            sigs = {a: _labelled(rows[a], get) for a in members}
+            order = {sig: following + i for i, sig in enumerate(sorted(set(sigs.values())))}
+            following += len(order)
+            for a in members:
+                rank[a] = order[sigs[a]]
+        new = {a: rank[a] for a in nts}
         new[start] = 0
-        if len(set(new.values())) == len(set(colour.values())):
+        n_new = len(set(new.values()))
+        if n_new == n_colours:
             return new
-        colour = new
+        colour, n_colours = new, n_new
 
 
 def _isomorphism(g: "Grammar", h: "Grammar", tol: float) -> dict[str, str] | None:

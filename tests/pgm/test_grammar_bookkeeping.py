@@ -92,3 +92,121 @@ def test_with_probs_sums_like_the_constructor(scale, normalize):
         except GrammarError as e:
             outcomes.append(str(e))
     assert outcomes[0] == outcomes[1]
+
+
+# The plain algorithm (every signature ranked in every round), as pgm.grammar had it before
+# singleton classes were skipped: the oracle for the canonical form's exact key and labels.
+def _plain_refine(nts, start, rows, colour):
+    while True:
+        def label(s):
+            return ("N", colour[s]) if s in colour else ("T", s)
+        sigs = {a: (colour[a], tuple(sorted((tuple(map(label, rhs)), p) for rhs, p in rows[a]))) for a in nts}
+        rank = {sig: i + 1 for i, sig in enumerate(sorted(set(sigs.values())))}
+        new = {a: rank[sigs[a]] for a in nts}
+        new[start] = 0
+        if len(set(new.values())) == len(set(colour.values())):
+            return new
+        colour = new
+
+
+def _plain_canonical_form(g, with_probs):
+    start = g.start
+    nts = [a for a in g.nonterminals if a != start]
+    rows = {a: [(p.rhs, round(p.prob, 9) if with_probs else 0.0) for p in g.rules[a]] for a in g.nonterminals}
+
+    def key_of(colour):
+        def label(s):
+            return ("N", colour[s]) if s in colour else ("T", s)
+        return tuple(sorted((colour[a], tuple(sorted((tuple(map(label, rhs)), p) for rhs, p in rows[a])))
+                            for a in g.nonterminals))
+
+    def search(colour, depth=0):
+        colour = _plain_refine(nts, start, rows, colour)
+        classes = {}
+        for a in nts:
+            classes.setdefault(colour[a], []).append(a)
+        tied = [m for _, m in sorted(classes.items()) if len(m) > 1]
+        if not tied or depth > 6:
+            return key_of(colour), colour
+        best = None
+        for a in tied[0]:
+            c2 = {x: 2 * v for x, v in colour.items()}
+            c2[a] = 2 * colour[a] - 1
+            cand = search(c2, depth + 1)
+            if best is None or cand[0] < best[0]:
+                best = cand
+        return best
+
+    init = {a: 1 for a in nts}
+    init[start] = 0
+    key, colour = search(init)
+    return (start, key), colour
+
+
+@st.composite
+def _random_grammars(draw):
+    """Small grammars with symmetric parts (copies of one rule shape under other names, so colour
+    classes tie and the individualising search runs), all-terminal and mixed right-hand sides."""
+    n = draw(st.integers(1, 7))
+    nts = ["S"] + [f"N{i}" for i in range(n)]
+    syms = nts + ["a", "b", "c"]
+    prods = {}
+    for a in nts:
+        for _ in range(draw(st.integers(1, 3))):
+            rhs = tuple(draw(st.lists(st.sampled_from(syms), min_size=1, max_size=3)))
+            prods[(a, rhs)] = draw(st.sampled_from([0.25, 0.5, 1.0, 0.3]))
+    if draw(st.booleans()):           # a renamed copy of every N-rule: ties
+        for (a, rhs), p in list(prods.items()):
+            if a != "S":
+                prods[(a + "c", tuple(s + "c" if s.startswith("N") else s for s in rhs))] = p
+        prods[("S", tuple(x for x in nts[1:2] + [nts[1] + "c"] if x))] = 0.5
+    return Grammar([Production(a, rhs, p) for (a, rhs), p in prods.items()], "S", normalize=True)
+
+
+@settings(max_examples=120, deadline=None)
+@given(g=_random_grammars(), with_probs=st.booleans())
+def test_the_canonical_form_is_the_plain_algorithms_key_and_labels(g, with_probs):
+    # fresh grammar objects: the structural form is memoised on the object
+    fast = canonical_form(Grammar(g.productions, g.start), with_probs=with_probs)
+    assert fast == _plain_canonical_form(g, with_probs)
+
+
+def test_the_canonical_form_is_the_plain_algorithms_on_induction_grammars():
+    rng = random.Random(3)
+    seqs = [tuple(rng.choice("abc") for _ in range(rng.randint(1, 5))) for _ in range(30)]
+    g = least_general_grammar(seqs)
+    from pgm.inference.operators import ProposalSpace, propose_compiled
+    import torch
+
+    space, gen, seen = ProposalSpace(), torch.Generator().manual_seed(0), 0
+    for _ in range(60):
+        move = propose_compiled(g, space, gen)[0]
+        if move is None:
+            continue
+        g = move.grammar
+        assert canonical_form(Grammar(g.productions, g.start)) == _plain_canonical_form(g, False)
+        seen += 1
+    assert seen > 30
+
+
+@settings(max_examples=60, deadline=None)
+@given(g=_random_grammars(), zero=st.integers(0, 20), eta=st.sampled_from([(5.0, 2.0, 3.0), (1.5, 0.7, 11.0)]))
+def test_the_grammar_poisson_prior_is_its_plain_formula(g, zero, eta):
+    # one-production rules and cached Poisson terms take shortcuts: the same float as eq. 4.8-4.10
+    from pgm.models.grammar_prior import GrammarPoissonPrior, _logsumexp, poisson_log_pmf
+
+    multi = [a for a in g.nonterminals if len(g.rules[a]) > 1]
+    if multi:                             # a zero probability: its mass moved to a sibling
+        a = multi[zero % len(multi)]
+        probs = {p.key: p.prob for p in g.productions}
+        first, second = g.rules[a][0], g.rules[a][1]
+        probs[second.key] += probs[first.key]
+        probs[first.key] = 0.0
+        g = g.with_probs(probs)
+    prior = GrammarPoissonPrior(*eta)
+    rules = [poisson_log_pmf(len(g.rules[a]), eta[1]) + _logsumexp(
+        (math.log(p.prob) if p.prob > 0 else -math.inf) + poisson_log_pmf(len(p.rhs), eta[2]) for p in g.rules[a])
+        for a in g.nonterminals]
+    n = len(g.nonterminals)
+    assert prior.log_prob(g) == poisson_log_pmf(n, eta[0]) - math.log(n) + _logsumexp(rules)
+    assert [prior.rule_log_prob(g, a) for a in g.nonterminals] == rules
