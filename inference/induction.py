@@ -218,6 +218,16 @@ def prune_unused(grammar: Grammar, tol: float = 1e-10) -> Grammar:
     pruned grammar has the same likelihood and produces only what the data supports.
     """
     nti = grammar.nonterminal_index
+    if all(p.prob > tol for p in grammar.productions):
+        # every production kept, so every nonterminal alive: the grammar comes back unchanged
+        # when every nonterminal is reachable (what the fixed point below finds then)
+        rules, reach, stack = grammar.rules, {grammar.start}, [grammar.start]
+        while stack:
+            found = {s for p in rules[stack.pop()] for s in p.rhs if s in nti and s not in reach}
+            reach |= found
+            stack.extend(found)
+        if len(reach) == len(nti):
+            return grammar
     disjoint = nti.keys().isdisjoint
     no_nts = frozenset()
     # the nonterminals on each kept right-hand side (a terminal is always available)

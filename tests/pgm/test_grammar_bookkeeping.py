@@ -210,3 +210,50 @@ def test_the_grammar_poisson_prior_is_its_plain_formula(g, zero, eta):
     n = len(g.nonterminals)
     assert prior.log_prob(g) == poisson_log_pmf(n, eta[0]) - math.log(n) + _logsumexp(rules)
     assert [prior.rule_log_prob(g, a) for a in g.nonterminals] == rules
+
+
+def _plain_prune(grammar, tol=1e-10):
+    """The fixed point of pgm.inference.induction.prune_unused without its shortcut."""
+    nti = grammar.nonterminal_index
+    need = {p.key: frozenset(s for s in p.rhs if s in nti) for p in grammar.productions if p.prob > tol}
+    keep = set(need)
+    while True:
+        alive = {lhs for lhs, _ in keep}
+        new = {k for k in keep if need[k] <= alive}
+        reach, stack = {grammar.start}, [grammar.start]
+        while stack:
+            a = stack.pop()
+            for k in new:
+                if k[0] == a:
+                    for s in need[k] - reach:
+                        reach.add(s)
+                        stack.append(s)
+        new = {k for k in new if k[0] in reach}
+        if new == keep:
+            break
+        keep = new
+    if not any(lhs == grammar.start for lhs, _ in keep) or len(keep) == len(grammar.productions):
+        return grammar
+    return Grammar([p for p in grammar.productions if p.key in keep], grammar.start, normalize=True)
+
+
+@settings(max_examples=80, deadline=None)
+@given(g=_random_grammars(), zeros=st.lists(st.integers(0, 30), max_size=2), orphan=st.booleans())
+def test_prune_unused_is_its_fixed_point(g, zeros, orphan):
+    from pgm.inference.induction import prune_unused
+
+    prods = list(g.productions)
+    if orphan:                            # an unreachable nonterminal
+        prods.append(Production("U", ("a", "S"), 1.0))
+    multi = [a for a in g.nonterminals if len(g.rules[a]) > 1]
+    probs = {p.key: p.prob for p in prods}
+    for z in zeros:
+        if multi:
+            a = multi[z % len(multi)]
+            first, second = g.rules[a][0], g.rules[a][1]
+            probs[second.key] += probs[first.key]
+            probs[first.key] = 0.0
+    g = Grammar([Production(p.lhs, p.rhs, probs[p.key]) for p in prods], g.start, normalize=True)
+    fast, slow = prune_unused(g), _plain_prune(g)
+    assert (fast is g) == (slow is g)
+    assert [(p.lhs, p.rhs, p.prob) for p in fast.productions] == [(p.lhs, p.rhs, p.prob) for p in slow.productions]
