@@ -22,16 +22,23 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def median_time(fn, repeats: int = 3, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` in seconds over ``repeats`` runs after ``warmup`` runs."""
+def median_time(fn, repeats: int = 3, warmup: int = 1, clock=time.perf_counter) -> float:
+    """Median time of ``fn()`` in seconds over ``repeats`` runs after ``warmup`` runs, read on
+    ``clock`` (wall time by default)."""
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times)
+
+
+def median_cpu_time(fn, repeats: int = 3) -> float:
+    """Median process CPU time of ``fn()`` (all threads) after one warm-up run: unlike wall time it
+    does not count waiting for a core, so it stays meaningful on a shared, loaded machine."""
+    return median_time(fn, repeats, clock=time.process_time)
 
 
 def case(name: str, baseline_name: str, baseline_value: float, ours_name: str, ours_value: float,

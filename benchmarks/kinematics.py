@@ -28,22 +28,10 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import torch
 
-from _common import case, emit, median_time, parse_args
-
-
-def cpu_time(fn, repeats: int = 3) -> float:
-    """Median CPU time of this process for ``fn()`` (after one warm-up run), in seconds."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return sorted(times)[len(times) // 2]
+from _common import case, emit, median_cpu_time, median_time, parse_args
 
 
 def main():
@@ -110,14 +98,14 @@ def main():
         exact = collision.cell_collisions(ql[:n_ex], qr[:n_ex], margin, scene=sc, stats=stats).tolist()
         pybullet_checks()
         assert exact == answers, f"cell_collisions differs from pybullet at {[k for k, (a, b) in enumerate(zip(exact, answers)) if a != b]}"
-        t_pb = cpu_time(pybullet_checks, repeats)
-        t_query = cpu_time(queries_only, repeats)
-        t_exact = cpu_time(lambda: collision.cell_collisions(ql[:n_ex], qr[:n_ex], margin, scene=sc), repeats)
+        t_pb = median_cpu_time(pybullet_checks, repeats)
+        t_query = median_cpu_time(queries_only, repeats)
+        t_exact = median_cpu_time(lambda: collision.cell_collisions(ql[:n_ex], qr[:n_ex], margin, scene=sc), repeats)
     ours = (collision.arm_distance(left, ql, right, qr, upto=near) < near)[:n_ex].tolist()
     missed = sum(pb and not c for pb, c in zip(answers, ours))
     extra = sum(c and not pb for pb, c in zip(answers, ours))
     assert missed == 0, f"the capsule check missed {missed} pybullet collisions"
-    t_check = cpu_time(lambda: collision.arm_distance(left, ql, right, qr, upto=near) < near, repeats)
+    t_check = median_cpu_time(lambda: collision.arm_distance(left, ql, right, qr, upto=near) < near, repeats)
     cases.append(case("collision_checks_capsules_vs_pybullet", "pybullet getClosestPoints loop", n_ex / t_pb,
                       "batched capsules, broad phase", n_col / t_check, higher_is_better=True, n=n_col,
                       pybullet_collisions=sum(answers), missed=missed, extra_capsule_positives=extra))

@@ -23,27 +23,13 @@ from __future__ import annotations
 
 import math
 
-import statistics
-import time
 
-from _common import case, emit, median_time, parse_args
+from _common import case, emit, median_cpu_time, median_time, parse_args
 
 GR51 = """
 START -> A (1.00)
 A -> a A b (0.25) | c A b (0.25) | a A c (0.25) | a b (0.25)
 """
-
-
-def median_cpu_time(fn, repeats: int = 3) -> float:
-    """Median process CPU time of ``fn()`` (all threads): unlike wall time it does not count
-    waiting for a core, so it stays meaningful on a shared, loaded machine."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.process_time()
-        fn()
-        times.append(time.process_time() - t0)
-    return statistics.median(times)
 
 
 def main():
