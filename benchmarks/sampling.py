@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 
-
 from _common import case, emit, median_cpu_time, median_time, parse_args
 
 GR51 = """
