@@ -799,9 +799,26 @@ def _t_label(s):
     return lab
 
 
+_LAST_PREP: list = [None, None]
+"""``[grammar, prepared rows]`` of the last :func:`_canonical_form` (one grammar held): the MH
+chain asks for the canonical production keys of the grammar it has just canonicalised."""
+
+
 def canonical_production_keys(grammar: "Grammar", colour) -> list:
     """Each production of ``grammar`` (in order) written in the labels ``colour`` of
     :func:`canonical_form`: ``(label of lhs, (("N", label) or ("T", terminal), ...))``."""
+    last, prep = _LAST_PREP
+    if last is grammar:
+        # the rows canonical_form just prepared: their all-terminal labels, in production order
+        # (productions are grouped by left side in ``nonterminals`` order)
+        rows, terminal_labels = prep
+        get = _getter(colour, terminal_labels)
+        out = []
+        for a, row in rows.items():
+            c = colour[a]
+            for fixed, rhs, _ in row:
+                out.append((c, fixed if fixed is not None else tuple(map(get, rhs))))
+        return out
     get = _getter(colour, {t: ("T", t) for t in grammar.terminals})
     isdisjoint = grammar.nonterminal_index.keys().isdisjoint
     cache = _TERMINAL_LABELS
@@ -839,6 +856,7 @@ def _canonical_form(grammar: "Grammar", with_probs: bool):
     start = grammar.start
     nts = [a for a in grammar.nonterminals if a != start]
     prep = _prepared_rules(grammar, with_probs)
+    _LAST_PREP[:] = (grammar, prep)
     rows, terminal_labels = prep
 
     def key_of(colour):

@@ -167,8 +167,13 @@ def _random_grammars(draw):
 @given(g=_random_grammars(), with_probs=st.booleans())
 def test_the_canonical_form_is_the_plain_algorithms_key_and_labels(g, with_probs):
     # fresh grammar objects: the structural form is memoised on the object
-    fast = canonical_form(Grammar(g.productions, g.start), with_probs=with_probs)
+    fresh = Grammar(g.productions, g.start)
+    fast = canonical_form(fresh, with_probs=with_probs)
     assert fast == _plain_canonical_form(g, with_probs)
+    colour = fast[1]        # the production keys from the rows just prepared, and from scratch
+    want = [(colour[p.lhs], tuple(("N", colour[s]) if s in colour else ("T", s) for s in p.rhs))
+            for p in g.productions]
+    assert canonical_production_keys(fresh, colour) == want == canonical_production_keys(g, colour)
 
 
 def test_the_canonical_form_is_the_plain_algorithms_on_induction_grammars():
