@@ -121,6 +121,32 @@ class _CorpusBits:
         return m
 
 
+def _static_part(key, rhs, sets, bits: _CorpusBits, static: dict) -> tuple[int, tuple[str, ...]]:
+    """``(mask, nonterminals)`` of one production: the sequences that hold each of its terminals
+    and each junction between neighbouring symbols, and the nonterminals whose viable sets the
+    fixed point still intersects; cached in ``static`` (by the production and, where it has
+    nonterminals, their first/last sets, on which the junctions depend)."""
+    if not sets.keys().isdisjoint(rhs):
+        key = (key, tuple(sets.get(x) for x in rhs))
+    hit = static.get(key)
+    if hit is None:
+        term = bits.term
+        m = -1
+        dyn = []
+        for k, x in enumerate(rhs):
+            if x in sets:
+                dyn.append(x)
+            else:
+                m &= term.get(x, 0)
+            if k + 1 < len(rhs):
+                y = rhs[k + 1]
+                last = sets[x][1] if x in sets else frozenset((x,))
+                first = sets[y][0] if y in sets else frozenset((y,))
+                m &= bits.junction_mask(last, first)
+        hit = static[key] = (m, tuple(dyn))
+    return hit
+
+
 def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
                    static: dict | None = None) -> tuple[list[int], dict[str, int]]:
     """``(masks, viable)``: for each production of ``grammar`` the bit set of the distinct
@@ -130,31 +156,12 @@ def relevant_masks(grammar: Grammar, bits: _CorpusBits, sets=None,
     sequences that contain it).  ``static``: a cache of each production's terminal-only part."""
     sets = symbol_sets(grammar) if sets is None else sets
     static = {} if static is None else static
-    term = bits.term
     prods = grammar.productions
     viable = dict.fromkeys(sets, 0)
     plans = []
     for p in prods:
         rhs = p.rhs
-        key = p.key
-        if not sets.keys().isdisjoint(rhs):  # the junctions depend on the nonterminals' first/last sets
-            key = (key, tuple(sets.get(x) for x in rhs))
-        hit = static.get(key)
-        if hit is None:
-            m = -1
-            dyn = []
-            for k, x in enumerate(rhs):
-                if x in sets:
-                    dyn.append(x)
-                else:
-                    m &= term.get(x, 0)
-                if k + 1 < len(rhs):
-                    y = rhs[k + 1]
-                    last = sets[x][1] if x in sets else frozenset((x,))
-                    first = sets[y][0] if y in sets else frozenset((y,))
-                    m &= bits.junction_mask(last, first)
-            hit = static[key] = (m, tuple(dyn))
-        plans.append(hit)
+        plans.append(_static_part(p.key, rhs, sets, bits, static))
     masks = [0] * len(prods)
     lhs = [p.lhs for p in prods]
     # a production without nonterminals has its static mask: set once; the fixed point iterates
@@ -289,31 +296,13 @@ class _Relevance:
 
     def _masks_over(self, up, rules, sets, viable, mask, redo) -> None:
         """Masks of the productions in ``redo`` and viable sets of ``up`` (the rest fixed)."""
-        bits, static, term = self.bits, self.static, self.bits.term
+        bits, static = self.bits, self.static
         dynamic = []
         for a in up:
             viable[a] = 0
         for k in redo:
             lhs, rhs = k
-            key = k
-            if not sets.keys().isdisjoint(rhs):
-                key = (k, tuple(sets.get(x) for x in rhs))
-            hit = static.get(key)
-            if hit is None:
-                m = -1
-                dyn = []
-                for j, x in enumerate(rhs):
-                    if x in sets:
-                        dyn.append(x)
-                    else:
-                        m &= term.get(x, 0)
-                    if j + 1 < len(rhs):
-                        y = rhs[j + 1]
-                        last = sets[x][1] if x in sets else frozenset((x,))
-                        first = sets[y][0] if y in sets else frozenset((y,))
-                        m &= bits.junction_mask(last, first)
-                hit = static[key] = (m, tuple(dyn))
-            m, dyn = hit
+            m, dyn = _static_part(k, rhs, sets, bits, static)
             if dyn:
                 mask[k] = 0
                 dynamic.append((k, lhs, m, dyn))
