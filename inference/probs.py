@@ -1151,16 +1151,13 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
 def _ledoit_wolf(x: torch.Tensor) -> torch.Tensor:
     """Ledoit-Wolf (2004) estimate of the covariance of the rows of ``x`` (N, P): the sample
     covariance (1/N) shrunk towards μI, μ its mean eigenvalue, with the intensity that minimises
-    the estimated expected Frobenius loss (0 for one row)."""
-    n, p = x.shape
-    d = x - x.mean(0)
-    s = d.T @ d / n
-    mu = float(s.diagonal().mean())
-    delta = float(((s - mu * torch.eye(p, dtype=x.dtype)) ** 2).sum())
-    # (1/N^2) Σ_i ||d_i d_iᵀ - S||_F^2 = (1/N^2) Σ_i ||d_i||^4 - ||S||_F^2 / N
-    beta = float((d.pow(2).sum(1) ** 2).sum()) / n ** 2 - float((s ** 2).sum()) / n
-    shrink = 0.0 if delta <= 0 else min(max(beta, 0.0), delta) / delta
-    return (1 - shrink) * s + shrink * mu * torch.eye(p, dtype=x.dtype)
+    the estimated expected Frobenius loss (scikit-learn's ``ledoit_wolf``; zeros for one row)."""
+    from sklearn.covariance import ledoit_wolf
+
+    if x.shape[0] < 2:
+        return torch.zeros(x.shape[1], x.shape[1], dtype=x.dtype)
+    cov, _ = ledoit_wolf(x.detach().cpu().numpy())
+    return torch.from_numpy(cov).to(x.dtype)
 
 
 def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translation_invariant):
