@@ -79,16 +79,22 @@ def symbol_sets(grammar: Grammar) -> dict[str, tuple[frozenset, frozenset]]:
         else:
             last[lhs].add(y)
     for table, up in ((first, up_first), (last, up_last)):
-        todo = [a for a in nts if table[a]]
-        while todo:
-            b = todo.pop()
-            tb = table[b]
-            for a in up[b]:
-                ta = table[a]
-                if not tb <= ta:
-                    ta |= tb
-                    todo.append(a)
+        _close_upwards(table, up, nts)
     return {a: (frozenset(first[a]), frozenset(last[a])) for a in nts}
+
+
+def _close_upwards(table: dict, up: dict, symbols) -> None:
+    """The least fixed point in place: each set of ``table`` takes in the sets of the symbols
+    ``b`` it sits above (``a in up[b]``), starting from the non-empty sets of ``symbols``."""
+    todo = [a for a in symbols if table[a]]
+    while todo:
+        b = todo.pop()
+        tb = table[b]
+        for a in up[b]:
+            ta = table[a]
+            if not tb <= ta:
+                ta |= tb
+                todo.append(a)
 
 
 class _CorpusBits:
@@ -282,15 +288,7 @@ class _Relevance:
                 else:
                     la.add(y)
         for table, upt in ((first, up_first), (last, up_last)):
-            todo = [a for a in up if table[a]]
-            while todo:
-                b = todo.pop()
-                tb = table[b]
-                for a in upt[b]:
-                    ta = table[a]
-                    if not tb <= ta:
-                        ta |= tb
-                        todo.append(a)
+            _close_upwards(table, upt, up)
         for a in up:
             sets[a] = (frozenset(first[a]), frozenset(last[a]))
 
