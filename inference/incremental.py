@@ -63,24 +63,39 @@ __all__ = ["IncrementalScorer", "symbol_sets", "relevant_masks"]
 def symbol_sets(grammar: Grammar) -> dict[str, tuple[frozenset, frozenset]]:
     """``{nonterminal: (first, last)}``: the terminals that can begin / end a sentence derived
     from it (least fixed point over the productions)."""
-    nts = grammar.nonterminal_index
-    first = {a: set() for a in nts}
-    last = {a: set() for a in nts}
-    up_first: dict[str, set] = {a: set() for a in nts}    # b -> {a : a -> b ...}
-    up_last: dict[str, set] = {a: set() for a in nts}
-    for p in grammar.productions:
-        x, y, lhs = p.rhs[0], p.rhs[-1], p.lhs
-        if x in nts:
-            up_first[x].add(lhs)
-        else:
-            first[lhs].add(x)
-        if y in nts:
-            up_last[y].add(lhs)
-        else:
-            last[lhs].add(y)
-    for table, up in ((first, up_first), (last, up_last)):
-        _close_upwards(table, up, nts)
-    return {a: (frozenset(first[a]), frozenset(last[a])) for a in nts}
+    sets: dict[str, tuple[frozenset, frozenset]] = {}
+    _sets_over(grammar.nonterminal_index, grammar.rules, sets)
+    return sets
+
+
+def _sets_over(up, rules, sets) -> None:
+    """First / last sets of the nonterminals in ``up`` (those of the others fixed in ``sets``),
+    written into ``sets``: all of a grammar's nonterminals for :func:`symbol_sets`, those above
+    a changed left side for the kept sets of :class:`_Relevance`."""
+    first = {a: set() for a in up}
+    last = {a: set() for a in up}
+    up_first: dict = {a: set() for a in up}    # b -> {a : a -> b ...}
+    up_last: dict = {a: set() for a in up}
+    for a in up:
+        fa, la = first[a], last[a]
+        for p in rules[a]:
+            x, y = p.rhs[0], p.rhs[-1]
+            if x in up:
+                up_first[x].add(a)
+            elif x in sets:
+                fa |= sets[x][0]
+            else:
+                fa.add(x)
+            if y in up:
+                up_last[y].add(a)
+            elif y in sets:
+                la |= sets[y][1]
+            else:
+                la.add(y)
+    for table, upt in ((first, up_first), (last, up_last)):
+        _close_upwards(table, upt, up)
+    for a in up:
+        sets[a] = (frozenset(first[a]), frozenset(last[a]))
 
 
 def _close_upwards(table: dict, up: dict, symbols) -> None:
@@ -252,7 +267,7 @@ class _Relevance:
         sets = {a: v for a, v in self.sets.items() if a in nts}
         viable = {a: v for a, v in self.viable.items() if a in nts}
         rules = grammar.rules
-        self._sets_over(up, rules, sets)
+        _sets_over(up, rules, sets)
         mask = dict(old_mask)
         for k in removed:
             del mask[k]
@@ -263,34 +278,6 @@ class _Relevance:
         changed = {a for a in up if self.sets.get(a) != sets[a] or self.viable.get(a) != viable[a]}
         self.sets, self.viable, self.mask = sets, viable, mask
         return [mask[k] for k in keys], sets, viable, changed, added
-
-    @staticmethod
-    def _sets_over(up, rules, sets) -> None:
-        """First / last sets of the nonterminals in ``up`` (the others fixed), in place."""
-        first = {a: set() for a in up}
-        last = {a: set() for a in up}
-        up_first: dict = {a: set() for a in up}
-        up_last: dict = {a: set() for a in up}
-        for a in up:
-            fa, la = first[a], last[a]
-            for p in rules[a]:
-                x, y = p.rhs[0], p.rhs[-1]
-                if x in up:
-                    up_first[x].add(a)
-                elif x in sets:
-                    fa |= sets[x][0]
-                else:
-                    fa.add(x)
-                if y in up:
-                    up_last[y].add(a)
-                elif y in sets:
-                    la |= sets[y][1]
-                else:
-                    la.add(y)
-        for table, upt in ((first, up_first), (last, up_last)):
-            _close_upwards(table, upt, up)
-        for a in up:
-            sets[a] = (frozenset(first[a]), frozenset(last[a]))
 
     def _masks_over(self, up, rules, sets, viable, mask, redo) -> None:
         """Masks of the productions in ``redo`` and viable sets of ``up`` (the rest fixed)."""
