@@ -1013,11 +1013,26 @@ def conditioned_log_prob(grammar: Grammar, space: ProposalSpace, data: Mapping[s
     no distribution object is built (the move itself is not needed to score a reverse move
     without ``exact``).  ``data`` must lie in the domains at ``grammar``, as
     :func:`inverse_choice` makes it."""
+    return _sites_log_prob(grammar, space, {k: _plain(v) for k, v in data.items()})
+
+
+def _plain(value):
+    """A site value as the plain Python value :func:`_sites_log_prob` reads: an int for an index,
+    a tuple of bools for a subset."""
+    if torch.is_tensor(value):
+        return int(value) if value.dim() == 0 else tuple(bool(x) for x in value.tolist())
+    return value
+
+
+def _sites_log_prob(grammar: Grammar, space: ProposalSpace, data: Mapping[str, object]) -> float:
+    """:func:`conditioned_log_prob` of site values given as plain Python values (an int per
+    index, a tuple of bools per subset), as :func:`_inverse_sites` makes them: the same floats
+    added in the same order, without a tensor."""
     table = space.op_table(grammar)
     if table is None:
         return -math.inf
-    op = _op_of(data)
-    k = OPERATORS.index(op)
+    k = int(data["op"])
+    op = OPERATORS[k]
     if float(table.w[k]) <= 0:
         return -math.inf
     d = space.domains(grammar)
@@ -1027,15 +1042,27 @@ def conditioned_log_prob(grammar: Grammar, space: ProposalSpace, data: Mapping[s
     if op == "split":
         i = data["split.nonterminal"]
         a = d.split[int(i)]
-        n_prod, n_occ = len(grammar.rules[a]), len(occurrences(grammar, a))
+        n_prod, n_occ = len(grammar.rules[a]), _n_occurrences(grammar, a)
         total = total + _uniform_log_prob(d.size("split"), i)
-        total = total + _subset_log_prob(n_prod - 1, 1, n_prod - 1, data["split.productions"])
-        return total + _subset_log_prob(n_occ, 1, n_occ - 1, data["split.occurrences"])
+        total = total + _plain_subset_log_prob(n_prod - 1, 1, n_prod - 1, data["split.productions"])
+        return total + _plain_subset_log_prob(n_occ, 1, n_occ - 1, data["split.occurrences"])
     if op == "chunk":
         if isinstance(d.chunk, SampledChunks):
-            return total + float(SpanChoice(d.chunk).log_prob(data["chunk.sequence"]))
+            return total + float(SpanChoice(d.chunk).log_prob(torch.tensor(int(data["chunk.sequence"]))))
         return total + _uniform_log_prob(d.size("chunk"), data["chunk.sequence"])
     return total + _uniform_log_prob(d.size("insert"), data["insert.nonterminal"])
+
+
+def _n_occurrences(grammar: Grammar, symbol: str) -> int:
+    """``len(occurrences(grammar, symbol))``."""
+    return sum(p.rhs.count(symbol) for p in grammar.productions)
+
+
+def _plain_subset_log_prob(n: int, min_size: int, max_size: int, value: Sequence[bool]) -> float:
+    """:func:`_subset_log_prob` of a subset given as a sequence of bools."""
+    count = _subset_log_count(n, min_size, max_size)
+    k = sum(bool(x) for x in value)
+    return -count if len(value) == n and min_size <= k <= max_size else -math.inf
 
 
 def _uniform_log_prob(n: int, value) -> float:
@@ -1053,28 +1080,38 @@ def _subset_log_prob(n: int, min_size: int, max_size: int, value) -> float:
 def inverse_choice(old: Grammar, move: Move, space: ProposalSpace) -> dict | None:
     """The site values under which the inverse operator's program, run on ``move.grammar``,
     undoes ``move`` — or ``None`` if the inverse operator's domain at G' does not contain it."""
+    sites = _inverse_sites(old, move, space)
+    if sites is None:
+        return None
+    return {k: (torch.tensor(v) if type(v) is int else torch.tensor(list(v), dtype=torch.bool))
+            for k, v in sites.items()}
+
+
+def _inverse_sites(old: Grammar, move: Move, space: ProposalSpace) -> dict | None:
+    """:func:`inverse_choice` as plain values: an int per index site, a tuple of bools per
+    subset site (no tensor is made; :func:`_sites_log_prob` scores them)."""
     new = move.grammar
     d = space.domains(new)
-    op_site = torch.tensor(OPERATORS.index(INVERSE[move.op]))
+    op_site = OPERATORS.index(INVERSE[move.op])
     if move.op == "chunk":
         (name,) = move.created
         if name not in d.insert:
             return None
-        return {"op": op_site, "insert.nonterminal": torch.tensor(d.insert.index(name))}
+        return {"op": op_site, "insert.nonterminal": d.insert.index(name)}
     if move.op == "insert":
         body = move.raw["body"]
         if isinstance(d.chunk, SampledChunks):
             k = SpanChoice(d.chunk).index(body)
-            return None if k is None else {"op": op_site, "chunk.sequence": torch.tensor(k)}
+            return None if k is None else {"op": op_site, "chunk.sequence": int(k)}
         if body not in d.chunk:
             return None
-        return {"op": op_site, "chunk.sequence": torch.tensor(d.chunk.index(body))}
+        return {"op": op_site, "chunk.sequence": d.chunk.index(body)}
     if move.op == "split":
         pair = tuple(move.created)
         pair = pair if pair in d.merge else pair[::-1]
         if pair not in d.merge:
             return None
-        return {"op": op_site, "merge.pair": torch.tensor(d.merge.index(pair))}
+        return {"op": op_site, "merge.pair": d.merge.index(pair)}
     # merge -> split of the merged nonterminal, assigning productions/occurrences to the parts
     (name,) = move.created
     if not move.exact_inverse or name not in d.split:
@@ -1093,9 +1130,9 @@ def inverse_choice(old: Grammar, move: Move, space: ProposalSpace) -> dict | Non
         pm = [not x for x in pm]
         om = [not x for x in om]
     return {"op": op_site,
-            "split.nonterminal": torch.tensor(d.split.index(name)),
-            "split.productions": torch.tensor(pm[1:], dtype=torch.bool),
-            "split.occurrences": torch.tensor(om, dtype=torch.bool)}
+            "split.nonterminal": d.split.index(name),
+            "split.productions": tuple(pm[1:]),
+            "split.occurrences": tuple(om)}
 
 
 def _renamed_occurrence_labels(old: Grammar, a: str, b: str, name: str) -> dict:
@@ -1123,11 +1160,18 @@ def reverse_log_prob(old: Grammar, move: Move, space: ProposalSpace, *, exact: b
     production also occurs elsewhere is charged the chunk program's probability of that production.
     ``inverse`` replaces :func:`inverse_choice` (same signature).
     """
-    data = (inverse or inverse_choice)(old, move, space)
+    if inverse is None and not exact:
+        # a conditioned inverse counts whether or not it gives ``old`` back: score it without
+        # building the grammar it makes, from plain site values (the same float as the traced
+        # program; a test compares it with conditioned_log_prob of inverse_choice)
+        sites = _inverse_sites(old, move, space)
+        if sites is not None:
+            return _sites_log_prob(move.grammar, space, sites)
+        data = None
+    else:
+        data = (inverse or inverse_choice)(old, move, space)
     if data is not None:
         if not exact:
-            # a conditioned inverse counts whether or not it gives ``old`` back: score it
-            # without building the grammar it makes (the same float as the traced program)
             return conditioned_log_prob(move.grammar, space, data)
         lp, back = log_prob_of_choice(move.grammar, space, data)
         if back is not None and canonical_form(back.grammar)[0] == canonical_form(old)[0]:

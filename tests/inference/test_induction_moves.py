@@ -432,3 +432,34 @@ def test_chunk_domain_is_the_spans_in_order_of_first_appearance(monkeypatch):
         for g in grammars + grammars:
             assert domains(g).chunk == reference(g)
             assert set(reference(g)) == brute_chunk_domain(g)
+
+
+@pytest.mark.parametrize("sampled_chunks", [False, True])
+def test_reverse_log_q_from_plain_sites_equals_the_tensor_path(monkeypatch, sampled_chunks):
+    """mh_step's reverse log q (``reverse_log_prob(exact=False)``, scored from plain site values
+    without tensors) is the float of the tensor path (``inverse=inverse_choice``, then
+    conditioned_log_prob or the closed form), for every operator, with and without a
+    connectivity restriction and with a sampled chunk domain; the plain sites are the tensors'."""
+    import pgm.inference.operators as ops
+    from pgm.inference.operators import _inverse_sites, propose_compiled
+
+    if sampled_chunks:
+        monkeypatch.setattr(ops, "ENUMERATED_SPANS", 0)
+    conn = Connectivity({"a": {"b", "c"}, "b": {"c", "a"}, "c": {"a", "b", "d"}, "d": {"a"}})
+    seen = Counter()
+    for space in (ProposalSpace(), ProposalSpace(connectivity=conn)):
+        for g in some_grammars():
+            gen = torch.Generator().manual_seed(0)
+            for _ in range(25):
+                move, _, _ = propose_compiled(g, space, gen)
+                fast = reverse_log_prob(g, move, space, exact=False)
+                slow = reverse_log_prob(g, move, space, exact=False, inverse=inverse_choice)
+                assert fast == slow or (math.isnan(fast) and math.isnan(slow)), (move.op, move.choice)
+                plain, data = _inverse_sites(g, move, space), inverse_choice(g, move, space)
+                assert (plain is None) == (data is None)
+                if data is not None:
+                    assert plain.keys() == data.keys()
+                    assert all(torch.equal(torch.tensor(plain[k]), data[k]) for k in data)
+                seen[move.op, fast > -math.inf] += 1
+                g = move.grammar
+    assert {op for op, finite in seen if finite} == set(OPERATORS), seen
