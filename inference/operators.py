@@ -40,6 +40,7 @@ in the first part, which removes the two-fold redundancy of the thesis' count ex
 
 from __future__ import annotations
 
+import collections
 import functools
 import itertools
 import math
@@ -68,26 +69,40 @@ Rhs = tuple[str, ...]
 
 
 def first_last_sets(grammar: Grammar) -> tuple[dict[str, frozenset], dict[str, frozenset]]:
-    """first(A) and last(A): the terminals that can begin / end a sentence derived from A."""
-    first = {a: set() for a in grammar.nonterminals}
-    last = {a: set() for a in grammar.nonterminals}
+    """first(A) and last(A): the terminals that can begin / end a sentence derived from A.
 
-    def sym_set(table, s):
-        return table[s] if s in table else {s}
+    The least fixed point of first(A) = ∪ over A's productions of first(rhs[0]) (first(t) = {t}
+    for a terminal), and the same for last with rhs[-1]: each left side's distinct head (tail)
+    symbols are collected once, then a work list propagates sets along the head (tail) edges
+    only where one grew (a test compares it with the plain fixed point over all productions)."""
+    rules = grammar.rules
+    return _closure(rules, 0), _closure(rules, -1)
 
-    changed = True
-    while changed:
-        changed = False
-        for p in grammar.productions:
-            f = sym_set(first, p.rhs[0])
-            l_ = sym_set(last, p.rhs[-1])
-            if not f <= first[p.lhs]:
-                first[p.lhs] |= f
-                changed = True
-            if not l_ <= last[p.lhs]:
-                last[p.lhs] |= l_
-                changed = True
-    return ({a: frozenset(s) for a, s in first.items()}, {a: frozenset(s) for a, s in last.items()})
+
+def _closure(rules, end: int) -> dict[str, frozenset]:
+    """first (``end=0``) or last (``end=-1``) sets of every left side of ``rules``."""
+    out: dict[str, set] = {}
+    users: dict[str, list[str]] = {}
+    for a, prods in rules.items():
+        own = out[a] = set()
+        for p in prods:
+            s = p.rhs[end]
+            if s in rules:
+                if s != a:
+                    users.setdefault(s, []).append(a)
+            else:
+                own.add(s)
+    work = [x for x in users if out[x]]
+    while work:
+        x = work.pop()
+        fx = out[x]
+        for a in users[x]:
+            fa = out[a]
+            if not fx <= fa:
+                fa |= fx
+                if a in users:
+                    work.append(a)
+    return {a: frozenset(s) for a, s in out.items()}
 
 
 def is_connected(grammar: Grammar, connectivity: Connectivity) -> bool:
@@ -188,8 +203,10 @@ _CON_TABLES: dict = {}
 grammars of one chain share their terminals, so the tables are built once (bounded)."""
 
 
-def _con_tables(connectivity: Connectivity, universe) -> tuple[frozenset, dict, dict]:
-    """The terminal set and Con←(t), Con→(t) within it for each terminal ``t`` of ``universe``."""
+def _con_tables(connectivity: Connectivity, universe, memo: bool = False) -> tuple:
+    """The terminal set and Con←(t), Con→(t) within it for each terminal ``t`` of ``universe``
+    (and with ``memo=True`` a dict for the intersections of these over sets of terminals, shared
+    by the grammars with this connectivity and terminal set)."""
     full = frozenset(universe)
     hit = _CON_TABLES.get((id(connectivity), full))
     if hit is None or hit[0] is not connectivity:
@@ -197,22 +214,28 @@ def _con_tables(connectivity: Connectivity, universe) -> tuple[frozenset, dict, 
             _CON_TABLES.clear()
         hit = _CON_TABLES[(id(connectivity), full)] = (
             connectivity, full, {t: connectivity.con_prev(t, full) for t in full},
-            {t: connectivity.con_next(t, full) for t in full})
-    return full, hit[2], hit[3]
+            {t: connectivity.con_next(t, full) for t in full}, {})
+    return (full, hit[2], hit[3], hit[4]) if memo else (full, hit[2], hit[3])
 
 
 def _compat_signatures(grammar: Grammar, nts, connectivity: Connectivity) -> dict:
     """(I←(first A), I→(last A)) per nonterminal: equal signatures = compatible (module doc)."""
     first, last = first_last_sets(grammar)
-    full, prev, nxt = _con_tables(connectivity, grammar.terminals)
+    full, prev, nxt, memo = _con_tables(connectivity, grammar.terminals, memo=True)
 
-    def inter(terms, table):
-        out = full
-        for t in terms:
-            out = out & table[t]
+    def inter(terms, table, side):
+        key = (side, terms)
+        out = memo.get(key)
+        if out is None:
+            out = full
+            for t in terms:
+                out = out & table[t]
+            if len(memo) >= 4096:
+                memo.clear()
+            memo[key] = out
         return out
 
-    return {a: (inter(first[a], prev), inter(last[a], nxt)) for a in nts}
+    return {a: (inter(first[a], prev, 0), inter(last[a], nxt, 1)) for a in nts}
 
 
 def _unit_reaches(graph: dict[str, set[str]], a: str, b: str) -> bool:
@@ -470,24 +493,35 @@ def _rhs_spans(r: Rhs, single: bool) -> list[Rhs]:
 def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Domains:
     """Ω_merge, Ω_split, Ω_chunk and Ω_insert of ``grammar`` (module doc for the exact rules)."""
     start = grammar.start
+    rules = grammar.rules
     nts = [a for a in grammar.nonterminals if a != start]
-    counts = {a: 0 for a in grammar.nonterminals}
-    for p in grammar.productions:
-        for s in p.rhs:
-            if s in counts:
-                counts[s] += 1
-    split = tuple(a for a in nts if len(grammar.rules[a]) >= 2 and counts[a] >= 2)
-    sole = {p.rhs[0] for a in grammar.nonterminals for p in grammar.rules[a]
-            if len(grammar.rules[a]) == 1 and len(p.rhs) == 1}
-    insert = tuple(a for a in nts if len(grammar.rules[a]) == 1
-                   and a not in grammar.rules[a][0].rhs and a not in sole)
-    chunk: tuple[Rhs, ...] | SampledChunks = SampledChunks(grammar)
-    if chunk.total <= ENUMERATED_SPANS:
+    # one pass over the rule sets: occurrences of each symbol, the unit graph, the bodies of
+    # sole unit productions, the number of chunkable spans
+    counts = collections.Counter(itertools.chain.from_iterable(p.rhs for p in grammar.productions))
+    sole = set()
+    units: dict[str, set[str]] = {}
+    total = 0
+    for a, prods in rules.items():
+        single = len(prods) == 1
+        for p in prods:
+            n = len(p.rhs)
+            if n == 1:
+                if single:
+                    sole.add(p.rhs[0])
+                if p.rhs[0] in rules:
+                    units.setdefault(a, set()).add(p.rhs[0])
+            else:
+                total += n * (n - 1) // 2 - (1 if single else 0)
+    split = tuple(a for a in nts if len(rules[a]) >= 2 and counts[a] >= 2)
+    insert = tuple(a for a in nts if len(rules[a]) == 1 and a not in rules[a][0].rhs and a not in sole)
+    chunk: tuple[Rhs, ...] | SampledChunks
+    if total <= ENUMERATED_SPANS:
         # distinct spans in order of first appearance (left side, production, start, end)
         chunk = tuple(dict.fromkeys(itertools.chain.from_iterable(
-            _rhs_spans(p.rhs, len(grammar.rules[a]) == 1) for a in grammar.nonterminals for p in grammar.rules[a])))
-    units = _unit_graph(grammar)
-    closure = {a: _unit_closure(units, a) for a in nts} if any(units.values()) else None
+            _rhs_spans(p.rhs, len(prods) == 1) for prods in rules.values() for p in prods)))
+    else:
+        chunk = SampledChunks(grammar)
+    closure = {a: _unit_closure(units, a) for a in nts} if units else None
     if connectivity.successors is None:
         groups = [nts]
     else:

@@ -463,3 +463,111 @@ def test_reverse_log_q_from_plain_sites_equals_the_tensor_path(monkeypatch, samp
                 seen[move.op, fast > -math.inf] += 1
                 g = move.grammar
     assert {op for op, finite in seen if finite} == set(OPERATORS), seen
+
+
+def _plain_first_last(g):
+    """first/last sets by the plain fixed point over all productions (the oracle)."""
+    first = {a: set() for a in g.nonterminals}
+    last = {a: set() for a in g.nonterminals}
+    changed = True
+    while changed:
+        changed = False
+        for p in g.productions:
+            for table, s in ((first, p.rhs[0]), (last, p.rhs[-1])):
+                add = table[s] if s in table else {s}
+                if not add <= table[p.lhs]:
+                    table[p.lhs] |= add
+                    changed = True
+    return first, last
+
+
+@st.composite
+def random_grammar(draw, max_nts=6):
+    """A grammar over a few terminals with recursion, unit cycles and shared heads allowed."""
+    k = draw(st.integers(1, max_nts))
+    nts = [f"N{i}" for i in range(k)]
+    symbols = nts + ["a", "b", "c", "d"]
+    prods = []
+    for a in nts:
+        rhss = draw(st.lists(st.lists(st.sampled_from(symbols), min_size=1, max_size=4).map(tuple),
+                             min_size=1, max_size=4, unique=True))
+        prods.extend((a, r, 1.0) for r in rhss)
+    return Grammar(prods, "N0", normalize=True)
+
+
+@settings(max_examples=50, deadline=None)
+@given(random_grammar())
+def test_first_last_sets_equal_the_plain_fixed_point(g):
+    first, last = first_last_sets(g)
+    plain_first, plain_last = _plain_first_last(g)
+    assert first == plain_first and last == plain_last
+    assert list(first) == list(g.nonterminals) and all(type(v) is frozenset for v in first.values())
+
+
+def _plain_domains(g, conn):
+    """Ω_merge, Ω_split, Ω_chunk, Ω_insert by the plain definitions (module doc), in the
+    domains' order: the oracle for operators.domains."""
+    nts = [a for a in g.nonterminals if a != g.start]
+    count = {a: sum(p.rhs.count(a) for p in g.productions) for a in g.nonterminals}
+    split = tuple(a for a in nts if len(g.rules[a]) >= 2 and count[a] >= 2)
+    sole = {g.rules[a][0].rhs[0] for a in g.nonterminals if len(g.rules[a]) == 1 and len(g.rules[a][0].rhs) == 1}
+    insert = tuple(a for a in nts if len(g.rules[a]) == 1 and a not in g.rules[a][0].rhs and a not in sole)
+    spans = {}
+    for a in g.nonterminals:
+        for p in g.rules[a]:
+            n = len(p.rhs)
+            for i in range(n - 1):
+                for j in range(i + 2, n + 1):
+                    if not (len(g.rules[a]) == 1 and (i, j) == (0, n)):
+                        spans.setdefault(p.rhs[i:j], None)
+    first, last = _plain_first_last(g)
+    full = frozenset(g.terminals)
+
+    def sig(a):
+        if conn.successors is None:
+            return None
+        pre = [conn.con_prev(t, full) for t in first[a]]
+        nxt = [conn.con_next(t, full) for t in last[a]]
+        return frozenset.intersection(full, *pre), frozenset.intersection(full, *nxt)
+
+    def unit_reach(x, y):
+        seen, stack = {x}, [x]
+        while stack:
+            for p in g.rules[stack.pop()]:
+                s = p.rhs[0]
+                if len(p.rhs) == 1 and s in g.rules and s not in seen:
+                    seen.add(s)
+                    stack.append(s)
+        return y in seen
+
+    merge = tuple((a, b) for i, a in enumerate(nts) for b in nts[i + 1:]
+                  if sig(a) == sig(b) and not unit_reach(a, b) and not unit_reach(b, a))
+    return merge, split, tuple(spans), insert
+
+
+@settings(max_examples=60, deadline=None)
+@given(random_grammar(), st.sampled_from([0, 1, 2]), st.booleans())
+def test_domains_equal_the_plain_definitions_in_order(g, which_conn, small_limits):
+    """operators.domains (one pass over the rule sets, cached spans and signatures) gives the
+    plain definitions' domains in the same order, with and without connectivity; also the
+    sampled-chunk and lazy-pair forms (limits set to zero) hold the same elements in order."""
+    import pgm.inference.operators as ops
+
+    from pgm.connectivity import UNRESTRICTED
+
+    conns = [UNRESTRICTED, Connectivity({"a": {"b", "c"}, "b": {"c", "a"}, "c": {"a", "b", "d"}, "d": {"a"}}),
+             Connectivity({"a": {"a"}, "b": {"b", "a"}, "c": {"c", "d"}, "d": {"d"}})]
+    conn = conns[which_conn]
+    merge_, split_, chunk_, insert_ = _plain_domains(g, conn)
+    with pytest.MonkeyPatch.context() as m:
+        if small_limits:
+            m.setattr(ops, "ENUMERATED_SPANS", 0)
+            m.setattr(ops, "ENUMERATED_PAIRS", 0)
+        d = domains(g, conn)
+    assert (d.split, d.insert) == (split_, insert_)
+    assert tuple(d.merge) == merge_ and len(d.merge) == len(merge_)
+    if small_limits and isinstance(d.chunk, ops.SampledChunks):
+        spans = [d.chunk.span(k) for k in range(d.chunk.total)]
+        assert tuple(dict.fromkeys(spans)) == chunk_
+    else:
+        assert d.chunk == chunk_
