@@ -47,6 +47,7 @@ re-parse's up to floating-point summation order (tests: every step of MH chains)
 from __future__ import annotations
 
 import math
+from collections import Counter
 from typing import Sequence
 
 import numpy as np
@@ -354,14 +355,32 @@ def _check_forest_memory(cg, toks, n_prods: int) -> None:
 class _KeptForest:
     """One sequence's forest under its restricted grammar: production keys as global ids.
 
-    ``tree``: the forest holds one tree (every node has one edge); then only ``prods`` (the
-    production ids of its edges, partial-item edges left out) is needed."""
+    ``tree``: the forest holds one tree (every node has one edge); then only ``uses`` is needed,
+    the tree's ``(production id, times used)`` pairs (``prods`` lists the ids of its edges, each
+    as often as it is used; partial-item edges left out)."""
 
-    __slots__ = ("n_nodes", "head", "c1", "c2", "prods", "tree", "cyclic", "dead")
+    __slots__ = ("n_nodes", "head", "c1", "c2", "_prods", "uses", "tree", "cyclic", "dead")
 
     def __init__(self, n_nodes, head, c1, c2, prods, tree, cyclic, dead=False):
         self.n_nodes, self.head, self.c1, self.c2 = n_nodes, head, c1, c2
-        self.prods, self.tree, self.cyclic, self.dead = prods, tree, cyclic, dead
+        self.tree, self.cyclic, self.dead = tree, cyclic, dead
+        self._prods = prods
+        self.uses = tuple(Counter(prods.tolist()).items()) if tree and not dead else ()
+
+    @classmethod
+    def one_tree(cls, ids: list) -> "_KeptForest":
+        """The forest of one tree that uses the production ids ``ids`` (with repeats)."""
+        f = cls.__new__(cls)
+        f.n_nodes, f.head, f.c1, f.c2, f._prods = 0, None, None, None, None
+        f.tree, f.cyclic, f.dead = True, False, False
+        f.uses = tuple(Counter(ids).items())
+        return f
+
+    @property
+    def prods(self):
+        if self._prods is None and not self.dead:
+            self._prods = np.asarray([k for k, m in self.uses for _ in range(m)], dtype=np.int64)
+        return self._prods
 
 
 _DEAD = _KeptForest(0, None, None, None, None, True, False, True)
@@ -385,31 +404,38 @@ class _Restricted:
 class _Parameters:
     """Production probabilities over a grammar's productions, as :func:`inside_outside.em` and
     :meth:`GrammarScorer.fitted` read a grammar (``productions``, ``nonterminals``,
-    ``lhs_tensor``, ``prob_tensor``, ``with_probs``) without building a
-    :class:`~pgm.grammar.Grammar` of a thousand productions twice per fit."""
+    ``lhs_tensor``, ``prob_tensor``, ``prob_list``, ``with_probs``) without building a
+    :class:`~pgm.grammar.Grammar` of a thousand productions twice per fit.  ``theta`` and
+    ``lhs``: arrays or lists."""
 
-    def __init__(self, grammar: Grammar, theta: np.ndarray, lhs: np.ndarray):
+    def __init__(self, grammar: Grammar, theta, lhs):
         self.productions, self.nonterminals = grammar.productions, grammar.nonterminals
         self._grammar, self._theta, self._lhs = grammar, theta, lhs
 
     @classmethod
     def uniform(cls, grammar: Grammar) -> "_Parameters":
-        lhs = grammar.lhs_tensor().numpy()
+        nti = grammar.nonterminal_index
+        lhs = np.array([nti[p.lhs] for p in grammar.productions], dtype=np.int64)
         n = np.bincount(lhs, minlength=len(grammar.nonterminals)).astype(np.float64)
         return cls(grammar, 1.0 / n[lhs], lhs)
 
     def lhs_tensor(self):
-        return torch.from_numpy(self._lhs)
+        return torch.as_tensor(np.asarray(self._lhs, dtype=np.int64))
 
     def prob_tensor(self):
-        return torch.from_numpy(self._theta)
+        return torch.as_tensor(np.asarray(self._theta, dtype=np.float64))
+
+    def prob_list(self) -> list[float]:
+        """The probabilities in ``productions`` order, as floats."""
+        return self._theta.tolist() if isinstance(self._theta, np.ndarray) else list(self._theta)
 
     def with_probs(self, probs, normalize: bool = True) -> "_Parameters":
         theta = np.asarray(probs, dtype=np.float64)
+        lhs = np.asarray(self._lhs, dtype=np.int64)
         if normalize:
-            tot = np.bincount(self._lhs, weights=theta, minlength=len(self.nonterminals))
-            theta = theta / tot[self._lhs]
-        return _Parameters(self._grammar, theta, self._lhs)
+            tot = np.bincount(lhs, weights=theta, minlength=len(self.nonterminals))
+            theta = theta / tot[lhs]
+        return _Parameters(self._grammar, theta, lhs)
 
 
 class IncrementalScorer(GrammarScorer):
@@ -438,8 +464,9 @@ class IncrementalScorer(GrammarScorer):
         self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0, "charts": 0, "no_chart": 0}
         self._memo: dict = {}
         self._memo_edges = 0        # the ambiguous memo forests' edges (bounded by MEMO_EDGES)
-        self._tree_users = np.zeros(0, dtype=np.int64)
-        self._tree_count = np.zeros(0)
+        self._users: dict[int, int] = {}    # production id -> uses in one-tree forests (none: absent)
+        self._uses: dict[int, float] = {}     # production id -> count-weighted uses in them
+        self._count_of = self.counts.tolist()
         self._n_dead = 0
         self._ambiguous: set = set()
         self.memo_size = max(4096, 8 * len(self.distinct))
@@ -519,18 +546,32 @@ class IncrementalScorer(GrammarScorer):
             self._n_dead += sign
         elif not f.tree:
             (self._ambiguous.add if sign > 0 else self._ambiguous.discard)(si)
-        elif f.prods.shape[0]:
-            self._grow()
-            np.add.at(self._tree_users, f.prods, sign)
-            np.add.at(self._tree_count, f.prods, sign * self.counts[si])
+        else:
+            users, uses = self._users, self._uses
+            w = sign * self._count_of[si]
+            for k, m in f.uses:
+                u = users.get(k, 0) + sign * m
+                if u:
+                    users[k] = u
+                    uses[k] = uses.get(k, 0.0) + m * w
+                else:               # no one-tree forest uses it now: its weighted sum is 0 too
+                    del users[k], uses[k]
 
     def _grow(self) -> None:
-        """Room in the per-production-id sums for every id given out so far."""
-        have, need = self._tree_users.shape[0], len(self._key_id)
-        if have < need:
-            extra = max(need, 2 * have) - have
-            self._tree_users = np.concatenate([self._tree_users, np.zeros(extra, dtype=np.int64)])
-            self._tree_count = np.concatenate([self._tree_count, np.zeros(extra)])
+        """(Kept for callers of the array view: the sums are dictionaries now.)"""
+
+    @property
+    def _tree_users(self) -> np.ndarray:
+        """The per-production-id uses in one-tree forests as an array (one entry per id given out)."""
+        out = np.zeros(len(self._key_id), dtype=np.int64)
+        out[list(self._users)] = list(self._users.values())
+        return out
+
+    @property
+    def _tree_count(self) -> np.ndarray:
+        out = np.zeros(len(self._key_id))
+        out[list(self._uses)] = list(self._uses.values())
+        return out
 
     def _evict(self) -> None:
         """Drop the older half of the memo (insertion order: the moves of longest ago)."""
@@ -581,7 +622,7 @@ class IncrementalScorer(GrammarScorer):
         if found is None:
             return _DEAD
         kid = self._kid
-        return _KeptForest(0, None, None, None, np.asarray([kid(k) for k in found], dtype=np.int64), True, False)
+        return _KeptForest.one_tree([kid(k) for k in found])
 
     def _single_forest(self, s, keep, start) -> _KeptForest:
         """The forest of ``s`` under ``keep``, productive productions reachable from ``start``
@@ -610,7 +651,7 @@ class IncrementalScorer(GrammarScorer):
         if pos != n:
             return _DEAD
         kid = self._kid
-        return _KeptForest(0, None, None, None, np.asarray([kid(k) for k in used], dtype=np.int64), True, False)
+        return _KeptForest.one_tree([kid(k) for k in used])
 
     def _chart_forest(self, s, keep, start, nonterminals) -> _KeptForest:
         from pgm.parse import _Builder, _Chart, _Compiled
@@ -681,12 +722,50 @@ class IncrementalScorer(GrammarScorer):
 
         self.stats["fits"] += 1
         self._update(grammar)
+        if not self._ambiguous and not self._n_dead and self.io_iterations > 0:
+            fixed = self._fixed_counts(grammar)
+            if fixed is not None:
+                return self._tree_fit(grammar, fixed)
         e_step = self._e_step(grammar)
         uniform = _Parameters.uniform(grammar)
         if e_step is None:
             return uniform, -math.inf
         res = em(uniform, e_step, max_iterations=self.io_iterations, tol=self.io_tol)
         return res.grammar, float(res.log_likelihood)
+
+    def _fixed_counts(self, grammar: Grammar) -> list | None:
+        """The count-weighted uses of ``grammar``'s productions in the one-tree forests (in
+        ``productions`` order), or ``None`` when such a forest uses a production ``grammar``
+        lacks (it has no tree under ``grammar`` then)."""
+        key_id, uses = self._key_id, self._uses
+        ids = [key_id.get(p.key, -1) for p in grammar.productions]
+        if len(self._users) > len(ids) or not set(ids).issuperset(self._users):
+            return None
+        return [uses.get(k, 0.0) for k in ids]
+
+    def _tree_fit(self, grammar: Grammar, fixed: list) -> tuple["_Parameters", float]:
+        """Inside-outside's answer when every forest is one tree, in closed form: the expected
+        counts are then ``fixed`` whatever the parameters, so EM's first M-step is its fixed
+        point (the next update leaves θ unchanged and :func:`inference.inside_outside.em` stops).
+        The same floats as ``em``: per-left-side totals summed in production order (as
+        ``np.bincount``), correctly rounded divisions, the logarithm and the sum of the log
+        likelihood's terms by NumPy over the same (P,) arrays; θ renormalised as ``em``'s
+        returned parameters are, the log likelihood at the θ before that."""
+        nti = grammar.nonterminal_index
+        lhs = [nti[p.lhs] for p in grammar.productions]
+        n = [0] * len(nti)
+        tot = [0.0] * len(nti)
+        for a, c in zip(lhs, fixed):
+            n[a] += 1
+            tot[a] += c
+        theta = [c / tot[a] if tot[a] > 0.0 else 1.0 / n[a] for a, c in zip(lhs, fixed)]
+        # θ = 0 only where the count is 0, whose term is 0: log 1 there instead of log 0
+        logs = np.log([t if t > 0.0 else 1.0 for t in theta]).tolist()
+        ll = float(np.array([c * lg if c > 0.0 else 0.0 for c, lg in zip(fixed, logs)]).sum())
+        tot = [0.0] * len(nti)
+        for a, t in zip(lhs, theta):
+            tot[a] += t
+        return _Parameters(grammar, [t / tot[a] for a, t in zip(lhs, theta)], lhs), ll
 
     def _e_step(self, grammar: Grammar):
         """The E-step over all kept forests under ``grammar`` (a function ``log θ -> (LL,
@@ -695,16 +774,12 @@ class IncrementalScorer(GrammarScorer):
         key_id = self._key_id
         if self._n_dead:
             return None
+        fixed = self._fixed_counts(grammar)
+        if fixed is None:                # a one-tree forest uses a production not in the grammar
+            return None
+        fixed = np.array(fixed)
         prod_kid = np.fromiter((key_id.get(p.key, -1) for p in grammar.productions), dtype=np.int64, count=P)
         known = prod_kid >= 0
-        self._grow()
-        users = self._tree_users
-        in_grammar = np.zeros(users.shape[0], dtype=bool)
-        in_grammar[prod_kid[known]] = True
-        if (users[~in_grammar] > 0).any():      # a one-tree forest uses a production not in the grammar
-            return None
-        fixed = np.zeros(P)
-        fixed[known] = self._tree_count[prod_kid[known]]
         forests = self._forests
         to_index = np.full(len(key_id) + 1, -1, dtype=np.int64)
         to_index[prod_kid[known]] = np.flatnonzero(known)

@@ -151,10 +151,12 @@ class GrammarScorer:
             hit = self._shared.get(key) if self._shared is not None else None
             if hit is None:
                 g, ll = self._fit(grammar)
-                probs = g.prob_tensor()
-                if [p.key for p in g.productions] != [p.key for p in grammar.productions]:
-                    probs = probs[[g.production_index[p.key] for p in grammar.productions]]
-                hit = (tuple(probs[order].tolist()), ll)
+                # the fitted probabilities as floats (a tensor's float64 values are the same)
+                probs = g.prob_list() if hasattr(g, "prob_list") else [p.prob for p in g.productions]
+                if g.productions is not grammar.productions and \
+                        [p.key for p in g.productions] != [p.key for p in grammar.productions]:
+                    probs = [probs[g.production_index[p.key]] for p in grammar.productions]
+                hit = (tuple([probs[i] for i in order]), ll)
                 if self._shared is not None:
                     if len(self._shared) >= SHARED_ENTRIES:
                         self._shared.clear()
