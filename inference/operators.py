@@ -133,7 +133,7 @@ def _rules(grammar: Grammar) -> dict[str, list[tuple[Rhs, float]]]:
 def _build(rules: Mapping[str, Sequence[tuple[Rhs, float]]], start: str) -> tuple[Grammar, bool]:
     """A grammar from ``rules`` (identical productions of one left side merged, probabilities
     added, each left side renormalised).  Returns ``(grammar, deduplicated)``."""
-    prods: list[Production] = []
+    groups: dict[str, list[Production]] = {}
     dedup = False
     for lhs, alts in rules.items():
         acc: dict[Rhs, float] = {}
@@ -144,10 +144,12 @@ def _build(rules: Mapping[str, Sequence[tuple[Rhs, float]]], start: str) -> tupl
             else:
                 acc[rhs] = p
         total = math.fsum(acc.values())
-        for rhs, p in acc.items():
-            prods.append(_production(lhs, rhs if type(rhs) is tuple else tuple(rhs),
-                                     float(p / total) if total > 0 else 1.0 / len(acc)))
-    return Grammar(prods, start, normalize=True), dedup
+        # the productions are the parent's (checked) with distinct right sides per left side:
+        # the constructor's checks are skipped, its normalisation is kept (Grammar._from_groups)
+        if acc:
+            groups[lhs] = [_production(lhs, rhs if type(rhs) is tuple else tuple(rhs),
+                                       float(p / total) if total > 0 else 1.0 / len(acc)) for rhs, p in acc.items()]
+    return Grammar._from_groups(groups, start), dedup
 
 
 def occurrences(grammar: Grammar, symbol: str) -> list[tuple[int, int]]:

@@ -428,6 +428,44 @@ class Grammar:
         g.production_index = dict(self.production_index)
         return g
 
+    @classmethod
+    def _from_groups(cls, groups: Mapping[str, Sequence[Production]], start: str) -> "Grammar":
+        """``Grammar([p for ps in groups.values() for p in ps], start, normalize=True)`` for
+        productions the caller has already checked (the operators of grammar induction build
+        their results from a validated parent): each left side's productions in one group, tuple
+        right-hand sides that are non-empty and distinct within the group, finite non-negative
+        float probabilities.  The same normalisation (the same floats, an unchanged production
+        keeps its object), order, symbols and index maps as the constructor; only its checks
+        are skipped (a test compares every attribute with the constructor's)."""
+        if start not in groups:
+            raise GrammarError(f"start symbol {start!r} has no production")
+        order = [start] + [a for a in groups if a != start]
+        final: list[Production] = []
+        grouped: dict[str, tuple[Production, ...]] = {}
+        for lhs in order:
+            group = groups[lhs]
+            total = math.fsum([p.prob for p in group])
+            if total <= 0.0:
+                raise GrammarError(f"probabilities of {lhs!r} sum to zero")
+            grouped[lhs] = group = tuple([p if (q := p.prob / total) == p.prob else _production(p.lhs, p.rhs, q)
+                                          for p in group])
+            final.extend(group)
+        g = cls.__new__(cls)
+        g._start = start
+        g._productions = tuple(final)
+        g._nonterminals = tuple(order)
+        terms: dict[str, None] = {}
+        for p in final:
+            for x in p.rhs:
+                if x not in grouped:
+                    terms[x] = None
+        g._terminals = tuple(terms)
+        g._rules = grouped
+        g.nonterminal_index = {a: i for i, a in enumerate(order)}
+        g.terminal_index = {a: i for i, a in enumerate(g._terminals)}
+        g.production_index = {(p.lhs, p.rhs): i for i, p in enumerate(final)}
+        return g
+
     # -- text ------------------------------------------------------------------------------
     @classmethod
     def from_text(cls, text: str, *, source: str | None = None) -> "Grammar":

@@ -262,3 +262,30 @@ def test_prune_unused_is_its_fixed_point(g, zeros, orphan):
     fast, slow = prune_unused(g), _plain_prune(g)
     assert (fast is g) == (slow is g)
     assert [(p.lhs, p.rhs, p.prob) for p in fast.productions] == [(p.lhs, p.rhs, p.prob) for p in slow.productions]
+
+
+@settings(max_examples=40, deadline=None)
+@given(g=_random_grammars(), seed=st.integers(0, 2 ** 16), scale=st.sampled_from([1.0, 3.0, 1e-300, 0.1]))
+def test_from_groups_equals_the_normalising_constructor(g, seed, scale):
+    """Grammar._from_groups (the operators' constructor, checks skipped) gives what
+    Grammar(..., normalize=True) gives: the same productions and floats, unchanged productions
+    kept as objects, the same order (start first, then the groups' order), symbols and maps."""
+    rng = random.Random(seed)
+    groups = {}
+    for a in g.nonterminals:
+        ps = [Production(a, p.rhs, p.prob * scale * rng.choice([1.0, 1.0, rng.random() + 0.01])) for p in g.rules[a]]
+        rng.shuffle(ps)
+        groups[a] = ps
+    order = list(groups)
+    rng.shuffle(order)
+    groups = {a: groups[a] for a in order}
+    fast = Grammar._from_groups(groups, g.start)
+    slow = Grammar([p for ps in groups.values() for p in ps], g.start, normalize=True)
+    assert [(p.lhs, p.rhs, p.prob) for p in fast.productions] == [(p.lhs, p.rhs, p.prob) for p in slow.productions]
+    assert all((p is q) == (q in groups[q.lhs]) for p, q in zip(fast.productions, slow.productions))
+    for a in ATTRS:
+        assert getattr(fast, a) == getattr(slow, a), a
+    assert fast == slow and hash(fast) == hash(slow)
+    assert fast.index.rhs.tolist() == slow.index.rhs.tolist()
+    with pytest.raises(GrammarError):
+        Grammar._from_groups({a: ps for a, ps in groups.items() if a != g.start}, g.start)
