@@ -128,7 +128,7 @@ def _library_pack(promps, differences: bool = False) -> list:
 
 
 def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None = None,
-                 precision: bool = False, features: dict | None = None) -> torch.Tensor:
+                 precision: bool = False, features: dict | None = None, out: torch.Tensor | None = None) -> torch.Tensor:
     """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as a
     table ``(P, F K)``: one row per phase, so that a sample gathers all it needs at once.
 
@@ -153,16 +153,14 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     means = [None] * K
     covs = [None] * K
     for basis, ks, mw, cb, obs in pack:
-        if features is not None and basis in features:  # phi of these phases, cached
-            phi = features[basis]
+        if features is not None and basis in features:  # phi and phi_a phi_b of these phases, cached
+            phi, outer = features[basis]
         else:
             phi = _features(basis, z) if z_next is None else _features(basis, z_next) - _features(basis, z)  # (B, P)
+            iu, ju = torch.triu_indices(phi.shape[0], phi.shape[0])
+            outer = phi.index_select(0, iu) * phi.index_select(0, ju)    # (B (B + 1) / 2, P)
             if features is not None:
-                features[basis] = phi
-        # phi_a phi_b (a <= b) per call: only phi is cached (at B = 15 these products of the
-        # letters' 40,000 phases are 38 MB; a matrix product with them costs no more than rebuilding them)
-        iu, ju = torch.triu_indices(phi.shape[0], phi.shape[0])
-        outer = phi.index_select(0, iu) * phi.index_select(0, ju)    # (B (B + 1) / 2, P)
+                features[basis] = phi, outer
         mean = (mw @ phi).reshape(len(ks), D, P)
         cov = (cb @ outer).reshape(len(ks), len(ent), P) + obs
         for a, k in enumerate(ks):
@@ -188,7 +186,11 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     if precision:
         for i, j in ent:
             rows.append(sum(U[(m, i)] * U[(m, j)] for m in range(i, D)))
-    return torch.stack(rows).permute(2, 0, 1).reshape(P, -1)
+    res = torch.empty(P, len(rows) * K, dtype=rows[0].dtype) if out is None else out  # out: a (P, F K) block
+    fields = res.view(P, len(rows), K)
+    for f, r in enumerate(rows):  # (K, P) each, written transposed into its field
+        fields[:, f].copy_(r.T)
+    return res
 
 
 def _step_terms(col: list, xt: torch.Tensor, D: int):
@@ -369,7 +371,8 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
                                    offset_scale=offset_scale, chunk_elements=chunk_elements)[0]
 
 
-#: at most this many bytes of basis features phi are kept between E-steps per graph set
+#: at most this many bytes of basis features phi and their products phi_a phi_b (a <= b) are
+#: kept between E-steps per graph set (the letters' 37,000 phases at B = 15: 40 MB)
 _FEATURE_CACHE_BYTES = 64 << 20
 
 
@@ -382,9 +385,13 @@ def _phase_table(pack, D: int, z: torch.Tensor, z_next, offset: bool, features: 
     blocks = range(0, z.numel(), step)
     if features is not None and not features:
         features.extend({} for _ in blocks)
-    return torch.cat([_phase_stats(pack, D, z[a:a + step], None if z_next is None else z_next[a:a + step],
-                                   precision=offset, features=None if features is None else features[n])
-                      for n, a in enumerate(blocks)], 0)
+    E = D * (D + 1) // 2
+    K = sum(len(ks) for _, ks, _, _, _ in pack)
+    out = torch.empty(z.numel(), (D + E + 1 + (E if offset else 0)) * K, dtype=DTYPE)  # blocks written in place
+    for n, a in enumerate(blocks):
+        _phase_stats(pack, D, z[a:a + step], None if z_next is None else z_next[a:a + step], precision=offset,
+                     features=None if features is None else features[n], out=out[a:a + step])
+    return out
 
 
 def _phase_union(graphs, plans):
@@ -436,7 +443,7 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
         z_all, inverses, features = _phase_union(graphs, plans)
         B1 = sum(b.n_basis for b, *_ in pack)
         tab = _phase_table(pack, D, z_all, None, offset,
-                           features if z_all.numel() * B1 * 8 <= _FEATURE_CACHE_BYTES else None)
+                           features if z_all.numel() * B1 * (B1 + 3) * 4 <= _FEATURE_CACHE_BYTES else None)
         if grouped and not tab.requires_grad:  # (the products write in place: no autograd)
             return _score_offset_grouped(xs, graphs, plans, tab, z_all, K, D, offset_scale)
         # each pair gathers its row of the shared table directly (rows per denominator -> union rows)
@@ -457,117 +464,120 @@ _GROUPED = True
 class _Groups:
     """The segments of a list of graphs grouped by denominator ``d`` (kept on the first graph)."""
 
-    __slots__ = ("graphs", "order", "gid", "counts", "glen", "rows", "inner", "last", "has_last",
-                 "full", "gseg", "xs", "feats", "ys")
+    __slots__ = ("graphs", "gid", "inner", "last", "has_last", "full", "n_groups", "xs", "quad", "lin")
+
+
+def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape) -> torch.Tensor:
+    import warnings
+
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": products with dense matrices are all we use
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, col, val, shape, dtype=DTYPE)
 
 
 def _offset_groups(xs, graphs, plans, z_all: torch.Tensor, D: int) -> _Groups:
-    """All segments of ``graphs`` grouped by denominator ``d = end - start``: group ``d`` reads
-    the phase rows ``m / d``, ``m = 0 .. L_d - 1`` (``L_d`` its longest segment, ``d`` or
-    ``d + 1`` samples; ``rows``: their rows of the union table ``z_all``), and the per-pair
-    features of the samples, the segments of a group consecutive and padded with zeros to
-    ``L_d``: ``y = x_t - x_b`` (``b`` the segment's first sample) as
-    ``[y_i y_j / (2 if i == j else 1), (i, j), j <= i; y_i]``, ``(pairs, E + D)``, and ``y``
-    itself (``ys``, ``(pairs, D)``).  The groups
-    depend only on the graphs; the features are kept with copies of the trajectories and
-    rebuilt when other trajectories come."""
+    """All segments of ``graphs`` grouped by denominator ``d = end - start``: group ``d`` sums
+    the phase rows ``m / d``, ``m = 0 .. d - 1`` (``inner``: a ``(groups, phases)`` 0/1 sparse
+    matrix over the rows of the union table ``z_all``) and, for the segments that hold ``m = d``
+    (``full``), row ``d / d`` too (``last``).  The per-pair features of the samples, ``y = x_t -
+    x_b`` (``b`` the segment's first sample), are two sparse ``(segments, phases x features)``
+    matrices whose row ``s`` holds at the columns of its phase rows the features
+    ``[y_i y_j / (2 if i == j else 1), (i, j), j <= i; y_i]`` (``quad``, ``E + D`` per pair) and
+    ``y_i`` (``lin``, ``D``).  The groups depend only on the graphs; the features are kept with
+    copies of the trajectories and rebuilt when other trajectories come."""
     key = ("offset-groups", len(graphs))
     grp = graphs[0]._cache.get(key)
+    lengths = torch.cat([p.lengths for p in plans])
     if grp is None or len(grp.graphs) != len(graphs) or not all(a is b for a, b in zip(grp.graphs, graphs)):
         grp = _Groups()
         grp.graphs = tuple(graphs)
         den = torch.cat([g.ends - g.starts for g in graphs])
-        length = torch.cat([p.lengths for p in plans])
         ud, grp.gid = torch.unique(den, return_inverse=True)
-        glen = torch.zeros_like(ud).scatter_reduce(0, grp.gid, length, "amax", include_self=False)
-        grp.order = torch.argsort(grp.gid, stable=True)
-        counts = torch.bincount(grp.gid, minlength=ud.numel())
+        G = grp.n_groups = ud.numel()
+        glen = torch.zeros_like(ud).scatter_reduce(0, grp.gid, lengths, "amax", include_self=False)
         gseg, m = segment_pairs(glen)
         z = pair_phase(m, ud[gseg])
-        grp.rows = torch.searchsorted(z_all, z).clamp(max=z_all.numel() - 1)
-        if not bool((z_all[grp.rows] == z).all()):  # every phase of a segment is in the union
+        rows = torch.searchsorted(z_all, z).clamp(max=z_all.numel() - 1)
+        if not bool((z_all[rows] == z).all()):  # every phase of a segment is in the union
             raise RuntimeError("segment phases missing from the phase table")
-        grp.inner = torch.where(m < ud[gseg], gseg, ud.numel())  # rows m < d by group, rows m = d aside
-        grp.has_last = glen > ud                                  # groups with a row m = d
-        grp.last = (torch.cumsum(glen, 0) - 1)[grp.has_last]      # its position
-        grp.full = length > den                                   # segments that include m = d
-        grp.gseg = gseg
-        grp.counts, grp.glen = counts.tolist(), glen.tolist()
-        grp.xs = grp.feats = None
+        inner = m < ud[gseg]                                       # rows m < d, by group (sorted)
+        crow = torch.zeros(G + 1, dtype=torch.long)
+        crow[1:] = torch.cumsum(torch.bincount(gseg[inner], minlength=G), 0)
+        grp.inner = _csr(crow, rows[inner], torch.ones(int(inner.sum()), dtype=DTYPE), (G, z_all.numel()))
+        grp.has_last = glen > ud                                   # groups with a row m = d
+        grp.last = rows[(torch.cumsum(glen, 0) - 1)[grp.has_last]]  # its union row
+        grp.full = lengths > den                                   # segments that include m = d
+        grp.xs = None
         graphs[0]._cache[key] = grp
     if grp.xs is None or not all(torch.equal(a, b) for a, b in zip(grp.xs, xs)):
         X = torch.cat(xs, 0)
         xoff = torch.tensor([0] + [x.shape[0] for x in xs[:-1]]).cumsum(0)
         start = torch.cat([p.starts + o for p, o in zip(plans, xoff.tolist())])
-        length = torch.cat([p.lengths for p in plans])
-        glen = torch.tensor(grp.glen)
-        sid, m = segment_pairs(glen[grp.gid[grp.order]])          # padded pairs, segments in group order
-        seg = grp.order[sid]
-        valid = m < length[seg]
-        b = start[seg]
-        y = (X.index_select(0, torch.where(valid, b + m, b)) - X.index_select(0, b))  # 0 on padding
+        sid, m = segment_pairs(lengths)                            # all pairs, segments in order
+        den = torch.cat([g.ends - g.starts for g in graphs])
+        b = start[sid]
+        y = X.index_select(0, b + m) - X.index_select(0, b)
+        # the union row of phase m / d: the rows are sorted, so a row's columns are increasing
+        zp = pair_phase(m, den[sid])
+        row = torch.searchsorted(z_all, zp).clamp(max=z_all.numel() - 1)
+        if not bool((z_all[row] == zp).all()):
+            raise RuntimeError("segment phases missing from the phase table")
         ent = _tril_entries(D)
-        grp.feats = torch.stack([y[:, i] * y[:, j] * (0.5 if i == j else 1.0) for i, j in ent]
-                                + [y[:, i] for i in range(D)], 1).contiguous()
-        grp.ys = y.contiguous()
+        quad = torch.stack([y[:, i] * y[:, j] * (0.5 if i == j else 1.0) for i, j in ent]
+                           + [y[:, i] for i in range(D)], 1)       # (pairs, E + D)
+        n_seg, P = lengths.numel(), z_all.numel()
+        crow = torch.zeros(n_seg + 1, dtype=torch.long)
+        crow[1:] = torch.cumsum(lengths, 0)
+        nq = quad.shape[1]
+        grp.quad = _csr(crow * nq, (row[:, None] * nq + torch.arange(nq)).reshape(-1), quad.reshape(-1),
+                        (n_seg, P * nq))
+        grp.lin = _csr(crow * D, (row[:, None] * D + torch.arange(D)).reshape(-1), y.reshape(-1), (n_seg, P * D))
         grp.xs = [x.clone() for x in xs]
     return grp
 
 
 def _score_offset_grouped(xs, graphs, plans, tab, z_all, K: int, D: int, offset_scale) -> list:
-    """The ``"offset"`` tables of :func:`segment_log_likelihood` for all graphs by one matrix
-    product per segment denominator instead of arithmetic per (segment, sample, primitive).
+    """The ``"offset"`` tables of :func:`segment_log_likelihood` for all graphs by sparse-dense
+    matrix products over the union phase table instead of arithmetic per (segment, sample,
+    primitive).
 
     With ``y_t = x_t - x_b``, ``P = C^{-1}`` and ``a = P mu`` at each phase,
     ``sum_t -log N(y_t | mu, C) = sum_t (log det L + D log(2 pi) / 2 + mu^T a / 2)
     + sum_t (y_t^T P y_t / 2 - y_t^T a)``, ``h = sum_t P y_t - sum_t a`` and ``H = sum_t P``.
     The first sum, ``sum_t a`` and ``H`` depend only on the segment's phases (its denominator
-    and whether it holds ``m = d``); the rest is linear in the per-pair features of
-    :func:`_offset_groups` (fixed over EM) with per-phase coefficients: for the ``n`` segments
-    of denominator ``d`` the products ``(n, L_d (E + D)) @ (L_d (E + D), K)`` (the quadratic
-    part) and ``(n, L_d D) @ (L_d D, D K)`` (``P y``).  Equal
-    to :func:`_score_segments` up to rounding of the expanded quadratic form (tested against
-    it on random inputs)."""
+    and whether it holds ``m = d``: one sparse 0/1 product per call); the rest is linear in the
+    per-pair features of :func:`_offset_groups` (fixed over EM) with per-phase coefficients:
+    ``quad (|A|, phases (E + D)) @ [P, -a] (phases (E + D), K)`` and ``lin (|A|, phases D) @ P
+    (phases D, D K)``, the coefficients computed once per distinct phase.  Equal to
+    :func:`_score_segments` up to rounding of the expanded quadratic form (tested against it on
+    random inputs)."""
     ent = _tril_entries(D)
     E = len(ent)
     grp = _offset_groups(xs, graphs, plans, z_all, D)
-    R = grp.rows.numel()
-    g = tab.index_select(0, grp.rows).reshape(R, -1, K)           # (R, F, K) per group row
-    mu = [g[:, d] for d in range(D)]
-    pe = [g[:, D + E + 1 + n] for n in range(E)]
+    Pn = z_all.numel()
+    g = tab.reshape(Pn, -1, K).transpose(0, 1).contiguous()       # (F, phases, K): contiguous fields
+    mu = [g[d] for d in range(D)]
+    pe = [g[D + E + 1 + n] for n in range(E)]
     P = [[pe[ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
     a = [sum(P[i][j] * mu[j] for j in range(D)) for i in range(D)]
-    c = g[:, D + E] + 0.5 * sum(mu[i] * a[i] for i in range(D))
-    nf = E + D
-    # coefficients of the quadratic part (R, E + D, K) and of P y (R, D (features), D (rows of P), K)
-    Wq = torch.stack(pe + [-v for v in a], 1).reshape(R, nf * K)
-    Wy = torch.stack([torch.stack([P[d][i] for d in range(D)], 1) for i in range(D)], 1).reshape(R, D * D * K)
-    n_seg = grp.gid.numel()
-    res = torch.empty(n_seg, (1 + D) * K, dtype=DTYPE)
-    pos = rpos = fpos = 0
-    for n, L in zip(grp.counts, grp.glen):                        # two products per denominator
-        torch.mm(grp.feats[fpos:fpos + n * L].reshape(n, L * nf), Wq[rpos:rpos + L].reshape(L * nf, K),
-                 out=res[pos:pos + n, :K])
-        torch.mm(grp.ys[fpos:fpos + n * L].reshape(n, L * D), Wy[rpos:rpos + L].reshape(L * D, D * K),
-                 out=res[pos:pos + n, K:])
-        pos, rpos, fpos = pos + n, rpos + L, fpos + n * L
-    out = torch.empty_like(res).index_copy_(0, grp.order, res).reshape(-1, 1 + D, K)  # (|A|, 1 + D, K)
-    # the terms that depend only on the phases: sums over rows m < d, plus row m = d where held
-    vals = torch.stack([c] + a + pe, 1)                            # (R, 1 + D + E, K)
-    G = len(grp.counts)
-    inner = torch.zeros(G + 1, 1 + D + E, K, dtype=DTYPE).index_add_(0, grp.inner, vals)[:G]  # rows m = d -> G
-    last = torch.zeros_like(inner)
+    c = g[D + E] + 0.5 * sum(mu[i] * a[i] for i in range(D))
+    # per phase: [P entries, -a] for the quadratic features, the columns of P for y, the phase terms
+    Wq = torch.stack(pe + [-v for v in a], 1).reshape(Pn * (E + D), K)
+    Wy = torch.stack([torch.stack([P[d][i] for d in range(D)], 1) for i in range(D)], 1).reshape(Pn * D, D * K)
+    vals = torch.stack([c] + a + pe, 1).reshape(Pn, -1)           # (phases, (1 + D + E) K)
+    quad = grp.quad @ Wq                                           # (|A|, K)
+    py = (grp.lin @ Wy).reshape(-1, D, K)                          # sum_t P y, (|A|, D, K)
+    G = grp.n_groups
+    last = torch.zeros(G, vals.shape[1], dtype=DTYPE)
     last[grp.has_last] = vals.index_select(0, grp.last)
-    sums = inner.index_select(0, grp.gid) + last.index_select(0, grp.gid) * grp.full[:, None, None]
-    tables, lo = [], 0
-    for x, gr in zip(xs, graphs):
-        hi = lo + gr.n_segments
-        s, o = sums[lo:hi], out[lo:hi]
-        prec = {e: s[:, 1 + D + n] for n, e in enumerate(ent)}
-        tables.append(_offset_integral(x, s[:, 0] + o[:, 0], (o[:, 1:] - s[:, 1:1 + D]).transpose(1, 2),
-                                       prec, D, offset_scale))
-        lo = hi
-    return tables
+    sums = ((grp.inner @ vals).index_select(0, grp.gid)
+            + last.index_select(0, grp.gid) * grp.full[:, None]).reshape(-1, 1 + D + E, K)
+    counts = [gr.n_segments for gr in graphs]
+    log_scale = torch.cat([_log_offset_scale(x, offset_scale, D).expand(n) for x, n in zip(xs, counts)])
+    prec = {e: sums[:, 1 + D + n] for n, e in enumerate(ent)}
+    ll = _offset_integral(None, sums[:, 0] + quad, (py - sums[:, 1:1 + D]).transpose(1, 2), prec, D, None,
+                          log_scale=log_scale[:, None])
+    return list(torch.split(ll, counts))
 
 
 def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale, rows=None) -> torch.Tensor:
@@ -613,10 +623,11 @@ def _score_segments(x, plan, tab, mode, K: int, D: int, offset_scale, rows=None)
     return ll
 
 
-def _offset_integral(x, nll, h, prec: dict, D: int, offset_scale) -> torch.Tensor:
+def _offset_integral(x, nll, h, prec: dict, D: int, offset_scale, log_scale=None) -> torch.Tensor:
     """``h^T H^{-1} h / 2 - log|H| / 2 - sum_t (-log N) - log|S| / 2`` per segment and primitive
     (see :func:`segment_log_likelihood`) from ``nll`` ``(|A|, K)``, ``h`` ``(|A|, K, D)`` and the
-    entries of ``H`` ``(|A|, K)`` each."""
+    entries of ``H`` ``(|A|, K)`` each; ``log_scale``: ``log|S| / 2`` per segment ``(|A|, 1)``
+    (segments of several trajectories at once), else that of ``x`` and ``offset_scale``."""
     LH, ok = cholesky_entries(prec, D)  # closed form, one entry at a time
     if bool(ok.all()):  # v = L^{-1} h by forward substitution
         v = []
@@ -632,6 +643,11 @@ def _offset_integral(x, nll, h, prec: dict, D: int, offset_scale) -> torch.Tenso
         LH = _chol(H)
         v = torch.linalg.solve_triangular(LH, h[..., None], upper=False).squeeze(-1)
         ll = 0.5 * (v * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - nll
+    return ll - (_log_offset_scale(x, offset_scale, D) if log_scale is None else log_scale)
+
+
+def _log_offset_scale(x, offset_scale, D: int) -> torch.Tensor:
+    """``log|S| / 2 = sum_d log s_d`` of the offset prior of trajectory ``x`` (a scalar tensor)."""
     if offset_scale is None:  # per-DoF range, floored at 1% of the largest (a DoF that never moves)
         rng = x.max(0).values - x.min(0).values
         top = float(rng.max())
@@ -640,6 +656,6 @@ def _offset_integral(x, nll, h, prec: dict, D: int, offset_scale) -> torch.Tenso
         scale = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
         if not bool((scale > 0).all()):
             raise ConfigError("offset_scale must be positive")
-    return ll - torch.log(scale).sum()
+    return torch.log(scale).sum()
 
 
