@@ -759,6 +759,9 @@ class OpTable:
         self.probs_2d = self.site.probs.reshape(-1, len(OPERATORS))
         self.log_probs = tuple(float(self.site.log_prob(torch.tensor(k))) for k in range(len(OPERATORS)))
         self._probs = self.probs_2d[0].tolist()
+        self.weights = tuple(w.tolist())                # float(w[k]) without indexing a tensor
+        self._q = torch.empty_like(self.probs_2d)      # the exponential draws land here
+        self._q_row = self._q[0]
 
     def draw(self, generator: torch.Generator | None) -> torch.Tensor:
         """The site's ``sample()``: ``torch.multinomial(probs_2d, 1, True)``, whose one-sample
@@ -767,7 +770,8 @@ class OpTable:
         over floats (the same IEEE quotients; a NaN counts as the maximum, as in
         ``torch.argmax``), without multinomial's argument checks, which cost most of its time.
         The compiled-path test pins this to ``torch.multinomial`` draw for draw."""
-        q = torch.empty_like(self.probs_2d).exponential_(1, generator=generator)[0].tolist()
+        self._q.exponential_(1, generator=generator)      # the values multinomial would draw
+        q = self._q_row.tolist()
         ratios = [p / x if x != 0.0 else (math.inf if p > 0 else math.nan) for p, x in zip(self._probs, q)]
         best = 0
         for k, r in enumerate(ratios):
@@ -1069,7 +1073,7 @@ def _sites_log_prob(grammar: Grammar, space: ProposalSpace, data: Mapping[str, o
         return -math.inf
     k = int(data["op"])
     op = OPERATORS[k]
-    if float(table.w[k]) <= 0:
+    if table.weights[k] <= 0:
         return -math.inf
     d = space.domains(grammar)
     total = 0.0 + table.log_probs[k]

@@ -116,9 +116,31 @@ class GrammarPoissonPrior:
         return _pmf(len(rule), self.eta_productions) + weighted
 
     def log_prob(self, grammar: Grammar) -> float:
+        # rule_log_prob of every rule set, inlined (the same floats in the same order: a test
+        # compares it with the plain formula)
         n_rules = len(grammar.nonterminals)
-        return (_pmf(n_rules, self.eta_rules) - math.log(n_rules)
-                + _logsumexp(self.rule_log_prob(grammar, a) for a in grammar.nonterminals))
+        eta_p, eta_r = self.eta_productions, self.eta_length
+        pmf, get, log, inf = _pmf, _PMF.get, math.log, -math.inf
+        terms = []
+        for rule in grammar.rules.values():
+            if len(rule) == 1:
+                p = rule[0]
+                k = len(p.rhs)
+                lk = get((k, eta_r))
+                weighted = (log(p.prob) if p.prob > 0 else inf) + (pmf(k, eta_r) if lk is None else lk)
+                if weighted != inf:
+                    weighted = weighted + 0.0
+            else:
+                values = []
+                for p in rule:
+                    k = len(p.rhs)
+                    lk = get((k, eta_r))
+                    values.append((log(p.prob) if p.prob > 0 else inf) + (pmf(k, eta_r) if lk is None else lk))
+                weighted = _logsumexp(values)
+            n = len(rule)
+            ln = get((n, eta_p))
+            terms.append((pmf(n, eta_p) if ln is None else ln) + weighted)
+        return _pmf(n_rules, self.eta_rules) - math.log(n_rules) + _logsumexp(terms)
 
 
 @dataclass(frozen=True)
