@@ -41,33 +41,56 @@ from pgm.progress import progress
 DTYPE = torch.float64
 #: relative rise of the objective over the last ``PATIENCE`` steps below which a phase ends
 PHASE_TOL = 1e-4
-PATIENCE = 10
-#: demonstrations per SVI step (a random subset, the objective scaled up by N / batch)
-BATCH = 8
+PATIENCE = 3
 
 
 def fit_svi(algo, ctx):
-    """``ProbS("svi").fit``'s work: the run from ``algo.init`` (all of ProbS's AUTO_STARTS
-    with ``"auto"``, the highest objective kept)."""
+    """``ProbS("svi").fit``'s work: the run from ``algo.init``; with ``"auto"`` the starts of
+    ProbS's AUTO_STARTS race in lockstep (:func:`pgm.inference.probs_race.race`, as ProbS's
+    starts do when ``prune_starts``: one SVI phase and E-step per start and round, a start whose
+    MAP has settled is stopped when another has the same MAP or a clearly higher objective) and
+    the highest objective is kept."""
+    import types
+
     from .probs import AUTO_STARTS
 
     if algo.svi_steps < 1:
         from pgm.errors import ConfigError
 
         raise ConfigError("svi_steps must be at least 1")
+    from .probs_race import race
     from .tasks import single_thread
 
     starts = AUTO_STARTS if isinstance(algo.init, str) and algo.init == "auto" else (algo.init,)
     with single_thread():  # many mid-sized ops per step: extra threads mostly synchronise
-        runs = [_fit_from(algo, ctx, s) for s in starts]
-    best = max(runs, key=lambda r: r.objective)
+        pairs = _PairGroups(ctx.demos, ctx.graphs, algo._ti_mode() == "offset")
+        if len(starts) > 1 and algo.prune_starts:
+            runner = types.SimpleNamespace(_em_run=lambda c, s: _svi_run(algo, c, s, pairs))
+            runs, pruned = race(runner, ctx, starts)
+        else:
+            runs, pruned = [_finish(_svi_run(algo, ctx, s, pairs)) for s in starts], []
+    best = max((r for r in runs if not any(r is p for p in pruned)), key=lambda r: r.objective)
     alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
-                          "n_iter": r.n_iter, "converged": r.converged} for r in runs)
+                          "n_iter": r.n_iter, "converged": r.converged, "pruned": any(r is p for p in pruned)}
+                         for r in runs)
     return dataclasses.replace(best, alternatives=alternatives if len(runs) > 1 else ())
 
 
-def _fit_from(algo, ctx, start):
+def _finish(run):
+    while True:
+        try:
+            next(run)
+        except StopIteration as done:
+            return done.value
+
+
+def _svi_run(algo, ctx, start, pairs):
+    """SVI phases from one start as a generator, with the protocol of ProbS's ``_em_run``
+    (:func:`pgm.inference.probs_race.race` runs several in lockstep): after every E-step that
+    does not end the run it yields ``(objective, frozen, at_target, map_key)`` and, sent
+    ``True``, stops and returns the result so far (``converged=False``)."""
     from .probs import ProbSResult, _relabel_library
+    from .probs_race import map_key
 
     generator = torch.Generator().manual_seed(algo.seed)
     library, schedule = algo._first_library(ctx, start, generator)
@@ -76,14 +99,17 @@ def _fit_from(algo, ctx, start):
     maps, alphas, ll, obj, phase = [], [], float("nan"), float("nan"), 0
     for phase in range(1, algo.max_iter + 1):
         kappa = ctx.kappa * (schedule[phase - 1] if phase <= len(schedule) else 1.0)
-        library = svi_phase(algo, ctx, library, kappa, history, phase)
+        library = svi_phase(algo, ctx, library, kappa, history, phase, pairs)
         alphas, maps, ll, obj = algo._e_step(ctx.demos, ctx.graphs, library, ctx.offset_scale, kappa)
         keys = ([tuple(m[0].tolist()) for m in maps], len(library))
         if keys == prev and phase > len(schedule):
             converged = True
             break
+        frozen = keys == prev
         prev = keys
         if phase < algo.max_iter:
+            if (yield obj, frozen, phase > len(schedule), map_key([m[1] for m in maps])):
+                break
             library = _gmeans_library(algo, ctx, alphas, maps, generator)
     library, segs = _relabel_library(library, [m[1] for m in maps])
     return ProbSResult(library, segs, history, ll, alphas, "svi", converged, phase, obj, name)
@@ -102,62 +128,286 @@ def _gmeans_library(algo, ctx, alphas, maps, generator):
     return library
 
 
-def svi_phase(algo, ctx, library, kappa, history, phase):
+# ---------------------------------------------------------------------------------------------
+# the gradient of the tempered evidence in closed form (Fisher's identity)
+# ---------------------------------------------------------------------------------------------
+
+class _PairGroups:
+    """Every (segment, sample) pair of the demonstrations, grouped by segment denominator
+    ``d = end - start`` so that each group is an ``(n_d, L_d)`` grid (``n_d`` segments, ``L_d``
+    their most samples, ``d`` or ``d + 1``; shorter segments padded with zeros), built once per fit.
+
+    Group ``d``'s row ``m`` has the phase ``m / d``; ``z`` are the distinct phases of all group
+    rows and ``urow`` each row's index into them.  Per padded pair it keeps the sample ``y``
+    (``x_t - x_b`` with ``b`` the segment's first sample in the ``"offset"`` mode, else ``x_t``;
+    zero on padding), its products ``y_i y_j`` (``(i, j), j <= i``) and a validity mask."""
+
+    def __init__(self, demos, graphs, offset: bool):
+        from pgm.likelihood import _tril_entries
+        from pgm.promp import pair_phase, segment_pairs
+
+        D = demos[0].shape[1]
+        self.D, self.offset = D, offset
+        self.ent = _tril_entries(D)
+        self.ei = torch.tensor([i for i, _ in self.ent])
+        self.ej = torch.tensor([j for _, j in self.ent])
+        X = torch.cat([x.to(DTYPE) for x in demos])
+        xoff = torch.tensor([0] + [x.shape[0] for x in demos[:-1]]).cumsum(0).tolist()
+        start = torch.cat([g.starts + o for g, o in zip(graphs, xoff)])
+        den = torch.cat([g.ends - g.starts for g in graphs])
+        length = torch.cat([g.lengths for g in graphs])
+        self.n_segments = [g.n_segments for g in graphs]
+        ud, gid = torch.unique(den, return_inverse=True)
+        glen = torch.zeros_like(ud).scatter_reduce(0, gid, length, "amax", include_self=False)
+        self.order = torch.argsort(gid, stable=True)            # segments in group order
+        self.counts = torch.bincount(gid, minlength=ud.numel()).tolist()
+        self.glen = glen.tolist()
+        gseg, m = segment_pairs(glen)                            # group rows
+        self.z, self.urow = torch.unique(pair_phase(m, ud[gseg]), return_inverse=True)
+        sid, mm = segment_pairs(glen[gid[self.order]])           # padded pairs, group order
+        valid = mm < length[self.order][sid]
+        b = start[self.order][sid]
+        y = X.index_select(0, torch.where(valid, b + mm, b))
+        if offset:
+            y = y - X.index_select(0, b)
+        self.y = torch.where(valid[:, None], y, torch.zeros((), dtype=DTYPE)).contiguous()
+        self.yy = (self.y[:, self.ei] * self.y[:, self.ej]).contiguous()
+        self.mask = valid.to(DTYPE)
+        self._features = {}
+
+    def features(self, basis):
+        """``(phi (P, B), phi_a phi_b for a <= b (P, B (B + 1) / 2), a, b)`` of the distinct
+        phases (kept per basis)."""
+        if basis not in self._features:
+            phi = basis.basis(self.z).to(DTYPE).contiguous()
+            iu, ju = torch.triu_indices(phi.shape[1], phi.shape[1])
+            self._features[basis] = (phi, (phi[:, iu] * phi[:, ju]).contiguous(), iu, ju)
+        return self._features[basis]
+
+    def _groups(self):
+        """``(segments slice, rows slice, pairs slice, n, L)`` of each group."""
+        pos = rpos = fpos = 0
+        for n, L in zip(self.counts, self.glen):
+            yield slice(pos, pos + n), slice(rpos, rpos + L), slice(fpos, fpos + n * L), n, L
+            pos, rpos, fpos = pos + n, rpos + L, fpos + n * L
+
+    def offsets(self, tab):
+        """The offset posterior of every segment and primitive in the broad-prior limit:
+        ``(v (S, K, D), H^{-1} (S, K, E))`` in group order, ``H = sum_t C_t^{-1}`` and
+        ``v = H^{-1} sum_t C_t^{-1} (y_t - mu_t)``; ``tab`` is the ``(P, F, K)`` phase
+        statistics (with precisions) of :func:`pgm.likelihood._phase_stats` at ``z``."""
+        from pgm.linalg import cholesky
+
+        D, E = self.D, len(self.ent)
+        K = tab.shape[2]
+        mu, prec = tab[:, :D], tab[:, D + E + 1:]                # (P, D, K), (P, E, K)
+        P = [[prec[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
+        pmu = torch.stack([sum(P[i][j] * mu[:, j] for j in range(D)) for i in range(D)], 1)
+        g_prec = prec.index_select(0, self.urow)                 # (R, E, K) per group row
+        g_pmu = pmu.index_select(0, self.urow)                   # (R, D, K)
+        # (P y)_i = sum_j P_ij y_j: coefficients (R, D (y), D (i), K)
+        Wy = torch.stack([torch.stack([P[i][j] for i in range(D)], 1) for j in range(D)], 1).index_select(0, self.urow)
+        S = sum(self.counts)
+        H = torch.empty(S, E, K, dtype=DTYPE)
+        h = torch.empty(S, D, K, dtype=DTYPE)
+        for seg, rows, pairs, n, L in self._groups():
+            mk = self.mask[pairs].reshape(n, L)
+            H[seg] = (mk @ g_prec[rows].reshape(L, E * K)).reshape(n, E, K)
+            h[seg] = (self.y[pairs].reshape(n, L * D) @ Wy[rows].reshape(L * D, D * K)).reshape(n, D, K) \
+                - (mk @ g_pmu[rows].reshape(L, D * K)).reshape(n, D, K)
+        full = torch.stack([torch.stack([H[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)], -1)
+                            for i in range(D)], -2)              # (S, K, D, D)
+        LH = cholesky(full, "an offset precision", jitter=1e-12, max_jitter=1e-2)
+        v = torch.cholesky_solve(h.transpose(1, 2)[..., None], LH).squeeze(-1)     # (S, K, D)
+        Hinv = torch.cholesky_inverse(LH)[..., self.ei, self.ej]                  # (S, K, E)
+        return v, Hinv
+
+    def statistics(self, W, v=None, Hinv=None):
+        """Expected sufficient statistics per distinct phase: ``(P, K, 1 + D + E)`` holding
+        ``sum w``, ``sum w e`` and ``sum w (e e^T + H^{-1})`` (entries ``(i, j), j <= i``) over
+        the pairs of that phase, ``w`` the pair's segment weight ``W`` ``(S, K)`` (group order)
+        and ``e = y - v`` (``v = 0``, no ``H^{-1}`` term, without offsets)."""
+        D, E = self.D, len(self.ent)
+        K = W.shape[1]
+        out = torch.empty(len(self.urow), K, 1 + D + E, dtype=DTYPE)
+        for seg, rows, pairs, n, L in self._groups():
+            w = W[seg]                                            # (n, K)
+            mk = self.mask[pairs].reshape(n, L)
+            yg = self.y[pairs].reshape(n, L * D)
+            cnt = w.T @ mk                                        # (K, L)
+            s1 = (w.T @ yg).reshape(K, L, D)
+            s2 = (w.T @ self.yy[pairs].reshape(n, L * E)).reshape(K, L, E)
+            if v is not None:
+                wv = (w[:, :, None] * v[seg]).reshape(n, K * D)
+                cross = (wv.T @ yg).reshape(K, D, L, D)           # [k, j, m, i] = sum w v_j y_i
+                s1 = s1 - (wv.T @ mk).reshape(K, D, L).transpose(1, 2)
+                c = w[:, :, None] * (v[seg][..., self.ei] * v[seg][..., self.ej] + Hinv[seg])
+                s2 = s2 + (c.reshape(n, K * E).T @ mk).reshape(K, E, L).transpose(1, 2) \
+                    - cross[:, self.ej, :, self.ei].permute(1, 2, 0) - cross[:, self.ei, :, self.ej].permute(1, 2, 0)
+            out[rows] = torch.cat([cnt[..., None], s1, s2], -1).transpose(0, 1)
+        return torch.zeros(self.z.numel(), K, 1 + D + E, dtype=DTYPE).index_add_(0, self.urow, out)
+
+
+def _phase_gradients(pairs, tab, stats):
+    """The gradient of ``Q = sum_{phase, k} E[sum_t log N(e_t | mu_k(z), C_k(z))]`` (the
+    expected complete log-likelihood under the statistics of :meth:`_PairGroups.statistics`)
+    with respect to each phase's mean and covariance: ``(dQ/dmu (P, K, D), dQ/dC (P, K, E))``,
+    the latter as the entries ``(i, j), j <= i`` of the symmetric matrix.
+
+    Per phase and primitive, with ``M = sum w E[(e - mu)(e - mu)^T]`` and ``P = C^{-1}``:
+    ``dQ/dmu = P (sum w e - (sum w) mu)`` and ``dQ/dC = (P M P - (sum w) P) / 2``, one entry
+    at a time over all (phase, primitive) pairs.  ``tab``: the ``(P, F, K)`` phase statistics
+    (with precisions) at the current library."""
+    D, E = pairs.D, len(pairs.ent)
+    ent = pairs.ent
+    f = tab.permute(1, 0, 2).contiguous()                          # (F, P, K)
+    st = stats.permute(2, 0, 1).contiguous()                       # (1 + D + E, P, K)
+
+    def sym(i, j):
+        return ent.index((max(i, j), min(i, j)))
+
+    prec = [[f[D + E + 1 + sym(i, j)] for j in range(D)] for i in range(D)]
+    mu = [f[d] for d in range(D)]
+    W, s1 = st[0], [st[1 + d] for d in range(D)]
+    c = [s1[d] - W * mu[d] for d in range(D)]                      # sum w (e - mu)
+    M = {(i, j): st[1 + D + sym(i, j)] - s1[i] * mu[j] - mu[i] * c[j] for i, j in ent}
+    M = [[M[(max(i, j), min(i, j))] for j in range(D)] for i in range(D)]
+    A = [[sum(prec[i][m] * M[m][k] for m in range(D)) for k in range(D)] for i in range(D)]  # P M
+    g_cov = torch.stack([0.5 * (sum(A[i][m] * prec[m][j] for m in range(D)) - W * prec[i][j]) for i, j in ent], -1)
+    g_mu = torch.stack([sum(prec[i][j] * c[j] for j in range(D)) for i in range(D)], -1)
+    return g_mu, g_cov
+
+
+def _library_gradients(pairs, basis, g_mu, g_cov):
+    """Chain :func:`_phase_gradients` to the library's tensors (``mu_k(z) = Phi_z w_k``,
+    ``C_k(z) = Phi_z Sigma_k Phi_z^T + diag(obs_k)``, DoF-major weights):
+    ``(dQ/dmean_w (K, D B), dQ/dcov_w (K, D B, D B), dQ/dobs (K, D))`` — matrix products with
+    the basis features of the distinct phases (``phi_a phi_b``, ``a <= b``, for the covariance)."""
+    D = pairs.D
+    phi, outer, iu, ju = pairs.features(basis)
+    P, B = phi.shape
+    K = g_mu.shape[1]
+    g_w = (phi.T @ g_mu.reshape(P, K * D)).reshape(B, K, D).permute(1, 2, 0).reshape(K, D * B)
+    ge = g_cov.reshape(P, -1)                                     # (P, K E) symmetric entries
+    half = (ge.T @ outer).reshape(K, len(pairs.ent), -1)          # (K, E, B (B + 1) / 2)
+    T = torch.zeros(K, len(pairs.ent), B, B, dtype=DTYPE)
+    T[..., iu, ju] = half
+    T[..., ju, iu] = half
+    full = torch.zeros(K, D, D, B, B, dtype=DTYPE)
+    full[:, pairs.ei, pairs.ej] = T
+    full[:, pairs.ej, pairs.ei] = T.transpose(-1, -2)
+    g_sigma = full.permute(0, 1, 3, 2, 4).reshape(K, D * B, D * B)
+    g_obs = g_cov[..., [pairs.ent.index((d, d)) for d in range(D)]].sum(0)
+    return g_w, g_sigma, g_obs
+
+
+#: the library's tensors, their constraints (Pyro's parameterisation: Adam moves the unconstrained values)
+_PARAMS = ("mu", "scale_tril", "obs_var", "weights")
+
+
+def _constraints():
+    from torch.distributions import constraints
+
+    return {"mu": constraints.real, "scale_tril": constraints.lower_cholesky,
+            "obs_var": constraints.positive, "weights": constraints.simplex}
+
+
+def _promps(basis, val):
+    from pgm.promp import ProMP
+
+    L = val["scale_tril"]
+    return tuple(ProMP(basis, val["mu"][k], L[k] @ L[k].T, torch.diag(val["obs_var"][k])) for k in range(L.shape[0]))
+
+
+def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
+    """``(objective, Q)`` at the library ``val`` (a dict of the tensors named in
+    :data:`_PARAMS`, possibly requiring grad): the tempered evidence ``Σ_τ log Z_κ(τ)`` (a
+    float) and a differentiable surrogate ``Q`` whose gradient equals the evidence's at ``val``.
+
+    By Fisher's identity the gradient of ``log Z_κ`` is the posterior expectation of the
+    gradient of the complete log-likelihood: with the segment marginals ``α_s`` and the
+    per-segment responsibilities ``r_sk`` (both at ``val``, from the exact DP, no autograd
+    through it), ``Q = Σ_s Σ_k α_s r_sk (ℓ̃_sk / κ + log λ_k)`` where ``ℓ̃_sk`` is the expected
+    per-sample Gaussian log-likelihood of segment ``s`` under primitive ``k`` (the offset, with
+    ``"offset"`` translation invariance, at its posterior ``N(v, H^{-1})``).  Summed by phase,
+    ``Q`` depends on the library only through the per-phase statistics of the union of the
+    segments' phases, so its gradient costs one differentiable pass over the distinct phases
+    instead of one over every (segment, sample, primitive) triple and the DP.  Tested against
+    autograd through :class:`pgm.models.segmentation.SegmentedTrajectory`."""
+    from pgm.likelihood import _library_pack, _phase_stats, segment_log_likelihoods
+    from pgm.models.segmentation import segment_log_factors, segment_marginals
+    from pgm.promp import Library
+
+    with torch.no_grad():
+        fixed = Library(_promps(basis, {n: t.detach() for n, t in val.items()}), val["weights"].detach())
+        K = len(fixed)
+        tab = _phase_stats(_library_pack(fixed.promps), pairs.D, pairs.z, precision=True).reshape(pairs.z.numel(), -1, K)
+        tables = segment_log_likelihoods(ctx.demos, ctx.graphs, fixed, translation_invariant=mode,
+                                         offset_scale=ctx.offset_scale)
+        log_w = torch.log(fixed.weights)
+        objective, weights = 0.0, []
+        for g, table in zip(ctx.graphs, tables):
+            logits = table / kappa + log_w
+            alpha, log_z = segment_marginals(g, segment_log_factors(g, table / kappa, log_w))
+            objective += float(log_z + g.log_prior_constant)
+            weights.append(alpha[:, None] * torch.softmax(logits, -1))
+        weights = torch.cat(weights)
+        counts = weights.sum(0)                                  # Σ_s α_s r_sk
+        w = weights.index_select(0, pairs.order) / kappa
+        v, Hinv = pairs.offsets(tab) if pairs.offset else (None, None)
+        g_w, g_sigma, g_obs = _library_gradients(pairs, basis, *_phase_gradients(pairs, tab, pairs.statistics(w, v, Hinv)))
+    L = val["scale_tril"]
+    q = (g_w * val["mu"]).sum() + (g_sigma * (L @ L.transpose(-1, -2))).sum() + (g_obs * val["obs_var"]).sum() \
+        + (counts * torch.log(val["weights"])).sum()
+    return objective, q
+
+
+def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
     """Up to ``algo.svi_steps`` Adam steps (rate ``algo.svi_lr``) on Σ_τ log Z_κ(τ) from
-    ``library``; appends one history record per step and returns the fitted library."""
-    import pyro
-    import pyro.optim
-    from pyro.distributions import constraints
-    from pyro.infer import SVI, Trace_ELBO
+    ``library``, on the parameterisation of Pyro's ``pyro.param`` s (unconstrained means,
+    Cholesky factors through ``LowerCholeskyTransform``, log noise variances, softmax mixing
+    weights); every step is the exact full-batch gradient (:func:`tempered_evidence_surrogate`).
+    Appends one history record per evaluation (the objective before each step, and after the
+    last) and returns the library of the highest objective; the phase ends early when the
+    highest objective has not risen by ``PHASE_TOL`` (relative) over the last ``PATIENCE``
+    evaluations.  ``pairs``: the :class:`_PairGroups` of ``ctx`` (built when not given)."""
+    from torch.distributions import transform_to
 
     from pgm.linalg import cholesky
-    from pgm.models.segmentation import SegmentedTrajectory
-    from pgm.promp import Library, ProMP
+    from pgm.promp import Library
 
-    demos, graphs = ctx.demos, ctx.graphs
+    mode = algo._ti_mode()
+    if pairs is None:
+        pairs = _PairGroups(ctx.demos, ctx.graphs, mode == "offset")
     basis = library[0].basis
-    K = len(library)
-    mu0 = torch.stack([p.mean_w for p in library.promps])
-    L0 = cholesky(torch.stack([p.cov_w for p in library.promps]), "cov_w")
-    obs0 = torch.stack([p.obs_cov.diagonal() for p in library.promps])
-    lam0 = library.weights
-    ti = algo._ti_mode()
-    scale = float(sum(x.shape[0] for x in demos))
+    cons = _constraints()
+    start = {"mu": torch.stack([p.mean_w for p in library.promps]),
+             "scale_tril": cholesky(torch.stack([p.cov_w for p in library.promps]), "cov_w"),
+             "obs_var": torch.stack([p.obs_cov.diagonal() for p in library.promps]),
+             "weights": library.weights}
+    raw = {n: transform_to(cons[n]).inv(start[n]).detach().clone().requires_grad_() for n in _PARAMS}
+    opt = torch.optim.Adam([raw[n] for n in _PARAMS], lr=algo.svi_lr)
+    scale = float(sum(x.shape[0] for x in ctx.demos))
 
-    def build(mu, L, obs, lam):
-        return Library(tuple(ProMP(basis, mu[k], L[k] @ L[k].T, torch.diag(obs[k])) for k in range(K)), lam)
+    def values():
+        return {n: transform_to(cons[n])(raw[n]) for n in _PARAMS}
 
-    n = len(demos)
-    batch = min(BATCH, n)
-
-    def model(idx):
-        lib = build(pyro.param("probs_mu", mu0.clone()),
-                    pyro.param("probs_scale_tril", L0.clone(), constraint=constraints.lower_cholesky),
-                    pyro.param("probs_obs_var", obs0.clone(), constraint=constraints.positive),
-                    pyro.param("probs_weights", lam0.clone(), constraint=constraints.simplex))
-        with pyro.poutine.scale(scale=1.0 / scale):
-            for i in pyro.plate("demos", n, subsample=idx):  # one site per demonstration of the batch
-                pyro.sample(f"demo_{i}", SegmentedTrajectory(graphs[i], lib, translation_invariant=ti,
-                                                              offset_scale=ctx.offset_scale, temperature=kappa),
-                            obs=demos[i])
-
-    def guide(idx):
-        pass
-
-    gen = torch.Generator().manual_seed(algo.seed + 7919 * phase)
-
-    with pyro.get_param_store().scope():  # the user's parameter store is left as it was
-        svi = SVI(model, guide, pyro.optim.Adam({"lr": algo.svi_lr}), loss=Trace_ELBO())
-        objs = []
-        start = len(history)
-        for step in progress(range(1, algo.svi_steps + 1), desc=f"SVI phase {phase}"):
-            idx = torch.randperm(n, generator=gen)[:batch]
-            objs.append(-svi.step(idx) * scale)
-            history.append({"iteration": start + step, "phase": phase, "n_primitives": K, "objective": objs[-1],
-                            "temperature": kappa, "log_likelihood": float("nan"),
-                            "active_transitions": float("nan"), "changed": True})
-            if len(objs) > PATIENCE and objs[-1] - objs[-1 - PATIENCE] <= PHASE_TOL * abs(objs[-1]):
-                break
-        store = pyro.get_param_store()
-        return build(store["probs_mu"].detach(), store["probs_scale_tril"].detach(),
-                     store["probs_obs_var"].detach(), store["probs_weights"].detach())
+    objs, first, best = [], len(history), None
+    for step in progress(range(1, algo.svi_steps + 2), desc=f"SVI phase {phase}"):  # + the last step's value
+        objective, q = tempered_evidence_surrogate(pairs, ctx, basis, values(), kappa, mode)
+        if best is None or objective > best[0]:
+            best = (objective, {n: t.detach().clone() for n, t in raw.items()})
+        objs.append(objective)
+        history.append({"iteration": first + step, "phase": phase, "n_primitives": len(library),
+                        "objective": objective, "temperature": kappa, "log_likelihood": float("nan"),
+                        "active_transitions": float("nan"), "changed": True})
+        if len(objs) > PATIENCE and max(objs[-PATIENCE:]) - max(objs[:-PATIENCE]) <= PHASE_TOL * abs(best[0]):
+            break  # no rise over the last PATIENCE steps
+        if step > algo.svi_steps:
+            break
+        opt.zero_grad()
+        (-q / scale).backward()
+        opt.step()
+    with torch.no_grad():
+        val = {n: transform_to(cons[n])(best[1][n]) for n in _PARAMS}
+        return Library(_promps(basis, val), val["weights"])
