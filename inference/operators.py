@@ -256,17 +256,51 @@ def _unit_reaches(graph: dict[str, set[str]], a: str, b: str) -> bool:
 # ---------------------------------------------------------------------------------------------
 # Domains
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
 class Domains:
-    """Ω_op for one grammar (ordered, so that an index names an element)."""
+    """Ω_op for one grammar (ordered, so that an index names an element): ``merge``, ``split``,
+    ``chunk``, ``insert``.
 
-    merge: tuple[tuple[str, str], ...]
-    split: tuple[str, ...]
-    chunk: tuple[Rhs, ...]
-    insert: tuple[str, ...]
+    ``chunk`` may be given as a function that makes it, with ``chunk_any`` (whether it has an
+    element): it is then made on first use.  An MH step asks every proposed grammar which
+    operators apply (:meth:`nonempty`), but needs its Ω_chunk itself only when chunk is drawn
+    from it or an insert is undone at it, and enumerating the spans of long right-hand sides is
+    most of the domains' cost."""
+
+    __slots__ = ("merge", "split", "insert", "_chunk", "_chunk_fn", "_chunk_any")
+
+    def __init__(self, merge, split, chunk, insert, *, chunk_any: bool | None = None):
+        self.merge, self.split, self.insert = merge, split, insert
+        if callable(chunk):
+            if chunk_any is None:
+                raise ConfigError("a chunk domain given as a function needs chunk_any")
+            self._chunk, self._chunk_fn, self._chunk_any = None, chunk, bool(chunk_any)
+        else:
+            self._chunk, self._chunk_fn, self._chunk_any = chunk, None, len(chunk) > 0
+
+    @property
+    def chunk(self):
+        if self._chunk_fn is not None:
+            self._chunk, self._chunk_fn = self._chunk_fn(), None
+        return self._chunk
 
     def size(self, op: str) -> int:
         return len(getattr(self, op))
+
+    def nonempty(self, op: str) -> bool:
+        """``size(op) > 0``, without making a deferred Ω_chunk."""
+        return self._chunk_any if op == "chunk" else len(getattr(self, op)) > 0
+
+    def _fields(self):
+        return self.merge, self.split, self.chunk, self.insert
+
+    def __eq__(self, other):
+        return isinstance(other, Domains) and self._fields() == other._fields()
+
+    def __hash__(self):
+        return hash(self._fields())
+
+    def __repr__(self) -> str:
+        return "Domains(merge={!r}, split={!r}, chunk={!r}, insert={!r})".format(*self._fields())
 
 
 ENUMERATED_SPANS = 20_000
@@ -492,6 +526,13 @@ def _rhs_spans(r: Rhs, single: bool) -> list[Rhs]:
     return hit
 
 
+def _chunk_spans(grammar: Grammar) -> tuple[Rhs, ...]:
+    """Ω_chunk enumerated: the distinct spans in order of first appearance (left side,
+    production, start, end)."""
+    return tuple(dict.fromkeys(itertools.chain.from_iterable(
+        _rhs_spans(p.rhs, len(prods) == 1) for prods in grammar.rules.values() for p in prods)))
+
+
 def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Domains:
     """Ω_merge, Ω_split, Ω_chunk and Ω_insert of ``grammar`` (module doc for the exact rules)."""
     start = grammar.start
@@ -516,13 +557,8 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
                 total += n * (n - 1) // 2 - (1 if single else 0)
     split = tuple(a for a in nts if len(rules[a]) >= 2 and counts[a] >= 2)
     insert = tuple(a for a in nts if len(rules[a]) == 1 and a not in rules[a][0].rhs and a not in sole)
-    chunk: tuple[Rhs, ...] | SampledChunks
-    if total <= ENUMERATED_SPANS:
-        # distinct spans in order of first appearance (left side, production, start, end)
-        chunk = tuple(dict.fromkeys(itertools.chain.from_iterable(
-            _rhs_spans(p.rhs, len(prods) == 1) for prods in rules.values() for p in prods)))
-    else:
-        chunk = SampledChunks(grammar)
+    # the distinct spans are listed on first use (Domains); a sampled domain is made now
+    chunk = functools.partial(_chunk_spans, grammar) if total <= ENUMERATED_SPANS else SampledChunks(grammar)
     closure = {a: _unit_closure(units, a) for a in nts} if units else None
     if connectivity.successors is None:
         groups = [nts]
@@ -534,7 +570,7 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
         groups = list(by_sig.values())
     order = {a: i for i, a in enumerate(nts)}
     if sum(len(g) * (len(g) - 1) // 2 for g in groups) > ENUMERATED_PAIRS:
-        return Domains(MergePairs(nts, groups, closure), split, chunk, insert)
+        return Domains(MergePairs(nts, groups, closure), split, chunk, insert, chunk_any=total > 0)
     merge = []
     for group in groups:
         for i, a in enumerate(group):
@@ -543,7 +579,7 @@ def domains(grammar: Grammar, connectivity: Connectivity = UNRESTRICTED) -> Doma
                     continue
                 merge.append((a, b))
     merge.sort(key=lambda pr: (order[pr[0]], order[pr[1]]))
-    return Domains(tuple(merge), split, chunk, insert)
+    return Domains(tuple(merge), split, chunk, insert, chunk_any=total > 0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -731,14 +767,14 @@ class ProposalSpace:
     def op_probs(self, grammar: Grammar) -> torch.Tensor:
         """p(op | G, η) (eq. 4.11): η_op (1 - δ_|Ω_op|) normalised; all zero if no operator applies."""
         d = self.domains(grammar)
-        w = torch.tensor([self.weights[op] * (d.size(op) > 0) for op in OPERATORS], dtype=torch.float64)
+        w = torch.tensor([self.weights[op] * d.nonempty(op) for op in OPERATORS], dtype=torch.float64)
         return w
 
     def op_table(self, grammar: Grammar) -> "OpTable | None":
         """The ``op`` site of ``grammar``'s program, computed once per set of applicable
         operators (``None`` if none applies); see :class:`OpTable`."""
         d = self.domains(grammar)
-        key = tuple(d.size(op) > 0 for op in OPERATORS)
+        key = tuple(d.nonempty(op) for op in OPERATORS)
         tables = self._op_tables
         if key not in tables:
             w = torch.tensor([self.weights[op] * on for op, on in zip(OPERATORS, key)], dtype=torch.float64)

@@ -548,9 +548,10 @@ def _plain_domains(g, conn):
 @settings(max_examples=60, deadline=None)
 @given(random_grammar(), st.sampled_from([0, 1, 2]), st.booleans())
 def test_domains_equal_the_plain_definitions_in_order(g, which_conn, small_limits):
-    """operators.domains (one pass over the rule sets, cached spans and signatures) gives the
-    plain definitions' domains in the same order, with and without connectivity; also the
-    sampled-chunk and lazy-pair forms (limits set to zero) hold the same elements in order."""
+    """operators.domains (one pass over the rule sets, cached spans and signatures, Ω_chunk
+    listed on first use) gives the plain definitions' domains in the same order, with and without
+    connectivity; also the sampled-chunk and lazy-pair forms (limits set to zero) hold the same
+    elements in order; nonempty(op) answers without listing Ω_chunk."""
     import pgm.inference.operators as ops
 
     from pgm.connectivity import UNRESTRICTED
@@ -564,6 +565,9 @@ def test_domains_equal_the_plain_definitions_in_order(g, which_conn, small_limit
             m.setattr(ops, "ENUMERATED_SPANS", 0)
             m.setattr(ops, "ENUMERATED_PAIRS", 0)
         d = domains(g, conn)
+    # which operators apply is known before the (deferred) Ω_chunk is listed
+    plain = {"merge": merge_, "split": split_, "chunk": chunk_, "insert": insert_}
+    assert all(d.nonempty(op) == (len(plain[op]) > 0) for op in OPERATORS)
     assert (d.split, d.insert) == (split_, insert_)
     assert tuple(d.merge) == merge_ and len(d.merge) == len(merge_)
     if small_limits and isinstance(d.chunk, ops.SampledChunks):
