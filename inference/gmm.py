@@ -150,17 +150,30 @@ def m_step(x: torch.Tensor, sample_weight: torch.Tensor, resp: torch.Tensor, rho
     keep = torch.nonzero(nk > min_weight * sample_weight.sum()).flatten()
     ab, nk = ab[:, keep], nk[keep]
     means = (ab.T @ x) / nk[:, None]
-    P = x.shape[1]
-    scatter = torch.zeros(means.shape[0], P, P, dtype=x.dtype)
-    for a, b in _row_chunks(x.shape[0], means.shape[0], P):  # bounded memory, see CHUNK_ELEMENTS
-        diff = x[None, a:b, :] - means[:, None, :]  # (K, n, P)
-        # Σ_n αβ_kn d_kn d_knᵀ as one batched matrix product (einsum took a slower path here)
-        scatter += torch.bmm((diff * ab[a:b].T[:, :, None]).transpose(1, 2), diff)
+    scatter = _weighted_scatter(x, ab.T.contiguous(), means)
     eye = torch.eye(x.shape[1], dtype=x.dtype)
     covs = (scatter + rho * eye) / nk[:, None, None]
     covs = 0.5 * (covs + covs.transpose(-1, -2))
     weights = nk / nk.sum()
     return GaussianMixture(weights, means, covs), keep
+
+
+def _weighted_scatter(x: torch.Tensor, abT: torch.Tensor, means: torch.Tensor) -> torch.Tensor:
+    """``Σ_n αβ_kn (x_n - μ_k)(x_n - μ_k)ᵀ`` ``(K, P, P)`` from the weights ``abT`` ``(K, N)``.
+
+    Per component, over the samples whose weight is not exactly zero (responsibilities
+    underflow to 0 for most (sample, component) pairs of well-separated components: about
+    half of them in ProbS's M-steps on the letters), as one matrix product each; a zero
+    weight adds exactly nothing to the sum, so this is the batched product over all samples
+    with the zero terms left out.  Memory: one ``(n_k, P)`` block per component."""
+    P = x.shape[1]
+    scatter = torch.empty(means.shape[0], P, P, dtype=x.dtype)
+    nz = abT != 0
+    for k in range(means.shape[0]):  # K <= a few dozen; each a (P, n_k) @ (n_k, P) product
+        rows = torch.nonzero(nz[k]).flatten()
+        diff = x.index_select(0, rows) - means[k]
+        torch.mm((diff * abT[k].index_select(0, rows)[:, None]).T, diff, out=scatter[k])
+    return scatter
 
 
 def _penalised(mix: GaussianMixture, x, w, rho) -> tuple[float, float]:

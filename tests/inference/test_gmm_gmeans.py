@@ -5,6 +5,8 @@ import math
 import pytest
 import scipy.stats
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pgm.inference.gmeans import (ad_critical_value, ad_pvalue, anderson_darling, effective_sample_size, gmeans,
                               kmeans)
@@ -254,3 +256,26 @@ def test_gmm_from_n_components_does_not_depend_on_the_global_rng():
     assert torch.equal(a.mixture.means, b.mixture.means) and torch.equal(a.mixture.covs, b.mixture.covs)
     c = fit_weighted_gmm(x, n_components=4, max_iter=2, generator=torch.Generator().manual_seed(3))
     assert not torch.equal(a.mixture.means, c.mixture.means)
+
+
+def _scatter_by_bmm(x, abT, means):
+    """The reference: the weighted scatter as one batched product over all samples."""
+    diff = x[None, :, :] - means[:, None, :]                        # (K, N, P)
+    return torch.bmm((diff * abT[:, :, None]).transpose(1, 2), diff)
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 40), k=st.integers(1, 5), p=st.integers(1, 6), zeros=st.floats(0.0, 1.0),
+       seed=st.integers(0, 2**16))
+def test_weighted_scatter_skipping_zero_weights_equals_the_batched_product(n, k, p, zeros, seed):
+    """The M-step's scatter leaves out the (sample, component) pairs of weight exactly 0: the
+    same sums as the batched product over all samples (also for a component with no weight)."""
+    from pgm.inference.gmm import _weighted_scatter
+
+    g = torch.Generator().manual_seed(seed)
+    x = 5.0 * torch.randn(n, p, generator=g, dtype=F64) + 3.0
+    abT = torch.rand(k, n, generator=g, dtype=F64)
+    abT[torch.rand(k, n, generator=g) < zeros] = 0.0
+    means = torch.randn(k, p, generator=g, dtype=F64)
+    ref = _scatter_by_bmm(x, abT, means)
+    assert torch.allclose(_weighted_scatter(x, abT, means), ref, rtol=1e-12, atol=1e-12 * float(ref.abs().max() + 1))
