@@ -352,6 +352,79 @@ def _check_forest_memory(cg, toks, n_prods: int) -> None:
           "split long sequences")
 
 
+def _compile_search(by_lhs: dict) -> tuple[dict, dict]:
+    """The productions of ``by_lhs`` (each nonterminal's; a symbol without any counts as a
+    terminal) as the top-down search reads them: ``(fixed, rules)``.  ``fixed[A] = (sentence,
+    keys)`` for each nonterminal that derives exactly one sentence (one production, over
+    terminals and such nonterminals: no cycle), ``keys`` the productions of that derivation with
+    repeats.  ``rules[A]``, for the others: per production ``(items, keys, least)``, its
+    right-hand side with each run of terminals and fixed nonterminals as one tuple of words,
+    the production's key and those of the fixed derivations it holds, and the fewest words it
+    derives (a nonterminal derives at least one)."""
+    fixed: dict = {}
+    state: dict = {}                  # 1: on the depth-first stack, 2: done
+    for root in by_lhs:
+        if root in state:
+            continue
+        state[root] = 1
+        stack = [root]
+        while stack:
+            a = stack[-1]
+            rules = by_lhs[a]
+            if len(rules) == 1:
+                rhs = rules[0].rhs
+                nxt = next((x for x in rhs if x in by_lhs and x not in state), None)
+                if nxt is not None:
+                    state[nxt] = 1
+                    stack.append(nxt)
+                    continue
+                words: list = []
+                keys = [rules[0].key]
+                for x in rhs:
+                    if x not in by_lhs:
+                        words.append(x)
+                        continue
+                    fx = fixed.get(x)
+                    if fx is None:        # several sentences, or on the stack (a cycle)
+                        break
+                    words.extend(fx[0])
+                    keys.extend(fx[1])
+                else:
+                    fixed[a] = (tuple(words), tuple(keys))
+            state[a] = 2
+            stack.pop()
+    compiled: dict = {}
+    for a, rules in by_lhs.items():
+        if a in fixed:
+            continue
+        out = []
+        for p in rules:
+            items: list = []
+            keys = [p.key]
+            run: list = []
+            least = 0
+            for x in p.rhs:
+                if x not in by_lhs:
+                    run.append(x)
+                elif x in fixed:
+                    w, k = fixed[x]
+                    run.extend(w)
+                    keys.extend(k)
+                else:
+                    if run:
+                        items.append(tuple(run))
+                        least += len(run)
+                        run = []
+                    items.append(x)
+                    least += 1
+            if run:
+                items.append(tuple(run))
+                least += len(run)
+            out.append((items, tuple(keys), least))
+        compiled[a] = out
+    return fixed, compiled
+
+
 class _KeptForest:
     """One sequence's forest under its restricted grammar: production keys as global ids.
 
@@ -470,6 +543,7 @@ class IncrementalScorer(GrammarScorer):
         self._n_dead = 0
         self._ambiguous: set = set()
         self.memo_size = max(4096, 8 * len(self.distinct))
+        self._second_tree = False     # whether the last search stopped at a second tree
 
     # -- forests ---------------------------------------------------------------------------
     def _kid(self, key) -> int:
@@ -484,6 +558,19 @@ class IncrementalScorer(GrammarScorer):
         remembered per restricted grammar (a rejected move's sequences come back to the forests
         they had)."""
         s = self.distinct[si]
+        by_lhs: dict[str, list] = {}
+        for p in prods:
+            by_lhs.setdefault(p.lhs, []).append(p)
+        if start not in by_lhs:         # no start production is relevant: no tree
+            return _DEAD
+        # first the top-down search over the relevant productions as they are: it finds the one
+        # tree (or none) of most sequences, whatever the unproductive or unreachable ones
+        self._second_tree = False
+        forest = self._search_forest(s, by_lhs, start)
+        if forest is not None:
+            self.stats["no_chart"] += 1
+            return forest
+        ambiguous = self._second_tree     # (pruning below keeps every tree: no need to search again)
         alive: set = set()
         changed = True
         while changed:      # productive within the restricted set
@@ -495,7 +582,7 @@ class IncrementalScorer(GrammarScorer):
         keep = [p for p in prods if all(x in alive or x not in nonterminals for x in p.rhs)]
         if start not in alive:
             return _DEAD
-        by_lhs: dict[str, list] = {}
+        by_lhs = {}
         for p in keep:
             by_lhs.setdefault(p.lhs, []).append(p)
         reach, todo = {start}, [start]
@@ -519,7 +606,7 @@ class IncrementalScorer(GrammarScorer):
             return hit
         if len(self._memo) >= self.memo_size or self._memo_edges > MEMO_EDGES:
             self._evict()
-        forest = self._search_forest(s, by_lhs, start)
+        forest = None if ambiguous else self._search_forest(s, by_lhs, start)
         if forest is not None:
             self.stats["no_chart"] += 1
         else:
@@ -589,40 +676,78 @@ class IncrementalScorer(GrammarScorer):
         (default ``32 * len(s)``: left recursion and unit cycles end there), and the caller
         builds the chart.  ``by_lhs``: each nonterminal's productions (unproductive ones and
         unreachable left sides may be among them; they find nothing)."""
+        forest, self._second_tree = self._search(s, by_lhs, start, budget)
+        return forest
+
+    def _search(self, s, by_lhs, start, budget: int | None = None) -> tuple[_KeptForest | None, bool]:
+        """:meth:`_search_forest` and whether a ``None`` means a second tree (else the budget).
+        The search runs over :func:`_compile_search`'s rules: a nonterminal that derives one
+        sentence and a run of words are compared with the sequence as one slice, and only the
+        other nonterminals branch (and spend the budget); a branch is not made when its first
+        words differ from the sequence's or it needs more words than are left.  Pending items
+        and used keys are linked lists of pairs ``(head, rest)``: a step shares the rest of its
+        branch instead of copying it.  The same trees as the plain expansion: each branch is one
+        choice of production per branching nonterminal, the fixed ones have no choice."""
+        s = tuple(s)
         n = len(s)
         budget = 32 * n if budget is None else budget
+        if start not in by_lhs:
+            return _DEAD, False
+        fixed, compiled = _compile_search(by_lhs)
+        kid = self._kid
+        if start in fixed:                # one sentence: compare it
+            words, keys = fixed[start]
+            return (_KeptForest.one_tree([kid(k) for k in keys]) if words == s else _DEAD), False
         found = None
-        todo = [((start,), 0, ())]        # pending symbols (next last), position, productions used
+        todo = [((start, None), 1, 0, None)]  # pending items, the fewest words they need, position, keys used
         while todo:
-            pending, pos, used = todo.pop()
-            while pending:
-                x = pending[-1]
-                rules = by_lhs.get(x)
-                if rules is None:             # a terminal
-                    if pos >= n or s[pos] != x:
+            pending, need, pos, used = todo.pop()
+            while pending is not None:
+                x, rest = pending
+                if x.__class__ is tuple:      # words
+                    end = pos + len(x)
+                    if s[pos:end] != x:
                         break
-                    pos += 1
-                    pending = pending[:-1]
+                    pos = end
+                    need -= len(x)
+                    pending = rest
                     continue
+                rules = compiled[x]
                 budget -= len(rules)
                 if budget < 0:
-                    return None
-                rest = pending[:-1]
-                room = n - pos - len(rest)
-                branches = [(rest + p.rhs[::-1], pos, used + (p.key,)) for p in rules if len(p.rhs) <= room]
-                if not branches:
+                    return None, False
+                need -= 1
+                room = n - pos - need
+                first = None
+                for items, keys, least in rules:
+                    if least > room:
+                        continue
+                    h = items[0]
+                    if h.__class__ is tuple and s[pos:pos + len(h)] != h:
+                        continue
+                    node = rest
+                    for y in reversed(items):
+                        node = (y, node)
+                    branch = (node, need + least, pos, (keys, used))
+                    if first is None:
+                        first = branch
+                    else:
+                        todo.append(branch)
+                if first is None:
                     break
-                pending, pos, used = branches[0]
-                todo.extend(branches[1:])
+                pending, need, pos, used = first
             else:
                 if pos == n:
                     if found is not None:
-                        return None           # a second tree: the caller packs the forest
+                        return None, True     # a second tree: the caller packs the forest
                     found = used
         if found is None:
-            return _DEAD
-        kid = self._kid
-        return _KeptForest.one_tree([kid(k) for k in found])
+            return _DEAD, False
+        ids = []
+        while found is not None:
+            keys, found = found
+            ids.extend([kid(k) for k in keys])
+        return _KeptForest.one_tree(ids), False
 
     def _single_forest(self, s, keep, start) -> _KeptForest:
         """The forest of ``s`` under ``keep``, productive productions reachable from ``start``

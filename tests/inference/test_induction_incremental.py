@@ -389,3 +389,101 @@ def test_the_top_down_search_finds_the_one_tree_or_hands_over_to_the_chart():
                     assert Counter(got.prods.tolist()) == Counter(ref.prods.tolist())
                 seen["dead" if ref.dead else "tree"] += 1
     assert seen["ambiguous"] > 20 and seen["tree"] > 20 and seen["dead"] > 20, seen
+
+
+def _fixed_and_branching_grammar(rng):
+    """Random grammars mixing nonterminals of one production over terminals and later
+    nonterminals (each derives one sentence, or several through a branching one below) with
+    branching, possibly recursive or unit ones: the search's fixed sentences and its branches."""
+    nts = ["S", "A", "B", "C", "D"]
+    lines = []
+    for i, a in enumerate(nts):
+        later = nts[i + 1:]
+        if later and rng.random() < 0.5:
+            rhs = [rng.choice(later) if rng.random() < 0.4 else rng.choice("abc") for _ in range(rng.randint(1, 4))]
+            lines.append(f"{a} -> {' '.join(rhs)}")
+            continue
+        alts = {" ".join(rng.choice(nts + ["a", "b", "c"]) for _ in range(rng.randint(1, 3)))
+                for _ in range(rng.randint(1, 3))}
+        alts.add(" ".join(rng.choice("abc") for _ in range(rng.randint(1, 3))))     # productive
+        lines.append(f"{a} -> " + " | ".join(sorted(alts)))
+    return Grammar.from_text("\n".join(lines))
+
+
+def _derive(g, rng, limit=12):
+    out, stack = [], [g.start]
+    while stack:
+        x = stack.pop()
+        if x not in g.nonterminal_index:
+            out.append(x)
+        else:
+            rules = g.rules[x]
+            p = rules[-1] if len(out) + len(stack) > limit else rng.choice(rules)   # the last: terminals only
+            stack.extend(reversed(p.rhs))
+        if len(out) > 3 * limit:
+            return None
+    return tuple(out)
+
+
+def test_the_compiled_search_compares_fixed_sentences_and_finds_the_charts_tree():
+    """The search over compiled rules (inference/incremental.py:_compile_search: one-sentence
+    nonterminals and runs of words compared as slices) against the Earley chart: the same tree
+    (production multiset) or no tree, None for every ambiguous sentence; on derivable sentences,
+    their one-word edits and random ones."""
+    from collections import Counter
+
+    rng = random.Random(13)
+    sc = IncrementalScorer([("a",)], MDLPrior())
+    seen = Counter()
+    for _ in range(120):
+        g = _fixed_and_branching_grammar(rng)
+        by_lhs = {a: list(ps) for a, ps in g.rules.items()}
+        terms = sorted(g.terminals)
+        for _ in range(4):
+            s = _derive(g, rng)
+            if s is None:
+                continue
+            k = rng.randrange(len(s))
+            for cand in (s, s[:k] + (rng.choice(terms),) + s[k + 1:], tuple(rng.choice(terms) for _ in range(len(s)))):
+                ref = sc._chart_forest(cand, list(g.productions), g.start, g.nonterminal_index)
+                got = sc._search_forest(cand, by_lhs, g.start)
+                if not ref.tree:
+                    assert got is None
+                    seen["ambiguous"] += 1
+                elif got is None:
+                    seen["budget"] += 1
+                else:
+                    assert got.dead == ref.dead, (g.to_text(), cand)
+                    if not ref.dead:
+                        assert Counter(got.prods.tolist()) == Counter(ref.prods.tolist())
+                    seen["dead" if ref.dead else "tree"] += 1
+    assert seen["ambiguous"] > 30 and seen["tree"] > 100 and seen["dead"] > 100, seen
+
+
+class TreeFitChecked(IncrementalScorer):
+    """Every closed-form fit (all forests one tree) also runs inside-outside's EM loop over the
+    kept forests' E-step and must give the same floats."""
+
+    checks = 0
+
+    def _tree_fit(self, grammar, fixed):
+        from pgm.inference.incremental import _Parameters
+        from pgm.inference.inside_outside import em
+
+        params, ll = super()._tree_fit(grammar, fixed)
+        res = em(_Parameters.uniform(grammar), self._e_step(grammar), max_iterations=self.io_iterations,
+                 tol=self.io_tol)
+        assert ll == res.log_likelihood and params.prob_list() == res.grammar.prob_list()
+        TreeFitChecked.checks += 1
+        return params, ll
+
+
+def test_the_closed_form_fit_of_one_tree_forests_is_em_to_the_last_bit():
+    from pgm.corpora import induction_families
+
+    before = TreeFitChecked.checks
+    corpora = [TTT] + [list(fam.sequences) for fam in induction_families().values()]
+    for k, seqs in enumerate(corpora):
+        sc = TreeFitChecked(seqs, GrammarPoissonPrior(5, 2, 3), cache=False)
+        GrammarMH(sc.prior, steps=25, temperature=3.0, progress_bar=False).fit(seqs, seed=k, scorer=sc)
+    assert TreeFitChecked.checks - before >= 100
