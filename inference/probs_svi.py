@@ -1,21 +1,31 @@
 """ProbS by stochastic variational inference: ``ProbS("svi")`` (the SVI swap of thesis §3.3).
 
-The same Pyro model as ProbS's E-step: the library (means, Cholesky factors of the weight-space
-covariances, per-DoF noise, mixing weights) are ``pyro.param`` s and each demonstration is
-``pyro.sample(f"demo_{i}", SegmentedTrajectory(graph, library, temperature=κ), obs=x)``: the
-exact (tempered) evidence summed over all segmentations.  The guide is empty, so every unknown
-is a point estimate and Adam climbs the tempered evidence Σ_τ log Z_κ(τ) — the objective ProbS's
-tempered EM climbs, so the two compare on one scale.
+The model is ProbS's: each demonstration is ``SegmentedTrajectory(graph, library,
+temperature=κ)`` (the exact tempered evidence summed over all segmentations), and the library
+(means, Cholesky factors of the weight-space covariances, per-DoF noise, mixing weights) is a
+point estimate — Pyro's ``SVI`` with an empty guide over ``pyro.param`` s, which is Adam on the
+tempered evidence Σ_τ log Z_κ(τ), the objective ProbS's tempered EM climbs, so the two compare
+on one scale.  Adam moves the parameters Pyro's param store would hold (unconstrained means,
+``LowerCholeskyTransform`` of the Cholesky factors, log noise variances, softmax weights).
+
+The gradient is computed in closed form, not by autograd through the segment table and the
+dynamic program (which made one step on the chair cost 4-7 s): by Fisher's identity it is the
+posterior expectation of the complete-data gradient, so one exact E-step (segment marginals
+from the DP, per-segment responsibilities, with offsets their posterior) gives expected
+sufficient statistics per distinct segment phase, and the gradient with respect to each phase's
+mean and covariance follows in closed form and is chained to the library by matrix products
+(:func:`tempered_evidence_surrogate`; equal to autograd through ``SegmentedTrajectory`` to
+~1e-13, tested).  Every step is full batch, so the objective in the history is exact.
 
 Gradient steps alone cannot change the library's size, so the fit runs in *phases*, as ProbS
 alternates E- and M-steps::
 
     start:  the first library of the chosen start (``init``: "prior", "annealed",
-            "over-segmentation", "rests" or labelled segmentations; "auto" runs the
-            starts of ProbS's AUTO_STARTS and keeps the highest objective)
-    repeat: SVI phase: up to ``svi_steps`` Adam steps on the tempered evidence, each on a random
-                batch of :data:`BATCH` demonstrations (scaled to all of them); the phase ends
-                early when the objective has stopped rising
+            "over-segmentation", "rests" or labelled segmentations; "auto" races the
+            starts of ProbS's AUTO_STARTS like ProbS does and keeps the highest objective)
+    repeat: SVI phase: up to ``svi_steps`` Adam steps on the tempered evidence; the phase
+                returns its highest-objective library and ends early when that has not risen
+                over :data:`PATIENCE` evaluations
             E-step: MAP segmentations under the phase's library
             until the MAP segmentations and K repeat (converged) or ``max_iter`` phases
             between phases: ProbS's M-step — G-means on the projections of the MAP segments,
@@ -26,8 +36,12 @@ alternates E- and M-steps::
 So K adapts between phases (G-means splits a primitive whose segments are not Gaussian and
 drops an unused one), and within a phase SVI climbs the exact tempered evidence itself rather
 than its EM lower bound.  (Restarting each phase from the moments of the MAP segments alone,
-without the weighted EM-GMM, over-split the letters: K = 10, boundary F1 0.68.)  The ``"annealed"`` start lowers the temperature over the first phases (ProbS's
-schedule, one factor per phase).
+without the weighted EM-GMM, over-split the letters: K = 10, boundary F1 0.68.  Adam's first
+steps from an M-step's library can overshoot, hence the phase's best library; the previous
+version — the library after the last step, a phase ending only after 10 steps without rise —
+ended chair seed 2 at K = 3, boundary F1 0.27, this one at K = 4, F1 0.92.)
+The ``"annealed"`` start lowers the temperature over the first phases (ProbS's schedule, one
+factor per phase).
 """
 
 from __future__ import annotations
@@ -42,6 +56,8 @@ DTYPE = torch.float64
 #: relative rise of the objective over the last ``PATIENCE`` steps below which a phase ends
 PHASE_TOL = 1e-4
 PATIENCE = 3
+#: (phase, primitive) pairs per block of :func:`_phase_gradients`
+_BLOCK = 1 << 14
 
 
 def fit_svi(algo, ctx):
@@ -63,7 +79,7 @@ def fit_svi(algo, ctx):
 
     starts = AUTO_STARTS if isinstance(algo.init, str) and algo.init == "auto" else (algo.init,)
     with single_thread():  # many mid-sized ops per step: extra threads mostly synchronise
-        pairs = _PairGroups(ctx.demos, ctx.graphs, algo._ti_mode() == "offset")
+        pairs = _PairGroups(ctx.demos, ctx.graphs, algo._ti_mode() == "offset", ctx.offset_scale)
         if len(starts) > 1 and algo.prune_starts:
             runner = types.SimpleNamespace(_em_run=lambda c, s: _svi_run(algo, c, s, pairs))
             runs, pruned = race(runner, ctx, starts)
@@ -142,7 +158,7 @@ class _PairGroups:
     (``x_t - x_b`` with ``b`` the segment's first sample in the ``"offset"`` mode, else ``x_t``;
     zero on padding), its products ``y_i y_j`` (``(i, j), j <= i``) and a validity mask."""
 
-    def __init__(self, demos, graphs, offset: bool):
+    def __init__(self, demos, graphs, offset: bool, offset_scale=None):
         from pgm.likelihood import _tril_entries
         from pgm.promp import pair_phase, segment_pairs
 
@@ -174,6 +190,17 @@ class _PairGroups:
         self.yy = (self.y[:, self.ei] * self.y[:, self.ej]).contiguous()
         self.mask = valid.to(DTYPE)
         self._features = {}
+        if offset:  # log|S| of the offset prior per segment (group order), as pgm.likelihood has it
+            scales = []
+            for x, g in zip(demos, graphs):
+                if offset_scale is None:  # per-DoF range, floored at 1% of the largest
+                    rng = x.max(0).values - x.min(0).values
+                    top = float(rng.max())
+                    sc = rng.clamp(min=0.01 * top if top > 0 else 1.0)
+                else:
+                    sc = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
+                scales.append(torch.log(sc.to(DTYPE)).sum().expand(g.n_segments))
+            self.log_scale = torch.cat(scales).index_select(0, self.order)[:, None]
 
     def features(self, basis):
         """``(phi (P, B), phi_a phi_b for a <= b (P, B (B + 1) / 2), a, b)`` of the distinct
@@ -191,36 +218,54 @@ class _PairGroups:
             yield slice(pos, pos + n), slice(rpos, rpos + L), slice(fpos, fpos + n * L), n, L
             pos, rpos, fpos = pos + n, rpos + L, fpos + n * L
 
-    def offsets(self, tab):
-        """The offset posterior of every segment and primitive in the broad-prior limit:
-        ``(v (S, K, D), H^{-1} (S, K, E))`` in group order, ``H = sum_t C_t^{-1}`` and
-        ``v = H^{-1} sum_t C_t^{-1} (y_t - mu_t)``; ``tab`` is the ``(P, F, K)`` phase
-        statistics (with precisions) of :func:`pgm.likelihood._phase_stats` at ``z``."""
+    def evidence_terms(self, tab):
+        """The segment tables and, with offsets, the offset posteriors, from the ``(P, F, K)``
+        phase statistics (with precisions) of :func:`pgm.likelihood._phase_stats` at ``z``:
+        ``(tables, v, H^{-1})``.  ``tables``: per graph the ``(|A|, K)`` segment
+        log-likelihoods of :func:`pgm.likelihood.segment_log_likelihood` (the Gaussian sums
+        expanded into matrix products with the pair features per group; equal to it up to
+        rounding, tested); ``v`` ``(S, K, D)`` and ``H^{-1}`` ``(S, K, E)`` (group order): the
+        offset posterior ``N(v, H^{-1})`` of every segment and primitive in the broad-prior limit,
+        ``H = sum_t C_t^{-1}``, ``v = H^{-1} sum_t C_t^{-1} (y_t - mu_t)`` (``None`` without offsets)."""
         from pgm.linalg import cholesky
 
         D, E = self.D, len(self.ent)
         K = tab.shape[2]
-        mu, prec = tab[:, :D], tab[:, D + E + 1:]                # (P, D, K), (P, E, K)
+        mu, logdet, prec = tab[:, :D], tab[:, D + E], tab[:, D + E + 1:]   # (P, D, K), (P, K), (P, E, K)
         P = [[prec[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
         pmu = torch.stack([sum(P[i][j] * mu[:, j] for j in range(D)) for i in range(D)], 1)
-        g_prec = prec.index_select(0, self.urow)                 # (R, E, K) per group row
+        twice = torch.tensor([0.5 if i == j else 1.0 for i, j in self.ent], dtype=DTYPE)[:, None]
+        const = (logdet + 0.5 * (mu * pmu).sum(1)).index_select(0, self.urow)  # (R, K)
+        g_quad = (twice * prec).index_select(0, self.urow)       # (R, E, K): y^T P y / 2
         g_pmu = pmu.index_select(0, self.urow)                   # (R, D, K)
-        # (P y)_i = sum_j P_ij y_j: coefficients (R, D (y), D (i), K)
-        Wy = torch.stack([torch.stack([P[i][j] for i in range(D)], 1) for j in range(D)], 1).index_select(0, self.urow)
         S = sum(self.counts)
-        H = torch.empty(S, E, K, dtype=DTYPE)
-        h = torch.empty(S, D, K, dtype=DTYPE)
+        ll = torch.empty(S, K, dtype=DTYPE)
+        if self.offset:
+            g_prec = prec.index_select(0, self.urow)             # (R, E, K)
+            # (P y)_i = sum_j P_ij y_j: coefficients (R, D (y), D (i), K)
+            Wy = torch.stack([torch.stack([P[i][j] for i in range(D)], 1) for j in range(D)], 1).index_select(0, self.urow)
+            H = torch.empty(S, E, K, dtype=DTYPE)
+            h = torch.empty(S, D, K, dtype=DTYPE)
         for seg, rows, pairs, n, L in self._groups():
             mk = self.mask[pairs].reshape(n, L)
-            H[seg] = (mk @ g_prec[rows].reshape(L, E * K)).reshape(n, E, K)
-            h[seg] = (self.y[pairs].reshape(n, L * D) @ Wy[rows].reshape(L * D, D * K)).reshape(n, D, K) \
-                - (mk @ g_pmu[rows].reshape(L, D * K)).reshape(n, D, K)
-        full = torch.stack([torch.stack([H[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)], -1)
-                            for i in range(D)], -2)              # (S, K, D, D)
-        LH = cholesky(full, "an offset precision", jitter=1e-12, max_jitter=1e-2)
-        v = torch.cholesky_solve(h.transpose(1, 2)[..., None], LH).squeeze(-1)     # (S, K, D)
-        Hinv = torch.cholesky_inverse(LH)[..., self.ei, self.ej]                  # (S, K, E)
-        return v, Hinv
+            yg = self.y[pairs].reshape(n, L * D)
+            ll[seg] = yg @ g_pmu[rows].reshape(L * D, K) - mk @ const[rows] \
+                - self.yy[pairs].reshape(n, L * E) @ g_quad[rows].reshape(L * E, K)
+            if self.offset:
+                H[seg] = (mk @ g_prec[rows].reshape(L, E * K)).reshape(n, E, K)
+                h[seg] = (yg @ Wy[rows].reshape(L * D, D * K)).reshape(n, D, K) \
+                    - (mk @ g_pmu[rows].reshape(L, D * K)).reshape(n, D, K)
+        v = Hinv = None
+        if self.offset:
+            full = torch.stack([torch.stack([H[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)], -1)
+                                for i in range(D)], -2)          # (S, K, D, D)
+            LH = cholesky(full, "an offset precision", jitter=1e-12, max_jitter=1e-2)
+            hk = h.transpose(1, 2)                               # (S, K, D)
+            v = torch.cholesky_solve(hk[..., None], LH).squeeze(-1)
+            Hinv = torch.cholesky_inverse(LH)[..., self.ei, self.ej]
+            ll = ll + 0.5 * (hk * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - self.log_scale
+        tables = torch.empty_like(ll).index_copy_(0, self.order, ll)
+        return list(torch.split(tables, self.n_segments)), v, Hinv
 
     def statistics(self, W, v=None, Hinv=None):
         """Expected sufficient statistics per distinct phase: ``(P, K, 1 + D + E)`` holding
@@ -334,7 +379,7 @@ def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
     segments' phases, so its gradient costs one differentiable pass over the distinct phases
     instead of one over every (segment, sample, primitive) triple and the DP.  Tested against
     autograd through :class:`pgm.models.segmentation.SegmentedTrajectory`."""
-    from pgm.likelihood import _library_pack, _phase_stats, segment_log_likelihoods
+    from pgm.likelihood import _library_pack, _phase_stats
     from pgm.models.segmentation import segment_log_factors, segment_marginals
     from pgm.promp import Library
 
@@ -342,8 +387,7 @@ def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
         fixed = Library(_promps(basis, {n: t.detach() for n, t in val.items()}), val["weights"].detach())
         K = len(fixed)
         tab = _phase_stats(_library_pack(fixed.promps), pairs.D, pairs.z, precision=True).reshape(pairs.z.numel(), -1, K)
-        tables = segment_log_likelihoods(ctx.demos, ctx.graphs, fixed, translation_invariant=mode,
-                                         offset_scale=ctx.offset_scale)
+        tables, v, Hinv = pairs.evidence_terms(tab)
         log_w = torch.log(fixed.weights)
         objective, weights = 0.0, []
         for g, table in zip(ctx.graphs, tables):
@@ -354,8 +398,11 @@ def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
         weights = torch.cat(weights)
         counts = weights.sum(0)                                  # Σ_s α_s r_sk
         w = weights.index_select(0, pairs.order) / kappa
-        v, Hinv = pairs.offsets(tab) if pairs.offset else (None, None)
-        g_w, g_sigma, g_obs = _library_gradients(pairs, basis, *_phase_gradients(pairs, tab, pairs.statistics(w, v, Hinv)))
+        stats = pairs.statistics(w, v, Hinv)
+        step = max(1, _BLOCK // K)  # blocks of phases: the entry-wise products stay in cache
+        grads = [_phase_gradients(pairs, tab[a:a + step], stats[a:a + step]) for a in range(0, stats.shape[0], step)]
+        g_w, g_sigma, g_obs = _library_gradients(pairs, basis, torch.cat([g for g, _ in grads]),
+                                                 torch.cat([g for _, g in grads]))
     L = val["scale_tril"]
     q = (g_w * val["mu"]).sum() + (g_sigma * (L @ L.transpose(-1, -2))).sum() + (g_obs * val["obs_var"]).sum() \
         + (counts * torch.log(val["weights"])).sum()
@@ -378,7 +425,7 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
 
     mode = algo._ti_mode()
     if pairs is None:
-        pairs = _PairGroups(ctx.demos, ctx.graphs, mode == "offset")
+        pairs = _PairGroups(ctx.demos, ctx.graphs, mode == "offset", ctx.offset_scale)
     basis = library[0].basis
     cons = _constraints()
     start = {"mu": torch.stack([p.mean_w for p in library.promps]),

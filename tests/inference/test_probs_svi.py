@@ -139,3 +139,73 @@ def test_svi_from_the_default_start_adapts_k_and_segments_right(toy):
     truth = torch.tensor([k for lab in labels for k in lab])
     pred = torch.cat([sample_labels(s, x.shape[0]) for s, x in zip(res.segmentations, demos)])
     assert adjusted_rand_index(truth, pred) >= 0.85
+
+
+def _library_values(lib, generator):
+    """A perturbed copy of ``lib``'s tensors as the unconstrained leaves Adam moves, and the
+    constrained values built from them (differentiable)."""
+    from torch.distributions import transform_to
+
+    from pgm.inference import probs_svi
+    from pgm.linalg import cholesky
+
+    K = len(lib)
+    start = {"mu": torch.stack([p.mean_w for p in lib.promps]),
+             "scale_tril": cholesky(torch.stack([p.cov_w for p in lib.promps]), "cov"),
+             "obs_var": torch.stack([p.obs_cov.diagonal() for p in lib.promps]),
+             "weights": lib.weights}
+    cons = probs_svi._constraints()
+    raw = {n: transform_to(cons[n]).inv(start[n]).detach().clone() for n in probs_svi._PARAMS}
+    for n in raw:  # away from the fitted optimum, so that every gradient is non-trivial
+        raw[n] += 0.1 * torch.randn(raw[n].shape, dtype=F64, generator=generator)
+    raw = {n: t.requires_grad_() for n, t in raw.items()}
+    assert K >= 2
+    return raw, (lambda: {n: transform_to(cons[n])(raw[n]) for n in probs_svi._PARAMS})
+
+
+@pytest.mark.parametrize("ti", [False, True])
+def test_closed_form_gradient_equals_autograd_through_the_dp(ti):
+    """The SVI step's gradient (Fisher's identity: expected statistics per phase, no autograd
+    through the table or the DP) equals autograd of Σ_τ log Z_κ(τ) through SegmentedTrajectory,
+    for every tensor of the library, with and without offsets; and its objective is that sum."""
+    from types import SimpleNamespace
+
+    from pgm.inference import probs_svi
+    from pgm.promp import Library
+
+    demos, graphs, bounds, _ = _two_shapes(1, n_demos=3)
+    two = [[(a, b, k % 2) for k, (a, b) in enumerate(zip([0, *bd], [*bd, x.shape[0]]))] for x, bd in zip(demos, bounds)]
+    lib = ProbS("em-gmm", n_basis=4, init=two, translation_invariant=ti, max_iter=1).fit(demos, graphs).library
+    scale = _offset_scale(demos) if ti else None
+    mode = "offset" if ti else False
+    ctx = SimpleNamespace(demos=demos, graphs=graphs, offset_scale=scale)
+    pairs = probs_svi._PairGroups(demos, graphs, ti, scale)
+    raw, values = _library_values(lib, torch.Generator().manual_seed(3))
+    kappa = 2.5
+    objective, q = probs_svi.tempered_evidence_surrogate(pairs, ctx, lib[0].basis, values(), kappa, mode)
+    ours = torch.autograd.grad(q, [raw[n] for n in probs_svi._PARAMS])
+    val = values()
+    library = Library(probs_svi._promps(lib[0].basis, val), val["weights"])
+    exact = sum(SegmentedTrajectory(g, library, mode, scale, temperature=kappa).log_prob(x) for g, x in zip(graphs, demos))
+    theirs = torch.autograd.grad(exact, [raw[n] for n in probs_svi._PARAMS])
+    assert objective == pytest.approx(float(exact), rel=1e-11)
+    for name, a, b in zip(probs_svi._PARAMS, ours, theirs):
+        assert float(b.abs().max()) > 0, name
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9 * float(b.abs().max()), msg=name)
+
+
+def test_segment_tables_from_the_pair_groups_equal_the_library_ones(toy):
+    """The tables the SVI step scores from its pair groups equal pgm.likelihood's, with offsets
+    (global and per-demonstration offset scale) and without."""
+    from pgm.inference import probs_svi
+    from pgm.likelihood import _library_pack, _phase_stats, segment_log_likelihoods
+
+    demos, graphs, _, _ = toy
+    lib = ProbS("em-gmm", n_basis=5, max_iter=2).fit(demos, graphs).library
+    for ti, scale in ((False, None), (True, None), (True, _offset_scale(demos))):
+        pairs = probs_svi._PairGroups(demos, graphs, ti, scale)
+        tab = _phase_stats(_library_pack(lib.promps), 2, pairs.z, precision=True).reshape(pairs.z.numel(), -1, len(lib))
+        ours, _, _ = pairs.evidence_terms(tab)
+        theirs = segment_log_likelihoods(demos, graphs, lib, translation_invariant=ti, offset_scale=scale)
+        for a, b in zip(ours, theirs):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-8)
