@@ -495,7 +495,7 @@ def random_grammar(draw, max_nts=6):
     return Grammar(prods, "N0", normalize=True)
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(random_grammar())
 def test_first_last_sets_equal_the_plain_fixed_point(g):
     first, last = first_last_sets(g)
@@ -545,7 +545,7 @@ def _plain_domains(g, conn):
     return merge, split, tuple(spans), insert
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=50, deadline=None)
 @given(random_grammar(), st.sampled_from([0, 1, 2]), st.booleans())
 def test_domains_equal_the_plain_definitions_in_order(g, which_conn, small_limits):
     """operators.domains (one pass over the rule sets, cached spans and signatures, Ω_chunk

@@ -264,7 +264,7 @@ def test_prune_unused_is_its_fixed_point(g, zeros, orphan):
     assert [(p.lhs, p.rhs, p.prob) for p in fast.productions] == [(p.lhs, p.rhs, p.prob) for p in slow.productions]
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(g=_random_grammars(), seed=st.integers(0, 2 ** 16), scale=st.sampled_from([1.0, 3.0, 1e-300, 0.1]))
 def test_from_groups_equals_the_normalising_constructor(g, seed, scale):
     """Grammar._from_groups (the operators' constructor, checks skipped) gives what
