@@ -468,8 +468,11 @@ class _Groups:
 
 
 def _csr(crow: torch.Tensor, col: torch.Tensor, val: torch.Tensor, shape) -> torch.Tensor:
+    """A CSR matrix, with 32-bit indices where they fit (its products with dense matrices took less CPU so)."""
     import warnings
 
+    if max(int(crow[-1]), *shape) < 2**31 - 1:
+        crow, col = crow.to(torch.int32), col.to(torch.int32)
     with warnings.catch_warnings():  # "sparse CSR support is in beta": products with dense matrices are all we use
         warnings.simplefilter("ignore", UserWarning)
         return torch.sparse_csr_tensor(crow, col, val, shape, dtype=DTYPE)

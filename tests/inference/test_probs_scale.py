@@ -219,3 +219,20 @@ def test_offset_table_keeps_its_gradient():
     assert mean.grad is not None and bool(torch.isfinite(mean.grad).all()) and float(mean.grad.abs().sum()) > 0
     for a, b in zip(tabs, ref):
         assert torch.allclose(a.detach(), b, rtol=1e-11, atol=1e-9)
+
+
+def test_cached_basis_products_give_the_same_tables(monkeypatch):
+    """The basis features phi and their products phi_a phi_b kept between E-steps (on the
+    graphs) give the tables of a fresh computation to the last bit, also after the library
+    size changes (the cached products do not depend on the library)."""
+    import pgm.likelihood as lk
+
+    demos, graphs = _demos(n=3)
+    fresh = lambda: _demos(n=3)[1]                                  # new graphs: nothing cached
+    for K in (3, 1, 4):
+        lib = _library(K=K, seed=K)
+        cached = segment_log_likelihoods(demos, graphs, lib, translation_invariant="offset")
+        monkeypatch.setattr(lk, "_FEATURE_CACHE_BYTES", 0)
+        plain = segment_log_likelihoods(demos, fresh(), lib, translation_invariant="offset")
+        monkeypatch.setattr(lk, "_FEATURE_CACHE_BYTES", 64 << 20)
+        assert all(torch.equal(a, b) for a, b in zip(cached, plain))
