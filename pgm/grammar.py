@@ -454,11 +454,13 @@ class Grammar:
         g._start = start
         g._productions = tuple(final)
         g._nonterminals = tuple(order)
-        terms: dict[str, None] = {}
+        terms: list[str] = []
+        seen = set(grouped)
         for p in final:
             for x in p.rhs:
-                if x not in grouped:
-                    terms[x] = None
+                if x not in seen:
+                    seen.add(x)
+                    terms.append(x)
         g._terminals = tuple(terms)
         g._rules = grouped
         g.nonterminal_index = {a: i for i, a in enumerate(order)}
