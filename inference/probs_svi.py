@@ -47,6 +47,7 @@ factor per phase).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -409,6 +410,27 @@ def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
     return objective, q
 
 
+class _Adam:
+    """Adam (Kingma & Ba) with ``torch.optim.Adam``'s defaults and update (betas 0.9, 0.999,
+    eps 1e-8, bias-corrected; what ``pyro.optim.Adam`` runs), on plain tensors: constructing
+    ``torch.optim.Adam`` imports ``torch._dynamo``, several seconds per process."""
+
+    def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
+        self.params, self.lr, self.betas, self.eps, self.t = params, lr, betas, eps, 0
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+
+    @torch.no_grad()
+    def step(self, grads):
+        b1, b2 = self.betas
+        self.t += 1
+        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+            m.lerp_(g, 1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            denom = (v.sqrt() / math.sqrt(1 - b2 ** self.t)).add_(self.eps)
+            p.addcdiv_(m, denom, value=-self.lr / (1 - b1 ** self.t))
+
+
 def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
     """Up to ``algo.svi_steps`` Adam steps (rate ``algo.svi_lr``) on Σ_τ log Z_κ(τ) from
     ``library``, on the parameterisation of Pyro's ``pyro.param`` s (unconstrained means,
@@ -433,7 +455,7 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
              "obs_var": torch.stack([p.obs_cov.diagonal() for p in library.promps]),
              "weights": library.weights}
     raw = {n: transform_to(cons[n]).inv(start[n]).detach().clone().requires_grad_() for n in _PARAMS}
-    opt = torch.optim.Adam([raw[n] for n in _PARAMS], lr=algo.svi_lr)
+    opt = _Adam([raw[n] for n in _PARAMS], lr=algo.svi_lr)
     scale = float(sum(x.shape[0] for x in ctx.demos))
 
     def values():
@@ -452,9 +474,7 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
             break  # no rise over the last PATIENCE steps
         if step > algo.svi_steps:
             break
-        opt.zero_grad()
-        (-q / scale).backward()
-        opt.step()
+        opt.step(torch.autograd.grad(-q / scale, [raw[n] for n in _PARAMS]))
     with torch.no_grad():
         val = {n: transform_to(cons[n])(best[1][n]) for n in _PARAMS}
         return Library(_promps(basis, val), val["weights"])

@@ -209,3 +209,19 @@ def test_segment_tables_from_the_pair_groups_equal_the_library_ones(toy):
         theirs = segment_log_likelihoods(demos, graphs, lib, translation_invariant=ti, offset_scale=scale)
         for a, b in zip(ours, theirs):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-8)
+
+
+def test_adam_equals_torch_adam():
+    """The phase's Adam is torch.optim.Adam's update (what pyro.optim.Adam runs), bit for bit."""
+    from pgm.inference.probs_svi import _Adam
+
+    g = torch.Generator().manual_seed(0)
+    ours = torch.randn(5, 3, dtype=F64, generator=g)
+    theirs = ours.clone().requires_grad_()
+    a, b = _Adam([ours], lr=0.01), torch.optim.Adam([theirs], lr=0.01)
+    for _ in range(20):
+        grad = torch.randn(5, 3, dtype=F64, generator=g)
+        a.step([grad])
+        theirs.grad = grad.clone()
+        b.step()
+    assert torch.equal(ours, theirs.detach())
