@@ -121,6 +121,10 @@ REST_SPREAD = 1
 DIP_ALPHA = 0.05
 #: ProbS ``primitive_charge`` values that name a rule (a number is a fixed charge per primitive)
 CHARGES = ("bic", "none")
+#: ProbS ``held_out`` values: when ``init="auto"`` picks its run by the held-out evidence
+HELD_OUT = ("replays", "always", "never")
+#: samples in a window that :func:`_replays` compares between demonstrations
+REPLAY_WINDOW = 10
 #: the ``"rests"`` start cuts at candidates slower than this fraction of the demo's peak speed
 REST_SPEED = 0.1
 #: κ factors of the first E-steps of the ``"annealed"`` start (then 1: the target temperature)
@@ -292,20 +296,18 @@ def library_from_mixture(mix: GaussianMixture, obs_var: torch.Tensor, basis):
 
 
 def library_from_segments(demos, segmentations, basis, *, ridge=1e-4, cov_reg=1e-3,
-                          translation_invariant=False, noise_floor=None):
+                          translation_invariant=False, noise_floor=None, projections=None):
     """Fit one ProMP per primitive label from labelled segmentations (the LOO fit of §3.4.1).
 
     ``segmentations``: per demo ``[(start, stop, k), ...]`` (half-open).  Labels are renumbered
-    0..K'-1 in increasing order; returns ``(library, labels_used)``.
+    0..K'-1 in increasing order; returns ``(library, labels_used)``.  ``projections``: optional
+    per demo ``(W, R)`` of :func:`_segment_projections` (the same arguments), computed once
+    where many fits share demonstrations (the leave-one-out folds).
     """
-    from pgm.segments import SegmentGraph
-
     Ws, Rs, labs = [], [], []
-    for x, seg in zip(demos, segmentations):
-        T = x.shape[0]
-        cands = [s[0] for s in seg[1:]]
-        g = SegmentGraph(T, cands, max_skip=0)
-        W, R = project_graph_segments(x, g, basis, ridge, translation_invariant)
+    for i, (x, seg) in enumerate(zip(demos, segmentations)):
+        W, R = projections[i] if projections is not None else \
+            _segment_projections(x, seg, basis, ridge, translation_invariant)
         Ws.append(W)
         Rs.append(R)
         labs.append(torch.tensor([int(s[2]) for s in seg], dtype=torch.long))
@@ -322,6 +324,14 @@ def library_from_segments(demos, segmentations, basis, *, ridge=1e-4, cov_reg=1e
     floor = _noise_floor(demos) if noise_floor is None else noise_floor
     obs = (resp.T @ R) / resp.sum(0)[:, None]
     return library_from_mixture(mix, torch.maximum(obs[keep], floor), basis), used[keep].tolist()
+
+
+def _segment_projections(x, seg, basis, ridge, translation_invariant):
+    """``(W, R)`` of :func:`project_graph_segments` for the segments of one labelled segmentation."""
+    from pgm.segments import SegmentGraph
+
+    g = SegmentGraph(x.shape[0], [s[0] for s in seg[1:]], max_skip=0)
+    return project_graph_segments(x, g, basis, ridge, translation_invariant)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,13 +436,25 @@ class ProbS:
             starts and the merge moves): it keeps the run of the highest *score*, the objective
             minus ``K`` times the charge.  ``"bic"`` (default): :func:`primitive_charge`, a
             Schwarz charge of two parameters per DoF on the tempered scale, ``D log n`` for ``n``
-            MAP segments of ``D`` DoF; ``"none"``: the objective alone (the old criterion, which
+            MAP segments of ``D`` DoF, with replayed stretches counted once: the objective and
+            ``n`` are scaled by the share of distinct stretches (:func:`_distinct_share`; 1.0
+            unless demonstrations repeat each other exactly, about 0.3 on the 27 LASA words,
+            whose copies otherwise pay a shape variant), and where that share is below 1 the
+            variant merges compare ``K`` with ``K - 1`` (G-means may not split the joined pair
+            again); ``"none"``: the objective alone (the old criterion, which
             on LASA words keeps a fourth primitive for a variant of one shape); a number: that
             charge.  With a charge the variant merges try every pair of primitives that G-means
             with the dip test keeps joined, except pairs that every demonstration
             uses both of (phases of one sequence, e.g. the chair's), and a merged run counts
             only where it ends with fewer primitives (measured in
             docs/segmentation-study.md, "Library size").
+        held_out: where ``init="auto"`` compares its runs (the starts and the merge moves) by the
+            *held-out* tempered evidence instead of the score (:meth:`_held_out_scorer`:
+            leave-one-out folds that also leave out the demonstrations replaying a stretch of
+            the held-out one, :func:`_replays`).  ``"replays"`` (default): where some
+            demonstrations replay others (LASA words copy 7 recordings per shape; there every
+            copy pays a shape variant in the tempered evidence, faster than any charge per
+            primitive grows); ``"always"``; ``"never"``: the score alone.
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
             (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
         seed: seeds k-means++ where it is needed.
@@ -444,7 +466,7 @@ class ProbS:
                  gmm_iter: int = 100, temperature="max", init="auto", min_support: int = 3,
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
-                 prune_starts: bool = True, primitive_charge="bic", seed: int = 0):
+                 prune_starts: bool = True, primitive_charge="bic", held_out="never", seed: int = 0):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
         if int(n_basis) < 2:
@@ -497,6 +519,9 @@ class ProbS:
                 and math.isfinite(primitive_charge) and primitive_charge >= 0):
             raise ConfigError(f"primitive_charge must be 'bic', 'none' or a finite number >= 0, got {primitive_charge!r}")
         self.primitive_charge = primitive_charge if isinstance(primitive_charge, str) else float(primitive_charge)
+        if not isinstance(held_out, str) or held_out not in HELD_OUT:
+            raise ConfigError(f"held_out must be one of {', '.join(HELD_OUT)}, got {held_out!r}")
+        self.held_out = held_out
         self.seed = int(seed)
 
     # ---- pieces -------------------------------------------------------------------------------
@@ -653,18 +678,22 @@ class ProbS:
             else:
                 runs = [self._fit_from(ctx, start) for start in starts]
         score = self._scorer(ctx)
+        held = self._held_out_scorer(ctx) if self.init == "auto" and self.held_out != "never" else None
         best = max((r for r in runs if not any(r is p for p in pruned)), key=score)
         if self.merge_cooccurring:
             best, merged = self._merge_refine(ctx, best)
             runs += merged
-            best, merged = self._merge_variants(ctx, best)
+            # with replays: K against K - 1 (by the held-out evidence where it is asked for)
+            best, merged = self._merge_variants(ctx, best, held, capped=held is not None or _distinct_share(demos) < 1)
             runs += merged
         alternatives = tuple({"start": r.start, "objective": r.objective, "score": score(r),
                               "n_primitives": r.n_primitives, "n_iter": r.n_iter, "converged": r.converged,
-                              "pruned": any(r is p for p in pruned)} for r in runs)
+                              "pruned": any(r is p for p in pruned),
+                              **({"held_out": held.cache[_key(r)]} if held and _key(r) in held.cache else {})}
+                             for r in runs)
         return dataclasses.replace(best, alternatives=alternatives if len(runs) > 1 else ())
 
-    def _merge_refine(self, ctx, best):
+    def _merge_refine(self, ctx, best, score=None):
         """Merge moves out of over-split local optima: ``(best, tried runs)``.
 
         A pair of primitives ``(a, b)`` where, in the MAP segmentations, ``a`` is followed by
@@ -686,9 +715,9 @@ class ProbS:
                     run = self._fit_from(ctx, _join_pairs(best.segmentations, pair))
                     yield dataclasses.replace(run, start=f"merge {pair[0]}+{pair[1]} of {best.start}")
 
-        return _climb(best, runs, self._scorer(ctx))
+        return _climb(best, runs, score or self._scorer(ctx))
 
-    def _merge_variants(self, ctx, best):
+    def _merge_variants(self, ctx, best, score=None, capped=False):
         """Merge moves for variants of one movement: ``(best, tried runs)``.
 
         The normality test splits a continuously varying movement (a letter written larger and
@@ -717,31 +746,80 @@ class ProbS:
             rows, labels = _rows_of(ctx.graphs, ctx.data, best.segmentations)
             pairs = itertools.combinations(range(best.n_primitives), 2) if charged else \
                 unimodal_pairs(ctx.data.W[rows], labels, DIP_ALPHA, min_size=max(self.min_support, 8))
+            smaller = copy.copy(variant)  # capped: K against K - 1, G-means may not split again
+            smaller.max_primitives = best.n_primitives - 1 if self.max_primitives is None else \
+                min(self.max_primitives, best.n_primitives - 1)
             for a, b in pairs:
                 if charged and _both_in_every_demo(best.segmentations, a, b):
                     continue  # both used in every demonstration: two phases of one sequence
+                relabelled = [[(s, e, a if k == b else k) for s, e, k in seg] for seg in best.segmentations]
+                if capped:
+                    run = smaller._fit_from(ctx, relabelled)
+                    yield dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
+                    continue
                 if charged and gmeans(ctx.data.W[rows], alpha=self.gmeans_alpha, init_labels=torch.where(
                         labels == b, a, labels), max_k=self.max_primitives, dip_alpha=variant.dip_alpha).k \
                         >= best.n_primitives:
                     continue  # G-means with the dip test splits the joined pair again: no smaller library
-                relabelled = [[(s, e, a if k == b else k) for s, e, k in seg] for seg in best.segmentations]
                 run = variant._fit_from(ctx, relabelled)
                 if not charged or run.n_primitives < best.n_primitives:  # with a charge: a smaller library
                     yield dataclasses.replace(run, start=f"variants {a}+{b} of {best.start}")
 
-        return _climb(best, runs, self._scorer(ctx))
+        return _climb(best, runs, score or self._scorer(ctx))
+
+    def _held_out_scorer(self, ctx):
+        """What ``init="auto"`` compares its runs by where ``held_out`` applies (else ``None``):
+        the held-out tempered evidence of a run, :func:`leave_one_out_log_likelihood` with
+        ``score="tempered"`` at the fit's κ, Ledoit-Wolf covariances and folds that also leave
+        out the demonstrations replaying a stretch of the held-out one (:func:`_replays`); a
+        run's MAP segmentations are scored once.  ``None`` with ``held_out="replays"`` where no
+        demonstration replays another, or where some demonstration replays all the others (a
+        fold with nothing to train on).
+
+        Why held out, and why the replays leave their fold: a replayed recording counts once
+        per copy in the tempered evidence, so a primitive for one recording's copies (a shape
+        variant) gains with every copy, while a per-primitive charge grows with the number of
+        segments only logarithmically (LASA words: 27 words, about 4 copies per recording, kept
+        K 4-6 for 3 shapes under the ``D log n`` charge).  A fold that still trains on copies of
+        the held-out letters rewards the same memorising; with them left out every held-out
+        letter is a recording the library has not seen, which a shape's primitive predicts and
+        a variant's does not.  Tempered, because the untempered evidence prefers shorter
+        segments (more primitives per movement), which the temperature is there to stop."""
+        exclude = _replays(ctx.demos)
+        if self.held_out == "replays" and not any(exclude):
+            return None
+        if any(len(e) >= len(ctx.demos) - 1 for e in exclude):
+            return None
+        cache = {}
+
+        def held_out(run):
+            key = _key(run)
+            if key not in cache:
+                cache[key] = leave_one_out_log_likelihood(
+                    ctx.demos, ctx.graphs, run.segmentations, n_basis=self.n_basis, ridge=self.ridge,
+                    cov_reg=self.cov_reg, translation_invariant=bool(self.translation_invariant),
+                    offset_scale=self.offset_scale, score="evidence", exclude=exclude, covariance="ledoit-wolf")
+            return cache[key]
+
+        held_out.cache = cache
+        return held_out
 
     def _scorer(self, ctx):
         """The score ``init="auto"`` compares runs by: the objective minus ``K`` times the
-        per-primitive charge (``primitive_charge``) of the run's own MAP segmentation."""
+        per-primitive charge (``primitive_charge``) of the run's own MAP segmentation; with
+        ``"bic"`` the objective and the segment count scaled by :func:`_distinct_share`
+        (``s · objective - K · D log(s · n)``, the plain charged score where ``s = 1``)."""
         dof = ctx.demos[0].shape[1]
+        share = _distinct_share(ctx.demos) if self.primitive_charge == "bic" else 1.0
 
         def score(run):
             if self.primitive_charge == "none":
                 return run.objective
             n = sum(len(seg) for seg in run.segmentations)
-            charge = primitive_charge(dof, n) if self.primitive_charge == "bic" else self.primitive_charge
-            return run.objective - charge * run.n_primitives
+            if self.primitive_charge != "bic":
+                return run.objective - self.primitive_charge * run.n_primitives
+            # replayed stretches counted once: the objective and n scaled by the distinct share
+            return share * run.objective - primitive_charge(dof, max(share * n, 1.0)) * run.n_primitives
 
         return score
 
@@ -851,6 +929,11 @@ class ProbS:
         library, segs = _relabel_library(library, segs)
         trace = ("penalised weighted EM-GMM log-likelihood (weight space)", getattr(self, "_gmm_trace", ()))
         return ProbSResult(library, segs, history, ll, alphas, "em-gmm", True, 1, objective_trace=trace)
+
+
+def _key(run) -> tuple:
+    """A run's MAP segmentations as a hashable key."""
+    return tuple(tuple(seg) for seg in run.segmentations)
 
 
 def _rest_speed(x) -> torch.Tensor:
@@ -1067,7 +1150,8 @@ def _relabel_library(library, segmentations):
 
 def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int = 15, ridge: float = 1e-4,
                                  cov_reg: float = 1e-3, translation_invariant=False, offset_scale=None,
-                                 score: str = "segments", exclude=None, covariance: str = "ridge") -> float:
+                                 score: str = "segments", exclude=None, covariance: str = "ridge",
+                                 temperature: float = 1.0) -> float:
     """Average held-out log-likelihood of learned segmentations (§3.4.1).
 
     For each demonstration τ, one ProMP per primitive label is fitted to the labelled segments of
@@ -1076,6 +1160,9 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
     * ``score="segments"`` (the thesis' ℓ̄): Σ_{s ∈ S_τ} log Σ_k λ_k p(s | θ_k) over τ's own
       learned segments;
     * ``score="evidence"``: the exact ``log p(τ | Θ)`` summed over all segmentations of τ's graph;
+    * ``score="tempered"``: the tempered evidence ``log Z_κ(τ)`` that ProbS climbs, each
+      segment log-likelihood divided by ``temperature`` κ (equal to ``"evidence"`` at κ = 1);
+      :meth:`ProbS._held_out_choice` compares runs by it;
     * a tuple of these names: a tuple of the scores, from one fit per fold.
 
     Nothing fitted sees τ: the noise floor and (translation-invariant, ``offset_scale=None``)
@@ -1102,25 +1189,37 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
 
     names = (score,) if isinstance(score, str) else tuple(score)
     for name in names:
-        if name not in ("segments", "evidence"):
-            raise ConfigError(f"score must be 'segments' or 'evidence', got {name!r}")
+        if name not in ("segments", "evidence", "tempered"):
+            raise ConfigError(f"score must be 'segments', 'evidence' or 'tempered', got {name!r}")
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or not temperature >= 1.0 \
+            or not math.isfinite(temperature):
+        raise ConfigError(f"temperature must be a finite number >= 1, got {temperature!r}")
     if covariance not in ("ridge", "ledoit-wolf"):
         raise ConfigError(f"covariance must be 'ridge' or 'ledoit-wolf', got {covariance!r}")
     demos = _check_inputs(demos, graphs)
     basis = RBFBasis(int(n_basis))
     ti = "offset" if translation_invariant else False
 
+    projections = {}
+
+    def projected(j):  # every demonstration's segment projections, once for all folds
+        if j not in projections:
+            projections[j] = _segment_projections(demos[j], segmentations[j], basis, ridge,
+                                                  bool(translation_invariant))
+        return projections[j]
+
     def fit(train):
         # everything the held-out demonstration is scored with -- primitives, noise floor and
         # the offset prior's scale -- comes from the other demonstrations only
         others = [demos[j] for j in train]
+        proj = [projected(j) for j in train]
         lib, _ = library_from_segments(others, [segmentations[j] for j in train], basis,
                                        ridge=ridge, cov_reg=cov_reg,
                                        translation_invariant=bool(translation_invariant),
-                                       noise_floor=_noise_floor(others))
+                                       noise_floor=_noise_floor(others), projections=proj)
         if covariance == "ledoit-wolf":
             lib = _shrunk_library(lib, others, [segmentations[j] for j in train], basis, ridge, cov_reg,
-                                  bool(translation_invariant))
+                                  bool(translation_invariant), projections=proj)
         scale = offset_scale
         if translation_invariant and scale is None:
             scale = _default_offset_scale(others)
@@ -1132,6 +1231,15 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
         if score == "evidence":
             return float(SegmentedTrajectory(graphs[i], lib, translation_invariant=ti,
                                              offset_scale=scale).log_prob(x))
+        if score == "tempered":
+            from pgm.likelihood import segment_log_likelihoods
+            from pgm.models.segmentation import segment_log_factors, segment_marginals
+
+            g = graphs[i]
+            with torch.no_grad():
+                table = segment_log_likelihoods([x], [g], lib, translation_invariant=ti, offset_scale=scale)[0]
+                logf = segment_log_factors(g, table / float(temperature), torch.log(lib.weights))
+                return float(segment_marginals(g, logf)[1] + g.log_prior_constant)
         seg = segmentations[i]
         g = SegmentGraph(x.shape[0], [s[0] for s in seg[1:]], max_skip=0)
         ll = segment_log_likelihood(x, g, lib, translation_invariant=ti, offset_scale=scale)
@@ -1160,19 +1268,19 @@ def _ledoit_wolf(x: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(cov).to(x.dtype)
 
 
-def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translation_invariant):
+def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translation_invariant, projections=None):
     """``lib`` (from :func:`library_from_segments` on the same segments) with each label's
     weight covariance the Ledoit-Wolf estimate of its segments' projections plus the ridge fit's
-    ``ρ / n_k`` (ρ = ``cov_reg`` times the average variance); means, noise and weights kept."""
+    ``ρ / n_k`` (ρ = ``cov_reg`` times the average variance); means, noise and weights kept.
+    ``projections``: as in :func:`library_from_segments`."""
     from pgm.promp import Library, ProMP
-    from pgm.segments import SegmentGraph
 
     from .gmm import regularisation_scale
 
     Ws, labs = [], []
-    for x, seg in zip(demos, segmentations):
-        g = SegmentGraph(x.shape[0], [s[0] for s in seg[1:]], max_skip=0)
-        Ws.append(project_graph_segments(x, g, basis, ridge, translation_invariant)[0])
+    for i, (x, seg) in enumerate(zip(demos, segmentations)):
+        Ws.append((projections[i] if projections is not None else
+                   _segment_projections(x, seg, basis, ridge, translation_invariant))[0])
         labs += [int(s[2]) for s in seg]
     W, lab = torch.cat(Ws), torch.tensor(labs, dtype=torch.long)
     rho = cov_reg * regularisation_scale(W)
@@ -1185,6 +1293,54 @@ def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translatio
         rows = W[lab == k]
         promps.append(ProMP(p.basis, p.mean_w, _ledoit_wolf(rows) + rho / rows.shape[0] * eye, p.obs_cov))
     return Library(tuple(promps), lib.weights)
+
+
+def _replays(demos, window: int = REPLAY_WINDOW) -> list[list[int]]:
+    """Per demonstration the other demonstrations that replay a stretch of it: ``window``
+    consecutive samples equal up to a translation (to 1e-9 of the data range) and moving (a
+    displacement of at least 1 % of the range within the window, so shared rests do not count).
+    Recorded or simulated demonstrations with their own noise never share one; LASA words do
+    (each letter is one of 7 recordings, translated), and for them this equals the recordings
+    the words share (``benchmarks/segmentation_compare.py``'s ``shared_recordings``)."""
+    scale = max(float((x.max(0).values - x.min(0).values).max()) for x in demos)
+    if not scale > 0:
+        return [[] for _ in demos]
+    step = 1e-9 * scale
+    owners: dict = {}
+    for i, x in enumerate(demos):
+        if x.shape[0] < window:
+            continue
+        w = x.unfold(0, window, 1)  # (T - window + 1, D, window)
+        w = w - w[..., :1]
+        moving = w.abs().amax(dim=(1, 2)) >= 1e-2 * scale
+        for code in torch.round(w[moving] / step).to(torch.long).flatten(1).tolist():
+            owners.setdefault(tuple(code), set()).add(i)
+    shared = [set() for _ in demos]
+    for group in owners.values():
+        if len(group) > 1:
+            for i in group:
+                shared[i] |= group - {i}
+    return [sorted(g) for g in shared]
+
+
+def _distinct_share(demos, window: int = REPLAY_WINDOW) -> float:
+    """The share of distinct stretches among the moving windows of all demonstrations (windows
+    as in :func:`_replays`, within and across demonstrations): 1.0 exactly where nothing is
+    replayed; for LASA words about the number of distinct letter recordings over the number of
+    letters (27 words: 0.2-0.3, each recording about four times)."""
+    scale = max(float((x.max(0).values - x.min(0).values).max()) for x in demos)
+    if not scale > 0:
+        return 1.0
+    codes, total = set(), 0
+    for x in demos:
+        if x.shape[0] < window:
+            continue
+        w = x.unfold(0, window, 1)
+        w = w - w[..., :1]
+        w = w[w.abs().amax(dim=(1, 2)) >= 1e-2 * scale]
+        total += w.shape[0]
+        codes.update(map(tuple, torch.round(w / (1e-9 * scale)).to(torch.long).flatten(1).tolist()))
+    return 1.0 if total == 0 or len(codes) == total else len(codes) / total
 
 
 def _loo_folds(n: int, exclude) -> list[list[int]]:

@@ -110,12 +110,18 @@ def test_climb_keeps_the_smaller_library_exactly_when_the_charge_pays_for_it():
 def test_auto_returns_the_run_of_the_highest_score():
     x, L = _strokes(n=4)
     g = SegmentGraph(x.shape[0], torch.arange(L // 2, x.shape[0] - 1, L // 2))
+    from pgm.inference.probs import _distinct_share
+
+    # noise-free strokes repeat each other (share < 1): the score scales the objective and n by it
+    share = _distinct_share([x, x.flip(0)])
+    assert share < 1.0
     for charge in ("bic", "none"):
         res = ProbS(n_basis=5, max_iter=4, primitive_charge=charge).fit([x, x.flip(0)], [g, g])
         kept = [a for a in res.alternatives if not a["pruned"]]
+        n = share * sum(len(s) for s in res.segmentations)
         assert kept and max(a["score"] for a in kept) == pytest.approx(
-            res.objective - (0 if charge == "none" else 2 * torch.log(torch.tensor(
-                float(sum(len(s) for s in res.segmentations)))).item() * res.n_primitives))
+            res.objective if charge == "none" else
+            share * res.objective - 2 * torch.log(torch.tensor(n)).item() * res.n_primitives)
         if charge == "none":
             assert all(a["score"] == a["objective"] for a in res.alternatives)
 
@@ -140,3 +146,123 @@ def test_variant_merges_skip_pairs_that_every_demonstration_uses():
     variants = [[(0, 5, 0), (5, 9, 1)], [(0, 5, 0), (5, 9, 2)], [(0, 4, 1), (4, 9, 2)]]
     assert not _both_in_every_demo(variants, 1, 2)
     assert not _both_in_every_demo(variants, 0, 1) and not _both_in_every_demo(variants, 0, 2)
+
+
+# ---- held-out choice where demonstrations replay recordings (LASA words) --------------------
+
+def _replayed_words(n_words=10, n_rec=5, L=30, seed=0, spread=0.15):
+    """Words of two letters over two shapes (an arch, a descending wave), every letter one of
+    ``n_rec`` recordings of its shape (a random stretch plus drift: noisy variants), replayed
+    translated and without new noise (as LASA words reuse its 7 recordings per shape).  Returns
+    the demos and the segmentations labelled by shape and by recording."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, L, dtype=DT)
+    shapes = [torch.stack([t, torch.sin(torch.pi * t)], -1), torch.stack([0.5 * torch.sin(2 * torch.pi * t), -t], -1)]
+    rec = {(k, r): shapes[k] * (1 + spread * torch.randn(1, 2, generator=g, dtype=DT))
+           + 0.007 * torch.randn(L, 2, generator=g, dtype=DT).cumsum(0) for k in range(2) for r in range(n_rec)}
+    demos, by_shape, by_rec = [], [], []
+    for _ in range(n_words):
+        end, pieces, ss, sr, t0 = torch.zeros(2, dtype=DT), [], [], [], 0
+        for _ in range(2):
+            k, r = int(torch.randint(2, (), generator=g)), int(torch.randint(n_rec, (), generator=g))
+            p = rec[k, r] - rec[k, r][0] + end
+            pieces.append(p if not pieces else p[1:])
+            end, n = p[-1], pieces[-1].shape[0]
+            ss.append((t0, t0 + n, k))
+            sr.append((t0, t0 + n, k * n_rec + r))
+            t0 += n
+        demos.append(torch.cat(pieces))
+        by_shape.append(ss)
+        by_rec.append(sr)
+    return demos, by_shape, by_rec
+
+
+def test_replays_equal_brute_force_over_all_windows():
+    """:func:`_replays` against comparing every moving window of every pair of demonstrations."""
+    from pgm.inference.probs import REPLAY_WINDOW, _replays
+
+    g = torch.Generator().manual_seed(3)
+    demos = [torch.randn(n, 2, generator=g, dtype=DT).cumsum(0) for n in (25, 26, 22, 20, 24, 23)]
+    demos[4][5:17] = demos[1][8:20] - demos[1][8] + demos[4][5]  # 12 replayed samples, translated
+    demos[5][:11] = demos[2][-11:] + 7.0
+    demos[3][2:10] = demos[0][2:10] + 1.0  # 8 samples: shorter than a window
+    scale = max(float((x.max(0).values - x.min(0).values).max()) for x in demos)
+
+    def windows(x):
+        w = x.unfold(0, REPLAY_WINDOW, 1)
+        w = w - w[..., :1]
+        return w[w.abs().amax(dim=(1, 2)) >= 1e-2 * scale].flatten(1)
+
+    want = [[j for j in range(6) if j != i and bool((torch.cdist(windows(demos[i]), windows(demos[j]))
+                                                       < 1e-9 * scale).any())] for i in range(6)]
+    assert _replays(demos) == want == [[], [4], [5], [], [1], [2]]
+    assert _replays([x + 0.01 * torch.randn(x.shape, generator=g, dtype=DT) for x in demos]) == [[]] * 6
+
+
+def test_replayed_words_keep_two_shapes_not_their_variants():
+    """The default criterion where demonstrations replay recordings: 16 words over 2 shapes of 3
+    noisy recordings each (every recording about 5 times).  Counting every copy, the charged
+    score keeps a variant of the arch as a third primitive (measured: K 3); with the objective
+    and the segment count scaled by the distinct share (each recording counted about once) and
+    the variant merges capped at K - 1, ``ProbS()`` ends with the two shapes, labelled purely,
+    and the tried join of the two shapes (K = 1) scores lower."""
+    from pgm.inference.probs import _distinct_share
+
+    demos, by_shape, _ = _replayed_words(n_words=16, n_rec=3)
+    graphs = [SegmentGraph(x.shape[0], sorted({a for a, _, _ in s[1:]} | {(a + b) // 2 for a, b, _ in s}))
+              for x, s in zip(demos, by_shape)]
+    assert 0.2 < _distinct_share(demos) < 0.35
+    res = ProbS(n_basis=5, translation_invariant=True).fit(demos, graphs)
+    assert res.n_primitives == 2
+    pairs = {(k0, k) for seg, s0 in zip(res.segmentations, by_shape) for (_, _, k), (_, _, k0) in zip(seg, s0)}
+    assert len(pairs) == 2 and len({k for _, k in pairs}) == 2  # one primitive per shape
+    assert any(a["start"].startswith("variants") for a in res.alternatives if a["n_primitives"] == 1)
+    best = max(a["score"] for a in res.alternatives)
+    assert all(a["score"] < best for a in res.alternatives if a["n_primitives"] == 1)
+
+
+def test_distinct_share_counts_every_replayed_window_once():
+    """:func:`_distinct_share` against brute force: whole demonstrations replayed m times give
+    1/m; fresh noise gives exactly 1.0 (then the score is the plain charged score)."""
+    from pgm.inference.probs import _distinct_share
+
+    g = torch.Generator().manual_seed(4)
+    base = [torch.randn(n, 2, generator=g, dtype=DT).cumsum(0) for n in (30, 40, 25)]
+    assert _distinct_share(base) == 1.0
+    for m in (2, 3):
+        copies = [x + float(c) for c in range(m) for x in base]
+        assert _distinct_share(copies) == pytest.approx(1 / m, rel=1e-12)
+
+
+def test_held_out_option_ranks_shapes_above_replayed_variants():
+    """``held_out`` (measured, not the default): the held-out evidence with the replays left out
+    of each fold ranks the two shapes above one primitive per recording; on the thesis' folds,
+    which train on replays of the held-out letters, the variants win (the memorising the
+    exclusion removes)."""
+    import types
+
+    from pgm.inference.probs import _replays, leave_one_out_log_likelihood
+
+    demos, by_shape, by_rec = _replayed_words(spread=0.05)
+    graphs = [SegmentGraph(x.shape[0], sorted({a for a, _, _ in s[1:]} | {(a + b) // 2 for a, b, _ in s}))
+              for x, s in zip(demos, by_shape)]
+    ctx = types.SimpleNamespace(demos=demos, graphs=graphs, kappa=30.0)
+    assert any(_replays(demos))
+    held = ProbS(n_basis=5, translation_invariant=True, held_out="replays")._held_out_scorer(ctx)
+    shapes, variants = (held(types.SimpleNamespace(segmentations=s)) for s in (by_shape, by_rec))
+    assert shapes > variants
+    thesis = [leave_one_out_log_likelihood(demos, graphs, s, n_basis=5, translation_invariant=True,
+                                           score="evidence", covariance="ledoit-wolf") for s in (by_shape, by_rec)]
+    assert thesis[1] > thesis[0]
+    assert ProbS(held_out="replays")._held_out_scorer(types.SimpleNamespace(
+        demos=[x + 1e-3 * torch.randn(x.shape, dtype=DT) for x in demos], graphs=graphs, kappa=30.0)) is None
+
+
+@settings(max_examples=20, deadline=None)
+@given(bad=st.one_of(st.text(max_size=8).filter(lambda s: s not in ("replays", "always", "never")),
+                     st.none(), st.booleans(), st.integers()))
+def test_bad_held_out_is_a_config_error(bad):
+    from pgm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="held_out"):
+        ProbS(held_out=bad)

@@ -136,3 +136,49 @@ def test_a_tuple_of_scores_equals_the_separate_calls():
     both = leave_one_out_log_likelihood(demos, graphs, segs, score=("segments", "evidence"), **kw)
     assert both == (leave_one_out_log_likelihood(demos, graphs, segs, **kw),
                     leave_one_out_log_likelihood(demos, graphs, segs, score="evidence", **kw))
+
+
+def test_tempered_score_is_the_tempered_evidence_of_every_segmentation():
+    """``score="tempered"``: at κ = 1 the exact evidence; at κ = 3 the brute-force sum over every
+    segmentation of the held-out graph of p(S) Π_s Σ_k λ_k p(s | θ_k)^(1/κ), with the fold's
+    library fitted here from the other demonstrations (thesis folds, ridge covariances)."""
+    import itertools
+
+    from pgm.inference.probs import _noise_floor, library_from_segments
+    from pgm.models.segmentation import segment_log_likelihood
+    from pgm.promp import RBFBasis
+
+    demos, graphs, segs = _demos(6, n=3)
+    kw = dict(n_basis=5, score=("evidence", "tempered"))
+    ev, tempered = leave_one_out_log_likelihood(demos, graphs, segs, **kw)
+    assert tempered == pytest.approx(ev, rel=1e-12)
+    kappa, total = 3.0, 0.0
+    for i in range(3):
+        others = [j for j in range(3) if j != i]
+        lib, _ = library_from_segments([demos[j] for j in others], [segs[j] for j in others], RBFBasis(5),
+                                       noise_floor=_noise_floor([demos[j] for j in others]))
+        g = graphs[i]
+        table = segment_log_likelihood(demos[i], g, lib) / kappa
+        factor = g.log_prior + torch.logsumexp(table + torch.log(lib.weights), -1)
+        scores = []
+        for mask in itertools.product([False, True], repeat=g.n_candidates):
+            try:
+                s = g.segmentation_from_active(torch.tensor(mask, dtype=torch.bool))
+            except DataError:
+                continue
+            scores.append(factor[s].sum())
+        total += float(torch.logsumexp(torch.stack(scores), 0)) + g.log_prior_constant
+    got = leave_one_out_log_likelihood(demos, graphs, segs, n_basis=5, score="tempered", temperature=kappa)
+    assert got == pytest.approx(total / 3, rel=1e-9)
+    assert got != pytest.approx(ev, rel=1e-3)
+
+
+@settings(max_examples=15, deadline=None)
+@given(bad=st.one_of(st.floats(max_value=0.999), st.just(float("inf")), st.just(float("nan")),
+                     st.just(True), st.text(max_size=3)))
+def test_bad_temperature_is_a_config_error(bad):
+    from pgm.errors import ConfigError
+
+    demos, graphs, segs = _demos(4, n=3)
+    with pytest.raises(ConfigError, match="temperature"):
+        leave_one_out_log_likelihood(demos, graphs, segs, n_basis=5, score="tempered", temperature=bad)
