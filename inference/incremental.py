@@ -544,6 +544,7 @@ class IncrementalScorer(GrammarScorer):
         self._ambiguous: set = set()
         self.memo_size = max(4096, 8 * len(self.distinct))
         self._second_tree = False     # whether the last search stopped at a second tree
+        self._compiled: dict | None = None   # during an update: compiled rules per production list
 
     # -- forests ---------------------------------------------------------------------------
     def _kid(self, key) -> int:
@@ -693,7 +694,15 @@ class IncrementalScorer(GrammarScorer):
         budget = 32 * n if budget is None else budget
         if start not in by_lhs:
             return _DEAD, False
-        fixed, compiled = _compile_search(by_lhs)
+        cache = self._compiled
+        if cache is None:
+            fixed, compiled = _compile_search(by_lhs)
+        else:       # within one update: sequences with the same relevant productions share it
+            key = tuple([id(p) for rules in by_lhs.values() for p in rules])
+            hit = cache.get(key)
+            if hit is None:
+                hit = cache[key] = _compile_search(by_lhs)
+            fixed, compiled = hit
         kid = self._kid
         if start in fixed:                # one sentence: compare it
             words, keys = fixed[start]
@@ -833,8 +842,12 @@ class IncrementalScorer(GrammarScorer):
                     for si in _bits(m):
                         per_seq.setdefault(si, []).append(p)
             nts = grammar.nonterminal_index
-            for si in _bits(affected):
-                self._set_forest(si, self._parse(si, per_seq.get(si, []), grammar.start, nts))
+            self._compiled = {}           # keyed by production ids: only while ``grammar`` holds them
+            try:
+                for si in _bits(affected):
+                    self._set_forest(si, self._parse(si, per_seq.get(si, []), grammar.start, nts))
+            finally:
+                self._compiled = None
         self.stats["reparsed"] += n_affected
         self.stats["kept"] += len(self._forests) - n_affected
 
