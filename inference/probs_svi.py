@@ -150,22 +150,30 @@ def _gmeans_library(algo, ctx, alphas, maps, generator):
 # ---------------------------------------------------------------------------------------------
 
 class _PairGroups:
-    """Every (segment, sample) pair of the demonstrations, grouped by segment denominator
-    ``d = end - start`` so that each group is an ``(n_d, L_d)`` grid (``n_d`` segments, ``L_d``
-    their most samples, ``d`` or ``d + 1``; shorter segments padded with zeros), built once per fit.
+    """Every (segment, sample) pair of the demonstrations as a sparse matrix from segments to the
+    distinct segment phases, built once per fit.
 
-    Group ``d``'s row ``m`` has the phase ``m / d``; ``z`` are the distinct phases of all group
-    rows and ``urow`` each row's index into them.  Per padded pair it keeps the sample ``y``
-    (``x_t - x_b`` with ``b`` the segment's first sample in the ``"offset"`` mode, else ``x_t``;
-    zero on padding), its products ``y_i y_j`` (``(i, j), j <= i``) and a validity mask."""
+    Sample ``b + m`` of a segment with denominator ``d = end - start`` has the phase ``m / d``
+    (:func:`pgm.promp.pair_phase`); ``z`` are the distinct phases.  Per pair the features are
+    ``[1, y, y_i y_j for (i, j), j <= i]`` (``F0 = 1 + D + E``) with ``y = x_t - x_b`` in the
+    ``"offset"`` mode (``b`` the segment's first sample), else ``x_t``.  ``A`` is the
+    ``(P F0, S)`` CSR matrix with the feature ``f`` of a pair of segment ``s`` at phase ``u`` in
+    row ``u F0 + f``, column ``s`` (no two pairs of one segment share a phase), ``At`` its
+    transpose: the expected statistics per phase are ``A @ weights`` and the segment tables
+    ``At @ coefficients`` — one sparse product each, no loop over segments or phases.
+    Segments are numbered in graph order, the graphs one after the other."""
 
     def __init__(self, demos, graphs, offset: bool, offset_scale=None):
+        import warnings
+
         from pgm.likelihood import _tril_entries
         from pgm.promp import pair_phase, segment_pairs
 
         D = demos[0].shape[1]
         self.D, self.offset = D, offset
         self.ent = _tril_entries(D)
+        E = len(self.ent)
+        self.F0 = 1 + D + E
         self.ei = torch.tensor([i for i, _ in self.ent])
         self.ej = torch.tensor([j for _, j in self.ent])
         X = torch.cat([x.to(DTYPE) for x in demos])
@@ -174,24 +182,31 @@ class _PairGroups:
         den = torch.cat([g.ends - g.starts for g in graphs])
         length = torch.cat([g.lengths for g in graphs])
         self.n_segments = [g.n_segments for g in graphs]
-        ud, gid = torch.unique(den, return_inverse=True)
-        glen = torch.zeros_like(ud).scatter_reduce(0, gid, length, "amax", include_self=False)
-        self.order = torch.argsort(gid, stable=True)            # segments in group order
-        self.counts = torch.bincount(gid, minlength=ud.numel()).tolist()
-        self.glen = glen.tolist()
-        gseg, m = segment_pairs(glen)                            # group rows
-        self.z, self.urow = torch.unique(pair_phase(m, ud[gseg]), return_inverse=True)
-        sid, mm = segment_pairs(glen[gid[self.order]])           # padded pairs, group order
-        valid = mm < length[self.order][sid]
-        b = start[self.order][sid]
-        y = X.index_select(0, torch.where(valid, b + mm, b))
+        S = int(length.numel())
+        seg, m = segment_pairs(length)                           # every pair, segment order
+        self.z, u = torch.unique(pair_phase(m, den[seg]), return_inverse=True)
+        b = start[seg]
+        y = X.index_select(0, b + m)
         if offset:
             y = y - X.index_select(0, b)
-        self.y = torch.where(valid[:, None], y, torch.zeros((), dtype=DTYPE)).contiguous()
-        self.yy = (self.y[:, self.ei] * self.y[:, self.ej]).contiguous()
-        self.mask = valid.to(DTYPE)
+        feats = torch.cat([torch.ones(y.shape[0], 1, dtype=DTYPE), y, y[:, self.ei] * y[:, self.ej]], 1)
+        P = self.z.numel()
+
+        def csr(width, values):  # (P width, S) and its transpose: pair feature f at row u width + f
+            rows = (u[:, None] * width + torch.arange(width)).reshape(-1)
+            cols = seg[:, None].expand(-1, width).reshape(-1)
+            coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values.reshape(-1), (P * width, S))
+            return coo.coalesce().to_sparse_csr(), coo.t().coalesce().to_sparse_csr()
+
+        with warnings.catch_warnings():  # "sparse CSR support is in beta"
+            warnings.simplefilter("ignore")
+            self.A, self.At = csr(self.F0, feats)                  # [1, y, yy] per pair
+            if offset:
+                self.Y, self.Yt = csr(D, y)                        # y per pair
+                self.C, self.Ct = csr(1, torch.ones(y.shape[0], dtype=DTYPE))  # 1 per pair
         self._features = {}
-        if offset:  # log|S| of the offset prior per segment (group order), as pgm.likelihood has it
+        self.log_scale = None
+        if offset:  # log|S| of the offset prior per segment, as pgm.likelihood has it
             scales = []
             for x, g in zip(demos, graphs):
                 if offset_scale is None:  # per-DoF range, floored at 1% of the largest
@@ -201,7 +216,7 @@ class _PairGroups:
                 else:
                     sc = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
                 scales.append(torch.log(sc.to(DTYPE)).sum().expand(g.n_segments))
-            self.log_scale = torch.cat(scales).index_select(0, self.order)[:, None]
+            self.log_scale = torch.cat(scales)[:, None]
 
     def features(self, basis):
         """``(phi (P, B), phi_a phi_b for a <= b (P, B (B + 1) / 2), a, b)`` of the distinct
@@ -212,86 +227,89 @@ class _PairGroups:
             self._features[basis] = (phi, (phi[:, iu] * phi[:, ju]).contiguous(), iu, ju)
         return self._features[basis]
 
-    def _groups(self):
-        """``(segments slice, rows slice, pairs slice, n, L)`` of each group."""
-        pos = rpos = fpos = 0
-        for n, L in zip(self.counts, self.glen):
-            yield slice(pos, pos + n), slice(rpos, rpos + L), slice(fpos, fpos + n * L), n, L
-            pos, rpos, fpos = pos + n, rpos + L, fpos + n * L
-
     def evidence_terms(self, tab):
         """The segment tables and, with offsets, the offset posteriors, from the ``(P, F, K)``
         phase statistics (with precisions) of :func:`pgm.likelihood._phase_stats` at ``z``:
         ``(tables, v, H^{-1})``.  ``tables``: per graph the ``(|A|, K)`` segment
         log-likelihoods of :func:`pgm.likelihood.segment_log_likelihood` (the Gaussian sums
-        expanded into matrix products with the pair features per group; equal to it up to
-        rounding, tested); ``v`` ``(S, K, D)`` and ``H^{-1}`` ``(S, K, E)`` (group order): the
-        offset posterior ``N(v, H^{-1})`` of every segment and primitive in the broad-prior limit,
-        ``H = sum_t C_t^{-1}``, ``v = H^{-1} sum_t C_t^{-1} (y_t - mu_t)`` (``None`` without offsets)."""
+        expanded into one sparse product of the pair features with per-phase coefficients;
+        equal to it up to rounding, tested); ``v`` ``(S, K, D)`` and ``H^{-1}`` ``(S, K, E)``:
+        the offset posterior ``N(v, H^{-1})`` of every segment and primitive in the broad-prior
+        limit, ``H = sum_t C_t^{-1}``, ``v = H^{-1} sum_t C_t^{-1} (y_t - mu_t)`` (``None``
+        without offsets)."""
         from pgm.linalg import cholesky
 
-        D, E = self.D, len(self.ent)
-        K = tab.shape[2]
+        D, E, F0 = self.D, len(self.ent), self.F0
+        P, K = tab.shape[0], tab.shape[2]
         mu, logdet, prec = tab[:, :D], tab[:, D + E], tab[:, D + E + 1:]   # (P, D, K), (P, K), (P, E, K)
-        P = [[prec[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
-        pmu = torch.stack([sum(P[i][j] * mu[:, j] for j in range(D)) for i in range(D)], 1)
-        twice = torch.tensor([0.5 if i == j else 1.0 for i, j in self.ent], dtype=DTYPE)[:, None]
-        const = (logdet + 0.5 * (mu * pmu).sum(1)).index_select(0, self.urow)  # (R, K)
-        g_quad = (twice * prec).index_select(0, self.urow)       # (R, E, K): y^T P y / 2
-        g_pmu = pmu.index_select(0, self.urow)                   # (R, D, K)
-        S = sum(self.counts)
-        ll = torch.empty(S, K, dtype=DTYPE)
-        if self.offset:
-            g_prec = prec.index_select(0, self.urow)             # (R, E, K)
-            # (P y)_i = sum_j P_ij y_j: coefficients (R, D (y), D (i), K)
-            Wy = torch.stack([torch.stack([P[i][j] for i in range(D)], 1) for j in range(D)], 1).index_select(0, self.urow)
-            H = torch.empty(S, E, K, dtype=DTYPE)
-            h = torch.empty(S, D, K, dtype=DTYPE)
-        for seg, rows, pairs, n, L in self._groups():
-            mk = self.mask[pairs].reshape(n, L)
-            yg = self.y[pairs].reshape(n, L * D)
-            ll[seg] = yg @ g_pmu[rows].reshape(L * D, K) - mk @ const[rows] \
-                - self.yy[pairs].reshape(n, L * E) @ g_quad[rows].reshape(L * E, K)
-            if self.offset:
-                H[seg] = (mk @ g_prec[rows].reshape(L, E * K)).reshape(n, E, K)
-                h[seg] = (yg @ Wy[rows].reshape(L * D, D * K)).reshape(n, D, K) \
-                    - (mk @ g_pmu[rows].reshape(L, D * K)).reshape(n, D, K)
+        Pm = [[prec[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
+        pmu = torch.stack([sum(Pm[i][j] * mu[:, j] for j in range(D)) for i in range(D)], 1)  # (P, D, K)
+        half = torch.tensor([0.5 if i == j else 1.0 for i, j in self.ent], dtype=DTYPE)[:, None]
+        # coefficients per phase and feature [1, y, yy] of the table
+        table = torch.cat([-(logdet + 0.5 * (mu * pmu).sum(1))[:, None], pmu, -half * prec], 1)  # (P, F0, K)
+        ll = self.At @ table.reshape(P * F0, K)                    # (S, K)
         v = Hinv = None
         if self.offset:
-            full = torch.stack([torch.stack([H[:, self.ent.index((max(i, j), min(i, j)))] for j in range(D)], -1)
-                                for i in range(D)], -2)          # (S, K, D, D)
-            LH = cholesky(full, "an offset precision", jitter=1e-12, max_jitter=1e-2)
-            hk = h.transpose(1, 2)                               # (S, K, D)
-            v = torch.cholesky_solve(hk[..., None], LH).squeeze(-1)
-            Hinv = torch.cholesky_inverse(LH)[..., self.ei, self.ej]
-            ll = ll + 0.5 * (hk * v).sum(-1) - torch.log(LH.diagonal(dim1=-2, dim2=-1)).sum(-1) - self.log_scale
-        tables = torch.empty_like(ll).index_copy_(0, self.order, ll)
-        return list(torch.split(tables, self.n_segments)), v, Hinv
+            HM = self.Ct @ torch.cat([prec.reshape(P, E * K), pmu.reshape(P, D * K)], 1)
+            H = HM[:, :E * K].reshape(-1, E, K)                    # sum_t P_t
+            Wy = torch.stack([torch.stack([Pm[i][j] for i in range(D)], 1) for j in range(D)], 1)  # (P, j, i, K)
+            h = (self.Yt @ Wy.reshape(P * D, D * K)).reshape(-1, D, K) - HM[:, E * K:].reshape(-1, D, K)
+            hk = h.transpose(1, 2)                                 # (S, K, D)
+            v, Hinv, quad, logdet_h = _offset_posterior(H, hk, self.ent, D)
+            ll = ll + 0.5 * quad - 0.5 * logdet_h - self.log_scale
+        return list(torch.split(ll, self.n_segments)), v, Hinv
 
     def statistics(self, W, v=None, Hinv=None):
         """Expected sufficient statistics per distinct phase: ``(P, K, 1 + D + E)`` holding
         ``sum w``, ``sum w e`` and ``sum w (e e^T + H^{-1})`` (entries ``(i, j), j <= i``) over
-        the pairs of that phase, ``w`` the pair's segment weight ``W`` ``(S, K)`` (group order)
-        and ``e = y - v`` (``v = 0``, no ``H^{-1}`` term, without offsets)."""
-        D, E = self.D, len(self.ent)
-        K = W.shape[1]
-        out = torch.empty(len(self.urow), K, 1 + D + E, dtype=DTYPE)
-        for seg, rows, pairs, n, L in self._groups():
-            w = W[seg]                                            # (n, K)
-            mk = self.mask[pairs].reshape(n, L)
-            yg = self.y[pairs].reshape(n, L * D)
-            cnt = w.T @ mk                                        # (K, L)
-            s1 = (w.T @ yg).reshape(K, L, D)
-            s2 = (w.T @ self.yy[pairs].reshape(n, L * E)).reshape(K, L, E)
-            if v is not None:
-                wv = (w[:, :, None] * v[seg]).reshape(n, K * D)
-                cross = (wv.T @ yg).reshape(K, D, L, D)           # [k, j, m, i] = sum w v_j y_i
-                s1 = s1 - (wv.T @ mk).reshape(K, D, L).transpose(1, 2)
-                c = w[:, :, None] * (v[seg][..., self.ei] * v[seg][..., self.ej] + Hinv[seg])
-                s2 = s2 + (c.reshape(n, K * E).T @ mk).reshape(K, E, L).transpose(1, 2) \
-                    - cross[:, self.ej, :, self.ei].permute(1, 2, 0) - cross[:, self.ei, :, self.ej].permute(1, 2, 0)
-            out[rows] = torch.cat([cnt[..., None], s1, s2], -1).transpose(0, 1)
-        return torch.zeros(self.z.numel(), K, 1 + D + E, dtype=DTYPE).index_add_(0, self.urow, out)
+        the pairs of that phase, ``w`` the pair's segment weight ``W`` ``(S, K)`` and
+        ``e = y - v`` (``v = 0``, no ``H^{-1}`` term, without offsets)."""
+        D, E, F0 = self.D, len(self.ent), self.F0
+        P, K = self.z.numel(), W.shape[1]
+        if v is None:
+            return (self.A @ W).reshape(P, F0, K).transpose(1, 2)
+        wv = W[:, :, None] * v                                     # (S, K, D)
+        wc = W[:, :, None] * (v[..., self.ei] * v[..., self.ej] + Hinv)  # (S, K, E)
+        base = (self.A @ W).reshape(P, F0, K).transpose(1, 2)      # (P, K, F0): [sum w, sum w y, sum w yy]
+        cross = (self.Y @ wv.reshape(-1, K * D)).reshape(P, D, K, D)  # [u, i, k, j] = sum w v_j y_i
+        sv = self.C @ torch.cat([wv.reshape(-1, K * D), wc.reshape(-1, K * E)], 1)
+        s_wv = sv[:, :K * D].reshape(P, K, D)                      # sum w v
+        s_wc = sv[:, K * D:].reshape(P, K, E)                      # sum w (v v^T + H^{-1})
+        s1 = base[..., 1:1 + D] - s_wv
+        s2 = base[..., 1 + D:] + s_wc - cross[:, self.ei, :, self.ej].permute(1, 2, 0) \
+            - cross[:, self.ej, :, self.ei].permute(1, 2, 0)              # (E, P, K) -> (P, K, E)
+        return torch.cat([base[..., :1], s1, s2], -1)
+
+
+def _offset_posterior(H, hk, ent, D):
+    """``(v = H^{-1} h (S, K, D), H^{-1} entries (S, K, E), h^T H^{-1} h, log|H|)`` of the
+    offset precisions ``H`` (entries ``(S, E, K)``) and ``h`` ``(S, K, D)``: the closed-form
+    Cholesky per entry (:func:`pgm.linalg.cholesky_entries`, as :mod:`pgm.likelihood` factors
+    them), the jittered batched factor only where one is not numerically positive definite."""
+    from pgm.linalg import cholesky, cholesky_entries
+
+    c = {e: H[:, n] for n, e in enumerate(ent)}                   # (S, K) each
+    L, ok = cholesky_entries(c, D)
+    if not bool(ok.all()):
+        full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
+        Lf = cholesky(full, "an offset precision", jitter=1e-12, max_jitter=1e-2)
+        L = {(i, j): Lf[..., i, j] for i, j in ent}
+    U: dict = {}
+    for i in range(D):  # U = L^{-1} by forward substitution
+        U[(i, i)] = 1.0 / L[(i, i)]
+        for j in range(i):
+            t = L[(i, j)] * U[(j, j)]
+            for k in range(j + 1, i):
+                t = t + L[(i, k)] * U[(k, j)]
+            U[(i, j)] = -t * U[(i, i)]
+    h = [hk[..., d] for d in range(D)]
+    w = [sum(U[(i, j)] * h[j] for j in range(i + 1)) for i in range(D)]          # L^{-1} h
+    hinv = {(i, j): sum(U[(m, i)] * U[(m, j)] for m in range(i, D)) for i, j in ent}  # U^T U, j <= i
+    full = [[hinv[(max(i, j), min(i, j))] for j in range(D)] for i in range(D)]
+    v = torch.stack([sum(full[i][j] * h[j] for j in range(D)) for i in range(D)], -1)
+    quad = sum(t * t for t in w)
+    logdet = 2.0 * sum(torch.log(L[(i, i)]) for i in range(D))
+    return v, torch.stack([hinv[e] for e in ent], -1), quad, logdet
 
 
 def _phase_gradients(pairs, tab, stats):
@@ -398,7 +416,7 @@ def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
             weights.append(alpha[:, None] * torch.softmax(logits, -1))
         weights = torch.cat(weights)
         counts = weights.sum(0)                                  # Σ_s α_s r_sk
-        w = weights.index_select(0, pairs.order) / kappa
+        w = weights / kappa
         stats = pairs.statistics(w, v, Hinv)
         step = max(1, _BLOCK // K)  # blocks of phases: the entry-wise products stay in cache
         grads = [_phase_gradients(pairs, tab[a:a + step], stats[a:a + step]) for a in range(0, stats.shape[0], step)]

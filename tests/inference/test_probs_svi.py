@@ -211,17 +211,26 @@ def test_segment_tables_from_the_pair_groups_equal_the_library_ones(toy):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-8)
 
 
-def test_adam_equals_torch_adam():
-    """The phase's Adam is torch.optim.Adam's update (what pyro.optim.Adam runs), bit for bit."""
+def test_adam_is_the_published_update():
+    """The phase's Adam is Kingma & Ba's update with torch's defaults (bias-corrected moments,
+    step lr * m_hat / (sqrt(v_hat) + eps)), written out here one number at a time."""
+    import math
+
     from pgm.inference.probs_svi import _Adam
 
     g = torch.Generator().manual_seed(0)
-    ours = torch.randn(5, 3, dtype=F64, generator=g)
-    theirs = ours.clone().requires_grad_()
-    a, b = _Adam([ours], lr=0.01), torch.optim.Adam([theirs], lr=0.01)
-    for _ in range(20):
-        grad = torch.randn(5, 3, dtype=F64, generator=g)
-        a.step([grad])
-        theirs.grad = grad.clone()
-        b.step()
-    assert torch.equal(ours, theirs.detach())
+    ours = torch.randn(4, 3, dtype=F64, generator=g)
+    ref = ours.tolist()
+    m = [[0.0] * 3 for _ in range(4)]
+    v = [[0.0] * 3 for _ in range(4)]
+    opt = _Adam([ours], lr=0.01)
+    for t in range(1, 21):
+        grad = torch.randn(4, 3, dtype=F64, generator=g)
+        opt.step([grad])
+        for i in range(4):
+            for j in range(3):
+                gij = float(grad[i, j])
+                m[i][j] = 0.9 * m[i][j] + 0.1 * gij
+                v[i][j] = 0.999 * v[i][j] + 0.001 * gij * gij
+                ref[i][j] -= 0.01 * (m[i][j] / (1 - 0.9 ** t)) / (math.sqrt(v[i][j] / (1 - 0.999 ** t)) + 1e-8)
+    torch.testing.assert_close(ours, torch.tensor(ref, dtype=F64), rtol=1e-12, atol=1e-12)
