@@ -46,7 +46,7 @@ from _common import ROOT
 PAGE = ROOT / "docs" / "segmentation-study.md"
 FIGURE = ROOT / "docs" / "img" / "seg-extra-candidates.png"
 TT_FIGURE = ROOT / "docs" / "img" / "table-tennis-primitives.png"
-PARTS = ("kappa", "extra", "dip", "variants", "lasa", "chair", "table-tennis", "tictactoe")
+PARTS = ("kappa", "extra", "dip", "variants", "lasa", "lasa-words", "chair", "table-tennis", "tictactoe")
 DIP = 0.05  # the dip test's level in the rows that use it
 THREE_STARTS = ("prior", "annealed", "over-segmentation")
 REST_STARTS = (*THREE_STARTS, "rests")
@@ -206,6 +206,28 @@ def lasa_k(rows, quick, seeds):
                              + f", {a['n_primitives']}" for a in res.alternatives)
             rows.add("lasa", {"seed": seed, **row, "EM-GMM K": brow["K"], **loo, "objective": round(res.objective, 1),
                               "every run (start: objective / score, K)": runs})
+
+
+def lasa_words(rows, quick, seeds):
+    """All 27 LASA words (the comparison task of benchmarks/segmentation_compare.py): K, ARI, F1
+    and ProbS minus EM-GMM in all four leave-one-out columns (thesis folds; corrected: replayed
+    recordings left out, Ledoit-Wolf covariances), for the default and the held-out option."""
+    from segmentation_compare import _loo, _task
+
+    for seed in seeds:
+        task = _task("lasa", seed, False)
+        graphs = _graphs(task)
+        base, brow = _fit(task, graphs, "em-gmm")
+        base_loo = _loo(task, graphs, base.segmentations)
+        for kw in [NEW] if quick or _arg("--variants") == "new" else [NEW, dict(NEW, held_out="replays")]:
+            res, row = _fit(task, graphs, **kw)
+            loo = _loo(task, graphs, res.segmentations)
+            diff = {f"LOO {k.replace('loo_', '').replace('_held', ', corrected')}: ProbS − EM-GMM":
+                    round(loo[k] - base_loo[k], 1) for k in loo}
+            runs = "; ".join(f"{a['start']}: {a['objective']:.1f} / {a['score']:.1f}, {a['n_primitives']}"
+                             for a in res.alternatives if not a["pruned"])
+            rows.add("lasa-words", {"seed": seed, **row, "EM-GMM K": brow["K"], **diff,
+                                    "objective": round(res.objective, 1), "every run (start: objective / score, K)": runs})
 
 
 def chair(rows, quick, seeds):
@@ -385,7 +407,7 @@ def _summary(rows, truth):
         ok_ari = sum(r["ARI"] >= 0.85 for r in mine)
         seeds = sorted({r.get("seed", 0) for r in mine})
         loo = "".join(f"; LOO {score} ahead: {sum(r[key] > 0 for r in mine)}"
-                      for score in ("segments", "evidence")
+                      for score in ("segments", "evidence", "segments, corrected", "evidence, corrected")
                       for key in [f"LOO {score}: ProbS − EM-GMM"] if all(key in r for r in mine))
         lines.append(f"* {options}: true K on {ok_k} of {len(mine)}; F1 ≥ 0.9: {ok_f1}; ARI ≥ 0.85: {ok_ari}{loo} "
                      f"(seeds {', '.join(map(str, seeds))})")
@@ -443,6 +465,11 @@ def _page(rows, quick, load):
         "(positive: ProbS ahead).  `primitive_charge=none` rows: `init=\"auto\"` keeps the highest tempered "
         "evidence; `bic` rows (the default): the highest score, the objective minus K · D log n (D DoF, n MAP "
         "segments; `every run` lists objective / score).\n\n" + _summary(rows.get("lasa"), lambda r: 3) + _table(rows.get("lasa")) + "\n\n"
+        + "## Library size on all 27 LASA words (the comparison task)\n\n"
+        "The task of benchmarks/segmentation_compare.py: all 27 three-letter words, about four copies of every "
+        "letter recording.  LOO columns: ProbS minus EM-GMM (positive: ProbS ahead), on the thesis' folds and "
+        "corrected (folds that also leave out the words replaying a held-out recording, Ledoit-Wolf "
+        "covariances).\n\n" + _summary(rows.get("lasa-words"), lambda r: 3) + _table(rows.get("lasa-words")) + "\n\n"
         + ("### LASA: the objective of every run\n\nWith `primitive_charge=\"none\"` `init=\"auto\"` keeps the "
            "run with the highest tempered evidence; here every run it made, with and without the dip test (the same κ within a seed).\n\n"
            + _table(rows.get("lasa-starts")) + "\n\n" if rows.get("lasa-starts") else "")
@@ -468,30 +495,41 @@ WHY = """## Why these defaults
   score, the tempered evidence minus `D log n` per primitive (`primitive_charge="bic"`).  The
   tables above measure that option set on every task with the rows of the earlier option sets
   beside it (`primitive_charge=none`: chosen by the tempered evidence alone).
-* **The library size: why a charge per primitive, and why this one.**  On LASA words the
-  tempered evidence itself prefers a fourth primitive for a variant of one shape (the LASA
-  rows with `primitive_charge=none`, and the `every run` columns: the run with four primitives
-  is a few units above the run with three).  No split test can fix that, since the objective
-  that chooses among the runs would take the four back; a charge per primitive can, and its size
-  is bounded on both sides by measured gaps: above the few units a variant adds on LASA, below
-  what a true primitive adds (joining two chair phases costs tens of units).  The options:
-  (a) a plain Schwarz charge for all the ProMP's parameters (`D·B` means and their covariance)
-  is hundreds of units per 7-DoF chair primitive, far above that gap, and would join the chair's
-  phases; (b) the charge chosen, Schwarz's `(p/2) log n` with two parameters per DoF, counts what
-  the tempered likelihood resolves: κ is about twice a stroke's length, so a segment weighs about
-  one observation per DoF, and a primitive at that resolution is a mean and a spread per DoF
-  (`D log n`: about 7 on LASA, about 22 on the chair); (c) held-out evidence of the K and K − 1
-  libraries (leaving demonstrations out) needs a refit per demonstration and candidate library
-  and was not measured in this round; (d) a Chinese-restaurant prior on the assignment charges a
-  split by the log of a binomial coefficient of the cluster sizes, which grows with the cluster
-  and not with the DoF, and was not measured either.  The charge only decides between runs, so
-  it needs runs with fewer primitives to choose from: with it the variant merges try every pair
-  of primitives that G-means with the dip test keeps together (a pair of two modes is split again
-  at once and skipped before EM) and keep a run only where it ends with fewer primitives.  Pairs
-  that every demonstration uses both of are not tried: they are phases of one sequence (the
-  chair's), while a variant replaces its twin in some demonstrations.  Without that rule the
-  charge joined two chair phases on two seeds, where the tempered evidence drops by less than
-  the charge when they are joined (few segments per phase in 105 weight dimensions).
+* **The library size: why a charge per primitive, scaled by the distinct share.**  On LASA
+  words the tempered evidence itself prefers extra primitives for variants of one shape (the
+  LASA rows with `primitive_charge=none`, and the `every run` columns).  No split test can fix
+  that, since the objective that chooses among the runs would take them back; a charge per
+  primitive can, and its size is bounded on both sides by measured gaps: above what a variant
+  adds, below what a true primitive adds (joining two chair phases costs tens of units).
+  What a variant adds on LASA grows with the number of words, because the LASA words replay
+  7 recordings per shape without new noise: every copy of a recording pays a primitive for
+  that recording once more, while Schwarz's `D log n` grows only with the log of the segment
+  count.  With 12 words (each recording about twice) `D log n` was enough; on all 27 words
+  (about four times) it kept K = 4-6 for the 3 shapes (the comparison table before this
+  change).  The options, measured on the 27 words: (a) the plain `D log n` charge: variants
+  kept, as said; (b) held-out evidence of the runs (`held_out="replays"`, the rows of the
+  27-word part): leave-one-out folds that also leave out every word replaying one of the
+  held-out word's recordings (with them in, the folds train on copies of the held-out letters
+  and reward the same memorising, see the test
+  `test_held_out_option_ranks_shapes_above_replayed_variants`).  With 6 distinct recordings per
+  shape left in a fold, a novel recording is better predicted by a broad primitive, so the
+  held-out evidence also joins true shapes once the merges may go below K = 3 (K vs K - 1: it
+  ended at K = 2 on seed 1, and its tempered form at K = 1); (c) a Chinese-restaurant or
+  Dirichlet prior on the assignments: the objective already holds the mixing weights at their
+  maximum (untempered), and integrating them out instead adds about `(K - 1)/2 log n`, one more
+  logarithmic charge that copies outgrow, so it was not run; (d) the chosen one: count every
+  replayed stretch once.  `_distinct_share` is the share of distinct 10-sample moving windows
+  among all windows of all demonstrations (equal up to a translation, to 1e-9 of the range): 1.0
+  exactly wherever the demonstrations carry their own noise (letters, chair, table tennis: their
+  runs and scores are unchanged by it), about 0.5 on 12 LASA words and 0.3 on 27.  The score is
+  `s · objective - K · D log(s · n)`, the Schwarz score of the distinct data, and where `s < 1`
+  the variant merges refit at K - 1 (G-means may not split the joined pair again: copies of one
+  recording are a mode of their own to the split test as well).  The charge only decides
+  between runs, so the variant merges try every pair of primitives except pairs that every
+  demonstration uses both of: those are phases of one sequence (the chair's), while a variant
+  replaces its twin in some demonstrations.  Without that rule the charge joined two chair
+  phases on two seeds (few segments per phase in 105 weight dimensions).
+  On noise-free simulated strokes (tests) every stroke repeats the others, so there `s < 1` too.
 * **Why the dip test is not in it.**  The dip table compares runs at one temperature, so the
   objectives compare: with the dip test EM ends in a *lower* tempered evidence than without it,
   from the same start.  The objective does not prefer the letters' false cuts; the search cannot
@@ -568,7 +606,7 @@ def main():
         parts = _arg("--parts", ",".join(PARTS)).split(",")
         seeds = [int(s) for s in _arg("--seeds", "0,1" if quick else "0,1,2,3,4").split(",")]
         collected = Rows(_arg("--rows-out"))
-        run = {"extra": extra_candidates, "kappa": kappas, "dip": dip_letters, "variants": variant_pairs, "lasa": lasa_k, "chair": chair, "table-tennis": table_tennis,
+        run = {"extra": extra_candidates, "kappa": kappas, "dip": dip_letters, "variants": variant_pairs, "lasa": lasa_k, "lasa-words": lasa_words, "chair": chair, "table-tennis": table_tennis,
                "tictactoe": tictactoe}
         for part in parts:
             run[part](collected, quick, seeds)
