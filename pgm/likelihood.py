@@ -128,7 +128,8 @@ def _library_pack(promps, differences: bool = False) -> list:
 
 
 def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None = None,
-                 precision: bool = False, features: dict | None = None, out: torch.Tensor | None = None) -> torch.Tensor:
+                 precision: bool = False, features: dict | None = None, out: torch.Tensor | None = None,
+                 fields_first: bool = False) -> torch.Tensor:
     """Per-phase statistics of the per-step marginals ``N(mu_k(z), C_k(z))`` (eq. 3.2) as a
     table ``(P, F K)``: one row per phase, so that a sample gathers all it needs at once.
 
@@ -186,10 +187,14 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     if precision:
         for i, j in ent:
             rows.append(sum(U[(m, i)] * U[(m, j)] for m in range(i, D)))
-    res = torch.empty(P, len(rows) * K, dtype=rows[0].dtype) if out is None else out  # out: a (P, F K) block
-    fields = res.view(P, len(rows), K)
+    if fields_first:  # (F, P, K): each field a contiguous (P, K) block (the grouped offset scorer)
+        res = torch.empty(len(rows), P, K, dtype=rows[0].dtype) if out is None else out
+        fields = res
+    else:  # out: a (P, F K) block
+        res = torch.empty(P, len(rows) * K, dtype=rows[0].dtype) if out is None else out
+        fields = res.view(P, len(rows), K).transpose(0, 1)
     for f, r in enumerate(rows):  # (K, P) each, written transposed into its field
-        fields[:, f].copy_(r.T)
+        fields[f].copy_(r.T)
     return res
 
 
@@ -376,8 +381,10 @@ def segment_log_likelihood(x: torch.Tensor, graph: SegmentGraph, library, *,
 _FEATURE_CACHE_BYTES = 64 << 20
 
 
-def _phase_table(pack, D: int, z: torch.Tensor, z_next, offset: bool, features: list | None = None) -> torch.Tensor:
-    """:func:`_phase_stats` of phases ``z`` in blocks of phases (bounded memory), ``(P, F K)``.
+def _phase_table(pack, D: int, z: torch.Tensor, z_next, offset: bool, features: list | None = None,
+                 fields_first: bool = False) -> torch.Tensor:
+    """:func:`_phase_stats` of phases ``z`` in blocks of phases (bounded memory), ``(P, F K)``
+    (``fields_first``: ``(F, P, K)``).
 
     ``features``: a list with one dict per block (filled on the first call) that keeps each
     basis' features of the block for later calls with the same phases."""
@@ -387,10 +394,12 @@ def _phase_table(pack, D: int, z: torch.Tensor, z_next, offset: bool, features: 
         features.extend({} for _ in blocks)
     E = D * (D + 1) // 2
     K = sum(len(ks) for _, ks, _, _, _ in pack)
-    out = torch.empty(z.numel(), (D + E + 1 + (E if offset else 0)) * K, dtype=DTYPE)  # blocks written in place
-    for n, a in enumerate(blocks):
+    F = D + E + 1 + (E if offset else 0)
+    out = torch.empty(F, z.numel(), K, dtype=DTYPE) if fields_first else torch.empty(z.numel(), F * K, dtype=DTYPE)
+    for n, a in enumerate(blocks):  # blocks written in place
         _phase_stats(pack, D, z[a:a + step], None if z_next is None else z_next[a:a + step], precision=offset,
-                     features=None if features is None else features[n], out=out[a:a + step])
+                     features=None if features is None else features[n],
+                     out=out[:, a:a + step] if fields_first else out[a:a + step], fields_first=fields_first)
     return out
 
 
@@ -443,9 +452,12 @@ def segment_log_likelihoods(demos, graphs, library, *, translation_invariant=Fal
         z_all, inverses, features = _phase_union(graphs, plans)
         B1 = sum(b.n_basis for b, *_ in pack)
         tab = _phase_table(pack, D, z_all, None, offset,
-                           features if z_all.numel() * B1 * (B1 + 3) * 4 <= _FEATURE_CACHE_BYTES else None)
-        if grouped and not tab.requires_grad:  # (the products write in place: no autograd)
+                           features if z_all.numel() * B1 * (B1 + 3) * 4 <= _FEATURE_CACHE_BYTES else None,
+                           fields_first=grouped)
+        if grouped and not tab.requires_grad:  # (the sparse products: no autograd)
             return _score_offset_grouped(xs, graphs, plans, tab, z_all, K, D, offset_scale)
+        if grouped:  # a gradient is wanted: the per-pair path, on the (P, F K) layout
+            tab = tab.transpose(0, 1).reshape(z_all.numel(), -1)
         # each pair gathers its row of the shared table directly (rows per denominator -> union rows)
         return [_score_segments(x, p, tab, mode, K, D, offset_scale, rows=inv)
                 for x, p, inv in zip(xs, plans, inverses)]
@@ -553,12 +565,12 @@ def _score_offset_grouped(xs, graphs, plans, tab, z_all, K: int, D: int, offset_
     ``quad (|A|, phases (E + D)) @ [P, -a] (phases (E + D), K)`` and ``lin (|A|, phases D) @ P
     (phases D, D K)``, the coefficients computed once per distinct phase.  Equal to
     :func:`_score_segments` up to rounding of the expanded quadratic form (tested against it on
-    random inputs)."""
+    random inputs).  ``tab``: the phase table of ``z_all``, fields first ``(F, phases, K)``."""
     ent = _tril_entries(D)
     E = len(ent)
     grp = _offset_groups(xs, graphs, plans, z_all, D)
     Pn = z_all.numel()
-    g = tab.reshape(Pn, -1, K).transpose(0, 1).contiguous()       # (F, phases, K): contiguous fields
+    g = tab                                                        # (F, phases, K): contiguous fields
     mu = [g[d] for d in range(D)]
     pe = [g[D + E + 1 + n] for n in range(E)]
     P = [[pe[ent.index((max(i, j), min(i, j)))] for j in range(D)] for i in range(D)]
