@@ -23,7 +23,8 @@ alternates E- and M-steps::
     start:  the first library of the chosen start (``init``: "prior", "annealed",
             "over-segmentation", "rests" or labelled segmentations; "auto" races the
             starts of ProbS's AUTO_STARTS like ProbS does and keeps the highest objective)
-    repeat: SVI phase: up to ``svi_steps`` Adam steps on the tempered evidence; the phase
+    repeat: SVI phase: up to ``svi_steps`` evaluations of the tempered evidence and its
+                gradient, an Adam step after each but the last; the phase
                 returns its highest-objective library and ends early when that has not risen
                 over :data:`PATIENCE` evaluations
             E-step: MAP segmentations under the phase's library
@@ -450,7 +451,8 @@ class _Adam:
 
 
 def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
-    """Up to ``algo.svi_steps`` Adam steps (rate ``algo.svi_lr``) on Σ_τ log Z_κ(τ) from
+    """Up to ``algo.svi_steps`` evaluations of Σ_τ log Z_κ(τ) and its gradient, with an Adam
+    step (rate ``algo.svi_lr``) between consecutive ones, from
     ``library``, on the parameterisation of Pyro's ``pyro.param`` s (unconstrained means,
     Cholesky factors through ``LowerCholeskyTransform``, log noise variances, softmax mixing
     weights); every step is the exact full-batch gradient (:func:`tempered_evidence_surrogate`).
@@ -480,7 +482,7 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
         return {n: transform_to(cons[n])(raw[n]) for n in _PARAMS}
 
     objs, first, best = [], len(history), None
-    for step in progress(range(1, algo.svi_steps + 2), desc=f"SVI phase {phase}"):  # + the last step's value
+    for step in progress(range(1, algo.svi_steps + 1), desc=f"SVI phase {phase}"):
         objective, q = tempered_evidence_surrogate(pairs, ctx, basis, values(), kappa, mode)
         if best is None or objective > best[0]:
             best = (objective, {n: t.detach().clone() for n, t in raw.items()})
@@ -490,8 +492,8 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
                         "active_transitions": float("nan"), "changed": True})
         if len(objs) > PATIENCE and max(objs[-PATIENCE:]) - max(objs[:-PATIENCE]) <= PHASE_TOL * abs(best[0]):
             break  # no rise over the last PATIENCE steps
-        if step > algo.svi_steps:
-            break
+        if step == algo.svi_steps:
+            break  # the last evaluation scores the last Adam step
         opt.step(torch.autograd.grad(-q / scale, [raw[n] for n in _PARAMS]))
     with torch.no_grad():
         val = {n: transform_to(cons[n])(best[1][n]) for n in _PARAMS}
