@@ -243,7 +243,7 @@ def test_held_out_option_ranks_shapes_above_replayed_variants():
 
     from pgm.inference.probs import _replays, leave_one_out_log_likelihood
 
-    demos, by_shape, by_rec = _replayed_words(spread=0.05)
+    demos, by_shape, by_rec = _replayed_words(n_words=7, n_rec=4, spread=0.05)
     graphs = [SegmentGraph(x.shape[0], sorted({a for a, _, _ in s[1:]} | {(a + b) // 2 for a, b, _ in s}))
               for x, s in zip(demos, by_shape)]
     ctx = types.SimpleNamespace(demos=demos, graphs=graphs, kappa=30.0)
