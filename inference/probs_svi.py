@@ -37,10 +37,12 @@ alternates E- and M-steps::
 So K adapts between phases (G-means splits a primitive whose segments are not Gaussian and
 drops an unused one), and within a phase SVI climbs the exact tempered evidence itself rather
 than its EM lower bound.  (Restarting each phase from the moments of the MAP segments alone,
-without the weighted EM-GMM, over-split the letters: K = 10, boundary F1 0.68.  Adam's first
-steps from an M-step's library can overshoot, hence the phase's best library; the previous
-version — the library after the last step, a phase ending only after 10 steps without rise —
-ended chair seed 2 at K = 3, boundary F1 0.27, this one at K = 4, F1 0.92.)
+without the weighted EM-GMM, over-split the letters: K = 10, boundary F1 0.68.  Chair seed 2,
+measured with this code: a phase that must run at least 11 steps (the previous rule, patience
+10, last iterate) drifts away from the M-step's library and the run ends at K = 3, boundary
+F1 0.20, tempered evidence 124.0; with patience 3 it ends at K = 4, F1 0.92, evidence 213.5
+(best iterate; the last iterate gives K = 4, F1 0.94, evidence 75.6).  Adam's first steps from
+an M-step's library can also overshoot, hence the phase's best iterate.)
 The ``"annealed"`` start lowers the temperature over the first phases (ProbS's schedule, one
 factor per phase).
 """
