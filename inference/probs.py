@@ -729,7 +729,10 @@ class ProbS:
         temperature.  Repeated until nothing improves.  Two different movements leave a gap
         between them, so no pair of them is tried (on the true segmentations of the letters,
         LASA words, chair and table tennis no pair of true primitives qualifies:
-        docs/segmentation-study.md, "Variant merges").
+        docs/segmentation-study.md, "Variant merges").  ``capped`` (where demonstrations replay
+        each other, :func:`_distinct_share` below 1): every pair is refitted with at most K - 1
+        primitives, without the G-means check, and ``score`` decides K against K - 1 (copies of
+        one recording are a mode of their own to G-means, which would split the pair again).
         """
         import copy
 
