@@ -624,11 +624,13 @@ def split(grammar: Grammar, a: str, production_mask: Sequence[bool], occurrence_
         n1 = fresh_name(grammar)
         names = (n1, fresh_name(grammar, (n1,)))
     occ_set = {pos: second for pos, second in zip(occ, om)}
+    place = {q.rhs: k for k, q in enumerate(prods)}      # right sides are distinct within a rule
     rules: dict[str, list[tuple[Rhs, float]]] = {}
     for i, p in enumerate(grammar.productions):
-        rhs = tuple((names[1] if occ_set[(i, j)] else names[0]) if s == a else s for j, s in enumerate(p.rhs))
+        rhs = p.rhs if a not in p.rhs else tuple(
+            (names[1] if occ_set[(i, j)] else names[0]) if s == a else s for j, s in enumerate(p.rhs))
         if p.lhs == a:
-            k = [q.rhs for q in prods].index(p.rhs)
+            k = place[p.rhs]
             lhs = names[1] if pm[k] else names[0]
         else:
             lhs = p.lhs
