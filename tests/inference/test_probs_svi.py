@@ -191,7 +191,7 @@ def test_closed_form_gradient_equals_autograd_through_the_dp(ti):
     assert objective == pytest.approx(float(exact), rel=1e-11)
     for name, a, b in zip(probs_svi._PARAMS, ours, theirs):
         assert float(b.abs().max()) > 0, name
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9 * float(b.abs().max()), msg=name)
+        assert float((a - b).abs().max()) <= 1e-9 * float(b.abs().max()), name  # (assert_close imports DTensor: 3 s)
 
 
 def test_segment_tables_from_the_pair_groups_equal_the_library_ones(toy):
@@ -208,7 +208,7 @@ def test_segment_tables_from_the_pair_groups_equal_the_library_ones(toy):
         ours, _, _ = pairs.evidence_terms(tab)
         theirs = segment_log_likelihoods(demos, graphs, lib, translation_invariant=ti, offset_scale=scale)
         for a, b in zip(ours, theirs):
-            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-8)
+            assert float((a - b).abs().max()) <= 1e-10 * float(b.abs().max()) + 1e-8
 
 
 def test_adam_is_the_published_update():
@@ -233,4 +233,4 @@ def test_adam_is_the_published_update():
                 m[i][j] = 0.9 * m[i][j] + 0.1 * gij
                 v[i][j] = 0.999 * v[i][j] + 0.001 * gij * gij
                 ref[i][j] -= 0.01 * (m[i][j] / (1 - 0.9 ** t)) / (math.sqrt(v[i][j] / (1 - 0.999 ** t)) + 1e-8)
-    torch.testing.assert_close(ours, torch.tensor(ref, dtype=F64), rtol=1e-12, atol=1e-12)
+    assert float((ours - torch.tensor(ref, dtype=F64)).abs().max()) <= 1e-12
