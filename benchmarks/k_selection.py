@@ -208,6 +208,17 @@ def lasa_k(rows, quick, seeds):
                               "every run (start: objective / score, K)": runs})
 
 
+def _distinct_runs(runs) -> str:
+    """``start: objective / score, K`` entries joined by "; ", the first of each distinct
+    ``objective / score, K`` only (merges of different pairs often end in the same run), with how
+    many ended there."""
+    seen = {}
+    for entry in runs:
+        start, _, tail = entry.rpartition(": ")
+        seen.setdefault(tail, [start, 0])[1] += 1
+    return "; ".join(f"{start}: {tail}" + (f" (×{n})" if n > 1 else "") for tail, (start, n) in seen.items())
+
+
 def lasa_words(rows, quick, seeds):
     """All 27 LASA words (the comparison task of benchmarks/segmentation_compare.py): K, ARI, F1
     and ProbS minus EM-GMM in all four leave-one-out columns (thesis folds; corrected: replayed
@@ -224,8 +235,8 @@ def lasa_words(rows, quick, seeds):
             loo = _loo(task, graphs, res.segmentations)
             diff = {f"LOO {k.replace('loo_', '').replace('_held', ', corrected')}: ProbS − EM-GMM":
                     round(loo[k] - base_loo[k], 1) for k in loo}
-            runs = "; ".join(f"{a['start']}: {a['objective']:.1f} / {a['score']:.1f}, {a['n_primitives']}"
-                             for a in res.alternatives if not a["pruned"])
+            runs = _distinct_runs(f"{a['start']}: {a['objective']:.1f} / {a['score']:.1f}, {a['n_primitives']}"
+                                  for a in res.alternatives if not a["pruned"])
             rows.add("lasa-words", {"seed": seed, **row, "EM-GMM K": brow["K"], **diff,
                                     "objective": round(res.objective, 1), "every run (start: objective / score, K)": runs})
 
@@ -465,14 +476,14 @@ def _page(rows, quick, load):
         "(positive: ProbS ahead).  `primitive_charge=none` rows: `init=\"auto\"` keeps the highest tempered "
         "evidence; `bic` rows (the default): the highest score, the objective minus K · D log n (D DoF, n MAP "
         "segments; `every run` lists objective / score).\n\n" + _summary(rows.get("lasa"), lambda r: 3) + _table(rows.get("lasa")) + "\n\n"
+        + ("### LASA: the objective of every run\n\nWith `primitive_charge=\"none\"` `init=\"auto\"` keeps the "
+           "run with the highest tempered evidence; here every run it made, with and without the dip test (the same κ within a seed).\n\n"
+           + _table(rows.get("lasa-starts")) + "\n\n" if rows.get("lasa-starts") else "")
         + "## Library size on all 27 LASA words (the comparison task)\n\n"
         "The task of benchmarks/segmentation_compare.py: all 27 three-letter words, about four copies of every "
         "letter recording.  LOO columns: ProbS minus EM-GMM (positive: ProbS ahead), on the thesis' folds and "
         "corrected (folds that also leave out the words replaying a held-out recording, Ledoit-Wolf "
         "covariances).\n\n" + _summary(rows.get("lasa-words"), lambda r: 3) + _table(rows.get("lasa-words")) + "\n\n"
-        + ("### LASA: the objective of every run\n\nWith `primitive_charge=\"none\"` `init=\"auto\"` keeps the "
-           "run with the highest tempered evidence; here every run it made, with and without the dip test (the same κ within a seed).\n\n"
-           + _table(rows.get("lasa-starts")) + "\n\n" if rows.get("lasa-starts") else "")
         + "## Chair assembly: the rests start among the automatic ones\n\n"
         + _summary(rows.get("chair"), lambda r: 4) + _table(rows.get("chair")) + "\n\n"
         "## Table tennis: variants of one swing (4 true primitives)\n\n"
@@ -507,14 +518,16 @@ WHY = """## Why these defaults
   count.  With 12 words (each recording about twice) `D log n` was enough; on all 27 words
   (about four times) it kept K = 4-6 for the 3 shapes (the comparison table before this
   change).  The options, measured on the 27 words: (a) the plain `D log n` charge: variants
-  kept, as said; (b) held-out evidence of the runs (`held_out="replays"`, the rows of the
-  27-word part): leave-one-out folds that also leave out every word replaying one of the
+  kept, as said; (b) held-out evidence of the runs (`held_out="replays"`; its rows are not in
+  the 27-word table, which this round only had time to run with the default):
+  leave-one-out folds that also leave out every word replaying one of the
   held-out word's recordings (with them in, the folds train on copies of the held-out letters
   and reward the same memorising, see the test
   `test_held_out_option_ranks_shapes_above_replayed_variants`).  With 6 distinct recordings per
   shape left in a fold, a novel recording is better predicted by a broad primitive, so the
-  held-out evidence also joins true shapes once the merges may go below K = 3 (K vs K - 1: it
-  ended at K = 2 on seed 1, and its tempered form at K = 1); (c) a Chinese-restaurant or
+  held-out evidence also joins true shapes once the merges may go below K = 3 (K vs K - 1:
+  in the development runs on seed 1 it ended at K = 2, and its tempered form, `score="tempered"`,
+  at K = 1; without the K - 1 cap it stayed at K = 4-5, the variants re-split); (c) a Chinese-restaurant or
   Dirichlet prior on the assignments: the objective already holds the mixing weights at their
   maximum (untempered), and integrating them out instead adds about `(K - 1)/2 log n`, one more
   logarithmic charge that copies outgrow, so it was not run; (d) the chosen one: count every
