@@ -543,6 +543,26 @@ WHY = """## Why these defaults
   replaces its twin in some demonstrations.  Without that rule the charge joined two chair
   phases on two seeds (few segments per phase in 105 weight dimensions).
   On noise-free simulated strokes (tests) every stroke repeats the others, so there `s < 1` too.
+  Why two parameters per DoF in `D log n`: κ is about twice a stroke's length, so a segment
+  weighs about one observation per DoF and a primitive at that resolution is a mean and a
+  spread per DoF; the plain parameter count (`D·B` means and their covariance, hundreds of
+  units per 7-DoF chair primitive) would join the chair's phases.
+
+  | criterion | 27 LASA words (3 shapes) | where measured |
+  |---|---|---|
+  | tempered evidence alone (`primitive_charge="none"`) | variants kept (it charges less than the next row) | 12-word rows above (K 3 on 3 of 5) |
+  | `D log n` per primitive | K 4-6 | the comparison table before this change |
+  | held-out evidence, replays out of the folds (`held_out="replays"`) | joins shapes (K 2 on seed 1) | development runs, not in the tables |
+  | the same, tempered (`score="tempered"`) | K 1 on seed 1 | development runs |
+  | CRP / Dirichlet prior on the assignments | not run: one more `log n` charge | argued in (c) |
+  | **`D log n` on the distinct share (default)** | **K 3 on 5 of 5** | 27-word table above |
+
+  The cost of the cap: on the 12-word compositions a true shape can now be joined too, where its
+  own gain is small; on seed 3 the join wins by a hair (the `every run` column: K = 2 scores
+  -132.6 against -132.7 for K = 3), the one row of the default below its target (12 words:
+  K = 3 on 4 of 5, was 5 of 5; 27 words: 5 of 5, was 0 of 5).  In scaled units the charge is
+  about 2 log 18 at 12 words and 2 log 24 at 27; the gaps it must fall into (a variant's gain
+  below, a shape's above) are narrow at 12 words.
 * **Why the dip test is not in it.**  The dip table compares runs at one temperature, so the
   objectives compare: with the dip test EM ends in a *lower* tempered evidence than without it,
   from the same start.  The objective does not prefer the letters' false cuts; the search cannot
