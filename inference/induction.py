@@ -35,7 +35,7 @@ from typing import Callable, Mapping, Sequence
 import torch
 
 from pgm.errors import ConfigError, DataError
-from pgm.grammar import Grammar, Production, canonical_form, least_general_grammar
+from pgm.grammar import Grammar, Production, StructureTable, canonical_form, least_general_grammar
 from pgm.history import History, Record
 from pgm.progress import progress
 
@@ -100,7 +100,7 @@ class GrammarScorer:
         self.likelihood = likelihood
         self.parameters = parameters
         self.io_iterations, self.io_tol = io_iterations, io_tol
-        self._cache: dict = {}
+        self._cache = StructureTable()
         self._scores: dict = {}     # id(grammar) -> (grammar, Score): see score()
         self._pruned: dict = {}     # id(Score) -> (Score, pruned Score): see pruned()
         self.cache = cache
@@ -114,7 +114,7 @@ class GrammarScorer:
         if table is None:
             while len(_SHARED_FITS) >= SHARED_CORPORA:
                 del _SHARED_FITS[next(iter(_SHARED_FITS))]
-            table = _SHARED_FITS[key] = {}
+            table = _SHARED_FITS[key] = StructureTable()
         return table
 
     def _fit(self, grammar: Grammar) -> tuple[Grammar, float]:
@@ -143,12 +143,13 @@ class GrammarScorer:
         floats, since a cache hit is on the MH hot path and these vectors are short) and the
         log-likelihood; a grammar of that structure reads its probabilities through its own
         canonical order."""
-        key, colour = canonical_form(grammar)
-        order = _canonical_order(grammar, colour)
-        hit = self._cache.get(key)
+        # the tables find a grammar's structure without canonicalising it unless a stored
+        # grammar has its invariant (pgm.grammar.StructureTable); values: (probabilities in the
+        # stored grammar's production order, ll)
+        hit = self._cache.find(grammar)
         if hit is None:
             self.evaluations += 1
-            hit = self._shared.get(key) if self._shared is not None else None
+            hit = self._shared.find(grammar) if self._shared is not None else None
             if hit is None:
                 g, ll = self._fit(grammar)
                 # the fitted probabilities as floats (a tensor's float64 values are the same)
@@ -156,21 +157,28 @@ class GrammarScorer:
                 if g.productions is not grammar.productions and \
                         [p.key for p in g.productions] != [p.key for p in grammar.productions]:
                     probs = [probs[g.production_index[p.key]] for p in grammar.productions]
-                hit = (tuple([probs[i] for i in order]), ll)
+                hit = (grammar, (tuple(probs), ll))
                 if self._shared is not None:
                     if len(self._shared) >= SHARED_ENTRIES:
                         self._shared.clear()
-                    self._shared[key] = hit
+                    self._shared.add(*hit)
             if self.cache:
-                self._cache[key] = hit
-        canonical_probs, ll = hit
-        probs = [0.0] * len(order)
-        for position, index in enumerate(order):
-            probs[index] = canonical_probs[position]
+                self._cache.add(*hit)
+        source, (source_probs, ll) = hit
+        if source is grammar:
+            probs = list(source_probs)
+        else:       # through the canonical production order of both (the structures are equal)
+            order = _canonical_order(source, canonical_form(source)[1])
+            canonical_probs = [source_probs[i] for i in order]
+            order = _canonical_order(grammar, canonical_form(grammar)[1])
+            probs = [0.0] * len(order)
+            for position, index in enumerate(order):
+                probs[index] = canonical_probs[position]
         fitted = grammar.with_probs(probs, normalize=True)
-        # same productions in the same order: the structural canonical form carries over
-        # (pgm.grammar.canonical_form keeps it on the grammar object)
-        fitted.__dict__["_canonical_form"] = grammar.__dict__["_canonical_form"]
+        # same productions in the same order: the structure's memos carry over
+        for memo in ("_canonical_form", "_invariant"):
+            if memo in grammar.__dict__:
+                fitted.__dict__[memo] = grammar.__dict__[memo]
         return fitted, ll
 
     def score(self, grammar: Grammar, prior=None) -> Score:
@@ -584,7 +592,8 @@ class GrammarMH:
         cur = scorer.score(current)
         initial = cur
         best, best_step = self._pruned(scorer, cur), 0
-        visited = {canonical_form(best.grammar)[0]: (best, 0)}
+        visited = StructureTable()       # per structure: (Score, step), canonicalised lazily
+        visited.add(best.grammar, (best, 0))
         history: list[Record] = []
         n_acc = 0
         total = self.steps * self.chains
@@ -603,7 +612,7 @@ class GrammarMH:
             new = st.proposed
             cand = self._pruned(scorer, new)
             if cand.log_posterior > -math.inf:
-                visited.setdefault(canonical_form(cand.grammar)[0], (cand, j + 1))
+                visited.setdefault(cand.grammar, (cand, j + 1))
             if cand.log_posterior > best.log_posterior:
                 best, best_step = cand, j + 1
             n_acc += st.accepted
@@ -613,7 +622,7 @@ class GrammarMH:
         chosen = occam_select([sc for sc, _ in visited.values()], self.occam_window)
         named = readable_names(chosen.grammar)
         return InductionResult(named, chosen.log_posterior, chosen.log_likelihood, chosen.log_prior,
-                               visited[canonical_form(chosen.grammar)[0]][1], n_acc,
+                               visited.find(chosen.grammar)[1][1], n_acc,
                                total, History(history), initial, "mh",
                                Score(readable_names(best.grammar), best.log_likelihood, best.log_prior), best_step,
                                self.occam_window)

@@ -794,6 +794,90 @@ def canonical_form(grammar: "Grammar", *, with_probs: bool = False):
     return _canonical_form(grammar, True)
 
 
+def structure_invariant(grammar: "Grammar"):
+    """A hashable value that is a function of the structural :func:`canonical_form` key, and
+    cheap: the start symbol, the number of nonterminals and the multiset of productions written
+    with the start symbol as ``0``, every other nonterminal as ``1`` and terminals as they are
+    (the left side as whether it is the start symbol).  Grammars with equal keys have equal
+    invariants (the key labels the start 0 and every other nonterminal with a positive colour),
+    so a table of structures need canonicalise only grammars whose invariants meet
+    (:class:`StructureTable`).  Kept on the grammar object, as the canonical form is."""
+    memo = grammar.__dict__.get("_invariant")
+    if memo is None:
+        start = grammar._start
+        nts = grammar.nonterminal_index
+        isdisjoint = nts.keys().isdisjoint
+        rows: dict = {}
+        for p in grammar._productions:
+            rhs = p.rhs
+            if not isdisjoint(rhs):
+                rhs = tuple([(0 if s == start else 1) if s in nts else s for s in rhs])
+            row = (p.lhs == start, rhs)
+            rows[row] = rows.get(row, 0) + 1
+        memo = grammar.__dict__["_invariant"] = (start, len(nts), frozenset(rows.items()))
+    return memo
+
+
+def _structure_key(grammar: "Grammar"):
+    """The structural :func:`canonical_form` key (memoised on the grammar; no labels copy)."""
+    memo = grammar.__dict__.get("_canonical_form")
+    if memo is None:
+        memo = grammar.__dict__["_canonical_form"] = _canonical_form(grammar, False)
+    return memo[0]
+
+
+class StructureTable:
+    """Values per grammar structure up to renaming nonterminals, in insertion order: two
+    grammars are one entry exactly when their structural :func:`canonical_form` keys are equal
+    (as a dict keyed by ``canonical_form(g)[0]``), but a grammar is canonicalised only when a
+    stored grammar has its :func:`structure_invariant` (most grammars an MH chain proposes are
+    new structures: they are stored and found without a canonical form).
+
+    ``find(g)``: ``(stored grammar, value)`` or ``None``; ``add(g, value)`` for a structure not
+    stored; ``setdefault(g, value)`` the stored value (storing ``value`` first if absent)."""
+
+    __slots__ = ("_buckets", "_entries")
+
+    def __init__(self):
+        self._buckets: dict = {}          # invariant -> [(grammar, value)]
+        self._entries: list = []          # every (grammar, value), in insertion order
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        self._buckets.clear()
+        self._entries.clear()
+
+    def find(self, grammar: "Grammar"):
+        bucket = self._buckets.get(structure_invariant(grammar))
+        if not bucket:
+            return None
+        for entry in bucket:
+            if entry[0] is grammar:
+                return entry
+        key = _structure_key(grammar)
+        for entry in bucket:
+            if _structure_key(entry[0]) == key:
+                return entry
+        return None
+
+    def add(self, grammar: "Grammar", value) -> None:
+        entry = (grammar, value)
+        self._buckets.setdefault(structure_invariant(grammar), []).append(entry)
+        self._entries.append(entry)
+
+    def setdefault(self, grammar: "Grammar", value):
+        entry = self.find(grammar)
+        if entry is not None:
+            return entry[1]
+        self.add(grammar, value)
+        return value
+
+    def values(self) -> list:
+        return [v for _, v in self._entries]
+
+
 _TERMINAL_LABELS: dict = {}
 """All-terminal right-hand side -> its canonical labelling ``(("T", s), ...)`` (the same tuple in
 every grammar where none of its symbols is a nonterminal); shared across grammars, since an MH

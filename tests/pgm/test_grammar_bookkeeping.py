@@ -289,3 +289,42 @@ def test_from_groups_equals_the_normalising_constructor(g, seed, scale):
     assert fast.index.rhs.tolist() == slow.index.rhs.tolist()
     with pytest.raises(GrammarError):
         Grammar._from_groups({a: ps for a, ps in groups.items() if a != g.start}, g.start)
+
+
+def _renamed(g, seed):
+    """``g`` with its non-start nonterminals renamed at random and its productions shuffled."""
+    rng = random.Random(seed)
+    others = [a for a in g.nonterminals if a != g.start]
+    names = [f"R{i}" for i in range(len(others))]
+    rng.shuffle(names)
+    ren = dict(zip(others, names))
+    prods = [Production(ren.get(p.lhs, p.lhs), tuple(ren.get(s, s) for s in p.rhs), p.prob) for p in g.productions]
+    rng.shuffle(prods)
+    return Grammar(prods, g.start)
+
+
+@settings(max_examples=40, deadline=None)
+@given(gs=st.lists(_random_grammars(), min_size=1, max_size=6), picks=st.lists(st.integers(0, 2 ** 16), max_size=12))
+def test_the_structure_table_is_a_dict_keyed_by_the_canonical_form(gs, picks):
+    """StructureTable (canonical forms only where invariants meet) answers every setdefault and
+    find as a dict keyed by canonical_form(g)[0] does, in the same insertion order; isomorphic
+    grammars have one structure_invariant."""
+    from pgm.grammar import StructureTable, structure_invariant
+
+    stream = list(gs)
+    for k in picks:         # renamed copies of earlier grammars: hits under other names
+        stream.append(_renamed(stream[k % len(stream)], k))
+    table, plain = StructureTable(), {}
+    for i, g in enumerate(stream):
+        key = canonical_form(Grammar(g.productions, g.start))[0]
+        fresh = Grammar(g.productions, g.start)          # no memo of the form on it
+        found = table.find(fresh)
+        assert (found is None) == (key not in plain)
+        if found is not None:
+            assert found[1] == plain[key] and canonical_form(found[0])[0] == key
+            assert structure_invariant(found[0]) == structure_invariant(g)
+        assert table.setdefault(fresh, i) == plain.setdefault(key, i)
+        assert len(table) == len(plain)
+    assert table.values() == list(plain.values())
+    table.clear()
+    assert len(table) == 0 and table.find(stream[0]) is None and table.values() == []
