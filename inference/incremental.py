@@ -511,6 +511,144 @@ class _Parameters:
         return _Parameters(self._grammar, theta, lhs)
 
 
+SMALL_PASS_EDGES = 256
+"""The E-step of ambiguous forests with at most this many edges in all runs
+:class:`_SmallPasses` (Python floats, a few NumPy calls per level) instead of the vectorised
+passes of :class:`pgm.semiring.Hypergraph`, whose fixed cost per level and call dominates on
+the small forests of an induction chain (the same floats either way)."""
+
+
+def _segment_sums(values: list, groups: list, n_groups: int, starts) -> list:
+    """``_segment_logsumexp`` of :mod:`pgm.semiring` over Python floats: per run of ``values``
+    (``groups``: each value's run, ``starts``: the runs' start offsets as an array) the maximum
+    ``m`` (0 where it is -inf), then NumPy's exp of ``value - m``, its ``add.reduceat`` and log
+    (the same array operations on the same floats), plus ``m``."""
+    m = [NEG_INF] * n_groups
+    for v, g in zip(values, groups):
+        if v > m[g]:
+            m[g] = v
+    safe = [x if x > NEG_INF else 0.0 for x in m]      # no +inf or NaN among the values
+    sums = np.add.reduceat(np.exp(np.array([v - safe[g] for v, g in zip(values, groups)])), starts)
+    if all(x > NEG_INF for x in m):            # every sum is at least 1
+        logs = np.log(sums).tolist()
+    else:
+        with np.errstate(divide="ignore"):
+            logs = np.log(sums).tolist()
+    return [lg + sf for lg, sf in zip(logs, safe)]
+
+
+def _one_sum(values: list) -> float:
+    """The one-head case of the Hypergraph passes: ``m + math.log(np.exp(sc - m).sum())``."""
+    m = max(values)
+    if not m > NEG_INF:
+        return NEG_INF
+    return m + math.log(np.exp(np.array([v - m for v in values])).sum())
+
+
+class _SmallPasses:
+    """The inside pass, outside pass and expected counts of an acyclic
+    :class:`pgm.semiring.Hypergraph` (LOG semiring, no-grad path) over Python floats, with its
+    compiled plan (levels, edge order, outside slots) and the same floating-point operations
+    in the same order: sums of a head's (or a slot node's) terms by the same NumPy calls as the
+    hypergraph's (``exp``, ``add.reduceat`` or ``sum``, ``log``), the additions and
+    multiplications in Python (IEEE, as NumPy's), the edge posteriors' ``exp`` by one NumPy call
+    over all edges and the per-production sums in edge order (as ``np.bincount``).  A test
+    compares every value with the hypergraph's bit for bit."""
+
+    def __init__(self, hg: Hypergraph):
+        hg._compile()
+        head, c1, c2, prod = hg.head.tolist(), hg.c1.tolist(), hg.c2.tolist(), hg.prod.tolist()
+        self.n_nodes = hg.n_nodes
+        self.roots = hg.roots.tolist()
+        slot_edge, slot_other = hg.slot_edge.tolist(), hg.slot_other.tolist()
+
+        def plan(single, nodes, starts, n_terms):
+            n = len(nodes)
+            if single:
+                return 0, nodes, None, None
+            if n == 1:
+                return 1, nodes, None, None
+            bounds = starts.tolist() + [n_terms]
+            groups = [g for g in range(n) for _ in range(bounds[g], bounds[g + 1])]
+            return 2, nodes, starts, groups
+
+        self.inside_plan = []
+        for L in hg.levels:
+            if L.sccs:
+                raise ValueError("_SmallPasses needs an acyclic hypergraph")
+            nodes = L.heads.tolist()
+            if not nodes:
+                continue
+            a, b = L.edges.start, L.edges.stop
+            terms = [(prod[e], c1[e], c2[e]) for e in range(a, b)]
+            self.inside_plan.append((L.unary, terms) + plan(L.single, nodes, L.starts, b - a))
+        self.outside_plan = []
+        for L in reversed(hg.levels):
+            nodes = L.slot_nodes.tolist()
+            roots = hg._roots_by_level[L.index].tolist()
+            s = L.slots
+            terms = [(head[e], prod[e], o) for e, o in zip(slot_edge[s], slot_other[s])]
+            self.outside_plan.append((roots, terms) + plan(L.slot_single, nodes, L.slot_starts, len(terms)))
+        fon = hg.forest_of_node.tolist()
+        self.edges = [(h, p, x, y, fon[h]) for h, p, x, y in zip(head, prod, c1, c2)]
+
+    def inside(self, lp: list) -> list:
+        """Log inside values of every node; ``lp``: log θ per production id, then 0.0 (the
+        weight of an edge without a production, ``prod == -1``)."""
+        ins = [NEG_INF] * self.n_nodes
+        ins[0] = 0.0
+        for unary, terms, kind, nodes, starts, groups in self.inside_plan:
+            if unary:
+                sc = [lp[p] + ins[x] for p, x, _ in terms]
+            else:
+                sc = [lp[p] + ins[x] + ins[y] for p, x, y in terms]
+            if kind == 0:
+                for v, h in zip(sc, nodes):
+                    ins[h] = v
+            elif kind == 1:
+                ins[nodes[0]] = _one_sum(sc)
+            else:
+                for v, h in zip(_segment_sums(sc, groups, len(nodes), starts), nodes):
+                    ins[h] = v
+        return ins
+
+    def outside(self, lp: list, ins: list) -> list:
+        """Log outside values (each root's outside is log 1)."""
+        out = [NEG_INF] * self.n_nodes
+        for roots, terms, kind, nodes, starts, groups in self.outside_plan:
+            if terms:
+                sc = [out[h] + lp[p] + ins[o] for h, p, o in terms]
+                if kind == 0:
+                    for v, x in zip(sc, nodes):
+                        out[x] = v
+                elif kind == 1:
+                    out[nodes[0]] = _one_sum(sc)
+                else:
+                    for v, x in zip(_segment_sums(sc, groups, len(nodes), starts), nodes):
+                        out[x] = v
+            for r in roots:
+                out[r] = 0.0 if out[r] == NEG_INF else float(np.logaddexp(out[r], 0.0))
+        return out
+
+    def expected_counts(self, lp: list, ins: list, out: list, n_prods: int, forest_weights: list) -> list:
+        """Per production the edge posteriors summed over the forests, each forest's weighted by
+        ``forest_weights`` (in edge order, from 0.0, as ``np.bincount``)."""
+        log_z = [ins[r] for r in self.roots]
+        diffs = []
+        for h, p, x, y, f in self.edges:
+            m = out[h] + lp[p] + ins[x] + ins[y]
+            if m != m:
+                m = NEG_INF
+            diffs.append(m - log_z[f])
+        post = np.exp(np.array(diffs)).tolist()
+        counts = [0.0] * n_prods
+        for (h, p, x, y, f), q in zip(self.edges, post):
+            if p >= 0:
+                fz = log_z[f]
+                counts[p] += (q if -math.inf < fz < math.inf else 0.0) * forest_weights[f]
+        return counts
+
+
 class IncrementalScorer(GrammarScorer):
     """:class:`inference.induction.GrammarScorer` that re-parses only the sequences a move can
     affect (see the module docstring); same scores (up to summation order), same cache.
@@ -949,6 +1087,8 @@ class IncrementalScorer(GrammarScorer):
         hg = Hypergraph(off, np.concatenate(heads), np.concatenate(c1s), np.concatenate(c2s), np.concatenate(pr),
                         np.asarray(roots, dtype=np.int64), np.concatenate([[-1]] + owners), acyclic=not cyclic)
         forest_w = np.asarray(weights)
+        if not cyclic and hg.n_edges <= SMALL_PASS_EDGES:
+            return self._small_e_step(hg, fixed, forest_w, P)
 
         def e_step(log_theta):
             w = hg.edge_weights(log_theta)
@@ -961,4 +1101,29 @@ class IncrementalScorer(GrammarScorer):
             ll = float(np.dot(forest_w, ll_s)) + float(terms.sum())
             out = hg.outside(w, ins)
             return ll, hg.expected_counts(w, ins, out, P, forest_w) + fixed
+        return e_step
+
+    @staticmethod
+    def _small_e_step(hg: Hypergraph, fixed: np.ndarray, forest_w: np.ndarray, P: int):
+        """The E-step of :meth:`_e_step` through :class:`_SmallPasses`: the same floats (the log
+        likelihood's terms summed by the same NumPy calls, over the same arrays)."""
+        passes = _SmallPasses(hg)
+        weights = forest_w.tolist()
+        roots = passes.roots
+        where = np.flatnonzero(fixed > 0)
+        fixed_w = fixed[where]
+        terms = np.zeros(P)
+
+        def e_step(log_theta):
+            lp = log_theta.tolist()
+            lp.append(0.0)
+            ins = passes.inside(lp)
+            ll_s = [ins[r] for r in roots]
+            if not all(-math.inf < v < math.inf for v in ll_s):
+                return NEG_INF, np.zeros(P)
+            # np.where(fixed > 0, fixed * log θ, 0.0): the products where fixed > 0, zeros elsewhere
+            terms[where] = fixed_w * log_theta[where]
+            ll = float(np.dot(forest_w, np.array(ll_s))) + float(terms.sum())
+            out = passes.outside(lp, ins)
+            return ll, np.array(passes.expected_counts(lp, ins, out, P, weights)) + fixed
         return e_step

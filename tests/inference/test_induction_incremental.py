@@ -487,3 +487,123 @@ def test_the_closed_form_fit_of_one_tree_forests_is_em_to_the_last_bit():
         sc = TreeFitChecked(seqs, GrammarPoissonPrior(5, 2, 3), cache=False)
         GrammarMH(sc.prior, steps=25, temperature=3.0, progress_bar=False).fit(seqs, seed=k, scorer=sc)
     assert TreeFitChecked.checks - before >= 100
+
+
+def _bits_equal(a, b) -> bool:
+    """Equal float64 arrays bit for bit (-inf included, the sign of zero too)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return a.shape == b.shape and np.array_equal(a.view(np.int64), b.view(np.int64))
+
+
+@st.composite
+def _acyclic_forests(draw):
+    """Forests as ``IncrementalScorer._e_step`` joins them: node 0 the unit node, each forest's
+    nodes contiguous with its root first, every edge's children later nodes of its forest (or
+    0), production ids from -1 (none) up; log θ with some -inf entries and forest weights."""
+    n_prods = draw(st.integers(1, 6))
+    heads, c1s, c2s, prods, roots, owner = [], [], [], [], [], [-1]
+    off = 1
+    for k in range(draw(st.integers(1, 3))):
+        m = draw(st.integers(1, 7))
+        roots.append(off)
+        owner.extend([k] * m)
+        for i in range(off, off + m):
+            later = st.sampled_from([0] + list(range(i + 1, off + m)))
+            for _ in range(draw(st.integers(1 if i == off + m - 1 else 0, 3))):
+                heads.append(i)
+                c1s.append(draw(later))
+                c2s.append(draw(later))
+                prods.append(draw(st.integers(-1, n_prods - 1)))
+        off += m
+    theta = draw(st.lists(st.sampled_from([1.0, 0.5, 0.25, 0.3, 0.7, 0.1, 0.9, 0.0]),
+                          min_size=n_prods, max_size=n_prods))
+    weights = draw(st.lists(st.sampled_from([1.0, 2.0, 3.0, 7.0]), min_size=len(roots), max_size=len(roots)))
+    return off, heads, c1s, c2s, prods, roots, owner, theta, weights
+
+
+@settings(max_examples=300, deadline=None)
+@given(_acyclic_forests())
+def test_the_small_passes_are_the_hypergraph_passes_bit_for_bit(case):
+    """``_SmallPasses`` (Python floats) against :class:`pgm.semiring.Hypergraph`'s NumPy level
+    passes on random acyclic forests: every inside and outside value and every expected count
+    equal to the last bit (unreachable nodes, -inf weights and roots of probability 0 included)."""
+    from pgm.inference.incremental import _SmallPasses
+    from pgm.semiring import Hypergraph
+
+    n, heads, c1s, c2s, prods, roots, owner, theta, weights = case
+    mk = lambda: Hypergraph(n, np.array(heads, dtype=np.int64), np.array(c1s, dtype=np.int64),  # noqa: E731
+                            np.array(c2s, dtype=np.int64), np.array(prods, dtype=np.int64),
+                            np.array(roots, dtype=np.int64), np.array(owner, dtype=np.int64), acyclic=True)
+    hg, ref = mk(), mk()
+    passes = _SmallPasses(hg)
+    with np.errstate(divide="ignore"):
+        log_theta = np.log(np.array(theta))
+    lp = log_theta.tolist() + [0.0]
+    w = ref.edge_weights(log_theta)
+    ins_ref = ref.inside(w)
+    ins = passes.inside(lp)
+    assert _bits_equal(ins, ins_ref)
+    out_ref = ref.outside(w, ins_ref)
+    out = passes.outside(lp, ins)
+    assert _bits_equal(out, out_ref)
+    with np.errstate(invalid="ignore"):
+        counts_ref = ref.expected_counts(w, ins_ref, out_ref, len(theta), np.array(weights))
+    assert _bits_equal(passes.expected_counts(lp, ins, out, len(theta), weights), counts_ref)
+
+
+class SmallPassChecked(IncrementalScorer):
+    """Every E-step the small passes serve also runs through the Hypergraph's passes (the
+    E-step with no small-pass limit) and must give the same floats."""
+
+    checks = 0
+
+    def _e_step(self, grammar):
+        import pgm.inference.incremental as inc
+
+        small = super()._e_step(grammar)
+        limit, inc.SMALL_PASS_EDGES = inc.SMALL_PASS_EDGES, -1
+        try:
+            ref = super()._e_step(grammar)
+        finally:
+            inc.SMALL_PASS_EDGES = limit
+        if small is None:
+            assert ref is None
+            return None
+
+        def e_step(log_theta):
+            ll, counts = small(log_theta)
+            ll_ref, counts_ref = ref(log_theta)
+            assert _bits_equal(ll, ll_ref) and _bits_equal(counts, counts_ref), grammar.to_text()
+            SmallPassChecked.checks += 1
+            return ll, counts
+        return e_step
+
+
+def test_the_em_fits_through_the_small_passes_are_the_hypergraphs_to_the_last_bit():
+    """Fits that run inside-outside over ambiguous forests: tic-tac-toe chains with the
+    benchmark's schedule, the induction families (recursion, choices), and an ambiguous grammar
+    changed one alternative at a time: every E-step of every EM loop equal to the Hypergraph
+    passes' bit for bit."""
+    from pgm.corpora import induction_families
+    from pgm.parse import log_probability
+
+    before = SmallPassChecked.checks
+    prior = GrammarPoissonPrior(5, 2, 3)
+    for k, seqs in enumerate([TTT, TTT] + [list(fam.sequences) for fam in induction_families().values()]):
+        sc = SmallPassChecked(seqs, prior, cache=False)
+        GrammarMH(prior, steps=100, temperature=geometric_schedule(0.3, 0.02, 100),
+                  progress_bar=False).fit(seqs, seed=k + 1, scorer=sc)
+    assert SmallPassChecked.checks - before >= 300
+    rng = random.Random(3)
+    base = [["A B", "S S", "a"], ["a A", "a", "b"], ["b B", "b", "A A"], ["c", "A c"]]
+    cand = [tuple(rng.choice("abc") for _ in range(rng.randint(1, 6))) for _ in range(60)]
+    lp = log_probability(_grammar(base), cand).numpy()
+    sc = SmallPassChecked([s for s, v in zip(cand, lp) if np.isfinite(v)][:6], MDLPrior(), cache=False)
+    lines, before = base, SmallPassChecked.checks
+    for _ in range(12):
+        try:
+            sc.score(_grammar(lines))
+        except Exception:          # an alternative dropped made a symbol unproductive
+            lines = base
+        lines = _variant(rng, lines)
+    assert SmallPassChecked.checks - before >= 10
