@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .errors import DataError, RecursionLimitError
@@ -48,6 +49,9 @@ _G = 0x9E3779B97F4A7C15 - (1 << 64)   # splitmix64's increment γ, as a signed 6
 _C1 = 0xBF58476D1CE4E5B9 - (1 << 64)
 _C2 = 0x94D049BB133111EB - (1 << 64)
 _M53 = (1 << 53) - 1
+# The same constants for the level sampler's NumPy uint64 arrays.
+_NG, _NC1, _NC2 = (np.uint64(c % (1 << 64)) for c in (_G, _C1, _C2))
+_S11, _S27, _S30, _S31 = (np.uint64(s) for s in (11, 27, 30, 31))
 
 
 def _tmix(x: torch.Tensor) -> torch.Tensor:
@@ -308,30 +312,31 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     if max_depth < 1 or max_length < 1:
         raise DataError("max_depth and max_length must be at least 1")
     tab = _tables(grammar)
-    pr = production_probs(grammar, None if probs is None else torch.as_tensor(probs).detach(), batch=n)
-    per_sample = pr.dim() == 2
+    V1, P = tab.V + 1, tab.P
+    pr, grp = _distinct_probs(grammar, probs, n)
+    per_sample = grp is not None
     # One seed from the caller's generator; tree i's root key is seed + i * γ (wrapping).
     seed = int(torch.randint(0, 2**63 - 1, (1,), generator=generator))
-    keys = torch.arange(n, dtype=torch.long) * _G + seed
+    keys = np.arange(n, dtype=np.uint64) * _NG + np.uint64(seed)
     start = grammar.nonterminal_index[grammar.start]
     cols, K = _cum_columns(tab, pr)
-    levels, flagged = _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_length)
-    P = tab.P
-    counts = torch.zeros(n * P, dtype=torch.long)
-    lengths = torch.zeros(n, dtype=torch.long)
-    if levels:
-        tree = torch.cat([lv[0] for lv in levels])
-        prod = torch.cat([lv[1] for lv in levels])
-        counts.index_add_(0, tree * P + prod, torch.ones_like(prod))
-        lengths.index_add_(0, tree, tab.term_cnt.index_select(0, prod))
-    counts = counts.view(n, P)
+    rows = grp.numpy() * V1 if per_sample else None
+    tree, prod, levels, flagged = _level_sample(tab, n, start, keys, [c.numpy() for c in cols], K, rows,
+                                                max_depth, max_length)
+    code = tree * P
+    code += prod
+    counts = np.bincount(code, minlength=n * P).reshape(n, P)
+    lengths = counts @ _level_tables(tab).term
+    counts, lengths = torch.from_numpy(counts), torch.from_numpy(lengths)
+    if per_sample:
+        pr = pr.index_select(0, grp)  # one row per tree
     trunc = torch.zeros(n, dtype=torch.bool)
     fallback = None
     if flagged is not None:  # finished by the stack machine, with the same keys
-        rows = flagged.nonzero().squeeze(1)
+        rows = torch.from_numpy(np.flatnonzero(flagged))
         sub_cols, _ = _cum_columns(tab, pr[rows]) if per_sample else (cols, K)
-        fder, fsent, flen, ftr = _stack_sample(tab, rows.numel(), start, keys[rows], sub_cols, K, per_sample,
-                                               max_depth, max_length, on_limit)
+        fder, fsent, flen, ftr = _stack_sample(tab, rows.numel(), start, torch.from_numpy(keys.view(np.int64))[rows],
+                                               sub_cols, K, per_sample, max_depth, max_length, on_limit)
         lengths[rows] = flen
         trunc[rows] = ftr
         fcounts = torch.zeros(rows.numel(), P + 1, dtype=torch.long)
@@ -340,7 +345,10 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         fallback = (rows, fder, fsent)
 
     def layout():
-        der, sent = _assemble(tab, n, levels)
+        tree_t, prod_t = torch.from_numpy(tree), torch.from_numpy(prod)
+        tl = [(tree_t[o: o + m], prod_t[o: o + m], None if par is None else torch.from_numpy(par),
+               None if rank is None else torch.from_numpy(rank)) for o, m, par, rank in levels]
+        der, sent = _assemble(tab, n, tl)
         if fallback is None:
             return der, sent
         rows, fder, fsent = fallback
@@ -358,6 +366,24 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
                        truncated=trunc, _layout=layout)
 
 
+def _distinct_probs(grammar, probs, n):
+    """The sampling probabilities: ``(pr, None)`` with ``pr (P,)`` for all trees, or ``(pr,
+    grp)`` with one row of ``pr (U, P)`` per run of equal consecutive rows of ``probs (n, P)``
+    and ``grp (n,)`` each tree's run (e.g. NPG's trials, each a block of trees).  The checks,
+    the normalisation and the thresholds are row by row, so a run's row gives what each of its
+    rows would."""
+    raw = None if probs is None else torch.as_tensor(probs).detach()
+    if raw is not None and raw.dim() == 2 and raw.is_floating_point() and n > 1 \
+            and tuple(raw.shape) == (n, len(grammar.productions)):
+        x = raw.to(torch.float64)
+        new = torch.ones(n, dtype=torch.bool)
+        new[1:] = (x[1:] != x[:-1]).any(1)
+        if 2 * int(new.sum()) <= n:
+            return production_probs(grammar, x[new], batch=True), new.cumsum(0) - 1
+    pr = production_probs(grammar, raw, batch=n)
+    return (pr, torch.arange(n)) if pr.dim() == 2 else (pr, None)
+
+
 def _fit(t: torch.Tensor, width: int) -> torch.Tensor:
     """``t`` cut or padded with -1 to ``width`` columns."""
     if t.shape[1] >= width:
@@ -367,22 +393,105 @@ def _fit(t: torch.Tensor, width: int) -> torch.Tensor:
     return out
 
 
-def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_length):
-    """Draw all trees level by level.  Returns ``(levels, flagged)``: per depth the tensors
-    ``(tree, production, parent, rank)`` of its nodes (parent: index into the previous depth's
-    nodes; rank: among the parent's nonterminal children), and ``flagged`` (bool (n,), or None),
-    the trees that hit a guard or grew past :data:`NODE_CAP` nodes — unfinished here and left to
-    the stack machine."""
-    T, V, P = tab.T, tab.V, tab.P
-    V1 = V + 1
-    kmax, tmax = tab.kmax_nt, tab.tmax
-    prod_flat = tab.prod_of_ext.reshape(-1)
-    nt_cnt, term_cnt, nt_sym, tb_nt = tab.nt_cnt, tab.term_cnt, tab.nt_sym, tab.tb_nt
-    tree = torch.arange(n)
-    A = torch.full((n,), start, dtype=torch.long)
-    key = keys
+class _LevelTables:
+    """The level sampler's NumPy tables of a grammar: per production its number of nonterminals
+    (``cnt``, ``has``), of terminals (``term``) and its nonterminals left to right (``nsym``,
+    ``kmax`` per production); ``gam[r]`` = (r + 2)·γ, what a rank-r child adds to its parent's
+    hash (its key's offset plus splitmix64's increment)."""
+
+    def __init__(self, tab: _Tables):
+        self.cnt = tab.nt_cnt.numpy()
+        self.has = self.cnt > 0
+        self.term = tab.term_cnt.numpy()
+        self.nsym = tab.nt_sym.numpy()
+        self.prod_flat = tab.prod_of_ext.reshape(-1).numpy()
+        self.gam = np.array([((r + 2) * _G) % (1 << 64) for r in range(tab.kmax_nt)], dtype=np.uint64)
+
+
+def _level_tables(tab: _Tables) -> _LevelTables:
+    cached = tab.__dict__.get("_level_np")
+    if cached is None:
+        cached = tab.__dict__["_level_np"] = _LevelTables(tab)
+    return cached
+
+
+def _nmix(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser in place on a uint64 array ``x`` that already has γ added (the
+    multiplications wrap modulo 2**64, the right shifts are logical); returns ``x``."""
+    t = np.empty_like(x)
+    np.right_shift(x, _S30, out=t)
+    x ^= t
+    x *= _NC1
+    np.right_shift(x, _S27, out=t)
+    x ^= t
+    x *= _NC2
+    np.right_shift(x, _S31, out=t)
+    x ^= t
+    return x
+
+
+#: the guide table of the level sampler's draws has at most this many entries (rows x buckets)
+GUIDE_ENTRIES = 1 << 15
+
+
+def _guide(cols: list[np.ndarray], K: int, V1: int, prod_flat: np.ndarray) -> tuple[np.ndarray, int] | None:
+    """A guide table for the inverse CDF: ``(guide, b)`` with ``guide[row << b | B]`` the
+    production drawn (slot ``A*K + #{j : cols[j][row] > r}`` of ``prod_flat``, ``A = row % V1``)
+    for every 53-bit draw ``r`` in bucket ``B = r >> (53 - b)`` — or -1 where a threshold lies
+    inside the bucket, so that the count depends on the low bits (about K / 2**b of the draws;
+    they take the column comparisons).  None when the table would have fewer than 2**6 buckets
+    per row (very many rows)."""
+    R = cols[0].size if cols else 0
+    b = 12
+    while b > 6 and R << b > GUIDE_ENTRIES:
+        b -= 1
+    if R == 0 or R << b > max(GUIDE_ENTRIES, R << 6):
+        return None
+    sh = 53 - b
+    W = (1 << b) + 1                       # a threshold's bucket is in [0, 2**b]
+    thr = np.stack(cols, 1)                # (R, K-1), non-increasing along a row
+    cell = (np.arange(R)[:, None] * W + (thr >> sh)).ravel()
+    # #{j : thr_j > r} on bucket B counts the thresholds in the buckets above B
+    below = np.cumsum(np.bincount(cell, minlength=R * W).reshape(R, W), 1)[:, :-1]
+    guide = prod_flat.take((np.arange(R) % V1 * K)[:, None] + (K - 1) - below)
+    inside = cell[(thr & ((1 << sh) - 1)).ravel() != 0]   # thresholds strictly inside their bucket
+    guide.reshape(-1)[(inside // W) * (1 << b) + inside % W] = -1
+    return guide.reshape(-1), b
+
+
+def _level_sample(tab, n, start, keys, cols, K, rows, max_depth, max_length):
+    """Draw all trees level by level, in NumPy (uint64 hashes; a level costs about twenty array
+    operations, whose fixed cost is a fraction of a tensor operation's).  ``keys`` are the
+    roots' keys (uint64), ``cols`` the threshold columns of :func:`_cum_columns` as int64 arrays
+    and ``rows`` (per tree, or None) the first row of its tree's threshold table.  A node's
+    production is one lookup in the :func:`_guide` table by the top bits of its hash (and the
+    column comparisons for the few whose bucket holds a threshold).
+
+    Returns ``(tree, prod, levels, flagged)``: every node's tree and production, level after
+    level (one array each); per level ``(offset, size, parent, rank)`` (parent: index into the
+    previous level's nodes; rank: among the parent's nonterminal children, None when no
+    right-hand side has two); ``flagged`` (bool (n,), or None), the trees that hit a guard or
+    grew past :data:`NODE_CAP` nodes — unfinished here and left to the stack machine."""
+    lt = _level_tables(tab)
+    kmax, tmax, V1 = tab.kmax_nt, tab.tmax, tab.V + 1
+    g = _guide(cols, K, V1, lt.prod_flat)
+    guide, b = g if g is not None else (None, 0)
+    shift = np.uint64(64 - b)
+    # at: each node's threshold row (its tree's first row plus its nonterminal), shifted by b
+    at = np.full(n, start << b, dtype=np.int64)
+    if rows is not None:
+        rows = rows << b
+        at += rows
+    nsym_b = lt.nsym << b
+    x = keys + _NG
+    # The nodes' trees and productions, level after level, in buffers that grow by doubling.
+    size = max(8 * n, 64)
+    tree_buf = np.empty(size, dtype=np.int64)
+    prod_buf = np.empty(size, dtype=np.int64)
+    tree_buf[:n] = np.arange(n)
+    o, m = 0, n
     par = rank = None
-    levels = []            # per level: (tree, production, parent index, rank among siblings)
+    levels = []            # per level: (offset, size, parent index, rank among siblings)
     flagged = None
     counting = False       # per-tree terminal and node counts, once a guard could fire
     tcount = ncount = None
@@ -390,64 +499,87 @@ def _level_sample(tab, n, start, keys, cols, K, per_sample, max_depth, max_lengt
     width = 1              # upper bound on any tree's number of nodes at this level
     cap = min(NODE_CAP, max(500, NODE_BUDGET // max(n, 1)))
     depth = 0
-    while tree.numel():
+    while m:
+        tree = tree_buf[o: o + m]
         depth += 1
         if depth > max_depth:  # these trees have a node below the depth limit
             flagged = _flag(flagged, n, tree)
             break
-        h = _tmix(key)
-        r = _node_draws(h)
-        at = tree * V1 + A if per_sample else A
-        k = A * K
-        for col in cols:
-            k += col.index_select(0, at) > r
-        p = prod_flat.index_select(0, k)
-        levels.append((tree, p, par, rank))
-        m = tree.numel()
+        h = _nmix(x)
+        p = prod_buf[o: o + m]
+        if guide is not None:
+            at += (h >> shift).view(np.int64)
+            np.take(guide, at, out=p, mode="clip")
+            if p.min() < 0:   # the bucket holds a threshold: compare with the columns
+                fix = np.flatnonzero(p < 0)
+                row = at.take(fix) >> b
+                r = (h.take(fix) >> _S11).view(np.int64)
+                kf = row % V1 * K
+                for col in cols:
+                    kf += col.take(row) > r
+                p[fix] = lt.prod_flat.take(kf)
+        else:
+            r = (h >> _S11).view(np.int64)
+            row = at >> b
+            kf = row % V1 * K
+            for col in cols:
+                kf += col.take(row) > r
+            np.take(lt.prod_flat, kf, out=p, mode="clip")
+        levels.append((o, m, par, rank))
         width = min(width, m)
         bound_t += tmax * width
         bound_n += width
+        bad = None
         if counting or bound_t > max_length or bound_n > cap:
             if not counting:
                 counting = True
-                tcount = torch.zeros(n, dtype=torch.long)
-                ncount = torch.zeros(n, dtype=torch.long)
-                for lt, lp, _, _ in levels:
-                    tcount.index_add_(0, lt, term_cnt[lp])
-                    ncount.index_add_(0, lt, torch.ones_like(lt))
+                tcount = np.zeros(n, dtype=np.int64)
+                ncount = np.zeros(n, dtype=np.int64)
+                lo = 0
             else:
-                tcount.index_add_(0, tree, term_cnt[p])
-                ncount.index_add_(0, tree, torch.ones_like(tree))
+                lo = o
+            lt_, lp = tree_buf[lo: o + m], prod_buf[lo: o + m]
+            tcount += np.bincount(lt_, weights=lt.term.take(lp), minlength=n).astype(np.int64)
+            ncount += np.bincount(lt_, minlength=n)
             bad = (tcount > max_length) | (ncount > cap)
             if flagged is not None:
                 bad &= ~flagged
-            if not bool(bad.any()):
+            if not bad.any():
                 bad = None
-        else:
-            bad = None
         # The next level: the nonterminals of the drawn right-hand sides, in order.
-        c = nt_cnt.index_select(0, p)
         if kmax == 1:
-            par = c.nonzero().squeeze(1)
-            rank = torch.zeros_like(par)
-            A = nt_sym.index_select(0, p.index_select(0, par))
-            key = h.index_select(0, par) + _G
+            par = np.flatnonzero(lt.has.take(p))
+            at = nsym_b.take(p.take(par))
+            x = h.take(par)
+            x += lt.gam[0]
         else:
-            par = torch.repeat_interleave(torch.arange(m), c)
-            rank = torch.arange(par.numel()) - (c.cumsum(0) - c).index_select(0, par)
-            A = nt_sym.index_select(0, p.index_select(0, par) * kmax + rank)
-            key = h.index_select(0, par) + (rank + 1) * _G
-        tree = tree.index_select(0, par)
-        width *= kmax
+            c = lt.cnt.take(p)
+            par = np.repeat(np.arange(m), c)
+            rank = np.arange(par.size) - (np.cumsum(c) - c).take(par)
+            at = nsym_b.take(p.take(par) * kmax + rank)
+            x = h.take(par)
+            x += lt.gam.take(rank)
         if bad is not None:  # stop expanding those trees
             flagged = bad if flagged is None else flagged | bad
-            keep = (~flagged[tree]).nonzero().squeeze(1)
-            par, rank, A, key, tree = par[keep], rank[keep], A[keep], key[keep], tree[keep]
-    return levels, flagged
+            keep = np.flatnonzero(~flagged.take(tree.take(par)))
+            par, at, x = par.take(keep), at.take(keep), x.take(keep)
+            if rank is not None:
+                rank = rank.take(keep)
+        o, m = o + m, par.size
+        if o + m > tree_buf.size:
+            grow = max(2 * tree_buf.size, o + m)
+            tree_buf = np.concatenate([tree_buf[:o], np.empty(grow - o, dtype=np.int64)])
+            prod_buf = np.concatenate([prod_buf[:o], np.empty(grow - o, dtype=np.int64)])
+        nxt = tree_buf[o: o + m]
+        np.take(tree, par, out=nxt, mode="clip")
+        if rows is not None:
+            at += rows.take(nxt)
+        width *= kmax
+    return tree_buf[:o], prod_buf[:o], levels, flagged
 
 
 def _flag(flagged, n, tree):
-    f = torch.zeros(n, dtype=torch.bool) if flagged is None else flagged.clone()
+    f = np.zeros(n, dtype=bool) if flagged is None else flagged.copy()
     f[tree] = True
     return f
 
@@ -772,7 +904,15 @@ def log_prob_counts(grammar_or_probs, counts: torch.Tensor) -> torch.Tensor:
     counts = torch.as_tensor(counts)
     if counts.shape[-1] != probs.shape[-1]:
         raise DataError(f"counts have {counts.shape[-1]} columns but there are {probs.shape[-1]} productions")
-    c = counts.to(torch.float64)
-    terms = torch.where(counts > 0, c * probs.log(), torch.zeros((), dtype=torch.float64))
-    return terms.sum(-1)
-
+    if probs.requires_grad or not bool(torch.isfinite(logp := probs.log()).all()):
+        c = counts.to(torch.float64)
+        terms = torch.where(counts > 0, c * probs.log(), torch.zeros((), dtype=torch.float64))
+        return terms.sum(-1)
+    # The same terms without the masked select (c log p is finite; zero and negative counts
+    # give ±0): the same sums, a zero made +0.0 as the select's would be.
+    terms = counts.to(torch.float64).clamp_(min=0)
+    if terms.shape == torch.broadcast_shapes(terms.shape, logp.shape):
+        terms.mul_(logp)
+    else:
+        terms = terms * logp
+    return terms.sum(-1).add_(0.0)

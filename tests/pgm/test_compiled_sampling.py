@@ -320,3 +320,128 @@ def test_guarded_and_oversized_trees_are_finished_identically(monkeypatch):
     assert (full.counts.sum(1) > 4).any()
     for name in ("derivations", "sentences", "lengths", "counts", "log_prob"):
         assert torch.equal(getattr(full, name), getattr(capped, name)), name
+
+
+# -- the level sampler's guide table, row runs and the scorer's fast path ---------------------------
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@st.composite
+def _small_grammars(draw):
+    """Random small grammars: up to four nonterminals, one to four productions each, right-hand
+    sides of up to four symbols (terminals and nonterminals mixed, so rank > 0 children occur),
+    probabilities from a coarse set with zeros (a zero row entry, ties of thresholds)."""
+    from pgm.grammar import Production
+
+    nts = ["S"] + [f"N{i}" for i in range(draw(st.integers(0, 3)))]
+    syms = nts + ["a", "b"]
+    prods = {}
+    for a in nts:
+        for j in range(draw(st.integers(1, 4))):
+            rhs = tuple(draw(st.lists(st.sampled_from(syms), min_size=1, max_size=4)))
+            p = draw(st.sampled_from([0.0, 0.1, 0.25, 0.5, 1.0, 0.3, 0.7])) if j else 1.0
+            prods[(a, rhs)] = p
+        if all(x in nts for x in max((r for (b, r) in prods if b == a), key=len)):
+            prods[(a, ("a",))] = 0.4   # every nonterminal can end
+    return Grammar([Production(a, rhs, p) for (a, rhs), p in prods.items()], "S", normalize=True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(g=_small_grammars(), seed=st.integers(0, 2**31), n=st.integers(1, 300),
+       rows=st.sampled_from(["shared", "runs", "each"]), entries=st.sampled_from([1 << 15, 1 << 9, 1 << 4]))
+def test_level_sampler_draws_the_stack_machines_trees_on_random_grammars(g, seed, n, rows, entries):
+    """The level sampler (guide table lookups, column comparisons inside a bucket that holds a
+    threshold, the plain column path when the table would be too large — ``entries`` forces all
+    three) draws the stack machine's trees, and with per-sample rows given in runs (one row of
+    thresholds per run) the same trees and log-probabilities as the stack machine with one row
+    per tree."""
+    import pgm.compiled as compiled
+    from pgm.grammar import production_probs
+
+    probs = None
+    P = len(g.productions)
+    gen = torch.Generator().manual_seed(seed)
+    if rows != "shared":
+        distinct = torch.rand(4 if rows == "runs" else n, P, dtype=torch.float64, generator=gen)
+        distinct[distinct < 0.2] = 0.0
+        lhs = g.index.lhs.tolist()
+        distinct[:, [lhs.index(a) for a in set(lhs)]] += 0.5   # a positive entry per nonterminal
+        probs = distinct.repeat_interleave(-(-n // 4), 0)[:n] if rows == "runs" else distinct
+    kw = {"max_depth": 12, "max_length": 30}
+    old = compiled.GUIDE_ENTRIES
+    compiled.GUIDE_ENTRIES = entries
+    try:
+        batch = sample(g, n, probs=probs, generator=torch.Generator().manual_seed(seed), on_limit="truncate", **kw)
+    finally:
+        compiled.GUIDE_ENTRIES = old
+    same_as_stack_machine(batch, stack_machine(g, n, torch.Generator().manual_seed(seed), probs=probs, **kw))
+    full = production_probs(g, probs, batch=n)
+    assert torch.equal(batch.log_prob, log_prob_counts(full, batch.counts))
+
+
+@settings(max_examples=80, deadline=None)
+@given(probs=st.lists(st.sampled_from([0.0, 1e-300, 1e-9, 0.1, 0.2, 0.25, 0.3, 1 / 3, 0.5, 0.7, 1.0]),
+                      min_size=2, max_size=9),
+       b=st.integers(6, 12), seed=st.integers(0, 2**31))
+def test_the_guide_table_gives_the_column_count_or_defers(probs, b, seed):
+    """Every guide entry is the draw of every r in its bucket (checked at the bucket's ends, at
+    each threshold and next to it, and at random points), or -1 when some r in it would draw
+    differently."""
+    import numpy as np
+    import pgm.compiled as compiled
+
+    from pgm.grammar import Production
+
+    if sum(probs) == 0:
+        return
+    g = Grammar([Production("S", (f"a{j}",), p) for j, p in enumerate(probs)], "S", normalize=True)
+    tab = compiled._tables(g)
+    cols, K = compiled._cum_columns(tab, g.prob_tensor(torch.float64))
+    cols = [c.numpy() for c in cols]
+    lt = compiled._level_tables(tab)
+    old = compiled.GUIDE_ENTRIES
+    compiled.GUIDE_ENTRIES = cols[0].size << b if cols else 1
+    try:
+        out = compiled._guide(cols, K, tab.V + 1, lt.prod_flat)
+    finally:
+        compiled.GUIDE_ENTRIES = old
+    if not cols:
+        assert out is None
+        return
+    guide, bb = out
+    assert bb == b
+    sh = 53 - b
+    rng = np.random.default_rng(seed)
+    thr = np.stack(cols, 1)
+    for row in range(cols[0].size):
+        pts = np.concatenate([thr[row], thr[row] - 1, thr[row] + 1, rng.integers(0, 1 << 53, 200),
+                              np.arange(1 << b) << sh, ((np.arange(1 << b) + 1) << sh) - 1])
+        pts = pts[(pts >= 0) & (pts < (1 << 53))]
+        draw = lt.prod_flat[row % (tab.V + 1) * K + (thr[row][None, :] > pts[:, None]).sum(1)]
+        entry = guide[(row << b) + (pts >> sh)]
+        assert ((entry == draw) | (entry == -1)).all()
+        for bucket in np.unique(pts >> sh)[:50]:   # -1 only where the bucket really splits
+            if guide[(row << b) + bucket] == -1:
+                lo, hi = bucket << sh, ((bucket + 1) << sh) - 1
+                assert ((thr[row] > lo) & (thr[row] <= hi)).any()
+
+
+@settings(max_examples=100, deadline=None)
+@given(n=st.integers(0, 6), P=st.integers(1, 5), seed=st.integers(0, 2**31), zeros=st.booleans(),
+       shapes=st.sampled_from(["nP,P", "nP,nP", "P,nP", "P,P"]))
+def test_log_prob_counts_is_the_masked_sum(n, P, seed, zeros, shapes):
+    """``log_prob_counts`` is Σ_r where(c_r > 0, c_r log p_r, 0) to the bit (sign of zero
+    included): the fast path for finite log-probabilities and the masked one otherwise."""
+    gen = torch.Generator().manual_seed(seed)
+    cs, ps = shapes.split(",")
+    counts = torch.randint(-1, 4, (n, P) if cs == "nP" else (P,), generator=gen)
+    probs = torch.rand((n, P) if ps == "nP" else (P,), dtype=torch.float64, generator=gen)
+    probs[torch.rand(probs.shape, generator=gen) < 0.3] = 1.0
+    if zeros:
+        probs[torch.rand(probs.shape, generator=gen) < 0.3] = 0.0
+    c = counts.to(torch.float64)
+    want = torch.where(counts > 0, c * probs.log(), torch.zeros((), dtype=torch.float64)).sum(-1)
+    got = log_prob_counts(probs, counts)
+    assert torch.equal(got, want) or (got.isnan() == want.isnan()).all()
+    assert torch.equal(torch.signbit(got), torch.signbit(want))
