@@ -981,31 +981,32 @@ def _canonical_form(grammar: "Grammar", with_probs: bool):
     nts = [a for a in grammar.nonterminals if a != start]
     prep = _prepared_rules(grammar, with_probs)
     _LAST_PREP[:] = (grammar, prep)
-    rows, terminal_labels = prep
-
-    def key_of(colour):
-        get = _getter(colour, terminal_labels)
-        return tuple(sorted((colour[a], _labelled(rows[a], get)) for a in grammar.nonterminals))
-
-    def search(colour, depth=0):
-        colour = _refine(nts, start, None, colour, with_probs, prep=prep)
-        classes: dict[int, list[str]] = {}
-        for a in nts:
-            classes.setdefault(colour[a], []).append(a)
-        tied = [members for _, members in sorted(classes.items()) if len(members) > 1]
-        if not tied or depth > 6:
-            return key_of(colour), colour
-        best = None
-        for a in tied[0]:
-            c2 = {x: 2 * v for x, v in colour.items()}
-            c2[a] = 2 * colour[a] - 1
-            cand = search(c2, depth + 1)
-            if best is None or cand[0] < best[0]:
-                best = cand
-        return best
-
-    key, colour = search(_initial_colouring(nts, start))
+    key, colour = _canonical_search(grammar, nts, start, prep, with_probs, _initial_colouring(nts, start), 0)
     return (start, key), colour
+
+
+def _canonical_search(grammar, nts, start, prep, with_probs, colour, depth):
+    """The individualisation search of :func:`_canonical_form`: refine ``colour``; while a class
+    is tied, individualise each member of the first tied class in turn and keep the smallest key
+    (a module function, not a closure that calls itself: such a closure is a reference cycle,
+    left for the cyclic garbage collector with the grammar it holds)."""
+    colour = _refine(nts, start, None, colour, with_probs, prep=prep)
+    classes: dict[int, list[str]] = {}
+    for a in nts:
+        classes.setdefault(colour[a], []).append(a)
+    tied = [members for _, members in sorted(classes.items()) if len(members) > 1]
+    if not tied or depth > 6:
+        rows, terminal_labels = prep
+        get = _getter(colour, terminal_labels)
+        return tuple(sorted((colour[a], _labelled(rows[a], get)) for a in grammar.nonterminals)), colour
+    best = None
+    for a in tied[0]:
+        c2 = {x: 2 * v for x, v in colour.items()}
+        c2[a] = 2 * colour[a] - 1
+        cand = _canonical_search(grammar, nts, start, prep, with_probs, c2, depth + 1)
+        if best is None or cand[0] < best[0]:
+            best = cand
+    return best
 
 
 def _initial_colouring(nts, start) -> dict[str, int]:

@@ -328,3 +328,23 @@ def test_the_structure_table_is_a_dict_keyed_by_the_canonical_form(gs, picks):
     assert table.values() == list(plain.values())
     table.clear()
     assert len(table) == 0 and table.find(stream[0]) is None and table.values() == []
+
+
+@settings(max_examples=40, deadline=None)
+@given(g=_random_grammars())
+def test_the_canonical_form_leaves_no_reference_cycle(g):
+    """The canonical form's individualisation search (ties included: renamed copies) makes no
+    reference cycle: with the cyclic collector paused, everything it allocated is freed by
+    reference counting (what lets an MH chain pause the collector, inference.induction)."""
+    import gc
+
+    fresh = Grammar(g.productions, g.start)
+    gc.collect()
+    gc.disable()
+    try:
+        canonical_form(fresh)
+        canonical_form(fresh, with_probs=True)
+        assert gc.collect() == 0
+    finally:
+        gc.enable()
+
