@@ -56,7 +56,7 @@ from torch.distributions import constraints
 
 from pgm.connectivity import UNRESTRICTED, Connectivity
 from pgm.errors import ConfigError
-from pgm.grammar import Grammar, Production, _production, canonical_form  # noqa: F401 (canonical_form re-exported)
+from pgm.grammar import Grammar, Production, _production, canonical_form, structure_token  # noqa: F401 (canonical_form re-exported)
 
 OPERATORS = ("merge", "split", "chunk", "insert")
 INVERSE = {"merge": "split", "split": "merge", "chunk": "insert", "insert": "chunk"}
@@ -742,6 +742,7 @@ class ProposalSpace:
     _op_tables: dict = field(default_factory=dict, repr=False)
     _moves: dict = field(default_factory=dict, repr=False)
     _reverse: dict = field(default_factory=dict, repr=False)    # mh_step's reverse log q per move
+    _own: dict = field(default_factory=dict, repr=False)        # structure token -> its domains
 
     def __post_init__(self):
         unknown = set(self.weights) - set(OPERATORS)
@@ -754,7 +755,8 @@ class ProposalSpace:
     def domains(self, grammar: Grammar) -> Domains:
         # the same grammar object is asked for several times per step (proposal, op
         # probabilities, reverse move): an identity check first; then a cache keyed by the
-        # grammar's value (equal grammars share their domains; the grammar memoises its hash)
+        # grammar's value (equal grammars share their domains, in the order of the first one
+        # stored; the grammar memoises its hash)
         last = self._cache.get("last")
         if last is not None and last[0] is grammar:
             return last[1]
@@ -762,8 +764,23 @@ class ProposalSpace:
         if d is None:
             if len(self._cache) > 256:
                 self._cache.clear()
-            d = self._cache[grammar] = domains(grammar, self.connectivity)
+            d = self._cache[grammar] = self._own_domains(grammar)
         self._cache["last"] = (grammar, d)
+        return d
+
+    def _own_domains(self, grammar: Grammar) -> Domains:
+        """``domains(grammar, connectivity)``, computed once per structure token
+        (:func:`pgm.grammar.structure_token`): the domains are a function of the start symbol and
+        the productions in their order alone, and the fitted copy that becomes the chain's
+        state after an accept shares the token of the proposal whose domains the reverse move
+        computed (its probabilities differ, so the value cache above does not find it)."""
+        token = structure_token(grammar)
+        own = self._own
+        d = own.get(token)
+        if d is None:
+            if len(own) > 256:
+                own.clear()
+            d = own[token] = domains(grammar, self.connectivity)
         return d
 
     def op_probs(self, grammar: Grammar) -> torch.Tensor:

@@ -418,6 +418,7 @@ class Grammar:
             rules[lhs] = new
             final.extend(new)
         g = Grammar.__new__(Grammar)
+        g.__dict__["_structure_token"] = structure_token(self)      # the same productions, in order
         g._start = self._start
         g._productions = tuple(final)
         g._nonterminals = self._nonterminals
@@ -792,6 +793,25 @@ def canonical_form(grammar: "Grammar", *, with_probs: bool = False):
             memo = grammar.__dict__["_canonical_form"] = _canonical_form(grammar, False)
         return memo[0], dict(memo[1])
     return _canonical_form(grammar, True)
+
+
+class _StructureToken:
+    """The identity of a grammar's structure as :func:`structure_token` hands it out."""
+
+    __slots__ = ()
+
+
+def structure_token(grammar: "Grammar") -> object:
+    """An object shared by ``grammar`` and the grammars :meth:`Grammar.with_probs` derives from
+    it (and from those): the same start symbol and productions in the same order, only other
+    probabilities.  A cache of what depends on the structure alone (the MH operators' domains,
+    :class:`inference.operators.ProposalSpace`) is keyed by it: one hash by identity, and a
+    fitted copy finds what its unfitted original stored.  Grammars built separately get
+    separate tokens even when their structures are equal."""
+    tok = grammar.__dict__.get("_structure_token")
+    if tok is None:
+        tok = grammar.__dict__["_structure_token"] = _StructureToken()
+    return tok
 
 
 def structure_invariant(grammar: "Grammar"):

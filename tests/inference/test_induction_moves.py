@@ -575,3 +575,19 @@ def test_domains_equal_the_plain_definitions_in_order(g, which_conn, small_limit
         assert tuple(dict.fromkeys(spans)) == chunk_
     else:
         assert d.chunk == chunk_
+
+
+@settings(max_examples=30, deadline=None)
+@given(random_grammar(), st.sampled_from([0, 1]))
+def test_the_proposal_space_domains_of_a_refitted_copy_are_its_own_domains(g, which_conn):
+    """ProposalSpace.domains looks a grammar up by value, then computes its domains once per
+    structure token (pgm.grammar.structure_token): a copy with other probabilities (what the
+    scorer fits) gets the domains domains() computes for it, in the same order."""
+    from pgm.connectivity import UNRESTRICTED
+
+    conn = [UNRESTRICTED, Connectivity({"a": {"b", "c"}, "b": {"c", "a"}, "c": {"a", "b", "d"}, "d": {"a"}})][which_conn]
+    space = ProposalSpace(connectivity=conn)
+    first = space.domains(g)
+    copy = g.with_probs([1.0 + (i % 3) for i in range(len(g.productions))], normalize=True)
+    got = space.domains(copy)
+    assert got is first and got == domains(copy, conn)

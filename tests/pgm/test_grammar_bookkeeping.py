@@ -348,3 +348,12 @@ def test_the_canonical_form_leaves_no_reference_cycle(g):
     finally:
         gc.enable()
 
+
+def test_structure_tokens_are_shared_by_with_probs_copies_only():
+    from pgm.grammar import structure_token
+
+    g = _grammar()
+    copy = g.with_probs([0.25, 0.75, 0.5, 0.5, 1.0], normalize=True)
+    again = copy.with_probs([p.prob for p in g.productions])
+    assert structure_token(copy) is structure_token(g) is structure_token(again)
+    assert structure_token(Grammar(g.productions, g.start)) is not structure_token(g)   # built apart
