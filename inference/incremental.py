@@ -47,7 +47,7 @@ re-parse's up to floating-point summation order (tests: every step of MH chains)
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, _count_elements
 from typing import Sequence
 
 import numpy as np
@@ -352,9 +352,10 @@ def _check_forest_memory(cg, toks, n_prods: int) -> None:
           "split long sequences")
 
 
-def _compile_search(by_lhs: dict) -> tuple[dict, dict]:
+def _compile_search(by_lhs: dict, kid=None) -> tuple[dict, dict]:
     """The productions of ``by_lhs`` (each nonterminal's; a symbol without any counts as a
-    terminal) as the top-down search reads them: ``(fixed, rules)``.  ``fixed[A] = (sentence,
+    terminal) as the top-down search reads them: ``(fixed, rules)``; ``kid`` (a function of a
+    production key) writes each key as its id instead.  ``fixed[A] = (sentence,
     keys)`` for each nonterminal that derives exactly one sentence (one production, over
     terminals and such nonterminals: no cycle), ``keys`` the productions of that derivation with
     repeats.  ``rules[A]``, for the others: per production ``(items, keys, least)``, its
@@ -379,7 +380,7 @@ def _compile_search(by_lhs: dict) -> tuple[dict, dict]:
                     stack.append(nxt)
                     continue
                 words: list = []
-                keys = [rules[0].key]
+                keys = [rules[0].key if kid is None else kid(rules[0].key)]
                 for x in rhs:
                     if x not in by_lhs:
                         words.append(x)
@@ -400,7 +401,7 @@ def _compile_search(by_lhs: dict) -> tuple[dict, dict]:
         out = []
         for p in rules:
             items: list = []
-            keys = [p.key]
+            keys = [p.key if kid is None else kid(p.key)]
             run: list = []
             least = 0
             for x in p.rhs:
@@ -446,7 +447,9 @@ class _KeptForest:
         f = cls.__new__(cls)
         f.n_nodes, f.head, f.c1, f.c2, f._prods = 0, None, None, None, None
         f.tree, f.cyclic, f.dead = True, False, False
-        f.uses = tuple(Counter(ids).items())
+        uses: dict = {}
+        _count_elements(uses, ids)      # what Counter(ids) counts with, in the same order
+        f.uses = tuple(uses.items())
         return f
 
     @property
@@ -834,17 +837,17 @@ class IncrementalScorer(GrammarScorer):
             return _DEAD, False
         cache = self._compiled
         if cache is None:
-            fixed, compiled = _compile_search(by_lhs)
+            fixed, compiled = _compile_search(by_lhs, self._kid)
         else:       # within one update: sequences with the same relevant productions share it
             key = tuple([id(p) for rules in by_lhs.values() for p in rules])
             hit = cache.get(key)
             if hit is None:
-                hit = cache[key] = _compile_search(by_lhs)
+                hit = cache[key] = _compile_search(by_lhs, self._kid)
             fixed, compiled = hit
-        kid = self._kid
+        # (the compiled rules hold production ids: a tree's ids are its rules' ids)
         if start in fixed:                # one sentence: compare it
-            words, keys = fixed[start]
-            return (_KeptForest.one_tree([kid(k) for k in keys]) if words == s else _DEAD), False
+            words, ids = fixed[start]
+            return (_KeptForest.one_tree(ids) if words == s else _DEAD), False
         found = None
         todo = [((start, None), 1, 0, None)]  # pending items, the fewest words they need, position, keys used
         while todo:
@@ -893,7 +896,7 @@ class IncrementalScorer(GrammarScorer):
         ids = []
         while found is not None:
             keys, found = found
-            ids.extend([kid(k) for k in keys])
+            ids.extend(keys)
         return _KeptForest.one_tree(ids), False
 
     def _single_forest(self, s, keep, start) -> _KeptForest:
