@@ -28,7 +28,9 @@ draws (a test runs the chain both ways).
 
 from __future__ import annotations
 
+import gc
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
@@ -42,6 +44,35 @@ from pgm.progress import progress
 from .operators import (OPERATORS, UNRESTRICTED, Connectivity, Move, ProposalSpace, chunk, domains,
                         inverse_choice, log_prob_of_choice, merge, propose_compiled,
                         reverse_log_prob)
+
+
+PAUSE_COLLECTOR = True
+"""Whether :meth:`GrammarMH.fit` pauses Python's cyclic garbage collector while its chain runs
+(:func:`collector_paused`)."""
+
+
+@contextmanager
+def collector_paused(pause: bool = True):
+    """Run a block with Python's cyclic garbage collector paused (``gc.disable``), and restore
+    its state after (also on an exception).
+
+    An MH chain allocates many small objects that live on (grammars, productions, cache entries,
+    history records), so the collector's allocation thresholds are crossed again and again, and
+    a full collection walks every tracked object of the process (about a quarter of a million
+    once torch and Pyro are loaded): measured with ``gc.callbacks``, the collections took about a
+    quarter of a 100-step toolbox chain's time and 40 to 50 % of 400-step chains'.  The chain
+    makes no reference cycles (a test runs chains of both scorers with the collector off and
+    finds nothing unreachable after), so the pause leaves no garbage behind: what the chain
+    drops is freed by reference counting as before.  A caller that paused the collector keeps it
+    paused; :data:`PAUSE_COLLECTOR` switches the pause off."""
+    if not pause or not gc.isenabled():
+        yield
+        return
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -587,6 +618,11 @@ class GrammarMH:
         if generator is None and seed is not None:
             generator = torch.Generator().manual_seed(int(seed))
         scorer = scorer or self.scorer(seqs)
+        with collector_paused(PAUSE_COLLECTOR):
+            return self._run(seqs, init, generator, scorer, check)
+
+    def _run(self, seqs, init, generator, scorer, check) -> InductionResult:
+        """The chain loop of :meth:`fit`."""
         space = ProposalSpace(self.weights, self.connectivity)
         current = init if init is not None else least_general_grammar(seqs)
         cur = scorer.score(current)

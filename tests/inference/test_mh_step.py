@@ -203,3 +203,76 @@ def test_the_compiled_chain_with_its_memos_is_the_traced_chain_without_them(monk
     slow = chain(GrammarScorer(seqs, PRIOR, cache=False))
     assert fast == slow
     assert sum(r[1] for r in fast[0]) > 5 and len({r[0] for r in fast[0]}) >= 3
+
+
+class _CollectorWatch(GrammarScorer):
+    """Records whether the cyclic collector ran enabled during each score; raises on request."""
+
+    def __init__(self, *a, fail_after=None, **kw):
+        super().__init__(*a, **kw)
+        self.enabled, self.fail_after = [], fail_after
+
+    def score(self, grammar, prior=None):
+        import gc
+
+        self.enabled.append(gc.isenabled())
+        if self.fail_after is not None and len(self.enabled) > self.fail_after:
+            raise RuntimeError("scorer failure")
+        return super().score(grammar, prior)
+
+
+def test_the_chain_pauses_the_cyclic_collector_and_restores_its_state():
+    import gc
+
+    import pgm.inference.induction as ind
+
+    mh = GrammarMH(PRIOR, steps=15, progress_bar=False)
+    assert gc.isenabled()
+    sc = _CollectorWatch(SEQS, PRIOR)
+    mh.fit(SEQS, seed=0, scorer=sc)
+    assert gc.isenabled() and sc.enabled and not any(sc.enabled)
+    sc = _CollectorWatch(SEQS, PRIOR, fail_after=5)
+    with pytest.raises(RuntimeError, match="scorer failure"):
+        mh.fit(SEQS, seed=0, scorer=sc)
+    assert gc.isenabled()                       # restored on the way out of an exception
+    gc.disable()
+    try:                                        # a caller's paused collector stays paused
+        mh.fit(SEQS, seed=0, scorer=_CollectorWatch(SEQS, PRIOR))
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    old, ind.PAUSE_COLLECTOR = ind.PAUSE_COLLECTOR, False
+    try:                                        # the switch
+        sc = _CollectorWatch(SEQS, PRIOR)
+        mh.fit(SEQS, seed=0, scorer=sc)
+        assert all(sc.enabled)
+    finally:
+        ind.PAUSE_COLLECTOR = old
+
+
+def test_chains_make_no_reference_cycles():
+    """What makes the pause safe: with the collector off, chains of both scorers on tic-tac-toe,
+    the toolbox and the induction families leave no unreachable object behind (all they drop is
+    freed by reference counting)."""
+    import gc
+
+    from pgm.corpora import induction_families
+    from pgm.inference.incremental import IncrementalScorer
+    from pgm.sim.tasks import load_induction_task
+
+    cases = []
+    for name in ("tictactoe", "toolbox"):
+        t = load_induction_task(name, seed=0)
+        cases.append((list(t.sequences), t.weights, t.primitive_connectivity.connectivity))
+    cases += [(list(fam.sequences), None, None) for fam in list(induction_families().values())[:3]]
+    gc.collect()
+    gc.disable()
+    try:
+        for k, (seqs, weights, conn) in enumerate(cases):
+            kw = {} if conn is None else {"connectivity": conn}
+            mh = GrammarMH(PRIOR, steps=60, weights=weights, progress_bar=False, **kw)
+            for cls in (IncrementalScorer, GrammarScorer):
+                mh.fit(seqs, seed=k, scorer=cls(seqs, PRIOR))
+                assert gc.collect() == 0, (k, cls.__name__)
+    finally:
+        gc.enable()
