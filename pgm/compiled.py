@@ -483,6 +483,8 @@ def _level_sample(tab, n, start, keys, cols, K, rows, max_depth, max_length):
         rows = rows << b
         at += rows
     nsym_b = lt.nsym << b
+    # kmax == 1: the child's row (shifted by b) per production, -1 where there is none
+    nxt_b = np.where(lt.has, nsym_b, -1) if kmax == 1 else None
     x = keys + _NG
     # The nodes' trees and productions, level after level, in buffers that grow by doubling.
     size = max(8 * n, 64)
@@ -548,8 +550,9 @@ def _level_sample(tab, n, start, keys, cols, K, rows, max_depth, max_length):
                 bad = None
         # The next level: the nonterminals of the drawn right-hand sides, in order.
         if kmax == 1:
-            par = np.flatnonzero(lt.has.take(p))
-            at = nsym_b.take(p.take(par))
+            nb = nxt_b.take(p)
+            par = np.flatnonzero(nb >= 0)
+            at = nb.take(par)
             x = h.take(par)
             x += lt.gam[0]
         else:
