@@ -147,10 +147,14 @@ def _static_part(key, rhs, sets, bits: _CorpusBits, static: dict) -> tuple[int, 
     """``(mask, nonterminals)`` of one production: the sequences that hold each of its terminals
     and each junction between neighbouring symbols, and the nonterminals whose viable sets the
     fixed point still intersects; cached in ``static`` (by the production and, where it has
-    nonterminals, their first/last sets, on which the junctions depend)."""
-    if not sets.keys().isdisjoint(rhs):
-        key = (key, tuple(sets.get(x) for x in rhs))
-    hit = static.get(key)
+    nonterminals, the first/last sets of its distinct symbols, on which the junctions depend:
+    ``static[key]`` holds the distinct symbols and a table by their sets)."""
+    entry = static.get(key)
+    if entry is None:
+        entry = static[key] = (tuple(dict.fromkeys(rhs)), {})
+    syms, table = entry
+    sig = None if sets.keys().isdisjoint(syms) else tuple([sets.get(x) for x in syms])
+    hit = table.get(sig)
     if hit is None:
         term = bits.term
         m = -1
@@ -165,7 +169,7 @@ def _static_part(key, rhs, sets, bits: _CorpusBits, static: dict) -> tuple[int, 
                 last = sets[x][1] if x in sets else frozenset((x,))
                 first = sets[y][0] if y in sets else frozenset((y,))
                 m &= bits.junction_mask(last, first)
-        hit = static[key] = (m, tuple(dyn))
+        hit = table[sig] = (m, tuple(dyn))
     return hit
 
 
