@@ -241,6 +241,7 @@ class _Relevance:
             sets = symbol_sets(grammar)
             masks, viable = relevant_masks(grammar, self.bits, sets, self.static)
             self.sets, self.viable = sets, viable
+            grammar.__dict__["_symbol_sets"] = sets
             self.mask = dict(zip(keys, masks))
             uses: dict = {}
             for k in keys:
@@ -282,6 +283,9 @@ class _Relevance:
         self._masks_over(up, rules, sets, viable, mask, redo)
         changed = {a for a in up if self.sets.get(a) != sets[a] or self.viable.get(a) != viable[a]}
         self.sets, self.viable, self.mask = sets, viable, mask
+        # the grammar's first / last sets, for its operator domains (operators.first_last_sets);
+        # ``sets`` is not changed after this (the next update builds a new dict)
+        grammar.__dict__["_symbol_sets"] = sets
         return [mask[k] for k in keys], sets, viable, changed, added
 
     def _masks_over(self, up, rules, sets, viable, mask, redo) -> None:

@@ -207,7 +207,7 @@ class GrammarScorer:
                 probs[index] = canonical_probs[position]
         fitted = grammar.with_probs(probs, normalize=True)
         # same productions in the same order: the structure's memos carry over
-        for memo in ("_canonical_form", "_invariant"):
+        for memo in ("_canonical_form", "_invariant", "_symbol_sets"):
             if memo in grammar.__dict__:
                 fitted.__dict__[memo] = grammar.__dict__[memo]
         return fitted, ll

@@ -74,8 +74,14 @@ def first_last_sets(grammar: Grammar) -> tuple[dict[str, frozenset], dict[str, f
     The least fixed point of first(A) = ∪ over A's productions of first(rhs[0]) (first(t) = {t}
     for a terminal), and the same for last with rhs[-1]: each left side's distinct head (tail)
     symbols are collected once, then a work list propagates sets along the head (tail) edges
-    only where one grew (a test compares it with the plain fixed point over all productions)."""
+    only where one grew (a test compares it with the plain fixed point over all productions).
+    A grammar the incremental scorer has fitted carries the sets its relevance update solved
+    (``_symbol_sets``, :class:`inference.incremental._Relevance`: the same least fixed points);
+    they are read from there."""
     rules = grammar.rules
+    memo = grammar.__dict__.get("_symbol_sets")
+    if memo is not None:
+        return {a: memo[a][0] for a in rules}, {a: memo[a][1] for a in rules}
     return _closure(rules, 0), _closure(rules, -1)
 
 

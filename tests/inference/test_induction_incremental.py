@@ -265,6 +265,12 @@ class RelevanceChecked(IncrementalScorer):
         assert [rel.mask[p.key] for p in grammar.productions] == masks
         assert rel.uses.keys() >= {x for p in grammar.productions for x in p.rhs}
         assert all(k in grammar.production_index for ks in rel.uses.values() for k in ks)
+        # the operators read the grammar's first / last sets from the update (the same sets as
+        # their own closure, in the grammar's nonterminal order)
+        assert grammar.__dict__["_symbol_sets"] is rel.sets
+        first, last = ops.first_last_sets(grammar)
+        assert (first, last) == (ops._closure(grammar.rules, 0), ops._closure(grammar.rules, -1))
+        assert list(first) == list(last) == list(grammar.nonterminals)
         # the E-step's running sums over one-tree forests equal a recount over all forests
         self._grow()
         users, count = np.zeros_like(self._tree_users), np.zeros_like(self._tree_count)
@@ -280,8 +286,10 @@ class RelevanceChecked(IncrementalScorer):
 
 @pytest.mark.parametrize("prior", [MDLPrior(), GrammarPoissonPrior(5, 2, 3)], ids=["mdl", "poisson"])
 def test_the_kept_relevance_sets_are_the_full_fixed_points_on_every_step(prior):
-    """The incremental first/last/viable sets and masks (inference/incremental.py:_Relevance)
-    against :func:`symbol_sets` / :func:`relevant_masks` of the whole grammar, and the E-step's
+    """The incremental first/last/viable sets and masks (inference/incremental.py:_Relevance,
+    its cached static parts) against :func:`symbol_sets` / :func:`relevant_masks` of the whole
+    grammar with nothing cached, the first / last sets the operators read from the update
+    against their own closure, and the E-step's
     running tree sums against a recount, on tic-tac-toe and the corpus families (merges, splits,
     chunks, inserts, recursion)."""
     from pgm.corpora import induction_families
