@@ -1,19 +1,24 @@
 """The compiled path: many parse trees at once.
 
 :func:`sample` draws ``n`` trees from a grammar *level by level*: every open nonterminal of
-every tree at the current depth is expanded in one batched categorical draw (inverse CDF on
-uniforms), and the next level's open nonterminals are laid out with index arithmetic (a
-repeat by the number of nonterminals on each right-hand side) — a few tensor operations per
-level, none per tree.  It is the vectorised twin of the Pyro program
-:func:`models.grammar_program` (which stays the definition): the same distribution over trees
-(eq. 5.2), the same depth guard, the same truncation rule.  :func:`log_prob_counts` scores
-trees from their production counts, log π(T) = Σ_r c_r log p_r.
+every tree at the current depth is expanded in one batched categorical draw, and the next
+level's open nonterminals are laid out with index arithmetic (a repeat by the number of
+nonterminals on each right-hand side) — about twenty NumPy array operations per level, none per
+tree (:func:`_level_sample`; a NumPy call costs a fraction of a tensor operation's fixed cost,
+and uint64 arithmetic wraps and shifts logically as the hash needs).  A draw is one lookup in a
+guide table by the top bits of the node's hash (:func:`_guide`), with the exact integer
+inverse-CDF comparisons only for the few nodes whose bucket holds a threshold.  It is the
+vectorised twin of the Pyro program :func:`models.grammar_program` (which stays the
+definition): the same distribution over trees (eq. 5.2), the same depth guard, the same
+truncation rule.  :func:`log_prob_counts` scores trees from their production counts,
+log π(T) = Σ_r c_r log p_r.
 
-After the last level two passes over the levels turn the drawn productions into the outputs:
-bottom-up, every node's subtree size and yield length (sums over its children); top-down, its
-pre-order position and the position of its first terminal in the sentence (the parent's plus
-the sizes of the earlier siblings).  Derivations, sentences and counts are then written with
-one scatter each.
+The production counts (one ``bincount`` over all nodes), lengths and log-probabilities are
+computed while sampling.  The padded derivations and sentences are laid out on first access:
+two passes over the levels turn the drawn productions into them — bottom-up, every node's
+subtree size and yield length (sums over its children); top-down, its pre-order position and
+the position of its first terminal in the sentence (the parent's plus the sizes of the earlier
+siblings) — and then one scatter each.
 
 **Randomness is keyed by the node, not by the order of work.**  Tree ``i``'s root has the key
 ``seed + i·γ`` (γ the splitmix64 increment, ``seed`` one 63-bit number drawn from the caller's
@@ -319,10 +324,10 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
     seed = int(torch.randint(0, 2**63 - 1, (1,), generator=generator))
     keys = np.arange(n, dtype=np.uint64) * _NG + np.uint64(seed)
     start = grammar.nonterminal_index[grammar.start]
-    cols, K = _cum_columns(tab, pr)
+    draws = _own_draws(tab, pr) if probs is None else _draw_tables(tab, pr)
+    cols, K = draws[0], draws[1]
     rows = grp.numpy() * V1 if per_sample else None
-    tree, prod, levels, flagged = _level_sample(tab, n, start, keys, [c.numpy() for c in cols], K, rows,
-                                                max_depth, max_length)
+    tree, prod, levels, flagged = _level_sample(tab, n, start, keys, draws, rows, max_depth, max_length)
     code = tree * P
     code += prod
     counts = np.bincount(code, minlength=n * P).reshape(n, P)
@@ -459,11 +464,28 @@ def _guide(cols: list[np.ndarray], K: int, V1: int, prod_flat: np.ndarray) -> tu
     return guide.reshape(-1), b
 
 
-def _level_sample(tab, n, start, keys, cols, K, rows, max_depth, max_length):
+def _draw_tables(tab: _Tables, pr: torch.Tensor) -> tuple:
+    """``(cols, K, cols as NumPy arrays, guide)`` for probabilities ``pr``: the thresholds of
+    :func:`_cum_columns` and the :func:`_guide` table over them."""
+    cols, K = _cum_columns(tab, pr)
+    cn = [c.numpy() for c in cols]
+    return cols, K, cn, _guide(cn, K, tab.V + 1, _level_tables(tab).prod_flat)
+
+
+def _own_draws(tab: _Tables, pr: torch.Tensor) -> tuple:
+    """:func:`_draw_tables` of the grammar's own probabilities, built once per grammar (and
+    table size)."""
+    cached = tab.__dict__.get("_own_draws")
+    if cached is None or cached[0] != GUIDE_ENTRIES:
+        cached = tab.__dict__["_own_draws"] = (GUIDE_ENTRIES, _draw_tables(tab, pr))
+    return cached[1]
+
+
+def _level_sample(tab, n, start, keys, draws, rows, max_depth, max_length):
     """Draw all trees level by level, in NumPy (uint64 hashes; a level costs about twenty array
     operations, whose fixed cost is a fraction of a tensor operation's).  ``keys`` are the
-    roots' keys (uint64), ``cols`` the threshold columns of :func:`_cum_columns` as int64 arrays
-    and ``rows`` (per tree, or None) the first row of its tree's threshold table.  A node's
+    roots' keys (uint64), ``draws`` the thresholds and guide table of :func:`_draw_tables` and
+    ``rows`` (per tree, or None) the first row of its tree's threshold table.  A node's
     production is one lookup in the :func:`_guide` table by the top bits of its hash (and the
     column comparisons for the few whose bucket holds a threshold).
 
@@ -474,7 +496,7 @@ def _level_sample(tab, n, start, keys, cols, K, rows, max_depth, max_length):
     grew past :data:`NODE_CAP` nodes — unfinished here and left to the stack machine."""
     lt = _level_tables(tab)
     kmax, tmax, V1 = tab.kmax_nt, tab.tmax, tab.V + 1
-    g = _guide(cols, K, V1, lt.prod_flat)
+    _, K, cols, g = draws
     guide, b = g if g is not None else (None, 0)
     shift = np.uint64(64 - b)
     # at: each node's threshold row (its tree's first row plus its nonterminal), shifted by b
