@@ -53,10 +53,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from pgm.grammar import Grammar, Production
+from pgm.grammar import Grammar, Production, structure_token
 from pgm.semiring import NEG_INF, Hypergraph
 
 from .induction import GrammarScorer
+from .operators import _replace_seq
 
 __all__ = ["IncrementalScorer", "symbol_sets", "relevant_masks"]
 
@@ -328,6 +329,9 @@ def _bits(m: int):
         m ^= low
 
 
+COUNT_MEMO = 256
+"""How many grammars' production counts :class:`IncrementalScorer` keeps for the chunk and insert
+moves made from them (:meth:`IncrementalScorer._derived_counts`)."""
 MEMO_EDGES = 2_000_000
 """The memo of rejected moves' forests drops its older half when its ambiguous forests hold
 more edges (four int64 arrays each: about 64 MB) or it holds ``memo_size`` forests."""
@@ -683,7 +687,8 @@ class IncrementalScorer(GrammarScorer):
         self._key_id: dict[tuple, int] = {}
         self._static: dict = {}
         self._relevance = _Relevance(self._bits, self._static)
-        self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0, "charts": 0, "no_chart": 0}
+        self.stats = {"fits": 0, "reparsed": 0, "kept": 0, "memo": 0, "charts": 0, "no_chart": 0, "derived": 0}
+        self._tree_counts: dict = {}     # structure token -> counts of a one-tree-forests grammar
         self._memo: dict = {}
         self._memo_edges = 0        # the ambiguous memo forests' edges (bounded by MEMO_EDGES)
         self._users: dict[int, int] = {}    # production id -> uses in one-tree forests (none: absent)
@@ -1008,10 +1013,17 @@ class IncrementalScorer(GrammarScorer):
         from pgm.inference.inside_outside import em
 
         self.stats["fits"] += 1
+        if self.io_iterations > 0:
+            fixed = self._derived_counts(grammar)
+            if fixed is not None:         # a chunk or insert of a grammar fitted in closed form
+                self.stats["derived"] += 1
+                self._remember_counts(grammar, fixed)
+                return self._tree_fit(grammar, fixed)
         self._update(grammar)
         if not self._ambiguous and not self._n_dead and self.io_iterations > 0:
             fixed = self._fixed_counts(grammar)
             if fixed is not None:
+                self._remember_counts(grammar, fixed)
                 return self._tree_fit(grammar, fixed)
         e_step = self._e_step(grammar)
         uniform = _Parameters.uniform(grammar)
@@ -1019,6 +1031,71 @@ class IncrementalScorer(GrammarScorer):
             return uniform, -math.inf
         res = em(uniform, e_step, max_iterations=self.io_iterations, tol=self.io_tol)
         return res.grammar, float(res.log_likelihood)
+
+    def _remember_counts(self, grammar: Grammar, fixed: list) -> None:
+        """Keep the count-weighted production uses of a grammar all of whose forests are one
+        tree (in ``productions`` order), under its structure token (its fitted copies share it:
+        the chain proposes from the fitted copy), for :meth:`_derived_counts`; the most recent
+        :data:`COUNT_MEMO` grammars."""
+        memo = self._tree_counts
+        token = structure_token(grammar)
+        memo.pop(token, None)
+        if len(memo) >= COUNT_MEMO:
+            del memo[next(iter(memo))]
+        memo[token] = fixed
+
+    def _derived_counts(self, grammar: Grammar) -> list | None:
+        """The count-weighted production uses of a chunk or insert move's grammar, from those
+        of the grammar it was made from (:meth:`_remember_counts`), without a parse; ``None``
+        for any other grammar.
+
+        Both moves keep every nonterminal's language and map parse trees one to one: chunk
+        ``N -> seq`` turns each tree's use of a production ``p`` into a use of ``p`` with its
+        occurrences of ``seq`` replaced and that many uses of ``N -> seq``; insert of ``A ->
+        body`` turns a use of ``p`` and of ``A``'s production under it into a use of ``p`` with
+        ``A`` written out (two productions that become one add up: both unused, or the parent
+        had two trees).  So when every forest of the parent is one tree, so is every forest of
+        the move's grammar, and its counts are the parent's mapped through the move: sums and
+        products of integers, the same floats as the running sums of the re-parsed forests
+        (:meth:`_fixed_counts`; a test compares both on every such fit of many chains)."""
+        origin = grammar.__dict__.get("_move_origin")
+        if origin is None:
+            return None
+        parent_prods, token, op, arg, name = origin
+        memo = self._tree_counts
+        counts = memo.get(token)
+        if counts is None or len(counts) != len(parent_prods):
+            return None
+        memo[token] = memo.pop(token)            # the chain's state: kept as the most recent
+        new: dict = {}
+        if op == "chunk":
+            seq, first, total = arg, arg[0], 0.0
+            for p, c in zip(parent_prods, counts):
+                rhs = p.rhs
+                if first in rhs:
+                    rhs = _replace_seq(rhs, seq, name)
+                    k = rhs.count(name)
+                    if k:
+                        total += k * c
+                new[(p.lhs, rhs)] = c
+            new[(name, seq)] = total
+        elif op == "insert":
+            body = arg
+            for p, c in zip(parent_prods, counts):
+                if p.lhs == name:
+                    continue
+                rhs = p.rhs
+                if name in rhs:
+                    rhs = tuple([x for s in rhs for x in (body if s == name else (s,))])
+                key = (p.lhs, rhs)
+                new[key] = new.get(key, 0.0) + c
+        else:
+            return None
+        if len(new) != len(grammar.productions):
+            return None
+        get = new.get
+        fixed = [get(p.key) for p in grammar.productions]
+        return None if None in fixed else fixed
 
     def _fixed_counts(self, grammar: Grammar) -> list | None:
         """The count-weighted uses of ``grammar``'s productions in the one-tree forests (in

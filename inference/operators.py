@@ -908,10 +908,15 @@ def _make_move(grammar: Grammar, key: tuple) -> Move:
     if op == "chunk":
         seq = key[1]
         name = fresh_name(grammar)
-        return Move("chunk", seq, chunk(grammar, seq, name), (name,))
+        g2 = chunk(grammar, seq, name)
+        g2.__dict__["_move_origin"] = (grammar.productions, structure_token(grammar), "chunk", seq, name)
+        return Move("chunk", seq, g2, (name,))
     a = key[1]
     g2, dedup = insert(grammar, a)
     body = grammar.rules[a][0].rhs
+    # where the move's grammar comes from: the incremental scorer maps the parent's parse counts
+    # through a chunk or insert instead of parsing (IncrementalScorer._derived_counts)
+    g2.__dict__["_move_origin"] = (grammar.productions, structure_token(grammar), "insert", body, a)
     return Move("insert", a, g2, (), (a,), not dedup and _chunk_restores(g2, body, a, grammar), {"body": body})
 
 

@@ -252,9 +252,13 @@ def test_the_chain_default_scorer_is_incremental_and_gives_the_full_scorers_chai
 
 
 class RelevanceChecked(IncrementalScorer):
-    """Every update's kept first/last/viable sets and masks equal the full fixed points."""
+    """Every update's kept first/last/viable sets and masks equal the full fixed points (every
+    fit updates: no counts derived through chunk and insert)."""
 
     checks = 0
+
+    def _derived_counts(self, grammar):
+        return None
 
     def _update(self, grammar):
         super()._update(grammar)
@@ -479,6 +483,7 @@ class TreeFitChecked(IncrementalScorer):
         from pgm.inference.inside_outside import em
 
         params, ll = super()._tree_fit(grammar, fixed)
+        self._update(grammar)       # (a fit from counts derived through a move parses nothing)
         res = em(_Parameters.uniform(grammar), self._e_step(grammar), max_iterations=self.io_iterations,
                  tol=self.io_tol)
         assert ll == res.log_likelihood and params.prob_list() == res.grammar.prob_list()
@@ -615,3 +620,66 @@ def test_the_em_fits_through_the_small_passes_are_the_hypergraphs_to_the_last_bi
             lines = base
         lines = _variant(rng, lines)
     assert SmallPassChecked.checks - before >= 10
+
+
+class DerivedChecked(IncrementalScorer):
+    """Every fit whose counts come from the parent's through a chunk or insert also re-parses
+    the kept forests (the plain path) and must find every forest one tree, none dead, and the
+    same counts to the last bit."""
+
+    checks = 0
+
+    def _derived_counts(self, grammar):
+        derived = super()._derived_counts(grammar)
+        if derived is not None:
+            self._update(grammar)
+            assert not self._ambiguous and not self._n_dead
+            assert self._fixed_counts(grammar) == derived, grammar.to_text()
+            DerivedChecked.checks += 1
+        return derived
+
+
+class NotDerived(IncrementalScorer):
+    """The plain path: every fit parses."""
+
+    def _derived_counts(self, grammar):
+        return None
+
+
+def _records(res):
+    return [(r.op, r.accepted, r.log_posterior, r.log_likelihood, r.log_prior, r.log_q_forward, r.log_q_reverse,
+             None if r.grammar is None else [(p.lhs, p.rhs, p.prob) for p in r.grammar.productions])
+            for r in res.history]
+
+
+def test_counts_mapped_through_chunk_and_insert_are_the_reparsed_forests_counts():
+    """Tic-tac-toe and the toolbox (their task weights and connectivity, the benchmark's
+    schedule) and the induction families: every derived fit's counts equal the re-parsed
+    forests', and a chain gives the plain path's history float for float."""
+    from pgm.corpora import induction_families
+    from pgm.sim.tasks import load_induction_task
+
+    prior = GrammarPoissonPrior(5, 2, 3)
+    cases = []
+    for name in ("tictactoe", "toolbox"):
+        t = load_induction_task(name, seed=0)
+        cases.append((list(t.sequences), {"weights": t.weights, "connectivity": t.primitive_connectivity.connectivity}))
+    cases += [(list(fam.sequences), {}) for fam in induction_families().values()]
+    before = DerivedChecked.checks
+    for k, (seqs, kw) in enumerate(cases):
+        mh = GrammarMH(prior, steps=80, temperature=geometric_schedule(0.3, 0.02, 80), progress_bar=False, **kw)
+        checked = mh.fit(seqs, seed=k, scorer=DerivedChecked(seqs, prior))
+        if k < 3:
+            assert _records(checked) == _records(mh.fit(seqs, seed=k, scorer=NotDerived(seqs, prior)))
+    assert DerivedChecked.checks - before >= 200
+
+
+@settings(max_examples=15, deadline=None)
+@given(_SEQS, st.integers(0, 2 ** 16))
+def test_derived_counts_on_random_corpora(seqs, seed):
+    seqs = seqs + seqs[:1]
+    prior = MDLPrior()
+    mh = GrammarMH(prior, steps=30, temperature=5.0, progress_bar=False)
+    a = mh.fit(seqs, seed=seed, scorer=DerivedChecked(seqs, prior))
+    b = mh.fit(seqs, seed=seed, scorer=NotDerived(seqs, prior))
+    assert _records(a) == _records(b)
