@@ -350,10 +350,13 @@ def _sample(grammar, n, probs, generator, max_depth, max_length, on_limit) -> Sa
         fallback = (rows, fder, fsent)
 
     def layout():
-        tree_t, prod_t = torch.from_numpy(tree), torch.from_numpy(prod)
-        tl = [(tree_t[o: o + m], prod_t[o: o + m], None if par is None else torch.from_numpy(par),
-               None if rank is None else torch.from_numpy(rank)) for o, m, par, rank in levels]
-        der, sent = _assemble(tab, n, tl)
+        if tab.kmax_nt == 1:
+            der, sent = _assemble_chain(tab, n, tree, prod, levels)
+        else:
+            tree_t, prod_t = torch.from_numpy(tree), torch.from_numpy(prod)
+            tl = [(tree_t[o: o + m], prod_t[o: o + m], None if par is None else torch.from_numpy(par),
+                   None if rank is None else torch.from_numpy(rank)) for o, m, par, rank in levels]
+            der, sent = _assemble(tab, n, tl)
         if fallback is None:
             return der, sent
         rows, fder, fsent = fallback
@@ -410,6 +413,8 @@ class _LevelTables:
         self.term = tab.term_cnt.numpy()
         self.nsym = tab.nt_sym.numpy()
         self.prod_flat = tab.prod_of_ext.reshape(-1).numpy()
+        self.chain_lead, self.chain_trail = tab.chain_lead.numpy(), tab.chain_trail.numpy()
+        self.term_code, self.tmax = tab.term_code.numpy(), tab.tmax
         self.gam = np.array([((r + 2) * _G) % (1 << 64) for r in range(tab.kmax_nt)], dtype=np.uint64)
 
 
@@ -611,8 +616,6 @@ def _flag(flagged, n, tree):
 
 def _assemble(tab, n, levels):
     """The padded derivations (pre-order) and sentences of the drawn levels."""
-    if tab.kmax_nt == 1:
-        return _assemble_chain(tab, n, levels)
     P, kmax, tmax = tab.P, tab.kmax_nt, tab.tmax
     W = kmax + 1
     term_cnt = tab.term_cnt
@@ -664,43 +667,38 @@ def _assemble(tab, n, levels):
     return der.view(n, dw), sent[:-1].view(n, lw)
 
 
-def _assemble_chain(tab, n, levels):
-    """:func:`_assemble` for grammars whose right-hand sides hold at most one nonterminal: every
-    tree is a chain, node ``d`` of it is its ``d``-th derivation entry, and its terminals are
-    the leading ones of all levels, top-down, followed by the trailing ones, bottom-up.  So a
-    terminal's position follows from the leading and trailing counts of the levels above it and
-    the sentence length (one top-down pass)."""
-    L = len(levels)
+def _assemble_chain(tab, n, tree, prod, levels):
+    """The padded derivations and sentences for grammars whose right-hand sides hold at most one
+    nonterminal, in NumPy: every tree is a chain, node ``d`` of it is its ``d``-th derivation
+    entry, and its terminals are the leading ones of all levels, top-down, followed by the
+    trailing ones, bottom-up.  So a terminal's position follows from the leading and trailing
+    counts of the levels above it and the sentence length (one top-down pass)."""
+    lt = _level_tables(tab)
+    L, N = len(levels), tree.size
     dw = max(L, 1)
-    lead_t, trail_t, term_cnt = tab.chain_lead, tab.chain_trail, tab.term_cnt
-    tree = torch.cat([lv[0] for lv in levels]) if L else torch.zeros(0, dtype=torch.long)
-    p = torch.cat([lv[1] for lv in levels]) if L else torch.zeros(0, dtype=torch.long)
-    sizes = torch.tensor([lv[0].numel() for lv in levels], dtype=torch.long)
-    depth = torch.repeat_interleave(torch.arange(L), sizes)
-    der = torch.empty(n * dw, dtype=torch.long).fill_(-1)
-    der.scatter_(0, tree * dw + depth, p)
-    lengths = torch.zeros(n, dtype=torch.long).index_add_(0, tree, term_cnt.index_select(0, p))
+    der = np.full(n * dw, -1, dtype=np.int64)
+    depth = np.repeat(np.arange(L), [m for _, m, _, _ in levels])
+    der[tree * dw + depth] = prod
+    lengths = np.bincount(tree, weights=lt.term.take(prod), minlength=n).astype(np.int64)
     lw = int(lengths.max()) if n else 0
-    sent = torch.empty(n * lw + 1, dtype=torch.long).fill_(-1)  # the last entry is a write-off slot
+    sent = np.full(n * lw + 1, -1, dtype=np.int64)  # the last entry is a write-off slot
     if L and lw:
+        lead, trail = lt.chain_lead.take(prod), lt.chain_trail.take(prod)
         # Leading and trailing terminals of the strict ancestors, top-down.
-        lt = torch.stack([lead_t.index_select(0, p), trail_t.index_select(0, p)], 1)
-        before = [torch.zeros(levels[0][0].numel(), 2, dtype=torch.long)]
-        off = 0
-        for l in range(1, L):
-            m_prev = levels[l - 1][0].numel()
-            par = levels[l][2]
-            before.append(before[-1].index_select(0, par) + lt[off: off + m_prev].index_select(0, par))
-            off += m_prev
-        before = torch.cat(before)
-        q = torch.arange(tab.tmax)
-        lead = lt[:, :1]
-        is_lead = q < lead
-        tail_start = (lengths.index_select(0, tree) - before[:, 1] - lt[:, 1])[:, None] + (q - lead)
-        pos = torch.where(is_lead, before[:, :1] + q, tail_start) + (tree * lw)[:, None]
-        pos = torch.where(q < term_cnt.index_select(0, p)[:, None], pos, n * lw)
-        sent.scatter_(0, pos.view(-1), tab.term_code.index_select(0, p).view(-1))
-    return der.view(n, dw), sent[:-1].view(n, lw)
+        b_lead, b_trail = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=np.int64)
+        for (o0, m0, _, _), (o, m, par, _) in zip(levels, levels[1:]):
+            np.take(b_lead[o0: o0 + m0] + lead[o0: o0 + m0], par, out=b_lead[o: o + m])
+            np.take(b_trail[o0: o0 + m0] + trail[o0: o0 + m0], par, out=b_trail[o: o + m])
+        base = tree * lw
+        tail = base + lengths.take(tree) - b_trail - trail - lead   # + q: the trailing q-th
+        b_lead += base
+        cnt = lt.term.take(prod)
+        codes = lt.term_code.take(prod, axis=0)
+        for q in range(lt.tmax):
+            pos = np.where(q < lead, b_lead + q, tail + q)
+            pos[q >= cnt] = n * lw
+            sent[pos] = codes[:, q]
+    return torch.from_numpy(der.reshape(n, dw)), torch.from_numpy(sent[:-1].reshape(n, lw))
 
 
 def _stack_sample(tab, n, start, root_keys, cum_cols, K, per_sample, max_depth, max_length, on_limit):
