@@ -92,7 +92,8 @@ def _scale_case(n_distinct, n_total, steps, baseline_steps):
                 accepted=res.accepted, log_posterior_map=res.map.log_posterior,
                 sequences_reparsed=scorer.stats["reparsed"], forests_kept=scorer.stats["kept"],
                 forests_from_memo=scorer.stats["memo"], charts_built=scorer.stats["charts"],
-                forests_without_chart=scorer.stats["no_chart"])
+                forests_without_chart=scorer.stats["no_chart"], fits=scorer.stats["fits"],
+                fits_from_parent_counts=scorer.stats["derived"])
 
 
 def main():
