@@ -910,6 +910,14 @@ def _make_move(grammar: Grammar, key: tuple) -> Move:
         name = fresh_name(grammar)
         g2 = chunk(grammar, seq, name)
         g2.__dict__["_move_origin"] = (grammar.productions, structure_token(grammar), "chunk", seq, name)
+        sets = grammar.__dict__.get("_symbol_sets")
+        if sets is not None:
+            # chunk keeps every nonterminal's language: the parent's first / last sets, and
+            # those of seq's ends for the new one (first_last_sets reads them)
+            sets = dict(sets)
+            x, y = seq[0], seq[-1]
+            sets[name] = (sets[x][0] if x in sets else frozenset((x,)), sets[y][1] if y in sets else frozenset((y,)))
+            g2.__dict__["_symbol_sets"] = sets
         return Move("chunk", seq, g2, (name,))
     a = key[1]
     g2, dedup = insert(grammar, a)
@@ -917,6 +925,9 @@ def _make_move(grammar: Grammar, key: tuple) -> Move:
     # where the move's grammar comes from: the incremental scorer maps the parent's parse counts
     # through a chunk or insert instead of parsing (IncrementalScorer._derived_counts)
     g2.__dict__["_move_origin"] = (grammar.productions, structure_token(grammar), "insert", body, a)
+    sets = grammar.__dict__.get("_symbol_sets")
+    if sets is not None:           # insert keeps the other nonterminals' languages too
+        g2.__dict__["_symbol_sets"] = {x: v for x, v in sets.items() if x != a}
     return Move("insert", a, g2, (), (a,), not dedup and _chunk_restores(g2, body, a, grammar), {"body": body})
 
 

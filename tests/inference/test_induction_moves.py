@@ -591,3 +591,23 @@ def test_the_proposal_space_domains_of_a_refitted_copy_are_its_own_domains(g, wh
     copy = g.with_probs([1.0 + (i % 3) for i in range(len(g.productions))], normalize=True)
     got = space.domains(copy)
     assert got is first and got == domains(copy, conn)
+
+
+@settings(max_examples=40, deadline=None)
+@given(random_grammar(), st.integers(0, 10 ** 6))
+def test_chunk_and_insert_carry_the_first_last_sets_over(g, pick):
+    """A chunk or insert move made from a grammar that carries its first / last sets (the
+    incremental scorer's, ``_symbol_sets``) hands its grammar the parent's sets (the languages
+    stay) plus the chunk's new nonterminal's: the sets of the move's grammar by closure."""
+    import pgm.inference.operators as ops
+
+    first, last = ops._closure(g.rules, 0), ops._closure(g.rules, -1)
+    g.__dict__["_symbol_sets"] = {a: (first[a], last[a]) for a in g.rules}
+    d = domains(g)
+    keys = [("chunk", s) for s in d.chunk] + [("insert", a) for a in d.insert]
+    if not keys:
+        return
+    for key in (keys[pick % len(keys)], keys[-1]):
+        new = ops._make_move(g, key).grammar
+        assert "_symbol_sets" in new.__dict__
+        assert ops.first_last_sets(new) == (ops._closure(new.rules, 0), ops._closure(new.rules, -1))
