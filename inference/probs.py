@@ -432,6 +432,12 @@ class ProbS:
             whose MAP segmentation has settled where another start's already is, or far below
             another start's objective (:mod:`pgm.inference.probs_race`; default on: the same
             segmentation as running every start to the end, in fewer E-steps).
+        workers: how many starts of that race run at once, on threads (each start's tensor
+            operations then use ``torch.get_num_threads() // workers`` intra-op threads, restored
+            after the race; :mod:`pgm.inference.probs_race`).  ``None`` (default): one per start,
+            at most ``torch.get_num_threads()`` (2 on two cores); ``1``: one after the other.
+            The result does not depend on timing: each start computes exactly what it computes
+            in a ``workers=1`` race at that intra-op thread count.
         primitive_charge: what ``init="auto"`` charges per primitive when it compares runs (the
             starts and the merge moves): it keeps the run of the highest *score*, the objective
             minus ``K`` times the charge.  ``"bic"`` (default): :func:`primitive_charge`, a
@@ -466,7 +472,8 @@ class ProbS:
                  gmm_iter: int = 100, temperature="max", init="auto", min_support: int = 3,
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
-                 prune_starts: bool = True, primitive_charge="bic", held_out="never", seed: int = 0):
+                 prune_starts: bool = True, primitive_charge="bic", held_out="never", seed: int = 0,
+                 workers: int | None = None):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
         if int(n_basis) < 2:
@@ -523,6 +530,9 @@ class ProbS:
             raise ConfigError(f"held_out must be one of {', '.join(HELD_OUT)}, got {held_out!r}")
         self.held_out = held_out
         self.seed = int(seed)
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+            raise ConfigError(f"workers must be a positive integer or None, got {workers!r}")
+        self.workers = workers
 
     # ---- pieces -------------------------------------------------------------------------------
     def basis(self):
@@ -672,9 +682,10 @@ class ProbS:
             starts = [s for s in self.auto_starts if s != "rests" or _rests_apply(demos, graphs, self.n_basis)]
             starts = starts or self.auto_starts
             if self.prune_starts and len(starts) > 1:  # lockstep; starts that cannot win stop early
-                from .probs_race import race
+                from .probs_race import default_workers, race
 
-                runs, pruned = race(self, ctx, starts)
+                workers = default_workers(len(starts)) if self.workers is None else self.workers
+                runs, pruned = race(self, ctx, starts, workers)
             else:
                 runs = [self._fit_from(ctx, start) for start in starts]
         score = self._scorer(ctx)

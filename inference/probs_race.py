@@ -20,9 +20,28 @@ after each round stops a start that cannot change the answer:
 Stopped runs are listed in ``result.alternatives`` (``"pruned": True``, their objective when
 stopped) but never returned.  What it saves and that the answers equal those of the full runs
 is measured by ``benchmarks/probs_speed.py`` and tested in tests/inference/test_probs_race.py.
+
+**Workers** (ProbS ``workers``).  Within a round the live starts are independent: each reads
+the shared fit context (data, projections, graphs) and changes only its own state (library,
+generator, history).  With ``workers`` > 1 a round's starts run on that many threads (torch's
+operations release the GIL, and their Python glue is a small share of a round), the stopping
+rules run after the whole round as before.  For the race, torch's intra-op threads are set to
+``torch.get_num_threads() // workers`` (at least 1) and restored afterwards, so the workers do
+not oversubscribe the cores (on 2 cores: 2 workers of one thread each; sharing the two cores
+between two starts gains more than splitting each start's operations over them, whose tensors
+are too small to scale).  Each start's arithmetic is then exactly that of a one-after-the-other
+race at that thread count, whichever thread runs it and in whichever order, so the result does
+not depend on timing: the order in which a round's starts are handed to the threads (longest
+last round first, so the costly over-segmentation start does not run last) only changes when
+each finishes.
 """
 
 from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor, wait
+
+import torch
 
 #: a settled start whose objective is below another's by more than this fraction of the larger
 #: magnitude is stopped (its polishing steps gained <= 1.1 % on the letters; the gap was 45 %)
@@ -54,32 +73,77 @@ def _should_stop(i, state, done, stopped) -> bool:
     return False
 
 
-def race(algo, ctx, starts):
+def default_workers(n_starts: int) -> int:
+    """ProbS ``workers=None``: one thread per live start, at most torch's intra-op thread count
+    (the cores torch was told to use; 2 on a 2-core machine, 1 under the test suite)."""
+    return max(1, min(int(n_starts), torch.get_num_threads()))
+
+
+def _advance(gen):
+    """One round of a start: ``(True, state)`` after an E-step, ``(False, result)`` at its end,
+    and the seconds it took (which orders the next round's hand-out to the threads)."""
+    t = time.perf_counter()
+    try:
+        out = (True, next(gen))
+    except StopIteration as end:
+        out = (False, end.value)
+    return out, time.perf_counter() - t
+
+
+def race(algo, ctx, starts, workers: int = 1):
     """Run ``algo``'s EM from every start in lockstep, stopping starts that cannot win.
 
-    Returns ``(runs, stopped)``: one :class:`~pgm.inference.probs.ProbSResult` per start in the
-    order given, and the list of those that were stopped early."""
+    ``workers``: how many of a round's starts run at once, on threads (see the module docstring;
+    1: one after the other, in the order given).  Returns ``(runs, stopped)``: one
+    :class:`~pgm.inference.probs.ProbSResult` per start in the order given, and the list of
+    those that were stopped early."""
+    workers = max(1, min(int(workers), len(starts)))
+    if workers == 1:
+        return _race(algo, ctx, starts, None)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads // workers))
+    try:
+        with ThreadPoolExecutor(workers, thread_name_prefix="probs-race") as pool:
+            return _race(algo, ctx, starts, pool)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _race(algo, ctx, starts, pool):
     gens = {i: algo._em_run(ctx, s) for i, s in enumerate(starts)}
     results: dict = {}
     state: dict = {}
     stopped: set = set()
     done: set = set()
-    while gens:
-        for i in list(gens):
-            try:
-                state[i] = next(gens[i])
-            except StopIteration as end:
-                results[i] = end.value
-                state[i] = (end.value.objective, True, True, map_key(end.value.segmentations))
-                done.add(i)
-                del gens[i]
-        for i in list(gens):
-            if _should_stop(i, state, done, stopped):
-                try:
-                    gens[i].send(True)
-                except StopIteration as end:
-                    results[i] = end.value
-                stopped.add(i)
-                del gens[i]
+    cost = {i: 0.0 for i in gens}  # seconds of each start's last round
+    try:
+        while gens:
+            live = list(gens)
+            if pool is None or len(live) == 1:
+                outs = {i: _advance(gens[i]) for i in live}
+            else:  # the costliest first; results do not depend on this order
+                futures = {i: pool.submit(_advance, gens[i]) for i in sorted(live, key=lambda i: -cost[i])}
+                wait(futures.values())  # all of the round, also where one of them failed
+                outs = {i: futures[i].result() for i in live}
+            for i in live:
+                (running, value), cost[i] = outs[i]
+                if running:
+                    state[i] = value
+                else:
+                    results[i] = value
+                    state[i] = (value.objective, True, True, map_key(value.segmentations))
+                    done.add(i)
+                    del gens[i]
+            for i in list(gens):
+                if _should_stop(i, state, done, stopped):
+                    try:
+                        gens[i].send(True)
+                    except StopIteration as end:
+                        results[i] = end.value
+                    stopped.add(i)
+                    del gens[i]
+    finally:
+        for gen in gens.values():  # an error in one start: close the others (no-op otherwise)
+            gen.close()
     runs = [results[i] for i in range(len(starts))]
     return runs, [runs[i] for i in sorted(stopped)]

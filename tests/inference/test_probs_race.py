@@ -95,3 +95,84 @@ def test_a_single_start_is_not_raced():
     assert res.n_iter == ref.n_iter
     with torch.no_grad():
         assert torch.equal(res.library.weights, ref.library.weights)
+
+
+def _same_fit(a, b):
+    """Two fits returned the same thing, to the last bit: segmentations, library, every run."""
+    assert a.segmentations == b.segmentations and a.start == b.start
+    assert a.objective == b.objective and a.log_likelihood == b.log_likelihood
+    assert a.alternatives == b.alternatives and list(a.history) == list(b.history)
+    assert torch.equal(a.library.weights, b.library.weights)
+    for p, q in zip(a.library.promps, b.library.promps, strict=True):
+        assert torch.equal(p.mean_w, q.mean_w) and torch.equal(p.cov_w, q.cov_w) and torch.equal(p.obs_cov, q.obs_cov)
+    assert all(torch.equal(x, y) for x, y in zip(a.alphas, b.alphas, strict=True))
+
+
+def _thread_names(monkeypatch):
+    """Record the thread that runs each E-step round of each start."""
+    import threading
+
+    names = []
+    em_run = ProbS._em_run
+
+    def recorded(self, ctx, start):
+        run = em_run(self, ctx, start)
+        sent = None
+        while True:
+            names.append(threading.current_thread().name)
+            try:
+                sent = yield run.send(sent)
+            except StopIteration as end:
+                return end.value
+
+    monkeypatch.setattr(ProbS, "_em_run", recorded)
+    return names
+
+
+@pytest.mark.parametrize("seed,temperature", [(0, 4.0), (3, "auto")])
+def test_parallel_race_returns_the_sequential_race(seed, temperature, monkeypatch):
+    demos, cands, _ = _toy(seed)
+    graphs = _graphs(demos, cands)
+    kw = dict(n_basis=6, temperature=temperature)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        sequential = ProbS("probs", workers=1, **kw).fit(demos, graphs)
+        names = _thread_names(monkeypatch)
+        parallel = ProbS("probs", workers=2, **kw).fit(demos, graphs)
+        assert any(n.startswith("probs-race") for n in names)  # the rounds really ran on the workers
+        _same_fit(parallel, sequential)
+        # each worker gets torch.get_num_threads() // workers intra-op threads: with 2 threads and
+        # 2 workers each start computes exactly what it computes alone at 1 thread; restored after
+        torch.set_num_threads(2)
+        _same_fit(ProbS("probs", workers=2, **kw).fit(demos, graphs), sequential)
+        assert torch.get_num_threads() == 2
+        # the default: one worker per start, at most torch's thread count
+        _same_fit(ProbS("probs", **kw).fit(demos, graphs), sequential)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_an_error_in_one_worker_reaches_the_caller(monkeypatch):
+    demos, cands, _ = _toy(0)
+    graphs = _graphs(demos, cands)
+    first = ProbS._first_library
+
+    def failing(self, ctx, start, generator):
+        if start == "annealed":
+            raise RuntimeError("annealed start failed")
+        return first(self, ctx, start, generator)
+
+    monkeypatch.setattr(ProbS, "_first_library", failing)
+    threads = torch.get_num_threads()
+    with pytest.raises(RuntimeError, match="annealed start failed"):
+        ProbS("probs", n_basis=6, temperature=4.0, workers=3).fit(demos, graphs)
+    assert torch.get_num_threads() == threads
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])
+def test_workers_must_be_a_positive_integer(workers):
+    from pgm.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="workers"):
+        ProbS("probs", workers=workers)
