@@ -23,7 +23,9 @@ is measured by ``benchmarks/probs_speed.py`` and tested in tests/inference/test_
 
 **Workers** (ProbS ``workers``).  Within a round the live starts are independent: each reads
 the shared fit context (data, projections, graphs) and changes only its own state (library,
-generator, history).  With ``workers`` > 1 a round's starts run on that many threads (torch's
+generator, history); the caches they share (on the segment graphs and their forests:
+index plans, phase tables, the compiled forest) are filled check-then-set with complete values
+that equal whichever start fills them.  With ``workers`` > 1 a round's starts run on that many threads (torch's
 operations release the GIL, and their Python glue is a small share of a round), the stopping
 rules run after the whole round as before.  For the race, torch's intra-op threads are set to
 ``torch.get_num_threads() // workers`` (at least 1) and restored afterwards, so the workers do

@@ -391,7 +391,7 @@ def _phase_table(pack, D: int, z: torch.Tensor, z_next, offset: bool, features: 
     step = 1 << 13
     blocks = range(0, z.numel(), step)
     if features is not None and not features:
-        features.extend({} for _ in blocks)
+        features.extend([{} for _ in blocks])  # one call: a thread sharing the list sees all or none
     E = D * (D + 1) // 2
     K = sum(len(ks) for _, ks, _, _, _ in pack)
     F = D + E + 1 + (E if offset else 0)

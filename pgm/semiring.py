@@ -332,7 +332,7 @@ class Hypergraph:
 
     # Lazily built state (class defaults, so that a tiny forest's constructor stays cheap).
     _compiled = False
-    _last_w = _last_wc = None
+    _last_w = None  # (weights, compiled-order weights) of the last conversion
     _owner = _prod_sel = None
     _torch_plan = None
     _scalar_plan = None
@@ -507,9 +507,10 @@ class Hypergraph:
         passes of one E-step share their weights)."""
         if self._identity:
             return w
-        if w is not self._last_w:
-            self._last_w, self._last_wc = w, w[self.permutation]
-        return self._last_wc
+        last = self._last_w
+        if last is None or last[0] is not w:  # one tuple: threads sharing the forest never mix pairs
+            last = self._last_w = (w, w[self.permutation])
+        return last[1]
 
     def _to_input(self, v, fill):
         """Compiled-order per-edge values -> input order."""
