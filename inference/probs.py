@@ -432,12 +432,13 @@ class ProbS:
             whose MAP segmentation has settled where another start's already is, or far below
             another start's objective (:mod:`pgm.inference.probs_race`; default on: the same
             segmentation as running every start to the end, in fewer E-steps).
-        workers: how many starts of that race run at once, on threads (each start's tensor
-            operations then use ``torch.get_num_threads() // workers`` intra-op threads, restored
-            after the race; :mod:`pgm.inference.probs_race`).  ``None`` (default): one per start,
-            at most ``torch.get_num_threads()`` (2 on two cores); ``1``: one after the other.
-            The result does not depend on timing: each start computes exactly what it computes
-            in a ``workers=1`` race at that intra-op thread count.
+        workers: how many starts of that race (and demonstrations' segment projections) run at
+            once, on threads (their tensor operations then use ``torch.get_num_threads() //
+            workers`` intra-op threads, restored afterwards; :mod:`pgm.inference.probs_race`).
+            ``None`` (default): one per start, at most ``torch.get_num_threads()`` (2 on two
+            cores); ``1``: one after the other.  The result does not depend on timing: each
+            start computes exactly what it computes in a ``workers=1`` race at that intra-op
+            thread count.
         primitive_charge: what ``init="auto"`` charges per primitive when it compares runs (the
             starts and the merge moves): it keeps the run of the highest *score*, the objective
             minus ``K`` times the charge.  ``"bic"`` (default): :func:`primitive_charge`, a
@@ -549,9 +550,17 @@ class ProbS:
         return _default_offset_scale(demos)
 
     def _segment_data(self, demos, graphs, basis) -> _SegmentData:
+        from .probs_race import default_workers, worker_pool
+
+        def project(i):
+            return project_graph_segments(demos[i], graphs[i], basis, self.ridge, bool(self.translation_invariant))
+
+        # the demonstrations' projections are independent: on ``workers`` threads, as the race
+        workers = default_workers(len(demos)) if self.workers is None else min(self.workers, len(demos))
+        with worker_pool(workers) as pool:
+            parts = list(pool.map(project, range(len(demos)))) if pool else [project(i) for i in range(len(demos))]
         Ws, Rs, demo_id, over = [], [], [], []
-        for i, (x, g) in enumerate(zip(demos, graphs)):
-            W, R = project_graph_segments(x, g, basis, self.ridge, bool(self.translation_invariant))
+        for i, ((W, R), g) in enumerate(zip(parts, graphs)):
             Ws.append(W)
             Rs.append(R)
             demo_id.append(torch.full((W.shape[0],), i, dtype=torch.long))

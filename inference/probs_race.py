@@ -41,6 +41,7 @@ each finishes.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from concurrent.futures import ThreadPoolExecutor, wait
 
 import torch
@@ -92,6 +93,23 @@ def _advance(gen):
     return out, time.perf_counter() - t
 
 
+@contextmanager
+def worker_pool(workers: int):
+    """``workers`` threads for independent pieces of work (``None`` for 1: run them in the
+    caller's thread), torch's intra-op threads set to ``torch.get_num_threads() // workers`` (at
+    least 1) meanwhile and restored afterwards, so the threads do not oversubscribe the cores."""
+    if workers <= 1:
+        yield None
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads // workers))
+    try:
+        with ThreadPoolExecutor(workers, thread_name_prefix="probs-race") as pool:
+            yield pool
+    finally:
+        torch.set_num_threads(threads)
+
+
 def race(algo, ctx, starts, workers: int = 1):
     """Run ``algo``'s EM from every start in lockstep, stopping starts that cannot win.
 
@@ -99,16 +117,8 @@ def race(algo, ctx, starts, workers: int = 1):
     1: one after the other, in the order given).  Returns ``(runs, stopped)``: one
     :class:`~pgm.inference.probs.ProbSResult` per start in the order given, and the list of
     those that were stopped early."""
-    workers = max(1, min(int(workers), len(starts)))
-    if workers == 1:
-        return _race(algo, ctx, starts, None)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, threads // workers))
-    try:
-        with ThreadPoolExecutor(workers, thread_name_prefix="probs-race") as pool:
-            return _race(algo, ctx, starts, pool)
-    finally:
-        torch.set_num_threads(threads)
+    with worker_pool(max(1, min(int(workers), len(starts)))) as pool:
+        return _race(algo, ctx, starts, pool)
 
 
 def _race(algo, ctx, starts, pool):
