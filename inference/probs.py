@@ -435,10 +435,13 @@ class ProbS:
         workers: how many starts of that race (and demonstrations' segment projections) run at
             once, on threads (their tensor operations then use ``torch.get_num_threads() //
             workers`` intra-op threads, restored afterwards; :mod:`pgm.inference.probs_race`).
-            ``None`` (default): one per start, at most ``torch.get_num_threads()`` (2 on two
-            cores); ``1``: one after the other.  The result does not depend on timing: each
-            start computes exactly what it computes in a ``workers=1`` race at that intra-op
-            thread count.
+            ``1`` (default): one after the other, each operation on all of torch's intra-op
+            threads; ``None``: one per start, at most ``torch.get_num_threads()`` (2 on two
+            cores).  The result does not depend on timing: each start computes exactly what it
+            computes in a ``workers=1`` race at that intra-op thread count.  On two quiet cores
+            the default is the faster (the letters: 3.9 s against 4.4 s, docs/speed.md); with
+            another process competing for the cores, torch's two-thread operations wait for
+            each other and ``workers=None`` is several times faster.
         primitive_charge: what ``init="auto"`` charges per primitive when it compares runs (the
             starts and the merge moves): it keeps the run of the highest *score*, the objective
             minus ``K`` times the charge.  ``"bic"`` (default): :func:`primitive_charge`, a
@@ -474,7 +477,7 @@ class ProbS:
                  merge_cooccurring: bool | None = None, dip_alpha: float | None = None,
                  auto_starts: tuple = DEFAULT_STARTS, svi_steps: int = 150, svi_lr: float = 0.01,
                  prune_starts: bool = True, primitive_charge="bic", held_out="never", seed: int = 0,
-                 workers: int | None = None):
+                 workers: int | None = 1):
         if method not in METHODS:
             raise ConfigError(f"unknown segmentation method {method!r} (known: {', '.join(METHODS)})")
         if int(n_basis) < 2:

@@ -147,8 +147,10 @@ def test_parallel_race_returns_the_sequential_race(seed, temperature, monkeypatc
         torch.set_num_threads(2)
         _same_fit(ProbS("probs", workers=2, **kw).fit(demos, graphs), sequential)
         assert torch.get_num_threads() == 2
-        # the default: one worker per start, at most torch's thread count
-        _same_fit(ProbS("probs", **kw).fit(demos, graphs), sequential)
+        # workers=None: one worker per start, at most torch's thread count (here 2)
+        names.clear()
+        _same_fit(ProbS("probs", workers=None, **kw).fit(demos, graphs), sequential)
+        assert any(n.startswith("probs-race") for n in names)
     finally:
         torch.set_num_threads(threads)
 
