@@ -25,14 +25,16 @@ is measured by ``benchmarks/probs_speed.py`` and tested in tests/inference/test_
 the shared fit context (data, projections, graphs) and changes only its own state (library,
 generator, history); the caches they share (on the segment graphs and their forests:
 index plans, phase tables, the compiled forest) are filled check-then-set with complete values
-that equal whichever start fills them.  With ``workers`` > 1 a round's starts run on that many threads (torch's
-operations release the GIL, and their Python glue is a small share of a round), the stopping
-rules run after the whole round as before.  For the race, torch's intra-op threads are set to
+that equal whichever start fills them.  With ``workers`` > 1 a round's starts run on that
+many threads (torch's operations release the GIL; the Python glue does not, and limits the
+gain), the stopping rules run after the whole round as before.  For the race, torch's intra-op threads are set to
 ``torch.get_num_threads() // workers`` (at least 1) and restored afterwards, so the workers do
-not oversubscribe the cores (on 2 cores: 2 workers of one thread each; sharing the two cores
-between two starts gains more than splitting each start's operations over them, whose tensors
-are too small to scale).  Each start's arithmetic is then exactly that of a one-after-the-other
-race at that thread count, whichever thread runs it and in whichever order, so the result does
+not oversubscribe the cores (on 2 cores: 2 workers of one thread each).  ProbS's default is
+``workers=1``: on two quiet cores one start after the other, each operation on both threads, is
+faster (the letters: 3.9 s against 4.4 s), and the workers pay only where other processes
+compete for the cores and torch's multi-threaded operations wait for them (docs/speed.md).
+With workers each start's arithmetic is exactly that of a one-after-the-other race at that
+thread count, whichever thread runs it and in whichever order, so the result does
 not depend on timing: the order in which a round's starts are handed to the threads (longest
 last round first, so the costly over-segmentation start does not run last) only changes when
 each finishes.
