@@ -57,61 +57,9 @@ from pgm.grammar import Grammar, Production, structure_token
 from pgm.semiring import NEG_INF, Hypergraph
 
 from .induction import GrammarScorer
-from .operators import _replace_seq
+from .operators import _replace_seq, _sets_over, symbol_sets
 
 __all__ = ["IncrementalScorer", "symbol_sets", "relevant_masks"]
-
-
-def symbol_sets(grammar: Grammar) -> dict[str, tuple[frozenset, frozenset]]:
-    """``{nonterminal: (first, last)}``: the terminals that can begin / end a sentence derived
-    from it (least fixed point over the productions)."""
-    sets: dict[str, tuple[frozenset, frozenset]] = {}
-    _sets_over(grammar.nonterminal_index, grammar.rules, sets)
-    return sets
-
-
-def _sets_over(up, rules, sets) -> None:
-    """First / last sets of the nonterminals in ``up`` (those of the others fixed in ``sets``),
-    written into ``sets``: all of a grammar's nonterminals for :func:`symbol_sets`, those above
-    a changed left side for the kept sets of :class:`_Relevance`."""
-    first = {a: set() for a in up}
-    last = {a: set() for a in up}
-    up_first: dict = {a: set() for a in up}    # b -> {a : a -> b ...}
-    up_last: dict = {a: set() for a in up}
-    for a in up:
-        fa, la = first[a], last[a]
-        for p in rules[a]:
-            x, y = p.rhs[0], p.rhs[-1]
-            if x in up:
-                up_first[x].add(a)
-            elif x in sets:
-                fa |= sets[x][0]
-            else:
-                fa.add(x)
-            if y in up:
-                up_last[y].add(a)
-            elif y in sets:
-                la |= sets[y][1]
-            else:
-                la.add(y)
-    for table, upt in ((first, up_first), (last, up_last)):
-        _close_upwards(table, upt, up)
-    for a in up:
-        sets[a] = (frozenset(first[a]), frozenset(last[a]))
-
-
-def _close_upwards(table: dict, up: dict, symbols) -> None:
-    """The least fixed point in place: each set of ``table`` takes in the sets of the symbols
-    ``b`` it sits above (``a in up[b]``), starting from the non-empty sets of ``symbols``."""
-    todo = [a for a in symbols if table[a]]
-    while todo:
-        b = todo.pop()
-        tb = table[b]
-        for a in up[b]:
-            ta = table[a]
-            if not tb <= ta:
-                ta |= tb
-                todo.append(a)
 
 
 class _CorpusBits:

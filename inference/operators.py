@@ -74,41 +74,67 @@ def first_last_sets(grammar: Grammar) -> tuple[dict[str, frozenset], dict[str, f
     The least fixed point of first(A) = ∪ over A's productions of first(rhs[0]) (first(t) = {t}
     for a terminal), and the same for last with rhs[-1]: each left side's distinct head (tail)
     symbols are collected once, then a work list propagates sets along the head (tail) edges
-    only where one grew (a test compares it with the plain fixed point over all productions).
-    A grammar the incremental scorer has fitted carries the sets its relevance update solved
-    (``_symbol_sets``, :class:`inference.incremental._Relevance`: the same least fixed points);
-    they are read from there."""
+    only where one grew (:func:`symbol_sets`; a test compares it with the plain fixed point over
+    all productions).  A grammar the incremental scorer has fitted carries the sets its
+    relevance update solved with the same functions (``_symbol_sets``,
+    :class:`inference.incremental._Relevance`); they are read from there."""
     rules = grammar.rules
-    memo = grammar.__dict__.get("_symbol_sets")
-    if memo is not None:
-        return {a: memo[a][0] for a in rules}, {a: memo[a][1] for a in rules}
-    return _closure(rules, 0), _closure(rules, -1)
+    sets = grammar.__dict__.get("_symbol_sets")
+    if sets is None:
+        sets = symbol_sets(grammar)
+    return {a: sets[a][0] for a in rules}, {a: sets[a][1] for a in rules}
 
 
-def _closure(rules, end: int) -> dict[str, frozenset]:
-    """first (``end=0``) or last (``end=-1``) sets of every left side of ``rules``."""
-    out: dict[str, set] = {}
-    users: dict[str, list[str]] = {}
-    for a, prods in rules.items():
-        own = out[a] = set()
-        for p in prods:
-            s = p.rhs[end]
-            if s in rules:
-                if s != a:
-                    users.setdefault(s, []).append(a)
+def symbol_sets(grammar: Grammar) -> dict[str, tuple[frozenset, frozenset]]:
+    """``{nonterminal: (first, last)}``: the terminals that can begin / end a sentence derived
+    from it (least fixed point over the productions)."""
+    sets: dict[str, tuple[frozenset, frozenset]] = {}
+    _sets_over(grammar.nonterminal_index, grammar.rules, sets)
+    return sets
+
+
+def _sets_over(up, rules, sets) -> None:
+    """First / last sets of the nonterminals in ``up`` (those of the others fixed in ``sets``),
+    written into ``sets``: all of a grammar's nonterminals for :func:`symbol_sets`, those above
+    a changed left side for the kept sets of :class:`inference.incremental._Relevance`."""
+    first = {a: set() for a in up}
+    last = {a: set() for a in up}
+    up_first: dict = {a: set() for a in up}    # b -> {a : a -> b ...}
+    up_last: dict = {a: set() for a in up}
+    for a in up:
+        fa, la = first[a], last[a]
+        for p in rules[a]:
+            x, y = p.rhs[0], p.rhs[-1]
+            if x in up:
+                up_first[x].add(a)
+            elif x in sets:
+                fa |= sets[x][0]
             else:
-                own.add(s)
-    work = [x for x in users if out[x]]
-    while work:
-        x = work.pop()
-        fx = out[x]
-        for a in users[x]:
-            fa = out[a]
-            if not fx <= fa:
-                fa |= fx
-                if a in users:
-                    work.append(a)
-    return {a: frozenset(s) for a, s in out.items()}
+                fa.add(x)
+            if y in up:
+                up_last[y].add(a)
+            elif y in sets:
+                la |= sets[y][1]
+            else:
+                la.add(y)
+    for table, upt in ((first, up_first), (last, up_last)):
+        _close_upwards(table, upt, up)
+    for a in up:
+        sets[a] = (frozenset(first[a]), frozenset(last[a]))
+
+
+def _close_upwards(table: dict, up: dict, symbols) -> None:
+    """The least fixed point in place: each set of ``table`` takes in the sets of the symbols
+    ``b`` it sits above (``a in up[b]``), starting from the non-empty sets of ``symbols``."""
+    todo = [a for a in symbols if table[a]]
+    while todo:
+        b = todo.pop()
+        tb = table[b]
+        for a in up[b]:
+            ta = table[a]
+            if not tb <= ta:
+                ta |= tb
+                todo.append(a)
 
 
 def is_connected(grammar: Grammar, connectivity: Connectivity) -> bool:

@@ -270,10 +270,10 @@ class RelevanceChecked(IncrementalScorer):
         assert rel.uses.keys() >= {x for p in grammar.productions for x in p.rhs}
         assert all(k in grammar.production_index for ks in rel.uses.values() for k in ks)
         # the operators read the grammar's first / last sets from the update (the same sets as
-        # their own closure, in the grammar's nonterminal order)
+        # the fresh fixed point above, in the grammar's nonterminal order)
         assert grammar.__dict__["_symbol_sets"] is rel.sets
         first, last = ops.first_last_sets(grammar)
-        assert (first, last) == (ops._closure(grammar.rules, 0), ops._closure(grammar.rules, -1))
+        assert (first, last) == ({a: sets[a][0] for a in grammar.rules}, {a: sets[a][1] for a in grammar.rules})
         assert list(first) == list(last) == list(grammar.nonterminals)
         # the E-step's running sums over one-tree forests equal a recount over all forests
         self._grow()

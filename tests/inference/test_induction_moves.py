@@ -601,8 +601,8 @@ def test_chunk_and_insert_carry_the_first_last_sets_over(g, pick):
     stay) plus the chunk's new nonterminal's: the sets of the move's grammar by closure."""
     import pgm.inference.operators as ops
 
-    first, last = ops._closure(g.rules, 0), ops._closure(g.rules, -1)
-    g.__dict__["_symbol_sets"] = {a: (first[a], last[a]) for a in g.rules}
+    first, last = _plain_first_last(g)
+    g.__dict__["_symbol_sets"] = {a: (frozenset(first[a]), frozenset(last[a])) for a in g.rules}
     d = domains(g)
     keys = [("chunk", s) for s in d.chunk] + [("insert", a) for a in d.insert]
     if not keys:
@@ -610,4 +610,4 @@ def test_chunk_and_insert_carry_the_first_last_sets_over(g, pick):
     for key in (keys[pick % len(keys)], keys[-1]):
         new = ops._make_move(g, key).grammar
         assert "_symbol_sets" in new.__dict__
-        assert ops.first_last_sets(new) == (ops._closure(new.rules, 0), ops._closure(new.rules, -1))
+        assert ops.first_last_sets(new) == _plain_first_last(new)
