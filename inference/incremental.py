@@ -508,6 +508,20 @@ def _one_sum(values: list) -> float:
     return m + math.log(np.exp(np.array([v - m for v in values])).sum())
 
 
+def _put_sums(values: list, sc: list, kind: int, nodes: list, starts, groups) -> None:
+    """Write one level's log sums into ``values``: ``sc`` holds the level's terms in plan
+    order; kind 0 (one term per node) writes them as they are, kind 1 (one node) their sum,
+    kind 2 the sums of each node's run of terms (``groups``, ``starts``)."""
+    if kind == 0:
+        for v, h in zip(sc, nodes):
+            values[h] = v
+    elif kind == 1:
+        values[nodes[0]] = _one_sum(sc)
+    else:
+        for v, h in zip(_segment_sums(sc, groups, len(nodes), starts), nodes):
+            values[h] = v
+
+
 class _SmallPasses:
     """The inside pass, outside pass and expected counts of an acyclic
     :class:`pgm.semiring.Hypergraph` (LOG semiring, no-grad path) over Python floats, with its
@@ -565,14 +579,7 @@ class _SmallPasses:
                 sc = [lp[p] + ins[x] for p, x, _ in terms]
             else:
                 sc = [lp[p] + ins[x] + ins[y] for p, x, y in terms]
-            if kind == 0:
-                for v, h in zip(sc, nodes):
-                    ins[h] = v
-            elif kind == 1:
-                ins[nodes[0]] = _one_sum(sc)
-            else:
-                for v, h in zip(_segment_sums(sc, groups, len(nodes), starts), nodes):
-                    ins[h] = v
+            _put_sums(ins, sc, kind, nodes, starts, groups)
         return ins
 
     def outside(self, lp: list, ins: list) -> list:
@@ -581,14 +588,7 @@ class _SmallPasses:
         for roots, terms, kind, nodes, starts, groups in self.outside_plan:
             if terms:
                 sc = [out[h] + lp[p] + ins[o] for h, p, o in terms]
-                if kind == 0:
-                    for v, x in zip(sc, nodes):
-                        out[x] = v
-                elif kind == 1:
-                    out[nodes[0]] = _one_sum(sc)
-                else:
-                    for v, x in zip(_segment_sums(sc, groups, len(nodes), starts), nodes):
-                        out[x] = v
+                _put_sums(out, sc, kind, nodes, starts, groups)
             for r in roots:
                 out[r] = 0.0 if out[r] == NEG_INF else float(np.logaddexp(out[r], 0.0))
         return out
