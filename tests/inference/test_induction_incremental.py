@@ -388,19 +388,28 @@ def test_the_top_down_search_finds_the_one_tree_or_hands_over_to_the_chart():
         terms = sorted(g.terminals)
         for _ in range(6):
             s = tuple(rng.choice(terms) for _ in range(rng.randint(1, 6)))
-            ref = sc._chart_forest(s, list(g.productions), g.start, g.nonterminal_index)
-            got = sc._search_forest(s, by_lhs, g.start)
-            if not ref.tree:
-                assert got is None
-                seen["ambiguous"] += 1
-            elif got is None:
-                seen["budget"] += 1
-            else:
-                assert got.dead == ref.dead
-                if not ref.dead:
-                    assert Counter(got.prods.tolist()) == Counter(ref.prods.tolist())
-                seen["dead" if ref.dead else "tree"] += 1
+            seen[_search_against_chart(sc, g, by_lhs, s)] += 1
     assert seen["ambiguous"] > 20 and seen["tree"] > 20 and seen["dead"] > 20, seen
+
+
+def _search_against_chart(sc, g, by_lhs, s) -> str:
+    """Compare the top-down search's forest of ``s`` with the Earley chart's: None for every
+    sentence with more than one tree, else the same deadness and, when live, the same production
+    multiset (None is also allowed where the search gives up: its budget).  Returns which case
+    it was ("ambiguous", "budget", "dead" or "tree")."""
+    from collections import Counter
+
+    ref = sc._chart_forest(s, list(g.productions), g.start, g.nonterminal_index)
+    got = sc._search_forest(s, by_lhs, g.start)
+    if not ref.tree:
+        assert got is None
+        return "ambiguous"
+    if got is None:
+        return "budget"
+    assert got.dead == ref.dead, (g.to_text(), s)
+    if not ref.dead:
+        assert Counter(got.prods.tolist()) == Counter(ref.prods.tolist())
+    return "dead" if ref.dead else "tree"
 
 
 def _fixed_and_branching_grammar(rng):
@@ -457,18 +466,7 @@ def test_the_compiled_search_compares_fixed_sentences_and_finds_the_charts_tree(
                 continue
             k = rng.randrange(len(s))
             for cand in (s, s[:k] + (rng.choice(terms),) + s[k + 1:], tuple(rng.choice(terms) for _ in range(len(s)))):
-                ref = sc._chart_forest(cand, list(g.productions), g.start, g.nonterminal_index)
-                got = sc._search_forest(cand, by_lhs, g.start)
-                if not ref.tree:
-                    assert got is None
-                    seen["ambiguous"] += 1
-                elif got is None:
-                    seen["budget"] += 1
-                else:
-                    assert got.dead == ref.dead, (g.to_text(), cand)
-                    if not ref.dead:
-                        assert Counter(got.prods.tolist()) == Counter(ref.prods.tolist())
-                    seen["dead" if ref.dead else "tree"] += 1
+                seen[_search_against_chart(sc, g, by_lhs, cand)] += 1
     assert seen["ambiguous"] > 30 and seen["tree"] > 100 and seen["dead"] > 100, seen
 
 
