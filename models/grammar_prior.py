@@ -102,45 +102,28 @@ class GrammarPoissonPrior:
 
     def rule_log_prob(self, grammar: Grammar, lhs: str) -> float:
         """log γ(A, R_A, ρ_A) (eq. 4.9–4.10) for one nonterminal."""
-        rule = grammar.rules[lhs]
-        if len(rule) == 1:
-            # _logsumexp of one finite value m is m + log(fsum([exp(0)])) = m + 0.0
-            p = rule[0]
-            weighted = (math.log(p.prob) if p.prob > 0 else -math.inf) + _pmf(len(p.rhs), self.eta_length)
-            if weighted != -math.inf:
-                weighted = weighted + 0.0
-        else:
-            weighted = _logsumexp(
-                (math.log(p.prob) if p.prob > 0 else -math.inf) + _pmf(len(p.rhs), self.eta_length)
-                for p in rule)
-        return _pmf(len(rule), self.eta_productions) + weighted
+        return _rule_term(grammar.rules[lhs], self.eta_productions, self.eta_length)
 
     def log_prob(self, grammar: Grammar) -> float:
-        # rule_log_prob of every rule set, inlined (the same floats in the same order: a test
-        # compares it with the plain formula)
         n_rules = len(grammar.nonterminals)
         eta_p, eta_r = self.eta_productions, self.eta_length
-        pmf, get, log, inf = _pmf, _PMF.get, math.log, -math.inf
-        terms = []
-        for rule in grammar.rules.values():
-            if len(rule) == 1:
-                p = rule[0]
-                k = len(p.rhs)
-                lk = get((k, eta_r))
-                weighted = (log(p.prob) if p.prob > 0 else inf) + (pmf(k, eta_r) if lk is None else lk)
-                if weighted != inf:
-                    weighted = weighted + 0.0
-            else:
-                values = []
-                for p in rule:
-                    k = len(p.rhs)
-                    lk = get((k, eta_r))
-                    values.append((log(p.prob) if p.prob > 0 else inf) + (pmf(k, eta_r) if lk is None else lk))
-                weighted = _logsumexp(values)
-            n = len(rule)
-            ln = get((n, eta_p))
-            terms.append((pmf(n, eta_p) if ln is None else ln) + weighted)
+        terms = [_rule_term(rule, eta_p, eta_r) for rule in grammar.rules.values()]
         return _pmf(n_rules, self.eta_rules) - math.log(n_rules) + _logsumexp(terms)
+
+
+def _rule_term(rule, eta_productions: float, eta_length: float) -> float:
+    """log γ of one rule set (its productions): Pois(|R_A| | η_A) + log Σ_r ρ_r Pois(|r| | η_r)."""
+    log, inf = math.log, -math.inf
+    if len(rule) == 1:
+        # _logsumexp of one finite value m is m + log(fsum([exp(0)])) = m + 0.0
+        p = rule[0]
+        weighted = (log(p.prob) if p.prob > 0 else inf) + _pmf(len(p.rhs), eta_length)
+        if weighted != inf:
+            weighted = weighted + 0.0
+    else:
+        weighted = _logsumexp([(log(p.prob) if p.prob > 0 else inf) + _pmf(len(p.rhs), eta_length)
+                               for p in rule])
+    return _pmf(len(rule), eta_productions) + weighted
 
 
 @dataclass(frozen=True)
