@@ -57,7 +57,7 @@ from pgm.grammar import Grammar, Production, structure_token
 from pgm.semiring import NEG_INF, Hypergraph
 
 from .induction import GrammarScorer
-from .operators import _replace_seq, _sets_over, symbol_sets
+from .operators import _replace_seq, _sets_over, _write_out, symbol_sets
 
 __all__ = ["IncrementalScorer", "symbol_sets", "relevant_masks"]
 
@@ -1034,7 +1034,7 @@ class IncrementalScorer(GrammarScorer):
                     continue
                 rhs = p.rhs
                 if name in rhs:
-                    rhs = tuple([x for s in rhs for x in (body if s == name else (s,))])
+                    rhs = _write_out(rhs, name, body)
                 key = (p.lhs, rhs)
                 new[key] = new.get(key, 0.0) + c
         else:

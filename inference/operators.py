@@ -681,6 +681,12 @@ def chunk(grammar: Grammar, seq: Sequence[str], name: str | None = None) -> Gram
     return _build(rules, grammar.start)[0]
 
 
+def _write_out(rhs: Rhs, a: str, body: Rhs) -> Rhs:
+    """``rhs`` with every occurrence of ``a`` replaced by ``body`` (what insert does to a
+    right-hand side)."""
+    return tuple([x for s in rhs for x in (body if s == a else (s,))])
+
+
 def insert(grammar: Grammar, a: str) -> tuple[Grammar, bool]:
     """Replace every occurrence of ``a`` (which has one production) by its right-hand side; drop ``a``.
 
@@ -693,8 +699,7 @@ def insert(grammar: Grammar, a: str) -> tuple[Grammar, bool]:
     for lhs, alts in _rules(grammar).items():
         if lhs == a:
             continue
-        rules[lhs] = [(rhs if a not in rhs else tuple(x for s in rhs for x in (body if s == a else (s,))), p)
-                      for rhs, p in alts]
+        rules[lhs] = [(rhs if a not in rhs else _write_out(rhs, a, body), p) for rhs, p in alts]
     return _build(rules, grammar.start)
 
 
