@@ -21,8 +21,8 @@ Gradient steps alone cannot change the library's size, so the fit runs in *phase
 alternates E- and M-steps::
 
     start:  the first library of the chosen start (``init``: "prior", "annealed",
-            "over-segmentation", "rests" or labelled segmentations; "auto" races the
-            starts of ProbS's AUTO_STARTS like ProbS does and keeps the highest objective)
+            "over-segmentation", "rests" or labelled segmentations; "auto" runs each of
+            ProbS's AUTO_STARTS and keeps the highest objective)
     repeat: SVI phase: up to ``svi_steps`` evaluations of the tempered evidence and its
                 gradient, an Adam step after each but the last; the phase
                 returns its highest-objective library and ends early when that has not risen
@@ -65,52 +65,38 @@ _BLOCK = 1 << 14
 
 
 def fit_svi(algo, ctx):
-    """``ProbS("svi").fit``'s work: the run from ``algo.init``; with ``"auto"`` the starts of
-    ProbS's AUTO_STARTS race in lockstep (:func:`pgm.inference.probs_race.race`, as ProbS's
-    starts do when ``prune_starts``: one SVI phase and E-step per start and round, a start whose
-    MAP has settled is stopped when another has the same MAP or a clearly higher objective) and
-    the highest objective is kept."""
-    import types
+    """``ProbS("svi").fit``'s work: the run from ``algo.init``; with ``"auto"`` one run from each
+    of ProbS's AUTO_STARTS, and the highest objective is kept.
 
+    The starts are not raced as ProbS's are (:func:`pgm.inference.probs_race.race`): an SVI run
+    ends as soon as its MAP repeats after the temperature schedule, so no start ever reaches
+    the race's settled state before it has finished, and a MAP that repeats during the schedule
+    is at a different temperature from the other starts' objectives (comparing those stopped
+    the annealed start while it was still annealing)."""
     from .probs import AUTO_STARTS
 
     if algo.svi_steps < 1:
         from pgm.errors import ConfigError
 
         raise ConfigError("svi_steps must be at least 1")
-    from .probs_race import race
     from .tasks import single_thread
 
     starts = AUTO_STARTS if isinstance(algo.init, str) and algo.init == "auto" else (algo.init,)
     with single_thread():  # many mid-sized ops per step: extra threads mostly synchronise
         pairs = _PairGroups(ctx.demos, ctx.graphs, algo._ti_mode() == "offset", ctx.offset_scale)
-        if len(starts) > 1 and algo.prune_starts:
-            runner = types.SimpleNamespace(_em_run=lambda c, s: _svi_run(algo, c, s, pairs))
-            runs, pruned = race(runner, ctx, starts)
-        else:
-            runs, pruned = [_finish(_svi_run(algo, ctx, s, pairs)) for s in starts], []
-    best = max((r for r in runs if not any(r is p for p in pruned)), key=lambda r: r.objective)
+        runs = [_svi_run(algo, ctx, s, pairs) for s in starts]
+    best = max(runs, key=lambda r: r.objective)
     alternatives = tuple({"start": r.start, "objective": r.objective, "n_primitives": r.n_primitives,
-                          "n_iter": r.n_iter, "converged": r.converged, "pruned": any(r is p for p in pruned)}
+                          "n_iter": r.n_iter, "converged": r.converged, "pruned": False}
                          for r in runs)
     return dataclasses.replace(best, alternatives=alternatives if len(runs) > 1 else ())
 
 
-def _finish(run):
-    while True:
-        try:
-            next(run)
-        except StopIteration as done:
-            return done.value
-
-
 def _svi_run(algo, ctx, start, pairs):
-    """SVI phases from one start as a generator, with the protocol of ProbS's ``_em_run``
-    (:func:`pgm.inference.probs_race.race` runs several in lockstep): after every E-step that
-    does not end the run it yields ``(objective, frozen, at_target, map_key)`` and, sent
-    ``True``, stops and returns the result so far (``converged=False``)."""
+    """SVI phases from one start, each followed by an E-step and, unless it ends the run, by
+    G-means on its MAP segments; the run ends (``converged``) when the MAP segmentation repeats
+    after the start's temperature schedule, or after ``max_iter`` phases."""
     from .probs import ProbSResult, _relabel_library
-    from .probs_race import map_key
 
     generator = torch.Generator().manual_seed(algo.seed)
     library, schedule = algo._first_library(ctx, start, generator)
@@ -125,11 +111,8 @@ def _svi_run(algo, ctx, start, pairs):
         if keys == prev and phase > len(schedule):
             converged = True
             break
-        frozen = keys == prev
         prev = keys
         if phase < algo.max_iter:
-            if (yield obj, frozen, phase > len(schedule), map_key([m[1] for m in maps])):
-                break
             library = _gmeans_library(algo, ctx, alphas, maps, generator)
     library, segs = _relabel_library(library, [m[1] for m in maps])
     return ProbSResult(library, segs, history, ll, alphas, "svi", converged, phase, obj, name)
@@ -209,17 +192,11 @@ class _PairGroups:
                 self.C, self.Ct = csr(1, torch.ones(y.shape[0], dtype=DTYPE))  # 1 per pair
         self._features = {}
         self.log_scale = None
-        if offset:  # log|S| of the offset prior per segment, as pgm.likelihood has it
-            scales = []
-            for x, g in zip(demos, graphs):
-                if offset_scale is None:  # per-DoF range, floored at 1% of the largest
-                    rng = x.max(0).values - x.min(0).values
-                    top = float(rng.max())
-                    sc = rng.clamp(min=0.01 * top if top > 0 else 1.0)
-                else:
-                    sc = torch.as_tensor(offset_scale, dtype=DTYPE).expand(D)
-                scales.append(torch.log(sc.to(DTYPE)).sum().expand(g.n_segments))
-            self.log_scale = torch.cat(scales)[:, None]
+        if offset:  # log|S| of the offset prior per segment (pgm.likelihood's)
+            from pgm.likelihood import _log_offset_scale
+
+            self.log_scale = torch.cat([_log_offset_scale(x, offset_scale, D).expand(g.n_segments)
+                                        for x, g in zip(demos, graphs)])[:, None]
 
     def features(self, basis):
         """``(phi (P, B), phi_a phi_b for a <= b (P, B (B + 1) / 2), a, b)`` of the distinct
@@ -240,8 +217,6 @@ class _PairGroups:
         the offset posterior ``N(v, H^{-1})`` of every segment and primitive in the broad-prior
         limit, ``H = sum_t C_t^{-1}``, ``v = H^{-1} sum_t C_t^{-1} (y_t - mu_t)`` (``None``
         without offsets)."""
-        from pgm.linalg import cholesky
-
         D, E, F0 = self.D, len(self.ent), self.F0
         P, K = tab.shape[0], tab.shape[2]
         mu, logdet, prec = tab[:, :D], tab[:, D + E], tab[:, D + E + 1:]   # (P, D, K), (P, K), (P, E, K)
@@ -289,22 +264,11 @@ def _offset_posterior(H, hk, ent, D):
     offset precisions ``H`` (entries ``(S, E, K)``) and ``h`` ``(S, K, D)``: the closed-form
     Cholesky per entry (:func:`pgm.linalg.cholesky_entries`, as :mod:`pgm.likelihood` factors
     them), the jittered batched factor only where one is not numerically positive definite."""
-    from pgm.linalg import cholesky, cholesky_entries
+    from pgm.linalg import cholesky, inverse_factor_entries
 
     c = {e: H[:, n] for n, e in enumerate(ent)}                   # (S, K) each
-    L, ok = cholesky_entries(c, D)
-    if not bool(ok.all()):
-        full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
-        Lf = cholesky(full, "an offset precision", jitter=1e-12, max_jitter=1e-2)
-        L = {(i, j): Lf[..., i, j] for i, j in ent}
-    U: dict = {}
-    for i in range(D):  # U = L^{-1} by forward substitution
-        U[(i, i)] = 1.0 / L[(i, i)]
-        for j in range(i):
-            t = L[(i, j)] * U[(j, j)]
-            for k in range(j + 1, i):
-                t = t + L[(i, k)] * U[(k, j)]
-            U[(i, j)] = -t * U[(i, i)]
+    L, U = inverse_factor_entries(c, D, lambda full: cholesky(full, "an offset precision", jitter=1e-12,
+                                                              max_jitter=1e-2))
     h = [hk[..., d] for d in range(D)]
     w = [sum(U[(i, j)] * h[j] for j in range(i + 1)) for i in range(D)]          # L^{-1} h
     hinv = {(i, j): sum(U[(m, i)] * U[(m, j)] for m in range(i, D)) for i, j in ent}  # U^T U, j <= i
@@ -386,7 +350,7 @@ def _promps(basis, val):
     return tuple(ProMP(basis, val["mu"][k], L[k] @ L[k].T, torch.diag(val["obs_var"][k])) for k in range(L.shape[0]))
 
 
-def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa, mode):
+def tempered_evidence_surrogate(pairs, ctx, basis, val, kappa):
     """``(objective, Q)`` at the library ``val`` (a dict of the tensors named in
     :data:`_PARAMS`, possibly requiring grad): the tempered evidence ``Σ_τ log Z_κ(τ)`` (a
     float) and a differentiable surrogate ``Q`` whose gradient equals the evidence's at ``val``.
@@ -467,9 +431,8 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
     from pgm.linalg import cholesky
     from pgm.promp import Library
 
-    mode = algo._ti_mode()
     if pairs is None:
-        pairs = _PairGroups(ctx.demos, ctx.graphs, mode == "offset", ctx.offset_scale)
+        pairs = _PairGroups(ctx.demos, ctx.graphs, algo._ti_mode() == "offset", ctx.offset_scale)
     basis = library[0].basis
     cons = _constraints()
     start = {"mu": torch.stack([p.mean_w for p in library.promps]),
@@ -485,7 +448,7 @@ def svi_phase(algo, ctx, library, kappa, history, phase, pairs=None):
 
     objs, first, best = [], len(history), None
     for step in progress(range(1, algo.svi_steps + 1), desc=f"SVI phase {phase}"):
-        objective, q = tempered_evidence_surrogate(pairs, ctx, basis, values(), kappa, mode)
+        objective, q = tempered_evidence_surrogate(pairs, ctx, basis, values(), kappa)
         if best is None or objective > best[0]:
             best = (objective, {n: t.detach().clone() for n, t in raw.items()})
         objs.append(objective)

@@ -23,7 +23,7 @@ import math
 import torch
 
 from .errors import ConfigError, DataError
-from .linalg import cholesky, cholesky_entries
+from .linalg import cholesky, cholesky_entries, inverse_factor_entries
 from .promp import pair_chunks, pair_phase, segment_pairs
 from .segments import SegmentGraph
 
@@ -169,19 +169,8 @@ def _phase_stats(pack, n_dof: int, z: torch.Tensor, z_next: torch.Tensor | None 
     if len(pack) > 1:  # several bases: back to library order
         mean, cov = torch.stack(means), torch.stack(covs)             # (K, D, P), (K, E, P)
     c = {e: cov[:, n] for n, e in enumerate(ent)}
-    L, ok = cholesky_entries(c, D)  # closed form, one entry at a time
-    if not bool(ok.all()):  # not numerically positive definite somewhere: jitter
-        full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
-        Lf = _chol(full)                                              # (K, P, D, D)
-        L = {(i, j): Lf[..., i, j] for i, j in ent}
-    U: dict = {}
-    for i in range(D):  # U = L^{-1} by forward substitution
-        U[(i, i)] = 1.0 / L[(i, i)]
-        for j in range(i):
-            v = L[(i, j)] * U[(j, j)]
-            for k in range(j + 1, i):
-                v = v + L[(i, k)] * U[(k, j)]
-            U[(i, j)] = -v * U[(i, i)]
+    # closed form, one entry at a time (jittered where not numerically positive definite)
+    L, U = inverse_factor_entries(c, D, _chol)
     rows = [mean[:, d] for d in range(D)] + [U[e] for e in ent]
     rows.append(sum(torch.log(L[(i, i)]) for i in range(D)) + 0.5 * D * _LOG_2PI)
     if precision:

@@ -18,7 +18,7 @@ import torch
 
 from .errors import DataError
 
-__all__ = ["cholesky", "cholesky_entries", "SMALL"]
+__all__ = ["cholesky", "cholesky_entries", "inverse_factor_entries", "SMALL"]
 
 #: batches of matrices with at most this many rows use the closed-form entry-wise factorisation
 SMALL = 4
@@ -43,6 +43,28 @@ def cholesky_entries(c: dict, D: int):
                 v = v - L[(i, k)] * L[(j, k)]
             L[(i, j)] = v / L[(j, j)]
     return L, ok
+
+
+def inverse_factor_entries(c: dict, D: int, factor_full):
+    """``(L, U)``: the Cholesky factor of a batch of small matrices given by their lower entries
+    ``c[(i, j)]`` (as :func:`cholesky_entries`) and its inverse ``U = L^{-1}`` by forward
+    substitution, both as dicts of lower entries.  Where some matrix is not numerically
+    positive definite, the whole batch is factored by ``factor_full`` (a function of the stacked
+    ``(..., D, D)`` matrices returning their factors, e.g. a jittered :func:`cholesky`)."""
+    L, ok = cholesky_entries(c, D)
+    if not bool(ok.all()):
+        full = torch.stack([torch.stack([c[(max(i, j), min(i, j))] for j in range(D)], -1) for i in range(D)], -2)
+        Lf = factor_full(full)
+        L = {(i, j): Lf[..., i, j] for i, j in c}
+    U: dict = {}
+    for i in range(D):
+        U[(i, i)] = 1.0 / L[(i, i)]
+        for j in range(i):
+            t = L[(i, j)] * U[(j, j)]
+            for k in range(j + 1, i):
+                t = t + L[(i, k)] * U[(k, j)]
+            U[(i, j)] = -t * U[(i, i)]
+    return L, U
 
 
 def _entrywise(a: torch.Tensor):

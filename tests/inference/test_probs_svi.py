@@ -182,7 +182,7 @@ def test_closed_form_gradient_equals_autograd_through_the_dp(ti):
     pairs = probs_svi._PairGroups(demos, graphs, ti, scale)
     raw, values = _library_values(lib, torch.Generator().manual_seed(3))
     kappa = 2.5
-    objective, q = probs_svi.tempered_evidence_surrogate(pairs, ctx, lib[0].basis, values(), kappa, mode)
+    objective, q = probs_svi.tempered_evidence_surrogate(pairs, ctx, lib[0].basis, values(), kappa)
     ours = torch.autograd.grad(q, [raw[n] for n in probs_svi._PARAMS])
     val = values()
     library = Library(probs_svi._promps(lib[0].basis, val), val["weights"])
