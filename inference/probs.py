@@ -459,12 +459,12 @@ class ProbS:
             only where it ends with fewer primitives (measured in
             docs/segmentation-study.md, "Library size").
         held_out: where ``init="auto"`` compares its runs (the starts and the merge moves) by the
-            *held-out* tempered evidence instead of the score (:meth:`_held_out_scorer`:
+            *held-out* evidence instead of the score (:meth:`_held_out_scorer`:
             leave-one-out folds that also leave out the demonstrations replaying a stretch of
-            the held-out one, :func:`_replays`).  ``"replays"`` (default): where some
-            demonstrations replay others (LASA words copy 7 recordings per shape; there every
-            copy pays a shape variant in the tempered evidence, faster than any charge per
-            primitive grows); ``"always"``; ``"never"``: the score alone.
+            the held-out one, :func:`_replays`).  ``"replays"``: where some demonstrations
+            replay others (LASA words copy 7 recordings per shape; there every copy pays a shape
+            variant in the tempered evidence, faster than any charge per primitive grows);
+            ``"always"``; ``"never"`` (default): the score alone.
         svi_steps, svi_lr: Adam steps per phase (at most) and learning rate of ``method="svi"``
             (:mod:`pgm.inference.probs_svi`; ``max_iter`` bounds its phases).
         seed: seeds k-means++ where it is needed.
@@ -700,14 +700,17 @@ class ProbS:
                 runs, pruned = race(self, ctx, starts, workers)
             else:
                 runs = [self._fit_from(ctx, start) for start in starts]
-        score = self._scorer(ctx)
-        held = self._held_out_scorer(ctx) if self.init == "auto" and self.held_out != "never" else None
+        # the share of distinct stretches: the "bic" score's and the variant merges' (one pass)
+        share = _distinct_share(demos) if self.primitive_charge == "bic" or self.merge_cooccurring else 1.0
+        score = self._scorer(ctx, share)
+        held = self._held_out_scorer(ctx) if self.merge_cooccurring and self.init == "auto" and \
+            self.held_out != "never" else None    # only the variant merges compare by it
         best = max((r for r in runs if not any(r is p for p in pruned)), key=score)
         if self.merge_cooccurring:
-            best, merged = self._merge_refine(ctx, best)
+            best, merged = self._merge_refine(ctx, best, score)
             runs += merged
             # with replays: K against K - 1 (by the held-out evidence where it is asked for)
-            best, merged = self._merge_variants(ctx, best, held, capped=held is not None or _distinct_share(demos) < 1)
+            best, merged = self._merge_variants(ctx, best, held or score, capped=held is not None or share < 1)
             runs += merged
         alternatives = tuple({"start": r.start, "objective": r.objective, "score": score(r),
                               "n_primitives": r.n_primitives, "n_iter": r.n_iter, "converged": r.converged,
@@ -795,8 +798,8 @@ class ProbS:
 
     def _held_out_scorer(self, ctx):
         """What ``init="auto"`` compares its runs by where ``held_out`` applies (else ``None``):
-        the held-out tempered evidence of a run, :func:`leave_one_out_log_likelihood` with
-        ``score="tempered"`` at the fit's κ, Ledoit-Wolf covariances and folds that also leave
+        the held-out evidence of a run, :func:`leave_one_out_log_likelihood` with
+        ``score="evidence"``, Ledoit-Wolf covariances and folds that also leave
         out the demonstrations replaying a stretch of the held-out one (:func:`_replays`); a
         run's MAP segmentations are scored once.  ``None`` with ``held_out="replays"`` where no
         demonstration replays another, or where some demonstration replays all the others (a
@@ -830,13 +833,15 @@ class ProbS:
         held_out.cache = cache
         return held_out
 
-    def _scorer(self, ctx):
+    def _scorer(self, ctx, share=None):
         """The score ``init="auto"`` compares runs by: the objective minus ``K`` times the
         per-primitive charge (``primitive_charge``) of the run's own MAP segmentation; with
         ``"bic"`` the objective and the segment count scaled by :func:`_distinct_share`
-        (``s · objective - K · D log(s · n)``, the plain charged score where ``s = 1``)."""
+        (``s · objective - K · D log(s · n)``, the plain charged score where ``s = 1``;
+        ``share``: that share where the caller has it)."""
         dof = ctx.demos[0].shape[1]
-        share = _distinct_share(ctx.demos) if self.primitive_charge == "bic" else 1.0
+        if share is None:
+            share = _distinct_share(ctx.demos) if self.primitive_charge == "bic" else 1.0
 
         def score(run):
             if self.primitive_charge == "none":
@@ -1188,7 +1193,7 @@ def leave_one_out_log_likelihood(demos, graphs, segmentations, *, n_basis: int =
     * ``score="evidence"``: the exact ``log p(τ | Θ)`` summed over all segmentations of τ's graph;
     * ``score="tempered"``: the tempered evidence ``log Z_κ(τ)`` that ProbS climbs, each
       segment log-likelihood divided by ``temperature`` κ (equal to ``"evidence"`` at κ = 1);
-      :meth:`ProbS._held_out_choice` compares runs by it;
+      ``leave_one_out_log_likelihood(..., score="tempered")`` of a fit at its own κ;
     * a tuple of these names: a tuple of the scores, from one fit per fold.
 
     Nothing fitted sees τ: the noise floor and (translation-invariant, ``offset_scale=None``)
@@ -1321,26 +1326,40 @@ def _shrunk_library(lib, demos, segmentations, basis, ridge, cov_reg, translatio
     return Library(tuple(promps), lib.weights)
 
 
-def _replays(demos, window: int = REPLAY_WINDOW) -> list[list[int]]:
-    """Per demonstration the other demonstrations that replay a stretch of it: ``window``
-    consecutive samples equal up to a translation (to 1e-9 of the data range) and moving (a
-    displacement of at least 1 % of the range within the window, so shared rests do not count).
-    Recorded or simulated demonstrations with their own noise never share one; LASA words do
-    (each letter is one of 7 recordings, translated), and for them this equals the recordings
-    the words share (``benchmarks/segmentation_compare.py``'s ``shared_recordings``)."""
+def _window_codes(demos, window: int = REPLAY_WINDOW):
+    """Per demonstration the integer codes of its moving windows, ``None`` where no
+    demonstration moves: every ``window`` consecutive samples less the first (equal codes:
+    equal up to a translation, to 1e-9 of the data range) whose displacement reaches 1 % of the
+    range (so shared rests do not count)."""
     scale = max(float((x.max(0).values - x.min(0).values).max()) for x in demos)
     if not scale > 0:
-        return [[] for _ in demos]
+        return None
     step = 1e-9 * scale
-    owners: dict = {}
-    for i, x in enumerate(demos):
+    out = []
+    for x in demos:
         if x.shape[0] < window:
+            out.append([])
             continue
         w = x.unfold(0, window, 1)  # (T - window + 1, D, window)
         w = w - w[..., :1]
-        moving = w.abs().amax(dim=(1, 2)) >= 1e-2 * scale
-        for code in torch.round(w[moving] / step).to(torch.long).flatten(1).tolist():
-            owners.setdefault(tuple(code), set()).add(i)
+        w = w[w.abs().amax(dim=(1, 2)) >= 1e-2 * scale]
+        out.append(list(map(tuple, torch.round(w / step).to(torch.long).flatten(1).tolist())))
+    return out
+
+
+def _replays(demos, window: int = REPLAY_WINDOW) -> list[list[int]]:
+    """Per demonstration the other demonstrations that replay a stretch of it: a moving window
+    with the same code (:func:`_window_codes`).  Recorded or simulated demonstrations with their
+    own noise never share one; LASA words do (each letter is one of 7 recordings, translated),
+    and for them this equals the recordings the words share
+    (``benchmarks/segmentation_compare.py``'s ``shared_recordings``)."""
+    codes = _window_codes(demos, window)
+    if codes is None:
+        return [[] for _ in demos]
+    owners: dict = {}
+    for i, cs in enumerate(codes):
+        for code in cs:
+            owners.setdefault(code, set()).add(i)
     shared = [set() for _ in demos]
     for group in owners.values():
         if len(group) > 1:
@@ -1350,23 +1369,16 @@ def _replays(demos, window: int = REPLAY_WINDOW) -> list[list[int]]:
 
 
 def _distinct_share(demos, window: int = REPLAY_WINDOW) -> float:
-    """The share of distinct stretches among the moving windows of all demonstrations (windows
-    as in :func:`_replays`, within and across demonstrations): 1.0 exactly where nothing is
+    """The share of distinct stretches among the moving windows of all demonstrations
+    (:func:`_window_codes`, within and across demonstrations): 1.0 exactly where nothing is
     replayed; for LASA words about the number of distinct letter recordings over the number of
     letters (27 words: 0.2-0.3, each recording about four times)."""
-    scale = max(float((x.max(0).values - x.min(0).values).max()) for x in demos)
-    if not scale > 0:
+    codes = _window_codes(demos, window)
+    if codes is None:
         return 1.0
-    codes, total = set(), 0
-    for x in demos:
-        if x.shape[0] < window:
-            continue
-        w = x.unfold(0, window, 1)
-        w = w - w[..., :1]
-        w = w[w.abs().amax(dim=(1, 2)) >= 1e-2 * scale]
-        total += w.shape[0]
-        codes.update(map(tuple, torch.round(w / (1e-9 * scale)).to(torch.long).flatten(1).tolist()))
-    return 1.0 if total == 0 or len(codes) == total else len(codes) / total
+    total = sum(len(cs) for cs in codes)
+    distinct = len(set().union(*codes))
+    return 1.0 if total == 0 or distinct == total else distinct / total
 
 
 def _loo_folds(n: int, exclude) -> list[list[int]]:
