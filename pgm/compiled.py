@@ -449,13 +449,14 @@ def _guide(cols: list[np.ndarray], K: int, V1: int, prod_flat: np.ndarray) -> tu
     production drawn (slot ``A*K + #{j : cols[j][row] > r}`` of ``prod_flat``, ``A = row % V1``)
     for every 53-bit draw ``r`` in bucket ``B = r >> (53 - b)`` — or -1 where a threshold lies
     inside the bucket, so that the count depends on the low bits (about K / 2**b of the draws;
-    they take the column comparisons).  None when the table would have fewer than 2**6 buckets
-    per row (very many rows)."""
+    they take the column comparisons).  None when there are no thresholds (one production per
+    nonterminal) or the table would have fewer than 2**6 buckets per row (very many rows, e.g.
+    one row per tree): the draws then take the column comparisons."""
     R = cols[0].size if cols else 0
     b = 12
     while b > 6 and R << b > GUIDE_ENTRIES:
         b -= 1
-    if R == 0 or R << b > max(GUIDE_ENTRIES, R << 6):
+    if R == 0 or R << b > GUIDE_ENTRIES:   # b == 6 and still too many entries
         return None
     sh = 53 - b
     W = (1 << b) + 1                       # a threshold's bucket is in [0, 2**b]
