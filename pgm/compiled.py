@@ -928,9 +928,10 @@ def log_prob_counts(grammar_or_probs, counts: torch.Tensor) -> torch.Tensor:
     counts = torch.as_tensor(counts)
     if counts.shape[-1] != probs.shape[-1]:
         raise DataError(f"counts have {counts.shape[-1]} columns but there are {probs.shape[-1]} productions")
-    if probs.requires_grad or not bool(torch.isfinite(logp := probs.log()).all()):
+    logp = probs.log()
+    if probs.requires_grad or not bool(torch.isfinite(logp).all()):
         c = counts.to(torch.float64)
-        terms = torch.where(counts > 0, c * probs.log(), torch.zeros((), dtype=torch.float64))
+        terms = torch.where(counts > 0, c * logp, torch.zeros((), dtype=torch.float64))
         return terms.sum(-1)
     # The same terms without the masked select (c log p is finite; zero and negative counts
     # give ±0): the same sums, a zero made +0.0 as the select's would be.
