@@ -41,7 +41,7 @@ def main():
     from pyro import poutine
 
     from pgm.models.program import grammar_program, tree_log_prob
-    from pgm.compiled import log_prob_counts, sample
+    from pgm.compiled import _NG, _nmix, log_prob_counts, sample   # _nmix: the sampler's own node hash
     from pgm.grammar import Grammar
 
     # One intra-op thread for both sides: the compiled sampler uses one by default, and Pyro's
@@ -130,20 +130,12 @@ def main():
     def draws():
         torch.searchsorted(cum, torch.rand(n, dtype=torch.float64, generator=gen))
 
-    keys = np.arange(n, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    keys = np.arange(n, dtype=np.uint64) * _NG
     guide = np.repeat(np.arange(4), 1024)
-    c1, c2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
-    s30, s27, s31, s52 = (np.uint64(v) for v in (30, 27, 31, 52))
+    s52 = np.uint64(52)
 
     def keyed_draws():
-        x = keys + np.uint64(0x9E3779B97F4A7C15)
-        t = np.empty_like(x)
-        for s, c in ((s30, c1), (s27, c2), (s31, None)):
-            np.right_shift(x, s, out=t)
-            x ^= t
-            if c is not None:
-                x *= c
-        guide.take((x >> s52).view(np.int64))
+        guide.take((_nmix(keys + _NG) >> s52).view(np.int64))
 
     draw_rate = n / median_time(draws, repeats=max(repeats, 5))
     keyed_rate = n / median_time(keyed_draws, repeats=max(repeats, 5))
